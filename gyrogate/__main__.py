@@ -1,0 +1,3 @@
+from gyrogate.cli import main
+
+raise SystemExit(main())

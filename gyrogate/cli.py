@@ -1,0 +1,57 @@
+"""The `gyrogate` command line: one command, a subcommand per job.
+
+Each subcommand lives in `gyrogate.commands.<name>` and exposes `register(subparsers)`, which
+adds its parser and sets `func` (a callable taking the parsed args and returning an exit code).
+Command modules import their heavy dependencies inside `func`, so `gyrogate --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from gyrogate import __version__
+from gyrogate.errors import UsageError
+
+# Order is the order `gyrogate --help` lists them in.
+COMMAND_MODULES = ["demo", "sim"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gyrogate",
+        description="Vehicle telematics gateway: IMU + GPS heading with dynamic gyro bias "
+        "compensation, recorded to SQLite and sent to a fleet server.",
+    )
+    parser.add_argument("--version", action="version", version=f"gyrogate {__version__}")
+    parser.add_argument(
+        "--log-level", default="info", choices=["debug", "info", "warning", "error"]
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"gyrogate.commands.{name}").register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from gyrogate.log import configure_logging
+
+    configure_logging(args.log_level)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"gyrogate {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

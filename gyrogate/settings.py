@@ -1,0 +1,176 @@
+"""Typed settings from TOML: defaults in one place, the unit beside every field.
+
+A settings section is a frozen dataclass whose fields are declared with `setting(...)`.
+`load_settings` checks a parsed TOML table against the tree of dataclasses and rejects an
+unknown key or a bad value with the key path and the reason (all errors at once).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+from gyrogate.errors import UsageError
+
+T = TypeVar("T")
+
+
+class ConfigError(UsageError):
+    """One or more configuration errors, each `key.path: reason`."""
+
+    def __init__(self, errors: list[str]):
+        self.errors = errors
+        super().__init__("; ".join(errors))
+
+
+def setting(
+    default: Any,
+    *,
+    unit: str = "",
+    doc: str,
+    min: float | None = None,
+    max: float | None = None,
+) -> Any:
+    """Declare a settings field with its unit, meaning and (optionally) inclusive bounds."""
+    meta = {"unit": unit, "doc": doc, "min": min, "max": max}
+    if isinstance(default, list | dict):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def section(cls: type[T]) -> type[T]:
+    """A nested settings section: its default is the section with all defaults."""
+    return dataclasses.field(default_factory=cls)  # type: ignore[return-value]
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join(_type_name(a) for a in get_args(tp))
+    if origin is list:
+        return f"a list of {_type_name(get_args(tp)[0])}"
+    if tp is type(None):
+        return "absent"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(
+        tp, getattr(tp, "__name__", str(tp))
+    )
+
+
+def _convert(value: Any, tp: Any, path: str, errors: list[str]) -> Any:
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            errors.append(f"{path}: expected a table, got {type(value).__name__}")
+            return None
+        return _build(tp, value, path, errors)
+    if origin in (types.UnionType, typing.Union):
+        for option in get_args(tp):
+            if option is type(None):
+                continue
+            trial: list[str] = []
+            converted = _convert(value, option, path, trial)
+            if not trial:
+                return converted
+        errors.append(f"{path}: expected {_type_name(tp)}, got {value!r}")
+        return None
+    if origin is Literal:
+        if value not in get_args(tp):
+            errors.append(f"{path}: expected {_type_name(tp)}, got {value!r}")
+        return value
+    if origin is list:
+        if not isinstance(value, list):
+            errors.append(f"{path}: expected {_type_name(tp)}, got {value!r}")
+            return None
+        (item_tp,) = get_args(tp)
+        return [_convert(v, item_tp, f"{path}[{i}]", errors) for i, v in enumerate(value)]
+    if tp is bool:
+        if not isinstance(value, bool):
+            errors.append(f"{path}: expected true or false, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            errors.append(f"{path}: expected a number, got {value!r}")
+            return None
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            errors.append(f"{path}: expected an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            errors.append(f"{path}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported settings type {tp!r} at {path}")
+
+
+def _build(cls: type[T], table: Mapping[str, Any], prefix: str, errors: list[str]) -> T:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    kwargs: dict[str, Any] = {}
+    for key, value in table.items():
+        path = f"{prefix}.{key}" if prefix else key
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            errors.append(f"{path}: unknown key (known here: {known})")
+            continue
+        converted = _convert(value, hints[key], path, errors)
+        meta = fields[key].metadata
+        if isinstance(converted, int | float) and not isinstance(converted, bool):
+            lo, hi = meta.get("min"), meta.get("max")
+            unit = f" {meta['unit']}" if meta.get("unit") else ""
+            if lo is not None and converted < lo:
+                errors.append(f"{path}: {converted}{unit} is below the minimum {lo}{unit}")
+            if hi is not None and converted > hi:
+                errors.append(f"{path}: {converted}{unit} is above the maximum {hi}{unit}")
+        kwargs[key] = converted
+    if errors:
+        return None  # type: ignore[return-value]
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a __post_init__ cross-field check
+        errors.append(f"{prefix or '(top level)'}: {exc}")
+        return None  # type: ignore[return-value]
+
+
+def load_settings(cls: type[T], table: Mapping[str, Any]) -> T:
+    """Build `cls` from a parsed TOML table, raising ConfigError listing every problem."""
+    errors: list[str] = []
+    result = _build(cls, table, "", errors)
+    if errors:
+        raise ConfigError(errors)
+    return result
+
+
+def load_settings_file(cls: type[T], path: str | Path) -> T:
+    path = Path(path)
+    try:
+        table = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such file"]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{path}: not valid TOML ({exc})"]) from None
+    try:
+        return load_settings(cls, table)
+    except ConfigError as exc:
+        raise ConfigError([f"{path}: {e}" for e in exc.errors]) from None
+
+
+def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, str, str]]:
+    """(key path, default, unit, doc) for every leaf setting: the documented defaults."""
+    rows: list[tuple[str, Any, str, str]] = []
+    hints = typing.get_type_hints(cls)
+    instance = cls()
+    for f in dataclasses.fields(cls):
+        path = f"{prefix}.{f.name}" if prefix else f.name
+        if dataclasses.is_dataclass(hints[f.name]):
+            rows.extend(describe(hints[f.name], path))
+        else:
+            rows.append((path, getattr(instance, f.name), f.metadata["unit"], f.metadata["doc"]))
+    return rows
