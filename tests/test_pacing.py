@@ -1,0 +1,53 @@
+import pytest
+
+from gyrogate.daemon.pacing import DeadlineTicker, LatenessStats
+
+
+class FakeTime:
+    """A clock whose sleeps advance it exactly, plus scripted stalls."""
+
+    def __init__(self):
+        self.t = 100.0
+        self.stalls: dict[int, float] = {}
+        self.sleeps = 0
+
+    def clock(self):
+        return self.t
+
+    def sleep(self, dt):
+        self.sleeps += 1
+        self.t += dt + self.stalls.pop(self.sleeps, 0.0)
+
+
+def test_deadlines_are_absolute_and_on_time():
+    ft = FakeTime()
+    ticker = DeadlineTicker(240.0, clock=ft.clock, sleep=ft.sleep)
+    ticks = [ticker.wait() for _ in range(480)]
+    assert ticks[-1].deadline_s == pytest.approx(100.0 + 479 / 240.0)
+    assert all(t.missed == 0 and abs(t.lateness_s) < 1e-9 for t in ticks)
+
+
+def test_a_stall_skips_and_counts_the_deadlines_it_covered():
+    ft = FakeTime()
+    ticker = DeadlineTicker(100.0, clock=ft.clock, sleep=ft.sleep)
+    ft.stalls[10] = 0.0555  # a 55.5 ms host stall during the 10th sleep
+    ticks = [ticker.wait() for _ in range(20)]
+    stalled = ticks[10]  # tick 0 needs no sleep, so the 10th sleep is tick 10's
+    assert stalled.missed == 5  # deadlines 10..14 passed during the stall
+    assert stalled.index == 10 + 5
+    assert stalled.lateness_s == pytest.approx(0.0055, abs=1e-9)
+    assert ticker.missed_total == 5
+    # After the stall the schedule is the original one, not shifted.
+    assert ticks[11].deadline_s == pytest.approx(100.0 + 16 * 0.01)
+    assert ticks[11].lateness_s == pytest.approx(0.0, abs=1e-9)
+
+
+def test_lateness_percentiles():
+    stats = LatenessStats(window=100)
+    for i in range(200):
+        stats.add(i * 1e-3)
+    p50, p99 = stats.percentiles_ms(50, 99)
+    assert stats.count == 200
+    assert p50 == pytest.approx(149.5)  # only the last 100 (100..199 ms) count
+    assert p99 == pytest.approx(198.01)
+    assert LatenessStats().percentiles_ms(50)[0] != LatenessStats().percentiles_ms(50)[0]
