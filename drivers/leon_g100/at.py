@@ -1,0 +1,288 @@
+"""AT command codec for the u-blox LEON-G100: pure functions on bytes, no I/O.
+
+The modem's output is a byte stream of CR LF framed lines, with two exceptions the framer
+must know about: the `@` prompt of AT+USOWR (no line ending follows it), and the payload of
+`+USORD: <s>,<len>,"<data>"`, which is `len` raw bytes that may contain quotes, CR, LF or
+NUL and therefore must be sliced by length, not split into lines.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from enum import Enum
+
+FINAL_OK = "OK"
+FINAL_ERROR = "ERROR"
+CME_ERROR = "+CME ERROR:"
+CMS_ERROR = "+CMS ERROR:"
+WRITE_PROMPT = b"@"
+
+# Unsolicited result codes: dispatched whenever they arrive, even while a command runs.
+URC_PREFIXES = (
+    "+UUSORD:",
+    "+UUSORF:",
+    "+UUSOCL:",
+    "+UUPSDD:",
+    "+UUPSDA:",
+    "+CREG:",
+    "+CGREG:",
+    "+UUSOLI:",
+    "RING",
+)
+MAX_LINE_BYTES = 2048
+MAX_WRITE_BYTES = 1024
+MAX_READ_BYTES = 1024
+
+
+class LineKind(Enum):
+    FINAL_OK = "ok"
+    FINAL_ERROR = "error"
+    INFO = "info"  # intermediate response of the command in flight
+    URC = "urc"
+    PROMPT = "prompt"
+    DATA = "data"  # the length-sliced payload of +USORD
+
+
+@dataclass(frozen=True, slots=True)
+class Line:
+    kind: LineKind
+    text: str
+    data: bytes = b""
+
+
+def classify(text: str, command_in_flight: str | None) -> LineKind:
+    """Kind of one response line.
+
+    +CREG:/+CGREG: are URCs only when no AT+CREG?/AT+CGREG? is in flight: the same text
+    is then the command's answer.
+    """
+    if text == FINAL_OK:
+        return LineKind.FINAL_OK
+    if text in (FINAL_ERROR, "NO CARRIER") or text.startswith((CME_ERROR, CMS_ERROR)):
+        return LineKind.FINAL_ERROR
+    if text.startswith(URC_PREFIXES) or text == "RING":
+        prefix = text.split(":", 1)[0]
+        if command_in_flight and command_in_flight.upper().startswith(f"AT{prefix}"):
+            return LineKind.INFO
+        return LineKind.URC
+    return LineKind.INFO
+
+
+_USORD_HEAD = re.compile(rb"\+USORD: *(\d+),(\d+),\"")
+_USORF_HEAD = re.compile(rb"\+USORF: *(\d+),\"([0-9.]+)\",(\d+),(\d+),\"")
+
+
+class ResponseFramer:
+    """Splits the modem's byte stream into Lines; feed() any chunking of the stream.
+
+    Bytes of an over-long line (no CR LF within MAX_LINE_BYTES) are dropped and counted in
+    `garbage_bytes`, so a babbling modem cannot grow the buffer without bound.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.command_in_flight: str | None = None
+        self.expect_prompt = False
+        self.garbage_bytes = 0
+
+    def feed(self, chunk: bytes) -> list[Line]:
+        self._buf += chunk
+        out: list[Line] = []
+        while True:
+            line = self._next()
+            if line is None:
+                break
+            out.append(line)
+        if len(self._buf) > MAX_LINE_BYTES:
+            self.garbage_bytes += len(self._buf)
+            self._buf.clear()
+        return out
+
+    def _next(self) -> Line | None:
+        buf = self._buf
+        # Skip blank line endings between responses.
+        while buf[:2] == b"\r\n" or buf[:1] in (b"\r", b"\n"):
+            del buf[: 2 if buf[:2] == b"\r\n" else 1]
+        if not buf:
+            return None
+        if self.expect_prompt and buf[:1] == WRITE_PROMPT:
+            del buf[:1]
+            self.expect_prompt = False
+            return Line(LineKind.PROMPT, "@")
+        for head_re, groups_before_len in ((_USORD_HEAD, 1), (_USORF_HEAD, 3)):
+            m = head_re.match(buf)
+            if m:
+                length = int(m.group(groups_before_len + 1))
+                end = m.end() + length
+                if len(buf) < end + 1:
+                    return None  # wait for the whole payload and its closing quote
+                data = bytes(buf[m.end() : end])
+                header = buf[: m.end() - 1].decode("ascii", "replace")
+                closing = end + 1 if buf[end : end + 1] == b'"' else end
+                del buf[:closing]
+                return Line(LineKind.DATA, header, data)
+        nl = buf.find(b"\r\n")
+        if nl < 0:
+            return None
+        raw = bytes(buf[:nl])
+        del buf[: nl + 2]
+        text = raw.decode("ascii", "replace").strip()
+        if not text:
+            return None if not buf else self._next()
+        if text.upper() == (self.command_in_flight or "").upper():
+            return self._next()  # echo of our own command (ATE0 not yet in effect)
+        return Line(classify(text, self.command_in_flight), text)
+
+
+# --- command builders: nothing untrusted is spliced into a command line -------------------
+
+_SAFE_TEXT = re.compile(r"[A-Za-z0-9._\-@:/+=!#$%&*()\[\]{}~^|?,; ]{0,64}\Z")
+_HOSTNAME = re.compile(r"(?=.{1,253}\Z)([A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?\.?)+\Z")
+_IPV4 = re.compile(r"(\d{1,3})\.(\d{1,3})\.(\d{1,3})\.(\d{1,3})\Z")
+
+
+class UnsafeParameter(ValueError):
+    """A value that cannot be put inside an AT command line safely."""
+
+
+def quoted(value: str, what: str) -> str:
+    """A string parameter in quotes; refuses quotes, control characters and non-ASCII."""
+    if not _SAFE_TEXT.match(value):
+        raise UnsafeParameter(f"{what} {value!r} has characters an AT command cannot carry")
+    return f'"{value}"'
+
+
+def check_host(host: str) -> str:
+    if _IPV4.match(host):
+        if all(0 <= int(p) <= 255 for p in host.split(".")):
+            return host
+        raise UnsafeParameter(f"host {host!r} is not a valid IPv4 address")
+    if not _HOSTNAME.match(host):
+        raise UnsafeParameter(f"host {host!r} is not a valid host name")
+    return host
+
+
+def check_port(port: int) -> int:
+    if not isinstance(port, int) or not 1 <= port <= 65535:
+        raise UnsafeParameter(f"port {port!r} is not in 1..65535")
+    return port
+
+
+def check_socket(socket_id: int) -> int:
+    if not isinstance(socket_id, int) or not 0 <= socket_id <= 15:
+        raise UnsafeParameter(f"socket {socket_id!r} is not in 0..15")
+    return socket_id
+
+
+def cmd_set_apn(apn: str, profile: int = 0) -> str:
+    return f"AT+UPSD={profile},1,{quoted(apn, 'APN')}"
+
+
+def cmd_set_user(user: str, profile: int = 0) -> str:
+    return f"AT+UPSD={profile},2,{quoted(user, 'user name')}"
+
+
+def cmd_set_password(password: str, profile: int = 0) -> str:
+    return f"AT+UPSD={profile},3,{quoted(password, 'password')}"
+
+
+def cmd_dns(host: str) -> str:
+    return f'AT+UDNSRN=0,"{check_host(host)}"'
+
+
+def cmd_socket_create(tcp: bool = True) -> str:
+    return f"AT+USOCR={6 if tcp else 17}"
+
+
+def cmd_socket_connect(socket_id: int, ip: str, port: int) -> str:
+    if not _IPV4.match(ip):
+        raise UnsafeParameter(f"connect needs an IPv4 address, got {ip!r}")
+    return f'AT+USOCO={check_socket(socket_id)},"{check_host(ip)}",{check_port(port)}'
+
+
+def cmd_socket_write(socket_id: int, length: int) -> str:
+    if not 1 <= length <= MAX_WRITE_BYTES:
+        raise UnsafeParameter(f"write length {length} is not in 1..{MAX_WRITE_BYTES}")
+    return f"AT+USOWR={check_socket(socket_id)},{length}"
+
+
+def cmd_socket_read(socket_id: int, length: int) -> str:
+    if not 1 <= length <= MAX_READ_BYTES:
+        raise UnsafeParameter(f"read length {length} is not in 1..{MAX_READ_BYTES}")
+    return f"AT+USORD={check_socket(socket_id)},{length}"
+
+
+def cmd_socket_close(socket_id: int) -> str:
+    return f"AT+USOCL={check_socket(socket_id)}"
+
+
+# --- response parsers -------------------------------------------------------------------
+
+
+def _fields(text: str, prefix: str) -> list[str]:
+    if not text.startswith(prefix):
+        raise ValueError(f"expected {prefix!r}, got {text!r}")
+    return [f.strip().strip('"') for f in text[len(prefix) :].split(",")]
+
+
+@dataclass(frozen=True, slots=True)
+class Registration:
+    stat: int  # 0 not searching, 1 home, 2 searching, 3 denied, 4 unknown, 5 roaming
+    lac: str | None = None
+    ci: str | None = None
+
+    @property
+    def registered(self) -> bool:
+        return self.stat in (1, 5)
+
+
+def parse_creg(text: str) -> Registration:
+    """+CREG: <n>,<stat>[,<lac>,<ci>] (answer) or +CREG: <stat>[,<lac>,<ci>] (URC)."""
+    prefix = "+CGREG:" if text.startswith("+CGREG:") else "+CREG:"
+    f = _fields(text, prefix)
+    # The answer to AT+CREG? has <n> first; the URC does not. Tell them apart by arity.
+    if len(f) in (2, 4):
+        f = f[1:]
+    stat = int(f[0])
+    return Registration(stat, f[1] if len(f) > 1 else None, f[2] if len(f) > 2 else None)
+
+
+def parse_csq(text: str) -> tuple[int | None, int | None]:
+    """(signal dBm or None when unknown, bit error rate class or None)."""
+    rssi, ber = (int(v) for v in _fields(text, "+CSQ:"))
+    dbm = None if rssi == 99 else -113 + 2 * rssi
+    return dbm, (None if ber == 99 else ber)
+
+
+def parse_int_response(text: str, prefix: str, index: int = 0) -> int:
+    return int(_fields(text, prefix)[index])
+
+
+def parse_upsnd(text: str) -> tuple[int, int, str]:
+    profile, param, value = _fields(text, "+UPSND:")[:3]
+    return int(profile), int(param), value
+
+
+def parse_dns(text: str) -> str:
+    (ip,) = _fields(text, "+UDNSRN:")[:1]
+    if not _IPV4.match(ip):
+        raise ValueError(f"DNS answer {ip!r} is not an IPv4 address")
+    return ip
+
+
+def parse_usord(line: Line) -> tuple[int, bytes]:
+    """(socket, payload) from a DATA line; the header's length must match the payload."""
+    socket_id, length = (int(v) for v in _fields(line.text + '"', "+USORD:")[:2])
+    if length != len(line.data):
+        raise ValueError(f"+USORD length {length} but {len(line.data)} bytes arrived")
+    return socket_id, line.data
+
+
+SOCKET_ERRORS = {
+    104: "connection reset by peer",
+    107: "socket not connected",
+    110: "connection timed out",
+    111: "connection refused",
+    113: "no route to host",
+}
