@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 import numpy as np
 
@@ -115,4 +116,94 @@ class HeadingSeries:
                     "heading_sigma_deg",
                 )
             )
+        )
+
+
+def _none_if_nan(x: float) -> float | None:
+    return None if x != x else x
+
+
+def _nan_if_none(x: float | None) -> float:
+    return float("nan") if x is None else float(x)
+
+
+@dataclass(frozen=True, slots=True)
+class HeadingRecord:
+    """One heading record (DESIGN.md "Heading record", version 1).
+
+    `t_unix_s` is UTC Unix seconds; on the wire it is ISO-8601 (`t`). `seq` is assigned by the
+    store when the record is saved (None before); `(vehicle, seq)` is unique and survives
+    restarts. NaN fields (no fix, no estimate) travel as JSON null.
+    """
+
+    vehicle: str
+    t_unix_s: float
+    lat_deg: float
+    lon_deg: float
+    speed_mps: float
+    cog_deg: float
+    heading_deg: float
+    heading_sigma_deg: float
+    pitch_deg: float
+    roll_deg: float
+    gyro_bias_dps: tuple[float, float, float]
+    mag_ok: bool
+    gps_ok: bool
+    method: str
+    seq: int | None = None
+    v: int = HEADING_RECORD_VERSION
+
+    @property
+    def key(self) -> tuple[str, int]:
+        if self.seq is None:
+            raise ValueError("record has no seq yet")
+        return (self.vehicle, self.seq)
+
+    def to_wire(self) -> dict:
+        """The JSON object of DESIGN.md (keys and units as specified there)."""
+        t = datetime.fromtimestamp(self.t_unix_s, tz=UTC)
+        return {
+            "v": self.v,
+            "vehicle": self.vehicle,
+            "seq": self.seq,
+            "t": t.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            "lat": _none_if_nan(self.lat_deg),
+            "lon": _none_if_nan(self.lon_deg),
+            "speed_mps": _none_if_nan(self.speed_mps),
+            "cog_deg": _none_if_nan(self.cog_deg),
+            "heading_deg": _none_if_nan(self.heading_deg),
+            "heading_sigma_deg": _none_if_nan(self.heading_sigma_deg),
+            "pitch_deg": _none_if_nan(self.pitch_deg),
+            "roll_deg": _none_if_nan(self.roll_deg),
+            "gyro_bias_dps": [_none_if_nan(b) for b in self.gyro_bias_dps],
+            "mag_ok": self.mag_ok,
+            "gps_ok": self.gps_ok,
+            "method": self.method,
+        }
+
+    @classmethod
+    def from_wire(cls, obj: dict) -> HeadingRecord:
+        t = datetime.fromisoformat(obj["t"].replace("Z", "+00:00"))
+        bias = obj["gyro_bias_dps"]
+        return cls(
+            vehicle=obj["vehicle"],
+            seq=obj.get("seq"),
+            t_unix_s=t.timestamp(),
+            lat_deg=_nan_if_none(obj["lat"]),
+            lon_deg=_nan_if_none(obj["lon"]),
+            speed_mps=_nan_if_none(obj["speed_mps"]),
+            cog_deg=_nan_if_none(obj["cog_deg"]),
+            heading_deg=_nan_if_none(obj["heading_deg"]),
+            heading_sigma_deg=_nan_if_none(obj["heading_sigma_deg"]),
+            pitch_deg=_nan_if_none(obj["pitch_deg"]),
+            roll_deg=_nan_if_none(obj["roll_deg"]),
+            gyro_bias_dps=(
+                _nan_if_none(bias[0]),
+                _nan_if_none(bias[1]),
+                _nan_if_none(bias[2]),
+            ),
+            mag_ok=bool(obj["mag_ok"]),
+            gps_ok=bool(obj["gps_ok"]),
+            method=str(obj["method"]),
+            v=int(obj.get("v", HEADING_RECORD_VERSION)),
         )
