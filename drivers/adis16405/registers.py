@@ -78,6 +78,11 @@ TEMP_C_PER_LSB = 0.14
 TEMP_C_AT_ZERO = 25.0
 AUX_ADC_V_PER_LSB = 805.8e-6
 
+# X/Y/ZGYRO_OFF: 13-bit two's complement bias correction added to the gyro outputs
+# (0.0125 deg/s per LSB as read from the datasheet's register table; unconfirmed by a driver).
+GYRO_OFF_BITS = 13
+GYRO_OFF_DPS_PER_LSB = 0.0125
+
 # Data widths: 14-bit two's complement for inertial/magnetic outputs, 12-bit for TEMP.
 INERTIAL_BITS = 14
 SUPPLY_BITS = 14
