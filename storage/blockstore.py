@@ -1,0 +1,823 @@
+"""BlockStore: the recording database of one gateway (raw blocks, fixes, heading records,
+the uplink outbox) with bounded size.
+
+A synchronous API: the daemon calls it from one storage thread, off the event loop. Every
+write is one transaction; a block is durable when append_block returns (see engine.py for
+what synchronous=FULL and NORMAL promise). Sequence numbers (block seq, heading seq per
+vehicle) continue after a restart and after retention removed the rows that held them.
+
+Retention keeps StorageSize.used_bytes (live pages of the main file plus the WAL) under
+`max_bytes`: when it is exceeded, the oldest raw blocks are evicted down to `low_water` of the
+bound; only when no block is left are heading records that the server acknowledged, and GPS
+fixes, evicted, oldest first. Records still in the outbox (parked ones included) are never
+evicted. Each eviction is one log line (event storage.evicted). A full disk or page budget
+(StorageFullError) during a write evicts a slice of the oldest blocks and retries; the error
+reaches the caller only when nothing more can be evicted.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
+from typing import Literal, TypeVar
+
+import numpy as np
+from sqlalchemy import (
+    Connection,
+    Engine,
+    and_,
+    delete,
+    func,
+    insert,
+    select,
+    text,
+    tuple_,
+    update,
+)
+from sqlalchemy import exc as sa_exc
+
+from gyrogate.log import get_logger
+from gyrogate.records import GpsFix, HeadingRecord
+from gyrogate.storage.blockcodec import decode_block, encode_block
+from gyrogate.storage.engine import Synchronous, is_sqlite, make_engine, sqlite_path, writer
+from gyrogate.storage.errors import CorruptBlockError, StorageError, StorageFullError, translate
+from gyrogate.storage.migrations import migrate
+from gyrogate.storage.models import Block, ImuConfig, OutboxEntry, StorageSize, StoreStats
+from gyrogate.storage.schema import TABLES, blocks, config_snapshots, counters, fixes, headings
+from gyrogate.storage.schema import outbox as outbox_t
+
+log = get_logger("gyrogate.storage")
+
+T = TypeVar("T")
+RecordKey = tuple[str, int]
+
+_BLOCKS_EVICTED = "blocks.evicted_through"
+_HEADINGS_EVICTED = "headings.evicted_through:"
+_ROW_OVERHEAD_BYTES = 64  # record header, cell pointer and page slack per block row
+
+
+def _nan_to_none(x: float | None) -> float | None:
+    return None if x is None or x != x else float(x)
+
+
+def _none_to_nan(x: float | None) -> float:
+    return float("nan") if x is None else float(x)
+
+
+class BlockStore:
+    """The store over an engine (engine.make_engine); use BlockStore.open for a path or URL.
+
+    max_bytes: retention bound on StorageSize.used_bytes, bytes (None: unbounded).
+    low_water: eviction goes down to this fraction of max_bytes, default 0.9, so that it runs
+        rarely and in batches.
+    retention_check_every: blocks between size checks, default 8 (a check costs a few
+        PRAGMA reads and two stat calls).
+    full_retries: evict-and-retry rounds after a StorageFullError before giving up, default 3.
+    """
+
+    def __init__(
+        self,
+        engine: Engine,
+        *,
+        max_bytes: int | None = None,
+        low_water: float = 0.9,
+        retention_check_every: int = 8,
+        full_retries: int = 3,
+    ) -> None:
+        if max_bytes is not None and max_bytes <= 0:
+            raise ValueError(f"max_bytes={max_bytes} must be positive")
+        if not 0.0 < low_water <= 1.0:
+            raise ValueError(f"low_water={low_water} must be in (0, 1]")
+        self.engine = engine
+        self.max_bytes = max_bytes
+        self.low_water = low_water
+        self.retention_check_every = max(1, retention_check_every)
+        self.full_retries = full_retries
+        self.stats = StoreStats()
+        self._w = writer(engine)
+        self._lock = threading.RLock()
+        self._path = sqlite_path(engine)
+        self._heading_next: dict[str, int] = {}
+        self._config_id: int | None = None
+        self._since_check = 0
+        self._block_bytes = 40 * 32
+        self._corrupt_seen: set[int] = set()
+        self._over_budget_logged = False
+        self._read(lambda conn: None)  # fail here, typed, on an unreadable file
+        migrate(engine)
+        self._next_seq = self._load_next_block_seq()
+
+    @classmethod
+    def open(
+        cls,
+        target: str | os.PathLike,
+        *,
+        max_bytes: int | None = None,
+        synchronous: Synchronous = "FULL",
+        max_page_count: int | None = None,
+        pg_schema: str | None = None,
+        **kwargs,
+    ) -> BlockStore:
+        """Open (creating or upgrading) the database at a SQLite path or database URL.
+
+        synchronous, max_page_count, pg_schema: see engine.make_engine. Other keyword
+        arguments go to BlockStore().
+        """
+        engine = make_engine(
+            target, synchronous=synchronous, max_page_count=max_page_count, pg_schema=pg_schema
+        )
+        try:
+            return cls(engine, max_bytes=max_bytes, **kwargs)
+        except BaseException:
+            engine.dispose()
+            raise
+
+    def close(self) -> None:
+        """Checkpoint the WAL into the main file (SQLite) and close every connection."""
+        with self._lock:
+            if self._path is not None:
+                self._checkpoint("TRUNCATE")
+            self.engine.dispose()
+
+    def __enter__(self) -> BlockStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- transactions ---------------------------------------------------------------------
+
+    def _read(self, fn: Callable[[Connection], T]) -> T:
+        try:
+            with self.engine.connect() as conn:
+                return fn(conn)
+        except sa_exc.DBAPIError as e:
+            typed = translate(e)
+            if typed is None:
+                raise
+            raise typed from e
+
+    def _write(self, fn: Callable[[Connection], T], what: str, evict_on_full: bool = True) -> T:
+        """Run fn in one write transaction; on a full disk, evict and retry."""
+        attempt = 0
+        while True:
+            try:
+                with self._w.begin() as conn:
+                    return fn(conn)
+            except sa_exc.DBAPIError as e:
+                typed = translate(e)
+                if typed is None:
+                    raise
+                if not isinstance(typed, StorageFullError):
+                    raise typed from e
+                self.stats.full_events += 1
+                self.stats.last_error = f"storage full: {typed}"
+                log.warning("storage.full", what=what, attempt=attempt, error=str(typed))
+                if not evict_on_full or attempt >= self.full_retries:
+                    raise typed from e
+                if self._evict_for_space() == 0:
+                    raise typed from e
+                attempt += 1
+
+    # -- sequence numbers -----------------------------------------------------------------
+
+    @staticmethod
+    def _counter(conn: Connection, name: str) -> int | None:
+        return conn.execute(select(counters.c.value).where(counters.c.name == name)).scalar()
+
+    @staticmethod
+    def _set_counter(conn: Connection, name: str, value: int) -> None:
+        done = conn.execute(
+            update(counters).where(counters.c.name == name).values(value=value)
+        ).rowcount
+        if not done:
+            conn.execute(insert(counters).values(name=name, value=value))
+
+    def _load_next_block_seq(self) -> int:
+        def q(conn: Connection) -> int:
+            top = conn.execute(select(func.max(blocks.c.seq))).scalar()
+            evicted = self._counter(conn, _BLOCKS_EVICTED)
+            return max(top or 0, evicted or 0) + 1
+
+        return self._read(q)
+
+    @property
+    def next_block_seq(self) -> int:
+        """The seq the next append_block will get (1 for an empty new database)."""
+        return self._next_seq
+
+    def next_heading_seq(self, vehicle: str) -> int:
+        """The seq the next heading record of `vehicle` will get."""
+        with self._lock:
+            if vehicle not in self._heading_next:
+
+                def q(conn: Connection) -> int:
+                    top = conn.execute(
+                        select(func.max(headings.c.seq)).where(headings.c.vehicle == vehicle)
+                    ).scalar()
+                    evicted = self._counter(conn, _HEADINGS_EVICTED + vehicle)
+                    return max(top or 0, evicted or 0) + 1
+
+                self._heading_next[vehicle] = self._read(q)
+            return self._heading_next[vehicle]
+
+    # -- configuration snapshots ----------------------------------------------------------
+
+    def set_config(self, config: ImuConfig) -> int:
+        """Record `config` (once per distinct value) and tag the following blocks with it."""
+        digest = config.digest()
+
+        def fn(conn: Connection) -> int:
+            found = conn.execute(
+                select(config_snapshots.c.id).where(config_snapshots.c.digest == digest)
+            ).scalar()
+            if found is not None:
+                return int(found)
+            return int(
+                conn.execute(
+                    insert(config_snapshots)
+                    .values(
+                        digest=digest,
+                        created_s=time.time(),
+                        rate_hz=config.rate_hz,
+                        sample_rate_hz=config.sample_rate_hz,
+                        gyro_range_dps=config.gyro_range_dps,
+                        filter_taps=config.filter_taps,
+                        mounting=",".join(config.mounting),
+                    )
+                    .returning(config_snapshots.c.id)
+                ).scalar_one()
+            )
+
+        with self._lock:
+            self._config_id = self._write(fn, "config")
+            return self._config_id
+
+    def config(self, config_id: int) -> ImuConfig:
+        row = self._read(
+            lambda conn: conn.execute(
+                select(config_snapshots).where(config_snapshots.c.id == config_id)
+            ).one()
+        )
+        return ImuConfig(
+            row.rate_hz,
+            row.sample_rate_hz,
+            row.gyro_range_dps,
+            row.filter_taps,
+            tuple(row.mounting.split(",")),
+        )
+
+    # -- blocks ---------------------------------------------------------------------------
+
+    def append_block(self, words: np.ndarray, t_s: np.ndarray) -> int:
+        """Store one block in one transaction and return its seq; durable on return.
+
+        words: (N, 12) uint16 raw burst words; t_s: (N,) UTC Unix seconds (float64).
+        Raises ValueError/TypeError on a malformed block, StorageFullError when even after
+        eviction nothing fits.
+        """
+        enc = encode_block(words, t_s)
+        with self._lock:
+            seq = self._next_seq
+            row = {
+                "seq": seq,
+                "t_first_s": enc.t_first_s,
+                "t_last_s": enc.t_last_s,
+                "n_frames": enc.n_frames,
+                "words": enc.words,
+                "t_s": enc.t_s,
+                "crc32": enc.crc32,
+                "config_id": self._config_id,
+            }
+            self._write(lambda conn: conn.execute(insert(blocks), row), "block")
+            self._next_seq = seq + 1
+            self._block_bytes = len(enc.words) + len(enc.t_s)
+            self.stats.blocks_written += 1
+            self._since_check += 1
+            if self.max_bytes is not None and self._since_check >= self.retention_check_every:
+                self._since_check = 0
+                try:
+                    self.enforce_retention()
+                except StorageError as e:
+                    # The block is committed; retention will run again at the next check.
+                    self.stats.last_error = f"retention: {e}"
+                    log.warning("storage.retention_failed", error=str(e))
+        return seq
+
+    def iter_blocks(
+        self,
+        start_seq: int | None = None,
+        stop_seq: int | None = None,
+        *,
+        t_start_s: float | None = None,
+        t_stop_s: float | None = None,
+        batch: int = 256,
+        on_corrupt: Literal["skip", "raise"] = "skip",
+    ) -> Iterator[Block]:
+        """Blocks in seq order, each checked against its checksum and header.
+
+        start_seq <= seq < stop_seq; t_start_s/t_stop_s keep blocks that overlap
+        [t_start_s, t_stop_s). Reads `batch` rows per short read transaction, so a long
+        export does not hold back WAL checkpoints. A corrupt block is logged
+        (storage.corrupt_block), counted in stats, and skipped, or raised as
+        CorruptBlockError with on_corrupt="raise"; it is never returned.
+        """
+        last = (start_seq if start_seq is not None else 0) - 1
+        while True:
+            conds = [blocks.c.seq > last]
+            if stop_seq is not None:
+                conds.append(blocks.c.seq < stop_seq)
+            if t_start_s is not None:
+                conds.append(blocks.c.t_last_s >= t_start_s)
+            if t_stop_s is not None:
+                conds.append(blocks.c.t_first_s < t_stop_s)
+            q = select(blocks).where(and_(*conds)).order_by(blocks.c.seq).limit(batch)
+            rows = self._read(lambda conn, q=q: conn.execute(q).all())
+            if not rows:
+                return
+            for r in rows:
+                last = r.seq
+                try:
+                    w, t = decode_block(r.words, r.t_s, r.n_frames, r.crc32)
+                    if t[0] != r.t_first_s or t[-1] != r.t_last_s:
+                        raise ValueError("t_first_s/t_last_s do not match the time blob")
+                except ValueError as e:
+                    self._report_corrupt(r.seq, str(e))
+                    if on_corrupt == "raise":
+                        raise CorruptBlockError(r.seq, str(e)) from None
+                    continue
+                yield Block(r.seq, r.t_first_s, r.t_last_s, w, t, r.config_id)
+
+    def _report_corrupt(self, seq: int, reason: str) -> None:
+        if seq in self._corrupt_seen:
+            return
+        self._corrupt_seen.add(seq)
+        self.stats.corrupt_blocks += 1
+        self.stats.corrupt_seqs.append(seq)
+        log.error("storage.corrupt_block", seq=seq, reason=reason)
+
+    def verify_blocks(self) -> list[int]:
+        """The seqs of every stored block that fails its checksum (empty: all intact)."""
+        before = set(self._corrupt_seen)
+        self._corrupt_seen.clear()
+        for _ in self.iter_blocks():
+            pass
+        bad = sorted(self._corrupt_seen)
+        self._corrupt_seen |= before
+        return bad
+
+    def block_count(self) -> int:
+        return int(
+            self._read(lambda c: c.execute(select(func.count()).select_from(blocks)).scalar())
+        )
+
+    def block_seq_range(self) -> tuple[int, int] | None:
+        """(oldest, newest) stored block seq, None when there is none."""
+        lo, hi = self._read(
+            lambda c: c.execute(select(func.min(blocks.c.seq), func.max(blocks.c.seq))).one()
+        )
+        return None if lo is None else (int(lo), int(hi))
+
+    # -- fixes ----------------------------------------------------------------------------
+
+    def add_fixes(self, items: Iterable[GpsFix]) -> int:
+        """Store GPS fixes in one transaction; returns how many."""
+        rows = [
+            {
+                "t_s": float(f.t_unix_s),
+                "lat_deg": _nan_to_none(f.lat_deg),
+                "lon_deg": _nan_to_none(f.lon_deg),
+                "alt_m": _nan_to_none(f.alt_m),
+                "speed_mps": _nan_to_none(f.speed_mps),
+                "course_deg": _nan_to_none(f.course_deg),
+                "valid": bool(f.valid),
+                "hdop": _nan_to_none(f.hdop),
+                "sats": int(f.num_sats),
+            }
+            for f in items
+        ]
+        if not rows:
+            return 0
+        with self._lock:
+            self._write(lambda conn: conn.execute(insert(fixes), rows), "fixes")
+        return len(rows)
+
+    def fixes(self, t_start_s: float | None = None, t_stop_s: float | None = None) -> list[GpsFix]:
+        """Fixes with t_start_s <= t < t_stop_s, in time order."""
+        q = select(fixes)
+        if t_start_s is not None:
+            q = q.where(fixes.c.t_s >= t_start_s)
+        if t_stop_s is not None:
+            q = q.where(fixes.c.t_s < t_stop_s)
+        rows = self._read(lambda c: c.execute(q.order_by(fixes.c.t_s, fixes.c.id)).all())
+        return [
+            GpsFix(
+                r.t_s,
+                _none_to_nan(r.lat_deg),
+                _none_to_nan(r.lon_deg),
+                _none_to_nan(r.alt_m),
+                _none_to_nan(r.speed_mps),
+                _none_to_nan(r.course_deg),
+                bool(r.valid),
+                _none_to_nan(r.hdop),
+                int(r.sats),
+            )
+            for r in rows
+        ]
+
+    # -- heading records and the outbox ---------------------------------------------------
+
+    def add_heading_record(self, record: HeadingRecord) -> HeadingRecord:
+        """Assign the next seq of record.vehicle, store the record and enqueue it in the
+        outbox, in one transaction. Returns the record with its seq."""
+        with self._lock:
+            seq = self.next_heading_seq(record.vehicle)
+            bx, by, bz = record.gyro_bias_dps
+            row = {
+                "vehicle": record.vehicle,
+                "seq": seq,
+                "v": record.v,
+                "t_s": float(record.t_unix_s),
+                "lat_deg": _nan_to_none(record.lat_deg),
+                "lon_deg": _nan_to_none(record.lon_deg),
+                "speed_mps": _nan_to_none(record.speed_mps),
+                "cog_deg": _nan_to_none(record.cog_deg),
+                "heading_deg": _nan_to_none(record.heading_deg),
+                "heading_sigma_deg": _nan_to_none(record.heading_sigma_deg),
+                "pitch_deg": _nan_to_none(record.pitch_deg),
+                "roll_deg": _nan_to_none(record.roll_deg),
+                "bias_x_dps": _nan_to_none(bx),
+                "bias_y_dps": _nan_to_none(by),
+                "bias_z_dps": _nan_to_none(bz),
+                "mag_ok": bool(record.mag_ok),
+                "gps_ok": bool(record.gps_ok),
+                "method": record.method,
+            }
+            queued = {
+                "vehicle": record.vehicle,
+                "seq": seq,
+                "enqueued_s": time.time(),
+                "attempts": 0,
+                "parked": False,
+            }
+
+            def fn(conn: Connection) -> None:
+                conn.execute(insert(headings), row)
+                conn.execute(insert(outbox_t), queued)
+
+            self._write(fn, "heading")
+            self._heading_next[record.vehicle] = seq + 1
+        return replace(record, seq=seq)
+
+    @staticmethod
+    def _record_from_row(r) -> HeadingRecord:
+        return HeadingRecord(
+            vehicle=r.vehicle,
+            seq=int(r.seq),
+            v=int(r.v),
+            t_unix_s=float(r.t_s),
+            lat_deg=_none_to_nan(r.lat_deg),
+            lon_deg=_none_to_nan(r.lon_deg),
+            speed_mps=_none_to_nan(r.speed_mps),
+            cog_deg=_none_to_nan(r.cog_deg),
+            heading_deg=_none_to_nan(r.heading_deg),
+            heading_sigma_deg=_none_to_nan(r.heading_sigma_deg),
+            pitch_deg=_none_to_nan(r.pitch_deg),
+            roll_deg=_none_to_nan(r.roll_deg),
+            gyro_bias_dps=(
+                _none_to_nan(r.bias_x_dps),
+                _none_to_nan(r.bias_y_dps),
+                _none_to_nan(r.bias_z_dps),
+            ),
+            mag_ok=bool(r.mag_ok),
+            gps_ok=bool(r.gps_ok),
+            method=r.method,
+        )
+
+    def heading_records(
+        self, vehicle: str | None = None, start_seq: int | None = None, limit: int | None = None
+    ) -> list[HeadingRecord]:
+        """Stored heading records (sent or not), by vehicle and seq."""
+        q = select(headings)
+        if vehicle is not None:
+            q = q.where(headings.c.vehicle == vehicle)
+        if start_seq is not None:
+            q = q.where(headings.c.seq >= start_seq)
+        q = q.order_by(headings.c.vehicle, headings.c.seq).limit(limit)
+        return [self._record_from_row(r) for r in self._read(lambda c: c.execute(q).all())]
+
+    def outbox_peek(self, limit: int = 100, *, include_parked: bool = False) -> list[OutboxEntry]:
+        """The oldest `limit` records waiting for the uplink (by vehicle, seq); nothing is
+        removed: delete them with outbox_ack once the server acknowledged them."""
+        j = outbox_t.join(
+            headings,
+            and_(outbox_t.c.vehicle == headings.c.vehicle, outbox_t.c.seq == headings.c.seq),
+        )
+        q = select(
+            headings,
+            outbox_t.c.enqueued_s,
+            outbox_t.c.attempts,
+            outbox_t.c.parked,
+            outbox_t.c.last_attempt_s,
+            outbox_t.c.last_error,
+        ).select_from(j)
+        if not include_parked:
+            q = q.where(outbox_t.c.parked.is_(False))
+        q = q.order_by(outbox_t.c.vehicle, outbox_t.c.seq).limit(limit)
+        return [
+            OutboxEntry(
+                self._record_from_row(r),
+                float(r.enqueued_s),
+                int(r.attempts),
+                bool(r.parked),
+                r.last_attempt_s,
+                r.last_error,
+            )
+            for r in self._read(lambda c: c.execute(q).all())
+        ]
+
+    @staticmethod
+    def _keys(keys: Iterable[RecordKey | HeadingRecord | OutboxEntry]) -> list[RecordKey]:
+        out = []
+        for k in keys:
+            if isinstance(k, HeadingRecord | OutboxEntry):
+                k = k.key
+            out.append((str(k[0]), int(k[1])))
+        return out
+
+    def _outbox_where(self, keys: list[RecordKey]):
+        return tuple_(outbox_t.c.vehicle, outbox_t.c.seq).in_(keys)
+
+    def outbox_ack(self, keys: Iterable[RecordKey | HeadingRecord | OutboxEntry]) -> int:
+        """Delete acknowledged records from the outbox; returns how many were there."""
+        ks = self._keys(keys)
+        if not ks:
+            return 0
+        with self._lock:
+            return self._write(
+                lambda c: c.execute(delete(outbox_t).where(self._outbox_where(ks))).rowcount,
+                "ack",
+                evict_on_full=False,
+            )
+
+    def outbox_attempted(
+        self, keys: Iterable[RecordKey | HeadingRecord | OutboxEntry], error: str | None = None
+    ) -> int:
+        """Count one delivery attempt (and its error, if any) for these records."""
+        ks = self._keys(keys)
+        if not ks:
+            return 0
+        stmt = (
+            update(outbox_t)
+            .where(self._outbox_where(ks))
+            .values(attempts=outbox_t.c.attempts + 1, last_attempt_s=time.time(), last_error=error)
+        )
+        with self._lock:
+            return self._write(lambda c: c.execute(stmt).rowcount, "attempt")
+
+    def outbox_park(
+        self, keys: Iterable[RecordKey | HeadingRecord | OutboxEntry], reason: str
+    ) -> int:
+        """Set records aside that the server refuses for good: kept, unsent, not peeked."""
+        ks = self._keys(keys)
+        if not ks:
+            return 0
+        stmt = update(outbox_t).where(self._outbox_where(ks)).values(parked=True, last_error=reason)
+        with self._lock:
+            n = self._write(lambda c: c.execute(stmt).rowcount, "park")
+        log.warning("storage.outbox_parked", count=n, reason=reason)
+        return n
+
+    def outbox_unpark(self) -> int:
+        """Put every parked record back in line (e.g. after a server fix)."""
+        stmt = update(outbox_t).where(outbox_t.c.parked.is_(True)).values(parked=False)
+        with self._lock:
+            return self._write(lambda c: c.execute(stmt).rowcount, "unpark")
+
+    def outbox_count(self, *, include_parked: bool = True) -> int:
+        q = select(func.count()).select_from(outbox_t)
+        if not include_parked:
+            q = q.where(outbox_t.c.parked.is_(False))
+        return int(self._read(lambda c: c.execute(q).scalar()))
+
+    # -- size and retention ---------------------------------------------------------------
+
+    def size(self) -> StorageSize:
+        """Bytes the database takes (SQLite: main file, WAL, free pages; PostgreSQL: the
+        total relation size of the gyrogate tables)."""
+        if self._path is None:
+            names = [t.name for t in TABLES]
+
+            def q(conn: Connection) -> int:
+                return int(
+                    conn.execute(
+                        text(
+                            "SELECT COALESCE(SUM(pg_total_relation_size(c.oid)), 0)"
+                            " FROM pg_class c JOIN pg_namespace n ON n.oid = c.relnamespace"
+                            " WHERE n.nspname = current_schema() AND c.relkind = 'r'"
+                            " AND c.relname = ANY(:names)"
+                        ),
+                        {"names": names},
+                    ).scalar()
+                )
+
+            return StorageSize(self._read(q), 0, 0)
+        page_size, page_count, free_count = self._pragmas(
+            "page_size", "page_count", "freelist_count"
+        )
+        wal = self._path.with_name(self._path.name + "-wal")
+        try:
+            wal_bytes = wal.stat().st_size
+        except FileNotFoundError:
+            wal_bytes = 0
+        return StorageSize(page_size * page_count, wal_bytes, page_size * free_count)
+
+    def _pragmas(self, *names: str) -> list[int]:
+        raw = self.engine.raw_connection()
+        try:
+            cur = raw.cursor()
+            out = []
+            for name in names:
+                cur.execute(f"PRAGMA {name}")
+                out.append(int(cur.fetchone()[0]))
+            cur.close()
+            return out
+        except Exception as e:
+            typed = translate(e)
+            if typed is None:
+                raise
+            raise typed from e
+        finally:
+            raw.close()
+
+    def _checkpoint(self, mode: str = "PASSIVE") -> None:
+        raw = self.engine.raw_connection()
+        try:
+            cur = raw.cursor()
+            cur.execute(f"PRAGMA wal_checkpoint({mode})")
+            cur.fetchall()
+            cur.close()
+        except Exception as e:  # a checkpoint that cannot run now runs at the next commit
+            log.debug("storage.checkpoint_skipped", mode=mode, error=str(e))
+        finally:
+            raw.close()
+
+    def integrity_check(self) -> str:
+        """SQLite's PRAGMA integrity_check ("ok" when the file is sound); "ok" on PostgreSQL."""
+        if not is_sqlite(self.engine):
+            return "ok"
+        raw = self.engine.raw_connection()
+        try:
+            cur = raw.cursor()
+            cur.execute("PRAGMA integrity_check")
+            return "\n".join(str(r[0]) for r in cur.fetchall())
+        finally:
+            raw.close()
+
+    def enforce_retention(self) -> int:
+        """Evict down to low_water * max_bytes if used_bytes exceeds max_bytes; returns the
+        number of rows evicted."""
+        if self.max_bytes is None:
+            return 0
+        with self._lock:
+            if self.size().used_bytes <= self.max_bytes:
+                return 0
+            return self._evict_down_to(int(self.max_bytes * self.low_water), "retention")
+
+    def _evict_down_to(self, target_bytes: int, reason: str) -> int:
+        evicted = 0
+        for _ in range(8):
+            size = self.size()
+            excess = size.used_bytes - target_bytes
+            if excess <= 0:
+                break
+            per_block = self._block_bytes + _ROW_OVERHEAD_BYTES
+            n = self._evict_oldest_blocks(max(1, math.ceil(excess / per_block)), reason, size)
+            if n == 0:
+                n = self._evict_sent_records(reason, size)
+            if n == 0:
+                if not self._over_budget_logged:
+                    self._over_budget_logged = True
+                    log.warning(
+                        "storage.over_budget",
+                        used_bytes=size.used_bytes,
+                        max_bytes=self.max_bytes,
+                        outbox=self.outbox_count(),
+                        note="only unsent records are left; they are kept",
+                    )
+                break
+            evicted += n
+            if self._path is not None:
+                self._checkpoint("TRUNCATE")
+        return evicted
+
+    def _evict_for_space(self) -> int:
+        """After a full disk: evict the oldest 5 % of the blocks (at least 8)."""
+        with self._lock:
+            size = self.size()
+            rng = self.block_seq_range()
+            n = 8 if rng is None else max(8, (rng[1] - rng[0] + 1) // 20)
+            got = self._evict_oldest_blocks(n, "disk full", size)
+            if got == 0:
+                got = self._evict_sent_records("disk full", size)
+            if got and self._path is not None:
+                self._checkpoint("TRUNCATE")
+            return got
+
+    def _evict_oldest_blocks(self, n: int, reason: str, size: StorageSize) -> int:
+        def fn(conn: Connection):
+            rows = conn.execute(
+                select(blocks.c.seq, blocks.c.t_first_s, blocks.c.t_last_s)
+                .order_by(blocks.c.seq)
+                .limit(n)
+            ).all()
+            if not rows:
+                return None
+            conn.execute(delete(blocks).where(blocks.c.seq <= rows[-1].seq))
+            prev = self._counter(conn, _BLOCKS_EVICTED) or 0
+            self._set_counter(conn, _BLOCKS_EVICTED, max(prev, rows[-1].seq))
+            return rows[0], rows[-1], len(rows)
+
+        got = self._write(fn, "evict", evict_on_full=False)
+        if got is None:
+            return 0
+        first, last, count = got
+        self.stats.blocks_evicted += count
+        log.info(
+            "storage.evicted",
+            kind="blocks",
+            count=count,
+            seq_first=first.seq,
+            seq_last=last.seq,
+            t_first_s=first.t_first_s,
+            t_last_s=last.t_last_s,
+            reason=reason,
+            used_bytes=size.used_bytes,
+            max_bytes=self.max_bytes,
+        )
+        return count
+
+    def _evict_sent_records(self, reason: str, size: StorageSize, batch: int = 1000) -> int:
+        """Oldest acknowledged heading records and oldest fixes (only once no block is left)."""
+        unsent = select(outbox_t.c.seq).where(
+            and_(outbox_t.c.vehicle == headings.c.vehicle, outbox_t.c.seq == headings.c.seq)
+        )
+
+        def fn(conn: Connection):
+            recs = conn.execute(
+                select(headings.c.vehicle, headings.c.seq, headings.c.t_s)
+                .where(~unsent.exists())
+                .order_by(headings.c.t_s)
+                .limit(batch)
+            ).all()
+            if recs:
+                conn.execute(
+                    delete(headings).where(
+                        tuple_(headings.c.vehicle, headings.c.seq).in_(
+                            [(r.vehicle, r.seq) for r in recs]
+                        )
+                    )
+                )
+                top: dict[str, int] = {}
+                for r in recs:
+                    top[r.vehicle] = max(top.get(r.vehicle, 0), int(r.seq))
+                for vehicle, seq in top.items():
+                    name = _HEADINGS_EVICTED + vehicle
+                    self._set_counter(conn, name, max(seq, self._counter(conn, name) or 0))
+            fx = conn.execute(
+                select(fixes.c.id, fixes.c.t_s).order_by(fixes.c.t_s, fixes.c.id).limit(batch)
+            ).all()
+            if fx:
+                conn.execute(delete(fixes).where(fixes.c.id.in_([r.id for r in fx])))
+            return recs, fx
+
+        recs, fx = self._write(fn, "evict", evict_on_full=False)
+        if recs:
+            self.stats.records_evicted += len(recs)
+            log.info(
+                "storage.evicted",
+                kind="heading_records",
+                count=len(recs),
+                t_first_s=recs[0].t_s,
+                t_last_s=recs[-1].t_s,
+                reason=reason,
+                used_bytes=size.used_bytes,
+                max_bytes=self.max_bytes,
+            )
+        if fx:
+            self.stats.fixes_evicted += len(fx)
+            log.info(
+                "storage.evicted",
+                kind="fixes",
+                count=len(fx),
+                t_first_s=fx[0].t_s,
+                t_last_s=fx[-1].t_s,
+                reason=reason,
+                used_bytes=size.used_bytes,
+                max_bytes=self.max_bytes,
+            )
+        return len(recs) + len(fx)
