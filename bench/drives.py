@@ -1,0 +1,260 @@
+"""The drives the heading benchmark runs on, each with what scoring it needs.
+
+- Simulated drives (`paper10`, `city30`, `long60`, ...): generated with `gyrogate sim drive`
+  into a directory (imu.csv, gps.csv, truth.csv), scored against the true heading. The
+  declination is the scenario's.
+- `clean`: a sanity drive with perfect sensors where every method should be near perfect before
+  any comparison is trusted: the simulator's `clean` scenario when it ships one, otherwise the
+  small exact drive of gyrogate.bench.synthetic.
+- `town`: the real VN-100 car drive (shared/data/vn100-car), magnetometer calibrated with a
+  horizontal fit on the circle drive, no declination given (the mounting yaw and the
+  declination are unknown), GPS fed under the masked protocol and scored inside the masks.
+- any directory holding imu.csv + gps.csv (+ truth.csv, + vn100.csv).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gyrogate.csvio import read_gps_csv, read_imu_csv, read_table
+from gyrogate.errors import UsageError
+from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
+
+from .heading import mask_windows, masked_gps
+
+ADIS16405_GYRO_RANGE_DPS = 300.0
+VN100_GYRO_RANGE_DPS = 2000.0
+
+
+@dataclass
+class Drive:
+    """name; imu; gps_fed: what the methods get; gps_ref: the reference course (real drives);
+    declination_deg: told to our methods (None: unknown); peer_declination_deg: told to peers
+    (they cannot learn it, and course scoring removes a constant offset anyway);
+    truth_*: the true heading per time (simulated drives); windows: masked-protocol windows;
+    recorded_peers: estimates recorded by other systems (the VN-100's own yaw)."""
+
+    name: str
+    imu: ImuSeries
+    gps_fed: GpsSeries
+    gps_ref: GpsSeries
+    declination_deg: float | None
+    peer_declination_deg: float
+    gyro_range_dps: float
+    truth_t_s: np.ndarray | None = None
+    truth_heading_deg: np.ndarray | None = None
+    truth_bias_dps: np.ndarray | None = None
+    mag_field_gauss: float | None = None
+    mag_dip_deg: float | None = None
+    windows: list[tuple[float, float]] | None = None
+    recorded_peers: dict[str, HeadingSeries] = field(default_factory=dict)
+    note: str = ""
+
+    @property
+    def scoring(self) -> str:
+        if self.truth_heading_deg is not None:
+            return "truth"
+        return "course-masked" if self.windows is not None else "course"
+
+
+def default_data_dir() -> Path:
+    """shared/data/vn100-car beside the checkout (GYROGATE_VN100_DIR overrides)."""
+    env = os.environ.get("GYROGATE_VN100_DIR")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        cand = parent / "shared" / "data" / "vn100-car"
+        if cand.is_dir():
+            return cand
+    return Path("../shared/data/vn100-car")
+
+
+def _read_truth(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    cols = read_table(path, ("t", "heading_deg"))
+    bias = None
+    if all(f"bias_{a}_dps" in cols for a in "xyz"):
+        bias = np.column_stack([cols[f"bias_{a}_dps"] for a in "xyz"])
+    return cols["t"], cols["heading_deg"], bias
+
+
+def _recorded_peer(path: Path) -> HeadingSeries:
+    cols = read_table(path, ("t", "heading_deg"))
+    n = len(cols["t"])
+    nan = np.full(n, np.nan)
+    return HeadingSeries(
+        cols["t"],
+        cols["heading_deg"],
+        cols.get("pitch_deg", nan),
+        cols.get("roll_deg", nan),
+        np.full((n, 3), np.nan),
+        nan,
+    )
+
+
+def load_dir(
+    path: str | Path,
+    name: str | None = None,
+    declination_deg: float | None = 0.0,
+    gyro_range_dps: float = ADIS16405_GYRO_RANGE_DPS,
+) -> Drive:
+    """A replay directory: imu.csv, gps.csv, optional truth.csv and vn100.csv."""
+    d = Path(path)
+    if not (d / "imu.csv").exists():
+        raise UsageError(f"{d}: no imu.csv")
+    imu = read_imu_csv(d / "imu.csv")
+    gps = read_gps_csv(d / "gps.csv") if (d / "gps.csv").exists() else GpsSeries.empty()
+    drive = Drive(
+        name or d.name,
+        imu,
+        gps,
+        gps,
+        declination_deg,
+        declination_deg or 0.0,
+        gyro_range_dps,
+    )
+    if (d / "truth.csv").exists():
+        drive.truth_t_s, drive.truth_heading_deg, drive.truth_bias_dps = _read_truth(
+            d / "truth.csv"
+        )
+    if (d / "vn100.csv").exists():
+        drive.recorded_peers["vn100"] = _recorded_peer(d / "vn100.csv")
+    return drive
+
+
+def _sim_scenarios() -> list[str]:
+    try:
+        from gyrogate.sim.scenario import scenario_names
+    except ImportError:
+        return []
+    return scenario_names()
+
+
+def sim_drive(name: str, seed: int | None, workdir: Path) -> Drive:
+    """Generate a simulated drive with `gyrogate sim drive` and load it."""
+    from gyrogate.sim.scenario import load_scenario
+
+    scenario = load_scenario(name, seed)
+    out = workdir / (name if seed is None else f"{name}-seed{seed}")
+    cmd = [sys.executable, "-m", "gyrogate", "sim", "drive", "--scenario", name, "--out", str(out)]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        reason = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise UsageError(f"sim drive {name}: {reason}")
+    drive = load_dir(out, name, scenario.declination_deg, float(scenario.imu.gyro.range_dps))
+    # What the World Magnetic Model would tell a deployed box about this place.
+    n, e, d = scenario.place.field_ned_gauss
+    drive.mag_field_gauss = float(np.linalg.norm([n, e, d]))
+    drive.mag_dip_deg = float(np.degrees(np.arctan2(d, np.hypot(n, e))))
+    return drive
+
+
+def synthetic_clean_drive() -> Drive:
+    """The exact sanity drive of gyrogate.bench.synthetic."""
+    from .synthetic import clean_drive as synthetic_clean
+
+    # Gentle turns at walking pace: the centripetal acceleration (0.02 g) tilts no filter by
+    # more than a degree, so what remains is conventions, units and declination.
+    c = synthetic_clean(
+        duration_s=180.0,
+        rate_hz=100.0,
+        speed_mps=2.0,
+        turns=((30.0, 5.0, 36.0), (90.0, -5.0, 54.0), (150.0, 5.0, 18.0)),
+    )
+    return Drive(
+        "clean",
+        c.imu,
+        c.gps,
+        c.gps,
+        c.declination_deg,
+        c.declination_deg,
+        ADIS16405_GYRO_RANGE_DPS,
+        truth_t_s=c.imu.t_s,
+        truth_heading_deg=c.truth_heading_deg,
+        truth_bias_dps=np.zeros((len(c.imu), 3)),
+        note="exact synthetic drive: no bias, no noise, 2 m/s, 5 deg/s turns",
+    )
+
+
+def fit_horizontal_mag(mag_gauss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hard iron (3,) and soft iron (3, 3) from a drive in circles on level ground: an ellipse
+    fitted to (mx, my), mapped onto a circle of the same mean radius; z is left as measured
+    (flat circles cannot observe its offset)."""
+    m = mag_gauss[np.isfinite(mag_gauss).all(axis=1)]
+    x, y = m[:, 0], m[:, 1]
+    design = np.column_stack([x * x, x * y, y * y, x, y])
+    a, b, c, d, e = np.linalg.lstsq(design, np.ones(len(x)), rcond=None)[0]
+    q = np.array([[a, b / 2], [b / 2, c]])
+    centre = np.linalg.solve(2 * q, -np.array([d, e]))
+    w, v = np.linalg.eigh(q)
+    if (w <= 0).any():
+        raise UsageError("magnetometer circle fit is not an ellipse")
+    s2 = v @ np.diag(np.sqrt(w)) @ v.T
+    r = np.hypot(*(s2 @ (np.column_stack([x, y]) - centre).T))
+    s2 = s2 / np.mean(r) * np.mean(np.hypot(x - centre[0], y - centre[1]))
+    hard = np.array([centre[0], centre[1], 0.0])
+    soft = np.eye(3)
+    soft[:2, :2] = s2
+    return hard, soft
+
+
+def town_drive(data_dir: Path | None = None, period_s: float = 120.0, masked_s: float = 60.0):
+    """The real town drive under the masked-GPS protocol."""
+    from gyrogate.importers import read_vn100_gps, read_vn100_imu
+
+    d = data_dir or default_data_dir()
+    if not (d / "town_imu.csv").exists():
+        raise UsageError(f"{d}: no town_imu.csv (set GYROGATE_VN100_DIR)")
+    imu, peer, _ = read_vn100_imu(d / "town_imu.csv")
+    gps, _ = read_vn100_gps(d / "town_gps.csv")
+    note = "mag uncalibrated"
+    if (d / "circle_imu.csv").exists():
+        circle, _, _ = read_vn100_imu(d / "circle_imu.csv")
+        hard, soft = fit_horizontal_mag(circle.mag_gauss)
+        imu = ImuSeries(imu.t_s, imu.gyro_dps, imu.accel_g, (imu.mag_gauss - hard) @ soft.T)
+        note = "mag calibrated on circle drive (horizontal fit)"
+    windows = mask_windows(gps, period_s, masked_s)
+    n = len(peer.t_s)
+    vn = HeadingSeries(
+        peer.t_s,
+        peer.heading_deg,
+        peer.pitch_deg,
+        peer.roll_deg,
+        np.full((n, 3), np.nan),
+        np.full(n, np.nan),
+    )
+    return Drive(
+        "town",
+        imu,
+        masked_gps(gps, windows),
+        gps,
+        None,
+        0.0,
+        VN100_GYRO_RANGE_DPS,
+        windows=windows,
+        recorded_peers={"vn100": vn},
+        note=f"real VN-100 drive, GPS masked {masked_s:.0f} s of every {period_s:.0f} s, "
+        f"{note}, declination not given",
+    )
+
+
+def get_drive(name: str, seed: int | None, workdir: Path) -> Drive:
+    """A drive by name (`town`, `clean`, a simulator scenario) or by directory path."""
+    if name == "town":
+        return town_drive()
+    if name == "clean":
+        if "clean" in _sim_scenarios():
+            return sim_drive("clean", seed, workdir)
+        return synthetic_clean_drive()
+    path = Path(name)
+    if path.is_dir():
+        return load_dir(path)
+    return sim_drive(name, seed, workdir)
