@@ -231,8 +231,11 @@ class Adis16405:
         smpl_prd = codec.smpl_prd_for_rate(sample_rate_hz)
         sens_avg = codec.sens_avg_word(gyro_range_dps, filter_taps)
         self.requested = (sample_rate_hz, filter_taps, gyro_range_dps)
+        # The part needs the low-power clock as soon as the low byte of a slow SMPL_PRD lands,
+        # and until a fast one is complete: write it at the slower of the two speeds.
+        if codec.smpl_prd_low_power(smpl_prd):
+            self._set_config(smpl_prd, self.config.sens_avg)
         self.write_register(r.SMPL_PRD, smpl_prd)
-        # From here on the part may need the low-power clock: decide speed by what was written.
         self._set_config(smpl_prd, self.config.sens_avg)
         self.write_register(r.SENS_AVG, sens_avg)
         got_prd, got_avg = self.read_registers((r.SMPL_PRD, r.SENS_AVG))
