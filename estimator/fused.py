@@ -1,0 +1,547 @@
+"""Method `fused`: our heading estimator (DESIGN.md "The estimator").
+
+Two small Kalman filters share one gyro integration:
+
+- tilt filter, states [roll deg, pitch deg, bias_x deg/s, bias_y deg/s], updated from the
+  averaged accelerometer after the car's own acceleration (longitudinal from the GPS speed
+  derivative, centripetal from speed x yaw rate) is removed;
+- heading filter, states [psi deg (IMU heading, true), bias_z deg/s, z scale-factor error,
+  compass offset deg (residual hard iron / declination), mount deg (GPS course minus IMU
+  heading)], updated from the GPS course over ground while moving (compared with the heading
+  at the course's time of validity, with slip and latency allowances), from the compass
+  (disturbance-checked, its error judged online) and by zero-rate updates at standstill.
+
+Between filter updates (every `update_period_s`, on a schedule fixed by the samples' own
+timestamps, so any block partition gives the same result) the gyro is integrated sample by
+sample with the tilt coefficients frozen: the per-sample work is a few vectorised numpy
+operations and one sequential cumulative sum.
+
+The output heading is the car's: psi + mount, clockwise from true north in [0, 360). With no
+declination given, only the compass-minus-course difference is observable; the mount is then
+pinned at 0 and the whole difference is learned as the compass offset (minus the declination).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from gyrogate.estimator.api import EstimatorContext
+from gyrogate.estimator.fused_kalman import predict, scalar_update, wrap180
+from gyrogate.estimator.fused_magcheck import MagMonitor, tilt_compensate
+from gyrogate.estimator.fused_params import FusedParams
+from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
+
+G_MPS2 = 9.80665
+STATE_VERSION = 1
+
+# Layout of the per-update accumulator: counts, sums and sums of squares since the last update.
+_N, _G, _G2, _NA, _A, _A2, _NM, _M, _TM = 0, 1, 4, 7, 8, 11, 14, 15, 18
+_ACC_LEN = 19
+
+_H_PSI, _H_BZ, _H_SZ, _H_MAG, _H_MOUNT = range(5)
+_T_ROLL, _T_PITCH, _T_BX, _T_BY = range(4)
+
+
+class FusedEstimator:
+    """Kalman heading with gyro biases, GPS course, checked compass and zero-rate updates.
+
+    Parameters: any field of FusedParams as a keyword argument.
+    """
+
+    name = "fused"
+
+    def __init__(self, context: EstimatorContext | None = None, **params: Any) -> None:
+        self.context = context or EstimatorContext()
+        self.params = FusedParams.from_mapping(params)
+        p = self.params
+        self._decl_known = self.context.declination_deg is not None
+        self._decl = float(self.context.declination_deg) if self._decl_known else 0.0
+        self._mag = MagMonitor(p, self.context.mag_field_gauss, self.context.mag_dip_deg)
+        self._started = False
+        self._t0 = 0.0
+        self._j_prev = 0.0
+        self._t_prev = 0.0
+        self._g_prev = np.zeros(3)
+        self._yaw_int = 0.0
+        self._xt = np.zeros(4)
+        self._pt = np.diag(
+            [p.tilt_sigma0_deg**2, p.tilt_sigma0_deg**2] + [p.gyro_bias_sigma0_dps**2] * 2
+        )
+        mag0 = p.mag_offset_sigma0_deg if self._decl_known else p.mag_offset_unknown_sigma0_deg
+        mount0 = p.mount_sigma0_deg if self._decl_known else 0.0
+        self._xh = np.zeros(5)
+        self._ph = np.diag(
+            [
+                p.heading_sigma0_deg**2,
+                p.gyro_bias_sigma0_dps**2,
+                p.gyro_scale_sigma0**2,
+                mag0**2,
+                mount0**2,
+            ]
+        )
+        self._q_mount = p.mount_rw_deg_rts**2 if self._decl_known else 0.0
+        self._acc = np.zeros(_ACC_LEN)
+        self._t_step = 0.0
+        self._yaw_int_step = 0.0
+        self._hist_t = np.zeros(0)
+        self._hist_yaw = np.zeros(0)
+        self._pending: list[list[float]] = []
+        self._t_fix = -math.inf
+        self._v_fix = 0.0
+        self._a_long = 0.0
+        self._t_cog = -math.inf
+        self._cog_rejects = 0
+        self._still_s = 0.0
+        self.counts = {"cog_used": 0, "cog_rejected": 0, "gps_stale": 0, "zupt": 0, "no_fix": 0}
+        self._eye5 = np.eye(5)
+        self._eye4 = np.eye(4)
+
+    # ------------------------------------------------------------------ public interface
+
+    def update(self, imu: ImuSeries, gps: GpsSeries) -> HeadingSeries:
+        n = len(imu)
+        t = np.asarray(imu.t_s, dtype=float)
+        if n == 0:
+            z = np.zeros(0)
+            return HeadingSeries(z, z, z, z, np.zeros((0, 3)), z)
+        g = np.asarray(imu.gyro_dps, dtype=float)
+        a = np.asarray(imu.accel_g, dtype=float)
+        m = np.asarray(imu.mag_gauss, dtype=float)
+        if not np.isfinite(g).all():
+            bias = np.array([self._xt[_T_BX], self._xt[_T_BY], self._xh[_H_BZ]])
+            g = np.where(np.isfinite(g), g, bias)
+        if not self._started:
+            self._start(t[0], g[0], a[0])
+
+        period = self.params.update_period_s
+        j = np.floor((t - self._t0) / period)
+        prev = np.empty(n)
+        prev[0] = self._j_prev
+        prev[1:] = j[:-1]
+        starts = np.flatnonzero(j != prev).tolist()
+        self._j_prev = float(j[-1])
+        cuts = starts + [n]
+        if not starts or starts[0] != 0:
+            cuts = [0] + cuts
+
+        fix_t = np.asarray(gps.t_s, dtype=float)
+        arrival = np.searchsorted(t, fix_t, side="right") - 1
+        fi = 0
+        nf = len(fix_t)
+
+        heading = np.empty(n)
+        roll = np.empty(n)
+        pitch = np.empty(n)
+        bias = np.empty((n, 3))
+        sigma = np.empty(n)
+        start_set = set(starts)
+        for i0, i1 in zip(cuts[:-1], cuts[1:], strict=True):
+            if i0 in start_set:
+                while fi < nf and arrival[fi] < i0:
+                    self._queue_fix(gps, fi)
+                    fi += 1
+                self._step()
+            self._propagate(
+                t[i0:i1], g[i0:i1], a[i0:i1], m[i0:i1], heading, roll, pitch, bias, sigma, i0
+            )
+        while fi < nf:
+            self._queue_fix(gps, fi)
+            fi += 1
+        return HeadingSeries(t.copy(), heading, pitch, roll, bias, sigma)
+
+    def get_state(self) -> dict[str, Any]:
+        return {
+            "version": STATE_VERSION,
+            "started": self._started,
+            "t0": self._t0,
+            "j_prev": self._j_prev,
+            "t_prev": self._t_prev,
+            "g_prev": self._g_prev.tolist(),
+            "yaw_int": self._yaw_int,
+            "tilt_x": self._xt.tolist(),
+            "tilt_p": self._pt.tolist(),
+            "heading_x": self._xh.tolist(),
+            "heading_p": self._ph.tolist(),
+            "acc": self._acc.tolist(),
+            "t_step": self._t_step,
+            "yaw_int_step": self._yaw_int_step,
+            "hist_t": self._hist_t.tolist(),
+            "hist_yaw": self._hist_yaw.tolist(),
+            "pending": [list(f) for f in self._pending],
+            "t_fix": self._t_fix if math.isfinite(self._t_fix) else None,
+            "v_fix": self._v_fix,
+            "a_long": self._a_long,
+            "t_cog": self._t_cog if math.isfinite(self._t_cog) else None,
+            "cog_rejects": self._cog_rejects,
+            "still_s": self._still_s,
+            "mag": self._mag.get_state(),
+            "counts": dict(self.counts),
+            # Readable summaries (ignored by set_state).
+            "heading_deg": self.heading_deg,
+            "gyro_bias_dps": self.gyro_bias_dps,
+            "mount_deg": float(self._xh[_H_MOUNT]),
+            "mag_offset_deg": float(self._xh[_H_MAG]),
+            "declination_deg": self.declination_deg,
+        }
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        if int(state.get("version", -1)) != STATE_VERSION:
+            raise ValueError(f"fused state version {state.get('version')!r} not supported")
+        self._started = bool(state["started"])
+        self._t0 = float(state["t0"])
+        self._j_prev = float(state["j_prev"])
+        self._t_prev = float(state["t_prev"])
+        self._g_prev = np.array(state["g_prev"], dtype=float)
+        self._yaw_int = float(state["yaw_int"])
+        self._xt = np.array(state["tilt_x"], dtype=float)
+        self._pt = np.array(state["tilt_p"], dtype=float)
+        self._xh = np.array(state["heading_x"], dtype=float)
+        self._ph = np.array(state["heading_p"], dtype=float)
+        self._acc = np.array(state["acc"], dtype=float)
+        self._t_step = float(state["t_step"])
+        self._yaw_int_step = float(state["yaw_int_step"])
+        self._hist_t = np.array(state["hist_t"], dtype=float)
+        self._hist_yaw = np.array(state["hist_yaw"], dtype=float)
+        self._pending = [[float(v) for v in f] for f in state["pending"]]
+        self._t_fix = -math.inf if state["t_fix"] is None else float(state["t_fix"])
+        self._v_fix = float(state["v_fix"])
+        self._a_long = float(state["a_long"])
+        self._t_cog = -math.inf if state["t_cog"] is None else float(state["t_cog"])
+        self._cog_rejects = int(state["cog_rejects"])
+        self._still_s = float(state["still_s"])
+        self._mag.set_state(state["mag"])
+        self.counts.update({k: int(v) for k, v in state["counts"].items()})
+
+    # ------------------------------------------------------------------ read-outs
+
+    @property
+    def heading_deg(self) -> float:
+        return float((self._xh[_H_PSI] + self._xh[_H_MOUNT]) % 360.0)
+
+    @property
+    def heading_sigma_deg(self) -> float:
+        return math.sqrt(max(self._heading_var(), 0.0))
+
+    @property
+    def gyro_bias_dps(self) -> list[float]:
+        return [float(self._xt[_T_BX]), float(self._xt[_T_BY]), float(self._xh[_H_BZ])]
+
+    @property
+    def declination_deg(self) -> float:
+        """The declination in use: given, or learned as the compass-versus-course offset."""
+        return self._decl if self._decl_known else float(-self._xh[_H_MAG])
+
+    @property
+    def mag_sigma_deg(self) -> float:
+        """The compass error as judged online against GPS."""
+        return self._mag.sigma_deg
+
+    # ------------------------------------------------------------------ internals
+
+    def _heading_var(self) -> float:
+        ph = self._ph
+        return float(ph[0, 0] + ph[4, 4] + 2.0 * ph[0, 4])
+
+    def _start(self, t0: float, g0: np.ndarray, a0: np.ndarray) -> None:
+        self._started = True
+        self._t0 = float(t0)
+        self._t_prev = float(t0)
+        self._t_step = float(t0)
+        self._j_prev = 0.0
+        self._g_prev = np.array(g0, dtype=float)
+        if np.isfinite(a0).all() and np.linalg.norm(a0) > 0.5:
+            self._xt[_T_ROLL] = math.degrees(math.atan2(-a0[1], -a0[2]))
+            self._xt[_T_PITCH] = math.degrees(math.atan2(a0[0], math.hypot(a0[1], a0[2])))
+
+    def _queue_fix(self, gps: GpsSeries, i: int) -> None:
+        self._pending.append(
+            [
+                float(gps.t_s[i]),
+                float(gps.speed_mps[i]),
+                float(gps.cog_deg[i]),
+                1.0 if bool(gps.valid[i]) else 0.0,
+            ]
+        )
+
+    def _propagate(
+        self,
+        t: np.ndarray,
+        g: np.ndarray,
+        a: np.ndarray,
+        m: np.ndarray,
+        heading: np.ndarray,
+        roll: np.ndarray,
+        pitch: np.ndarray,
+        bias: np.ndarray,
+        sigma: np.ndarray,
+        i0: int,
+    ) -> None:
+        n = len(t)
+        xt, xh = self._xt, self._xh
+        r = math.radians(xt[_T_ROLL])
+        p = math.radians(xt[_T_PITCH])
+        sr, cr = math.sin(r), math.cos(r)
+        cp, tp = math.cos(p), math.tan(p)
+        gg = np.empty((n + 1, 3))
+        gg[0] = self._g_prev
+        gg[1:] = g
+        wx = gg[:, 0] - xt[_T_BX]
+        wy = gg[:, 1] - xt[_T_BY]
+        wz = (gg[:, 2] - xh[_H_BZ]) * (1.0 + xh[_H_SZ])
+        c = sr * wy + cr * wz
+        rates = np.empty((n + 1, 3))
+        rates[:, 0] = wx + tp * c
+        rates[:, 1] = cr * wy - sr * wz
+        rates[:, 2] = c / cp
+        tt = np.empty(n + 1)
+        tt[0] = self._t_prev
+        tt[1:] = t
+        half_dt = np.maximum(np.diff(tt), 0.0) * 0.5
+        cum = np.empty((n + 1, 4))
+        cum[0] = (xt[_T_ROLL], xt[_T_PITCH], xh[_H_PSI], self._yaw_int)
+        cum[1:, :3] = (rates[:-1] + rates[1:]) * half_dt[:, None]
+        cum[1:, 3] = cum[1:, 2]
+        np.cumsum(cum, axis=0, out=cum)
+
+        i1 = i0 + n
+        roll[i0:i1] = cum[1:, 0]
+        pitch[i0:i1] = cum[1:, 1]
+        heading[i0:i1] = (cum[1:, 2] + xh[_H_MOUNT]) % 360.0
+        bias[i0:i1] = (xt[_T_BX], xt[_T_BY], xh[_H_BZ])
+        sigma[i0:i1] = math.sqrt(max(self._heading_var(), 0.0))
+
+        xt[_T_ROLL] = cum[-1, 0]
+        xt[_T_PITCH] = cum[-1, 1]
+        xh[_H_PSI] = cum[-1, 2]
+        self._yaw_int = float(cum[-1, 3])
+        self._g_prev = gg[-1].copy()
+        self._t_prev = float(t[-1])
+        self._hist_t = np.concatenate((self._hist_t, t))
+        self._hist_yaw = np.concatenate((self._hist_yaw, cum[1:, 3]))
+
+        # Sums for the next filter update; a sequential cumulative sum keeps them identical for
+        # any block partition.
+        s = np.zeros((n + 1, _ACC_LEN))
+        s[0] = self._acc
+        s[1:, _N] = 1.0
+        s[1:, _G : _G + 3] = g
+        s[1:, _G2 : _G2 + 3] = g * g
+        va = np.isfinite(a).all(axis=1)
+        a0 = np.where(va[:, None], a, 0.0)
+        s[1:, _NA] = va
+        s[1:, _A : _A + 3] = a0
+        s[1:, _A2 : _A2 + 3] = a0 * a0
+        vm = np.isfinite(m).all(axis=1)
+        s[1:, _NM] = vm
+        s[1:, _M : _M + 3] = np.where(vm[:, None], m, 0.0)
+        s[1:, _TM] = np.where(vm, t - self._t0, 0.0)
+        self._acc = np.cumsum(s, axis=0)[-1]
+
+    def _lookup(self, tv: float) -> tuple[float, float, float, float]:
+        """IMU heading at time tv, lag now - tv, heading change since, yaw rate at tv (deg/s)."""
+        if len(self._hist_t) == 0:
+            return float(self._xh[_H_PSI]), 0.0, 0.0, 0.0
+        tv = min(tv, self._t_prev)
+        y = np.interp((tv - 0.25, tv, tv + 0.25), self._hist_t, self._hist_yaw)
+        span = min(tv + 0.25, self._t_prev) - max(tv - 0.25, float(self._hist_t[0]))
+        rate = float(y[2] - y[0]) / span if span > 0 else 0.0
+        d = self._yaw_int - float(y[1])
+        return float(self._xh[_H_PSI]) - d, self._t_prev - tv, d, rate
+
+    def _step(self) -> None:
+        """One filter update from what accumulated since the previous one."""
+        prm = self.params
+        dt = max(self._t_prev - self._t_step, 0.0)
+        turned = self._yaw_int - self._yaw_int_step
+        if dt > 0.0:
+            self._predict(dt, turned)
+
+        acc = self._acc
+        n = acc[_N]
+        gm = acc[_G : _G + 3] / n if n > 0 else np.zeros(3)
+        gvar = np.maximum(acc[_G2 : _G2 + 3] / n - gm * gm, 0.0) if n > 0 else np.zeros(3)
+        na = acc[_NA]
+        am = acc[_A : _A + 3] / na if na > 0 else None
+        avar = np.maximum(acc[_A2 : _A2 + 3] / na - am * am, 0.0) if na > 0 else None
+
+        for fix in self._pending:
+            self._gps_fix(*fix)
+        self._pending = []
+
+        gps_recent = self._t_prev - self._t_fix <= prm.gps_timeout_s
+        still = False
+        if n >= 2 and am is not None:
+            gstd = math.sqrt(float(gvar.sum()))
+            astd = math.sqrt(float(avar.sum()))
+            imu_still = gstd < prm.still_gyro_std_dps and astd < prm.still_accel_std_g
+            if gps_recent:
+                still = imu_still and self._v_fix < prm.still_speed_mps
+            else:
+                b = np.array([self._xt[_T_BX], self._xt[_T_BY], self._xh[_H_BZ]])
+                still = imu_still and float(np.linalg.norm(gm - b)) < prm.still_rate_dps
+        self._still_s = self._still_s + dt if still else 0.0
+        if still and self._still_s >= prm.still_min_s:
+            self._zupt(gm, gvar, n)
+
+        if am is not None:
+            self._tilt_update(am, gm, still, gps_recent)
+        if acc[_NM] > 0:
+            self._mag_update(acc, dt, gps_recent)
+
+        xh = self._xh
+        xh[_H_PSI] %= 360.0
+        xh[_H_MAG] = wrap180(xh[_H_MAG])
+        xh[_H_MOUNT] = wrap180(xh[_H_MOUNT])
+        self._acc = np.zeros(_ACC_LEN)
+        self._t_step = self._t_prev
+        self._yaw_int_step = self._yaw_int
+        keep = np.searchsorted(self._hist_t, self._t_prev - prm.history_s, side="left")
+        if keep > 0:
+            self._hist_t = self._hist_t[keep:]
+            self._hist_yaw = self._hist_yaw[keep:]
+
+    def _predict(self, dt: float, turned: float) -> None:
+        prm = self.params
+        arw2 = prm.gyro_arw_deg_rts**2 * dt
+        turn2 = (prm.turn_noise_deg_per_deg * turned) ** 2
+        phi = self._eye5.copy()
+        phi[_H_PSI, _H_BZ] = -dt
+        phi[_H_PSI, _H_SZ] = turned
+        qh = np.array(
+            [
+                arw2 + turn2,
+                prm.gyro_bias_rw_dps_rts**2 * dt,
+                prm.gyro_scale_rw_rts**2 * dt,
+                prm.mag_offset_rw_deg_rts**2 * dt,
+                self._q_mount * dt,
+            ]
+        )
+        self._ph = predict(self._ph, phi, qh)
+        phi_t = self._eye4.copy()
+        phi_t[_T_ROLL, _T_BX] = -dt
+        phi_t[_T_PITCH, _T_BY] = -dt
+        bq = prm.gyro_bias_rw_dps_rts**2 * dt
+        self._pt = predict(self._pt, phi_t, np.array([arw2 + turn2, arw2 + turn2, bq, bq]))
+
+    def _gps_fix(self, t_f: float, v: float, cog: float, valid: float) -> None:
+        prm = self.params
+        if valid < 0.5 or not math.isfinite(v) or not math.isfinite(t_f):
+            self.counts["no_fix"] += 1
+            return
+        gap = t_f - self._t_fix
+        self._a_long = max(-8.0, min(8.0, (v - self._v_fix) / gap)) if 0.0 < gap <= 2.0 else 0.0
+        self._t_fix = t_f
+        self._v_fix = v
+        if v < prm.cog_min_speed_mps or not math.isfinite(cog):
+            return
+        tv = t_f - prm.gps_latency_s
+        if tv < self._t_prev - prm.history_s:
+            self.counts["gps_stale"] += 1
+            return
+        psi_v, lag, d, rate = self._lookup(tv)
+        innov = wrap180(cog - psi_v - self._xh[_H_MOUNT])
+        vel = math.degrees(math.atan2(prm.cog_vel_sigma_mps, v))
+        r = (
+            prm.cog_sigma_deg**2
+            + vel * vel
+            + (prm.cog_slip_deg_per_dps * rate) ** 2
+            + (prm.gps_latency_sigma_s * rate) ** 2
+        )
+        h = np.array([1.0, lag, -d, 0.0, 1.0])
+        ok, _ = scalar_update(self._xh, self._ph, h, innov, r, prm.cog_gate_sigma)
+        if ok:
+            self.counts["cog_used"] += 1
+            self._cog_rejects = 0
+            self._t_cog = t_f
+        else:
+            self.counts["cog_rejected"] += 1
+            self._cog_rejects += 1
+            if self._cog_rejects >= prm.cog_reject_reset:
+                # Persistently contradicted by GPS: reopen the heading rather than stay stuck.
+                self._ph[_H_PSI, _H_PSI] += innov * innov
+                self._cog_rejects = 0
+
+    def _zupt(self, gm: np.ndarray, gvar: np.ndarray, n: float) -> None:
+        prm = self.params
+        self.counts["zupt"] += 1
+        z2 = prm.zupt_sigma_dps**2
+        for axis, state in ((0, _T_BX), (1, _T_BY)):
+            h = np.zeros(4)
+            h[state] = 1.0
+            innov = float(gm[axis] - self._xt[state])
+            scalar_update(self._xt, self._pt, h, innov, float(gvar[axis]) / n + z2, 8.0)
+        h = np.zeros(5)
+        h[_H_BZ] = 1.0
+        innov = float(gm[2] - self._xh[_H_BZ])
+        scalar_update(self._xh, self._ph, h, innov, float(gvar[2]) / n + z2, 8.0)
+
+    def _tilt_update(self, f: np.ndarray, gm: np.ndarray, still: bool, gps_recent: bool) -> None:
+        prm = self.params
+        ax = ay = 0.0
+        if still:
+            car_deg = 0.0
+        elif gps_recent:
+            v = max(0.0, self._v_fix + self._a_long * (self._t_prev - self._t_fix))
+            rz = math.radians((gm[2] - self._xh[_H_BZ]) * (1.0 + self._xh[_H_SZ]))
+            along, alat = self._a_long, v * rz
+            mount = math.radians(self._xh[_H_MOUNT])
+            cm, sm = math.cos(mount), math.sin(mount)
+            ax = (along * cm - alat * sm) / G_MPS2
+            ay = (along * sm + alat * cm) / G_MPS2
+            mag_a = math.hypot(along, alat)
+            car = prm.car_accel_sigma_mps2 + prm.car_accel_sigma_frac * mag_a
+            car_deg = math.degrees(car / G_MPS2)
+        else:
+            car_deg = prm.tilt_no_gps_sigma_deg
+        dx, dy, dz = ax - f[0], ay - f[1], -f[2]
+        norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if norm < 0.3:
+            return
+        roll_m = math.degrees(math.atan2(dy, dz))
+        pitch_m = math.degrees(math.atan2(-dx, math.hypot(dy, dz)))
+        r = prm.tilt_meas_sigma_deg**2 + (prm.tilt_norm_deg_per_g * (norm - 1.0)) ** 2
+        r += car_deg * car_deg
+        h = np.zeros(4)
+        h[_T_ROLL] = 1.0
+        innov = wrap180(roll_m - self._xt[_T_ROLL])
+        scalar_update(self._xt, self._pt, h, innov, r, prm.tilt_gate_sigma)
+        h = np.zeros(4)
+        h[_T_PITCH] = 1.0
+        innov = pitch_m - self._xt[_T_PITCH]
+        scalar_update(self._xt, self._pt, h, innov, r, prm.tilt_gate_sigma)
+
+    def _mag_update(self, acc: np.ndarray, dt: float, gps_recent: bool) -> None:
+        prm = self.params
+        nm = acc[_NM]
+        mm = acc[_M : _M + 3] / nm
+        tm = acc[_TM] / nm + self._t0
+        hdg, norm, dip = tilt_compensate(
+            (float(mm[0]), float(mm[1]), float(mm[2])),
+            float(self._xt[_T_ROLL]),
+            float(self._xt[_T_PITCH]),
+        )
+        if norm <= 0.0 or not self._mag.check(norm, dip, dt):
+            return
+        psi_v, lag, d, _ = self._lookup(tm)
+        innov = wrap180(hdg + self._decl - psi_v - self._xh[_H_MAG])
+        h = np.array([1.0, lag, -d, 1.0, 0.0])
+        hph = float(h @ self._ph @ h)
+        tilt_sigma = math.sqrt(float(self._pt[0, 0] + self._pt[1, 1]))
+        tilt_term = math.tan(math.radians(min(abs(dip), 80.0))) * tilt_sigma
+        var1 = self._mag.err_var_deg2 + tilt_term * tilt_term
+        if (
+            gps_recent
+            and self._t_prev - self._t_cog <= prm.gps_timeout_s
+            and self._ph[0, 0] < prm.mag_judge_heading_sigma_deg**2
+        ):
+            self._mag.judge(innov, hph, dt)
+        if innov * innov > prm.mag_gate_sigma**2 * (hph + var1):
+            self._mag.gated += 1
+            return
+        inflate = max(1.0, prm.mag_corr_time_s / max(dt, 1e-3))
+        scalar_update(self._xh, self._ph, h, innov, var1 * inflate, math.inf)
+        self._mag.accepted += 1

@@ -1,0 +1,37 @@
+"""Small Kalman-filter steps shared by the fused estimator's heading and tilt filters."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def predict(p: np.ndarray, phi: np.ndarray, q_diag: np.ndarray) -> np.ndarray:
+    """Covariance through one step: Phi P Phi^T + diag(q)."""
+    out = phi @ p @ phi.T
+    out[np.diag_indices_from(out)] += q_diag
+    return out
+
+
+def scalar_update(
+    x: np.ndarray, p: np.ndarray, h: np.ndarray, innov: float, r: float, gate_sigma: float
+) -> tuple[bool, float]:
+    """One scalar measurement, in place. Returns (accepted, innovation variance).
+
+    Innovations beyond `gate_sigma` standard deviations of the innovation are rejected.
+    """
+    ph = p @ h
+    s = float(h @ ph) + r
+    if innov * innov > gate_sigma * gate_sigma * s:
+        return False, s
+    k = ph / s
+    x += k * innov
+    p -= np.outer(k, ph)
+    # Keep P symmetric against rounding over hours of updates.
+    p += p.T
+    p *= 0.5
+    return True, s
+
+
+def wrap180(a: float) -> float:
+    """Angle difference into [-180, 180)."""
+    return (a + 180.0) % 360.0 - 180.0
