@@ -1,0 +1,121 @@
+"""Heading scores, the masked-GPS protocol, the side-by-side runner and `gyrogate bench heading`."""
+
+import json
+
+import numpy as np
+import pytest
+
+from gyrogate.bench import compare
+from gyrogate.bench.drives import fit_horizontal_mag, synthetic_clean_drive
+from gyrogate.bench.heading import (
+    in_windows,
+    mask_windows,
+    masked_gps,
+    score_against_course,
+    score_against_truth,
+)
+from gyrogate.bench.peers import peer_available
+from gyrogate.cli import main
+from gyrogate.records import GpsSeries
+
+
+def _gps(t, cog, speed=10.0):
+    n = len(t)
+    return GpsSeries(
+        np.asarray(t, float),
+        np.full(n, 42.0),
+        np.full(n, -71.0),
+        np.full(n, speed),
+        np.asarray(cog, float) % 360,
+        np.ones(n, dtype=bool),
+    )
+
+
+def test_truth_score_wraps_and_skips_the_first_10_s():
+    t = np.arange(0, 700, 0.5)
+    truth = np.mod(t * 3.0, 360.0)
+    est = np.mod(truth + 2.0, 360.0)  # crosses 0/360 as truth passes 358
+    est[t < 10] = truth[t < 10] + 90  # settling: not scored
+    s = score_against_truth(t, est, t, truth)
+    assert s.rms_deg == pytest.approx(2.0) and s.max_deg == pytest.approx(2.0)
+    assert s.at_min[5] == pytest.approx(2.0) and s.at_min[10] == pytest.approx(2.0)
+    assert s.at_min[30] is None and s.at_min[60] is None
+    assert s.samples == int((t >= 10).sum())
+
+
+def test_truth_at_other_times_is_interpolated_through_north():
+    t = np.array([0.0, 20.0, 21.0, 22.0])
+    s = score_against_truth(t, [0.0, 359.0, 0.0, 1.0], [0.0, 20.0, 22.0], [0.0, 359.0, 1.0])
+    assert s.max_deg == pytest.approx(0.0, abs=1e-9)
+
+
+def test_course_score_removes_each_methods_own_offset():
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 600.0, 1.0)
+    cog = np.mod(t * 1.5, 360)
+    gps = _gps(t, cog)
+    gps.speed_mps[::4] = 2.0  # too slow to trust: not scored
+    noise = rng.normal(0, 1.0, len(t))
+    s = score_against_course(t, np.mod(cog + 20.0 + noise, 360), gps)
+    assert s.offset_deg == pytest.approx(20.0, abs=0.3)
+    assert s.rms_deg == pytest.approx(1.0, abs=0.15)
+    assert s.rms_abs_deg == pytest.approx(20.0, abs=0.5)
+    assert s.samples == int(((t >= 10) & (gps.speed_mps > 4)).sum())
+
+
+def test_masked_protocol_windows():
+    t = np.arange(100.0, 700.0, 1.0)
+    gps = _gps(t, np.zeros(len(t)))
+    windows = mask_windows(gps)
+    assert windows[:2] == [(160.0, 220.0), (280.0, 340.0)]
+    fed = masked_gps(gps, windows)
+    inside = in_windows(t, windows)
+    assert inside.sum() == 5 * 60
+    assert not fed.valid[inside].any() and fed.valid[~inside].all()
+    assert np.isnan(fed.cog_deg[inside]).all() and np.isnan(fed.lat_deg[inside]).all()
+    assert gps.valid.all()  # the reference keeps every fix
+
+
+def test_horizontal_mag_fit_recovers_hard_and_soft_iron():
+    ang = np.linspace(0, 6 * np.pi, 900)
+    true = np.column_stack([0.2 * np.cos(ang), 0.2 * np.sin(ang), np.full(len(ang), 0.45)])
+    soft = np.array([[1.2, 0.1, 0], [0.1, 0.8, 0], [0, 0, 1]])
+    hard = np.array([0.05, -0.03, 0.0])
+    measured = true @ soft.T + hard
+    h, s = fit_horizontal_mag(measured)
+    cal = (measured - h) @ s.T
+    r = np.hypot(cal[:, 0], cal[:, 1])
+    assert h[:2] == pytest.approx(hard[:2], abs=1e-6)
+    assert r.std() / r.mean() < 1e-6
+
+
+def test_missing_method_is_skipped_with_a_reason(monkeypatch):
+    monkeypatch.setitem(compare.METHODS, "nosuch", "gyrogate.estimator.nosuch:Nope")
+    drive = synthetic_clean_drive()
+    results = compare.run_drive(drive, ["nosuch"], [])
+    assert results[0].skipped and "gyrogate.estimator.nosuch" in results[0].skipped
+
+
+@pytest.mark.skipif(not peer_available("vqf"), reason="bench extra missing")
+def test_command_json_last_line(capsys, monkeypatch):
+    from gyrogate.bench import drives
+
+    monkeypatch.setattr(drives, "_sim_scenarios", lambda: [])  # the exact synthetic drive
+    rc = main(
+        ["bench", "heading", "--drives", "clean", "--methods", "raw", "--peers", "vqf", "--json"]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    report = json.loads(out[-1])
+    clean = report["drives"]["clean"]
+    assert clean["scoring"] == "truth"
+    # No bias, no noise: the raw gyro integral is exact to the integration step.
+    assert clean["methods"]["raw"]["rms_deg"] < 0.1
+    # VQF is magnetometer-aided, so turns at 2 m/s tilt it a little; a frame error would not.
+    assert clean["methods"]["vqf"]["rms_deg"] < 2.0
+    for key in ("rms_deg", "max_deg", "us_per_sample"):
+        assert clean["methods"]["vqf"][key] is not None
+
+
+def test_unknown_method_is_a_usage_error():
+    assert main(["bench", "heading", "--methods", "bogus"]) == 2
