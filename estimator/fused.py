@@ -23,6 +23,7 @@ pinned at 0 and the whole difference is learned as the compass offset (minus the
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -124,9 +125,9 @@ class FusedEstimator:
         prev[1:] = j[:-1]
         starts = np.flatnonzero(j != prev).tolist()
         self._j_prev = float(j[-1])
-        cuts = starts + [n]
+        cuts = [*starts, n]
         if not starts or starts[0] != 0:
-            cuts = [0] + cuts
+            cuts = [0, *cuts]
 
         fix_t = np.asarray(gps.t_s, dtype=float)
         arrival = np.searchsorted(t, fix_t, side="right") - 1
@@ -139,7 +140,7 @@ class FusedEstimator:
         bias = np.empty((n, 3))
         sigma = np.empty(n)
         start_set = set(starts)
-        for i0, i1 in zip(cuts[:-1], cuts[1:], strict=True):
+        for i0, i1 in itertools.pairwise(cuts):
             if i0 in start_set:
                 while fi < nf and arrival[fi] < i0:
                     self._queue_fix(gps, fi)

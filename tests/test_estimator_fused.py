@@ -7,15 +7,11 @@ with a known field, GPS course and speed at 1 Hz.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 
 import numpy as np
-import pytest
 
-from gyrogate.estimator.api import EstimatorContext, run_method
-from gyrogate.estimator.fused import FusedEstimator
 from gyrogate.records import GpsSeries, ImuSeries
 
 FIELD_H_G = 0.22  # horizontal field, gauss
