@@ -64,6 +64,16 @@ _DIAG_SPI_FAIL = 1 << 3
 _DIAG_OVER_RANGE = 1 << 4
 _DIAG_SELF_TEST = 1 << 5
 DEFAULT_SELF_TEST_FAILURE = _DIAG_SELF_TEST | 1 << 12  # X gyro
+FAULT_ACTIONS = (
+    "unplug",
+    "no_device",
+    "replug",
+    "stuck",
+    "unstick",
+    "alarm",
+    "supply",
+    "self_test_fail",
+)
 NORMAL_MAX_HZ = 2_000_000
 LOW_POWER_MAX_HZ = 300_000
 BURST_MAX_HZ = 1_000_000
@@ -111,6 +121,12 @@ class FakeSpiDev:
         self.no_cs = False
         self._open_bus: tuple[int, int] | None = None
         self._script = sorted((tuple(ev) for ev in faults), key=lambda ev: float(ev[0]))
+        for ev in self._script:
+            if len(ev) < 2 or ev[1] not in FAULT_ACTIONS:
+                raise ValueError(
+                    f"fault event {ev!r}: expected (t_s, action, *args) with action one of "
+                    f"{', '.join(FAULT_ACTIONS)}"
+                )
         self._next_fault_t = float(self._script[0][0]) if self._script else math.inf
         self.transfers = 0
         self.frames = 0
