@@ -81,10 +81,14 @@ class EpochAssembler:
         return out
 
     def flush(self) -> GpsFix | None:
-        """The epoch in progress, if not yet emitted (e.g. when the line goes quiet)."""
-        fix = self._build() if self._seen and not self._emitted else None
-        self._reset()
-        return fix
+        """The epoch in progress, if not yet emitted (e.g. when the line goes quiet).
+
+        The epoch stays open: late sentences of it are absorbed without a second fix.
+        """
+        if not self._seen or self._emitted:
+            return None
+        self._emitted = True
+        return self._build()
 
     def _time(self) -> float:
         tod = next(

@@ -1,0 +1,538 @@
+"""A u-blox LEA-6S on a pseudo-terminal: NMEA out, UBX configuration in.
+
+`GpsEmulator` owns the master side of a real pty; the driver opens the slave path (`.port`)
+with pyserial exactly as it opens `/dev/ttyAMA0` on the car. A background thread writes, per
+navigation epoch of the clock, the receiver's NMEA (RMC VTG GGA GSA GSV.. GLL, after the $GPTXT
+banner) for the source's fix; another reads UBX commands (CFG-RATE, CFG-MSG, CFG-PRT, CFG-CFG)
+and answers ACK-ACK or ACK-NAK.
+
+Timing model (all in the clock's simulated seconds):
+- The UART sends 10 bits per byte at the emulated baud. A sentence is written to the pty when
+  its last byte would have left the receiver, so at 9600 baud a full 1 Hz epoch (~530 bytes)
+  spreads over ~0.55 s.
+- Output goes through a transmit buffer of `tx_buffer_bytes` (default 4096; the u-blox 6 buffer
+  size is not confirmed against the vendor document, so it is a parameter). When the epoch's
+  sentences do not fit, whole sentences are dropped, as the receiver does: at 5 Hz and 9600
+  baud the default six sentences (~2.6 kB/s) exceed the line (960 B/s), so output first falls
+  behind (latency grows to ~4 s) and then sentences are dropped (`stats.sentences_dropped`).
+- ACKs join the same buffer (never dropped) and so wait behind queued NMEA. CFG-PRT is
+  acknowledged at the old baud; the new baud applies from the next byte after the ACK.
+- When the slave's configured speed (termios on the pty, which Linux shares between master and
+  slave) differs from the emulated baud, the reader gets random bytes instead of the
+  sentences, as from a real UART at the wrong speed, and commands it sends are not understood.
+
+Faults, scripted by time (`faults=[GpsFault(t_s, kind, ...)]`) or called while running:
+garbage bytes, truncated lines, bad checksums, silence (nothing written, commands ignored)
+and no-fix periods.
+
+Emulator simplifications: polls (zero-length CFG messages) and CFG-MSG for sentences other
+than the six default ones are NAKed; a UBX frame with a bad checksum is ignored (a receiver
+cannot tell whom to NAK); CFG-CFG is acknowledged without storing anything.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import math
+import os
+import random
+import select
+import struct
+import termios
+import threading
+import tty
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+from gyrogate.drivers.gps import ubx
+from gyrogate.log import get_logger
+from gyrogate.sim.clock import Clock, RealClock, ScaledClock
+from gyrogate.sim.gps_sentences import (
+    BANNER,
+    SENTENCE_ORDER,
+    epoch_bodies,
+    sentence_bytes,
+    sky,
+)
+from gyrogate.sim.source import GpsSource, ParkedGps
+
+log = get_logger(__name__)
+
+BITS_PER_BYTE = 10  # start + 8 data + stop (8N1)
+DEFAULT_TX_BUFFER_BYTES = 4096
+MIN_MEAS_RATE_MS = 200  # 5 Hz, the u-blox 6 limit
+
+FaultKind = Literal["garbage", "truncate", "bad_checksum", "silence", "no_fix"]
+
+
+@dataclass(frozen=True, slots=True, order=True)
+class GpsFault:
+    """One scripted fault at simulated time `t_s` (s).
+
+    kind: "garbage" (`n_bytes` random bytes on the line), "truncate" (the next `count`
+    sentences lose their tail and line end), "bad_checksum" (the next `count` sentences carry
+    a corrupted character), "silence" (nothing written and commands ignored for
+    `duration_s`), "no_fix" (the receiver reports no fix for `duration_s`; `keep_time` False
+    gives the cold-start forms without time).
+    """
+
+    t_s: float
+    kind: FaultKind = field(compare=False)
+    duration_s: float = field(default=0.0, compare=False)
+    count: int = field(default=1, compare=False)
+    n_bytes: int = field(default=32, compare=False)
+    keep_time: bool = field(default=True, compare=False)
+
+
+@dataclass(slots=True)
+class GpsEmulatorStats:
+    epochs: int = 0
+    epochs_silenced: int = 0
+    sentences_queued: int = 0
+    sentences_written: int = 0
+    sentences_dropped: int = 0  # transmit buffer full
+    bytes_written: int = 0
+    bytes_scrambled: int = 0  # written while the reader's baud did not match
+    bytes_lost_no_reader: int = 0  # the pty buffer was full (nobody reading)
+    garbage_bytes_injected: int = 0
+    truncated_written: int = 0
+    bad_checksums_written: int = 0
+    ubx_received: int = 0
+    ubx_bad_checksum: int = 0
+    input_bytes_ignored: int = 0
+    acks: int = 0
+    naks: int = 0
+
+
+@dataclass(slots=True)
+class _TxItem:
+    data: bytes
+    ready_s: float  # when it entered the transmit buffer (simulated s)
+    counts_as_sentence: bool = True
+    after: Callable[[], None] | None = None
+
+
+class GpsEmulator:
+    """A u-blox LEA-6S on the master side of a pseudo-terminal.
+
+    source: the world's GPS solution (default `ParkedGps()`: parked in Sofia with a fix).
+    clock: simulated time (default `RealClock()`); epochs fall on multiples of the period.
+    rate_hz: initial navigation rate (Hz), default 1, at most 5.
+    baud: initial UART speed (baud), default 9600.
+    faults: scripted faults (see `GpsFault`).
+    tx_buffer_bytes: the receiver's transmit buffer (bytes), default 4096.
+    banner: write the $GPTXT start-up banner, default True.
+    seed: for the random bytes of garbage and of a mismatched baud.
+
+    Use as a context manager (or `start()`/`close()`); `.port` is the slave device path.
+    """
+
+    def __init__(
+        self,
+        source: GpsSource | None = None,
+        clock: Clock | None = None,
+        *,
+        rate_hz: float = 1.0,
+        baud: int = 9600,
+        faults: Sequence[GpsFault] = (),
+        tx_buffer_bytes: int = DEFAULT_TX_BUFFER_BYTES,
+        banner: bool = True,
+        seed: int = 0,
+    ) -> None:
+        if not 0 < rate_hz <= ubx.MAX_NAV_RATE_HZ:
+            raise ValueError(f"rate_hz must be in (0, {ubx.MAX_NAV_RATE_HZ}], got {rate_hz}")
+        if baud not in ubx.STANDARD_BAUDS:
+            raise ValueError(f"baud must be one of {ubx.STANDARD_BAUDS}, got {baud}")
+        self.source: GpsSource = source if source is not None else ParkedGps()
+        self.clock: Clock = clock if clock is not None else RealClock()
+        self.tx_buffer_bytes = tx_buffer_bytes
+        self.banner = banner
+        self.stats = GpsEmulatorStats()
+        self._period_s = round(1000.0 / rate_hz) / 1000.0
+        self._baud = baud
+        self._msg_rates = dict.fromkeys(SENTENCE_ORDER, 1)
+        self._script = collections.deque(sorted(faults))
+        self._rng = random.Random(seed)
+        self._lock = threading.Lock()
+        self._queue: collections.deque[_TxItem] = collections.deque()
+        self._queued_bytes = 0
+        self._pending_truncate = 0
+        self._pending_bad_checksum = 0
+        self._silence_until_s = -math.inf
+        self._no_fix_until_s = -math.inf
+        self._no_fix_keep_time = True
+        self._period_changed = False
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self._set_slave_speed(baud)
+        os.set_blocking(self._master, False)
+        self.port: str = os.ttyname(self._slave)
+
+    # --- life cycle ---
+
+    def __enter__(self) -> GpsEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        if self._threads:
+            return
+        for target, name in ((self._run_tx, "gps-emu-tx"), (self._run_rx, "gps-emu-rx")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        self._threads.clear()
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._master = self._slave = -1
+
+    # --- state ---
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self._period_s
+
+    @property
+    def baud(self) -> int:
+        return self._baud
+
+    @property
+    def message_rates(self) -> dict[str, int]:
+        """Output rate (every n epochs, 0 = off) per NMEA sentence type."""
+        with self._lock:
+            return dict(self._msg_rates)
+
+    # --- faults (callable from any thread) ---
+
+    def inject_garbage(self, n_bytes: int = 32) -> None:
+        """Put `n_bytes` random bytes on the line now (between sentences)."""
+        noise = bytes(self._rng.randrange(256) for _ in range(n_bytes))
+        with self._lock:
+            self.stats.garbage_bytes_injected += n_bytes
+            self._queue.append(_TxItem(noise, self.clock.now_s(), counts_as_sentence=False))
+        self._wake.set()
+
+    def truncate_next(self, count: int = 1) -> None:
+        """The next `count` sentences lose their tail, checksum and line end."""
+        with self._lock:
+            self._pending_truncate += count
+
+    def corrupt_checksum_next(self, count: int = 1) -> None:
+        """The next `count` sentences carry one wrong character (checksum no longer matches)."""
+        with self._lock:
+            self._pending_bad_checksum += count
+
+    def silence(self, duration_s: float) -> None:
+        """Write nothing and ignore commands for `duration_s` of simulated time."""
+        with self._lock:
+            self._silence_until_s = self.clock.now_s() + duration_s
+            self._queue.clear()
+            self._queued_bytes = 0
+
+    def no_fix(self, duration_s: float, keep_time: bool = True) -> None:
+        """Report no fix for `duration_s` (keep_time False: without time, as at cold start)."""
+        with self._lock:
+            self._no_fix_until_s = self.clock.now_s() + duration_s
+            self._no_fix_keep_time = keep_time
+
+    def _apply_script(self, now_s: float) -> None:
+        while self._script and self._script[0].t_s <= now_s:
+            fault = self._script.popleft()
+            log.debug("gps_emulator_fault", kind=fault.kind, t_s=fault.t_s)
+            if fault.kind == "garbage":
+                self.inject_garbage(fault.n_bytes)
+            elif fault.kind == "truncate":
+                self.truncate_next(fault.count)
+            elif fault.kind == "bad_checksum":
+                self.corrupt_checksum_next(fault.count)
+            elif fault.kind == "silence":
+                self.silence(fault.duration_s)
+            elif fault.kind == "no_fix":
+                self.no_fix(fault.duration_s, fault.keep_time)
+            else:
+                raise ValueError(f"unknown GPS fault kind {fault.kind!r}")
+
+    # --- transmit side ---
+
+    def _run_tx(self) -> None:
+        try:
+            self._tx_loop()
+        except OSError as exc:
+            if not self._stop.is_set():
+                log.error("gps_emulator_tx_failed", error=str(exc))
+
+    def _tx_loop(self) -> None:
+        now = self.clock.now_s()
+        if self.banner:
+            with self._lock:
+                for body in BANNER:
+                    self._enqueue_sentence(sentence_bytes(body), now)
+        next_epoch_s = math.ceil(now / self._period_s - 1e-9) * self._period_s
+        line_free_s = now
+        epoch_index = 0
+        while not self._stop.is_set():
+            now = self.clock.now_s()
+            self._apply_script(now)
+            if self._period_changed:
+                self._period_changed = False
+                next_epoch_s = (math.floor(now / self._period_s + 1e-9) + 1) * self._period_s
+            with self._lock:
+                head = self._queue[0] if self._queue else None
+                byte_s = BITS_PER_BYTE / self._baud
+            if head is not None:
+                done_s = max(line_free_s, head.ready_s) + len(head.data) * byte_s
+                if done_s <= next_epoch_s:
+                    if self._wait_until(done_s):
+                        self._transmit_head(head)
+                        line_free_s = done_s
+                    continue
+            if not self._wait_until(next_epoch_s):
+                continue
+            self._epoch(next_epoch_s, epoch_index)
+            epoch_index += 1
+            next_epoch_s += self._period_s
+
+    def _epoch(self, t_s: float, index: int) -> None:
+        self._apply_script(t_s)
+        with self._lock:
+            if t_s < self._silence_until_s:
+                self.stats.epochs_silenced += 1
+                return
+            no_fix = t_s < self._no_fix_until_s
+            keep_time = self._no_fix_keep_time
+            enabled = {k for k, n in self._msg_rates.items() if n and index % n == 0}
+        fix = self.source.fix(t_s)
+        if no_fix:
+            fix = replace(
+                fix,
+                lat_deg=math.nan,
+                lon_deg=math.nan,
+                alt_m=math.nan,
+                speed_mps=math.nan,
+                course_deg=math.nan,
+                valid=False,
+                hdop=math.nan,
+                num_sats=0,
+            )
+        sats = sky(fix.num_sats if fix.valid else 0, t_s)
+        bodies = epoch_bodies(
+            fix, sats, keep_time=keep_time or not no_fix, enabled=frozenset(enabled)
+        )
+        with self._lock:
+            self.stats.epochs += 1
+            for body in bodies:
+                self._enqueue_sentence(self._apply_line_faults(sentence_bytes(body)), t_s)
+        self._wake.set()
+
+    def _apply_line_faults(self, line: bytes) -> bytes:
+        if self._pending_bad_checksum:
+            self._pending_bad_checksum -= 1
+            self.stats.bad_checksums_written += 1
+            star = line.rindex(b"*")
+            digits = [i for i in range(1, star) if 0x30 <= line[i] <= 0x39]
+            if digits:
+                i = self._rng.choice(digits)
+                wrong = 0x30 + (line[i] - 0x30 + 1 + self._rng.randrange(9)) % 10
+                line = line[:i] + bytes((wrong,)) + line[i + 1 :]
+            else:
+                wrong_cs = int(line[star + 1 : star + 3], 16) ^ 0x01
+                line = line[: star + 1] + b"%02X" % wrong_cs + line[star + 3 :]
+        if self._pending_truncate:
+            self._pending_truncate -= 1
+            self.stats.truncated_written += 1
+            line = line[: self._rng.randrange(1, max(2, len(line) - 4))]
+        return line
+
+    def _enqueue_sentence(self, line: bytes, t_s: float) -> None:
+        """Into the transmit buffer, or dropped when it does not fit (lock held)."""
+        if self._queued_bytes + len(line) > self.tx_buffer_bytes:
+            self.stats.sentences_dropped += 1
+            return
+        self._queue.append(_TxItem(line, t_s))
+        self._queued_bytes += len(line)
+        self.stats.sentences_queued += 1
+
+    def _transmit_head(self, item: _TxItem) -> None:
+        with self._lock:
+            if not self._queue or self._queue[0] is not item:
+                return  # the queue was cleared (silence) while waiting
+            self._queue.popleft()
+            if item.counts_as_sentence:
+                self._queued_bytes -= len(item.data)
+            silent = self.clock.now_s() < self._silence_until_s
+        if not silent:
+            self._write(item.data)
+            if item.counts_as_sentence:
+                self.stats.sentences_written += 1
+        if item.after is not None:
+            item.after()
+
+    def _write(self, data: bytes) -> None:
+        if not self._reader_speed_matches():
+            self.stats.bytes_scrambled += len(data)
+            data = bytes(self._rng.randrange(256) for _ in range(len(data)))
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self._master, view)
+            except BlockingIOError:
+                self.stats.bytes_lost_no_reader += len(view)
+                return
+            self.stats.bytes_written += n
+            view = view[n:]
+
+    def _wait_until(self, t_s: float) -> bool:
+        """True once simulated time reaches `t_s`; False when woken for new work or stopping."""
+        clock = self.clock
+        speed = getattr(clock, "speed", 1.0) if isinstance(clock, RealClock | ScaledClock) else 0
+        while True:
+            if self._stop.is_set():
+                return False
+            if self._wake.is_set():
+                self._wake.clear()
+                return False
+            now = clock.now_s()
+            if now >= t_s:
+                return True
+            if speed:
+                # Short slices (20 ms of wall time) keep commands and close() responsive.
+                clock.sleep_until(min(t_s, now + 0.02 * speed))
+            else:
+                # Any other clock (e.g. ManualClock) may never advance on its own: poll it.
+                self._stop.wait(0.001)
+
+    # --- receive side ---
+
+    def _run_rx(self) -> None:
+        buf = b""
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._master], [], [], 0.05)
+                if not ready:
+                    continue
+                data = os.read(self._master, 4096)
+            except BlockingIOError:
+                continue
+            except OSError:
+                # EIO while no process has the slave open, or the fd closed on shutdown.
+                if self._stop.wait(0.05):
+                    return
+                continue
+            if not self._reader_speed_matches() or self.clock.now_s() < self._silence_until_s:
+                self.stats.input_bytes_ignored += len(data)
+                continue
+            buf = self._handle_input(buf + data)
+
+    def _handle_input(self, buf: bytes) -> bytes:
+        """Execute the complete UBX frames in `buf`; returns the unconsumed tail."""
+        while True:
+            j = buf.find(ubx.SYNC)
+            if j < 0:
+                self.stats.input_bytes_ignored += len(buf) - (1 if buf.endswith(b"\xb5") else 0)
+                return buf[-1:] if buf.endswith(b"\xb5") else b""
+            if j:
+                self.stats.input_bytes_ignored += j
+                buf = buf[j:]
+            if len(buf) < ubx.HEADER_BYTES:
+                return buf
+            length = struct.unpack_from("<H", buf, 4)[0]
+            end = ubx.HEADER_BYTES + length + ubx.CHECKSUM_BYTES
+            if length > 1024:
+                self.stats.input_bytes_ignored += 1
+                buf = buf[1:]
+                continue
+            if len(buf) < end:
+                return buf
+            try:
+                frame = ubx.parse_frame(buf[:end])
+            except ubx.UbxError:
+                self.stats.ubx_bad_checksum += 1
+                buf = buf[1:]
+                continue
+            buf = buf[end:]
+            self.stats.ubx_received += 1
+            self._execute(frame)
+
+    def _execute(self, frame: ubx.UbxFrame) -> None:
+        after: Callable[[], None] | None = None
+        key = (frame.msg_class, frame.msg_id)
+        p = frame.payload
+        ok = False
+        if key == (ubx.CLASS_CFG, ubx.ID_CFG_RATE) and len(p) == 6:
+            meas_ms, nav_rate, time_ref = struct.unpack("<HHH", p)
+            ok = meas_ms >= MIN_MEAS_RATE_MS and nav_rate == 1 and time_ref in (0, 1)
+            if ok:
+                self._period_s = meas_ms / 1000.0
+                self._period_changed = True
+        elif key == (ubx.CLASS_CFG, ubx.ID_CFG_MSG) and len(p) in (3, 8):
+            kind = next((k for k, v in ubx.NMEA_MSG_IDS.items() if v == p[1]), None)
+            ok = p[0] == ubx.CLASS_NMEA_STD and kind in self._msg_rates
+            if ok and kind is not None:
+                with self._lock:
+                    # The short form addresses this port; in the long one UART1 is byte 3.
+                    self._msg_rates[kind] = p[2] if len(p) == 3 else p[3]
+        elif key == (ubx.CLASS_CFG, ubx.ID_CFG_PRT) and len(p) == 20:
+            port_id = p[0]
+            mode, baud = struct.unpack_from("<II", p, 4)
+            out_proto = struct.unpack_from("<H", p, 14)[0]
+            char_len, parity, stop_bits = (mode >> 6) & 3, (mode >> 9) & 7, (mode >> 12) & 3
+            ok = (
+                port_id == ubx.UART1_PORT_ID
+                and baud in ubx.STANDARD_BAUDS
+                and (char_len, stop_bits) == (3, 0)
+                and parity in (4, 5)
+                and bool(out_proto & ubx.PROTO_NMEA)
+            )
+            if ok:
+                after = lambda: self._set_baud(baud)  # noqa: E731
+        elif key == (ubx.CLASS_CFG, ubx.ID_CFG_CFG) and len(p) in (12, 13):
+            ok = True
+        with self._lock:
+            if ok:
+                self.stats.acks += 1
+            else:
+                self.stats.naks += 1
+            self._queue.append(
+                _TxItem(
+                    ubx.ack_bytes(ok, *key),
+                    self.clock.now_s(),
+                    counts_as_sentence=False,
+                    after=after,
+                )
+            )
+        log.debug("gps_emulator_command", msg_class=key[0], msg_id=key[1], acked=ok)
+        self._wake.set()
+
+    def _set_baud(self, baud: int) -> None:
+        with self._lock:
+            self._baud = baud
+
+    # --- the pty's termios speed ---
+
+    def _set_slave_speed(self, baud: int) -> None:
+        attrs = termios.tcgetattr(self._slave)
+        attrs[4] = attrs[5] = getattr(termios, f"B{baud}")
+        termios.tcsetattr(self._slave, termios.TCSANOW, attrs)
+
+    def _reader_speed_matches(self) -> bool:
+        try:
+            speed = termios.tcgetattr(self._master)[5]
+        except (termios.error, OSError):
+            return True
+        return speed == getattr(termios, f"B{self._baud}", speed)
