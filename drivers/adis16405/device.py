@@ -141,7 +141,8 @@ class Adis16405:
         self._lock = threading.Lock()
         self.stats = Stats()
         self.config = DEFAULT_CONFIG
-        self.requested: tuple[float, int, int] | None = None
+        self.requested: tuple[float, int, int] | None = None  # the last configure() arguments
+        self._wanted = (DEFAULT_CONFIG.smpl_prd, DEFAULT_CONFIG.sens_avg)
         self._gyro_scale = codec.gyro_scale_dps(300)
         self._warned_invalid = False
         if getattr(spi, "mode", SPI_MODE) != SPI_MODE:
@@ -231,6 +232,7 @@ class Adis16405:
         smpl_prd = codec.smpl_prd_for_rate(sample_rate_hz)
         sens_avg = codec.sens_avg_word(gyro_range_dps, filter_taps)
         self.requested = (sample_rate_hz, filter_taps, gyro_range_dps)
+        self._wanted = (smpl_prd, sens_avg)
         # The part needs the low-power clock as soon as the low byte of a slow SMPL_PRD lands,
         # and until a fast one is complete: write it at the slower of the two speeds.
         if codec.smpl_prd_low_power(smpl_prd):
@@ -262,7 +264,9 @@ class Adis16405:
             if _parsable(got_avg):
                 self._set_config(got_prd, got_avg)
             return False
-        if (got_prd, got_avg) == (self.config.smpl_prd, self.config.sens_avg):
+        want = self._wanted
+        if (got_prd, got_avg) == want:
+            self._set_config(got_prd, got_avg)
             return False
         _log.info(
             "adis16405 lost its configuration, re-applying",
