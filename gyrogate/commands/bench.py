@@ -70,6 +70,8 @@ def _heading(args: argparse.Namespace) -> int:
     drive_names = [d.strip() for d in args.drives.split(",") if d.strip()]
     if not drive_names:
         raise UsageError("--drives is empty")
+    # The sanity drive first: nothing after it is worth reading if it fails.
+    drive_names.sort(key=lambda n: n != "clean")
 
     def progress(label: str) -> None:
         print(f"  running {label} ...", file=sys.stderr, flush=True)
