@@ -45,14 +45,18 @@ class TiltSettings:
         errors). Default 0.1.
     accel_noise_g_rthz: accelerometer measurement noise density, g/sqrt(Hz) (about rad/sqrt(Hz)
         of tilt). Covers sensor noise and, mostly, the vibration and accelerations of a moving
-        car. Default 0.005: with the gyro default a tilt time constant of about 2.9 s.
+        car. Default 0.05: with the gyro default a tilt time constant of about 29 s, long
+        against a turn (a 90 deg junction takes 3-10 s at 0.1-0.25 g of centripetal
+        acceleration, which a 3 s filter would take for 5-14 deg of roll and pass on to the
+        compass at tan(dip) ~ 1.7 times that) and short against the drift of a calibrated
+        gyro (0.01 deg/s x 29 s = 0.3 deg).
     accel_gate_g: skip the accelerometer update when | |f| - 1 g | exceeds this, g. Default 0.3.
     initial_sigma_deg: 1-sigma of the initial roll and pitch (taken from the first accel
         sample), degrees. Default 5.
     """
 
     gyro_noise_dps_rthz: float = 0.1
-    accel_noise_g_rthz: float = 0.005
+    accel_noise_g_rthz: float = 0.05
     accel_gate_g: float = 0.3
     initial_sigma_deg: float = 5.0
 
