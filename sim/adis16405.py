@@ -197,10 +197,11 @@ class FakeSpiDev:
         """The part leaves the bus: every word reads all ones."""
         self._present = False
 
-    def replug(self) -> None:
-        """The part comes back: ~220 ms start-up, then its registers at their defaults."""
+    def replug(self, at_s: float | None = None) -> None:
+        """The part comes back (at `at_s`, default now): ~220 ms start-up, then its registers
+        at their defaults."""
         self._present = True
-        self._power_up(self.clock.now_s(), ready_after_s=r.STARTUP_S)
+        self._power_up(self.clock.now_s() if at_s is None else at_s, ready_after_s=r.STARTUP_S)
 
     def set_stuck(self, stuck: bool = True) -> None:
         """Freeze the output values (ND keeps ticking, as when a sensing element hangs)."""
@@ -222,15 +223,15 @@ class FakeSpiDev:
 
     def _run_faults(self, now: float) -> None:
         while self._script and float(self._script[0][0]) <= now:
-            _, action, *args = self._script.pop(0)
-            self._apply(str(action), args)
+            t_s, action, *args = self._script.pop(0)
+            self._apply(str(action), args, float(t_s))
         self._next_fault_t = float(self._script[0][0]) if self._script else math.inf
 
-    def _apply(self, action: str, args: list[Any]) -> None:
+    def _apply(self, action: str, args: list[Any], t_s: float) -> None:
         if action in ("unplug", "no_device"):
             self.unplug()
         elif action == "replug":
-            self.replug()
+            self.replug(at_s=t_s)
         elif action == "stuck":
             self.set_stuck(True)
         elif action == "unstick":
