@@ -121,17 +121,19 @@ def write_drive(drive: Drive, out_dir: str | Path) -> dict[str, Path]:
     return paths
 
 
-def wrap180(deg: np.ndarray) -> np.ndarray:
-    return (np.asarray(deg) + 180.0) % 360.0 - 180.0
-
-
 def integrate_heading_deg(
-    t_s: np.ndarray, gz_dps: np.ndarray, start_deg: float, bias_dps: float = 0.0
+    t_s: np.ndarray,
+    gz_dps: np.ndarray,
+    start_deg: float,
+    bias_dps: float = 0.0,
+    wrap: bool = True,
 ) -> np.ndarray:
-    """Trapezoidal integration of the Z gyro (the paper's eq. (1)), heading in [0, 360)."""
+    """Trapezoidal integration of the Z gyro (the paper's eq. (1)), heading in [0, 360)
+    (or unwrapped with wrap=False)."""
     rate = gz_dps - bias_dps
     steps = 0.5 * (rate[1:] + rate[:-1]) * np.diff(t_s)
-    return (start_deg + np.concatenate([[0.0], np.cumsum(steps)])) % 360.0
+    heading = start_deg + np.concatenate([[0.0], np.cumsum(steps)])
+    return heading % 360.0 if wrap else heading
 
 
 @dataclass(frozen=True)
@@ -154,15 +156,23 @@ class DriveSummary:
     static_bias_dps: float
 
 
+def heading_drift_deg(
+    t_s: np.ndarray, gz_dps: np.ndarray, truth_deg: np.ndarray, bias_dps: float = 0.0
+) -> np.ndarray:
+    """|Z gyro integration - true heading| (deg), accumulated without wrapping at 180."""
+    est = integrate_heading_deg(t_s, gz_dps, float(truth_deg[0]), bias_dps, wrap=False)
+    truth = np.degrees(np.unwrap(np.radians(truth_deg)))
+    return np.abs(est - truth)
+
+
 def summarize(drive: Drive) -> DriveSummary:
     t = drive.imu.t_s
     gz = drive.imu.gyro_dps[:, 2]
     truth = drive.truth["heading_deg"]
-    start = float(truth[0])
     n_static = max(1, round(STATIC_BASELINE_S * drive.rate_hz))
     static_bias = float(np.mean(gz[:n_static]))
-    raw_err = np.abs(wrap180(integrate_heading_deg(t, gz, start) - truth))
-    static_err = np.abs(wrap180(integrate_heading_deg(t, gz, start, static_bias) - truth))
+    raw_err = heading_drift_deg(t, gz, truth)
+    static_err = heading_drift_deg(t, gz, truth, static_bias)
     dt = 1.0 / drive.rate_hz
     tr = drive.world.trajectory
     return DriveSummary(

@@ -62,17 +62,17 @@ class GpsModel:
             return GpsFix(t_unix, nan, nan, nan, nan, nan, False, 99.99, 0)
         row = self._truth.row(max(0.0, t_s - s.latency_s))
         lat, lon, alt, vn, ve = (float(row[c]) for c in self._cols)
-        north = self._err_m[0] + s.position_white_m * n[2]
-        east = self._err_m[1] + s.position_white_m * n[3]
-        vn += s.velocity_sigma_mps * n[4]
-        ve += s.velocity_sigma_mps * n[5]
+        north = float(self._err_m[0] + s.position_white_m * n[2])
+        east = float(self._err_m[1] + s.position_white_m * n[3])
+        vn += s.velocity_sigma_mps * float(n[4])
+        ve += s.velocity_sigma_mps * float(n[5])
         return GpsFix(
             t_unix_s=t_unix,
-            lat_deg=lat + north * self._deg_per_m[0],
-            lon_deg=lon + east * self._deg_per_m[1],
+            lat_deg=float(lat + north * self._deg_per_m[0]),
+            lon_deg=float(lon + east * self._deg_per_m[1]),
             alt_m=alt,
-            speed_mps=math.hypot(vn, ve),
-            course_deg=math.degrees(math.atan2(ve, vn)) % 360.0,
+            speed_mps=float(math.hypot(vn, ve)),
+            course_deg=float(math.degrees(math.atan2(ve, vn)) % 360.0),
             valid=True,
             hdop=s.hdop,
             num_sats=s.num_sats,

@@ -356,10 +356,12 @@ def load_scenario(name_or_path: str | Path, seed: int | None = None) -> Scenario
     reason (unknown name, missing file, unknown key with its path, bad value)."""
     text = str(name_or_path)
     path = Path(text)
-    if not (text.endswith(".toml") or path.exists()):
-        if text not in scenario_names():
+    names = scenario_names()
+    looks_like_path = isinstance(name_or_path, Path) or text.endswith(".toml") or "/" in text
+    if not looks_like_path and (text in names or not path.is_file()):
+        if text not in names:
             raise UsageError(
-                f"unknown scenario {text!r} (shipped: {', '.join(scenario_names())}; "
+                f"unknown scenario {text!r} (shipped: {', '.join(names)}; "
                 "or give a path to a .toml file)"
             )
         path = Path(str(resources.files("gyrogate.sim.scenarios").joinpath(f"{text}.toml")))
