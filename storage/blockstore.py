@@ -60,6 +60,14 @@ _HEADINGS_EVICTED = "headings.evicted_through:"
 _ROW_OVERHEAD_BYTES = 64  # record header, cell pointer and page slack per block row
 
 
+def wal_pages_for(max_bytes: int | None) -> int:
+    """WAL checkpoint threshold, in pages: SQLite's default of 1000 (4 MiB), but at most
+    about 5 % of a retention bound, so that the WAL cannot crowd out the recording."""
+    if max_bytes is None:
+        return 1000
+    return max(8, min(1000, max_bytes // 4096 // 20))
+
+
 def _nan_to_none(x: float | None) -> float | None:
     return None if x is None or x != x else float(x)
 
@@ -110,6 +118,10 @@ class BlockStore:
         self._read(lambda conn: None)  # fail here, typed, on an unreadable file
         migrate(engine)
         self._next_seq = self._load_next_block_seq()
+        self._wal_cap_bytes = 0
+        if self._path is not None:
+            pages, page_size = self._pragmas("wal_autocheckpoint", "page_size")
+            self._wal_cap_bytes = pages * page_size
 
     @classmethod
     def open(
@@ -127,8 +139,14 @@ class BlockStore:
         synchronous, max_page_count, pg_schema: see engine.make_engine. Other keyword
         arguments go to BlockStore().
         """
+        wal_pages = wal_pages_for(max_bytes)
         engine = make_engine(
-            target, synchronous=synchronous, max_page_count=max_page_count, pg_schema=pg_schema
+            target,
+            synchronous=synchronous,
+            max_page_count=max_page_count,
+            pg_schema=pg_schema,
+            wal_autocheckpoint_pages=wal_pages,
+            journal_size_limit_bytes=wal_pages * 4096,
         )
         try:
             return cls(engine, max_bytes=max_bytes, **kwargs)
@@ -140,7 +158,7 @@ class BlockStore:
         """Checkpoint the WAL into the main file (SQLite) and close every connection."""
         with self._lock:
             if self._path is not None:
-                self._checkpoint("TRUNCATE")
+                self.checkpoint("TRUNCATE")
             self.engine.dispose()
 
     def __enter__(self) -> BlockStore:
@@ -654,7 +672,11 @@ class BlockStore:
         finally:
             raw.close()
 
-    def _checkpoint(self, mode: str = "PASSIVE") -> None:
+    def checkpoint(self, mode: Literal["PASSIVE", "FULL", "TRUNCATE"] = "PASSIVE") -> None:
+        """Copy the WAL into the main file (SQLite; TRUNCATE also empties the WAL file).
+        Skipped, with a debug line, when readers keep it from running now."""
+        if self._path is None:
+            return
         raw = self.engine.raw_connection()
         try:
             cur = raw.cursor()
@@ -686,11 +708,21 @@ class BlockStore:
         with self._lock:
             if self.size().used_bytes <= self.max_bytes:
                 return 0
-            return self._evict_down_to(int(self.max_bytes * self.low_water), "retention")
+            # The WAL refills up to its checkpoint threshold after every eviction: leave room
+            # for it below the low-water mark, or each refill would trigger another eviction.
+            target = max(
+                self.max_bytes * self.low_water - self._wal_cap_bytes, self.max_bytes * 0.5
+            )
+            return self._evict_down_to(int(target), "retention")
 
     def _evict_down_to(self, target_bytes: int, reason: str) -> int:
         evicted = 0
-        for _ in range(8):
+        # PostgreSQL reuses the space of deleted rows only after VACUUM, so its size does not
+        # drop at once: one round, sized from the excess, is all that can be judged there.
+        rounds = 8 if self._path is not None else 1
+        if self._path is not None and self.size().wal_bytes:
+            self.checkpoint("TRUNCATE")
+        for _ in range(rounds):
             size = self.size()
             excess = size.used_bytes - target_bytes
             if excess <= 0:
@@ -712,7 +744,7 @@ class BlockStore:
                 break
             evicted += n
             if self._path is not None:
-                self._checkpoint("TRUNCATE")
+                self.checkpoint("TRUNCATE")
         return evicted
 
     def _evict_for_space(self) -> int:
@@ -725,7 +757,7 @@ class BlockStore:
             if got == 0:
                 got = self._evict_sent_records("disk full", size)
             if got and self._path is not None:
-                self._checkpoint("TRUNCATE")
+                self.checkpoint("TRUNCATE")
             return got
 
     def _evict_oldest_blocks(self, n: int, reason: str, size: StorageSize) -> int:

@@ -33,6 +33,7 @@ def make_engine(
     busy_timeout_s: float = 5.0,
     max_page_count: int | None = None,
     journal_size_limit_bytes: int = 4 * 1024 * 1024,
+    wal_autocheckpoint_pages: int = 1000,
     pg_schema: str | None = None,
     echo: bool = False,
 ) -> Engine:
@@ -43,6 +44,7 @@ def make_engine(
     max_page_count: SQLite page budget per connection (None: unlimited); a write beyond it
         fails with SQLITE_FULL exactly like a full card, which tests use.
     journal_size_limit_bytes: size the WAL is trimmed to after a checkpoint, default 4 MiB.
+    wal_autocheckpoint_pages: WAL pages after which a commit checkpoints, default 1000 (SQLite's).
     pg_schema: PostgreSQL schema put first on the search_path (None: the server default).
     """
     text = os.fspath(target)
@@ -53,7 +55,13 @@ def make_engine(
         url = make_url(text)
     if url.get_backend_name() == "sqlite":
         return _sqlite_engine(
-            url, synchronous, busy_timeout_s, max_page_count, journal_size_limit_bytes, echo
+            url,
+            synchronous,
+            busy_timeout_s,
+            max_page_count,
+            journal_size_limit_bytes,
+            wal_autocheckpoint_pages,
+            echo,
         )
     if url.get_backend_name() == "postgresql":
         connect_args = {}
@@ -71,6 +79,7 @@ def _sqlite_engine(
     busy_timeout_s: float,
     max_page_count: int | None,
     journal_size_limit_bytes: int,
+    wal_autocheckpoint_pages: int,
     echo: bool,
 ) -> Engine:
     if synchronous not in ("FULL", "NORMAL", "OFF", "EXTRA"):
@@ -89,6 +98,7 @@ def _sqlite_engine(
             cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.execute(f"PRAGMA journal_size_limit={int(journal_size_limit_bytes)}")
+            cur.execute(f"PRAGMA wal_autocheckpoint={int(wal_autocheckpoint_pages)}")
             if max_page_count is not None:
                 cur.execute(f"PRAGMA max_page_count={int(max_page_count)}")
         finally:

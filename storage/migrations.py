@@ -224,3 +224,49 @@ def migrate(
         log.info("storage.migrated", version=step.version, description=step.description)
         version = step.version
     return before, version
+
+
+def schema_differences(conn: Connection) -> list[str]:
+    """How the database's tables differ from schema.py (empty: they match).
+
+    Compares, per table, the column names, their types as this dialect spells them,
+    nullability, the primary key and the index names with their columns.
+    """
+    from gyrogate.storage.schema import metadata
+
+    insp = inspect(conn)
+    dialect = conn.dialect
+    out: list[str] = []
+    for table in metadata.sorted_tables:
+        if not insp.has_table(table.name):
+            out.append(f"{table.name}: missing")
+            continue
+        found = {c["name"]: c for c in insp.get_columns(table.name)}
+        want = {c.name: c for c in table.columns}
+        for name in sorted(set(want) - set(found)):
+            out.append(f"{table.name}.{name}: missing")
+        for name in sorted(set(found) - set(want)):
+            out.append(f"{table.name}.{name}: not in schema.py")
+        for name in sorted(set(want) & set(found)):
+            w_type = want[name].type.compile(dialect=dialect)
+            f_type = found[name]["type"].compile(dialect=dialect)
+            if w_type != f_type:
+                out.append(f"{table.name}.{name}: type {f_type}, schema.py says {w_type}")
+            w_null = bool(want[name].nullable) and not want[name].primary_key
+            f_null = bool(found[name]["nullable"]) and name not in {
+                c.name for c in table.primary_key.columns
+            }
+            if w_null != f_null:
+                out.append(f"{table.name}.{name}: nullable {f_null}, schema.py says {w_null}")
+        pk = insp.get_pk_constraint(table.name)["constrained_columns"]
+        if list(pk) != [c.name for c in table.primary_key.columns]:
+            out.append(f"{table.name}: primary key {pk}")
+        f_idx = {
+            i["name"]: list(i["column_names"])
+            for i in insp.get_indexes(table.name)
+            if i["name"].startswith("ix_")
+        }
+        w_idx = {i.name: [c.name for c in i.columns] for i in table.indexes}
+        if f_idx != w_idx:
+            out.append(f"{table.name}: indexes {f_idx}, schema.py says {w_idx}")
+    return out
