@@ -352,13 +352,14 @@ def test_unplug_then_replug_script():
     assert not f.valid and f.words == (0xFFFF,) * 12
     with pytest.raises(ProbeError, match=r"no ADIS16405 on /dev/spidev0\.0.*0xFFFF, all ones"):
         dev.probe()
-    assert dev.stats.invalid == 1
+    assert dev.stats.invalid == 1 and dev.lost_contact
     clock.set(2.05)  # within the start-up time
     assert dev.burst_read().words == (0,) * 12
     assert dev.probe(timeout_s=0.5) == r.PRODUCT_ID  # waits out the start-up
     assert clock.now_s() >= 2.0 + r.STARTUP_S
     assert fake.register(r.SMPL_PRD) == 0x0001  # back to defaults
     assert dev.ensure_configured() is True
+    assert not dev.lost_contact
     assert fake.register(r.SMPL_PRD) == 0x000F
     clock.advance(0.02)
     assert dev.burst_read().valid

@@ -144,7 +144,10 @@ class Adis16405:
         self.requested: tuple[float, int, int] | None = None  # the last configure() arguments
         self._wanted = (DEFAULT_CONFIG.smpl_prd, DEFAULT_CONFIG.sens_avg)
         self._gyro_scale = codec.gyro_scale_dps(300)
-        self._warned_invalid = False
+        # Set by an unreadable burst, cleared by ensure_configured(): the part may have been
+        # power-cycled and lost its configuration while it was away.
+        self.lost_contact = False
+        self._outage_frames = 0
         if getattr(spi, "mode", SPI_MODE) != SPI_MODE:
             spi.mode = SPI_MODE
 
@@ -259,6 +262,7 @@ class Adis16405:
         """Re-apply the last `configure` if the device lost it (a replug or reset restores the
         defaults). Returns True when it had to. Raises ProbeError if no device answers."""
         self.probe()
+        self.lost_contact = False
         got_prd, got_avg = self.read_registers((r.SMPL_PRD, r.SENS_AVG))
         if self.requested is None:
             if _parsable(got_avg):
@@ -301,7 +305,9 @@ class Adis16405:
         return 0.5 * (t0 + t1)
 
     def burst_read(self) -> Frame:
-        """One burst decoded into the car's axes; bad frames come back with `valid` False."""
+        """One burst decoded into the car's axes. Unreadable frames come back with `valid`
+        False, are counted and logged once per outage, and set `lost_contact`: call
+        `ensure_configured()` once bursts are readable again."""
         t0 = self._monotonic()
         words = self.read_burst_words()
         t1 = self._monotonic()
@@ -310,16 +316,25 @@ class Adis16405:
         st.bursts += 1
         if not v.valid:
             st.invalid += 1
-            if not self._warned_invalid:
-                self._warned_invalid = True
+            self._outage_frames += 1
+            if not self.lost_contact:
+                self.lost_contact = True
                 _log.warning(
                     "adis16405 burst unreadable",
                     bus=self.bus_name,
                     first_word=f"0x{words[0]:04X}",
                     meaning="all ones: no device" if words[0] == 0xFFFF else "all zeros",
                 )
-        elif not v.new_data:
-            st.repeated += 1
+        else:
+            if self._outage_frames:
+                _log.info(
+                    "adis16405 burst readable again",
+                    bus=self.bus_name,
+                    unreadable_frames=self._outage_frames,
+                )
+                self._outage_frames = 0
+            if not v.new_data:
+                st.repeated += 1
         if v.alarm:
             st.alarms += 1
         m = self.mounting
