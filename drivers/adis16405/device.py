@@ -143,7 +143,6 @@ class Adis16405:
         self.config = DEFAULT_CONFIG
         self.requested: tuple[float, int, int] | None = None  # the last configure() arguments
         self._wanted = (DEFAULT_CONFIG.smpl_prd, DEFAULT_CONFIG.sens_avg)
-        self._gyro_scale = codec.gyro_scale_dps(300)
         # Set by an unreadable burst, cleared by ensure_configured(): the part may have been
         # power-cycled and lost its configuration while it was away.
         self.lost_contact = False
@@ -152,7 +151,9 @@ class Adis16405:
             spi.mode = SPI_MODE
 
     @classmethod
-    def open(cls, bus: int = 0, device: int = 0, speed_hz: int = 1_000_000, **kwargs: Any):
+    def open(
+        cls, bus: int = 0, device: int = 0, speed_hz: int = 1_000_000, **kwargs: Any
+    ) -> Adis16405:
         """Open `/dev/spidev<bus>.<device>` (needs the spidev module) and wrap it."""
         spi = spibus.open_spidev(bus, device, speed_hz)
         return cls(spi, bus_name=spibus.bus_name(bus, device), speed_hz=speed_hz, **kwargs)
@@ -256,7 +257,6 @@ class Adis16405:
         rng, taps = codec.parse_sens_avg(sens_avg)
         rate = 1.0 / codec.smpl_prd_period_s(smpl_prd)
         self.config = Config(smpl_prd, sens_avg, rate, taps, rng)
-        self._gyro_scale = codec.gyro_scale_dps(rng)
 
     def ensure_configured(self) -> bool:
         """Re-apply the last `configure` if the device lost it (a replug or reset restores the
@@ -389,7 +389,6 @@ class Adis16405:
         configuration."""
         self.write_byte(r.GLOB_CMD, r.GLOB_CMD_RESET)
         self.config = DEFAULT_CONFIG
-        self._gyro_scale = codec.gyro_scale_dps(300)
         self._sleep(r.RESET_S)
         self.probe(timeout_s=0.1)
 
