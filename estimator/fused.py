@@ -43,7 +43,8 @@ STATE_VERSION = 1
 _N, _G, _G2, _NA, _A, _A2, _NM, _M, _TM = 0, 1, 4, 7, 8, 11, 14, 15, 18
 _ACC_LEN = 19
 
-_H_PSI, _H_BZ, _H_SZ, _H_MAG, _H_MOUNT = range(5)
+_H_PSI, _H_BZ, _H_SZ, _H_MAG, _H_MOUNT, _H_LAT, _H_LEVER = range(7)
+_NH = 7
 _T_ROLL, _T_PITCH, _T_BX, _T_BY = range(4)
 
 
@@ -74,7 +75,8 @@ class FusedEstimator:
         )
         mag0 = p.mag_offset_sigma0_deg if self._decl_known else p.mag_offset_unknown_sigma0_deg
         mount0 = p.mount_sigma0_deg if self._decl_known else 0.0
-        self._xh = np.zeros(5)
+        self._xh = np.zeros(_NH)
+        self._xh[_H_LAT] = p.gps_latency_s
         self._ph = np.diag(
             [
                 p.heading_sigma0_deg**2,
@@ -82,6 +84,8 @@ class FusedEstimator:
                 p.gyro_scale_sigma0**2,
                 mag0**2,
                 mount0**2,
+                p.gps_latency_sigma_s**2,
+                p.slip_lever_sigma0_m**2,
             ]
         )
         self._q_mount = p.mount_rw_deg_rts**2 if self._decl_known else 0.0
@@ -98,7 +102,7 @@ class FusedEstimator:
         self._cog_rejects = 0
         self._still_s = 0.0
         self.counts = {"cog_used": 0, "cog_rejected": 0, "gps_stale": 0, "zupt": 0, "no_fix": 0}
-        self._eye5 = np.eye(5)
+        self._eye_h = np.eye(_NH)
         self._eye4 = np.eye(4)
 
     # ------------------------------------------------------------------ public interface
@@ -187,6 +191,8 @@ class FusedEstimator:
             "mount_deg": float(self._xh[_H_MOUNT]),
             "mag_offset_deg": float(self._xh[_H_MAG]),
             "declination_deg": self.declination_deg,
+            "gps_latency_s": float(self._xh[_H_LAT]),
+            "slip_lever_m": float(self._xh[_H_LEVER]),
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
@@ -409,7 +415,7 @@ class FusedEstimator:
         prm = self.params
         arw2 = prm.gyro_arw_deg_rts**2 * dt
         turn2 = (prm.turn_noise_deg_per_deg * turned) ** 2
-        phi = self._eye5.copy()
+        phi = self._eye_h.copy()
         phi[_H_PSI, _H_BZ] = -dt
         phi[_H_PSI, _H_SZ] = turned
         qh = np.array(
@@ -419,6 +425,8 @@ class FusedEstimator:
                 prm.gyro_scale_rw_rts**2 * dt,
                 prm.mag_offset_rw_deg_rts**2 * dt,
                 self._q_mount * dt,
+                0.0,
+                0.0,
             ]
         )
         self._ph = predict(self._ph, phi, qh)
@@ -439,21 +447,21 @@ class FusedEstimator:
         self._v_fix = v
         if v < prm.cog_min_speed_mps or not math.isfinite(cog):
             return
-        tv = t_f - prm.gps_latency_s
+        xh = self._xh
+        tv = t_f - xh[_H_LAT]
         if tv < self._t_prev - prm.history_s:
             self.counts["gps_stale"] += 1
             return
         psi_v, lag, d, rate = self._lookup(tv)
-        innov = wrap180(cog - psi_v - self._xh[_H_MOUNT])
+        # Kinematic side slip of the antenna ahead of the rear axle: lever x yaw rate / speed.
+        slip = xh[_H_LEVER] * rate / v
+        innov = wrap180(cog - psi_v - xh[_H_MOUNT] - slip)
         vel = math.degrees(math.atan2(prm.cog_vel_sigma_mps, v))
-        r = (
-            prm.cog_sigma_deg**2
-            + vel * vel
-            + (prm.cog_slip_deg_per_dps * rate) ** 2
-            + (prm.gps_latency_sigma_s * rate) ** 2
-        )
-        h = np.array([1.0, lag, -d, 0.0, 1.0])
-        ok, _ = scalar_update(self._xh, self._ph, h, innov, r, prm.cog_gate_sigma)
+        r = prm.cog_sigma_deg**2 + vel * vel + (prm.cog_slip_deg_per_dps * rate) ** 2
+        h = np.array([1.0, lag, -d, 0.0, 1.0, -rate, rate / v])
+        ok, _ = scalar_update(xh, self._ph, h, innov, r, prm.cog_gate_sigma)
+        xh[_H_LAT] = min(max(xh[_H_LAT], 0.0), prm.gps_latency_max_s)
+        xh[_H_LEVER] = min(max(xh[_H_LEVER], -prm.slip_lever_max_m), prm.slip_lever_max_m)
         if ok:
             self.counts["cog_used"] += 1
             self._cog_rejects = 0
@@ -475,7 +483,7 @@ class FusedEstimator:
             h[state] = 1.0
             innov = float(gm[axis] - self._xt[state])
             scalar_update(self._xt, self._pt, h, innov, float(gvar[axis]) / n + z2, 8.0)
-        h = np.zeros(5)
+        h = np.zeros(_NH)
         h[_H_BZ] = 1.0
         innov = float(gm[2] - self._xh[_H_BZ])
         scalar_update(self._xh, self._ph, h, innov, float(gvar[2]) / n + z2, 8.0)
@@ -529,7 +537,7 @@ class FusedEstimator:
             return
         psi_v, lag, d, _ = self._lookup(tm)
         innov = wrap180(hdg + self._decl - psi_v - self._xh[_H_MAG])
-        h = np.array([1.0, lag, -d, 1.0, 0.0])
+        h = np.array([1.0, lag, -d, 1.0, 0.0, 0.0, 0.0])
         hph = float(h @ self._ph @ h)
         tilt_sigma = math.sqrt(float(self._pt[0, 0] + self._pt[1, 1]))
         tilt_term = math.tan(math.radians(min(abs(dip), 80.0))) * tilt_sigma

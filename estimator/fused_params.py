@@ -70,8 +70,9 @@ class FusedParams:
     still_gyro_std_dps: float = 1.5
     # Accelerometer standard deviation (norm over axes) below which it may be standing, g.
     still_accel_std_g: float = 0.03
-    # Bias-corrected mean rate (norm) below which it may be standing, deg/s.
-    still_rate_dps: float = 1.0
+    # Without GPS: bias-corrected mean rate (norm) below which it may be standing, deg/s
+    # (strict: a slow creeping turn taken for standstill would corrupt the Z bias).
+    still_rate_dps: float = 0.05
     # GPS speed below which the car may be standing, m/s.
     still_speed_mps: float = 0.3
     # How long the conditions must hold before zero-rate updates start, s.
@@ -86,12 +87,19 @@ class FusedParams:
     cog_sigma_deg: float = 0.8
     # GPS velocity noise (course noise = atan(this / speed)), m/s.
     cog_vel_sigma_mps: float = 0.15
-    # Side slip allowance: extra course noise per deg/s of yaw rate, deg/(deg/s).
-    cog_slip_deg_per_dps: float = 0.08
-    # Latency of the GPS course: it describes the car this long before the fix time, s.
-    gps_latency_s: float = 0.0
-    # Uncertainty of that latency, s (extra course noise = yaw rate x this).
-    gps_latency_sigma_s: float = 0.1
+    # Unmodelled side slip: extra course noise per deg/s of yaw rate, deg/(deg/s).
+    cog_slip_deg_per_dps: float = 0.04
+    # Latency of the GPS course (it describes the car this long before the fix time): initial
+    # value, s. It is learned online from turns.
+    gps_latency_s: float = 0.1
+    # Initial uncertainty of that latency, s, and the largest value allowed, s.
+    gps_latency_sigma_s: float = 0.15
+    gps_latency_max_s: float = 1.0
+    # Kinematic side slip: the GPS antenna / reference point sits this far ahead of the rear
+    # axle, so course = heading + lever x yaw rate / speed. Learned online from turns;
+    # initial uncertainty, m, and largest magnitude, m.
+    slip_lever_sigma0_m: float = 2.0
+    slip_lever_max_m: float = 5.0
     # Course innovations beyond this many sigma are rejected.
     cog_gate_sigma: float = 5.0
     # After this many rejected courses in a row the heading uncertainty is reopened.
