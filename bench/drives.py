@@ -1,10 +1,10 @@
 """The drives the heading benchmark runs on, each with what scoring it needs.
 
-- Simulated drives (`paper10`, `city30`, `long60`, ...): generated with `gyrogate sim drive`
-  into a directory (imu.csv, gps.csv, truth.csv), scored against the true heading. The
-  declination is the scenario's.
+- Simulated drives (`paper10`, `city30`, `long60`, ...): generated in memory by the simulator
+  (the code behind `gyrogate sim drive`), scored against the true heading. The declination,
+  field and dip are the scenario's (what the World Magnetic Model would give a deployed box).
 - `clean`: a sanity drive with perfect sensors where every method should be near perfect before
-  any comparison is trusted: the simulator's `clean` scenario when it ships one, otherwise the
+  any comparison is trusted: the simulator's `clean10` scenario when it ships, otherwise the
   small exact drive of gyrogate.bench.synthetic.
 - `town`: the real VN-100 car drive (shared/data/vn100-car), magnetometer calibrated with a
   horizontal fit on the circle drive, no declination given (the mounting yaw and the
@@ -15,8 +15,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from .heading import mask_windows, masked_gps
 
 ADIS16405_GYRO_RANGE_DPS = 300.0
 VN100_GYRO_RANGE_DPS = 2000.0
+CLEAN_SCENARIO = "clean10"
 
 
 @dataclass
@@ -136,25 +135,53 @@ def _sim_scenarios() -> list[str]:
     return scenario_names()
 
 
-def sim_drive(name: str, seed: int | None, workdir: Path) -> Drive:
-    """Generate a simulated drive with `gyrogate sim drive` and load it."""
-    from gyrogate.sim.scenario import load_scenario
+def sim_drive(
+    name: str, seed: int | None, workdir: Path | None = None, calibrate_mag: bool = True
+) -> Drive:
+    """Simulate a drive in memory (gyrogate.sim: World + generate_drive, the same code as
+    `gyrogate sim drive`); with workdir, also write its replay CSVs there for later use.
 
-    scenario = load_scenario(name, seed)
-    out = workdir / (name if seed is None else f"{name}-seed{seed}")
-    cmd = [sys.executable, "-m", "gyrogate", "sim", "drive", "--scenario", name, "--out", str(out)]
-    if seed is not None:
-        cmd += ["--seed", str(seed)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        reason = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise UsageError(f"sim drive {name}: {reason}")
-    drive = load_dir(out, name, scenario.declination_deg, float(scenario.imu.gyro.range_dps))
-    # What the World Magnetic Model would tell a deployed box about this place.
+    calibrate_mag: remove the car's hard and soft iron (the simulator's own values) from the
+    magnetometer before any method sees it, for ours and the peers alike. A deployed box runs
+    with a `gyrogate calibrate mag` file, and every peer's authors require a calibrated
+    magnetometer; uncalibrated iron costs the peers 10-30 degrees on its own.
+    """
+    from gyrogate.sim.drive import generate_drive, write_drive
+    from gyrogate.sim.world import World
+
+    world = World.from_scenario(name, seed=seed)
+    sim = generate_drive(world)
+    scenario = world.scenario
+    mag_note = "mag raw"
+    if calibrate_mag:
+        mounting = world.imu_model.mounting
+        # sensor = car @ M^T @ S^T + h, and the series is sensor @ M (car axes).
+        hard_car = world.mag_model.hard_iron_gauss @ mounting
+        soft_car_t = mounting.T @ world.mag_model.soft_iron.T @ mounting
+        mag = (sim.imu.mag_gauss - hard_car) @ np.linalg.inv(soft_car_t)
+        sim.imu = ImuSeries(sim.imu.t_s, sim.imu.gyro_dps, sim.imu.accel_g, mag)
+        mag_note = "mag calibrated with the true iron"
+    if workdir is not None:
+        write_drive(sim, workdir / (name if seed is None else f"{name}-seed{seed}"))
     n, e, d = scenario.place.field_ned_gauss
-    drive.mag_field_gauss = float(np.linalg.norm([n, e, d]))
-    drive.mag_dip_deg = float(np.degrees(np.arctan2(d, np.hypot(n, e))))
-    return drive
+    truth = sim.truth
+    bias = np.column_stack([truth[f"bias_{a}_dps"] for a in "xyz"])
+    return Drive(
+        name,
+        sim.imu,
+        sim.gps,
+        sim.gps,
+        scenario.declination_deg,
+        scenario.declination_deg,
+        float(scenario.imu.gyro.range_dps),
+        truth_t_s=truth["t"],
+        truth_heading_deg=truth["heading_deg"],
+        truth_bias_dps=bias,
+        # What the World Magnetic Model would tell a deployed box about this place.
+        mag_field_gauss=float(np.linalg.norm([n, e, d])),
+        mag_dip_deg=float(np.degrees(np.arctan2(d, np.hypot(n, e)))),
+        note=f"simulated, seed {scenario.seed}, {sim.rate_hz:g} Hz, {mag_note}",
+    )
 
 
 def synthetic_clean_drive() -> Drive:
@@ -246,15 +273,21 @@ def town_drive(data_dir: Path | None = None, period_s: float = 120.0, masked_s: 
     )
 
 
-def get_drive(name: str, seed: int | None, workdir: Path) -> Drive:
+def get_drive(
+    name: str, seed: int | None, workdir: Path | None = None, calibrate_mag: bool = True
+) -> Drive:
     """A drive by name (`town`, `clean`, a simulator scenario) or by directory path."""
     if name == "town":
         return town_drive()
     if name == "clean":
-        if "clean" in _sim_scenarios():
-            return sim_drive("clean", seed, workdir)
+        # The simulator's sanity scenario (paper10's course with perfect sensors) if shipped.
+        if CLEAN_SCENARIO in _sim_scenarios():
+            drive = sim_drive(CLEAN_SCENARIO, seed, workdir, calibrate_mag)
+            drive.name = "clean"
+            drive.note = f"{CLEAN_SCENARIO}: {drive.note}, perfect sensors"
+            return drive
         return synthetic_clean_drive()
     path = Path(name)
     if path.is_dir():
         return load_dir(path)
-    return sim_drive(name, seed, workdir)
+    return sim_drive(name, seed, workdir, calibrate_mag)

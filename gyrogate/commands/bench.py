@@ -36,7 +36,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--peers", default=None, help="comma-separated peers (default: vqf,fusion,madgwick)"
     )
     heading.add_argument(
-        "--workdir", default=None, help="keep generated drives here (default: a temp dir)"
+        "--workdir",
+        default=None,
+        help="also write the simulated drives' replay CSVs here (default: kept in memory)",
+    )
+    heading.add_argument(
+        "--raw-mag",
+        action="store_true",
+        help="feed the simulated magnetometer with the car's iron left in (default: calibrated)",
     )
     heading.set_defaults(func=_heading)
 
@@ -56,7 +63,6 @@ def _split(text: str | None, known: list[str], what: str) -> list[str]:
 def _heading(args: argparse.Namespace) -> int:
     import json
     import sys
-    import tempfile
     from pathlib import Path
 
     from gyrogate.bench.compare import drive_json, format_table, run_drive
@@ -78,20 +84,20 @@ def _heading(args: argparse.Namespace) -> int:
 
     report: dict[str, object] = {"bench": "heading", "seed": args.seed, "drives": {}}
     unavailable: dict[str, str] = {}
-    with tempfile.TemporaryDirectory(prefix="gyrogate-bench-") as tmp:
-        workdir = Path(args.workdir) if args.workdir else Path(tmp)
+    workdir = Path(args.workdir) if args.workdir else None
+    if workdir is not None:
         workdir.mkdir(parents=True, exist_ok=True)
-        for name in drive_names:
-            progress(f"{name}: loading")
-            try:
-                drive = get_drive(name, args.seed, workdir)
-            except UsageError as exc:
-                unavailable[name] = str(exc)
-                print(f"== {name}: not available: {exc}\n", flush=True)
-                continue
-            results = run_drive(drive, methods, peers, progress)
-            print(format_table(drive, results) + "\n", flush=True)
-            report["drives"][drive.name] = drive_json(drive, results)  # type: ignore[index]
+    for name in drive_names:
+        progress(f"{name}: loading")
+        try:
+            drive = get_drive(name, args.seed, workdir, not args.raw_mag)
+        except UsageError as exc:
+            unavailable[name] = str(exc)
+            print(f"== {name}: not available: {exc}\n", flush=True)
+            continue
+        results = run_drive(drive, methods, peers, progress)
+        print(format_table(drive, results) + "\n", flush=True)
+        report["drives"][drive.name] = drive_json(drive, results)  # type: ignore[index]
     if unavailable:
         report["unavailable_drives"] = unavailable
     if args.json:
