@@ -1,9 +1,11 @@
 """Merging the NMEA sentences of one navigation epoch into a `GpsFix`.
 
 The u-blox 6 writes, per epoch, RMC VTG GGA GSA GSV.. GLL (the enabled ones, in that order).
-An epoch is recognised by its time tag (RMC, GGA, GLL carry hhmmss.ss); sentences without a
-tag (VTG, GSA) belong to the epoch in progress. Without a fix the receiver may send no time at
-all (`$GPRMC,,V,...`), so a sentence type seen twice also starts a new epoch. A fix is emitted
+An epoch is recognised by its time tag (RMC, GGA, GLL carry hhmmss.ss): a different tag starts
+a new epoch, the same tag continues it. When a tag is missing (VTG, GSA) or empty (without a
+fix the receiver may send no time at all: `$GPRMC,,V,...`), the u-blox order decides: a
+sentence that does not come later in RMC VTG GGA GSA GLL than those already seen (a repeat, or
+RMC after GLL) starts a new epoch. A fix is emitted
 as soon as the `required` sentences of the epoch have arrived (RMC and GGA by default: lowest
 latency), otherwise when the next epoch starts or on `flush()`; never twice for one epoch.
 """
@@ -18,7 +20,7 @@ from gyrogate.drivers.gps.nmea import Gga, Gll, Gsa, NmeaDelta, Rmc, Vtg
 from gyrogate.records import GpsFix
 
 DEFAULT_REQUIRED = frozenset({"RMC", "GGA"})
-_EPOCH_KINDS = frozenset({"RMC", "GGA", "GLL", "VTG", "GSA"})
+_ORDER = {"RMC": 0, "VTG": 1, "GGA": 2, "GSA": 3, "GLL": 5}  # GSV (4) is not merged
 _DAY_S = 86400.0
 
 
@@ -42,6 +44,7 @@ class EpochAssembler:
     def _reset(self) -> None:
         self._tag: str | None = None
         self._seen: set[str] = set()
+        self._max_rank = -1
         self._rmc: Rmc | None = None
         self._gga: Gga | None = None
         self._vtg: Vtg | None = None
@@ -52,18 +55,20 @@ class EpochAssembler:
     def push(self, delta: NmeaDelta) -> list[GpsFix]:
         """Add one sentence; returns the fixes it completes (zero, one, rarely two)."""
         kind = delta.kind
-        if kind not in _EPOCH_KINDS:
+        rank = _ORDER.get(kind)
+        if rank is None:
             return []
         out: list[GpsFix] = []
         tag = getattr(delta, "time_tag", None)
-        if self._seen and (
-            kind in self._seen or (tag is not None and self._tag is not None and tag != self._tag)
-        ):
-            if not self._emitted:
-                out.append(self._build())
-            self._reset()
+        if self._seen:
+            new_epoch = tag != self._tag if tag and self._tag else rank <= self._max_rank
+            if new_epoch:
+                if not self._emitted:
+                    out.append(self._build())
+                self._reset()
         self._seen.add(kind)
-        if tag is not None and self._tag is None:
+        self._max_rank = max(self._max_rank, rank)
+        if tag and not self._tag:
             self._tag = tag
         if isinstance(delta, Rmc):
             self._rmc = delta
