@@ -6,6 +6,8 @@
 - `clean`: a sanity drive with perfect sensors where every method should be near perfect before
   any comparison is trusted: the simulator's `clean10` scenario when it ships, otherwise the
   small exact drive of gyrogate.bench.synthetic.
+- `exact`: that small exact drive by name, always (checks conventions where the simulator's
+  clean drive also checks the car's own accelerations).
 - `town`: the real VN-100 car drive (shared/data/vn100-car), magnetometer calibrated with a
   horizontal fit on the circle drive, no declination given (the mounting yaw and the
   declination are unknown), GPS fed under the masked protocol and scored inside the masks.
@@ -197,7 +199,7 @@ def synthetic_clean_drive() -> Drive:
         turns=((30.0, 5.0, 36.0), (90.0, -5.0, 54.0), (150.0, 5.0, 18.0)),
     )
     return Drive(
-        "clean",
+        "exact",
         c.imu,
         c.gps,
         c.gps,
@@ -279,6 +281,8 @@ def get_drive(
     """A drive by name (`town`, `clean`, a simulator scenario) or by directory path."""
     if name == "town":
         return town_drive()
+    if name == "exact":
+        return synthetic_clean_drive()
     if name == "clean":
         # The simulator's sanity scenario (paper10's course with perfect sensors) if shipped.
         if CLEAN_SCENARIO in _sim_scenarios():
@@ -286,7 +290,9 @@ def get_drive(
             drive.name = "clean"
             drive.note = f"{CLEAN_SCENARIO}: {drive.note}, perfect sensors"
             return drive
-        return synthetic_clean_drive()
+        drive = synthetic_clean_drive()
+        drive.name = "clean"
+        return drive
     path = Path(name)
     if path.is_dir():
         return load_dir(path)

@@ -97,17 +97,14 @@ def test_missing_method_is_skipped_with_a_reason(monkeypatch):
 
 
 @pytest.mark.skipif(not peer_available("vqf"), reason="bench extra missing")
-def test_command_json_last_line(capsys, monkeypatch):
-    from gyrogate.bench import drives
-
-    monkeypatch.setattr(drives, "_sim_scenarios", lambda: [])  # the exact synthetic drive
+def test_command_json_last_line(capsys):
     rc = main(
-        ["bench", "heading", "--drives", "clean", "--methods", "raw", "--peers", "vqf", "--json"]
+        ["bench", "heading", "--drives", "exact", "--methods", "raw", "--peers", "vqf", "--json"]
     )
     assert rc == 0
     out = capsys.readouterr().out.strip().splitlines()
     report = json.loads(out[-1])
-    clean = report["drives"]["clean"]
+    clean = report["drives"]["exact"]
     assert clean["scoring"] == "truth"
     # No bias, no noise: the raw gyro integral is exact to the integration step.
     assert clean["methods"]["raw"]["rms_deg"] < 0.1
@@ -119,3 +116,11 @@ def test_command_json_last_line(capsys, monkeypatch):
 
 def test_unknown_method_is_a_usage_error():
     assert main(["bench", "heading", "--methods", "bogus"]) == 2
+
+
+def test_clean_falls_back_to_the_exact_drive(monkeypatch):
+    from gyrogate.bench import drives
+
+    monkeypatch.setattr(drives, "_sim_scenarios", lambda: [])
+    drive = drives.get_drive("clean", None)
+    assert drive.name == "clean" and drive.scoring == "truth"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_DRIVES = "clean,paper10,city30,long60,town"
+DEFAULT_DRIVES = "clean,exact,paper10,city30,long60,town"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     heading.add_argument(
         "--drives",
         default=DEFAULT_DRIVES,
-        help=f"comma-separated: clean, town, simulator scenario names, or replay directories "
+        help=f"comma-separated: clean, exact, town, simulator scenarios, or replay directories "
         f"(default {DEFAULT_DRIVES})",
     )
     heading.add_argument("--seed", type=int, default=None, help="seed for the simulated drives")
@@ -77,7 +77,7 @@ def _heading(args: argparse.Namespace) -> int:
     if not drive_names:
         raise UsageError("--drives is empty")
     # The sanity drive first: nothing after it is worth reading if it fails.
-    drive_names.sort(key=lambda n: n != "clean")
+    drive_names.sort(key=lambda n: n not in ("clean", "exact"))
 
     def progress(label: str) -> None:
         print(f"  running {label} ...", file=sys.stderr, flush=True)

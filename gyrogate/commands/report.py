@@ -29,6 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="magnetic declination (deg, east positive); default: not known",
     )
+    parser.add_argument(
+        "--mag-cal",
+        default=None,
+        help="magnetometer calibration JSON (as for `gyrogate replay --mag-cal`)",
+    )
     parser.add_argument("--title", default=None, help="figure title (default: the imu path)")
     parser.add_argument("--out", required=True, help="output PNG")
     parser.set_defaults(func=_report)
@@ -50,6 +55,12 @@ def _report(args: argparse.Namespace) -> int:
     imu = read_imu_csv(args.imu)
     if len(imu) < 2:
         raise UsageError(f"{args.imu}: fewer than 2 samples")
+    if args.mag_cal:
+        from gyrogate.commands.replay import load_mag_calibration
+        from gyrogate.estimator.compass import apply_mag_calibration
+
+        hard, soft = load_mag_calibration(args.mag_cal)
+        imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, hard, soft)
     gps = read_gps_csv(args.gps) if args.gps else GpsSeries.empty()
     truth = None
     if args.truth:
