@@ -103,6 +103,7 @@ class FusedEstimator:
         self._still_s = 0.0
         self.counts = {"cog_used": 0, "cog_rejected": 0, "gps_stale": 0, "zupt": 0, "no_fix": 0}
         self._eye_h = np.eye(_NH)
+        self._coef = (0.0, 1.0, 1.0, 0.0)
         self._eye4 = np.eye(4)
 
     # ------------------------------------------------------------------ public interface
@@ -172,6 +173,7 @@ class FusedEstimator:
             "heading_x": self._xh.tolist(),
             "heading_p": self._ph.tolist(),
             "acc": self._acc.tolist(),
+            "coef": list(self._coef),
             "t_step": self._t_step,
             "yaw_int_step": self._yaw_int_step,
             "hist_t": self._hist_t.tolist(),
@@ -209,6 +211,8 @@ class FusedEstimator:
         self._xh = np.array(state["heading_x"], dtype=float)
         self._ph = np.array(state["heading_p"], dtype=float)
         self._acc = np.array(state["acc"], dtype=float)
+        sr, cr, cp, tp = (float(v) for v in state["coef"])
+        self._coef = (sr, cr, cp, tp)
         self._t_step = float(state["t_step"])
         self._yaw_int_step = float(state["yaw_int_step"])
         self._hist_t = np.array(state["hist_t"], dtype=float)
@@ -263,6 +267,7 @@ class FusedEstimator:
         if np.isfinite(a0).all() and np.linalg.norm(a0) > 0.5:
             self._xt[_T_ROLL] = math.degrees(math.atan2(-a0[1], -a0[2]))
             self._xt[_T_PITCH] = math.degrees(math.atan2(a0[0], math.hypot(a0[1], a0[2])))
+        self._freeze_tilt()
 
     def _queue_fix(self, gps: GpsSeries, i: int) -> None:
         self._pending.append(
@@ -289,10 +294,7 @@ class FusedEstimator:
     ) -> None:
         n = len(t)
         xt, xh = self._xt, self._xh
-        r = math.radians(xt[_T_ROLL])
-        p = math.radians(xt[_T_PITCH])
-        sr, cr = math.sin(r), math.cos(r)
-        cp, tp = math.cos(p), math.tan(p)
+        sr, cr, cp, tp = self._coef
         gg = np.empty((n + 1, 3))
         gg[0] = self._g_prev
         gg[1:] = g
@@ -347,6 +349,12 @@ class FusedEstimator:
         s[1:, _M : _M + 3] = np.where(vm[:, None], m, 0.0)
         s[1:, _TM] = np.where(vm, t - self._t0, 0.0)
         self._acc = np.cumsum(s, axis=0)[-1]
+
+    def _freeze_tilt(self) -> None:
+        """Tilt coefficients of the gyro projection, held until the next filter update."""
+        r = math.radians(self._xt[_T_ROLL])
+        p = math.radians(self._xt[_T_PITCH])
+        self._coef = (math.sin(r), math.cos(r), math.cos(p), math.tan(p))
 
     def _lookup(self, tv: float) -> tuple[float, float, float, float]:
         """IMU heading at time tv, lag now - tv, heading change since, yaw rate at tv (deg/s)."""
@@ -403,6 +411,7 @@ class FusedEstimator:
         xh[_H_PSI] %= 360.0
         xh[_H_MAG] = wrap180(xh[_H_MAG])
         xh[_H_MOUNT] = wrap180(xh[_H_MOUNT])
+        self._freeze_tilt()
         self._acc = np.zeros(_ACC_LEN)
         self._t_step = self._t_prev
         self._yaw_int_step = self._yaw_int

@@ -7,11 +7,16 @@ with a known field, GPS course and speed at 1 Hz.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
+from gyrogate.estimator.api import EstimatorContext, run_method
+from gyrogate.estimator.fused import FusedEstimator
+from gyrogate.estimator.fused_magcheck import tilt_compensate
 from gyrogate.records import GpsSeries, ImuSeries
 
 FIELD_H_G = 0.22  # horizontal field, gauss
@@ -102,3 +107,160 @@ def score(out, drive: Drive, after_s: float = 30.0) -> tuple[float, float]:
     rel = drive.imu.t_s - drive.imu.t_s[0]
     e = err_deg(out.heading_deg, drive.heading_deg)[rel > after_s]
     return float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e)))
+
+
+def run(drive: Drive, context: EstimatorContext | None = None, block: int = 40, **params):
+    est = FusedEstimator(context or EstimatorContext(declination_deg=0.0), **params)
+    return est, run_method(est, drive.imu, drive.gps, block_frames=block)
+
+
+def at(drive: Drive, t_rel_s: float) -> int:
+    return int(np.searchsorted(drive.imu.t_s - drive.imu.t_s[0], t_rel_s))
+
+
+def test_constant_bias_learned_while_driving() -> None:
+    # The car stands only the first 10 s; the biases must still be right after 60 s of driving
+    # (here: within 0.02 deg/s, i.e. < 1.2 deg per minute of dead reckoning).
+    drive = make_drive(duration_s=120.0, bias_dps=(0.3, -0.2, 0.5))
+    _, out = run(drive, still_min_s=1e9)  # no zero-rate updates: learned from GPS / tilt
+    i = at(drive, 70.0)
+    np.testing.assert_allclose(out.bias_dps[i:, 2], 0.5, atol=0.02)
+    np.testing.assert_allclose(out.bias_dps[i:, 0], 0.3, atol=0.05)
+    np.testing.assert_allclose(out.bias_dps[i:, 1], -0.2, atol=0.05)
+    rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
+
+
+def test_zero_rate_updates_learn_bias_at_rest() -> None:
+    drive = make_drive(duration_s=12.0, bias_dps=(0.3, -0.2, 0.5))
+    _, out = run(drive)
+    # 10 s at rest: the mean of ~900 samples of 0.1 deg/s noise is good to ~0.005 deg/s.
+    np.testing.assert_allclose(out.bias_dps[at(drive, 9.0)], (0.3, -0.2, 0.5), atol=0.01)
+
+
+def test_heading_wraps_across_north() -> None:
+    drive = make_drive(duration_s=200.0, heading0_deg=350.0)
+    _, out = run(drive)
+    assert np.all((out.heading_deg >= 0.0) & (out.heading_deg < 360.0))
+    crosses = np.abs(np.diff(drive.heading_deg)) > 180.0
+    assert crosses.sum() >= 1  # the truth does cross north
+    rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
+
+
+def test_magnetometer_loss_handled() -> None:
+    drive = make_drive(duration_s=300.0, mag_loss=(40.0, 300.0))
+    _, out = run(drive)
+    rms, mx = score(out, drive)
+    assert np.isfinite(out.heading_deg).all()
+    assert rms < 0.3 and mx < 1.0
+
+
+def test_gps_loss_uncertainty_grows_then_shrinks() -> None:
+    drive = make_drive(duration_s=300.0, gps_loss=(120.0, 220.0))
+    _, out = run(drive)
+    rms, mx = score(out, drive)
+    assert rms < 0.5 and mx < 1.5
+    sig = out.heading_sigma_deg
+    before, late_outage, after = sig[at(drive, 118.0)], sig[at(drive, 218.0)], sig[at(drive, 240.0)]
+    assert late_outage > 1.2 * before
+    assert after < 0.8 * late_outage
+    # The 1-sigma is honest: the error during the outage stays within 3 sigma.
+    sl = slice(at(drive, 120.0), at(drive, 220.0))
+    err = np.abs(err_deg(out.heading_deg[sl], drive.heading_deg[sl]))
+    assert np.all(err < 3.0 * sig[sl])
+
+
+def test_both_lost_dead_reckons_on_learned_bias() -> None:
+    drive = make_drive(duration_s=300.0, mag_loss=(150.0, 300.0), gps_loss=(150.0, 250.0))
+    _, out = run(drive)
+    sl = slice(at(drive, 150.0), at(drive, 250.0))
+    err = np.abs(err_deg(out.heading_deg[sl], drive.heading_deg[sl]))
+    # 100 s on the gyro alone: bias error ~0.005 deg/s plus angle random walk.
+    assert err.max() < 1.5
+
+
+def test_declination_learned_when_not_given() -> None:
+    drive = make_drive(duration_s=300.0, declination_deg=7.0)
+    est, out = run(drive, EstimatorContext(declination_deg=None))
+    assert est.declination_deg == pytest.approx(7.0, abs=1.0)
+    rms, _ = score(out, drive, after_s=60.0)
+    assert rms < 0.5
+
+
+def test_magnetic_disturbance_rejected() -> None:
+    # A strong field from a passing tram while GPS is out: without rejection the compass
+    # would pull the heading by tens of degrees.
+    drive = make_drive(duration_s=240.0, gps_loss=(150.0, 240.0))
+    rel = drive.imu.t_s - drive.imu.t_s[0]
+    tram = (rel >= 160.0) & (rel < 190.0)
+    drive.imu.mag_gauss[tram] += (0.25, -0.2, 0.1)
+    context = EstimatorContext(
+        declination_deg=0.0, mag_field_gauss=math.hypot(FIELD_H_G, FIELD_V_G), mag_dip_deg=DIP_DEG
+    )
+    est, out = run(drive, context)
+    sl = slice(at(drive, 150.0), at(drive, 240.0))
+    assert np.abs(err_deg(out.heading_deg[sl], drive.heading_deg[sl])).max() < 1.5
+    assert est.get_state()["mag"]["disturbed"] > 100
+
+
+@pytest.mark.parametrize("block", [1, 7, 40, 333])
+def test_blocks_equal_samples(block: int) -> None:
+    drive = make_drive(duration_s=40.0, rate_hz=50.0, gps_loss=(30.0, 35.0), mag_loss=(20.0, 22.0))
+    _, ref = run(drive, block=1000)
+    _, out = run(drive, block=block)
+    for name in ("heading_deg", "pitch_deg", "roll_deg", "bias_dps", "heading_sigma_deg"):
+        np.testing.assert_allclose(getattr(out, name), getattr(ref, name), rtol=0, atol=1e-9)
+
+
+def test_state_restore_continues_seamlessly() -> None:
+    drive = make_drive(duration_s=200.0)
+    _, ref = run(drive)
+    split = 40 * 250  # a block boundary 100 s into the drive
+    first = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    imu, gps = drive.imu, drive.gps
+    run_method(first, imu.slice(0, split), gps.between(-np.inf, imu.t_s[split]))
+    saved = json.loads(json.dumps(first.get_state()))
+    second = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    second.set_state(saved)
+    rest = imu.slice(split, len(imu))
+    parts = []
+    for start in range(0, len(rest), 40):
+        block = rest.slice(start, start + 40)
+        stop = rest.t_s[start + 40] if start + 40 < len(rest) else np.inf
+        parts.append(second.update(block, gps.between(block.t_s[0], stop)))
+    out = np.concatenate([p.heading_deg for p in parts])
+    np.testing.assert_allclose(err_deg(out, ref.heading_deg[split:]), 0.0, atol=1e-6)
+
+
+def test_state_of_other_version_refused() -> None:
+    est = FusedEstimator(EstimatorContext())
+    state = est.get_state()
+    state["version"] = 999
+    with pytest.raises(ValueError):
+        FusedEstimator(EstimatorContext()).set_state(state)
+
+
+def test_tilt_compensation_hand_computed() -> None:
+    # Level, x pointing east: the horizontal field lies along -y.
+    hdg, norm, dip = tilt_compensate((0.0, -0.2, 0.4), 0.0, 0.0)
+    assert hdg == pytest.approx(90.0)
+    assert norm == pytest.approx(math.hypot(0.2, 0.4))
+    assert dip == pytest.approx(math.degrees(math.atan2(0.4, 0.2)))
+    # Nose 30 deg up facing north: the body sees the field rotated about y.
+    p = math.radians(30.0)
+    bx, bz = 0.2 * math.cos(p) - 0.4 * math.sin(p), 0.2 * math.sin(p) + 0.4 * math.cos(p)
+    hdg, _, dip = tilt_compensate((bx, 0.0, bz), 0.0, 30.0)
+    assert hdg == pytest.approx(0.0, abs=1e-9)
+    assert dip == pytest.approx(math.degrees(math.atan2(0.4, 0.2)))
+
+
+def test_empty_block_and_unknown_parameter() -> None:
+    est = FusedEstimator(EstimatorContext())
+    z = np.zeros(0)
+    out = est.update(
+        ImuSeries(z, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))), GpsSeries.empty()
+    )
+    assert len(out) == 0
+    with pytest.raises(ValueError):
+        FusedEstimator(EstimatorContext(), no_such_parameter=1.0)
