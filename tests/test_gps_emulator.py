@@ -11,6 +11,7 @@ from collections.abc import Iterator
 
 import pytest
 import serial
+from pyubx2 import SET, UBXMessage
 
 from gyrogate.drivers.gps import GpsConfigError, GpsReceiver, GpsTimeoutError, ubx
 from gyrogate.drivers.gps.nmea import KNOT_MPS
@@ -264,3 +265,18 @@ def test_asyncio_reader(emulator: GpsEmulator, receiver: GpsReceiver) -> None:
     fixes, timed_out = asyncio.run(asyncio.wait_for(collect(), 10.0))
     assert [f.t_unix_s - fixes[0].t_unix_s for f in fixes] == pytest.approx([0, 1, 2])
     assert timed_out
+
+
+def test_message_rates_long_form_and_fixes_without_gga(
+    emulator: GpsEmulator, receiver: GpsReceiver
+) -> None:
+    long_form = UBXMessage("CFG", "CFG-MSG", SET, msgClass=0xF0, msgID=0x03, rateUART1=0)
+    receiver.command(long_form.serialize())  # pyubx2's per-port form: GSV off on UART1
+    receiver.set_message_rate("GGA", 0)
+    receiver.set_message_rate("GLL", 2)  # every second epoch
+    assert emulator.message_rates == {"RMC": 1, "VTG": 1, "GGA": 0, "GSA": 1, "GSV": 0, "GLL": 2}
+    receiver.poll(0.1)
+    fixes = list(receiver.read_fixes(count=3))
+    assert [f.t_unix_s - fixes[0].t_unix_s for f in fixes] == pytest.approx([0, 1, 2])
+    assert all(f.valid and math.isnan(f.alt_m) for f in fixes)  # altitude only comes in GGA
+    assert all(f.num_sats == 8 for f in fixes)  # from the GSA's satellite list

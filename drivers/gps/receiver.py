@@ -107,7 +107,7 @@ class GpsReceiver:
         self._decoder = NmeaDecoder(max_line_bytes)
         self._framer = ubx.MixedStreamFramer(NmeaFramer(max_line_bytes, self._decoder.stats))
         self._epochs = EpochAssembler()
-        self._enabled = set(DEFAULT_SENTENCES)
+        self._rates = dict.fromkeys(DEFAULT_SENTENCES, 1)
         self._pending: collections.deque[GpsFix] = collections.deque()
         self._acks: collections.deque[ubx.Ack] = collections.deque()
         self._bytes_read = 0
@@ -362,17 +362,18 @@ class GpsReceiver:
         return False
 
     def set_message_rate(self, sentence: str, rate: int) -> None:
-        """Output NMEA `sentence` ('GGA', 'RMC', ...) every `rate` epochs; 0 disables it."""
+        """Output NMEA `sentence` ('GGA', 'RMC', ...) every `rate` epochs; 0 disables it.
+
+        The epoch merger then waits for the sentences still sent every epoch: RMC and GGA, or
+        GSA in place of a disabled GGA (it carries HDOP and the satellites used).
+        """
         self.command(ubx.cfg_msg(sentence, rate))
-        kind = sentence.upper()
-        if rate:
-            self._enabled.add(kind)
-        else:
-            self._enabled.discard(kind)
-        required = frozenset(self._enabled) & {"RMC", "GGA"}
-        if not required:
-            required = frozenset(self._enabled) & {"GLL"}
-        self._epochs.required = required
+        self._rates[sentence.upper()] = rate
+        every_epoch = {kind for kind, n in self._rates.items() if n == 1}
+        required = every_epoch & {"RMC", "GGA"}
+        if "GGA" not in every_epoch:
+            required |= every_epoch & {"GSA"}
+        self._epochs.required = frozenset(required or every_epoch & {"GLL", "VTG"})
 
     def save_config(self) -> None:
         """Save the current configuration to battery-backed RAM and flash (CFG-CFG)."""
