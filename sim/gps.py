@@ -8,12 +8,12 @@ and answers ACK-ACK or ACK-NAK.
 
 Timing model (all in the clock's simulated seconds):
 - The UART sends 10 bits per byte at the emulated baud. A sentence is written to the pty when
-  its last byte would have left the receiver, so at 9600 baud a full 1 Hz epoch (~530 bytes)
-  spreads over ~0.55 s.
+  its last byte would have left the receiver, so at 9600 baud a full 1 Hz epoch (~500 bytes)
+  spreads over ~0.53 s.
 - Output goes through a transmit buffer of `tx_buffer_bytes` (default 4096; the u-blox 6 buffer
   size is not confirmed against the vendor document, so it is a parameter). When the epoch's
   sentences do not fit, whole sentences are dropped, as the receiver does: at 5 Hz and 9600
-  baud the default six sentences (~2.6 kB/s) exceed the line (960 B/s), so output first falls
+  baud the default six sentences (~2.5 kB/s) exceed the line (960 B/s), so output first falls
   behind (latency grows to ~4 s) and then sentences are dropped (`stats.sentences_dropped`).
 - ACKs join the same buffer (never dropped) and so wait behind queued NMEA. CFG-PRT is
   acknowledged at the old baud; the new baud applies from the next byte after the ACK.

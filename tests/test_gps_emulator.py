@@ -197,7 +197,7 @@ def test_silence_times_out_cleanly(emulator: GpsEmulator, receiver: GpsReceiver)
     assert receiver.read_fix(timeout_s=3.0).valid  # talks again after the silence
 
 
-def test_injected_faults_are_counted_and_never_crash(receiver: GpsReceiver) -> None:
+def test_injected_faults_are_counted_and_never_crash() -> None:
     faults = [
         GpsFault(1.5, "garbage", n_bytes=64),
         GpsFault(2.5, "truncate", count=3),
@@ -206,9 +206,8 @@ def test_injected_faults_are_counted_and_never_crash(receiver: GpsReceiver) -> N
     ]
     with (
         GpsEmulator(CruisingGps(), ScaledClock(SPEED), faults=faults) as emu,
-        serial.Serial(emu.port, baudrate=9600, timeout=0.05) as port,
+        GpsReceiver.open(emu.port, 9600) as rx,
     ):
-        rx = GpsReceiver(port)
         fixes = list(rx.read_fixes(count=7))
         assert emu.stats.truncated_written == 3 and emu.stats.bad_checksums_written == 3
     s = rx.stats

@@ -23,6 +23,7 @@ import math
 import time
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import serial
 
@@ -44,7 +45,11 @@ _COMMAND_NAMES = {
 
 
 class GpsConfigError(RuntimeError):
-    """A UBX configuration command was rejected (ACK-NAK) or not answered in time."""
+    """A UBX configuration command was rejected (`nak` True: ACK-NAK) or not answered in time."""
+
+    def __init__(self, message: str, *, nak: bool = False) -> None:
+        super().__init__(message)
+        self.nak = nak
 
 
 class GpsTimeoutError(TimeoutError):
@@ -77,7 +82,7 @@ class GpsReceiver:
     """A u-blox 6 receiver on an open serial port.
 
     port: an open `serial.Serial` at the receiver's current baud. Its read timeout is set to
-        `poll_s` so that the receiver can keep its own deadlines.
+        `poll_s` (unless already shorter) so that the receiver can keep its own deadlines.
     fix_timeout_s: default wait for a fix before GpsTimeoutError (s), default 3.0 (three epochs
         at the receiver's 1 Hz default).
     ack_timeout_s: wait for the ACK of each UBX command before GpsConfigError (s), default 1.0.
@@ -102,7 +107,7 @@ class GpsReceiver:
         self.fix_timeout_s = fix_timeout_s
         self.ack_timeout_s = ack_timeout_s
         self.quiet_flush_s = quiet_flush_s
-        if port.timeout is None or port.timeout > poll_s:
+        if not port.timeout or port.timeout > poll_s:  # None blocks forever, 0 would spin
             port.timeout = poll_s
         self._decoder = NmeaDecoder(max_line_bytes)
         self._framer = ubx.MixedStreamFramer(NmeaFramer(max_line_bytes, self._decoder.stats))
@@ -120,6 +125,20 @@ class GpsReceiver:
         self._last_byte_mono_s = time.monotonic()
         self._logged: set[str] = set()
         self.rate_hz = 1.0
+
+    @classmethod
+    def open(cls, path: str, baud: int = 9600, **kwargs: Any) -> GpsReceiver:
+        """Open the serial device `path` at `baud` (8N1) and wrap it; kwargs as for the class."""
+        return cls(serial.Serial(path, baudrate=baud, timeout=kwargs.get("poll_s", 0.05)), **kwargs)
+
+    def close(self) -> None:
+        self.port.close()
+
+    def __enter__(self) -> GpsReceiver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     @property
     def name(self) -> str:
@@ -311,7 +330,8 @@ class GpsReceiver:
                 self._n_naks += 1
                 raise GpsConfigError(
                     f"GPS on {self.name} rejected {what} (ACK-NAK), payload "
-                    f"{request.payload.hex(' ') or 'empty'}"
+                    f"{request.payload.hex(' ') or 'empty'}",
+                    nak=True,
                 )
             if time.monotonic() >= deadline:
                 raise GpsConfigError(
@@ -342,7 +362,7 @@ class GpsReceiver:
         try:
             self.command(ubx.cfg_prt_uart(baud))
         except GpsConfigError as exc:
-            if "ACK-NAK" in str(exc) or not self._hears_nmea_at(baud):
+            if exc.nak or not self._hears_nmea_at(baud):
                 self.port.baudrate = old
                 raise
             log.warning("gps_baud_without_ack", port=self.name, baud=baud)
