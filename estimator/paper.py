@@ -146,14 +146,14 @@ class PaperEstimator(StaticEstimator):
         tilt = self.tilt
         phi, th = tilt.roll_rad, tilt.pitch_rad
         cx, cy, cz = rates
-        if s.euler_rates:
-            sp, cp = math.sin(phi), math.cos(phi)
-            ct = math.cos(th)
-            tt = math.sin(th) / ct if abs(ct) > 1e-3 else 0.0
-            roll_rate = cx + (cy * sp + cz * cp) * tt
-            pitch_rate = cy * cp - cz * sp
-        else:
-            roll_rate, pitch_rate = cx, cy
+        # The gyro-only roll and pitch follow the same Euler kinematics as the EKF's predict,
+        # so that the X and Y errors measure only what the accelerometer corrected (body
+        # rates alone would differ from Euler rates by r sin(roll) in every turn).
+        sp, cp = math.sin(phi), math.cos(phi)
+        ct = math.cos(th)
+        tt = math.sin(th) / ct if abs(ct) > 1e-3 else 0.0
+        roll_rate = cx + (cy * sp + cz * cp) * tt
+        pitch_rate = cy * cp - cz * sp
         if gap:
             self._reset_loops()
         elif self.gyro_roll_deg is not None and dt > 0.0:

@@ -16,7 +16,7 @@ from gyrogate import __version__
 from gyrogate.errors import UsageError
 
 # Order is the order `gyrogate --help` lists them in.
-COMMAND_MODULES = ["demo", "sim", "importer", "report", "bench"]
+COMMAND_MODULES = ["demo", "sim", "importer", "replay", "report", "bench"]
 
 
 def build_parser() -> argparse.ArgumentParser:

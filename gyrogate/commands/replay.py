@@ -1,0 +1,168 @@
+"""`gyrogate replay`: run a heading method over recorded (or simulated) CSVs.
+
+The recording's own timestamps set the pace: any sample rate, jitter and gaps are fine (the
+estimators take dt from the timestamps and do not integrate across a gap longer than their
+`max_dt_s`). Empty mx,my,mz fields mean the magnetometer is lost for those samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from gyrogate.errors import UsageError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "replay",
+        help="run a heading method over imu.csv (+ gps.csv), write heading.csv",
+        description="Feed a recording to a heading estimator in 40-frame blocks, as the "
+        "daemon does, and write t,heading_deg,pitch_deg,roll_deg,bias_x_dps,bias_y_dps,"
+        "bias_z_dps,heading_sigma_deg.",
+    )
+    parser.add_argument("--imu", required=True, help="imu.csv: t,gx,gy,gz,ax,ay,az,mx,my,mz")
+    parser.add_argument("--gps", help="gps.csv: t,lat,lon,speed_mps,cog_deg,valid (optional)")
+    parser.add_argument(
+        "--method",
+        required=True,
+        metavar="METHOD",
+        help="heading method: raw, static, paper or fused (estimator.api.METHODS)",
+    )
+    parser.add_argument(
+        "--declination",
+        type=float,
+        metavar="DEG",
+        help="magnetic declination, degrees east positive (default: unknown; the methods then "
+        "report heading against magnetic north, or learn the offset where they can)",
+    )
+    parser.add_argument(
+        "--mag-cal",
+        metavar="FILE",
+        help='magnetometer calibration JSON {"hard_iron_gauss": [3], "soft_iron": [[3x3]]}, '
+        "applied as m_cal = S @ (m - h)",
+    )
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a method parameter (VALUE as JSON, e.g. loop_gain_z_per_s=0.1 or "
+        'tilt={"accel_noise_g_rthz":0.02}); repeatable',
+    )
+    parser.add_argument(
+        "--block-frames", type=int, default=40, help="samples per block fed to the method"
+    )
+    parser.add_argument("--out", required=True, help="heading.csv to write")
+    parser.set_defaults(func=_replay)
+
+
+def load_mag_calibration(path: str | Path) -> tuple[list[float], list[list[float]]]:
+    """(hard_iron_gauss (3,), soft_iron (3, 3)) from a calibration JSON file; UsageError with
+    the reason if the file is missing, not JSON, or has the wrong shapes. `soft_iron` defaults
+    to the identity, `hard_iron_gauss` to zero."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: not a JSON calibration file ({exc})") from None
+    if not isinstance(doc, dict):
+        raise UsageError(f"{path}: expected a JSON object with hard_iron_gauss and soft_iron")
+    if "hard_iron_gauss" not in doc and "soft_iron" not in doc:
+        raise UsageError(f"{path}: neither hard_iron_gauss nor soft_iron in it")
+    hard = doc.get("hard_iron_gauss", [0.0, 0.0, 0.0])
+    soft = doc.get("soft_iron", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+    def numbers(row: Any, n: int, what: str) -> list[float]:
+        if (
+            not isinstance(row, list)
+            or len(row) != n
+            or not all(isinstance(v, int | float) and math.isfinite(v) for v in row)
+        ):
+            raise UsageError(f"{path}: {what} must be {n} finite numbers, got {row!r}")
+        return [float(v) for v in row]
+
+    hard_iron = numbers(hard, 3, "hard_iron_gauss")
+    if not isinstance(soft, list) or len(soft) != 3:
+        raise UsageError(f"{path}: soft_iron must be a 3x3 list of lists, got {soft!r}")
+    soft_iron = [numbers(r, 3, "each soft_iron row") for r in soft]
+    return hard_iron, soft_iron
+
+
+def parse_params(items: list[str]) -> dict[str, Any]:
+    """NAME=VALUE strings into a dict; VALUE is JSON, or a plain string if it is not."""
+    params: dict[str, Any] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise UsageError(f"--param {item!r}: expected NAME=VALUE")
+        try:
+            params[name.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            params[name.strip()] = value
+    return params
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from gyrogate.csvio import read_gps_csv, read_imu_csv, write_heading_csv
+    from gyrogate.estimator.api import EstimatorContext, make_estimator
+    from gyrogate.estimator.compass import apply_mag_calibration
+    from gyrogate.log import get_logger
+    from gyrogate.progress import ProgressBar
+    from gyrogate.records import GpsSeries, HeadingSeries
+
+    log = get_logger("gyrogate.replay")
+    if args.block_frames < 1:
+        raise UsageError(f"--block-frames must be >= 1, got {args.block_frames}")
+    imu = read_imu_csv(args.imu)
+    if len(imu) == 0:
+        raise UsageError(f"{args.imu}: no samples after the header")
+    gps = read_gps_csv(args.gps) if args.gps else GpsSeries.empty()
+    if args.mag_cal:
+        hard, soft = load_mag_calibration(args.mag_cal)
+        imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, hard, soft)
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: directory {out.parent} does not exist")
+
+    context = EstimatorContext(declination_deg=args.declination)
+    params = parse_params(args.param)
+    try:
+        est = make_estimator(args.method, context, **params)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"--method {args.method}: {exc}") from None
+
+    dt = np.diff(imu.t_s)
+    rate_hz = 1.0 / float(np.median(dt[dt > 0])) if (dt > 0).any() else float("nan")
+    mag_lost = int(np.isnan(imu.mag_gauss).any(axis=1).sum())
+    bar = ProgressBar(len(imu), label=f"replay {args.method}")
+    parts = []
+    n, step = len(imu), args.block_frames
+    for start in range(0, n, step):
+        block = imu.slice(start, start + step)
+        t_stop = imu.t_s[start + step] if start + step < n else float("inf")
+        t_start = block.t_s[0] if start > 0 else float("-inf")
+        parts.append(est.update(block, gps.between(t_start, t_stop)))
+        bar.advance(len(block))
+    bar.close()
+    heading = HeadingSeries.concatenate(parts)
+    write_heading_csv(out, heading)
+    log.info(
+        "replay done",
+        method=args.method,
+        samples=n,
+        rate_hz=round(rate_hz, 2),
+        duration_s=round(float(imu.t_s[-1] - imu.t_s[0]), 3),
+        mag_lost_samples=mag_lost,
+        gaps=getattr(est, "gaps", None),
+        bad_samples=getattr(est, "bad_samples", None),
+        out=str(out),
+    )
+    return 0
