@@ -39,13 +39,17 @@ from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 G_MPS2 = 9.80665
 STATE_VERSION = 1
 
-# Layout of the per-update accumulator: counts, sums and sums of squares since the last update.
-_N, _G, _G2, _NA, _A, _A2, _NM, _M, _TM = 0, 1, 4, 7, 8, 11, 14, 15, 18
-_ACC_LEN = 19
+# Columns of the buffer of samples since the last filter update.
+_BT, _BG, _BA, _BM, _BY = 0, 1, 4, 7, 10
+_BUF_COLS = 11
 
 _H_PSI, _H_BZ, _H_SZ, _H_MAG, _H_MOUNT, _H_LAT, _H_LEVER = range(7)
 _NH = 7
 _T_ROLL, _T_PITCH, _T_BX, _T_BY = range(4)
+
+
+def _nan_to_none(rows: np.ndarray) -> list[list[float | None]]:
+    return [[v if math.isfinite(v) else None for v in row] for row in rows.tolist()]
 
 
 class FusedEstimator:
@@ -89,11 +93,11 @@ class FusedEstimator:
             ]
         )
         self._q_mount = p.mount_rw_deg_rts**2 if self._decl_known else 0.0
-        self._acc = np.zeros(_ACC_LEN)
+        self._buf: list[np.ndarray] = []
         self._t_step = 0.0
         self._yaw_int_step = 0.0
-        self._hist_t = np.zeros(0)
-        self._hist_yaw = np.zeros(0)
+        self._hist = np.zeros((0, 2))  # (t s, integrated gyro heading deg)
+        self._sigma_out = p.heading_sigma0_deg
         self._pending: list[list[float]] = []
         self._t_fix = -math.inf
         self._v_fix = 0.0
@@ -172,12 +176,12 @@ class FusedEstimator:
             "tilt_p": self._pt.tolist(),
             "heading_x": self._xh.tolist(),
             "heading_p": self._ph.tolist(),
-            "acc": self._acc.tolist(),
+            "buf": _nan_to_none(self._buffer()),
             "coef": list(self._coef),
             "t_step": self._t_step,
             "yaw_int_step": self._yaw_int_step,
-            "hist_t": self._hist_t.tolist(),
-            "hist_yaw": self._hist_yaw.tolist(),
+            "hist": self._hist.tolist(),
+            "sigma_out": self._sigma_out,
             "pending": [list(f) for f in self._pending],
             "t_fix": self._t_fix if math.isfinite(self._t_fix) else None,
             "v_fix": self._v_fix,
@@ -210,13 +214,14 @@ class FusedEstimator:
         self._pt = np.array(state["tilt_p"], dtype=float)
         self._xh = np.array(state["heading_x"], dtype=float)
         self._ph = np.array(state["heading_p"], dtype=float)
-        self._acc = np.array(state["acc"], dtype=float)
+        buf = np.array(state["buf"], dtype=float).reshape(-1, _BUF_COLS)
+        self._buf = [buf] if len(buf) else []
         sr, cr, cp, tp = (float(v) for v in state["coef"])
         self._coef = (sr, cr, cp, tp)
         self._t_step = float(state["t_step"])
         self._yaw_int_step = float(state["yaw_int_step"])
-        self._hist_t = np.array(state["hist_t"], dtype=float)
-        self._hist_yaw = np.array(state["hist_yaw"], dtype=float)
+        self._hist = np.array(state["hist"], dtype=float).reshape(-1, 2)
+        self._sigma_out = float(state["sigma_out"])
         self._pending = [[float(v) for v in f] for f in state["pending"]]
         self._t_fix = -math.inf if state["t_fix"] is None else float(state["t_fix"])
         self._v_fix = float(state["v_fix"])
@@ -309,7 +314,9 @@ class FusedEstimator:
         tt = np.empty(n + 1)
         tt[0] = self._t_prev
         tt[1:] = t
-        half_dt = np.maximum(np.diff(tt), 0.0) * 0.5
+        half_dt = tt[1:] - tt[:-1]
+        np.maximum(half_dt, 0.0, out=half_dt)
+        half_dt *= 0.5
         cum = np.empty((n + 1, 4))
         cum[0] = (xt[_T_ROLL], xt[_T_PITCH], xh[_H_PSI], self._yaw_int)
         cum[1:, :3] = (rates[:-1] + rates[1:]) * half_dt[:, None]
@@ -321,7 +328,7 @@ class FusedEstimator:
         pitch[i0:i1] = cum[1:, 1]
         heading[i0:i1] = (cum[1:, 2] + xh[_H_MOUNT]) % 360.0
         bias[i0:i1] = (xt[_T_BX], xt[_T_BY], xh[_H_BZ])
-        sigma[i0:i1] = math.sqrt(max(self._heading_var(), 0.0))
+        sigma[i0:i1] = self._sigma_out
 
         xt[_T_ROLL] = cum[-1, 0]
         xt[_T_PITCH] = cum[-1, 1]
@@ -329,26 +336,16 @@ class FusedEstimator:
         self._yaw_int = float(cum[-1, 3])
         self._g_prev = gg[-1].copy()
         self._t_prev = float(t[-1])
-        self._hist_t = np.concatenate((self._hist_t, t))
-        self._hist_yaw = np.concatenate((self._hist_yaw, cum[1:, 3]))
+        # The raw samples wait for the next filter update, which reduces them in one piece, so
+        # its statistics do not depend on how the samples were split into blocks.
+        self._buf.append(np.concatenate((t[:, None], g, a, m, cum[1:, 3:4]), axis=1))
 
-        # Sums for the next filter update; a sequential cumulative sum keeps them identical for
-        # any block partition.
-        s = np.zeros((n + 1, _ACC_LEN))
-        s[0] = self._acc
-        s[1:, _N] = 1.0
-        s[1:, _G : _G + 3] = g
-        s[1:, _G2 : _G2 + 3] = g * g
-        va = np.isfinite(a).all(axis=1)
-        a0 = np.where(va[:, None], a, 0.0)
-        s[1:, _NA] = va
-        s[1:, _A : _A + 3] = a0
-        s[1:, _A2 : _A2 + 3] = a0 * a0
-        vm = np.isfinite(m).all(axis=1)
-        s[1:, _NM] = vm
-        s[1:, _M : _M + 3] = np.where(vm[:, None], m, 0.0)
-        s[1:, _TM] = np.where(vm, t - self._t0, 0.0)
-        self._acc = np.cumsum(s, axis=0)[-1]
+    def _buffer(self) -> np.ndarray:
+        if not self._buf:
+            return np.zeros((0, _BUF_COLS))
+        if len(self._buf) > 1:
+            self._buf = [np.concatenate(self._buf)]
+        return self._buf[0]
 
     def _freeze_tilt(self) -> None:
         """Tilt coefficients of the gyro projection, held until the next filter update."""
@@ -358,11 +355,12 @@ class FusedEstimator:
 
     def _lookup(self, tv: float) -> tuple[float, float, float, float]:
         """IMU heading at time tv, lag now - tv, heading change since, yaw rate at tv (deg/s)."""
-        if len(self._hist_t) == 0:
+        hist = self._hist
+        if len(hist) == 0:
             return float(self._xh[_H_PSI]), 0.0, 0.0, 0.0
         tv = min(tv, self._t_prev)
-        y = np.interp((tv - 0.25, tv, tv + 0.25), self._hist_t, self._hist_yaw)
-        span = min(tv + 0.25, self._t_prev) - max(tv - 0.25, float(self._hist_t[0]))
+        y = np.interp((tv - 0.25, tv, tv + 0.25), hist[:, 0], hist[:, 1])
+        span = min(tv + 0.25, self._t_prev) - max(tv - 0.25, float(hist[0, 0]))
         rate = float(y[2] - y[0]) / span if span > 0 else 0.0
         d = self._yaw_int - float(y[1])
         return float(self._xh[_H_PSI]) - d, self._t_prev - tv, d, rate
@@ -375,13 +373,39 @@ class FusedEstimator:
         if dt > 0.0:
             self._predict(dt, turned)
 
-        acc = self._acc
-        n = acc[_N]
-        gm = acc[_G : _G + 3] / n if n > 0 else np.zeros(3)
-        gvar = np.maximum(acc[_G2 : _G2 + 3] / n - gm * gm, 0.0) if n > 0 else np.zeros(3)
-        na = acc[_NA]
-        am = acc[_A : _A + 3] / na if na > 0 else None
-        avar = np.maximum(acc[_A2 : _A2 + 3] / na - am * am, 0.0) if na > 0 else None
+        buf = self._buffer()
+        self._buf = []
+        if len(buf):
+            self._hist = np.concatenate((self._hist, buf[:, (_BT, _BY)]))
+        n = len(buf)
+        gm = gvar = am = avar = mm = None
+        na = nm = 0
+        tm = 0.0
+        if n:
+            s1 = buf.sum(axis=0)
+            s2 = (buf * buf).sum(axis=0)
+            gm = s1[_BG : _BG + 3] / n
+            gvar = np.maximum(s2[_BG : _BG + 3] / n - gm * gm, 0.0)
+            if math.isfinite(float(s1[_BA : _BA + 3].sum())):
+                na = n
+                am = s1[_BA : _BA + 3] / n
+                avar = np.maximum(s2[_BA : _BA + 3] / n - am * am, 0.0)
+            else:
+                a = buf[np.isfinite(buf[:, _BA : _BA + 3]).all(axis=1), _BA : _BA + 3]
+                na = len(a)
+                if na:
+                    am = a.mean(axis=0)
+                    avar = a.var(axis=0)
+            if math.isfinite(float(s1[_BM : _BM + 3].sum())):
+                nm = n
+                mm = s1[_BM : _BM + 3] / n
+                tm = float(s1[_BT]) / n
+            else:
+                rows = buf[np.isfinite(buf[:, _BM : _BM + 3]).all(axis=1)]
+                nm = len(rows)
+                if nm:
+                    mm = rows[:, _BM : _BM + 3].mean(axis=0)
+                    tm = float(rows[:, _BT].mean())
 
         for fix in self._pending:
             self._gps_fix(*fix)
@@ -389,7 +413,7 @@ class FusedEstimator:
 
         gps_recent = self._t_prev - self._t_fix <= prm.gps_timeout_s
         still = False
-        if n >= 2 and am is not None:
+        if n >= 2 and am is not None and gm is not None:
             gstd = math.sqrt(float(gvar.sum()))
             astd = math.sqrt(float(avar.sum()))
             imu_still = gstd < prm.still_gyro_std_dps and astd < prm.still_accel_std_g
@@ -402,23 +426,22 @@ class FusedEstimator:
         if still and self._still_s >= prm.still_min_s:
             self._zupt(gm, gvar, n)
 
-        if am is not None:
+        if am is not None and gm is not None:
             self._tilt_update(am, gm, still, gps_recent)
-        if acc[_NM] > 0:
-            self._mag_update(acc, dt, gps_recent)
+        if nm > 0:
+            self._mag_update(mm, tm, dt, gps_recent)
 
         xh = self._xh
         xh[_H_PSI] %= 360.0
         xh[_H_MAG] = wrap180(xh[_H_MAG])
         xh[_H_MOUNT] = wrap180(xh[_H_MOUNT])
         self._freeze_tilt()
-        self._acc = np.zeros(_ACC_LEN)
+        self._sigma_out = math.sqrt(max(self._heading_var(), 0.0))
         self._t_step = self._t_prev
         self._yaw_int_step = self._yaw_int
-        keep = np.searchsorted(self._hist_t, self._t_prev - prm.history_s, side="left")
+        keep = int(np.searchsorted(self._hist[:, 0], self._t_prev - prm.history_s, side="left"))
         if keep > 0:
-            self._hist_t = self._hist_t[keep:]
-            self._hist_yaw = self._hist_yaw[keep:]
+            self._hist = self._hist[keep:]
 
     def _predict(self, dt: float, turned: float) -> None:
         prm = self.params
@@ -488,14 +511,12 @@ class FusedEstimator:
         self.counts["zupt"] += 1
         z2 = prm.zupt_sigma_dps**2
         for axis, state in ((0, _T_BX), (1, _T_BY)):
-            h = np.zeros(4)
-            h[state] = 1.0
             innov = float(gm[axis] - self._xt[state])
-            scalar_update(self._xt, self._pt, h, innov, float(gvar[axis]) / n + z2, 8.0)
-        h = np.zeros(_NH)
-        h[_H_BZ] = 1.0
+            r = float(gvar[axis]) / n + z2
+            scalar_update(self._xt, self._pt, self._eye4[state], innov, r, 8.0)
         innov = float(gm[2] - self._xh[_H_BZ])
-        scalar_update(self._xh, self._ph, h, innov, float(gvar[2]) / n + z2, 8.0)
+        r = float(gvar[2]) / n + z2
+        scalar_update(self._xh, self._ph, self._eye_h[_H_BZ], innov, r, 8.0)
 
     def _tilt_update(self, f: np.ndarray, gm: np.ndarray, still: bool, gps_recent: bool) -> None:
         prm = self.params
@@ -523,20 +544,13 @@ class FusedEstimator:
         pitch_m = math.degrees(math.atan2(-dx, math.hypot(dy, dz)))
         r = prm.tilt_meas_sigma_deg**2 + (prm.tilt_norm_deg_per_g * (norm - 1.0)) ** 2
         r += car_deg * car_deg
-        h = np.zeros(4)
-        h[_T_ROLL] = 1.0
         innov = wrap180(roll_m - self._xt[_T_ROLL])
-        scalar_update(self._xt, self._pt, h, innov, r, prm.tilt_gate_sigma)
-        h = np.zeros(4)
-        h[_T_PITCH] = 1.0
+        scalar_update(self._xt, self._pt, self._eye4[_T_ROLL], innov, r, prm.tilt_gate_sigma)
         innov = pitch_m - self._xt[_T_PITCH]
-        scalar_update(self._xt, self._pt, h, innov, r, prm.tilt_gate_sigma)
+        scalar_update(self._xt, self._pt, self._eye4[_T_PITCH], innov, r, prm.tilt_gate_sigma)
 
-    def _mag_update(self, acc: np.ndarray, dt: float, gps_recent: bool) -> None:
+    def _mag_update(self, mm: np.ndarray, tm: float, dt: float, gps_recent: bool) -> None:
         prm = self.params
-        nm = acc[_NM]
-        mm = acc[_M : _M + 3] / nm
-        tm = acc[_TM] / nm + self._t0
         hdg, norm, dip = tilt_compensate(
             (float(mm[0]), float(mm[1]), float(mm[2])),
             float(self._xt[_T_ROLL]),
