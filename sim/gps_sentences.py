@@ -118,7 +118,11 @@ def epoch_bodies(
         lon, ew = _coordinate(fix.lon_deg, 3, "E", "W")
         speed_kn = fix.speed_mps / KNOT_MPS if math.isfinite(fix.speed_mps) else math.nan
         kn, kmh = _num(speed_kn, 3), _num(speed_kn * KNOT_MPS * 3.6, 3)
-        cog = _num(fix.course_deg % 360.0, 2) if math.isfinite(fix.course_deg) else ""
+        cog = (
+            _num(round(fix.course_deg % 360.0, 2) % 360.0, 2)
+            if math.isfinite(fix.course_deg)
+            else ""
+        )
         alt = _num(fix.alt_m, 1)
         sep = _num(geoid_sep_m, 1) if alt else ""
         used = [s for s in sky_sats if s.used]
