@@ -116,7 +116,7 @@ def epoch_bodies(
     if valid:
         lat, ns = _coordinate(fix.lat_deg, 2, "N", "S")
         lon, ew = _coordinate(fix.lon_deg, 3, "E", "W")
-        speed_kn = fix.speed_mps / KNOT_MPS if math.isfinite(fix.speed_mps) else math.nan
+        speed_kn = max(fix.speed_mps, 0.0) / KNOT_MPS if math.isfinite(fix.speed_mps) else math.nan
         kn, kmh = _num(speed_kn, 3), _num(speed_kn * KNOT_MPS * 3.6, 3)
         cog = (
             _num(round(fix.course_deg % 360.0, 2) % 360.0, 2)
