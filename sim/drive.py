@@ -105,7 +105,7 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
         "temp_c": det[:, 9],
         "mag_disturbed": disturbed.astype(float),
         "mag_lost": lost.astype(float),
-        "gps_outage": in_windows(t, world.scenario.gps.outages).astype(float),
+        "gps_outage": in_windows(t, world.gps_no_fix).astype(float),
     }
     return Drive(world=world, rate_hz=rate_hz, imu=series, gps=gps, truth=truth)
 

@@ -6,7 +6,8 @@
 - Velocity: the true ground velocity (the course includes the car's side slip in turns) plus
   white noise per axis; speed and course come from that vector, so the course error grows as
   `velocity_sigma / speed` and is meaningless below ~1 m/s.
-- No fix inside the outage windows (tunnels): `valid` False, NaN position, speed and course.
+- No fix inside the outage windows (tunnels) and seeded short no-fix periods (urban
+  canyons): `valid` False, NaN position, speed and course.
 
 The model is sequential (state advanced by the time since the last epoch), so the streaming
 source and the drive writer are the same code called at the same epochs.
@@ -21,9 +22,23 @@ import numpy as np
 from gyrogate.records import GpsFix, GpsSeries
 from gyrogate.sim.grid import GridTable
 from gyrogate.sim.mag_model import in_windows_one
-from gyrogate.sim.scenario import GpsSettings
+from gyrogate.sim.scenario import GpsSettings, WindowSettings
 
 TRUTH_COLUMNS = ["lat_deg", "lon_deg", "alt_m", "v_north_mps", "v_east_mps"]
+
+
+def no_fix_windows(
+    settings: GpsSettings, duration_s: float, rng: np.random.Generator
+) -> list[WindowSettings]:
+    """The scenario's outages plus the seeded short no-fix periods, sorted by start."""
+    windows = list(settings.outages)
+    n = int(rng.poisson(settings.no_fix_per_hour * duration_s / 3600.0))
+    lo, hi = settings.no_fix_s
+    for _ in range(n):
+        windows.append(
+            WindowSettings(t_s=float(rng.uniform(0.0, duration_s)), duration_s=rng.uniform(lo, hi))
+        )
+    return sorted(windows, key=lambda w: w.t_s)
 
 
 class GpsModel:
@@ -35,8 +50,10 @@ class GpsModel:
         truth: GridTable,
         deg_per_m: tuple[float, float],
         rng: np.random.Generator,
+        outages: list[WindowSettings] | None = None,
     ) -> None:
         self.settings = settings
+        self.outages = list(settings.outages) if outages is None else outages
         self._truth = truth
         self._cols = [truth.index[c] for c in TRUTH_COLUMNS]
         self._deg_per_m = deg_per_m
@@ -57,7 +74,7 @@ class GpsModel:
         phi = math.exp(-dt / s.position_tau_s)
         self._err_m = phi * self._err_m + s.position_sigma_m * math.sqrt(1 - phi * phi) * n[:2]
         t_unix = s.t0_unix_s + t_s
-        if in_windows_one(t_s, s.outages):
+        if in_windows_one(t_s, self.outages):
             nan = float("nan")
             return GpsFix(t_unix, nan, nan, nan, nan, nan, False, 99.99, 0)
         row = self._truth.row(max(0.0, t_s - s.latency_s))

@@ -255,6 +255,12 @@ class GpsSettings:
         0.08, unit="m/s", doc="velocity noise per axis: COG error ~ this / speed", min=0
     )
     outages: list[WindowSettings] = setting([], doc="no-fix periods (tunnels)")
+    no_fix_per_hour: float = setting(
+        0.0, unit="1/h", doc="extra short no-fix periods at seeded times (urban canyons)", min=0
+    )
+    no_fix_s: list[float] = setting(
+        [2.0, 10.0], unit="s", doc="duration range of those short no-fix periods"
+    )
     t0_unix_s: float = setting(
         1_700_000_000.0, unit="s", doc="UTC time (Unix seconds) of simulated time 0"
     )
@@ -341,6 +347,7 @@ class Scenario:
             position_white_m=0.0,
             velocity_sigma_mps=0.0,
             outages=[],
+            no_fix_per_hour=0.0,
         )
         return dataclasses.replace(self, name=f"{self.name}-clean", imu=imu, mag=mag, gps=gps)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gyrogate.sim.gps_model import GpsModel
+from gyrogate.sim.gps_model import GpsModel, no_fix_windows
 from gyrogate.sim.grid import GridTable
 from gyrogate.sim.imu_model import ImuModel
 from gyrogate.sim.mag_model import MagModel
@@ -32,7 +32,7 @@ SENSOR_COLUMNS = [
     "vib_phase_rad",
     "vib_scale",
 ]
-_SEEDS = ("route", "imu", "mag", "drive_imu", "stream_imu", "gps")
+_SEEDS = ("route", "imu", "mag", "drive_imu", "stream_imu", "gps", "gps_outages")
 
 
 class World:
@@ -45,6 +45,7 @@ class World:
         self.mag_model = MagModel(
             scenario.mag, scenario.place.field_ned_gauss, scenario.duration_s, self.rng("mag")
         )
+        self.gps_no_fix = no_fix_windows(scenario.gps, scenario.duration_s, self.rng("gps_outages"))
         tr = self.trajectory
         t = tr.t_s
         self.truth = GridTable(
@@ -110,6 +111,15 @@ class World:
         return self.mag_model.declination_deg
 
     @property
+    def field_norm_gauss(self) -> float:
+        return float(np.linalg.norm(self.mag_model.field_ned_gauss))
+
+    @property
+    def dip_deg(self) -> float:
+        """Inclination of the Earth's field, positive down."""
+        return self.mag_model.dip_deg
+
+    @property
     def field_ned_gauss(self) -> tuple[float, float, float]:
         n, e, d = self.mag_model.field_ned_gauss
         return (float(n), float(e), float(d))
@@ -125,6 +135,7 @@ class World:
             self.truth,
             deg_per_meter(self.scenario.place.lat_deg),
             self.rng("gps"),
+            self.gps_no_fix,
         )
 
 

@@ -107,3 +107,17 @@ def test_streaming_fixes_equal_the_drive_writers(paper10):
     again = _series(paper10)
     assert np.array_equal(again.lat_deg, drive.gps.lat_deg)
     assert np.array_equal(again.cog_deg, drive.gps.cog_deg)
+
+
+def test_seeded_short_no_fix_periods_in_the_city():
+    w = World.from_scenario("city30")
+    assert w.scenario.gps.no_fix_per_hour > 0
+    short = [o for o in w.gps_no_fix if o.duration_s <= 10.0]
+    assert short
+    fixes = _series(w)
+    invalid = ~fixes.valid
+    assert invalid.any()
+    o = short[0]
+    inside = (fixes.t_s >= o.t_s) & (fixes.t_s < o.t_s + o.duration_s)
+    assert invalid[inside].all()
+    assert World.from_scenario("city30").gps_no_fix == w.gps_no_fix
