@@ -100,3 +100,11 @@ def test_bad_rate_exits_2(tmp_path, capsys):
     )
     assert rc == 2
     assert "--rate-hz" in capsys.readouterr().err
+
+
+def test_sim_scenarios_lists_the_shipped_ones_and_their_keys(capsys):
+    assert main(["sim", "scenarios"]) == 0
+    names = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert {"paper10", "city30", "long60", "clean10"} <= set(names)
+    assert main(["sim", "scenarios", "--keys"]) == 0
+    assert "imu.gyro.noise_density_dps_rthz = 0.05 [deg/s/sqrt(Hz)]" in capsys.readouterr().out

@@ -31,6 +31,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="perfect sensors: no bias, drift, noise, iron, disturbances, dropouts or outages",
     )
     drive.set_defaults(func=_drive)
+    listing = simsub.add_parser(
+        "scenarios", help="list the shipped scenarios (--keys: every scenario setting)"
+    )
+    listing.add_argument(
+        "--keys", action="store_true", help="every key of a scenario file: default, unit, meaning"
+    )
+    listing.set_defaults(func=_scenarios)
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    from gyrogate.settings import describe
+    from gyrogate.sim.scenario import Scenario, load_scenario, scenario_names
+
+    if args.keys:
+        for path, default, unit, doc in describe(Scenario):
+            unit_text = f" [{unit}]" if unit else ""
+            print(f"{path} = {default!r}{unit_text}: {doc}")
+        return 0
+    for name in scenario_names():
+        sc = load_scenario(name)
+        print(f"{name:10s} {sc.duration_s / 60:4.0f} min  {sc.description}")
+    return 0
 
 
 def _drive(args: argparse.Namespace) -> int:
