@@ -25,7 +25,8 @@ from gyrogate.estimator.api import EstimatorContext, make_estimator, run_method
 from gyrogate.progress import ProgressBar
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
-MIN_COURSE_SPEED_MPS = 4.0
+MIN_COURSE_SPEED_MPS = 4.0  # course as a heading reference for the error panel
+PLOT_COURSE_SPEED_MPS = 1.0  # below this a course from positions is noise: not drawn
 METHOD_COLOURS = {
     "raw": "#b0b0b0",
     "static": "#e08a2c",
@@ -153,7 +154,11 @@ def plot_report(data: ReportData, out_path: str | Path, title: str = "") -> None
     ax = axes[:, 0]
 
     # (1) Headings, as in the paper's Figures 5-7.
-    moving = gps.valid & np.isfinite(gps.cog_deg)
+    moving = (
+        gps.valid
+        & np.isfinite(gps.cog_deg)
+        & (np.nan_to_num(gps.speed_mps) > PLOT_COURSE_SPEED_MPS)
+    )
     gx = (gps.t_s - t0) / scale
     if moving.any():
         ax[0].step(
@@ -212,7 +217,13 @@ def plot_report(data: ReportData, out_path: str | Path, title: str = "") -> None
             x = (ref_t - t0) / scale
             d2 = _decimate(len(x))
             err = np.asarray(angle_diff_deg(at, ref))
-            ax[1].plot(x[d2], err[d2], lw=0.8, color=METHOD_COLOURS.get(name, "black"), label=name)
+            ax[1].plot(
+                x[d2],
+                _broken_at_wraps(err[d2]),
+                lw=0.8,
+                color=METHOD_COLOURS.get(name, "black"),
+                label=name,
+            )
         else:
             at = _heading_at(imu.t_s, heading, ref_t)
             err = np.asarray(angle_diff_deg(at, ref))
