@@ -124,3 +124,23 @@ def test_clean_falls_back_to_the_exact_drive(monkeypatch):
     monkeypatch.setattr(drives, "_sim_scenarios", lambda: [])
     drive = drives.get_drive("clean", None)
     assert drive.name == "clean" and drive.scoring == "truth"
+
+
+def test_simulated_drive_magnetometer_calibrated_with_the_true_iron(tmp_path):
+    pytest.importorskip("gyrogate.sim.world")
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(
+        'name = "short"\nseed = 5\nduration_s = 40.0\nstandstill_s = 5.0\n'
+        "[mag]\nhard_iron_gauss = 0.08\nsoft_iron = 0.1\n"
+    )
+    from gyrogate.bench.drives import get_drive
+
+    cal = get_drive(str(scenario), None)
+    raw = get_drive(str(scenario), None, calibrate_mag=False)
+    assert cal.scoring == "truth" and cal.declination_deg is not None
+    norm_cal = np.linalg.norm(cal.imu.mag_gauss, axis=1)
+    norm_raw = np.linalg.norm(raw.imu.mag_gauss, axis=1)
+    ok = np.isfinite(norm_cal)
+    # Without iron the measured field has the local magnitude (up to noise and quantisation).
+    assert np.abs(norm_cal[ok] - cal.mag_field_gauss).max() < 0.01
+    assert np.abs(norm_raw[ok] - cal.mag_field_gauss).max() > 0.02
