@@ -7,7 +7,8 @@ what synchronous=FULL and NORMAL promise). Sequence numbers (block seq, heading 
 vehicle) continue after a restart and after retention removed the rows that held them.
 
 Retention keeps StorageSize.used_bytes (live pages of the main file plus the WAL) under
-`max_bytes`: when it is exceeded, the oldest raw blocks are evicted down to `low_water` of the
+`max_bytes`, and under what the filesystem still has room for (budget_bytes): when it is
+exceeded, the oldest raw blocks are evicted down to `low_water` of the
 bound; only when no block is left are heading records that the server acknowledged, and GPS
 fixes, evicted, oldest first. Records still in the outbox (parked ones included) are never
 evicted. Each eviction is one log line (event storage.evicted). A full disk or page budget
@@ -23,6 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
+from pathlib import Path
 from typing import Literal, TypeVar
 
 import numpy as np
@@ -62,10 +64,25 @@ _ROW_OVERHEAD_BYTES = 64  # record header, cell pointer and page slack per block
 
 def wal_pages_for(max_bytes: int | None) -> int:
     """WAL checkpoint threshold, in pages: SQLite's default of 1000 (4 MiB), but at most
-    about 5 % of a retention bound, so that the WAL cannot crowd out the recording."""
+    about 5 % of the bound (retention or filesystem size), so that the WAL cannot crowd out
+    the recording."""
     if max_bytes is None:
         return 1000
     return max(8, min(1000, max_bytes // 4096 // 20))
+
+
+def _bound_for_wal(target: str | os.PathLike, max_bytes: int | None) -> int | None:
+    """The smaller of max_bytes and the size of the filesystem a SQLite file goes on."""
+    text = os.fspath(target)
+    if "://" in text and not text.startswith("sqlite"):
+        return max_bytes
+    path = text.split(":///", 1)[-1] if "://" in text else text
+    try:
+        fs = os.statvfs(os.path.dirname(os.path.abspath(path)) or ".")
+    except OSError:
+        return max_bytes
+    fs_bytes = fs.f_blocks * fs.f_frsize
+    return fs_bytes if max_bytes is None else min(max_bytes, fs_bytes)
 
 
 def _nan_to_none(x: float | None) -> float | None:
@@ -85,6 +102,10 @@ class BlockStore:
     retention_check_every: blocks between size checks, default 8 (a check costs a few
         PRAGMA reads and two stat calls).
     full_retries: evict-and-retry rounds after a StorageFullError before giving up, default 3.
+    min_free_bytes: SQLite only: room to leave free on the filesystem, bytes (default: twice
+        the WAL checkpoint threshold, at most a tenth of the filesystem). The database grows
+        only into the space above it, so on a filling card old blocks are evicted while a
+        checkpoint and an eviction still have room to run, not after a write failed.
     """
 
     def __init__(
@@ -95,6 +116,7 @@ class BlockStore:
         low_water: float = 0.9,
         retention_check_every: int = 8,
         full_retries: int = 3,
+        min_free_bytes: int | None = None,
     ) -> None:
         if max_bytes is not None and max_bytes <= 0:
             raise ValueError(f"max_bytes={max_bytes} must be positive")
@@ -122,6 +144,22 @@ class BlockStore:
         if self._path is not None:
             pages, page_size = self._pragmas("wal_autocheckpoint", "page_size")
             self._wal_cap_bytes = pages * page_size
+        if min_free_bytes is None and self._path is not None:
+            try:
+                fs = os.statvfs(self._path.parent)
+                fs_bytes = fs.f_blocks * fs.f_frsize
+            except OSError:
+                fs_bytes = 0
+            min_free_bytes = min(2 * self._wal_cap_bytes, fs_bytes // 10)
+        self.min_free_bytes = max(0, min_free_bytes or 0)
+        # A file of our own that holds back room for a checkpoint and an eviction, released
+        # when the filesystem is full (another process may have taken the last byte).
+        self._reserve_path: Path | None = None
+        self.reserve_bytes = 0
+        if self._path is not None and self.min_free_bytes:
+            self._reserve_path = self._path.with_name(self._path.name + "-reserve")
+            self.reserve_bytes = min(self._wal_cap_bytes + 65536, self.min_free_bytes)
+            self._ensure_reserve()
 
     @classmethod
     def open(
@@ -139,7 +177,7 @@ class BlockStore:
         synchronous, max_page_count, pg_schema: see engine.make_engine. Other keyword
         arguments go to BlockStore().
         """
-        wal_pages = wal_pages_for(max_bytes)
+        wal_pages = wal_pages_for(_bound_for_wal(target, max_bytes))
         engine = make_engine(
             target,
             synchronous=synchronous,
@@ -197,6 +235,11 @@ class BlockStore:
                 log.warning("storage.full", what=what, attempt=attempt, error=str(typed))
                 if not evict_on_full or attempt >= self.full_retries:
                     raise typed from e
+                # Room first (the reserve), then a checkpoint: it lets the next writer reuse
+                # the WAL file from its start instead of growing it, which is what the
+                # eviction itself needs.
+                self._release_reserve()
+                self.checkpoint("TRUNCATE")
                 if self._evict_for_space() == 0:
                     raise typed from e
                 attempt += 1
@@ -316,7 +359,9 @@ class BlockStore:
             self._block_bytes = len(enc.words) + len(enc.t_s)
             self.stats.blocks_written += 1
             self._since_check += 1
-            if self.max_bytes is not None and self._since_check >= self.retention_check_every:
+            if self._since_check >= self.retention_check_every and (
+                self.max_bytes is not None or self._path is not None
+            ):
                 self._since_check = 0
                 try:
                     self.enforce_retention()
@@ -700,20 +745,64 @@ class BlockStore:
         finally:
             raw.close()
 
+    def _ensure_reserve(self) -> None:
+        path = self._reserve_path
+        if path is None:
+            return
+        try:
+            if path.exists() and path.stat().st_size >= self.reserve_bytes:
+                return
+            fs = os.statvfs(path.parent)
+            if fs.f_bavail * fs.f_frsize < self.reserve_bytes + self.min_free_bytes:
+                return
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
+            try:
+                os.posix_fallocate(fd, 0, self.reserve_bytes)
+            finally:
+                os.close(fd)
+        except OSError as e:
+            path.unlink(missing_ok=True)
+            log.warning("storage.reserve_failed", path=str(path), error=str(e))
+
+    def _release_reserve(self) -> None:
+        path = self._reserve_path
+        if path is not None and path.exists():
+            size = path.stat().st_size
+            path.unlink(missing_ok=True)
+            log.warning("storage.reserve_released", path=str(path), bytes=size)
+
+    def budget_bytes(self, size: StorageSize | None = None) -> tuple[int | None, str]:
+        """The bound used_bytes must stay under now, and what sets it.
+
+        It is max_bytes, or less when the filesystem is short of room: the database may then
+        use its own file and WAL plus the filesystem's free space above min_free_bytes.
+        Returns (None, "unbounded") when neither applies.
+        """
+        bound, reason = self.max_bytes, "retention"
+        if self._path is not None and self.min_free_bytes:
+            size = size or self.size()
+            try:
+                fs = os.statvfs(self._path.parent)
+            except OSError:
+                return bound, reason
+            room = size.total_bytes + fs.f_bavail * fs.f_frsize - self.min_free_bytes
+            if bound is None or room < bound:
+                bound, reason = room, "disk space"
+        return bound, ("unbounded" if bound is None else reason)
+
     def enforce_retention(self) -> int:
-        """Evict down to low_water * max_bytes if used_bytes exceeds max_bytes; returns the
-        number of rows evicted."""
-        if self.max_bytes is None:
-            return 0
+        """Evict when used_bytes exceeds budget_bytes(), down to low_water of it (less the
+        WAL's share); returns the number of rows evicted."""
         with self._lock:
-            if self.size().used_bytes <= self.max_bytes:
+            self._ensure_reserve()
+            size = self.size()
+            bound, reason = self.budget_bytes(size)
+            if bound is None or size.used_bytes <= bound:
                 return 0
             # The WAL refills up to its checkpoint threshold after every eviction: leave room
             # for it below the low-water mark, or each refill would trigger another eviction.
-            target = max(
-                self.max_bytes * self.low_water - self._wal_cap_bytes, self.max_bytes * 0.5
-            )
-            return self._evict_down_to(int(target), "retention")
+            target = max(bound * self.low_water - self._wal_cap_bytes, bound * 0.5)
+            return self._evict_down_to(int(target), reason)
 
     def _evict_down_to(self, target_bytes: int, reason: str) -> int:
         evicted = 0
@@ -737,7 +826,7 @@ class BlockStore:
                     log.warning(
                         "storage.over_budget",
                         used_bytes=size.used_bytes,
-                        max_bytes=self.max_bytes,
+                        budget_bytes=target_bytes,
                         outbox=self.outbox_count(),
                         note="only unsent records are left; they are kept",
                     )

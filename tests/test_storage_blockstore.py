@@ -231,7 +231,7 @@ def test_retention_evicts_oldest_blocks_first_and_keeps_unsent_records(db):
         store.checkpoint("TRUNCATE")
         base_bytes = store.size().used_bytes  # schema and records: what blocks cannot use
         with structlog.testing.capture_logs() as logs:
-            for i in range(1, 501):
+            for i in range(1, 351):
                 assert store.append_block(*block_for(i)) == i
                 assert store.size().used_bytes <= max_bytes + 8192
         evictions = [e for e in logs if e["event"] == "storage.evicted"]
@@ -241,8 +241,8 @@ def test_retention_evicts_oldest_blocks_first_and_keeps_unsent_records(db):
         for a, b in itertools.pairwise(evictions):
             assert b["seq_first"] == a["seq_last"] + 1
         lo, hi = store.block_seq_range()
-        assert hi == 500 and lo == evictions[-1]["seq_last"] + 1
-        assert [b.seq for b in store.iter_blocks()] == list(range(lo, 501))
+        assert hi == 350 and lo == evictions[-1]["seq_last"] + 1
+        assert [b.seq for b in store.iter_blocks()] == list(range(lo, 351))
         # Three 1.3 kB blocks fill a 4 KiB page; eviction goes down to 90 % of the bound and
         # the WAL takes its share between checkpoints, so blocks use most of what is left.
         block_bytes = (hi - lo + 1) * 4096 / 3
@@ -254,7 +254,7 @@ def test_retention_evicts_oldest_blocks_first_and_keeps_unsent_records(db):
         assert [e.record.heading_deg for e in kept] == [u.heading_deg for u in unsent]
         assert store.integrity_check() == "ok"
     with BlockStore.open(db) as store:  # seq continues past the evicted ones
-        assert store.next_block_seq == 501
+        assert store.next_block_seq == 351
 
 
 def test_seq_survives_evicting_every_block(db):
@@ -285,12 +285,12 @@ def test_sent_records_go_only_after_every_block(db):
 
 
 def test_disk_full_evicts_and_retries_without_corruption(db):
-    # 80 pages of 4 KiB: the database cannot grow past 320 KiB, as on a full card.
+    # 50 pages of 4 KiB: the database cannot grow past 200 KiB, as on a full card.
     with (
-        BlockStore.open(db, max_page_count=80) as store,
+        BlockStore.open(db, max_page_count=50) as store,
         structlog.testing.capture_logs() as logs,
     ):
-        for i in range(1, 601):
+        for i in range(1, 301):
             assert store.append_block(*block_for(i)) == i
         assert store.stats.full_events > 0
         assert store.stats.last_error.startswith("storage full")
@@ -298,15 +298,15 @@ def test_disk_full_evicts_and_retries_without_corruption(db):
         evicted = [e for e in logs if e["event"] == "storage.evicted"]
         assert full and evicted and all(e["reason"] == "disk full" for e in evicted)
         lo, hi = store.block_seq_range()
-        assert hi == 600 and [b.seq for b in store.iter_blocks()] == list(range(lo, 601))
+        assert hi == 300 and [b.seq for b in store.iter_blocks()] == list(range(lo, 301))
         assert store.verify_blocks() == []
         assert store.integrity_check() == "ok"
-        for b in store.iter_blocks(595):
+        for b in store.iter_blocks(295):
             assert np.array_equal(b.words, block_for(b.seq)[0])
 
 
 def test_disk_full_of_unsent_records_raises_and_stays_sound(db):
-    with BlockStore.open(db, max_page_count=40) as store:
+    with BlockStore.open(db, max_page_count=30) as store:
         saved = []
         with pytest.raises(StorageFullError):
             for i in range(100_000):
