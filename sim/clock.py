@@ -22,10 +22,10 @@ class Clock(Protocol):
 
 
 class RealClock:
-    """Simulated time is wall time (monotonic) since construction."""
+    """Simulated time is wall time (monotonic) since construction, plus `start_s`."""
 
-    def __init__(self) -> None:
-        self._t0 = time.monotonic()
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._t0 = time.monotonic() - start_s
 
     def now_s(self) -> float:
         return time.monotonic() - self._t0
@@ -37,16 +37,17 @@ class RealClock:
 
 
 class ScaledClock:
-    """Simulated time runs `speed` times faster than wall time."""
+    """Simulated time runs `speed` times faster than wall time, from `start_s`."""
 
-    def __init__(self, speed: float = 1.0) -> None:
+    def __init__(self, speed: float = 1.0, start_s: float = 0.0) -> None:
         if speed <= 0:
             raise ValueError(f"speed must be positive, got {speed}")
         self.speed = speed
+        self.start_s = start_s
         self._t0 = time.monotonic()
 
     def now_s(self) -> float:
-        return (time.monotonic() - self._t0) * self.speed
+        return self.start_s + (time.monotonic() - self._t0) * self.speed
 
     def sleep_until(self, t_s: float) -> None:
         delay = (t_s - self.now_s()) / self.speed

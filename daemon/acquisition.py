@@ -1,0 +1,151 @@
+"""The acquisition thread: burst reads at absolute deadlines, handed on in 40-frame blocks.
+
+It runs outside the event loop because a 240-819.2 Hz deadline loop cannot share a thread
+with network and storage work. Per poll it does one burst transfer into a preallocated
+array and nothing else; decoding, storage and estimation happen per block, elsewhere.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gyrogate.daemon.pacing import DeadlineTicker, LatenessStats
+from gyrogate.drivers.adis16405 import registers as r
+from gyrogate.log import get_logger
+
+_log = get_logger(__name__)
+SWITCH_INTERVAL_S = 0.001
+_GYRO_X_WORD = 1  # index of XGYRO_OUT in a burst: its ND flag stands for the whole burst
+
+
+@dataclass(slots=True)
+class RawBlock:
+    """Consecutive polls: raw burst words (N, 12) uint16 and each poll's time.
+
+    t_mono_s: the monotonic time of each transfer (s); t_unix_s: the same mapped to UTC
+    through one (monotonic, wall) pair taken at start, so a wall-clock step mid-run does
+    not bend the samples' spacing.
+    """
+
+    index: int
+    words: np.ndarray
+    t_mono_s: np.ndarray
+    t_unix_s: np.ndarray
+    missed: int  # deadlines skipped inside this block (host stalls)
+
+
+@dataclass(slots=True)
+class AcquisitionStats:
+    polls: int = 0
+    missed: int = 0  # deadlines skipped because the thread woke a whole period late
+    repeated: int = 0  # polls whose burst had ND clear: no new sensor sample since the last
+    blocks: int = 0
+    lateness: LatenessStats = field(default_factory=LatenessStats)
+    realtime: bool = False
+
+
+class AcquisitionThread:
+    """Polls `read_burst_into(block, row) -> t_mono_s` at `rate_hz` in a thread of its own.
+
+    `on_block(RawBlock)` is called from the acquisition thread for every full block (and the
+    partial one at stop); it must only hand the block on (e.g. loop.call_soon_threadsafe).
+    """
+
+    def __init__(
+        self,
+        read_burst_into: Callable[[np.ndarray, int], float],
+        on_block: Callable[[RawBlock], None],
+        *,
+        rate_hz: float = 240.0,
+        block_frames: int = 40,
+        realtime_priority: int | None = 20,
+        monotonic: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.rate_hz = rate_hz
+        self.block_frames = block_frames
+        self.realtime_priority = realtime_priority
+        self.stats = AcquisitionStats()
+        self._read = read_burst_into
+        self._on_block = on_block
+        self._monotonic = monotonic
+        self._sleep = sleep
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._mono0 = monotonic()
+        self._unix0 = time.time()
+
+    def start(self) -> None:
+        # A thread waking at its deadline waits for the GIL up to the switch interval
+        # (5 ms by default: more than a period at 240 Hz); 1 ms keeps that wait short.
+        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        self._thread = threading.Thread(target=self._run, name="acquisition", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop after the current poll; the partial block is handed on before this returns."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def __enter__(self) -> AcquisitionThread:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _enter_realtime(self) -> None:
+        if self.realtime_priority is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+        except (PermissionError, OSError, AttributeError) as exc:
+            _log.info("realtime_scheduling_unavailable", reason=str(exc), policy="SCHED_FIFO")
+            return
+        self.stats.realtime = True
+        _log.info("realtime_scheduling", policy="SCHED_FIFO", priority=self.realtime_priority)
+
+    def _run(self) -> None:
+        self._enter_realtime()
+        n = self.block_frames
+        words = np.zeros((n, r.BURST_WORDS), dtype=np.uint16)
+        t_mono = np.zeros(n)
+        ticker = DeadlineTicker(self.rate_hz, clock=self._monotonic, sleep=self._sleep)
+        st = self.stats
+        row = 0
+        missed_in_block = 0
+        index = 0
+        while not self._stop.is_set():
+            tick = ticker.wait()
+            if tick.missed:
+                st.missed += tick.missed
+                missed_in_block += tick.missed
+            st.lateness.add(tick.lateness_s)
+            t_mono[row] = self._read(words, row)
+            st.polls += 1
+            if not words[row, _GYRO_X_WORD] & r.FLAG_ND:
+                st.repeated += 1
+            row += 1
+            if row == n:
+                self._hand_on(index, words, t_mono, missed_in_block)
+                index += 1
+                words = np.zeros((n, r.BURST_WORDS), dtype=np.uint16)
+                t_mono = np.zeros(n)
+                row = 0
+                missed_in_block = 0
+        if row:
+            self._hand_on(index, words[:row], t_mono[:row], missed_in_block)
+
+    def _hand_on(self, index: int, words: np.ndarray, t_mono: np.ndarray, missed: int) -> None:
+        self.stats.blocks += 1
+        t_unix = self._unix0 + (t_mono - self._mono0)
+        self._on_block(RawBlock(index, words, t_mono, t_unix, missed))
