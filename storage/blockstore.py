@@ -187,6 +187,9 @@ class BlockStore:
             journal_size_limit_bytes=wal_pages * 4096,
         )
         try:
+            if pg_schema is not None:
+                with engine.begin() as conn:
+                    conn.execute(text(f"CREATE SCHEMA IF NOT EXISTS {pg_schema}"))
             return cls(engine, max_bytes=max_bytes, **kwargs)
         except BaseException:
             engine.dispose()
@@ -389,6 +392,16 @@ class BlockStore:
         (storage.corrupt_block), counted in stats, and skipped, or raised as
         CorruptBlockError with on_corrupt="raise"; it is never returned.
         """
+        for r, w, t, reason in self._rows(start_seq, stop_seq, t_start_s, t_stop_s, batch):
+            if reason is not None:
+                if on_corrupt == "raise":
+                    raise CorruptBlockError(r.seq, reason)
+                continue
+            yield Block(r.seq, r.t_first_s, r.t_last_s, w, t, r.config_id)
+
+    def _rows(self, start_seq, stop_seq, t_start_s, t_stop_s, batch):
+        """(row, words, t_s, None) for sound rows, (row, None, None, reason) for corrupt ones
+        (each reported once per store)."""
         last = (start_seq if start_seq is not None else 0) - 1
         while True:
             conds = [blocks.c.seq > last]
@@ -410,10 +423,9 @@ class BlockStore:
                         raise ValueError("t_first_s/t_last_s do not match the time blob")
                 except ValueError as e:
                     self._report_corrupt(r.seq, str(e))
-                    if on_corrupt == "raise":
-                        raise CorruptBlockError(r.seq, str(e)) from None
+                    yield r, None, None, str(e)
                     continue
-                yield Block(r.seq, r.t_first_s, r.t_last_s, w, t, r.config_id)
+                yield r, w, t, None
 
     def _report_corrupt(self, seq: int, reason: str) -> None:
         if seq in self._corrupt_seen:
@@ -425,13 +437,7 @@ class BlockStore:
 
     def verify_blocks(self) -> list[int]:
         """The seqs of every stored block that fails its checksum (empty: all intact)."""
-        before = set(self._corrupt_seen)
-        self._corrupt_seen.clear()
-        for _ in self.iter_blocks():
-            pass
-        bad = sorted(self._corrupt_seen)
-        self._corrupt_seen |= before
-        return bad
+        return [r.seq for r, *_, reason in self._rows(None, None, None, None, 256) if reason]
 
     def block_count(self) -> int:
         return int(

@@ -320,3 +320,44 @@ def test_disk_full_of_unsent_records_raises_and_stays_sound(db):
         assert store.add_heading_record(record(n)).seq == n + 1
         assert store.outbox_count() == n - 50 + 1
         assert store.integrity_check() == "ok"
+
+
+def test_storage_thread_and_uplink_thread_share_the_store(db):
+    import threading
+
+    errors: list[BaseException] = []
+    delivered: list[tuple[str, int]] = []
+    done = threading.Event()
+
+    with BlockStore.open(db, synchronous="NORMAL") as store:
+
+        def acquisition():
+            try:
+                for i in range(1, 201):
+                    store.append_block(*block_for(i))
+                    if i % 4 == 0:
+                        store.add_heading_record(record(i))
+            except BaseException as e:
+                errors.append(e)
+            finally:
+                done.set()
+
+        def uplink():
+            try:
+                while not done.is_set() or store.outbox_count():
+                    batch = store.outbox_peek(5)
+                    store.outbox_ack(batch)
+                    delivered.extend(e.key for e in batch)
+                    sum(1 for _ in store.iter_blocks(batch=16))
+            except BaseException as e:
+                errors.append(e)
+
+        threads = [threading.Thread(target=acquisition), threading.Thread(target=uplink)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert errors == []
+        assert delivered == [("car-001", s) for s in range(1, 51)]  # each once, in order
+        assert store.block_count() == 200 and store.outbox_count() == 0
+        assert store.integrity_check() == "ok"
