@@ -72,6 +72,7 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
     walk = imu.random_walk(n, dt, rng)
     gyro = det[:, 0:3] + walk + vib_g + sig_g * rng.standard_normal((n, 3))
     accel = det[:, 3:6] + vib_a + sig_a * rng.standard_normal((n, 3))
+    accel += imu.random_walk(n, dt, rng, imu.accel_random_walk_g_per_rts)
     mag = det[:, 6:9] + sig_m * rng.standard_normal((n, 3))
     lost = mag_model.lost(t)
     mag[lost] = np.nan

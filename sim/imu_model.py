@@ -13,7 +13,8 @@ Gyro output (sensor axes, deg/s):
   whose integral is the datasheet's 2 deg/sqrt(h) angle random walk).
 - vibration: the engine's firing frequency (2 x rpm / 60 for a four-cylinder engine) and its
   second harmonic, amplitude growing with the square root of rpm.
-Accelerometer (g): truth + bias + vibration + white noise, same rules.
+Accelerometer (g): truth + bias + bias random walk (its stability figure) + vibration + white
+noise, same rules.
 Quantization to the LSB and 14-bit saturation happen at the output (`quantize`).
 """
 
@@ -68,6 +69,9 @@ class ImuModel:
             rng.choice([-1.0, 1.0], size=3) * rng.uniform(0.5, 1.0, 3) * a.bias_mg * 1e-3
         )
         self.random_walk_dps_per_rts = g.bias_instability_dps / math.sqrt(RANDOM_WALK_HORIZON_S)
+        self.accel_random_walk_g_per_rts = (
+            a.bias_instability_mg * 1e-3 / math.sqrt(RANDOM_WALK_HORIZON_S)
+        )
         self.gyro_lsb_dps = reg.GYRO_DPS_PER_LSB[g.range_dps]
         self.accel_lsb_g = reg.ACCEL_G_PER_LSB
 
@@ -88,22 +92,27 @@ class ImuModel:
     def accel_deterministic_g(self, accel_car_g: np.ndarray) -> np.ndarray:
         return accel_car_g @ self.mounting.T + self.accel_bias_g
 
+    def vibration_weights(self) -> np.ndarray:
+        """(3, 6): rows multiply sin(phase), sin(2 phase + 0.9), sin(phase + 0.7); columns are
+        gyro x, y, z (deg/s) then accel x, y, z (g), per unit of sqrt(rpm / idle rpm)."""
+        w = np.zeros((3, 6))
+        w[0, 3:] = self.settings.accel.vibration_g * _ACCEL_VIB_AXES
+        w[1, 3:] = self.settings.accel.vibration_g * _ACCEL_VIB_AXES_2
+        w[2, :3] = self.settings.gyro.vibration_dps * _GYRO_VIB_AXES
+        return w
+
+    @staticmethod
+    def vibration_terms(phase_rad: np.ndarray) -> np.ndarray:
+        return np.column_stack(
+            [np.sin(phase_rad), np.sin(2.0 * phase_rad + 0.9), np.sin(phase_rad + 0.7)]
+        )
+
     def vibration(self, phase_rad: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Engine vibration (gyro deg/s, accel g), each (N, 3) in sensor axes; `scale` is
         sqrt(rpm / idle rpm)."""
-        s1 = (np.sin(phase_rad) * scale)[:, None]
-        s2 = (np.sin(2.0 * phase_rad + 0.9) * scale)[:, None]
-        sg = (np.sin(phase_rad + 0.7) * scale)[:, None]
-        accel = self.settings.accel.vibration_g * (s1 * _ACCEL_VIB_AXES + s2 * _ACCEL_VIB_AXES_2)
-        gyro = self.settings.gyro.vibration_dps * sg * _GYRO_VIB_AXES
-        return gyro, accel
-
-    def vibration_one(self, phase_rad: float, scale: float) -> tuple[np.ndarray, np.ndarray]:
-        s1 = math.sin(phase_rad) * scale
-        s2 = math.sin(2.0 * phase_rad + 0.9) * scale
-        sg = math.sin(phase_rad + 0.7) * scale
-        accel = self.settings.accel.vibration_g * (s1 * _ACCEL_VIB_AXES + s2 * _ACCEL_VIB_AXES_2)
-        return self.settings.gyro.vibration_dps * sg * _GYRO_VIB_AXES, accel
+        terms = self.vibration_terms(phase_rad) * np.asarray(scale)[:, None]
+        v = terms @ self.vibration_weights()
+        return v[:, :3], v[:, 3:]
 
     # --- random parts ---
 
@@ -115,8 +124,12 @@ class ImuModel:
             self.settings.accel.noise_density_mg_rthz * 1e-3 * bw,
         )
 
-    def random_walk(self, n: int, dt_s: float, rng: np.random.Generator) -> np.ndarray:
-        """Bias random walk at n samples spaced dt_s, starting at zero (N, 3)."""
-        steps = rng.standard_normal((n, 3)) * (self.random_walk_dps_per_rts * math.sqrt(dt_s))
+    def random_walk(
+        self, n: int, dt_s: float, rng: np.random.Generator, k_per_rts: float | None = None
+    ) -> np.ndarray:
+        """Bias random walk at n samples spaced dt_s, starting at zero (N, 3); K defaults to
+        the gyro's (deg/s/sqrt(s))."""
+        k = self.random_walk_dps_per_rts if k_per_rts is None else k_per_rts
+        steps = rng.standard_normal((n, 3)) * (k * math.sqrt(dt_s))
         steps[0] = 0.0
         return np.cumsum(steps, axis=0)

@@ -186,6 +186,9 @@ class AccelSettings:
     bias_mg: float = setting(
         10.0, unit="mg", doc="initial bias scale per axis (seeded sign, 50-100 %)", min=0
     )
+    bias_instability_mg: float = setting(
+        0.2, unit="mg", doc="bias stability: the random walk reaches this 1-sigma in 300 s", min=0
+    )
     noise_density_mg_rthz: float = setting(
         0.5, unit="mg/sqrt(Hz)", doc="white noise density (one-sided)", min=0
     )
@@ -297,6 +300,9 @@ class Scenario:
     standstill_s: float = setting(
         5.0, unit="s", doc="car at rest with the engine idling before it moves", min=0
     )
+    perfect_sensors: bool = setting(
+        False, doc="no sensor errors at all, whatever the sections below say (Scenario.clean)"
+    )
     place: PlaceSettings = section(PlaceSettings)
     route: RouteSettings = section(RouteSettings)
     road: RoadSettings = section(RoadSettings)
@@ -329,7 +335,11 @@ class Scenario:
                 vibration_dps=0.0,
             ),
             accel=dataclasses.replace(
-                self.imu.accel, bias_mg=0.0, noise_density_mg_rthz=0.0, vibration_g=0.0
+                self.imu.accel,
+                bias_mg=0.0,
+                bias_instability_mg=0.0,
+                noise_density_mg_rthz=0.0,
+                vibration_g=0.0,
             ),
         )
         mag = dataclasses.replace(
@@ -349,7 +359,8 @@ class Scenario:
             outages=[],
             no_fix_per_hour=0.0,
         )
-        return dataclasses.replace(self, name=f"{self.name}-clean", imu=imu, mag=mag, gps=gps)
+        name = self.name if self.perfect_sensors else f"{self.name}-clean"
+        return dataclasses.replace(self, name=name, perfect_sensors=True, imu=imu, mag=mag, gps=gps)
 
 
 def scenario_names() -> list[str]:
@@ -375,4 +386,6 @@ def load_scenario(name_or_path: str | Path, seed: int | None = None) -> Scenario
     if path.is_dir():
         raise UsageError(f"{path}: is a directory, expected a scenario .toml file")
     scenario = load_settings_file(Scenario, path)
+    if scenario.perfect_sensors:
+        scenario = scenario.clean()
     return scenario.with_seed(seed)

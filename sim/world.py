@@ -147,27 +147,36 @@ class StreamingImu:
 
     def __init__(self, world: World) -> None:
         self._world = world
-        self._tab = world.sensors
-        self._model = world.imu_model
+        self._data = world.sensors.data
+        self._rate = world.sensors.rate_hz
+        self._last = len(self._data) - 1
+        model = world.imu_model
+        self._model = model
         self._mag = world.mag_model
         self._rng = world.rng("stream_imu")
-        self._buf = self._rng.standard_normal((self._BLOCK, 12))
+        self._buf = self._rng.standard_normal((self._BLOCK, 15))
         self._k = 0
-        self._rw = np.zeros(3)
+        # gyro and accel random walks side by side: deg/s then g
+        self._walk = np.zeros(6)
+        self._walk_k = np.repeat(
+            [model.random_walk_dps_per_rts, model.accel_random_walk_g_per_rts], 3
+        )
+        self._walking = bool(self._walk_k.any())
+        self._add = np.zeros(9)
+        w = model.vibration_weights()
+        self._vib = [np.concatenate([w[i], np.zeros(3)]) for i in range(3)]
         self._t_last: float | None = None
-        self._rw_k = self._model.random_walk_dps_per_rts
         self._bw = world.scenario.imu.gyro.bandwidth_hz
-        self._sigma_cache: tuple[float, np.ndarray] | None = None
+        self._sigma_cache: tuple[float, np.ndarray] = (-1.0, np.zeros(9))
 
     @property
     def random_walk_dps(self) -> np.ndarray:
-        """The bias random walk's current value (sensor axes)."""
-        return self._rw.copy()
+        """The gyro bias random walk's current value (sensor axes)."""
+        return self._walk[:3].copy()
 
     def _sigmas(self, dt: float) -> np.ndarray:
-        cache = self._sigma_cache
-        if cache is not None and cache[0] == dt:
-            return cache[1]
+        if self._sigma_cache[0] == dt:
+            return self._sigma_cache[1]
         g, a = self._model.noise_sigmas(dt)
         bw = min(self._bw, 0.5 / dt) if dt > 0 else self._bw
         m = float(self._mag.noise_sigma_gauss(bw))
@@ -181,21 +190,35 @@ class StreamingImu:
             raise ValueError(f"time went backwards: {t_s} after {self._t_last}")
         self._t_last = t_s
         if self._k >= self._BLOCK:
-            self._buf = self._rng.standard_normal((self._BLOCK, 12))
+            self._buf = self._rng.standard_normal((self._BLOCK, 15))
             self._k = 0
         n = self._buf[self._k]
         self._k += 1
-        if dt > 0.0 and self._rw_k > 0.0:
-            self._rw += (self._rw_k * math.sqrt(dt)) * n[9:12]
-        row = self._tab.row(t_s)
-        out = row[:9] + self._sigmas(round(dt, 9)) * n[:9]
-        vg, va = self._model.vibration_one(float(row[10]), float(row[11]))
-        gyro = out[:3] + self._rw + vg
-        accel = out[3:6] + va
-        mag = None if self._mag.lost_one(t_s) else (float(out[6]), float(out[7]), float(out[8]))
+        if dt > 0.0 and self._walking:
+            self._walk += self._walk_k * (math.sqrt(dt) * n[9:15])
+            self._add[:6] = self._walk
+        x = t_s * self._rate
+        i = int(x)
+        if x <= 0.0:
+            row = self._data[0]
+        elif i >= self._last:
+            row = self._data[self._last]
+        else:
+            lo = self._data[i]
+            row = lo + (x - i) * (self._data[i + 1] - lo)
+        phase = float(row[10])
+        scale = float(row[11])
+        out = (
+            row[:9]
+            + self._sigmas(round(dt, 9)) * n[:9]
+            + self._add
+            + (scale * math.sin(phase)) * self._vib[0]
+            + (scale * math.sin(2.0 * phase + 0.9)) * self._vib[1]
+            + (scale * math.sin(phase + 0.7)) * self._vib[2]
+        ).tolist()
         return ImuReading(
-            gyro_dps=(float(gyro[0]), float(gyro[1]), float(gyro[2])),
-            accel_g=(float(accel[0]), float(accel[1]), float(accel[2])),
-            mag_gauss=mag,
+            gyro_dps=(out[0], out[1], out[2]),
+            accel_g=(out[3], out[4], out[5]),
+            mag_gauss=None if self._mag.lost_one(t_s) else (out[6], out[7], out[8]),
             temp_c=float(row[9]),
         )

@@ -71,3 +71,11 @@ def test_seed_override_and_clean():
     assert clean.mag.hard_iron_gauss == 0 and clean.gps.outages == []
     assert dataclasses.replace(clean, name=sc.name) != sc
     assert isinstance(Scenario(), Scenario)
+
+
+def test_clean10_is_paper10s_drive_with_perfect_sensors():
+    clean, paper = load_scenario("clean10"), load_scenario("paper10")
+    assert clean.route == paper.route and clean.seed == paper.seed
+    assert clean == dataclasses.replace(
+        paper.clean(), name="clean10", description=clean.description
+    )

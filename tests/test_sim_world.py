@@ -126,3 +126,25 @@ def test_mounting_rotates_sensor_axes_but_not_the_drive():
     assert abs(a.accel_g[0]) > 0.01
     da, db = generate_drive(wa, 240.0), generate_drive(wb, 240.0)
     assert np.array_equal(da.imu.accel_g, db.imu.accel_g)
+
+
+def test_streamed_vibration_and_biases_equal_the_vectorized_model():
+    table = {
+        "duration_s": 60.0,
+        "imu": {
+            "gyro": {"noise_density_dps_rthz": 0.0, "bias_instability_dps": 0.0},
+            "accel": {"noise_density_mg_rthz": 0.0, "bias_instability_mg": 0.0},
+        },
+        "mag": {"noise_density_mgauss_rthz": 0.0},
+    }
+    w = World(load_settings(Scenario, table))
+    times = np.arange(0.0, 60.0, 1 / 819.2)[::7]
+    src = w.imu_source()
+    stream = np.array([[*r.gyro_dps, *r.accel_g] for r in map(src.sample, times)])
+    det = w.sensors.at(times)
+    vib_g, vib_a = w.imu_model.vibration(det[:, 10], det[:, 11])
+    batch = np.column_stack([det[:, 0:3] + vib_g, det[:, 3:6] + vib_a])
+    assert stream == pytest.approx(batch, abs=1e-12)
+    assert np.abs(vib_a).max() > 0.02  # the engine really shakes it
+    at_rest = times < 4.9
+    assert stream[at_rest, :3].mean(axis=0) == pytest.approx(w.imu_model.gyro_bias0_dps, abs=0.01)
