@@ -46,20 +46,24 @@ class PaperSettings(StaticSettings):
     median_order: order of the running median on each error signal, samples (the paper: 61,
         0.25 s at 240 Hz). Default 61.
     diff_window_s: differentiator window W, seconds: the slope is taken between the median
-        output now and W seconds ago. Longer is smoother but delays the loop by W / 2.
-        Default 4.0.
+        output now and W seconds ago. Fed back through the loop's integration this amounts
+        to a W-long moving average of the error, so longer is smoother but delays the loop
+        by W / 2. Default 2.0.
     loop_gain_z_per_s: K_z, 1/s: bias correction per second per deg/s of measured residual
-        (loop time constant 1/K_z). Default 0.05 (20 s).
-    loop_gain_xy_per_s: K_x = K_y, 1/s, against roll and pitch. Default 0.05.
+        (loop time constant 1/K_z). The heading follows the compass low-passed with this time
+        constant, and lags a drifting bias by (bias change) / K_z. Default 0.03 (33 s).
+    loop_gain_xy_per_s: K_x = K_y, 1/s, against roll and pitch. With the tilt EKF's own time
+        constant T (about 29 s by default) the X/Y loop is a second-order system with damping
+        1 / (2 sqrt(K T)): 0.66 at the default 0.02.
     xy_loops: compensate X and Y too (the paper does). Default True.
     bias_limit_dps: the loops never push a bias beyond +-this, deg/s (the ADIS16405's initial
         bias error is +-3). Default 5.0.
     """
 
     median_order: int = 61
-    diff_window_s: float = 4.0
-    loop_gain_z_per_s: float = 0.05
-    loop_gain_xy_per_s: float = 0.05
+    diff_window_s: float = 2.0
+    loop_gain_z_per_s: float = 0.03
+    loop_gain_xy_per_s: float = 0.02
     xy_loops: bool = True
     bias_limit_dps: float = 5.0
 

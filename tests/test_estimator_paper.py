@@ -8,13 +8,14 @@ import pytest
 
 from gyrogate.estimator.angles import angle_diff_deg, unwrap_deg
 from gyrogate.estimator.api import EstimatorContext, run_method
-from gyrogate.estimator.paper import PaperEstimator
+from gyrogate.estimator.paper import PaperEstimator, PaperSettings
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _estimator_drive import DECLINATION_DEG, make_drive
 
 CTX = EstimatorContext(declination_deg=DECLINATION_DEG)
 RATE_HZ = 50.0
+K_Z = PaperSettings().loop_gain_z_per_s  # 1/s
 
 
 def heading_error(h, d):
@@ -50,9 +51,9 @@ def test_raw_drifts_with_the_bias_and_static_removes_it():
 
 def test_paper_learns_a_constant_z_bias_from_zero():
     # No static calibration: the loop alone must find 0.5 deg/s. Loop time constant
-    # 1 / K_z = 20 s, differentiator delay W / 2 = 2 s: within 0.05 deg/s (10 %) on average
+    # 1 / K_z = 33 s, differentiator delay W / 2 = 1 s: within 0.05 deg/s (10 %) on average
     # from 150 s on. The heading keeps the offset accumulated while learning, about
-    # initial bias error / K_z = 0.5 / 0.05 = 10 deg: the paper's loop corrects the rate only.
+    # initial bias error / K_z = 0.5 / 0.03 = 17 deg: the paper's loop corrects the rate only.
     d = make_drive(
         duration_s=300.0,
         rate_hz=RATE_HZ,
@@ -66,7 +67,7 @@ def test_paper_learns_a_constant_z_bias_from_zero():
     late = (d.imu.t_s - d.imu.t_s[0]) >= 150.0
     assert np.mean(h.bias_dps[late, 2]) == pytest.approx(0.5, abs=0.05)
     err = heading_error(h, d)
-    assert np.mean(err[late]) == pytest.approx(10.0, abs=2.5)
+    assert np.mean(err[late]) == pytest.approx(0.5 / K_Z, rel=0.15)
     assert np.std(err[late]) < 1.5  # the offset is steady: the drift is gone
     raw = heading_error(run_method("raw", d.imu, d.gps, CTX), d)
     assert abs(raw[-1]) > 100.0
@@ -89,9 +90,10 @@ def test_paper_tracks_a_bias_that_changes_after_the_static_calibration():
     static = run_method("static", d.imu, d.gps, CTX, static_samples=250)
     late = tau >= 150.0
     assert np.mean(paper.bias_dps[late, 2]) == pytest.approx(0.3, abs=0.04)
-    # static drifts 0.2 deg/s x 280 s = 56 deg; paper keeps about 0.2 / K_z = 4 deg
+    # static drifts 0.2 deg/s x 280 s = 56 deg; paper keeps about 0.2 / K_z = 6.7 deg
     assert abs(heading_error(static, d)[-1]) > 45.0
-    assert np.abs(heading_error(paper, d)[late]).max() < 7.0
+    assert np.mean(heading_error(paper, d)[late]) == pytest.approx(0.2 / K_Z, rel=0.2)
+    assert np.abs(heading_error(paper, d)[late]).max() < 0.2 / K_Z + 2.0
 
 
 def test_paper_holds_the_bias_through_magnetometer_loss():
