@@ -112,3 +112,34 @@ def test_grade_camber_and_body_motion_give_pitch_and_roll(world):
     assert 0.5 < np.abs(pitch).max() < 5.0
     assert 0.3 < np.abs(roll).max() < 5.0
     assert tr.alt_m.max() - tr.alt_m.min() > 2.0
+
+
+def _route_of(segments):
+    from gyrogate.settings import load_settings
+    from gyrogate.sim.motion import build_route
+    from gyrogate.sim.scenario import Scenario
+
+    sc = load_settings(Scenario, {"route": {"segments": segments}})
+    return build_route(sc, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(("exit_no", "heading_change_deg"), [(1, 90), (2, 0), (3, -90), (4, -180)])
+def test_roundabout_exits(exit_no, heading_change_deg):
+    route = _route_of([{"kind": "roundabout", "exit": exit_no, "radius_m": 15.0}])
+    total = math.degrees(route.curvature_per_m.sum() * (route.s_m[1] - route.s_m[0]))
+    assert total == pytest.approx(heading_change_deg, abs=1e-6)
+    assert route.curvature_per_m.min() == pytest.approx(-1 / 15.0, rel=0.05)  # anticlockwise
+
+
+def test_lane_change_shifts_sideways_without_turning():
+    route = _route_of([{"kind": "lane_change", "side": "left", "length_m": 50.0}])
+    ds = route.s_m[1] - route.s_m[0]
+    heading = np.cumsum(route.curvature_per_m) * ds
+    lateral = np.cumsum(np.sin(heading)) * ds
+    assert abs(heading[-1]) < 1e-6
+    assert lateral[-1] == pytest.approx(-3.5, abs=0.1)  # left is negative (FRD y is right)
+
+
+def test_turn_speed_is_limited_by_lateral_acceleration():
+    route = _route_of([{"kind": "turn", "angle_deg": 90.0, "radius_m": 20.0, "speed_kmh": 50}])
+    assert route.limit_mps.min() == pytest.approx(math.sqrt(2.5 * 20.0), rel=0.01)
