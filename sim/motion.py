@@ -15,7 +15,7 @@ acceleration, a damped second-order system).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -343,7 +343,6 @@ class Trajectory:
     route: Route
     v_ned_mps: np.ndarray  # (N, 3)
     turns: int = 0
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def rate_hz(self) -> float:
