@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
@@ -161,7 +161,9 @@ class HeadingRecord:
 
     def to_wire(self) -> dict:
         """The JSON object of DESIGN.md (keys and units as specified there)."""
-        t = datetime.fromtimestamp(self.t_unix_s, tz=UTC)
+        # Whole milliseconds, rounded (isoformat alone would truncate).
+        ms = round(self.t_unix_s * 1000.0)
+        t = datetime.fromtimestamp(ms // 1000, tz=UTC) + timedelta(milliseconds=ms % 1000)
         return {
             "v": self.v,
             "vehicle": self.vehicle,

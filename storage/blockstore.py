@@ -46,8 +46,14 @@ from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 from gyrogate.storage.blockcodec import decode_block, encode_block
 from gyrogate.storage.engine import Synchronous, is_sqlite, make_engine, sqlite_path, writer
-from gyrogate.storage.errors import CorruptBlockError, StorageError, StorageFullError, translate
-from gyrogate.storage.migrations import migrate
+from gyrogate.storage.errors import (
+    CorruptBlockError,
+    SchemaTooNewError,
+    StorageError,
+    StorageFullError,
+    translate,
+)
+from gyrogate.storage.migrations import HEAD, current_version, migrate
 from gyrogate.storage.models import Block, ImuConfig, OutboxEntry, StorageSize, StoreStats
 from gyrogate.storage.schema import TABLES, blocks, config_snapshots, counters, fixes, headings
 from gyrogate.storage.schema import outbox as outbox_t
@@ -106,6 +112,8 @@ class BlockStore:
         the WAL checkpoint threshold, at most a tenth of the filesystem). The database grows
         only into the space above it, so on a filling card old blocks are evicted while a
         checkpoint and an eviction still have room to run, not after a write failed.
+    read_only: never write (export, status while the daemon records): no migration, no
+        retention; writes raise StorageError. The schema must be current already.
     """
 
     def __init__(
@@ -117,6 +125,7 @@ class BlockStore:
         retention_check_every: int = 8,
         full_retries: int = 3,
         min_free_bytes: int | None = None,
+        read_only: bool = False,
     ) -> None:
         if max_bytes is not None and max_bytes <= 0:
             raise ValueError(f"max_bytes={max_bytes} must be positive")
@@ -137,8 +146,17 @@ class BlockStore:
         self._block_bytes = 40 * 32
         self._corrupt_seen: set[int] = set()
         self._over_budget_logged = False
+        self.read_only = read_only
         self._read(lambda conn: None)  # fail here, typed, on an unreadable file
-        migrate(engine)
+        if read_only:
+            version = self._read(current_version)
+            if version != HEAD:
+                raise (SchemaTooNewError if version > HEAD else StorageError)(
+                    f"database schema version {version}, this gyrogate reads {HEAD}"
+                    + ("" if version > HEAD else ": open it once read-write to upgrade it")
+                )
+        else:
+            migrate(engine)
         self._next_seq = self._load_next_block_seq()
         self._wal_cap_bytes = 0
         if self._path is not None:
@@ -159,7 +177,8 @@ class BlockStore:
         if self._path is not None and self.min_free_bytes:
             self._reserve_path = self._path.with_name(self._path.name + "-reserve")
             self.reserve_bytes = min(self._wal_cap_bytes + 65536, self.min_free_bytes)
-            self._ensure_reserve()
+            if not read_only:
+                self._ensure_reserve()
 
     @classmethod
     def open(
@@ -198,7 +217,7 @@ class BlockStore:
     def close(self) -> None:
         """Checkpoint the WAL into the main file (SQLite) and close every connection."""
         with self._lock:
-            if self._path is not None:
+            if self._path is not None and not self.read_only:
                 self.checkpoint("TRUNCATE")
             self.engine.dispose()
 
@@ -222,6 +241,8 @@ class BlockStore:
 
     def _write(self, fn: Callable[[Connection], T], what: str, evict_on_full: bool = True) -> T:
         """Run fn in one write transaction; on a full disk, evict and retry."""
+        if self.read_only:
+            raise StorageError(f"store opened read-only: cannot write ({what})")
         attempt = 0
         while True:
             try:
@@ -799,6 +820,8 @@ class BlockStore:
     def enforce_retention(self) -> int:
         """Evict when used_bytes exceeds budget_bytes(), down to low_water of it (less the
         WAL's share); returns the number of rows evicted."""
+        if self.read_only:
+            return 0
         with self._lock:
             self._ensure_reserve()
             size = self.size()

@@ -361,3 +361,27 @@ def test_storage_thread_and_uplink_thread_share_the_store(db):
         assert delivered == [("car-001", s) for s in range(1, 51)]  # each once, in order
         assert store.block_count() == 200 and store.outbox_count() == 0
         assert store.integrity_check() == "ok"
+
+
+def test_read_only_store_reads_beside_the_writer_and_never_writes(db, tmp_path):
+    from gyrogate.storage import StorageError, migrate
+
+    with BlockStore.open(db) as writer:
+        writer.append_block(*block_for(1))
+        writer.add_heading_record(record(1))
+        with BlockStore.open(db, read_only=True) as reader:
+            writer.append_block(*block_for(2))  # the reader sees commits made after it opened
+            assert [b.seq for b in reader.iter_blocks()] == [1, 2]
+            assert reader.outbox_count() == 1
+            with pytest.raises(StorageError, match="read-only"):
+                reader.append_block(*block_for(3))
+            with pytest.raises(StorageError, match="read-only"):
+                reader.outbox_ack([("car-001", 1)])
+            assert reader.enforce_retention() == 0
+        assert writer.append_block(*block_for(3)) == 3
+    old = tmp_path / "old.db"
+    engine = make_engine(old)
+    migrate(engine, target=1)
+    engine.dispose()
+    with pytest.raises(StorageError, match="read-write to upgrade"):
+        BlockStore.open(old, read_only=True)
