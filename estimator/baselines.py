@@ -100,7 +100,7 @@ class GyroHeadingEstimator:
 
     # --- hooks -----------------------------------------------------------------------------
 
-    def _before_sample(self, gx: float, gy: float, gz: float) -> None:
+    def _before_sample(self, t: float, gx: float, gy: float, gz: float) -> None:
         """Called with the raw gyro sample before it is corrected (static calibration)."""
 
     def _after_sample(
@@ -144,7 +144,7 @@ class GyroHeadingEstimator:
                 out_roll[i] = tilt.roll_rad * _R2D
                 out_bias[i] = bias
                 continue
-            self._before_sample(gx, gy, gz)
+            self._before_sample(t, gx, gy, gz)
             cx, cy, cz = gx - bias[0], gy - bias[1], gz - bias[2]
             first = self._t_prev is None
             dt = 0.0 if first else t - self._t_prev
@@ -248,9 +248,14 @@ class StaticSettings(GyroHeadingSettings):
     static_samples: how many samples at the start are averaged into the bias, all three axes
         (the paper: 1200, i.e. 5 s at 240 Hz, with the car at rest). While they are being
         collected the bias in use is the running mean so far. 0 disables the calibration.
+        Default 1200.
+    static_max_s: the calibration also ends this many seconds after the first sample,
+        whichever comes first, so that a slower recording (1200 samples are 30 s at 40 Hz)
+        does not average the car's first turns. Default 5.0.
     """
 
     static_samples: int = 1200
+    static_max_s: float = 5.0
 
 
 class StaticEstimator(GyroHeadingEstimator):
@@ -263,13 +268,20 @@ class StaticEstimator(GyroHeadingEstimator):
         super().__init__(context, **params)
         self._cal_sum = [0.0, 0.0, 0.0]
         self._cal_count = 0
+        self._cal_t0: float | None = None
+        self._cal_done = self.settings.static_samples <= 0
 
     @property
     def calibrating(self) -> bool:
-        return self._cal_count < self.settings.static_samples
+        return not self._cal_done
 
-    def _before_sample(self, gx: float, gy: float, gz: float) -> None:
-        if self._cal_count >= self.settings.static_samples:
+    def _before_sample(self, t: float, gx: float, gy: float, gz: float) -> None:
+        if self._cal_done:
+            return
+        if self._cal_t0 is None:
+            self._cal_t0 = t
+        if t - self._cal_t0 >= self.settings.static_max_s:
+            self._cal_done = True
             return
         s = self._cal_sum
         s[0] += gx
@@ -278,14 +290,24 @@ class StaticEstimator(GyroHeadingEstimator):
         self._cal_count += 1
         k = 1.0 / self._cal_count
         self.bias_dps[:] = [s[0] * k, s[1] * k, s[2] * k]
+        if self._cal_count >= self.settings.static_samples:
+            self._cal_done = True
 
     def get_state(self) -> dict[str, Any]:
         state = super().get_state()
-        state["calibration"] = {"sum_dps": list(self._cal_sum), "count": self._cal_count}
+        state["calibration"] = {
+            "sum_dps": list(self._cal_sum),
+            "count": self._cal_count,
+            "t0": self._cal_t0,
+            "done": self._cal_done,
+        }
         return state
 
     def set_state(self, state: Mapping[str, Any]) -> None:
         super().set_state(state)
         cal = state.get("calibration", {})
         self._cal_sum = [float(v) for v in cal.get("sum_dps", (0.0, 0.0, 0.0))]
-        self._cal_count = int(cal.get("count", self.settings.static_samples))
+        self._cal_count = int(cal.get("count", 0))
+        t0 = cal.get("t0")
+        self._cal_t0 = None if t0 is None else float(t0)
+        self._cal_done = bool(cal.get("done", True))
