@@ -8,12 +8,13 @@ vehicle) continue after a restart and after retention removed the rows that held
 
 Retention keeps StorageSize.used_bytes (live pages of the main file plus the WAL) under
 `max_bytes`, and under what the filesystem still has room for (budget_bytes): when it is
-exceeded, the oldest raw blocks are evicted down to `low_water` of the
-bound; only when no block is left are heading records that the server acknowledged, and GPS
-fixes, evicted, oldest first. Records still in the outbox (parked ones included) are never
-evicted. Each eviction is one log line (event storage.evicted). A full disk or page budget
-(StorageFullError) during a write evicts a slice of the oldest blocks and retries; the error
-reaches the caller only when nothing more can be evicted.
+exceeded, the oldest raw blocks are evicted down to `low_water` of the bound; only when no
+block is left are heading records that the server acknowledged, and GPS fixes, evicted,
+oldest first. Records still in the outbox (parked ones included) are never evicted. Each
+eviction is one log line (event storage.evicted). A full disk or page budget
+(StorageFullError) during a write releases the reserve file, checkpoints, evicts a slice of
+the oldest blocks and retries; the error reaches the caller only when nothing more can be
+evicted. storage/README.md has the figures behind these choices.
 """
 
 from __future__ import annotations
@@ -206,7 +207,7 @@ class BlockStore:
             journal_size_limit_bytes=wal_pages * 4096,
         )
         try:
-            if pg_schema is not None:
+            if pg_schema is not None and not kwargs.get("read_only"):
                 with engine.begin() as conn:
                     conn.execute(text(f"CREATE SCHEMA IF NOT EXISTS {pg_schema}"))
             return cls(engine, max_bytes=max_bytes, **kwargs)
@@ -256,6 +257,7 @@ class BlockStore:
                     raise typed from e
                 self.stats.full_events += 1
                 self.stats.last_error = f"storage full: {typed}"
+                self.stats.last_error_s = time.time()
                 log.warning("storage.full", what=what, attempt=attempt, error=str(typed))
                 if not evict_on_full or attempt >= self.full_retries:
                     raise typed from e
@@ -392,6 +394,7 @@ class BlockStore:
                 except StorageError as e:
                     # The block is committed; retention will run again at the next check.
                     self.stats.last_error = f"retention: {e}"
+                    self.stats.last_error_s = time.time()
                     log.warning("storage.retention_failed", error=str(e))
         return seq
 

@@ -106,4 +106,5 @@ class StoreStats:
     full_events: int = 0
     corrupt_blocks: int = 0
     last_error: str | None = None
+    last_error_s: float | None = None  # Unix time of last_error
     corrupt_seqs: list[int] = field(default_factory=list)
