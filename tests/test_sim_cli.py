@@ -108,3 +108,11 @@ def test_sim_scenarios_lists_the_shipped_ones_and_their_keys(capsys):
     assert {"paper10", "city30", "long60", "clean10"} <= set(names)
     assert main(["sim", "scenarios", "--keys"]) == 0
     assert "imu.gyro.noise_density_dps_rthz = 0.05 [deg/s/sqrt(Hz)]" in capsys.readouterr().out
+
+
+def test_an_unusable_output_directory_exits_2_before_simulating(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    rc = main(["sim", "drive", "--scenario", "long60", "--out", str(blocker / "sub")])
+    assert rc == 2
+    assert "--out" in capsys.readouterr().err

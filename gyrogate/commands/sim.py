@@ -58,6 +58,7 @@ def _scenarios(args: argparse.Namespace) -> int:
 def _drive(args: argparse.Namespace) -> int:
     import sys
     import time
+    from pathlib import Path
 
     from gyrogate.errors import UsageError
     from gyrogate.sim.drive import format_summary, generate_drive, summarize, write_drive
@@ -68,6 +69,10 @@ def _drive(args: argparse.Namespace) -> int:
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
     t0 = time.monotonic()
+    try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {args.out}: {exc.strerror or exc}") from None
     world = World.from_scenario(args.scenario, seed=args.seed, clean=args.clean)
     samples = int(world.duration_s * args.rate_hz)
     verbose = samples > 200_000
