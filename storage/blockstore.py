@@ -19,6 +19,7 @@ evicted. storage/README.md has the figures behind these choices.
 
 from __future__ import annotations
 
+import fcntl
 import math
 import os
 import threading
@@ -148,38 +149,62 @@ class BlockStore:
         self._corrupt_seen: set[int] = set()
         self._over_budget_logged = False
         self.read_only = read_only
-        self._read(lambda conn: None)  # fail here, typed, on an unreadable file
-        if read_only:
-            version = self._read(current_version)
-            if version != HEAD:
-                raise (SchemaTooNewError if version > HEAD else StorageError)(
-                    f"database schema version {version}, this gyrogate reads {HEAD}"
-                    + ("" if version > HEAD else ": open it once read-write to upgrade it")
-                )
-        else:
-            migrate(engine)
-        self._next_seq = self._load_next_block_seq()
-        self._wal_cap_bytes = 0
-        if self._path is not None:
-            pages, page_size = self._pragmas("wal_autocheckpoint", "page_size")
-            self._wal_cap_bytes = pages * page_size
-        if min_free_bytes is None and self._path is not None:
-            try:
-                fs = os.statvfs(self._path.parent)
-                fs_bytes = fs.f_blocks * fs.f_frsize
-            except OSError:
-                fs_bytes = 0
-            min_free_bytes = min(2 * self._wal_cap_bytes, fs_bytes // 10)
-        self.min_free_bytes = max(0, min_free_bytes or 0)
-        # A file of our own that holds back room for a checkpoint and an eviction, released
-        # when the filesystem is full (another process may have taken the last byte).
-        self._reserve_path: Path | None = None
-        self.reserve_bytes = 0
-        if self._path is not None and self.min_free_bytes:
-            self._reserve_path = self._path.with_name(self._path.name + "-reserve")
-            self.reserve_bytes = min(self._wal_cap_bytes + 65536, self.min_free_bytes)
-            if not read_only:
-                self._ensure_reserve()
+        self._lock_fd: int | None = None
+        if self._path is not None and not read_only:
+            self._take_writer_lock()
+        try:
+            self._read(lambda conn: None)  # fail here, typed, on an unreadable file
+            if read_only:
+                version = self._read(current_version)
+                if version != HEAD:
+                    raise (SchemaTooNewError if version > HEAD else StorageError)(
+                        f"database schema version {version}, this gyrogate reads {HEAD}"
+                        + ("" if version > HEAD else ": open it once read-write to upgrade it")
+                    )
+            else:
+                migrate(engine)
+            self._next_seq = self._load_next_block_seq()
+            self._wal_cap_bytes = 0
+            if self._path is not None:
+                pages, page_size = self._pragmas("wal_autocheckpoint", "page_size")
+                self._wal_cap_bytes = pages * page_size
+            if min_free_bytes is None and self._path is not None:
+                try:
+                    fs = os.statvfs(self._path.parent)
+                    fs_bytes = fs.f_blocks * fs.f_frsize
+                except OSError:
+                    fs_bytes = 0
+                min_free_bytes = min(2 * self._wal_cap_bytes, fs_bytes // 10)
+            self.min_free_bytes = max(0, min_free_bytes or 0)
+            # A file of our own that holds back room for a checkpoint and an eviction, released
+            # when the filesystem is full (another process may have taken the last byte).
+            self._reserve_path: Path | None = None
+            self.reserve_bytes = 0
+            if self._path is not None and self.min_free_bytes:
+                self._reserve_path = self._path.with_name(self._path.name + "-reserve")
+                self.reserve_bytes = min(self._wal_cap_bytes + 65536, self.min_free_bytes)
+                if not read_only:
+                    self._ensure_reserve()
+        except BaseException:
+            self._release_writer_lock()
+            raise
+
+    def _take_writer_lock(self) -> None:
+        # One writer per database: the in-memory seq counters assume it. The kernel drops
+        # the lock when the process dies, kill -9 included.
+        path = self._path.with_name(self._path.name + "-lock")
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise StorageError(f"{self._path} is already open for writing (lock {path})") from None
+        self._lock_fd = fd
+
+    def _release_writer_lock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
     @classmethod
     def open(
@@ -221,6 +246,7 @@ class BlockStore:
             if self._path is not None and not self.read_only:
                 self.checkpoint("TRUNCATE")
             self.engine.dispose()
+            self._release_writer_lock()
 
     def __enter__(self) -> BlockStore:
         return self

@@ -385,3 +385,16 @@ def test_read_only_store_reads_beside_the_writer_and_never_writes(db, tmp_path):
     engine.dispose()
     with pytest.raises(StorageError, match="read-write to upgrade"):
         BlockStore.open(old, read_only=True)
+
+
+def test_one_writer_at_a_time(db):
+    from gyrogate.storage import StorageError
+
+    with BlockStore.open(db) as store:
+        store.append_block(*block_for(1))
+        with pytest.raises(StorageError, match="already open for writing"):
+            BlockStore.open(db)
+        with BlockStore.open(db, read_only=True) as reader:
+            assert reader.next_block_seq == 2
+    with BlockStore.open(db) as store:  # released on close
+        assert store.append_block(*block_for(2)) == 2
