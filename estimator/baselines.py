@@ -9,7 +9,8 @@ Every method here runs the same chain per IMU sample, in time order:
 2. Bias-corrected body rates w - b.
 3. Tilt EKF (estimator.tilt) with the trapezoid mean of the step's two corrected rates.
 4. Tilt-compensated compass heading (estimator.compass) plus declination, when the
-   magnetometer sample is present.
+   magnetometer sample is present. A context without a declination (None) counts as 0: the
+   heading is then against magnetic north.
 5. The heading rate, integrated with the trapezoidal rule: gyro Z alone, as the paper's
    eq. (1) integrates it (default), or with `euler_rates` the ZYX Euler yaw rate
    psi' = (q sin(phi) + r cos(phi)) / cos(theta) from the EKF tilt (see GyroHeadingSettings
