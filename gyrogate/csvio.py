@@ -99,21 +99,21 @@ def read_gps_csv(path: str | Path) -> GpsSeries:
     )
 
 
-def _fmt(values: np.ndarray, fmt: str) -> list[str]:
-    return ["" if np.isnan(v) else format(v, fmt) for v in values]
-
-
 def write_columns(
     path: str | Path, columns: Mapping[str, np.ndarray], formats: Mapping[str, str]
 ) -> None:
     """Write equal-length columns with a header; NaN becomes an empty field."""
     path = Path(path)
     names = list(columns)
-    text_cols = [_fmt(np.asarray(columns[n], dtype=float), formats.get(n, ".6f")) for n in names]
+    table = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
+    row_fmt = ",".join("%" + formats.get(n, ".6f") for n in names) + "\n"
+    has_nan = bool(np.isnan(table).any())
     with path.open("w", encoding="utf-8", newline="") as fh:
         fh.write(",".join(names) + "\n")
-        for row in zip(*text_cols, strict=True):
-            fh.write(",".join(row) + "\n")
+        for start in range(0, len(table), 10_000):
+            chunk = "".join(row_fmt % tuple(row) for row in table[start : start + 10_000].tolist())
+            # A formatted number never contains "nan" except as the whole field.
+            fh.write(chunk.replace("nan", "") if has_nan else chunk)
 
 
 def write_imu_csv(path: str | Path, imu: ImuSeries) -> None:
