@@ -32,6 +32,7 @@ import numpy as np
 
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.fused_kalman import predict, scalar_update, wrap180
+from gyrogate.estimator.fused_magcal import MagCalibrator
 from gyrogate.estimator.fused_magcheck import MagMonitor, tilt_compensate
 from gyrogate.estimator.fused_params import FusedParams
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
@@ -67,6 +68,12 @@ class FusedEstimator:
         self._decl_known = self.context.declination_deg is not None
         self._decl = float(self.context.declination_deg) if self._decl_known else 0.0
         self._mag = MagMonitor(p, self.context.mag_field_gauss, self.context.mag_dip_deg)
+        self._magcal = MagCalibrator(
+            p,
+            self.context.declination_deg,
+            self.context.mag_field_gauss,
+            self.context.mag_dip_deg,
+        )
         self._started = False
         self._t0 = 0.0
         self._j_prev = 0.0
@@ -190,6 +197,7 @@ class FusedEstimator:
             "cog_rejects": self._cog_rejects,
             "still_s": self._still_s,
             "mag": self._mag.get_state(),
+            "magcal": self._magcal.get_state(),
             "counts": dict(self.counts),
             # Readable summaries (ignored by set_state).
             "heading_deg": self.heading_deg,
@@ -199,6 +207,7 @@ class FusedEstimator:
             "declination_deg": self.declination_deg,
             "gps_latency_s": float(self._xh[_H_LAT]),
             "slip_lever_m": float(self._xh[_H_LEVER]),
+            "hard_iron_gauss": self._magcal.hard_iron_gauss.tolist(),
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
@@ -230,6 +239,7 @@ class FusedEstimator:
         self._cog_rejects = int(state["cog_rejects"])
         self._still_s = float(state["still_s"])
         self._mag.set_state(state["mag"])
+        self._magcal.set_state(state["magcal"])
         self.counts.update({k: int(v) for k, v in state["counts"].items()})
 
     # ------------------------------------------------------------------ read-outs
@@ -551,14 +561,19 @@ class FusedEstimator:
 
     def _mag_update(self, mm: np.ndarray, tm: float, dt: float, gps_recent: bool) -> None:
         prm = self.params
-        hdg, norm, dip = tilt_compensate(
-            (float(mm[0]), float(mm[1]), float(mm[2])),
-            float(self._xt[_T_ROLL]),
-            float(self._xt[_T_PITCH]),
+        roll, pitch = float(self._xt[_T_ROLL]), float(self._xt[_T_PITCH])
+        psi_v, lag, d, _ = self._lookup(tm)
+        well_known = (
+            gps_recent
+            and self._t_prev - self._t_cog <= prm.gps_timeout_s
+            and self._heading_var() < prm.magcal_heading_sigma_deg**2
         )
+        if prm.magcal_enabled and well_known:
+            self._magcal.update(tm, mm, psi_v + float(self._xh[_H_MOUNT]), pitch, roll)
+        mc = self._magcal.correct(mm) if prm.magcal_enabled else mm
+        hdg, norm, dip = tilt_compensate((float(mc[0]), float(mc[1]), float(mc[2])), roll, pitch)
         if norm <= 0.0 or not self._mag.check(norm, dip, dt):
             return
-        psi_v, lag, d, _ = self._lookup(tm)
         innov = wrap180(hdg + self._decl - psi_v - self._xh[_H_MAG])
         h = np.array([1.0, lag, -d, 1.0, 0.0, 0.0, 0.0])
         hph = float(h @ self._ph @ h)
@@ -568,7 +583,7 @@ class FusedEstimator:
         if (
             gps_recent
             and self._t_prev - self._t_cog <= prm.gps_timeout_s
-            and self._ph[0, 0] < prm.mag_judge_heading_sigma_deg**2
+            and hph < prm.mag_judge_heading_sigma_deg**2
         ):
             self._mag.judge(innov, hph, dt)
         if innov * innov > prm.mag_gate_sigma**2 * (hph + var1):

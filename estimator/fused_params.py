@@ -132,15 +132,34 @@ class FusedParams:
     # Compass innovations beyond this many sigma are rejected.
     mag_gate_sigma: float = 4.0
 
+    # --- Online hard-iron calibration ----------------------------------------------------------
+    # Whether to learn the hard iron online (while GPS holds the heading).
+    magcal_enabled: bool = True
+    # At most one calibration update per this period, s.
+    magcal_period_s: float = 0.5
+    # Initial uncertainty of each hard-iron component, gauss.
+    magcal_hard_sigma0_gauss: float = 0.15
+    # Initial uncertainty of each local field component when the field is not given, gauss.
+    magcal_field_sigma0_gauss: float = 0.6
+    # Field measurement noise of one calibration update (noise, soft iron, attitude), gauss.
+    magcal_meas_sigma_gauss: float = 0.01
+    # Random walk of the calibration states, gauss/rts.
+    magcal_rw_gauss_rts: float = 2e-5
+    # Chi-square (3 dof) above which a field sample is not used for calibration.
+    magcal_gate_chi2: float = 30.0
+    # The calibration learns only while the heading is known better than this, deg.
+    magcal_heading_sigma_deg: float = 1.5
+
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> FusedParams:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown fused parameter(s): {', '.join(unknown)}")
-        return cls(
-            **{k: float(v) if k != "cog_reject_reset" else int(v) for k, v in values.items()}
-        )
+        # Annotations are strings here (postponed evaluation).
+        conv = {"int": int, "bool": bool, "float": float}
+        types = {f.name: str(f.type) for f in fields(cls)}
+        return cls(**{k: conv[types[k]](v) for k, v in values.items()})
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
