@@ -10,13 +10,39 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import types
 from collections.abc import Sequence
 
 from gyrogate import __version__
 from gyrogate.errors import UsageError
 
 # Order is the order `gyrogate --help` lists them in.
-COMMAND_MODULES = ["demo", "sim", "importer", "replay", "report", "bench"]
+COMMAND_MODULES = [
+    "demo",
+    "run",
+    "status",
+    "sim",
+    "importer",
+    "replay",
+    "export",
+    "report",
+    "calibrate",
+    "check",
+    "config_cmd",
+    "fleet",
+    "install",
+    "bench",
+]
+
+
+def import_optional(module_name: str) -> types.ModuleType | None:
+    """The module, or None when that module itself does not exist (a part not installed)."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        return None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        importlib.import_module(f"gyrogate.commands.{name}").register(sub)
+        module = import_optional(f"gyrogate.commands.{name}")
+        if module is not None:
+            module.register(sub)
     return parser
 
 

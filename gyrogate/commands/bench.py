@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 DEFAULT_DRIVES = "clean,exact,paper10,city30,long60,town"
+OTHER_BENCHES = ["realtime", "uplink", "ingest", "storage"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +47,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="feed the simulated magnetometer with the car's iron left in (default: calibrated)",
     )
     heading.set_defaults(func=_heading)
+    # Other benchmarks live in gyrogate/commands/bench_<name>.py, each with register(benches).
+    from gyrogate.cli import import_optional
+
+    for name in OTHER_BENCHES:
+        module = import_optional(f"gyrogate.commands.bench_{name}")
+        if module is not None:
+            module.register(benches)
 
 
 def _split(text: str | None, known: list[str], what: str) -> list[str]:
