@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from gyrogate.settings import section, setting
+from gyrogate.uplink.settings import UplinkSettings
 
 
 @dataclass(frozen=True)
@@ -97,3 +98,4 @@ class GatewaySettings:
     estimator: EstimatorSettings = section(EstimatorSettings)
     storage: StorageSettings = section(StorageSettings)
     log: LogSettings = section(LogSettings)
+    uplink: UplinkSettings = section(UplinkSettings)
