@@ -214,25 +214,15 @@ def synthetic_clean_drive() -> Drive:
 
 
 def fit_horizontal_mag(mag_gauss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Hard iron (3,) and soft iron (3, 3) from a drive in circles on level ground: an ellipse
-    fitted to (mx, my), mapped onto a circle of the same mean radius; z is left as measured
-    (flat circles cannot observe its offset)."""
-    m = mag_gauss[np.isfinite(mag_gauss).all(axis=1)]
-    x, y = m[:, 0], m[:, 1]
-    design = np.column_stack([x * x, x * y, y * y, x, y])
-    a, b, c, d, e = np.linalg.lstsq(design, np.ones(len(x)), rcond=None)[0]
-    q = np.array([[a, b / 2], [b / 2, c]])
-    centre = np.linalg.solve(2 * q, -np.array([d, e]))
-    w, v = np.linalg.eigh(q)
-    if (w <= 0).any():
-        raise UsageError("magnetometer circle fit is not an ellipse")
-    s2 = v @ np.diag(np.sqrt(w)) @ v.T
-    r = np.hypot(*(s2 @ (np.column_stack([x, y]) - centre).T))
-    s2 = s2 / np.mean(r) * np.mean(np.hypot(x - centre[0], y - centre[1]))
-    hard = np.array([centre[0], centre[1], 0.0])
-    soft = np.eye(3)
-    soft[:2, :2] = s2
-    return hard, soft
+    """Hard iron (3,) and soft iron (3, 3) from a drive in circles on level ground (the
+    horizontal fit of `gyrogate calibrate mag`)."""
+    from gyrogate.estimator.magcal import CalibrationRefused, fit_horizontal
+
+    try:
+        cal = fit_horizontal(mag_gauss)
+    except CalibrationRefused as exc:
+        raise UsageError(f"magnetometer circle fit: {exc}") from None
+    return np.asarray(cal.hard_iron_gauss), np.asarray(cal.soft_iron)
 
 
 def town_drive(data_dir: Path | None = None, period_s: float = 120.0, masked_s: float = 60.0):
