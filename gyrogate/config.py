@@ -75,6 +75,9 @@ class EstimatorSettings:
         min=-180.0,
         max=180.0,
     )
+    mag_cal_file: str | None = setting(
+        None, doc="hard/soft-iron calibration JSON from `gyrogate calibrate mag`; unset: none"
+    )
 
 
 @dataclass(frozen=True)
