@@ -49,6 +49,7 @@ class AcquisitionStats:
     blocks: int = 0
     lateness: LatenessStats = field(default_factory=LatenessStats)
     realtime: bool = False
+    ready_timeouts: int = 0  # data-ready mode: no DIO1 edge within two periods
 
 
 class AcquisitionThread:
@@ -68,6 +69,8 @@ class AcquisitionThread:
         realtime_priority: int | None = 20,
         monotonic: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        time_origin: tuple[float, float] | None = None,
+        wait_for_sample: Callable[[float], bool] | None = None,
     ) -> None:
         self.rate_hz = rate_hz
         self.block_frames = block_frames
@@ -79,8 +82,15 @@ class AcquisitionThread:
         self._sleep = sleep
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._mono0 = monotonic()
-        self._unix0 = time.time()
+        # (t on the read's clock, UTC Unix s) of one instant: the timestamps' mapping to UTC.
+        # By default the pacing clock now and the wall clock now; a simulated device whose
+        # clock is not the pacing clock passes its own pair.
+        if time_origin is None:
+            time_origin = (monotonic(), time.time())
+        self._mono0, self._unix0 = time_origin
+        # Data-ready mode: wait_for_sample(timeout_s) blocks until the sensor's DIO1 edge
+        # (True) or the timeout (False) instead of sleeping to the next deadline.
+        self._wait_for_sample = wait_for_sample
 
     def start(self) -> None:
         # A thread waking at its deadline waits for the GIL up to the switch interval
@@ -124,12 +134,19 @@ class AcquisitionThread:
         row = 0
         missed_in_block = 0
         index = 0
+        period_s = 1.0 / self.rate_hz
+        ready = self._wait_for_sample
         while not self._stop.is_set():
-            tick = ticker.wait()
-            if tick.missed:
-                st.missed += tick.missed
-                missed_in_block += tick.missed
-            st.lateness.add(tick.lateness_s)
+            if ready is None:
+                tick = ticker.wait()
+                if tick.missed:
+                    st.missed += tick.missed
+                    missed_in_block += tick.missed
+                st.lateness.add(tick.lateness_s)
+            elif not ready(2.0 * period_s):
+                # The sensor paces the loop (DIO1 at its sample rate); a missing edge is
+                # counted and the read goes ahead, so a dead line degrades to polling.
+                st.ready_timeouts += 1
             t_mono[row] = self._read(words, row)
             st.polls += 1
             if not words[row, _GYRO_X_WORD] & r.FLAG_ND:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.settings import section, setting
 from gyrogate.uplink.settings import UplinkSettings
 
@@ -101,4 +102,5 @@ class GatewaySettings:
     estimator: EstimatorSettings = section(EstimatorSettings)
     storage: StorageSettings = section(StorageSettings)
     log: LogSettings = section(LogSettings)
+    daemon: DaemonSettings = section(DaemonSettings)
     uplink: UplinkSettings = section(UplinkSettings)
