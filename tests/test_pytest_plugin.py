@@ -48,3 +48,15 @@ def test_fixtures_work_from_another_projects_test_file(pytester: pytest.Pytester
 def test_markers_are_registered(pytester: pytest.Pytester):
     result = pytester.runpytest_subprocess("--markers")
     result.stdout.fnmatch_lines(["*gyrogate_adis16405*", "*gyrogate_gps*"])
+
+
+def test_the_readme_example_runs(pytester: pytest.Pytester):
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Simulated devices for your CI", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    assert len(code.strip().splitlines()) <= 12
+    pytester.makepyfile(test_readme=code)
+    result = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    result.assert_outcomes(passed=1)
