@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from gyrogate.daemon.settings import DaemonSettings
+from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.settings import section, setting
 from gyrogate.uplink.settings import UplinkSettings
 
@@ -46,13 +47,7 @@ class ImuSettings:
     def __post_init__(self) -> None:
         if self.filter_taps & (self.filter_taps - 1):
             raise ValueError(f"filter_taps={self.filter_taps} is not a power of two")
-        axes = sorted(m[-1:] for m in self.mounting)
-        if (
-            len(self.mounting) != 3
-            or axes != ["x", "y", "z"]
-            or any(len(m) != 2 or m[0] not in "+-" for m in self.mounting)
-        ):
-            raise ValueError(f"mounting={self.mounting} is not a signed permutation of x, y, z")
+        Mounting.parse(self.mounting)  # ValueError says what is wrong
 
 
 @dataclass(frozen=True)

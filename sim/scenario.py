@@ -16,6 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
+from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.errors import UsageError
 from gyrogate.settings import load_settings_file, section, setting
 from gyrogate.sim.source import SOFIA_FIELD_NED_GAUSS
@@ -282,13 +283,7 @@ class ImuSettings:
     )
 
     def __post_init__(self) -> None:
-        axes = sorted(m[-1:] for m in self.mounting)
-        if (
-            len(self.mounting) != 3
-            or axes != ["x", "y", "z"]
-            or any(len(m) != 2 or m[0] not in "+-" for m in self.mounting)
-        ):
-            raise ValueError(f"mounting={self.mounting} is not a signed permutation of x, y, z")
+        Mounting.parse(self.mounting)  # ValueError says what is wrong
 
 
 @dataclass(frozen=True)

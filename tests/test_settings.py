@@ -29,7 +29,7 @@ def test_values_are_converted_to_the_declared_types():
         ({"gps": {"baud": True}}, "gps.baud: expected an integer"),
         ({"estimator": {"method": "magic"}}, "estimator.method: expected one of"),
         ({"imu": {"filter_taps": 3}}, "imu: filter_taps=3 is not a power of two"),
-        ({"imu": {"mounting": ["+x", "+x", "+z"]}}, "not a signed permutation"),
+        ({"imu": {"mounting": ["+x", "+x", "+z"]}}, "must use each of x, y, z exactly once"),
         ({"imu": 5}, "imu: expected a table"),
     ],
 )
