@@ -286,3 +286,91 @@ SOCKET_ERRORS = {
     111: "connection refused",
     113: "no route to host",
 }
+
+
+# --- further builders and parsers used by the engine, the supervisor and the sockets ------
+
+# Command timeouts from REFERENCE.md, by command prefix (longest prefix wins); the engine
+# takes overrides from settings.
+DEFAULT_TIMEOUTS_S = {
+    "AT": 5.0,
+    "AT+CGATT=1": 180.0,
+    "AT+UPSDA": 150.0,
+    "AT+USOCO": 30.0,
+    "AT+UDNSRN": 70.0,
+    "AT+CFUN": 180.0,
+    "AT+COPS": 180.0,
+}
+
+
+def timeout_for(command: str, table: dict[str, float] = DEFAULT_TIMEOUTS_S) -> float:
+    """The timeout (s) of `command`: the entry of the longest matching prefix."""
+    best, best_len = table.get("AT", 5.0), 0
+    upper = command.upper()
+    for prefix, value in table.items():
+        if upper.startswith(prefix.upper()) and len(prefix) > best_len:
+            best, best_len = value, len(prefix)
+    return best
+
+
+def cmd_pdp_auth(auth: int, profile: int = 0) -> str:
+    """Authentication of the PDP profile: 0 none, 1 PAP, 2 CHAP, 3 automatic."""
+    if auth not in (0, 1, 2, 3):
+        raise UnsafeParameter(f"auth {auth!r} is not in 0..3")
+    return f"AT+UPSD={profile},6,{auth}"
+
+
+def cmd_pdp_dynamic_ip(profile: int = 0) -> str:
+    return f'AT+UPSD={profile},7,"0.0.0.0"'
+
+
+def cmd_pdp_activate(profile: int = 0) -> str:
+    return f"AT+UPSDA={profile},3"
+
+
+def cmd_pdp_deactivate(profile: int = 0) -> str:
+    return f"AT+UPSDA={profile},4"
+
+
+def cmd_pdp_query(param: int, profile: int = 0) -> str:
+    """AT+UPSND: 0 the IP address, 8 whether the profile is active."""
+    if param not in (0, 1, 8):
+        raise UnsafeParameter(f"UPSND parameter {param!r} is not 0, 1 or 8")
+    return f"AT+UPSND={profile},{param}"
+
+
+def cmd_socket_keepalive(socket_id: int, idle_ms: int) -> str:
+    """TCP keep-alive of a socket: AT+USOSO=<s>,6,2,<ms> (level IPPROTO_TCP, TCP_KEEPIDLE)."""
+    if not 1000 <= idle_ms <= 7_200_000:
+        raise UnsafeParameter(f"keep-alive {idle_ms} ms is not in 1000..7200000")
+    return f"AT+USOSO={check_socket(socket_id)},6,2,{idle_ms}"
+
+
+def cmd_socket_keepalive_enable(socket_id: int) -> str:
+    """SO_KEEPALIVE on: AT+USOSO=<s>,65535,8,1."""
+    return f"AT+USOSO={check_socket(socket_id)},65535,8,1"
+
+
+def parse_usocr(text: str) -> int:
+    return check_socket(parse_int_response(text, "+USOCR:"))
+
+
+def parse_usowr(text: str) -> tuple[int, int]:
+    """(socket, bytes accepted) from +USOWR: <s>,<len>."""
+    socket_id, length = (int(v) for v in _fields(text, "+USOWR:")[:2])
+    return socket_id, length
+
+
+def parse_usoer(text: str) -> int:
+    return parse_int_response(text, "+USOER:")
+
+
+def parse_urc_socket(text: str) -> tuple[int, int | None]:
+    """(socket, length or None) of +UUSORD: <s>,<len> or +UUSOCL: <s>."""
+    prefix = text.split(":", 1)[0] + ":"
+    f = _fields(text, prefix)
+    return int(f[0]), (int(f[1]) if len(f) > 1 and f[1] else None)
+
+
+def socket_error_text(errno: int) -> str:
+    return SOCKET_ERRORS.get(errno, f"socket error {errno}")
