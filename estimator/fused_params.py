@@ -116,15 +116,15 @@ class FusedParams:
     mag_sigma_max_deg: float = 30.0
     # Correlation time of compass errors, s: one update's noise is inflated so that the filter
     # does not average correlated errors as if they were independent.
-    mag_corr_time_s: float = 5.0
+    mag_corr_time_s: float = 30.0
     # Time constant of the online judgement of the compass error (innovation statistics), s.
     mag_judge_time_s: float = 60.0
     # The compass is judged only while the heading is known better than this, deg.
     mag_judge_heading_sigma_deg: float = 2.0
     # Field-norm tolerance against the expected (or learned) field, fraction.
-    mag_norm_tol: float = 0.06
+    mag_norm_tol: float = 0.03
     # Dip-angle tolerance against the expected (or learned) dip, deg.
-    mag_dip_tol_deg: float = 4.0
+    mag_dip_tol_deg: float = 2.5
     # Time constant of the learned field reference (norm, dip) when none is given, s.
     mag_ref_time_s: float = 120.0
     # Learning time before the learned reference is used to reject, s.
