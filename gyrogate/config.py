@@ -11,6 +11,7 @@ from typing import Literal
 
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.mounting import Mounting
+from gyrogate.fleet.settings import FleetSettings
 from gyrogate.settings import section, setting
 from gyrogate.uplink.settings import UplinkSettings
 
@@ -99,3 +100,4 @@ class GatewaySettings:
     log: LogSettings = section(LogSettings)
     daemon: DaemonSettings = section(DaemonSettings)
     uplink: UplinkSettings = section(UplinkSettings)
+    fleet: FleetSettings = section(FleetSettings)

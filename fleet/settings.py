@@ -1,0 +1,64 @@
+"""Settings of the fleet server (`[fleet]` in a configuration file, or command-line flags)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gyrogate.settings import setting
+
+
+@dataclass(frozen=True)
+class FleetSettings:
+    db_url: str = setting(
+        "fleet.db",
+        doc="database: postgresql+psycopg://user@host/db, or a SQLite file path (embedded)",
+    )
+    pg_schema: str = setting("", doc="PostgreSQL schema to use; empty: the server's default")
+    mqtt: str = setting(
+        "127.0.0.1:1883", doc="broker HOST:PORT (any node of a cluster); empty: no MQTT ingest"
+    )
+    mqtt_username: str = setting("", doc="broker user; empty: anonymous")
+    mqtt_password: str = setting("", doc="broker password")
+    mqtt_ca_file: str = setting("", doc="CA file: connect with TLS when set")
+    group: str = setting("gyrogate-fleet", doc="shared-subscription group of the workers")
+    topic_prefix: str = setting("gyrogate/v1", doc="topics: <prefix>/<vehicle>/heading")
+    client_id: str = setting(
+        "",
+        doc="MQTT client id prefix; empty: gyrogate-<group>-<hostname>. Worker i adds -i. "
+        "Must be stable across restarts: the broker keeps a dead worker's unacknowledged "
+        "messages in its session and hands them back when it reconnects",
+    )
+    session_expiry_s: int = setting(
+        86400, unit="s", doc="MQTT v5 session expiry of a worker (0: no persistent session)"
+    )
+    keepalive_s: int = setting(30, unit="s", doc="MQTT keep-alive", min=5, max=65535)
+    receive_maximum: int = setting(
+        2000, doc="unacknowledged messages the broker may have in flight to a worker", min=1
+    )
+    batch_max_records: int = setting(
+        2000, doc="records written in one transaction at most", min=1, max=100_000
+    )
+    batch_max_wait_s: float = setting(
+        0.05, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
+    )
+    http: str = setting("127.0.0.1:8080", doc="HTTP HOST:PORT (ingest, query API, live page)")
+    workers: int = setting(1, doc="MQTT ingest worker processes on this machine", min=0)
+    retention_days: float = setting(
+        90.0, unit="days", doc="records older than this are deleted (0: kept)", min=0.0
+    )
+    retention_interval_s: float = setting(
+        3600.0, unit="s", doc="time between retention passes", min=1.0
+    )
+    max_payload_bytes: int = setting(
+        256 * 1024, unit="bytes", doc="largest accepted batch", min=1024
+    )
+    max_records: int = setting(1000, doc="most records in one batch", min=1)
+    max_future_s: float = setting(
+        600.0, unit="s", doc="how far a record's time may lie ahead of the server clock"
+    )
+    reject_log_interval_s: float = setting(
+        60.0, unit="s", doc="one log line per reject reason and vehicle per interval"
+    )
+    live_poll_s: float = setting(
+        0.5, unit="s", doc="how often the live stream looks for new states", min=0.05
+    )
