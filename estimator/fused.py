@@ -112,7 +112,16 @@ class FusedEstimator:
         self._t_cog = -math.inf
         self._cog_rejects = 0
         self._still_s = 0.0
-        self.counts = {"cog_used": 0, "cog_rejected": 0, "gps_stale": 0, "zupt": 0, "no_fix": 0}
+        self.counts = {
+            "cog_used": 0,
+            "cog_rejected": 0,
+            "gps_stale": 0,
+            "zupt": 0,
+            "no_fix": 0,
+            "gaps": 0,
+        }
+        self._gap = False
+        self._mag_ok = False
         self._eye_h = np.eye(_NH)
         self._coef = (0.0, 1.0, 1.0, 0.0)
         self._eye4 = np.eye(4)
@@ -196,6 +205,8 @@ class FusedEstimator:
             "t_cog": self._t_cog if math.isfinite(self._t_cog) else None,
             "cog_rejects": self._cog_rejects,
             "still_s": self._still_s,
+            "gap": self._gap,
+            "mag_ok": self._mag_ok,
             "mag": self._mag.get_state(),
             "magcal": self._magcal.get_state(),
             "counts": dict(self.counts),
@@ -238,6 +249,8 @@ class FusedEstimator:
         self._t_cog = -math.inf if state["t_cog"] is None else float(state["t_cog"])
         self._cog_rejects = int(state["cog_rejects"])
         self._still_s = float(state["still_s"])
+        self._gap = bool(state["gap"])
+        self._mag_ok = bool(state["mag_ok"])
         self._mag.set_state(state["mag"])
         self._magcal.set_state(state["magcal"])
         self.counts.update({k: int(v) for k, v in state["counts"].items()})
@@ -260,6 +273,16 @@ class FusedEstimator:
     def declination_deg(self) -> float:
         """The declination in use: given, or learned as the compass-versus-course offset."""
         return self._decl if self._decl_known else float(-self._xh[_H_MAG])
+
+    @property
+    def mag_ok(self) -> bool:
+        """The compass passed the disturbance check and the gate at the last filter update."""
+        return self._mag_ok
+
+    @property
+    def gps_ok(self) -> bool:
+        """A GPS course was used within the GPS timeout."""
+        return self._t_prev - self._t_cog <= self.params.gps_timeout_s
 
     @property
     def mag_sigma_deg(self) -> float:
@@ -326,6 +349,12 @@ class FusedEstimator:
         tt[1:] = t
         half_dt = tt[1:] - tt[:-1]
         np.maximum(half_dt, 0.0, out=half_dt)
+        gap = half_dt > self.params.max_gap_s
+        if gap.any():
+            # Nothing is known about the rotation over a gap in the samples: integrate nothing
+            # and let the next filter update open the uncertainty instead.
+            half_dt[gap] = 0.0
+            self._gap = True
         half_dt *= 0.5
         cum = np.empty((n + 1, 4))
         cum[0] = (xt[_T_ROLL], xt[_T_PITCH], xh[_H_PSI], self._yaw_int)
@@ -382,6 +411,12 @@ class FusedEstimator:
         turned = self._yaw_int - self._yaw_int_step
         if dt > 0.0:
             self._predict(dt, turned)
+        if self._gap:
+            self._gap = False
+            self._ph[_H_PSI, _H_PSI] += prm.gap_heading_sigma_deg**2
+            self._pt[_T_ROLL, _T_ROLL] += prm.tilt_sigma0_deg**2
+            self._pt[_T_PITCH, _T_PITCH] += prm.tilt_sigma0_deg**2
+            self.counts["gaps"] += 1
 
         buf = self._buffer()
         self._buf = []
@@ -438,7 +473,8 @@ class FusedEstimator:
 
         if am is not None and gm is not None:
             self._tilt_update(am, gm, still, gps_recent)
-        if nm > 0:
+        self._mag_ok = False
+        if nm > 0 and mm is not None:
             self._mag_update(mm, tm, dt, gps_recent)
 
         xh = self._xh
@@ -592,3 +628,4 @@ class FusedEstimator:
         inflate = max(1.0, prm.mag_corr_time_s / max(dt, 1e-3))
         scalar_update(self._xh, self._ph, h, innov, var1 * inflate, math.inf)
         self._mag.accepted += 1
+        self._mag_ok = True

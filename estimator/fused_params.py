@@ -18,6 +18,10 @@ class FusedParams:
     update_period_s: float = 0.1
     # How far back the per-sample heading history reaches (for delayed GPS / compass), seconds.
     history_s: float = 3.0
+    # A gap between samples longer than this is not integrated (a restart, a lost link), s.
+    max_gap_s: float = 1.0
+    # Heading uncertainty added for such a gap (the car may have turned meanwhile), deg.
+    gap_heading_sigma_deg: float = 20.0
 
     # --- Gyro ----------------------------------------------------------------------------------
     # Angle random walk of the gyro, deg/rts.
