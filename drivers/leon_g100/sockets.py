@@ -224,6 +224,9 @@ class ModemSockets:
         sock.error = sock.error or "closed by the network"
         if self._sockets.get(sock.id) is sock:
             del self._sockets[sock.id]
+            # The modem keeps the socket allocated until the host closes it.
+            with contextlib.suppress(AtError):
+                await self.engine.command(at.cmd_socket_close(sock.id))
         sock._wake()
 
     async def _drain(self, sock: ModemSocket) -> None:
