@@ -42,6 +42,7 @@ def make_drive(
     mag_loss: tuple[float, float] | None = None,
     gps_loss: tuple[float, float] | None = None,
     gyro_noise_dps: float = 0.1,
+    hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0),
     seed: int = 1,
 ) -> Drive:
     rng = np.random.default_rng(seed)
@@ -77,7 +78,7 @@ def make_drive(
             np.full(n, FIELD_V_G),
         ]
     )
-    mag += rng.normal(0.0, 0.002, (n, 3))
+    mag += rng.normal(0.0, 0.002, (n, 3)) + np.array(hard_iron_gauss)
     if mag_loss is not None:
         lost = (rel >= mag_loss[0]) & (rel < mag_loss[1])
         mag[lost] = np.nan
@@ -264,3 +265,36 @@ def test_empty_block_and_unknown_parameter() -> None:
     assert len(out) == 0
     with pytest.raises(ValueError):
         FusedEstimator(EstimatorContext(), no_such_parameter=1.0)
+
+
+def test_hard_iron_learned_online_and_compass_used() -> None:
+    # 0.06 gauss of hard iron against a 0.22 gauss horizontal field: the raw compass errs by up
+    # to ~20 deg with heading. Learned while GPS holds the heading, it then carries a GPS outage.
+    hard = (0.06, -0.04, 0.03)
+    drive = make_drive(duration_s=400.0, hard_iron_gauss=hard, gps_loss=(300.0, 400.0))
+    context = EstimatorContext(
+        declination_deg=0.0, mag_field_gauss=math.hypot(FIELD_H_G, FIELD_V_G), mag_dip_deg=DIP_DEG
+    )
+    est, out = run(drive, context)
+    learned = est.get_state()["hard_iron_gauss"]
+    np.testing.assert_allclose(learned[:2], hard[:2], atol=0.005)
+    assert learned[2] == pytest.approx(hard[2], abs=0.01)
+    assert est.get_state()["mag"]["accepted"] > 1000
+    rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
+
+
+def test_gap_in_samples_opens_uncertainty_without_a_jump() -> None:
+    drive = make_drive(duration_s=30.0)
+    rel = drive.imu.t_s - drive.imu.t_s[0]
+    imu = drive.imu
+    # The box is off for 5 s while the car stands (0-10 s); a trapezoid over the gap would
+    # integrate 5 s of bias at once.
+    keep = (rel < 3.0) | (rel >= 8.0)
+    cut = ImuSeries(imu.t_s[keep], imu.gyro_dps[keep], imu.accel_g[keep], imu.mag_gauss[keep])
+    est = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    out = run_method(est, cut, drive.gps)
+    assert est.counts["gaps"] == 1
+    i = int(np.searchsorted(cut.t_s - cut.t_s[0], 3.0))
+    assert out.heading_sigma_deg[i + 15] > 1.5 * out.heading_sigma_deg[i - 1]
+    assert abs(err_deg(out.heading_deg[i + 15], out.heading_deg[i - 1])) < 0.5
