@@ -45,6 +45,7 @@ class RawBlock:
 class AcquisitionStats:
     polls: int = 0
     missed: int = 0  # deadlines skipped because the thread woke a whole period late
+    late: int = 0  # polls that woke more than half a period after their deadline
     repeated: int = 0  # polls whose burst had ND clear: no new sensor sample since the last
     blocks: int = 0
     lateness: LatenessStats = field(default_factory=LatenessStats)
@@ -135,6 +136,7 @@ class AcquisitionThread:
         missed_in_block = 0
         index = 0
         period_s = 1.0 / self.rate_hz
+        half_period_s = 0.5 * period_s
         ready = self._wait_for_sample
         while not self._stop.is_set():
             if ready is None:
@@ -143,6 +145,8 @@ class AcquisitionThread:
                     st.missed += tick.missed
                     missed_in_block += tick.missed
                 st.lateness.add(tick.lateness_s)
+                if tick.lateness_s > half_period_s:
+                    st.late += 1
             elif not ready(2.0 * period_s):
                 # The sensor paces the loop (DIO1 at its sample rate); a missing edge is
                 # counted and the read goes ahead, so a dead line degrades to polling.

@@ -1,0 +1,762 @@
+"""The gateway service: devices -> acquisition thread -> event loop -> storage + estimator.
+
+`GatewayService` is an async context manager. Entering it opens the store, the devices,
+probes and configures the sensor (retrying with backoff: a missing sensor delays READY, it
+never ends the daemon), restores the estimator's state, starts the acquisition thread and a
+TaskGroup of named tasks:
+
+- blocks: takes each 40-frame block from the acquisition thread, checks sensor health, queues
+  it for the storage thread (one transaction per block) and runs the pipeline (estimator,
+  heading records);
+- records: writes the heading records (each enqueued in the outbox, for the uplink);
+- gps: reads fixes (GpsReceiver.fixes on the event loop), stores them, feeds the pipeline;
+  reports a silent GPS and reopens a failed port with backoff;
+- reprobe: while the sensor is lost, re-probes it with capped exponential backoff;
+- status: publishes status.json and systemd's STATUS= line;
+- state: saves the estimator's learned state;
+- watchdog: WATCHDOG=1 while samples flow (the acquisition polls and blocks are consumed);
+- deadline: ends the run after duration_s of sensor time, when asked.
+
+All SQLite work happens in one storage thread (a single-worker executor), off the event loop
+and off the acquisition thread. Every wait has a timeout. Leaving the context (request_stop:
+SIGTERM, SIGINT, the duration) stops the acquisition (the partial block is handed on),
+drains the blocks, estimates the last one, waits for the storage thread, saves the
+estimator's state and closes everything, within a few seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import json
+import math
+import os
+import signal
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gyrogate.config import GatewaySettings
+from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
+from gyrogate.daemon.devices import Devices
+from gyrogate.daemon.health import Backoff, GpsHealth, SensorHealth, check_block
+from gyrogate.daemon.pipeline import Pipeline
+from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
+from gyrogate.daemon.status import status_line, write_atomic, write_status
+from gyrogate.estimator.api import make_estimator
+from gyrogate.log import configure_logging, get_logger
+from gyrogate.records import GpsFix, HeadingRecord
+from gyrogate.storage import BlockStore, ImuConfig, StorageError
+from gyrogate.storage.recording import database_path
+
+log = get_logger("gyrogate.daemon")
+
+STATE_NAME = "estimator-state.json"
+STATE_VERSION = 1
+MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck storage thread
+_STOP_STEP_TIMEOUT_S = 2.0
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
+class GatewayService:
+    """settings: GatewaySettings. open_devices: returns the Devices to run on (car or sim).
+    data_dir: database and estimator state. run_dir: where status.json goes.
+    config_path: reread on SIGHUP (None: nothing to reload). duration_s: stop after this
+    much sensor time (None: run until stopped). store_options: extra BlockStore.open keyword
+    arguments (e.g. max_page_count). notifier: systemd notify (default: $NOTIFY_SOCKET)."""
+
+    def __init__(
+        self,
+        settings: GatewaySettings,
+        open_devices: Callable[[], Devices],
+        *,
+        data_dir: str | os.PathLike,
+        run_dir: str | os.PathLike,
+        config_path: str | os.PathLike | None = None,
+        duration_s: float | None = None,
+        store_options: dict[str, Any] | None = None,
+        notifier: Notifier | None = None,
+        mode: str = "car",
+    ) -> None:
+        self.settings = settings
+        self._open_devices = open_devices
+        self.data_dir = Path(data_dir)
+        self.run_dir = Path(run_dir)
+        self.config_path = Path(config_path) if config_path else None
+        self.duration_s = duration_s
+        self.store_options = dict(store_options or {})
+        self.notifier = notifier or Notifier()
+        self.mode = mode
+        self.sensor = SensorHealth()
+        self.gps = GpsHealth()
+        self.errors: deque[dict[str, Any]] = deque(maxlen=20)
+        self.store: BlockStore | None = None
+        self.devices: Devices | None = None
+        self.pipeline: Pipeline | None = None
+        self.acq: AcquisitionThread | None = None
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="storage")
+        self._stop = asyncio.Event()
+        self._blocks: asyncio.Queue[RawBlock | None] = asyncio.Queue()
+        self._records: asyncio.Queue[HeadingRecord | None] = asyncio.Queue()
+        self._tg: asyncio.TaskGroup | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._reprobe_task: asyncio.Task | None = None
+        self._gps_task: asyncio.Task | None = None
+        self._storage_backlog = 0
+        self._storage_dropped = 0
+        self._last_seq: int | None = None
+        self._records_written = 0
+        self._last_block_mono = time.monotonic()
+        self._blocks_seen = 0
+        self._started_unix = time.time()
+        self._started_mono = time.monotonic()
+        self._sensor_t0 = math.nan
+        self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
+        self._last_diag_mono = -math.inf
+        self._ready = False
+        self._outbox = 0
+        self._storage_size: dict[str, Any] = {}
+        self._gps_receiver = None
+        self.exit_code = 0
+
+    # -- life cycle -------------------------------------------------------------------
+
+    async def __aenter__(self) -> GatewayService:
+        self._loop = asyncio.get_running_loop()
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            await self._start()
+        except BaseException:
+            await self._close_resources()
+            raise
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        tasks = {
+            "blocks": self._blocks_task(),
+            "records": self._records_task(),
+            "status": self._status_task(),
+            "state": self._state_task(),
+            "watchdog": self._watchdog_task(),
+        }
+        if self.duration_s is not None:
+            tasks["deadline"] = self._deadline_task()
+        for name, coro in tasks.items():
+            self._tg.create_task(coro, name=name)
+        self._gps_task = self._tg.create_task(self._gps_loop(), name="gps")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.request_stop()
+        try:
+            await self._stop_acquisition()
+            assert self._tg is not None
+            await self._tg.__aexit__(None, None, None)
+        finally:
+            await self._finish()
+
+    def request_stop(self) -> None:
+        """Ask the service to stop (signal handlers, the duration, tests)."""
+        self._stop.set()
+
+    async def wait_stopped(self) -> None:
+        await self._stop.wait()
+
+    def install_signal_handlers(self) -> None:
+        loop = asyncio.get_running_loop()
+        loop.add_signal_handler(signal.SIGTERM, self.request_stop)
+        loop.add_signal_handler(signal.SIGINT, self.request_stop)
+        loop.add_signal_handler(signal.SIGHUP, self.reload)
+
+    async def _in_storage(self, fn: Callable, *args: Any, timeout_s: float = 10.0) -> Any:
+        assert self._loop is not None
+        return await asyncio.wait_for(self._loop.run_in_executor(self._pool, fn, *args), timeout_s)
+
+    async def _start(self) -> None:
+        s = self.settings
+        opts = {"max_bytes": s.storage.max_bytes, **self.store_options}
+        self.store = await self._in_storage(
+            lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
+        )
+        self._last_seq = self.store.next_block_seq - 1
+        self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
+        dev = self.devices
+        log.info("daemon.devices", devices=dev.description, data_dir=str(self.data_dir))
+        await self._probe_until_ok()
+        if self._stop.is_set():
+            return
+        imu = dev.imu
+        cfg = ImuConfig(
+            s.imu.rate_hz,
+            imu.config.sample_rate_hz,
+            imu.config.gyro_range_dps,
+            imu.config.filter_taps,
+            tuple(imu.mounting.axes()),
+        )
+        await self._in_storage(self.store.set_config, cfg)
+        method = s.estimator.method
+        est = make_estimator(method, dev.context)
+        self._restore_state(est, method)
+        self.pipeline = Pipeline(
+            est,
+            gyro_range_dps=imu.config.gyro_range_dps,
+            mounting=imu.mounting,
+            vehicle=s.vehicle.id,
+            method=method,
+            heading_interval_s=s.daemon.heading_interval_s,
+            gps_hold_s=s.daemon.gps_hold_s,
+        )
+        loop = self._loop
+        assert loop is not None
+
+        def hand_on(block: RawBlock) -> None:
+            # Called in the acquisition thread: only hand the block to the loop.
+            with contextlib.suppress(RuntimeError):  # the loop is already closed
+                loop.call_soon_threadsafe(self._blocks.put_nowait, block)
+
+        prio = s.daemon.realtime_priority or None
+        self.acq = AcquisitionThread(
+            imu.read_burst_into,
+            hand_on,
+            rate_hz=s.imu.rate_hz,
+            realtime_priority=prio,
+            time_origin=dev.time_origin,
+            wait_for_sample=dev.wait_for_sample,
+        )
+        self._sensor_t0 = dev.now_s()
+        self.acq.start()
+        self._ready = True
+        self.notifier.ready(f"recording at {s.imu.rate_hz:g} Hz")
+        log.info(
+            "daemon.ready",
+            rate_hz=s.imu.rate_hz,
+            method=method,
+            sample_rate_hz=round(imu.config.sample_rate_hz, 2),
+            gyro_range_dps=imu.config.gyro_range_dps,
+            next_block_seq=self.store.next_block_seq,
+        )
+
+    async def _probe_until_ok(self) -> None:
+        """PROD_ID, self-test and configuration; retried with backoff until they pass."""
+        imu_s = self.settings.imu
+        imu = self.devices.imu
+        backoff = Backoff(0.2, self.settings.daemon.reprobe_max_s)
+        while not self._stop.is_set():
+            try:
+                await asyncio.wait_for(asyncio.to_thread(imu.probe, 1.0), 5.0)
+                test = await asyncio.wait_for(asyncio.to_thread(imu.self_test), 5.0)
+                if not test.passed:
+                    self._error(f"sensor self-test failed: {test.diag}")
+                    log.warning("sensor.self_test_failed", diag=str(test.diag))
+                await asyncio.wait_for(
+                    asyncio.to_thread(
+                        imu.configure, imu_s.sample_rate_hz, imu_s.filter_taps, imu_s.gyro_range_dps
+                    ),
+                    5.0,
+                )
+                return
+            except (OSError, RuntimeError, TimeoutError) as exc:
+                self.sensor.reprobes += 1
+                if self.sensor.state != "lost":
+                    self.sensor.state = "lost"
+                    self._error(f"sensor probe failed: {exc}")
+                    log.warning("sensor.probe_failed", error=str(exc), note="retrying")
+                self.notifier.status(f"waiting for the IMU: {exc}")
+            await self._sleep(backoff.next_s())
+
+    async def _stop_acquisition(self) -> None:
+        if self.acq is not None:
+            await asyncio.wait_for(asyncio.to_thread(self.acq.stop, 2.0), 3.0)
+        # Behind the partial block (call_soon_threadsafe keeps the order).
+        if self._loop is not None:
+            self._loop.call_soon(self._blocks.put_nowait, None)
+        if self._gps_task is not None:
+            self._gps_task.cancel()
+        if self._reprobe_task is not None:
+            self._reprobe_task.cancel()
+
+    async def _finish(self) -> None:
+        self.notifier.stopping()
+        try:
+            if self.pipeline is not None:
+                for rec in self.pipeline.advance(final=True):
+                    await self._write_record(rec)
+            if self.store is not None:
+                # Everything queued for the storage thread before this point is committed.
+                await self._in_storage(lambda: None, timeout_s=_STOP_STEP_TIMEOUT_S)
+            self._save_state()
+            with contextlib.suppress(Exception):
+                await self._publish_status()
+        except Exception as exc:
+            log.error("daemon.shutdown_error", error=str(exc))
+            self.exit_code = 1
+        finally:
+            await self._close_resources()
+        log.info(
+            "daemon.stopped",
+            blocks=self.acq.stats.blocks if self.acq else 0,
+            last_seq=self._last_seq,
+            records=self._records_written,
+        )
+
+    async def _close_resources(self) -> None:
+        if self._gps_receiver is not None:
+            with contextlib.suppress(Exception):
+                self._gps_receiver.close()
+            self._gps_receiver = None
+        if self.store is not None:
+            store, self.store = self.store, None
+            with contextlib.suppress(Exception):
+                await self._in_storage(store.close, timeout_s=_STOP_STEP_TIMEOUT_S)
+        if self.devices is not None:
+            await asyncio.to_thread(self.devices.close)
+            self.devices = None
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    async def _sleep(self, seconds: float) -> bool:
+        """Wait `seconds`, or less when stopping; True when stopping."""
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._stop.wait(), max(0.0, seconds))
+        return self._stop.is_set()
+
+    def _error(self, text: str) -> None:
+        self.errors.append({"t_unix_s": time.time(), "error": text})
+
+    # -- blocks -----------------------------------------------------------------------
+
+    async def _blocks_task(self) -> None:
+        while True:
+            try:
+                block = await asyncio.wait_for(self._blocks.get(), 1.0)
+            except TimeoutError:
+                if self._stop.is_set() and self.acq is None:
+                    return
+                continue
+            if block is None:
+                self._records.put_nowait(None)
+                return
+            try:
+                self._on_block(block)
+            except Exception as exc:  # one bad block must not end the recording
+                self._error(f"block {block.index}: {exc}")
+                log.exception("daemon.block_failed", block=block.index)
+
+    def _on_block(self, block: RawBlock) -> None:
+        self._last_block_mono = time.monotonic()
+        self._blocks_seen += 1
+        check = check_block(block.words)
+        if self.sensor.observe(check, block.index) == "lost":
+            self._start_reprobe()
+        if check.alarm and time.monotonic() - self._last_diag_mono > 1.0:
+            self._last_diag_mono = time.monotonic()
+            self._tg.create_task(self._read_diag(), name="diag")
+        if check.unreadable < check.frames:
+            self._store_block(block)
+        assert self.pipeline is not None
+        for rec in self.pipeline.add_block(block.words, block.t_unix_s):
+            self._records.put_nowait(rec)
+
+    def _store_block(self, block: RawBlock) -> None:
+        if self._storage_backlog >= MAX_STORAGE_BACKLOG:
+            self._storage_dropped += 1
+            if self._storage_dropped == 1:
+                self._error("storage thread behind: blocks not stored")
+                log.error("storage.backlog_full", backlog=self._storage_backlog)
+            return
+        self._storage_backlog += 1
+        fut = self._loop.run_in_executor(
+            self._pool, self.store.append_block, block.words, block.t_unix_s
+        )
+        fut.add_done_callback(self._block_stored)
+
+    def _block_stored(self, fut: asyncio.Future) -> None:
+        self._storage_backlog -= 1
+        if fut.cancelled():
+            return
+        exc = fut.exception()
+        if exc is None:
+            self._last_seq = fut.result()
+            return
+        self._storage_dropped += 1
+        self._error(f"block not stored: {exc}")
+        log.error("storage.block_failed", error=str(exc), note="estimation goes on")
+
+    async def _read_diag(self) -> None:
+        try:
+            diag = await asyncio.wait_for(asyncio.to_thread(self.devices.imu.read_diag), 2.0)
+        except (OSError, RuntimeError, TimeoutError) as exc:
+            log.debug("sensor.diag_unreadable", error=str(exc))
+            return
+        self.sensor.diag(list(diag.flags))
+
+    def _start_reprobe(self) -> None:
+        if self._reprobe_task is None or self._reprobe_task.done():
+            self._reprobe_task = self._tg.create_task(self._reprobe(), name="reprobe")
+
+    async def _reprobe(self) -> None:
+        backoff = Backoff(0.1, self.settings.daemon.reprobe_max_s)
+        t_lost = time.monotonic()
+        imu = self.devices.imu
+        while not await self._sleep(backoff.next_s()):
+            self.sensor.reprobes += 1
+            try:
+                changed = await asyncio.wait_for(asyncio.to_thread(imu.ensure_configured), 3.0)
+            except (OSError, RuntimeError, TimeoutError) as exc:
+                self.sensor.detail = f"re-probe {self.sensor.reprobes}: {exc}"
+                continue
+            self.sensor.recovered(changed, time.monotonic() - t_lost)
+            return
+
+    # -- records ----------------------------------------------------------------------
+
+    async def _records_task(self) -> None:
+        while True:
+            try:
+                rec = await asyncio.wait_for(self._records.get(), 0.5)
+            except TimeoutError:
+                if self._stop.is_set() and self.acq is None:
+                    return
+                continue
+            if rec is None:
+                return
+            await self._write_record(rec)
+
+    async def _write_record(self, rec: HeadingRecord) -> None:
+        try:
+            await self._in_storage(self.store.add_heading_record, rec)
+            self._records_written += 1
+            self._outbox += 1
+        except (StorageError, TimeoutError) as exc:
+            self._error(f"heading record not stored: {exc}")
+            log.warning("storage.record_failed", error=str(exc))
+
+    # -- GPS --------------------------------------------------------------------------
+
+    async def _open_gps(self):
+        from gyrogate.drivers.gps import GpsReceiver
+        from gyrogate.drivers.gps.receiver import GpsConfigError
+
+        dev = self.devices
+        gps = await asyncio.wait_for(
+            asyncio.to_thread(GpsReceiver.open, dev.gps_port, dev.gps_baud), 5.0
+        )
+        rate = self.settings.gps.rate_hz
+        if rate != 1.0:
+            try:
+                await asyncio.wait_for(asyncio.to_thread(gps.configure_rate, rate), 5.0)
+            except (GpsConfigError, TimeoutError) as exc:
+                log.warning("gps.rate_not_set", rate_hz=rate, error=str(exc))
+        return gps
+
+    async def _gps_loop(self) -> None:
+        from gyrogate.drivers.gps.receiver import GpsTimeoutError
+
+        backoff = Backoff(0.2, 5.0)
+        scale = self.devices.time_scale
+        silence_wall_s = self.settings.daemon.gps_silence_s / scale
+        while not self._stop.is_set():
+            if self._gps_receiver is None:
+                try:
+                    self._gps_receiver = await self._open_gps()
+                    backoff.reset()
+                except Exception as exc:
+                    self.gps.last_error = str(exc)
+                    self.gps.silent(f"cannot open {self.devices.gps_port}: {exc}")
+                    if await self._sleep(backoff.next_s()):
+                        return
+                    continue
+            try:
+                async for fix in self._gps_receiver.fixes(timeout_s=silence_wall_s):
+                    self._on_fix(fix)
+                    silence_wall_s = self.settings.daemon.gps_silence_s / scale
+            except GpsTimeoutError:
+                self.gps.silent(f"no fix for {self.settings.daemon.gps_silence_s:g} s")
+            except Exception as exc:  # the port failed (unplugged adapter): reopen it
+                self.gps.reopens += 1
+                self.gps.silent(f"GPS port failed: {exc}")
+                self._error(f"gps: {exc}")
+                with contextlib.suppress(Exception):
+                    self._gps_receiver.close()
+                self._gps_receiver = None
+                if await self._sleep(backoff.next_s()):
+                    return
+
+    def _on_fix(self, fix: GpsFix) -> None:
+        self.gps.fix(
+            fix.valid,
+            {
+                "t_unix_s": fix.t_unix_s,
+                "lat_deg": fix.lat_deg,
+                "lon_deg": fix.lon_deg,
+                "speed_mps": fix.speed_mps,
+                "course_deg": fix.course_deg,
+                "num_sats": fix.num_sats,
+                "hdop": fix.hdop,
+            },
+        )
+        if self.pipeline is not None:
+            late = self.pipeline.late_fixes
+            self.pipeline.add_fix(fix)
+            self.gps.late_fixes += self.pipeline.late_fixes - late
+        fut = self._loop.run_in_executor(self._pool, self.store.add_fixes, [fix])
+        fut.add_done_callback(self._fix_stored)
+
+    def _fix_stored(self, fut: asyncio.Future) -> None:
+        if not fut.cancelled() and fut.exception() is not None:
+            self._error(f"fix not stored: {fut.exception()}")
+
+    # -- periodic ---------------------------------------------------------------------
+
+    async def _status_task(self) -> None:
+        while not await self._sleep(self.settings.daemon.status_interval_s):
+            try:
+                await self._publish_status()
+            except Exception as exc:
+                log.warning("status.publish_failed", error=str(exc))
+
+    async def _publish_status(self) -> None:
+        if self.store is not None:
+            with contextlib.suppress(Exception):
+                self._storage_size, self._outbox = await self._in_storage(
+                    self._storage_snapshot, timeout_s=2.0
+                )
+        st = self.status()
+        await asyncio.to_thread(write_status, self.run_dir, st)
+        self.notifier.status(status_line(st))
+
+    def _storage_snapshot(self) -> tuple[dict[str, Any], int]:
+        store = self.store
+        size = store.size()
+        budget, reason = store.budget_bytes(size)
+        ss = store.stats
+        return (
+            {
+                "db_file_bytes": size.db_file_bytes,
+                "wal_bytes": size.wal_bytes,
+                "used_bytes": size.used_bytes,
+                "budget_bytes": budget,
+                "budget_reason": reason,
+                "blocks_written": ss.blocks_written,
+                "blocks_evicted": ss.blocks_evicted,
+                "records_evicted": ss.records_evicted,
+                "full_events": ss.full_events,
+                "corrupt_blocks": ss.corrupt_blocks,
+                "last_error": ss.last_error,
+                "last_error_s": ss.last_error_s,
+            },
+            store.outbox_count(),
+        )
+
+    def status(self) -> dict[str, Any]:
+        """What `gyrogate status` shows (also written to status.json)."""
+        now = time.monotonic()
+        acq = self.acq
+        a: dict[str, Any] = {"target_rate_hz": self.settings.imu.rate_hz}
+        if acq is not None:
+            st = acq.stats
+            self._rate_window.append((now, st.polls))
+            t_old, n_old = self._rate_window[0]
+            rate = (st.polls - n_old) / (now - t_old) if now > t_old else math.nan
+            p50, p99 = st.lateness.percentiles_ms(50, 99)
+            a.update(
+                rate_hz=rate,
+                polls=st.polls,
+                missed=st.missed,
+                missed_fraction=st.missed / max(1, st.polls + st.missed),
+                late=st.late,
+                repeated=st.repeated,
+                blocks=st.blocks,
+                jitter_p50_ms=p50,
+                jitter_p99_ms=p99,
+                realtime=st.realtime,
+                data_ready=acq._wait_for_sample is not None,
+                ready_timeouts=st.ready_timeouts,
+                queue=self._blocks.qsize(),
+            )
+        p = self.pipeline
+        e: dict[str, Any] = {"method": self.settings.estimator.method}
+        if p is not None:
+            x = p.latest
+            e.update(
+                t_unix_s=x.t_s,
+                heading_deg=x.heading_deg,
+                heading_sigma_deg=x.heading_sigma_deg,
+                pitch_deg=x.pitch_deg,
+                roll_deg=x.roll_deg,
+                bias_dps=list(x.bias_dps),
+                mag_ok=x.mag_ok,
+                samples=p.samples,
+                pending_blocks=p.pending_blocks(),
+                dropped_frames=p.dropped_frames,
+                gaps_s=p.gaps_s,
+            )
+        storage = dict(self._storage_size)
+        storage.update(
+            backlog_blocks=self._storage_backlog,
+            not_stored_blocks=self._storage_dropped,
+            last_seq=self._last_seq,
+            max_bytes=self.store.max_bytes if self.store else self.settings.storage.max_bytes,
+        )
+        dev = self.devices
+        sensor_s = dev.now_s() - self._sensor_t0 if dev is not None and self._ready else 0.0
+        return {
+            "version": 1,
+            "pid": os.getpid(),
+            "mode": self.mode,
+            "devices": dev.description if dev is not None else None,
+            "data_dir": str(self.data_dir),
+            "vehicle": self.settings.vehicle.id,
+            "ready": self._ready,
+            "started_unix_s": self._started_unix,
+            "updated_unix_s": time.time(),
+            "uptime_s": now - self._started_mono,
+            "sensor_time_s": sensor_s,
+            "acquisition": a,
+            "estimate": e,
+            "gps": self.gps.as_dict(),
+            "sensor": self.sensor.as_dict(),
+            "storage": storage,
+            "outbox": {"backlog": self._outbox, "records_written": self._records_written},
+            "errors": list(self.errors),
+        }
+
+    async def _state_task(self) -> None:
+        while not await self._sleep(self.settings.daemon.state_save_interval_s):
+            await asyncio.to_thread(self._save_state)
+
+    def _state_path(self) -> Path:
+        return self.data_dir / STATE_NAME
+
+    def _save_state(self) -> None:
+        if self.pipeline is None:
+            return
+        try:
+            doc = {
+                "version": STATE_VERSION,
+                "method": self.pipeline.method,
+                "saved_unix_s": time.time(),
+                "sensor_t_unix_s": self.pipeline.latest.t_s,
+                "state": self.pipeline.estimator.get_state(),
+            }
+            text = json.dumps(doc, default=_jsonable)
+            write_atomic(self._state_path(), text, fsync=True)
+        except (OSError, TypeError, ValueError) as exc:
+            self._error(f"estimator state not saved: {exc}")
+            log.warning("state.save_failed", error=str(exc))
+
+    def _restore_state(self, est: Any, method: str) -> None:
+        path = self._state_path()
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError) as exc:
+            log.warning("state.unreadable", path=str(path), error=str(exc))
+            return
+        if doc.get("version") != STATE_VERSION or doc.get("method") != method:
+            log.info("state.ignored", path=str(path), method=doc.get("method"), now=method)
+            return
+        try:
+            est.set_state(doc["state"])
+        except Exception as exc:
+            log.warning("state.not_restored", path=str(path), error=str(exc))
+            return
+        log.info("state.restored", path=str(path), saved_unix_s=doc.get("saved_unix_s"))
+
+    async def _watchdog_task(self) -> None:
+        interval = watchdog_interval_s()
+        if interval is None or not self.notifier.enabled:
+            await self._stop.wait()
+            return
+        last_polls = -1
+        while not await self._sleep(interval):
+            polls = self.acq.stats.polls if self.acq else 0
+            flowing = polls > last_polls and time.monotonic() - self._last_block_mono < max(
+                2.0, 2 * interval
+            )
+            last_polls = polls
+            if flowing:
+                self.notifier.watchdog()
+
+    async def _deadline_task(self) -> None:
+        while not await self._sleep(0.05):
+            if self.devices.now_s() - self._sensor_t0 >= self.duration_s:
+                log.info("daemon.duration_reached", duration_s=self.duration_s)
+                self.request_stop()
+                return
+
+    # -- SIGHUP -----------------------------------------------------------------------
+
+    def reload(self) -> None:
+        """Reread the configuration file. Live: log level, vehicle id, storage.max_bytes
+        and the [daemon] intervals (status, state, heading, GPS silence and hold, re-probe).
+        Everything about the devices (imu, gps), the estimator method and the data
+        directory needs a restart: those changes are logged and not applied."""
+        if self.config_path is None:
+            log.info("daemon.reload", note="no configuration file to reload")
+            return
+        from gyrogate.settings import ConfigError, load_settings_file
+
+        self.notifier.notify("RELOADING=1", f"MONOTONIC_USEC={time.clock_gettime_ns(1) // 1000}")
+        try:
+            new = load_settings_file(GatewaySettings, self.config_path)
+        except ConfigError as exc:
+            self._error(f"reload failed: {exc}")
+            log.error("daemon.reload_failed", error=str(exc), note="keeping the old settings")
+            self.notifier.ready()
+            return
+        old = self.settings
+        restart = [
+            name
+            for name in ("imu", "gps", "uplink")
+            if getattr(old, name, None) != getattr(new, name, None)
+        ]
+        if old.estimator != new.estimator:
+            restart.append("estimator")
+        if old.storage.data_dir != new.storage.data_dir:
+            restart.append("storage.data_dir")
+        if old.daemon.realtime_priority != new.daemon.realtime_priority or (
+            old.daemon.data_ready_chip,
+            old.daemon.data_ready_line,
+        ) != (new.daemon.data_ready_chip, new.daemon.data_ready_line):
+            restart.append("daemon (realtime, data ready)")
+        configure_logging(new.log.level)
+        if self.store is not None:
+            self.store.max_bytes = new.storage.max_bytes
+        if self.pipeline is not None:
+            self.pipeline.vehicle = new.vehicle.id
+            self.pipeline.heading_interval_s = new.daemon.heading_interval_s
+            self.pipeline.gps_hold_s = new.daemon.gps_hold_s
+        self.settings = GatewaySettings(
+            vehicle=new.vehicle,
+            imu=old.imu,
+            gps=old.gps,
+            estimator=old.estimator,
+            storage=type(old.storage)(
+                data_dir=old.storage.data_dir, max_bytes=new.storage.max_bytes
+            ),
+            log=new.log,
+            daemon=type(old.daemon)(
+                **{
+                    **new.daemon.__dict__,
+                    "realtime_priority": old.daemon.realtime_priority,
+                    "data_ready_chip": old.daemon.data_ready_chip,
+                    "data_ready_line": old.daemon.data_ready_line,
+                }
+            ),
+            **({"uplink": old.uplink} if hasattr(old, "uplink") else {}),
+        )
+        log.info("daemon.reloaded", needs_restart=restart or None)
+        self.notifier.ready()

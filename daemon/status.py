@@ -1,0 +1,76 @@
+"""The status file the daemon publishes and `gyrogate status` reads.
+
+One JSON object in `<run dir>/status.json`, replaced atomically (written to a temporary file
+in the same directory, then renamed over the old one), so a reader sees the previous or the
+new status, never half of one. The run directory is $RUNTIME_DIRECTORY under systemd
+(RuntimeDirectory=gyrogate gives /run/gyrogate), /run/gyrogate otherwise, and the data
+directory for `gyrogate run --sim`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+STATUS_NAME = "status.json"
+DEFAULT_RUN_DIR = "/run/gyrogate"
+
+
+def default_run_dir() -> Path:
+    return Path(os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0] or DEFAULT_RUN_DIR)
+
+
+def _clean(value: Any) -> Any:
+    # JSON has no NaN: absent values travel as null.
+    if isinstance(value, float):
+        return None if not math.isfinite(value) else value
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def write_atomic(path: Path, text: str, *, fsync: bool = False) -> None:
+    """Replace `path` with `text` in one rename (fsync: also flush the data and the
+    directory, for files that must survive a power cut)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        if fsync:
+            fh.flush()
+            os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    if fsync:
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def write_status(run_dir: Path, status: dict[str, Any]) -> Path:
+    path = Path(run_dir) / STATUS_NAME
+    write_atomic(path, json.dumps(_clean(status), indent=1, sort_keys=True))
+    return path
+
+
+def read_status(run_dir: Path) -> dict[str, Any]:
+    """The last published status; FileNotFoundError when no daemon published here."""
+    return json.loads((Path(run_dir) / STATUS_NAME).read_text(encoding="utf-8"))
+
+
+def status_line(s: dict[str, Any]) -> str:
+    """The short form for systemd's STATUS= and the console: rate, missed, backlog."""
+    acq = s.get("acquisition", {})
+    est = s.get("estimate", {})
+    heading = est.get("heading_deg")
+    return (
+        f"{acq.get('rate_hz') or 0:.1f} Hz, missed {acq.get('missed', 0)}, "
+        f"backlog {s.get('outbox', {}).get('backlog', 0)}, "
+        f"heading {'-' if heading is None else f'{heading:.1f}'}, "
+        f"imu {s.get('sensor', {}).get('state', '?')}, gps {s.get('gps', {}).get('state', '?')}"
+    )

@@ -1,0 +1,220 @@
+"""`gyrogate run`: the gateway daemon, on the car's devices or on the emulators.
+
+`gyrogate run --config FILE` is systemd's ExecStart (Type=notify). `gyrogate run --sim
+SCENARIO` runs the same service on FakeSpiDev and the GPS emulator (see daemon/devices.py
+for what --speed means), with the database and status.json under --data-dir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from gyrogate.errors import UsageError
+
+IMU_FAULT_HELP = (
+    "FakeSpiDev fault at simulated time T (s of the drive): T:unplug, T:replug, T:stuck, "
+    "T:unstick, T:alarm:BITS, T:supply:VOLTS; repeatable"
+)
+GPS_FAULT_HELP = (
+    "GPS emulator fault at simulated time T: T:silence:DURATION_S, T:no_fix:DURATION_S, "
+    "T:garbage:N_BYTES, T:truncate:COUNT, T:bad_checksum:COUNT; repeatable"
+)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "run",
+        help="the gateway daemon (systemd ExecStart), or the same on the emulators",
+        description="Record the IMU and GPS, estimate the heading, queue heading records. "
+        "SIGTERM stops it cleanly (exit 0), SIGHUP rereads --config.",
+    )
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--config", metavar="FILE", help="configuration TOML (the car)")
+    where.add_argument(
+        "--sim", metavar="SCENARIO", help="run on the emulators, on this scenario (name or file)"
+    )
+    parser.add_argument(
+        "--sim-config", metavar="FILE", help="with --sim: settings TOML to use (optional)"
+    )
+    parser.add_argument(
+        "--data-dir",
+        help="database and state (default: storage.data_dir; with --sim: ./gyrogate-sim)",
+    )
+    parser.add_argument(
+        "--run-dir",
+        help="where status.json goes (default $RUNTIME_DIRECTORY or /run/gyrogate; "
+        "with --sim: the data directory)",
+    )
+    parser.add_argument(
+        "--speed", type=float, default=1.0, help="with --sim: simulated seconds per second"
+    )
+    parser.add_argument(
+        "--start-s", type=float, default=0.0, help="with --sim: where in the drive to start (s)"
+    )
+    parser.add_argument("--seed", type=int, help="with --sim: override the scenario's seed")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of sensor time (simulated seconds with --sim)",
+    )
+    parser.add_argument("--rate-hz", type=float, help="override imu.rate_hz (Hz)")
+    parser.add_argument("--method", help="override estimator.method")
+    parser.add_argument(
+        "--max-page-count",
+        type=int,
+        help="SQLite page budget of the database (4 KiB pages): a small card, for tests",
+    )
+    parser.add_argument(
+        "--imu-fault", action="append", default=[], metavar="T:ACTION[:ARG]", help=IMU_FAULT_HELP
+    )
+    parser.add_argument(
+        "--gps-fault", action="append", default=[], metavar="T:KIND[:ARG]", help=GPS_FAULT_HELP
+    )
+    parser.add_argument("--quiet", action="store_true", help="no live status line on a terminal")
+    parser.set_defaults(func=_run)
+
+
+def parse_imu_fault(text: str) -> tuple[Any, ...]:
+    parts = text.split(":")
+    try:
+        t = float(parts[0])
+    except ValueError:
+        raise UsageError(f"--imu-fault {text!r}: expected T:ACTION[:ARG]") from None
+    if len(parts) < 2:
+        raise UsageError(f"--imu-fault {text!r}: expected T:ACTION[:ARG]")
+    args: list[Any] = []
+    for a in parts[2:]:
+        try:
+            args.append(int(a, 0))
+        except ValueError:
+            try:
+                args.append(float(a))
+            except ValueError:
+                raise UsageError(f"--imu-fault {text!r}: bad argument {a!r}") from None
+    return (t, parts[1], *args)
+
+
+def parse_gps_fault(text: str):
+    from gyrogate.sim.gps import GpsFault
+
+    parts = text.split(":")
+    try:
+        t = float(parts[0])
+        kind = parts[1]
+        arg = float(parts[2]) if len(parts) > 2 else None
+    except (ValueError, IndexError):
+        raise UsageError(f"--gps-fault {text!r}: expected T:KIND[:ARG]") from None
+    if kind in ("silence", "no_fix"):
+        return GpsFault(t, kind, duration_s=arg or 0.0)
+    if kind == "garbage":
+        return GpsFault(t, kind, n_bytes=int(arg or 32))
+    if kind in ("truncate", "bad_checksum"):
+        return GpsFault(t, kind, count=int(arg or 1))
+    raise UsageError(f"--gps-fault {text!r}: unknown kind {kind!r}")
+
+
+def _settings(args: argparse.Namespace):
+    from dataclasses import replace
+
+    from gyrogate.config import GatewaySettings
+    from gyrogate.settings import load_settings_file
+
+    path = args.config or args.sim_config
+    settings = load_settings_file(GatewaySettings, path) if path else GatewaySettings()
+    if args.rate_hz is not None:
+        if not 1.0 <= args.rate_hz <= 819.2:
+            raise UsageError(f"--rate-hz {args.rate_hz} is outside 1..819.2 Hz")
+        settings = replace(settings, imu=replace(settings.imu, rate_hz=float(args.rate_hz)))
+    if args.method is not None:
+        from gyrogate.estimator.api import METHODS
+
+        if args.method not in METHODS:
+            raise UsageError(f"--method {args.method}: known are {', '.join(METHODS)}")
+        settings = replace(settings, estimator=replace(settings.estimator, method=args.method))
+    return settings
+
+
+def _run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from gyrogate.daemon.devices import open_car_devices, open_sim_devices
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.status import default_run_dir
+    from gyrogate.log import configure_logging
+
+    if args.speed <= 0:
+        raise UsageError("--speed must be positive")
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError("--duration must be positive")
+    if args.config and (args.imu_fault or args.gps_fault or args.speed != 1.0):
+        raise UsageError("--speed, --imu-fault and --gps-fault go with --sim")
+    settings = _settings(args)
+    configure_logging(settings.log.level)
+    if args.sim:
+        from gyrogate.sim.scenario import load_scenario
+
+        try:
+            load_scenario(args.sim)
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            raise UsageError(f"--sim {args.sim}: {exc}") from None
+        imu_faults = [parse_imu_fault(f) for f in args.imu_fault]
+        gps_faults = [parse_gps_fault(f) for f in args.gps_fault]
+        data_dir = Path(args.data_dir or "gyrogate-sim")
+        run_dir = Path(args.run_dir) if args.run_dir else data_dir
+
+        def open_devices():
+            return open_sim_devices(
+                settings,
+                args.sim,
+                speed=args.speed,
+                start_s=args.start_s,
+                imu_faults=imu_faults,
+                gps_faults=gps_faults,
+                seed=args.seed,
+            )
+
+        mode = "sim"
+    else:
+        data_dir = Path(args.data_dir or settings.storage.data_dir)
+        run_dir = Path(args.run_dir or settings.daemon.run_dir or default_run_dir())
+
+        def open_devices():
+            return open_car_devices(settings)
+
+        mode = "car"
+    store_options = {}
+    if args.max_page_count:
+        store_options["max_page_count"] = args.max_page_count
+    service = GatewayService(
+        settings,
+        open_devices,
+        data_dir=data_dir,
+        run_dir=run_dir,
+        config_path=args.config or args.sim_config,
+        duration_s=args.duration,
+        store_options=store_options,
+        mode=mode,
+    )
+    live = sys.stdout.isatty() and not args.quiet
+
+    async def main() -> int:
+        service.install_signal_handlers()
+        async with service:
+            while not await service._sleep(0.5):
+                if live:
+                    from gyrogate.daemon.status import status_line
+
+                    print("\r" + status_line(service.status()).ljust(100), end="", flush=True)
+        if live:
+            print()
+        return service.exit_code
+
+    try:
+        return asyncio.run(main())
+    except OSError as exc:
+        print(f"gyrogate run: {exc}", file=sys.stderr)
+        return 1
