@@ -1,0 +1,139 @@
+"""The fleet server's HTTP application: ingest, query API, live stream and live page.
+
+Every endpoint reads the database, never process memory, so any number of these servers (and
+of MQTT workers) can run behind a load balancer on one database.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from datetime import UTC, datetime
+
+from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from gyrogate import __version__
+from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.http_ingest import make_router
+from gyrogate.fleet.live import LIVE_PAGE
+from gyrogate.fleet.models import Heading, State, Vehicle
+from gyrogate.fleet.rejects import RejectCounter
+from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
+from gyrogate.fleet.settings import FleetSettings
+from gyrogate.log import get_logger
+
+log = get_logger("gyrogate.fleet.app")
+HEARTBEAT_S = 15.0
+
+
+def _time_param(text: str | None, name: str) -> float | None:
+    """ISO-8601 UTC or Unix seconds."""
+    if text is None or text == "":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        return parse_time(text)
+    except Exception:
+        raise HTTPException(422, f"{name}: ISO-8601 UTC or Unix seconds, got {text!r}") from None
+
+
+def _sse(event: str, data) -> bytes:
+    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+
+
+def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
+    settings = settings or FleetSettings()
+    limits = Limits(settings.max_payload_bytes, settings.max_records, settings.max_future_s)
+    counter = RejectCounter(settings.reject_log_interval_s)
+    app = FastAPI(
+        title="gyrogate fleet server",
+        version=__version__,
+        description="Ingest of heading records from gyrogate gateways, query API and live view.",
+        docs_url=None,  # the Swagger UI loads from a CDN; /openapi.json is served
+        redoc_url=None,
+    )
+    app.state.db = db
+    app.state.rejects = counter
+    app.include_router(make_router(db, limits, counter))
+
+    def check_vehicle(vehicle: str) -> None:
+        if not VEHICLE_RE.fullmatch(vehicle):
+            raise HTTPException(422, "not a vehicle id")
+
+    @app.get("/api/v1/vehicles", response_model=list[Vehicle], summary="All vehicles")
+    async def get_vehicles():
+        return JSONResponse(await run_in_threadpool(db.vehicles))
+
+    @app.get(
+        "/api/v1/vehicles/{vehicle}/latest",
+        response_model=State,
+        summary="A vehicle's newest record",
+        responses={404: {"description": "no record of this vehicle"}},
+    )
+    async def get_latest(vehicle: str):
+        check_vehicle(vehicle)
+        state = await run_in_threadpool(db.latest, vehicle)
+        if state is None:
+            raise HTTPException(404, f"no record of {vehicle}")
+        return JSONResponse(state)
+
+    @app.get(
+        "/api/v1/vehicles/{vehicle}/track",
+        response_model=list[Heading],
+        summary="A vehicle's records with start <= t < end, in time order",
+    )
+    async def get_track(
+        vehicle: str,
+        start: str | None = Query(None, description="ISO-8601 UTC or Unix s; default: open"),
+        end: str | None = Query(None, description="ISO-8601 UTC or Unix s; default: open"),
+        limit: int = Query(10_000, ge=1, le=100_000, description="most records returned"),
+    ):
+        check_vehicle(vehicle)
+        start_s, end_s = _time_param(start, "start"), _time_param(end, "end")
+        rows = await run_in_threadpool(db.track, vehicle, start_s, end_s, limit)
+        return JSONResponse(rows)
+
+    @app.get(
+        "/api/v1/stream",
+        summary="Server-sent events: 'snapshot' (all states), then 'state' per new record",
+        response_class=StreamingResponse,
+    )
+    async def stream(request: Request):
+        async def events():
+            states, since = await run_in_threadpool(db.latest_since, None)
+            yield _sse("snapshot", {"server_time": time.time(), "states": states})
+            last_beat = time.monotonic()
+            while not await request.is_disconnected():
+                await asyncio.sleep(settings.live_poll_s)
+                try:
+                    states, since = await run_in_threadpool(db.latest_since, since)
+                except Exception as exc:
+                    log.error("live stream query failed", error=repr(exc))
+                    continue
+                for s in states:
+                    yield _sse("state", s)
+                if time.monotonic() - last_beat >= HEARTBEAT_S:
+                    yield _sse("heartbeat", {"server_time": time.time()})
+                    last_beat = time.monotonic()
+
+        return StreamingResponse(
+            events(),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        )
+
+    @app.get("/live", response_class=HTMLResponse, summary="Live page of the fleet")
+    async def live():
+        return HTMLResponse(LIVE_PAGE)
+
+    @app.get("/healthz", summary="Liveness and the server clock")
+    async def healthz():
+        return {"ok": True, "time": datetime.now(UTC).isoformat()}
+
+    return app

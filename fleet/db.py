@@ -1,0 +1,347 @@
+"""The fleet database through SQLAlchemy 2: PostgreSQL in production, SQLite embedded.
+
+Tables:
+- headings: every accepted record, primary key (vehicle, seq). Redelivered and resent records
+  are dropped by ON CONFLICT DO NOTHING (both dialects), so ingest is idempotent and any
+  number of workers may write at once.
+- latest: one row per vehicle, replaced only by a record with a later `t` (ties: higher seq),
+  so an old record arriving late (shared subscriptions do not keep order) never wins.
+- vehicles: HTTP ingest tokens, stored as salted scrypt hashes.
+- rejects: counts of rejected records by (reason, vehicle).
+
+Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
+which the batch holding the record was written, taken just before its commit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    BigInteger,
+    Boolean,
+    Column,
+    DateTime,
+    Double,
+    Engine,
+    Index,
+    MetaData,
+    PrimaryKeyConstraint,
+    String,
+    Table,
+    delete,
+    func,
+    or_,
+    select,
+)
+from sqlalchemy.dialects import postgresql, sqlite
+
+from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, row_to_wire
+from gyrogate.storage.engine import make_engine, writer
+
+metadata = MetaData()
+TS = DateTime(timezone=True)
+
+
+def _record_columns() -> list[Column]:
+    cols = [Column("t", TS, nullable=False)]
+    cols += [Column(k, Double, nullable=True) for k in NUMBER_RANGES]
+    cols += [Column(f"gyro_bias_{a}_dps", Double, nullable=True) for a in "xyz"]
+    cols += [
+        Column("mag_ok", Boolean, nullable=False),
+        Column("gps_ok", Boolean, nullable=False),
+        Column("method", String(32), nullable=False),
+        Column("ingested_at", TS, nullable=False),
+    ]
+    return cols
+
+
+headings = Table(
+    "headings",
+    metadata,
+    Column("vehicle", String(64), nullable=False),
+    Column("seq", BigInteger, nullable=False),
+    *_record_columns(),
+    PrimaryKeyConstraint("vehicle", "seq", name="headings_pk"),
+    Index("headings_vehicle_t", "vehicle", "t"),
+    Index("headings_t", "t"),
+)
+
+latest = Table(
+    "latest",
+    metadata,
+    Column("vehicle", String(64), primary_key=True),
+    Column("seq", BigInteger, nullable=False),
+    *_record_columns(),
+)
+
+vehicles = Table(
+    "vehicles",
+    metadata,
+    Column("id", String(64), primary_key=True),
+    Column("token_salt", String(64), nullable=False),
+    Column("token_hash", String(128), nullable=False),
+    Column("created_at", TS, nullable=False),
+)
+
+rejects = Table(
+    "rejects",
+    metadata,
+    Column("reason", String(32), nullable=False),
+    Column("vehicle", String(64), nullable=False),
+    Column("count", BigInteger, nullable=False),
+    Column("last_at", TS, nullable=False),
+    PrimaryKeyConstraint("reason", "vehicle", name="rejects_pk"),
+)
+
+RECORD_KEYS = [c.name for c in headings.columns]
+# Rows per INSERT statement: ~25 parameters a row stays below both dialects' limits
+# (SQLite 32766 variables, PostgreSQL 65535).
+CHUNK_ROWS = 500
+SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
+TOKEN_CACHE_S = 300.0
+
+
+@dataclass(frozen=True)
+class InsertResult:
+    inserted: int
+    duplicates: int
+
+
+def _utc(ts: float) -> datetime:
+    return datetime.fromtimestamp(ts, tz=UTC)
+
+
+def _aware(t: datetime) -> datetime:
+    return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
+
+
+def hash_token(secret: str, salt: str) -> str:
+    return hashlib.scrypt(secret.encode(), salt=bytes.fromhex(salt), **SCRYPT).hex()
+
+
+class FleetDB:
+    """The fleet database; thread-safe (an engine with a connection pool)."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self._writer = writer(engine)
+        self.dialect = engine.dialect.name
+        self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
+        self._token_cache: dict[tuple[str, str], float] = {}
+        self._token_lock = threading.Lock()
+
+    @classmethod
+    def open(cls, url: str, *, pg_schema: str | None = None) -> FleetDB:
+        """Open (and create the tables of) a database URL or SQLite file path."""
+        engine = make_engine(url, pg_schema=pg_schema, synchronous="NORMAL")
+        metadata.create_all(engine, checkfirst=True)
+        return cls(engine)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # --- ingest ---------------------------------------------------------------------------
+
+    def insert_rows(
+        self, rows: Sequence[dict[str, Any]], *, now_s: float | None = None
+    ) -> InsertResult:
+        """Store validated rows (fleet.schema) in one transaction; duplicates are ignored.
+
+        Returns once the transaction is committed: only then may the sender be acknowledged.
+        """
+        if not rows:
+            return InsertResult(0, 0)
+        ingested_at = _utc(time.time() if now_s is None else now_s)
+        db_rows = []
+        newest: dict[str, dict[str, Any]] = {}
+        for r in rows:
+            d = dict(r)
+            d["t"] = _utc(r["t"])
+            d["ingested_at"] = ingested_at
+            db_rows.append(d)
+            best = newest.get(d["vehicle"])
+            if best is None or (d["t"], d["seq"]) > (best["t"], best["seq"]):
+                newest[d["vehicle"]] = d
+        inserted = 0
+        with self._writer.begin() as conn:
+            for i in range(0, len(db_rows), CHUNK_ROWS):
+                chunk = db_rows[i : i + CHUNK_ROWS]
+                stmt = (
+                    self._insert(headings)
+                    .values(chunk)
+                    .on_conflict_do_nothing(index_elements=["vehicle", "seq"])
+                    .returning(headings.c.seq)
+                )
+                # RETURNING lists only the rows really inserted (rowcount is not reliable
+                # for a multi-row VALUES through every driver).
+                inserted += len(conn.execute(stmt).all())
+            self._upsert_latest(conn, sorted(newest.values(), key=lambda d: d["vehicle"]))
+        return InsertResult(inserted, len(db_rows) - inserted)
+
+    def _upsert_latest(self, conn, newest: list[dict[str, Any]]) -> None:
+        stmt = self._insert(latest).values(newest)
+        ex = stmt.excluded
+        newer = or_(ex.t > latest.c.t, (ex.t == latest.c.t) & (ex.seq > latest.c.seq))
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["vehicle"],
+            set_={k: ex[k] for k in RECORD_KEYS if k != "vehicle"},
+            where=newer,
+        )
+        conn.execute(stmt)
+
+    def add_reject_counts(self, counts: dict[tuple[str, str], int]) -> None:
+        if not counts:
+            return
+        now = _utc(time.time())
+        values = [
+            {"reason": r, "vehicle": v, "count": n, "last_at": now}
+            for (r, v), n in sorted(counts.items())
+        ]
+        stmt = self._insert(rejects).values(values)
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["reason", "vehicle"],
+            set_={"count": rejects.c.count + stmt.excluded["count"], "last_at": now},
+        )
+        with self._writer.begin() as conn:
+            conn.execute(stmt)
+
+    def reject_totals(self) -> dict[str, int]:
+        with self.engine.connect() as conn:
+            q = select(rejects.c.reason, func.sum(rejects.c.count)).group_by(rejects.c.reason)
+            return {r: int(n) for r, n in conn.execute(q)}
+
+    def retention(self, max_age_s: float, *, now_s: float | None = None) -> int:
+        """Delete records whose `t` is older than max_age_s; the latest table is kept."""
+        cutoff = _utc((time.time() if now_s is None else now_s) - max_age_s)
+        with self._writer.begin() as conn:
+            return conn.execute(delete(headings).where(headings.c.t < cutoff)).rowcount
+
+    # --- vehicles and tokens -------------------------------------------------------------
+
+    def add_vehicle(self, vehicle: str) -> str:
+        """Register a vehicle (or replace its token); returns the new token, shown only once.
+
+        The token is `<vehicle>.<secret>`: the vehicle part finds the row whose salted hash
+        the secret must match.
+        """
+        if not VEHICLE_RE.fullmatch(vehicle):
+            raise ValueError(f"vehicle id {vehicle!r}: letters, digits, . _ - (1-64)")
+        secret = secrets.token_urlsafe(32)
+        salt = secrets.token_hex(16)
+        row = {
+            "id": vehicle,
+            "token_salt": salt,
+            "token_hash": hash_token(secret, salt),
+            "created_at": _utc(time.time()),
+        }
+        stmt = self._insert(vehicles).values(row)
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["id"], set_={"token_salt": salt, "token_hash": row["token_hash"]}
+        )
+        with self._writer.begin() as conn:
+            conn.execute(stmt)
+        with self._token_lock:
+            self._token_cache = {k: v for k, v in self._token_cache.items() if k[0] != vehicle}
+        return f"{vehicle}.{secret}"
+
+    def verify_token(self, token: str) -> str | None:
+        """The vehicle a bearer token belongs to, or None.
+
+        scrypt costs ~50 ms by design; a verified token is remembered (as its SHA-256) for
+        TOKEN_CACHE_S so a gateway posting every second does not pay it each time.
+        """
+        vehicle, sep, secret = token.rpartition(".")
+        if not sep or not VEHICLE_RE.fullmatch(vehicle) or not 0 < len(secret) <= 128:
+            return None
+        key = (vehicle, hashlib.sha256(secret.encode()).hexdigest())
+        now = time.monotonic()
+        with self._token_lock:
+            if self._token_cache.get(key, 0.0) > now:
+                return vehicle
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(vehicles.c.token_salt, vehicles.c.token_hash).where(vehicles.c.id == vehicle)
+            ).first()
+        if row is None or not hmac.compare_digest(
+            hash_token(secret, row.token_salt), row.token_hash
+        ):
+            return None
+        with self._token_lock:
+            self._token_cache[key] = now + TOKEN_CACHE_S
+        return vehicle
+
+    # --- queries ---------------------------------------------------------------------------
+
+    def vehicles(self) -> list[dict[str, Any]]:
+        """Every vehicle known (registered or heard from), with its latest state if any."""
+        with self.engine.connect() as conn:
+            registered = {r.id for r in conn.execute(select(vehicles.c.id))}
+            states = {r.vehicle: r._mapping for r in conn.execute(select(latest))}
+        out = []
+        for vid in sorted(registered | set(states)):
+            state = states.get(vid)
+            out.append(
+                {
+                    "vehicle": vid,
+                    "registered": vid in registered,
+                    "latest": _state(state) if state is not None else None,
+                }
+            )
+        return out
+
+    def latest(self, vehicle: str) -> dict[str, Any] | None:
+        with self.engine.connect() as conn:
+            row = conn.execute(select(latest).where(latest.c.vehicle == vehicle)).first()
+        return None if row is None else _state(row._mapping)
+
+    def latest_since(self, after: datetime | None) -> tuple[list[dict[str, Any]], datetime | None]:
+        """States ingested after `after` (None: all), and the newest ingested_at seen."""
+        q = select(latest).order_by(latest.c.ingested_at)
+        if after is not None:
+            q = q.where(latest.c.ingested_at > after)
+        with self.engine.connect() as conn:
+            rows = [r._mapping for r in conn.execute(q)]
+        newest = _aware(rows[-1]["ingested_at"]) if rows else after
+        return [_state(r) for r in rows], newest
+
+    def track(
+        self, vehicle: str, start_s: float | None, end_s: float | None, limit: int = 100_000
+    ) -> list[dict[str, Any]]:
+        """A vehicle's records with start <= t < end (Unix s; None: open), in time order."""
+        q = select(headings).where(headings.c.vehicle == vehicle)
+        if start_s is not None:
+            q = q.where(headings.c.t >= _utc(start_s))
+        if end_s is not None:
+            q = q.where(headings.c.t < _utc(end_s))
+        q = q.order_by(headings.c.t, headings.c.seq).limit(limit)
+        with self.engine.connect() as conn:
+            return [row_to_wire(r._mapping) for r in conn.execute(q)]
+
+    def keys(self, vehicles_: Iterable[str] | None = None) -> list[tuple[str, int, datetime]]:
+        """(vehicle, seq, ingested_at) of stored records (benchmarks and tests)."""
+        q = select(headings.c.vehicle, headings.c.seq, headings.c.ingested_at)
+        if vehicles_ is not None:
+            q = q.where(headings.c.vehicle.in_(list(vehicles_)))
+        with self.engine.connect() as conn:
+            return [(v, s, _aware(t)) for v, s, t in conn.execute(q)]
+
+    def count(self) -> int:
+        with self.engine.connect() as conn:
+            return int(conn.execute(select(func.count()).select_from(headings)).scalar_one())
+
+
+def _state(row) -> dict[str, Any]:
+    out = row_to_wire(row)
+    out["ingested_at"] = (
+        _aware(row["ingested_at"]).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    )
+    return out

@@ -1,0 +1,264 @@
+"""MQTT ingest: one worker of the shared subscription `$share/<group>/<prefix>/+/heading`.
+
+The broker hands each message to one member of the group, so N workers (on any number of
+machines) split the load. A message is acknowledged (PUBACK) only after its records are
+committed: paho runs with manual_ack, the network thread validates and queues, and a writer
+thread commits whatever has queued up (group commit: one transaction for many messages under
+load, one per message when idle), then acks those messages in the order they arrived.
+
+Crash safety: the worker has a stable client id and a persistent MQTT v5 session, so the
+broker keeps what was in flight to a killed worker and hands it back when it reconnects
+(mosquitto); brokers that redispatch a dead member's messages to the rest of the group (EMQX)
+need no restart. Either way a record may come twice: the database ignores duplicates.
+
+Acks of messages received on an earlier connection are not sent: after a reconnect the broker
+resends them (same packet id, DUP set) and those copies are acked once stored again.
+"""
+
+from __future__ import annotations
+
+import queue
+import socket
+import ssl
+import threading
+import time
+from dataclasses import dataclass, field
+
+import paho.mqtt.client as mqtt
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+
+from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.rejects import RejectCounter
+from gyrogate.fleet.schema import Limits, Reject, validate_batch
+from gyrogate.fleet.settings import FleetSettings
+from gyrogate.log import get_logger
+
+log = get_logger("gyrogate.fleet.mqtt")
+REJECT_FLUSH_S = 5.0
+RETRY_MAX_S = 10.0
+
+
+def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        return text, default_port
+    return host.strip("[]"), int(port)
+
+
+def default_client_id(settings: FleetSettings) -> str:
+    return settings.client_id or f"gyrogate-{settings.group}-{socket.gethostname()}"
+
+
+@dataclass
+class _Message:
+    mid: int
+    qos: int
+    generation: int
+    vehicle: str
+    rows: list
+    rejects: list[Reject]
+
+
+@dataclass
+class IngestStats:
+    messages: int = 0
+    records: int = 0  # stored for the first time
+    duplicates: int = 0
+    rejected: int = 0
+    batches: int = 0
+    db_errors: int = 0
+    connects: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class MqttIngestWorker:
+    """One ingest worker: a paho client thread and a writer thread. start() / stop().
+
+    client_id: stable id of this worker (its session lives on the broker under it).
+    """
+
+    def __init__(
+        self,
+        db: FleetDB,
+        settings: FleetSettings,
+        client_id: str,
+        rejects: RejectCounter | None = None,
+    ):
+        self.db = db
+        self.settings = settings
+        self.client_id = client_id
+        self.rejects = rejects or RejectCounter(settings.reject_log_interval_s)
+        self.limits = Limits(
+            settings.max_payload_bytes, settings.max_records, settings.max_future_s
+        )
+        self.stats = IngestStats()
+        self.subscribed = threading.Event()
+        self._queue: queue.Queue[_Message] = queue.Queue()
+        self._stop = threading.Event()
+        self._generation = 0
+        self._prefix = settings.topic_prefix.rstrip("/") + "/"
+        self._writer = threading.Thread(target=self._write_loop, name="fleet-writer", daemon=True)
+        self.client = self._make_client()
+
+    @property
+    def topic_filter(self) -> str:
+        return f"$share/{self.settings.group}/{self._prefix}+/heading"
+
+    def _make_client(self) -> mqtt.Client:
+        s = self.settings
+        client = mqtt.Client(
+            mqtt.CallbackAPIVersion.VERSION2,
+            client_id=self.client_id,
+            protocol=mqtt.MQTTv5,
+            manual_ack=True,
+        )
+        if s.mqtt_username:
+            client.username_pw_set(s.mqtt_username, s.mqtt_password or None)
+        if s.mqtt_ca_file:
+            client.tls_set(ca_certs=s.mqtt_ca_file, tls_version=ssl.PROTOCOL_TLS_CLIENT)
+        client.reconnect_delay_set(0.5, 10)
+        client.on_connect = self._on_connect
+        client.on_disconnect = self._on_disconnect
+        client.on_subscribe = self._on_subscribe
+        client.on_message = self._on_message
+        return client
+
+    # --- paho thread -----------------------------------------------------------------------
+
+    def _on_connect(self, client, _userdata, flags, reason_code, _properties) -> None:
+        if reason_code.is_failure:
+            log.error("broker refused the connection", reason=str(reason_code))
+            return
+        self.stats.connects += 1
+        log.info(
+            "connected",
+            client_id=self.client_id,
+            session_present=flags.session_present,
+            filter=self.topic_filter,
+        )
+        client.subscribe(self.topic_filter, qos=1)
+
+    def _on_subscribe(self, _client, _userdata, _mid, reason_codes, _properties) -> None:
+        if all(not rc.is_failure for rc in reason_codes):
+            self.subscribed.set()
+        else:
+            log.error("subscription refused", reasons=[str(rc) for rc in reason_codes])
+
+    def _on_disconnect(self, _client, _userdata, _flags, reason_code, _properties) -> None:
+        self._generation += 1
+        self.subscribed.clear()
+        if not self._stop.is_set():
+            log.warning("disconnected from the broker", reason=str(reason_code))
+
+    def _on_message(self, _client, _userdata, msg: mqtt.MQTTMessage) -> None:
+        try:
+            topic = msg.topic
+            vehicle = "?"
+            if topic.startswith(self._prefix) and topic.endswith("/heading"):
+                vehicle = topic[len(self._prefix) : -len("/heading")] or "?"
+            result = validate_batch(msg.payload, vehicle, self.limits)
+            item = _Message(
+                msg.mid, msg.qos, self._generation, vehicle, result.rows, result.rejects
+            )
+        except Exception as exc:  # never let input take the network thread down
+            item = _Message(
+                msg.mid, msg.qos, self._generation, "?", [], [Reject("bad_envelope", repr(exc))]
+            )
+        self._queue.put(item)
+
+    # --- writer thread ---------------------------------------------------------------------
+
+    def _take_batch(self) -> list[_Message]:
+        try:
+            first = self._queue.get(timeout=0.2)
+        except queue.Empty:
+            return []
+        batch = [first]
+        rows = len(first.rows)
+        deadline = time.monotonic() + self.settings.batch_max_wait_s
+        while rows < self.settings.batch_max_records:
+            timeout = deadline - time.monotonic()
+            try:
+                item = (
+                    self._queue.get_nowait() if timeout <= 0 else self._queue.get(timeout=timeout)
+                )
+            except queue.Empty:
+                break
+            batch.append(item)
+            rows += len(item.rows)
+        return batch
+
+    def _commit(self, batch: list[_Message]) -> None:
+        rows = [r for m in batch for r in m.rows]
+        delay = 0.2
+        while True:
+            try:
+                result = self.db.insert_rows(rows)
+                break
+            except Exception as exc:
+                # Not acknowledged, so nothing is lost: retry until the database is back.
+                self.stats.db_errors += 1
+                log.error("database write failed; retrying", error=repr(exc), records=len(rows))
+                if self._stop.wait(delay):
+                    return  # stopping: unacknowledged, so the broker delivers them again
+                delay = min(delay * 2, RETRY_MAX_S)
+        self.stats.batches += 1
+        self.stats.messages += len(batch)
+        self.stats.records += result.inserted
+        self.stats.duplicates += result.duplicates
+        generation = self._generation
+        for m in batch:
+            if m.rejects:
+                self.stats.rejected += len(m.rejects)
+                self.rejects.add(m.rejects, m.vehicle, "mqtt")
+            if m.qos > 0 and m.generation == generation:
+                self.client.ack(m.mid, m.qos)
+
+    def _flush_rejects(self) -> None:
+        counts = self.rejects.drain()
+        try:
+            self.db.add_reject_counts(counts)
+        except Exception as exc:
+            self.rejects.restore(counts)
+            log.error("could not store reject counts", error=repr(exc))
+
+    def _write_loop(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            stopping = self._stop.is_set()
+            batch = self._take_batch()
+            if batch:
+                self._commit(batch)
+            # One last pass after stop() so what was received is committed and acked; what
+            # arrives later stays unacknowledged and comes back to the session.
+            if stopping:
+                break
+            if time.monotonic() - last_flush >= REJECT_FLUSH_S:
+                self._flush_rejects()
+                last_flush = time.monotonic()
+        self._flush_rejects()
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        host, port = parse_hostport(self.settings.mqtt, 1883)
+        props = Properties(PacketTypes.CONNECT)
+        props.SessionExpiryInterval = self.settings.session_expiry_s
+        props.ReceiveMaximum = min(self.settings.receive_maximum, 65535)
+        self._writer.start()
+        self.client.connect_async(
+            host,
+            port,
+            keepalive=self.settings.keepalive_s,
+            clean_start=self.settings.session_expiry_s == 0,
+            properties=props,
+        )
+        self.client.loop_start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop taking messages, commit and ack what was received, then disconnect."""
+        self._stop.set()
+        self._writer.join(timeout_s)
+        self.client.disconnect()
+        self.client.loop_stop()

@@ -1,0 +1,261 @@
+"""Validation of incoming heading records (DESIGN.md "Heading record", version 1).
+
+Wire batch format (MQTT payload of `gyrogate/v1/<vehicle>/heading` and HTTP body of
+`POST /api/v1/records`): UTF-8 JSON, canonically an array of record objects,
+`[{"v":1,"vehicle":"car-001","seq":41,...},{"v":1,...,"seq":42,...}]`. Also accepted: the
+envelope `{"records":[...]}` and a lone record object. A batch holds one vehicle's records;
+each record names its vehicle, which must equal the topic's (MQTT) or the token's (HTTP).
+
+Every record is checked on its own: the good ones of a batch are stored, each bad one is
+rejected with one reason from REASONS. Nothing here raises on input: `validate_batch` always
+returns a BatchResult. Unknown keys are ignored (forward compatible within version 1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+RECORD_VERSION = 1
+# Field -> (min, max, max_inclusive). None on the wire means "no value" (no fix, no estimate).
+NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
+    "lat": (-90.0, 90.0, True),
+    "lon": (-180.0, 180.0, True),
+    "speed_mps": (0.0, 150.0, True),
+    "cog_deg": (0.0, 360.0, False),
+    "heading_deg": (0.0, 360.0, False),
+    "heading_sigma_deg": (0.0, 360.0, True),
+    "pitch_deg": (-90.0, 90.0, True),
+    "roll_deg": (-180.0, 180.0, True),
+}
+GYRO_BIAS_MAX_DPS = 500.0
+REQUIRED = (
+    "v",
+    "vehicle",
+    "seq",
+    "t",
+    *NUMBER_RANGES,
+    "gyro_bias_dps",
+    "mag_ok",
+    "gps_ok",
+    "method",
+)
+# Topic-safe (no MQTT wildcards or separators), bounded.
+VEHICLE_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+METHOD_RE = re.compile(r"[a-z0-9_]{1,32}")
+SEQ_MAX = 2**63 - 1
+T_MIN = datetime(2010, 1, 1, tzinfo=UTC).timestamp()
+
+REASONS = (
+    "oversize",
+    "bad_json",
+    "bad_envelope",
+    "too_many_records",
+    "not_an_object",
+    "missing_field",
+    "wrong_type",
+    "out_of_range",
+    "unknown_version",
+    "bad_vehicle",
+    "vehicle_mismatch",
+    "bad_time",
+)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds on what a sender may send.
+
+    max_payload_bytes: a batch larger than this is rejected unread, default 256 KiB.
+    max_records: records per batch, default 1000.
+    max_future_s: how far a record's time may lie ahead of the server clock, default 600 s
+        (GPS time is exact; this only catches nonsense).
+    """
+
+    max_payload_bytes: int = 256 * 1024
+    max_records: int = 1000
+    max_future_s: float = 600.0
+
+
+@dataclass(frozen=True)
+class Reject:
+    reason: str
+    detail: str
+    index: int | None = None  # position in the batch; None: the whole payload
+
+
+@dataclass
+class BatchResult:
+    """Accepted rows (ready for fleet.db) and rejects, in batch order."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    rejects: list[Reject] = field(default_factory=list)
+
+
+class _Invalid(Exception):
+    def __init__(self, reason: str, detail: str):
+        self.reason = reason
+        self.detail = detail
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
+
+
+def _number(obj: dict, key: str) -> float | None:
+    value = obj[key]
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _Invalid("wrong_type", f"{key} must be a number or null, got {type(value).__name__}")
+    value = float(value)
+    lo, hi, hi_inclusive = NUMBER_RANGES[key]
+    if not (lo <= value <= hi) or (not hi_inclusive and value == hi):
+        bracket = "]" if hi_inclusive else ")"
+        raise _Invalid("out_of_range", f"{key}={value} not in [{lo}, {hi}{bracket}")
+    return value
+
+
+def parse_time(text: Any) -> float:
+    """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
+    if not isinstance(text, str):
+        raise _Invalid("wrong_type", f"t must be a string, got {type(text).__name__}")
+    if len(text) > 40:
+        raise _Invalid("bad_time", "t is too long")
+    try:
+        t = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text)
+    except ValueError:
+        raise _Invalid("bad_time", f"t={text!r} is not ISO-8601") from None
+    if t.tzinfo is None or t.utcoffset().total_seconds() != 0:  # type: ignore[union-attr]
+        raise _Invalid("bad_time", f"t={text!r} is not UTC")
+    return t.timestamp()
+
+
+def validate_record(
+    obj: Any, expected_vehicle: str | None, limits: Limits, now_s: float
+) -> dict[str, Any]:
+    """One record as a database row (fleet.db column names); raises _Invalid."""
+    if not isinstance(obj, dict):
+        raise _Invalid("not_an_object", f"a record must be an object, got {type(obj).__name__}")
+    missing = [k for k in REQUIRED if k not in obj]
+    if missing:
+        raise _Invalid("missing_field", "missing " + ", ".join(missing))
+    v = obj["v"]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _Invalid("wrong_type", "v must be an integer")
+    if v != RECORD_VERSION:
+        raise _Invalid("unknown_version", f"v={v} (this server speaks {RECORD_VERSION})")
+    vehicle = obj["vehicle"]
+    if not isinstance(vehicle, str):
+        raise _Invalid("wrong_type", "vehicle must be a string")
+    if not VEHICLE_RE.fullmatch(vehicle):
+        raise _Invalid("bad_vehicle", f"vehicle {vehicle[:80]!r} is not a valid id")
+    if expected_vehicle is not None and vehicle != expected_vehicle:
+        raise _Invalid("vehicle_mismatch", f"record of {vehicle!r} under {expected_vehicle!r}")
+    seq = obj["seq"]
+    if isinstance(seq, bool) or not isinstance(seq, int):
+        raise _Invalid("wrong_type", "seq must be an integer")
+    if not 0 <= seq <= SEQ_MAX:
+        raise _Invalid("out_of_range", f"seq={seq} not in [0, 2^63)")
+    t_s = parse_time(obj["t"])
+    if not T_MIN <= t_s <= now_s + limits.max_future_s:
+        raise _Invalid("bad_time", f"t={obj['t']!r} outside [2010-01-01, now + max_future_s]")
+    row: dict[str, Any] = {"vehicle": vehicle, "seq": seq, "t": t_s}
+    for key in NUMBER_RANGES:
+        row[key] = _number(obj, key)
+    bias = obj["gyro_bias_dps"]
+    if not isinstance(bias, list) or len(bias) != 3:
+        raise _Invalid("wrong_type", "gyro_bias_dps must be a list of 3")
+    for axis, b in zip("xyz", bias, strict=True):
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
+            raise _Invalid("wrong_type", "gyro_bias_dps items must be numbers or null")
+        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
+            raise _Invalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
+        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
+    for key in ("mag_ok", "gps_ok"):
+        if not isinstance(obj[key], bool):
+            raise _Invalid("wrong_type", f"{key} must be true or false")
+        row[key] = obj[key]
+    method = obj["method"]
+    if not isinstance(method, str):
+        raise _Invalid("wrong_type", "method must be a string")
+    if not METHOD_RE.fullmatch(method):
+        raise _Invalid("out_of_range", f"method {method[:40]!r} is not a method name")
+    row["method"] = method
+    return row
+
+
+def validate_batch(
+    payload: bytes | str,
+    expected_vehicle: str | None = None,
+    limits: Limits = Limits(),
+    clock: Callable[[], float] = time.time,
+) -> BatchResult:
+    """Parse and check one wire batch; never raises on any input.
+
+    expected_vehicle: the vehicle of the topic or of the HTTP token (None: not checked).
+    """
+    result = BatchResult()
+    try:
+        if len(payload) > limits.max_payload_bytes:
+            result.rejects.append(
+                Reject("oversize", f"{len(payload)} bytes > {limits.max_payload_bytes}")
+            )
+            return result
+        try:
+            doc = json.loads(payload, parse_constant=_reject_constant)
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            result.rejects.append(Reject("bad_json", str(exc)[:200]))
+            return result
+        if isinstance(doc, dict) and "records" in doc:
+            doc = doc["records"]
+        elif isinstance(doc, dict):
+            doc = [doc]
+        if not isinstance(doc, list):
+            result.rejects.append(
+                Reject("bad_envelope", f"expected an array of records, got {type(doc).__name__}")
+            )
+            return result
+        if len(doc) > limits.max_records:
+            result.rejects.append(
+                Reject("too_many_records", f"{len(doc)} records > {limits.max_records}")
+            )
+            return result
+        now_s = clock()
+        for i, obj in enumerate(doc):
+            try:
+                result.rows.append(validate_record(obj, expected_vehicle, limits, now_s))
+            except _Invalid as exc:
+                result.rejects.append(Reject(exc.reason, exc.detail, i))
+    except Exception as exc:  # a bug here must not take a worker down: count it as bad input
+        result.rejects.append(Reject("bad_envelope", f"unexpected {type(exc).__name__}: {exc}"))
+    return result
+
+
+def row_to_wire(row: dict[str, Any]) -> dict[str, Any]:
+    """A stored row back in the wire form (the query API and the live page speak it)."""
+    t = row["t"]
+    if isinstance(t, int | float):
+        t = datetime.fromtimestamp(t, tz=UTC)
+    elif t.tzinfo is None:
+        t = t.replace(tzinfo=UTC)
+    out = {
+        "v": RECORD_VERSION,
+        "vehicle": row["vehicle"],
+        "seq": row["seq"],
+        "t": t.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+    }
+    for key in NUMBER_RANGES:
+        value = row[key]
+        out[key] = None if value is None or math.isnan(value) else value
+    out["gyro_bias_dps"] = [row[f"gyro_bias_{a}_dps"] for a in "xyz"]
+    out["mag_ok"] = bool(row["mag_ok"])
+    out["gps_ok"] = bool(row["gps_ok"])
+    out["method"] = row["method"]
+    return out

@@ -1,0 +1,153 @@
+"""The fleet service: MQTT ingest worker processes, the HTTP server, retention.
+
+`run_worker` is one ingest worker in the foreground (what `gyrogate fleet worker` runs, one
+per systemd unit when workers are spread over machines). `serve` runs the HTTP server in this
+process and supervises `settings.workers` worker processes, restarting a dead one under its
+own client id so the broker hands its unacknowledged messages back.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import threading
+import time
+from dataclasses import replace
+
+from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.mqtt_ingest import MqttIngestWorker, default_client_id, parse_hostport
+from gyrogate.fleet.settings import FleetSettings
+from gyrogate.log import configure_logging, get_logger
+
+log = get_logger("gyrogate.fleet.service")
+RESTART_DELAY_S = 1.0
+
+
+def open_db(settings: FleetSettings) -> FleetDB:
+    return FleetDB.open(settings.db_url, pg_schema=settings.pg_schema or None)
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    def handler(_signum, _frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | None = None) -> int:
+    """One MQTT ingest worker until SIGTERM/SIGINT (or `stop`); returns an exit code."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        _stop_on_signals(stop)
+    db = open_db(settings)
+    worker = MqttIngestWorker(db, settings, client_id)
+    worker.start()
+    try:
+        while not stop.wait(1.0):
+            pass
+    finally:
+        worker.stop()
+        db.close()
+        log.info("worker stopped", client_id=client_id, **vars(worker.stats))
+    return 0
+
+
+def _worker_main(settings: FleetSettings, client_id: str, log_level: str) -> None:
+    configure_logging(log_level)
+    raise SystemExit(run_worker(settings, client_id))
+
+
+class Supervisor:
+    """Keeps `settings.workers` worker processes alive, each under a fixed client id."""
+
+    def __init__(self, settings: FleetSettings, log_level: str = "info"):
+        self.settings = settings
+        self.log_level = log_level
+        prefix = default_client_id(settings)
+        self.client_ids = [f"{prefix}-{i}" for i in range(settings.workers)]
+        self._ctx = mp.get_context("spawn")
+        self.processes: dict[str, mp.process.BaseProcess] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="fleet-supervisor", daemon=True)
+
+    def _spawn(self, client_id: str) -> None:
+        p = self._ctx.Process(
+            target=_worker_main,
+            args=(self.settings, client_id, self.log_level),
+            name=f"fleet-worker-{client_id}",
+        )
+        p.start()
+        self.processes[client_id] = p
+
+    def start(self) -> None:
+        for cid in self.client_ids:
+            self._spawn(cid)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while not self._stop.wait(RESTART_DELAY_S):
+            for cid, p in list(self.processes.items()):
+                if not p.is_alive() and not self._stop.is_set():
+                    log.error("worker died; restarting", client_id=cid, exitcode=p.exitcode)
+                    self._spawn(cid)
+
+    def stop(self, timeout_s: float = 15.0) -> None:
+        self._stop.set()
+        for p in self.processes.values():
+            if p.is_alive():
+                p.terminate()  # SIGTERM: commit, ack, disconnect
+        deadline = time.monotonic() + timeout_s
+        for p in self.processes.values():
+            p.join(max(0.0, deadline - time.monotonic()))
+            if p.is_alive():
+                p.kill()
+
+
+def _retention_loop(settings: FleetSettings, db: FleetDB, stop: threading.Event) -> None:
+    while not stop.wait(settings.retention_interval_s):
+        try:
+            deleted = db.retention(settings.retention_days * 86400.0)
+            if deleted:
+                log.info("retention deleted old records", records=deleted)
+        except Exception as exc:
+            log.error("retention pass failed", error=repr(exc))
+
+
+def serve(settings: FleetSettings, log_level: str = "info") -> int:
+    """HTTP server + supervised MQTT workers + retention, until SIGTERM/SIGINT."""
+    db = open_db(settings)
+    stop = threading.Event()
+    supervisor = None
+    if settings.mqtt and settings.workers > 0:
+        supervisor = Supervisor(settings, log_level)
+        supervisor.start()
+    if settings.retention_days > 0:
+        threading.Thread(
+            target=_retention_loop, args=(settings, db, stop), daemon=True, name="retention"
+        ).start()
+    try:
+        if settings.http:
+            import uvicorn
+
+            from gyrogate.fleet.app import create_app
+
+            host, port = parse_hostport(settings.http, 8080)
+            app = create_app(db, settings)
+            log.info("http listening", host=host, port=port)
+            uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
+        else:
+            _stop_on_signals(stop)
+            while not stop.wait(1.0):
+                pass
+    finally:
+        stop.set()
+        if supervisor is not None:
+            supervisor.stop()
+        db.close()
+    return 0
+
+
+def with_overrides(settings: FleetSettings, **overrides) -> FleetSettings:
+    """The settings with the given (non-None) fields replaced."""
+    return replace(settings, **{k: v for k, v in overrides.items() if v is not None})
