@@ -285,16 +285,22 @@ def test_hard_iron_learned_online_and_compass_used() -> None:
 
 
 def test_gap_in_samples_opens_uncertainty_without_a_jump() -> None:
-    drive = make_drive(duration_s=30.0)
+    # The box is off for 5 s while the car drives (no IMU, no GPS, compass lost all along):
+    # a trapezoid over the gap would integrate 5 s of rotation from two samples.
+    drive = make_drive(duration_s=80.0, mag_loss=(0.0, 80.0))
     rel = drive.imu.t_s - drive.imu.t_s[0]
     imu = drive.imu
-    # The box is off for 5 s while the car stands (0-10 s); a trapezoid over the gap would
-    # integrate 5 s of bias at once.
-    keep = (rel < 3.0) | (rel >= 8.0)
+    keep = (rel < 60.5) | (rel >= 65.5)
     cut = ImuSeries(imu.t_s[keep], imu.gyro_dps[keep], imu.accel_g[keep], imu.mag_gauss[keep])
+    grel = drive.gps.t_s - drive.imu.t_s[0]
+    g = drive.gps
+    gk = (grel < 60.5) | (grel >= 65.5)
+    gps = GpsSeries(
+        g.t_s[gk], g.lat_deg[gk], g.lon_deg[gk], g.speed_mps[gk], g.cog_deg[gk], g.valid[gk]
+    )
     est = FusedEstimator(EstimatorContext(declination_deg=0.0))
-    out = run_method(est, cut, drive.gps)
+    out = run_method(est, cut, gps)
     assert est.counts["gaps"] == 1
-    i = int(np.searchsorted(cut.t_s - cut.t_s[0], 3.0))
-    assert out.heading_sigma_deg[i + 15] > 1.5 * out.heading_sigma_deg[i - 1]
-    assert abs(err_deg(out.heading_deg[i + 15], out.heading_deg[i - 1])) < 0.5
+    i = int(np.searchsorted(cut.t_s - cut.t_s[0], 62.0))
+    assert out.heading_sigma_deg[i + 15] > 10.0 > out.heading_sigma_deg[i - 1]
+    assert abs(err_deg(out.heading_deg[i + 15], out.heading_deg[i - 1])) < 1.0
