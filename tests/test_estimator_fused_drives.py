@@ -1,0 +1,57 @@
+"""The fused estimator on the simulated scenarios and on the real VN-100 town drive.
+
+These pin the accuracy the product promises, with margins to the targets of issue 3 loose
+enough not to be tuned to one seed: simulated drives against truth (RMS <= 0.7 deg, max <= 2.5
+deg), the town drive under the masked-GPS protocol against the VN-100's own AHRS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gyrogate.estimator.api import EstimatorContext, run_method
+from gyrogate.estimator.fused import FusedEstimator
+
+pytestmark = pytest.mark.slow
+
+
+def _angle_err(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a - b + 180.0) % 360.0 - 180.0
+
+
+@pytest.mark.parametrize(("scenario", "seed"), [("paper10", None), ("paper10", 7)])
+def test_simulated_drive_within_targets(scenario: str, seed: int | None) -> None:
+    world_mod = pytest.importorskip("gyrogate.sim.world")
+    drive_mod = pytest.importorskip("gyrogate.sim.drive")
+    world = world_mod.World.from_scenario(scenario, seed)
+    drive = drive_mod.generate_drive(world)
+    context = EstimatorContext(world.declination_deg, world.field_norm_gauss, world.dip_deg)
+    est = FusedEstimator(context)
+    out = run_method(est, drive.imu, drive.gps, context)
+    t_truth = drive.truth["t"]
+    truth = np.interp(
+        out.t_s - out.t_s[0],
+        t_truth - t_truth[0],
+        np.unwrap(drive.truth["heading_deg"], period=360.0),
+    )
+    err = _angle_err(out.heading_deg, truth)[out.t_s - out.t_s[0] > 10.0]
+    assert np.sqrt(np.mean(err * err)) < 0.7
+    assert np.abs(err).max() < 2.5
+    # The learned biases follow the truth's (which drifts with temperature).
+    true_bias = np.column_stack([drive.truth[f"bias_{a}_dps"] for a in "xyz"])[-1]
+    np.testing.assert_allclose(out.bias_dps[-1, 2], true_bias[2], atol=0.02)
+
+
+def test_town_drive_masked_gps_beats_the_vn100() -> None:
+    drives = pytest.importorskip("gyrogate.bench.drives")
+    compare = pytest.importorskip("gyrogate.bench.compare")
+    try:
+        drive = drives.town_drive()
+    except Exception as exc:  # the recording lives outside the repository
+        pytest.skip(f"VN-100 town drive not available: {exc}")
+    out = run_method("fused", drive.imu, drive.gps_fed, EstimatorContext(declination_deg=None))
+    ours = compare.score_series(drive, out)
+    vn100 = compare.score_series(drive, drive.recorded_peers["vn100"])
+    assert ours.samples > 100
+    assert ours.rms_deg < vn100.rms_deg
