@@ -201,3 +201,19 @@ class Pipeline:
             gps_ok=bool(current),
             method=self.method,
         )
+
+
+def replay_recording(store, estimator: HeadingEstimator) -> HeadingSeries:
+    """Run a stored recording (a BlockStore) through `estimator` block by block, each block
+    with the fixes the daemon gave it (storage.recording.block_fix_windows): a replay from
+    raw that gives the live run's headings, sample for sample."""
+    from gyrogate.storage.recording import block_fix_windows, iter_recording
+
+    parts = [imu for _, imu in iter_recording(store)]
+    fixes = gps_series(store.fixes())
+    windows = block_fix_windows([float(p.t_s[0]) for p in parts])
+    out = [
+        estimator.update(imu, fixes.between(lo, hi))
+        for imu, (lo, hi) in zip(parts, windows, strict=True)
+    ]
+    return HeadingSeries.concatenate(out)

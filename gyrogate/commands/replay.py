@@ -24,7 +24,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "daemon does, and write t,heading_deg,pitch_deg,roll_deg,bias_x_dps,bias_y_dps,"
         "bias_z_dps,heading_sigma_deg.",
     )
-    parser.add_argument("--imu", required=True, help="imu.csv: t,gx,gy,gz,ax,ay,az,mx,my,mz")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--imu", help="imu.csv: t,gx,gy,gz,ax,ay,az,mx,my,mz")
+    source.add_argument(
+        "--data-dir", help="a daemon's recording (raw blocks and fixes) instead of CSVs"
+    )
     parser.add_argument("--gps", help="gps.csv: t,lat,lon,speed_mps,cog_deg,valid (optional)")
     parser.add_argument(
         "--method",
@@ -121,10 +125,20 @@ def _replay(args: argparse.Namespace) -> int:
     log = get_logger("gyrogate.replay")
     if args.block_frames < 1:
         raise UsageError(f"--block-frames must be >= 1, got {args.block_frames}")
-    imu = read_imu_csv(args.imu)
-    if len(imu) == 0:
-        raise UsageError(f"{args.imu}: no samples after the header")
-    gps = read_gps_csv(args.gps) if args.gps else GpsSeries.empty()
+    if args.data_dir:
+        from gyrogate.storage.recording import load_recording
+
+        try:
+            imu, gps = load_recording(args.data_dir)
+        except FileNotFoundError as exc:
+            raise UsageError(str(exc)) from None
+        if len(imu) == 0:
+            raise UsageError(f"--data-dir {args.data_dir}: no samples recorded")
+    else:
+        imu = read_imu_csv(args.imu)
+        if len(imu) == 0:
+            raise UsageError(f"{args.imu}: no samples after the header")
+        gps = read_gps_csv(args.gps) if args.gps else GpsSeries.empty()
     if args.mag_cal:
         hard, soft = load_mag_calibration(args.mag_cal)
         imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, hard, soft)
