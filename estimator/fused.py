@@ -4,17 +4,23 @@ Two small Kalman filters share one gyro integration:
 
 - tilt filter, states [roll deg, pitch deg, bias_x deg/s, bias_y deg/s], updated from the
   averaged accelerometer after the car's own acceleration (longitudinal from the GPS speed
-  derivative, centripetal from speed x yaw rate) is removed;
+  derivative, centripetal from speed x yaw rate) is removed, and by zero-rate updates;
 - heading filter, states [psi deg (IMU heading, true), bias_z deg/s, z scale-factor error,
-  compass offset deg (residual hard iron / declination), mount deg (GPS course minus IMU
-  heading)], updated from the GPS course over ground while moving (compared with the heading
-  at the course's time of validity, with slip and latency allowances), from the compass
-  (disturbance-checked, its error judged online) and by zero-rate updates at standstill.
+  compass offset deg (residual iron / declination), mount deg (course minus IMU heading),
+  GPS latency s, antenna slip lever m], updated from the GPS course over ground while moving
+  (compared with the heading at the course's time of validity, kinematic side slip
+  lever x yaw rate / speed), from the compass and by zero-rate updates at standstill.
+
+The compass goes through an online hard-iron calibration (fused_magcal, learned while GPS
+holds the heading), a disturbance check (field norm and dip against the expected or a learned
+field) and an innovation gate; its error is judged online from innovation statistics
+(fused_magcheck), and its updates are treated as correlated over `mag_corr_time_s`.
 
 Between filter updates (every `update_period_s`, on a schedule fixed by the samples' own
-timestamps, so any block partition gives the same result) the gyro is integrated sample by
-sample with the tilt coefficients frozen: the per-sample work is a few vectorised numpy
-operations and one sequential cumulative sum.
+timestamps, so any block partition gives bit-identical results) the gyro is integrated sample
+by sample with the tilt coefficients frozen: the per-sample work is a few vectorised numpy
+operations and one sequential cumulative sum; the samples are buffered and reduced once per
+filter update.
 
 The output heading is the car's: psi + mount, clockwise from true north in [0, 360). With no
 declination given, only the compass-minus-course difference is observable; the mount is then
