@@ -215,13 +215,14 @@ def test_blocks_equal_samples(block: int) -> None:
 
 
 def test_state_restore_continues_seamlessly() -> None:
-    drive = make_drive(duration_s=200.0)
+    # Split inside a magnetometer dropout, so lost rows sit in the saved sample buffer.
+    drive = make_drive(duration_s=200.0, mag_loss=(95.0, 105.0))
     _, ref = run(drive)
-    split = 40 * 250  # a block boundary 100 s into the drive
+    split = 10013  # 100.13 s: between two filter updates, mid-block
     first = FusedEstimator(EstimatorContext(declination_deg=0.0))
     imu, gps = drive.imu, drive.gps
     run_method(first, imu.slice(0, split), gps.between(-np.inf, imu.t_s[split]))
-    saved = json.loads(json.dumps(first.get_state()))
+    saved = json.loads(json.dumps(first.get_state(), allow_nan=False))
     second = FusedEstimator(EstimatorContext(declination_deg=0.0))
     second.set_state(saved)
     rest = imu.slice(split, len(imu))
