@@ -125,6 +125,7 @@ class FusedEstimator:
             "zupt": 0,
             "no_fix": 0,
             "gaps": 0,
+            "cog_reverse": 0,
         }
         self._gap = False
         self._mag_ok = False
@@ -542,6 +543,10 @@ class FusedEstimator:
         innov = wrap180(cog - psi_v - xh[_H_MOUNT] - slip)
         vel = math.degrees(math.atan2(prm.cog_vel_sigma_mps, v))
         r = prm.cog_sigma_deg**2 + vel * vel + (prm.cog_slip_deg_per_dps * rate) ** 2
+        if abs(innov) > prm.cog_reverse_deg and self._heading_var() < 30.0**2:
+            # Course opposite a well-known heading: the car is reversing, not turned round.
+            self.counts["cog_reverse"] += 1
+            return
         h = np.array([1.0, lag, -d, 0.0, 1.0, -rate, rate / v])
         ok, _ = scalar_update(xh, self._ph, h, innov, r, prm.cog_gate_sigma)
         xh[_H_LAT] = min(max(xh[_H_LAT], 0.0), prm.gps_latency_max_s)

@@ -106,6 +106,8 @@ class FusedParams:
     slip_lever_max_m: float = 5.0
     # Course innovations beyond this many sigma are rejected.
     cog_gate_sigma: float = 5.0
+    # A course further than this from a well-known heading means reversing; not used, deg.
+    cog_reverse_deg: float = 150.0
     # After this many rejected courses in a row the heading uncertainty is reopened.
     cog_reject_reset: int = 5
     # A GPS fix older than this no longer counts as "GPS present" (speed, standstill), s.

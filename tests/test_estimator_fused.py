@@ -305,3 +305,15 @@ def test_gap_in_samples_opens_uncertainty_without_a_jump() -> None:
     i = int(np.searchsorted(cut.t_s - cut.t_s[0], 62.0))
     assert out.heading_sigma_deg[i + 15] > 10.0 > out.heading_sigma_deg[i - 1]
     assert abs(err_deg(out.heading_deg[i + 15], out.heading_deg[i - 1])) < 1.0
+
+
+def test_reversing_course_does_not_turn_the_heading_round() -> None:
+    # 10 s of GPS course pointing backwards (the car reversing at speed) after 100 s of driving.
+    drive = make_drive(duration_s=160.0)
+    grel = drive.gps.t_s - drive.imu.t_s[0]
+    back = (grel >= 100.0) & (grel < 110.0)
+    drive.gps.cog_deg[back] = (drive.gps.cog_deg[back] + 180.0) % 360.0
+    est, out = run(drive)
+    assert est.counts["cog_reverse"] >= 9
+    rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
