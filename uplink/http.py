@@ -1,0 +1,216 @@
+"""HTTP publishers: JSON batches to the fleet endpoint, and Traccar's OsmAnd protocol.
+
+Both go through the local SOCKS5 bridge (host names resolved on the far side, so https keeps
+the real name for SNI and certificate checks) on one kept-alive connection, from a worker
+thread (http.client is blocking). A 2xx acknowledges the batch; a 4xx other than 408/429 is
+a refusal for good (the pump parks the records and logs it); anything else, a timeout or a
+broken connection is retried by the pump with backoff.
+
+Traccar (OsmAnd, port 5055): one request per record,
+`?id=<vehicle>&lat=&lon=&timestamp=<unix s>&speed=<knots>&bearing=<heading deg>` plus the
+attributes Traccar keeps as they are: pitch, roll, bias_x/y/z (deg/s), heading_sigma, cog,
+mag_ok, gps_ok, seq. An unknown device answers 400 (parked).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import math
+import socket
+import ssl
+import threading
+import urllib.parse
+from typing import Any
+
+import socks
+
+from gyrogate.log import get_logger
+from gyrogate.records import HeadingRecord
+from gyrogate.uplink.settings import HttpSettings
+from gyrogate.uplink.wire import PublishError, PublishRejected
+
+log = get_logger(__name__)
+
+KNOTS_PER_MPS = 3600.0 / 1852.0
+RETRYABLE_4XX = (408, 425, 429)
+
+
+class _Connection:
+    """One kept-alive http.client connection through SOCKS5 (or direct)."""
+
+    def __init__(
+        self, url: str, socks_port: int | None, timeout_s: float, ca_file: str = ""
+    ) -> None:
+        parts = urllib.parse.urlsplit(url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"not an http(s) URL: {url!r}")
+        self.https = parts.scheme == "https"
+        self.host = parts.hostname
+        self.port = parts.port or (443 if self.https else 80)
+        self.path = parts.path or "/"
+        self.query = parts.query
+        self.socks_port = socks_port
+        self.timeout_s = timeout_s
+        self.ca_file = ca_file
+        self._conn: http.client.HTTPConnection | None = None
+        self._lock = threading.Lock()
+
+    def _open(self) -> http.client.HTTPConnection:
+        if self.https:
+            conn: http.client.HTTPConnection = http.client.HTTPSConnection(
+                self.host,
+                self.port,
+                timeout=self.timeout_s,
+                context=ssl.create_default_context(cafile=self.ca_file or None),
+            )
+        else:
+            conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout_s)
+        if self.socks_port is not None:
+            raw = socks.socksocket(socket.AF_INET, socket.SOCK_STREAM)
+            raw.set_proxy(socks.SOCKS5, "127.0.0.1", self.socks_port, rdns=True)
+            raw.settimeout(self.timeout_s)
+            raw.connect((self.host, self.port))
+            if self.https:
+                ctx = conn._context  # type: ignore[attr-defined]
+                raw = ctx.wrap_socket(raw, server_hostname=self.host)
+            conn.sock = raw
+        return conn
+
+    def request(self, method: str, path: str, body: bytes | None, headers: dict) -> tuple:
+        with self._lock:
+            for attempt in (0, 1):
+                try:
+                    if self._conn is None:
+                        self._conn = self._open()
+                    self._conn.request(method, path, body=body, headers=headers)
+                    resp = self._conn.getresponse()
+                    data = resp.read()
+                    if resp.getheader("connection", "").lower() == "close":
+                        self.close()
+                    return resp.status, data
+                except (OSError, http.client.HTTPException, socks.ProxyError) as exc:
+                    self.close()
+                    # A kept-alive connection the server closed meanwhile: one fresh try.
+                    if attempt == 1 or not isinstance(
+                        exc, http.client.RemoteDisconnected | BrokenPipeError
+                    ):
+                        raise PublishError(f"{method} {self.host}: {exc}") from exc
+        raise PublishError("unreachable")
+
+    def close(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            finally:
+                self._conn = None
+
+
+def _check_status(status: int, body: bytes, what: str) -> None:
+    if 200 <= status < 300:
+        return
+    text = body[:200].decode("utf-8", "replace")
+    if 400 <= status < 500 and status not in RETRYABLE_4XX:
+        raise PublishRejected(f"{what}: HTTP {status} {text}")
+    raise PublishError(f"{what}: HTTP {status} {text}")
+
+
+class HttpPublisher:
+    """POSTs each batch (a JSON array) to settings.url; 2xx acknowledges it."""
+
+    max_records = 1000
+
+    def __init__(self, settings: HttpSettings, *, socks_port: int | None = None) -> None:
+        if not settings.url:
+            raise ValueError("uplink.http.url is empty")
+        self._conn = _Connection(settings.url, socks_port, settings.timeout_s, settings.ca_file)
+        self.requests = 0
+        self.failures = 0
+        self.last_status: int | None = None
+
+    def ready(self) -> bool:
+        return True
+
+    def status(self) -> dict[str, Any]:
+        return {"requests": self.requests, "failures": self.failures, "last": self.last_status}
+
+    def _post(self, payload: bytes) -> None:
+        path = self._conn.path + (f"?{self._conn.query}" if self._conn.query else "")
+        status, body = self._conn.request(
+            "POST", path, payload, {"Content-Type": "application/json"}
+        )
+        self.last_status = status
+        _check_status(status, body, "fleet endpoint")
+
+    async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
+        self.requests += 1
+        try:
+            await asyncio.to_thread(self._post, payload)
+        except Exception:
+            self.failures += 1
+            raise
+
+
+def _num(x: float, digits: int) -> str | None:
+    return None if x is None or math.isnan(x) else f"{x:.{digits}f}"
+
+
+def osmand_query(vehicle: str, r: HeadingRecord) -> str:
+    """The OsmAnd query string of one record (Traccar keeps unknown keys as attributes)."""
+    fields: dict[str, str | None] = {
+        "id": vehicle,
+        "timestamp": f"{r.t_unix_s:.3f}",
+        "lat": _num(r.lat_deg, 7),
+        "lon": _num(r.lon_deg, 7),
+        "speed": _num(r.speed_mps * KNOTS_PER_MPS, 2),
+        "bearing": _num(r.heading_deg, 2),
+        "pitch": _num(r.pitch_deg, 2),
+        "roll": _num(r.roll_deg, 2),
+        "bias_x": _num(r.gyro_bias_dps[0], 5),
+        "bias_y": _num(r.gyro_bias_dps[1], 5),
+        "bias_z": _num(r.gyro_bias_dps[2], 5),
+        "heading_sigma": _num(r.heading_sigma_deg, 2),
+        "cog": _num(r.cog_deg, 2),
+        "mag_ok": str(r.mag_ok).lower(),
+        "gps_ok": str(r.gps_ok).lower(),
+        "seq": str(r.seq),
+    }
+    return urllib.parse.urlencode({k: v for k, v in fields.items() if v is not None})
+
+
+class TraccarPublisher:
+    """One OsmAnd request per record to settings.traccar_url (device id = vehicle)."""
+
+    max_records = 1
+
+    def __init__(
+        self, vehicle: str, settings: HttpSettings, *, socks_port: int | None = None
+    ) -> None:
+        if not settings.traccar_url:
+            raise ValueError("uplink.http.traccar_url is empty")
+        self.vehicle = vehicle
+        self._conn = _Connection(
+            settings.traccar_url, socks_port, settings.timeout_s, settings.ca_file
+        )
+        self.requests = 0
+        self.failures = 0
+
+    def ready(self) -> bool:
+        return True
+
+    def status(self) -> dict[str, Any]:
+        return {"requests": self.requests, "failures": self.failures}
+
+    def _get(self, record: HeadingRecord) -> None:
+        path = self._conn.path + "?" + osmand_query(self.vehicle, record)
+        status, body = self._conn.request("POST", path, b"", {"Content-Length": "0"})
+        _check_status(status, body, "traccar")
+
+    async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
+        for record in records:
+            self.requests += 1
+            try:
+                await asyncio.to_thread(self._get, record)
+            except Exception:
+                self.failures += 1
+                raise

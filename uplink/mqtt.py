@@ -1,0 +1,263 @@
+"""MQTT publisher: paho-mqtt 2.x through the local SOCKS5 bridge (or directly).
+
+QoS 1 on `<prefix>/<vehicle>/heading`; `send` returns only on the PUBACK of its publish, so a
+record leaves the outbox only when the broker has it. A retained status message on
+`<prefix>/<vehicle>/status` says online (published on each connect) and a last will with the
+same topic, retained, says offline when the link dies without a goodbye.
+
+One paho client per connection: when a connection dies, the client is discarded with the
+publishes it still held, and the pump sends those records again (a duplicate only when the
+PUBACK was lost). paho's own reconnect would resend them as well, doubling every unacked
+publish. MQTT v5 is tried first with protocol "auto"; a broker that closes the connection or
+refuses the version gets 3.1.1 on the next attempt, and the version that worked is kept.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import random
+import ssl
+import time
+from typing import Any
+
+import paho.mqtt.client as mqtt
+import socks
+from paho.mqtt.enums import CallbackAPIVersion
+
+from gyrogate.log import get_logger
+from gyrogate.records import HeadingRecord
+from gyrogate.uplink.settings import MqttSettings
+from gyrogate.uplink.wire import PublishError, PublishRejected
+
+log = get_logger(__name__)
+
+
+class MqttPublisher:
+    """Publishes batches; run() keeps the connection (start it as a task).
+
+    vehicle: the vehicle id (topics, client id).
+    settings: broker, credentials, TLS, protocol, keep-alive.
+    socks_port: the local SOCKS5 bridge on 127.0.0.1; None connects directly.
+    ack_timeout_s: a publish without PUBACK this long counts as failed and drops the
+        connection (s).
+    reconnect_initial_s, reconnect_max_s: capped exponential retry delay with jitter (s).
+    """
+
+    max_records = 1000
+
+    def __init__(
+        self,
+        vehicle: str,
+        settings: MqttSettings,
+        *,
+        socks_port: int | None = None,
+        ack_timeout_s: float = 60.0,
+        connect_timeout_s: float = 90.0,
+        reconnect_initial_s: float = 1.0,
+        reconnect_max_s: float = 60.0,
+    ) -> None:
+        self.vehicle = vehicle
+        self.settings = settings
+        self.socks_port = socks_port
+        self.ack_timeout_s = ack_timeout_s
+        self.connect_timeout_s = connect_timeout_s
+        self.reconnect_initial_s = reconnect_initial_s
+        self.reconnect_max_s = reconnect_max_s
+        prefix = settings.topic_prefix.rstrip("/")
+        self.topic = f"{prefix}/{vehicle}/heading"
+        self.status_topic = f"{prefix}/{vehicle}/status"
+        self._protocol = {"5": mqtt.MQTTv5, "3.1.1": mqtt.MQTTv311}.get(settings.protocol)
+        self._protocol_found = self._protocol is not None
+        self._client: mqtt.Client | None = None
+        self._connected = asyncio.Event()
+        self._dead: asyncio.Event = asyncio.Event()
+        self._pending: dict[int, asyncio.Future[None]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.connects = 0
+        self.disconnects = 0
+        self.publishes = 0
+        self.acks = 0
+        self.last_error: str | None = None
+        self.protocol_in_use: str | None = None
+
+    def ready(self) -> bool:
+        return self._connected.is_set()
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "connected": self.ready(),
+            "protocol": self.protocol_in_use,
+            "connects": self.connects,
+            "disconnects": self.disconnects,
+            "publishes": self.publishes,
+            "acks": self.acks,
+            "in_flight": len(self._pending),
+            "last_error": self.last_error,
+        }
+
+    # --- the connection ------------------------------------------------------------------
+
+    def _status_payload(self, online: bool) -> bytes:
+        return json.dumps(
+            {"v": 1, "vehicle": self.vehicle, "online": online, "t_unix_s": round(time.time(), 3)},
+            separators=(",", ":"),
+        ).encode()
+
+    def _make_client(self, protocol: int) -> mqtt.Client:
+        s = self.settings
+        client = mqtt.Client(
+            CallbackAPIVersion.VERSION2,
+            client_id=f"gyrogate-{self.vehicle}",
+            protocol=protocol,
+            clean_session=None if protocol == mqtt.MQTTv5 else True,
+        )
+        if self.socks_port is not None:
+            client.proxy_set(
+                proxy_type=socks.SOCKS5,
+                proxy_addr="127.0.0.1",
+                proxy_port=self.socks_port,
+                proxy_rdns=True,
+            )
+        if s.username:
+            client.username_pw_set(s.username, s.password or None)
+        if s.tls:
+            ctx = ssl.create_default_context(cafile=s.ca_file or None)
+            client.tls_set_context(ctx)
+        client.will_set(self.status_topic, self._status_payload(False), qos=1, retain=True)
+        client.max_inflight_messages_set(0)  # the pump's window bounds what is in flight
+        client.max_queued_messages_set(0)
+        client.on_connect = self._on_connect
+        client.on_disconnect = self._on_disconnect
+        client.on_publish = self._on_publish
+        client.on_connect_fail = self._on_connect_fail
+        return client
+
+    async def run(self) -> None:
+        """Connect, stay connected, reconnect with backoff; until cancelled."""
+        self._loop = asyncio.get_running_loop()
+        delay = self.reconnect_initial_s
+        try:
+            while True:
+                protocol = self._protocol or mqtt.MQTTv5
+                reached = await self._session(protocol)
+                if reached:
+                    delay = self.reconnect_initial_s
+                    if not self._protocol_found:
+                        self._protocol, self._protocol_found = protocol, True
+                elif not self._protocol_found:
+                    # auto: the broker may not speak this version; try the other one next
+                    self._protocol = mqtt.MQTTv311 if protocol == mqtt.MQTTv5 else mqtt.MQTTv5
+                await asyncio.sleep(random.uniform(delay / 2, delay))
+                delay = min(self.reconnect_max_s, delay * 2)
+        finally:
+            await self._drop_client(goodbye=True)
+
+    async def _session(self, protocol: int) -> bool:
+        """One connection; returns whether the broker accepted it (CONNACK success)."""
+        s = self.settings
+        self._dead = asyncio.Event()
+        self._connected.clear()
+        client = self._make_client(protocol)
+        self._client = client
+        reached = False
+        try:
+            client.connect_async(s.host, s.port, keepalive=s.keepalive_s)
+            client.loop_start()
+            connect = asyncio.ensure_future(self._connected.wait())
+            dead = asyncio.ensure_future(self._dead.wait())
+            await asyncio.wait(
+                {connect, dead}, timeout=self.connect_timeout_s, return_when="FIRST_COMPLETED"
+            )
+            connect.cancel()
+            if self._connected.is_set():
+                reached = True
+                self.connects += 1
+                self.protocol_in_use = "5" if protocol == mqtt.MQTTv5 else "3.1.1"
+                log.info("mqtt.connected", host=s.host, port=s.port, protocol=self.protocol_in_use)
+                client.publish(self.status_topic, self._status_payload(True), qos=1, retain=True)
+                await dead
+            else:
+                dead.cancel()
+                self.last_error = self.last_error or "connect timed out"
+        finally:
+            await self._drop_client(goodbye=False)
+        return reached
+
+    async def _drop_client(self, goodbye: bool) -> None:
+        client, self._client = self._client, None
+        was_connected = self._connected.is_set()
+        self._connected.clear()
+        for fut in self._pending.values():
+            if not fut.done():
+                fut.set_exception(PublishError(f"connection lost: {self.last_error}"))
+        self._pending.clear()
+        if client is None:
+            return
+        if goodbye and was_connected:
+            with contextlib.suppress(Exception):
+                info = client.publish(
+                    self.status_topic, self._status_payload(False), qos=1, retain=True
+                )
+                await asyncio.to_thread(info.wait_for_publish, 2.0)
+        with contextlib.suppress(Exception):
+            client.disconnect()
+        await asyncio.to_thread(client.loop_stop)
+
+    # --- paho callbacks (paho's thread) -------------------------------------------------
+
+    def _post(self, fn, *args) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(fn, *args)
+
+    def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:
+        if reason_code.is_failure:
+            self.last_error = f"broker refused: {reason_code}"
+            self._post(self._dead.set)
+        else:
+            self._post(self._connected.set)
+
+    def _on_connect_fail(self, client, userdata) -> None:
+        self.last_error = "connect failed"
+        self._post(self._dead.set)
+
+    def _on_disconnect(self, client, userdata, flags, reason_code, properties) -> None:
+        self.disconnects += 1
+        self.last_error = f"disconnected: {reason_code}"
+        self._post(self._dead.set)
+
+    def _on_publish(self, client, userdata, mid, reason_code, properties) -> None:
+        self._post(self._acked, mid, reason_code)
+
+    def _acked(self, mid: int, reason_code) -> None:
+        fut = self._pending.pop(mid, None)
+        if fut is None or fut.done():
+            return
+        self.acks += 1
+        if reason_code is not None and getattr(reason_code, "is_failure", False):
+            fut.set_exception(PublishRejected(f"broker refused the publish: {reason_code}"))
+        else:
+            fut.set_result(None)
+
+    # --- publishing ---------------------------------------------------------------------
+
+    async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
+        client = self._client
+        if client is None or not self._connected.is_set():
+            raise PublishError("not connected")
+        info = client.publish(self.topic, payload, qos=1)
+        if info.rc != mqtt.MQTT_ERR_SUCCESS:
+            raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
+        fut = asyncio.get_running_loop().create_future()
+        self._pending[info.mid] = fut
+        self.publishes += 1
+        try:
+            await asyncio.wait_for(asyncio.shield(fut), self.ack_timeout_s)
+        except TimeoutError:
+            self._pending.pop(info.mid, None)
+            self.last_error = f"no PUBACK within {self.ack_timeout_s:g} s"
+            self._dead.set()  # the connection is not trustworthy any more
+            raise PublishError(self.last_error) from None

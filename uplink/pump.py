@@ -1,0 +1,266 @@
+"""Store-and-forward: the outbox to a publisher, live records first, the backlog behind them.
+
+The outbox (storage.BlockStore) is the only truth: a record is deleted from it when its batch
+was acknowledged (PUBACK, HTTP 2xx), parked when the server refused it for good, and left in
+place otherwise. Restarting therefore resumes exactly where the acknowledgements stopped.
+
+Live records are those `offer`ed by the daemon as they are stored, younger than `live_s`:
+each round sends them first, batched within `batch_max_bytes`. The backlog (outbox_peek,
+oldest first) fills what is left of the in-flight window (`window_bytes` of payload sent and
+not yet acknowledged), so a live record never queues behind more than a window of backlog on
+the slow link; live batches may go over the window by one batch. A record is never in flight
+twice: it is sent again only after its batch failed (no acknowledgement), which is the one case
+where the server can see it twice (the fleet side deduplicates on (vehicle, seq)).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import random
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from gyrogate.log import get_logger
+from gyrogate.records import HeadingRecord
+from gyrogate.uplink.settings import PumpSettings
+from gyrogate.uplink.wire import (
+    Publisher,
+    PublishError,
+    PublishRejected,
+    encode_batch,
+    encode_record,
+)
+
+log = get_logger(__name__)
+
+Key = tuple[str, int]
+
+
+class Outbox(Protocol):
+    """What the pump needs of storage.BlockStore."""
+
+    def outbox_peek(self, limit: int = 100, *, include_parked: bool = False) -> list: ...
+    def outbox_ack(self, keys: Iterable) -> int: ...
+    def outbox_attempted(self, keys: Iterable, error: str | None = None) -> int: ...
+    def outbox_park(self, keys: Iterable, reason: str) -> int: ...
+
+
+@dataclass(slots=True)
+class PumpStats:
+    batches_sent: int = 0
+    batches_acked: int = 0
+    batches_failed: int = 0
+    batches_parked: int = 0
+    records_sent: int = 0
+    records_acked: int = 0
+    records_resent: int = 0
+    records_parked: int = 0
+    live_sent: int = 0
+    backlog_sent: int = 0
+    payload_bytes_sent: int = 0
+
+
+class Pump:
+    """Moves records from `outbox` to `publisher` until cancelled (run())."""
+
+    def __init__(
+        self,
+        outbox: Outbox,
+        publisher: Publisher,
+        settings: PumpSettings | None = None,
+    ) -> None:
+        self.outbox = outbox
+        self.publisher = publisher
+        self.settings = settings or PumpSettings()
+        self.stats = PumpStats()
+        self._live: collections.deque[tuple[float, HeadingRecord]] = collections.deque(maxlen=4096)
+        self._in_flight: dict[Key, int] = {}  # key -> payload bytes of its share
+        self._in_flight_bytes = 0
+        self._ever_sent: set[Key] = set()  # sent and not acknowledged yet
+        self._wake = asyncio.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._retry_at = 0.0
+        self._retry_delay = self.settings.retry_initial_s
+        self.backlog_empty_since: float | None = None
+        self.last_error: str | None = None
+
+    # --- inputs -------------------------------------------------------------------------
+
+    def offer(self, record: HeadingRecord) -> None:
+        """A record just stored in the outbox (with its seq): send it live. Thread-safe."""
+        if record.seq is None:
+            raise ValueError("offer() needs the stored record (with its seq)")
+        item = (time.monotonic(), record)
+        loop = self._loop
+        if loop is None:
+            self._live.append(item)
+            return
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is loop:
+            self._live.append(item)
+            self._wake.set()
+        else:
+            loop.call_soon_threadsafe(self._offer_in_loop, item)
+
+    def _offer_in_loop(self, item: tuple[float, HeadingRecord]) -> None:
+        self._live.append(item)
+        self._wake.set()
+
+    def status(self) -> dict[str, Any]:
+        s = self.stats
+        return {
+            "in_flight_records": len(self._in_flight),
+            "in_flight_bytes": self._in_flight_bytes,
+            "live_queued": len(self._live),
+            "batches_sent": s.batches_sent,
+            "batches_acked": s.batches_acked,
+            "batches_failed": s.batches_failed,
+            "records_acked": s.records_acked,
+            "records_resent": s.records_resent,
+            "records_parked": s.records_parked,
+            "live_sent": s.live_sent,
+            "backlog_sent": s.backlog_sent,
+            "last_error": self.last_error,
+        }
+
+    # --- the loop -----------------------------------------------------------------------
+
+    async def run(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        try:
+            while True:
+                sent = False
+                if self.publisher.ready() and self._loop.time() >= self._retry_at:
+                    sent = await self._round()
+                if not sent:
+                    self._wake.clear()
+                    wait = self.settings.idle_s
+                    if self._retry_at > self._loop.time():
+                        wait = min(wait, self._retry_at - self._loop.time())
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._wake.wait(), max(wait, 0.001))
+        finally:
+            for t in list(self._tasks):
+                t.cancel()
+            for t in list(self._tasks):
+                with contextlib.suppress(BaseException):
+                    await t
+
+    async def _round(self) -> bool:
+        """Start at most one batch; True if one was started."""
+        s = self.settings
+        budget = s.batch_max_bytes
+        now = time.monotonic()
+        while self._live and (
+            now - self._live[0][0] > s.live_s or self._live[0][1].key in self._in_flight
+        ):
+            self._live.popleft()  # too old for live: the backlog pass will take it
+        if self._live and self._in_flight_bytes < s.window_bytes + budget:
+            batch = self._take_live(budget)
+            if batch:
+                self._start(batch, live=True)
+                return True
+        if self._in_flight_bytes >= s.window_bytes:
+            return False
+        room = min(budget, s.window_bytes - self._in_flight_bytes)
+        limit = len(self._in_flight) + len(self._live) + 64
+        entries = await asyncio.to_thread(self.outbox.outbox_peek, limit)
+        live_keys = {r.key for _, r in self._live}
+        batch: list[tuple[HeadingRecord, bytes]] = []
+        size = 2
+        for entry in entries:
+            rec = entry.record
+            if rec.key in self._in_flight or rec.key in live_keys:
+                continue
+            enc = encode_record(rec)
+            if batch and (size + len(enc) + 1 > room or len(batch) >= self.publisher.max_records):
+                break
+            batch.append((rec, enc))
+            size += len(enc) + 1
+        if not batch:
+            if self.backlog_empty_since is None:
+                self.backlog_empty_since = time.time()
+            return False
+        self.backlog_empty_since = None
+        self._start(batch, live=False)
+        return True
+
+    def _take_live(self, budget: int) -> list[tuple[HeadingRecord, bytes]]:
+        batch: list[tuple[HeadingRecord, bytes]] = []
+        size = 2
+        while self._live and len(batch) < self.publisher.max_records:
+            rec = self._live[0][1]
+            if rec.key in self._in_flight:
+                self._live.popleft()
+                continue
+            enc = encode_record(rec)
+            if batch and size + len(enc) + 1 > budget:
+                break
+            self._live.popleft()
+            batch.append((rec, enc))
+            size += len(enc) + 1
+        return batch
+
+    def _start(self, batch: list[tuple[HeadingRecord, bytes]], live: bool) -> None:
+        payload = encode_batch([enc for _, enc in batch])
+        share = max(1, len(payload) // len(batch))
+        for rec, _ in batch:
+            self._in_flight[rec.key] = share
+            self._in_flight_bytes += share
+            if rec.key in self._ever_sent:
+                self.stats.records_resent += 1
+            self._ever_sent.add(rec.key)
+        self.stats.batches_sent += 1
+        self.stats.records_sent += len(batch)
+        self.stats.payload_bytes_sent += len(payload)
+        if live:
+            self.stats.live_sent += len(batch)
+        else:
+            self.stats.backlog_sent += len(batch)
+        task = asyncio.ensure_future(self._deliver([r for r, _ in batch], payload))  # noqa: RUF006
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _deliver(self, records: list[HeadingRecord], payload: bytes) -> None:
+        keys = [r.key for r in records]
+        try:
+            await self.publisher.send(records, payload)
+        except PublishRejected as exc:
+            self.stats.batches_parked += 1
+            self.stats.records_parked += len(keys)
+            self.last_error = str(exc)
+            log.warning("uplink.rejected", records=len(keys), first=keys[0], error=str(exc))
+            await self._store(self.outbox.outbox_park, keys, str(exc)[:200])
+        except (PublishError, OSError, TimeoutError) as exc:
+            self.stats.batches_failed += 1
+            self.last_error = str(exc)
+            loop = asyncio.get_running_loop()
+            self._retry_at = loop.time() + random.uniform(self._retry_delay / 2, self._retry_delay)
+            self._retry_delay = min(self.settings.retry_max_s, max(self._retry_delay * 2, 0.01))
+            await self._store(self.outbox.outbox_attempted, keys, str(exc)[:200])
+        else:
+            self.stats.batches_acked += 1
+            self.stats.records_acked += len(keys)
+            self._retry_delay = self.settings.retry_initial_s
+            await self._store(self.outbox.outbox_ack, keys)
+            self._ever_sent.difference_update(keys)
+        finally:
+            for k in keys:
+                self._in_flight_bytes -= self._in_flight.pop(k, 0)
+            self._wake.set()
+
+    async def _store(self, fn, *args) -> None:
+        try:
+            await asyncio.to_thread(fn, *args)
+        except Exception as exc:
+            # The records stay in the outbox and go again: a duplicate at worst, never a loss.
+            self.last_error = f"outbox: {exc}"
+            log.warning("uplink.outbox_failed", error=str(exc))

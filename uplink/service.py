@@ -1,0 +1,175 @@
+"""UplinkService: the whole uplink as one async context manager for the daemon.
+
+    async with UplinkService(store, settings.uplink, vehicle=settings.vehicle.id) as uplink:
+        ...  # after store.add_heading_record(r): uplink.offer(stored_record)
+        uplink.status()  # for `gyrogate status`
+
+transport "modem": the LEON-G100 on `settings.modem.port` (engine, supervisor, sockets) behind
+the local SOCKS5 bridge; "direct": the bridge over the OS network. The publisher (MQTT, HTTP
+JSON batches or Traccar OsmAnd) goes through the bridge, the pump feeds it from the outbox.
+Records that are not offered still go: the pump finds them in the outbox as backlog.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from typing import Any
+
+from gyrogate.drivers.leon_g100.engine import AtEngine
+from gyrogate.drivers.leon_g100.modem import Modem, ModemConfig
+from gyrogate.drivers.leon_g100.sockets import ModemSockets
+from gyrogate.log import get_logger
+from gyrogate.records import HeadingRecord
+from gyrogate.uplink.pump import Outbox, Pump
+from gyrogate.uplink.settings import ModemSettings, UplinkSettings
+from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, Socks5Server
+
+log = get_logger(__name__)
+
+
+def modem_config(s: ModemSettings) -> ModemConfig:
+    return ModemConfig(
+        apn=s.apn,
+        user=s.user,
+        password=s.password,
+        registration_timeout_s=s.registration_timeout_s,
+        poll_s=s.poll_s,
+        backoff_initial_s=s.backoff_initial_s,
+        backoff_max_s=s.backoff_max_s,
+        reset_after_failures=s.reset_after_failures,
+        reset_boot_s=s.reset_boot_s,
+    )
+
+
+def engine_timeouts(s: ModemSettings) -> dict[str, float]:
+    return {
+        "AT": s.command_timeout_s,
+        "AT+CGATT=1": s.attach_timeout_s,
+        "AT+UPSDA": s.activate_timeout_s,
+        "AT+USOCO": s.connect_timeout_s,
+        "AT+UDNSRN": s.dns_timeout_s,
+    }
+
+
+class UplinkService:
+    """Runs modem (or direct), SOCKS5 bridge, publisher and pump as tasks.
+
+    outbox: storage.BlockStore (or anything with the pump's Outbox methods).
+    settings: the [uplink] section.
+    vehicle: the vehicle id (topics, Traccar device id).
+    serial_port: an open pyserial port for the modem; default: opened from settings.
+    """
+
+    def __init__(
+        self,
+        outbox: Outbox,
+        settings: UplinkSettings,
+        vehicle: str,
+        *,
+        serial_port: Any = None,
+    ) -> None:
+        self.outbox = outbox
+        self.settings = settings
+        self.vehicle = vehicle
+        self._serial = serial_port
+        self._own_serial = serial_port is None
+        self.engine: AtEngine | None = None
+        self.modem: Modem | None = None
+        self.socks: Socks5Server | None = None
+        self.publisher: Any = None
+        self.pump: Pump | None = None
+        self._tasks: list[asyncio.Task] = []
+
+    async def __aenter__(self) -> UplinkService:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def start(self) -> None:
+        s = self.settings
+        connector: Connector
+        if s.transport == "modem":
+            if self._serial is None:
+                import serial
+
+                self._serial = serial.Serial(s.modem.port, s.modem.baud, timeout=0)
+            self.engine = AtEngine(self._serial, timeouts_s=engine_timeouts(s.modem))
+            await self.engine.start()
+            sockets = ModemSockets(self.engine, keepalive_s=s.modem.keepalive_s)
+            self.modem = Modem(self.engine, sockets, modem_config(s.modem))
+            self._spawn(self.modem.run(), "modem")
+            connector = ModemConnector(self.modem)
+        else:
+            connector = DirectConnector()
+        self.socks = Socks5Server(connector, "127.0.0.1", s.socks_port)
+        await self.socks.start()
+        self.publisher = self._make_publisher()
+        if hasattr(self.publisher, "run"):
+            self._spawn(self.publisher.run(), "publisher")
+        self.pump = Pump(self.outbox, self.publisher, s.pump)
+        self._spawn(self.pump.run(), "pump")
+        log.info("uplink.started", transport=s.transport, protocol=s.protocol)
+
+    def _make_publisher(self) -> Any:
+        s = self.settings
+        port = self.socks.port if self.socks else None
+        if s.protocol == "mqtt":
+            from gyrogate.uplink.mqtt import MqttPublisher
+
+            return MqttPublisher(
+                self.vehicle, s.mqtt, socks_port=port, ack_timeout_s=s.pump.ack_timeout_s
+            )
+        from gyrogate.uplink.http import HttpPublisher, TraccarPublisher
+
+        if s.protocol == "traccar":
+            return TraccarPublisher(self.vehicle, s.http, socks_port=port)
+        return HttpPublisher(s.http, socks_port=port)
+
+    def _spawn(self, coro, name: str) -> None:
+        task = asyncio.ensure_future(coro)
+        task.set_name(f"uplink-{name}")
+        task.add_done_callback(self._task_done)
+        self._tasks.append(task)
+
+    @staticmethod
+    def _task_done(task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            log.error("uplink.task_died", task=task.get_name(), error=repr(task.exception()))
+
+    async def close(self) -> None:
+        # The pump first (no new sends), the publisher (goodbye), then the link.
+        for task in reversed(self._tasks):
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+        self._tasks.clear()
+        if self.socks is not None:
+            await self.socks.close()
+        if self.engine is not None:
+            await self.engine.close()
+        if self._own_serial and self._serial is not None:
+            self._serial.close()
+
+    def offer(self, record: HeadingRecord) -> None:
+        """A record just stored (with its seq): send it live. Thread-safe."""
+        if self.pump is not None:
+            self.pump.offer(record)
+
+    def status(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "transport": self.settings.transport,
+            "protocol": self.settings.protocol,
+            "tasks": {t.get_name(): not t.done() for t in self._tasks},
+        }
+        if self.modem is not None:
+            out["modem"] = self.modem.status()
+        if self.socks is not None:
+            out["socks"] = self.socks.status()
+        if self.publisher is not None:
+            out["publisher"] = self.publisher.status()
+        if self.pump is not None:
+            out["pump"] = self.pump.status()
+        return out
