@@ -326,7 +326,9 @@ class FleetDB:
         with self.engine.connect() as conn:
             return [row_to_wire(r._mapping) for r in conn.execute(q)]
 
-    def keys(self, vehicles_: Iterable[str] | None = None) -> list[tuple[str, int, datetime]]:
+    def stored_keys(
+        self, vehicles_: Iterable[str] | None = None
+    ) -> list[tuple[str, int, datetime]]:
         """(vehicle, seq, ingested_at) of stored records (benchmarks and tests)."""
         q = select(headings.c.vehicle, headings.c.seq, headings.c.ingested_at)
         if vehicles_ is not None:

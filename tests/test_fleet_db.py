@@ -1,0 +1,140 @@
+"""The fleet database on SQLite (embedded) and the real PostgreSQL (127.0.0.1:5432/test)."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from gyrogate.fleet.db import FleetDB, hash_token, vehicles
+from gyrogate.fleet.schema import Limits, validate_batch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fleet_records import batch, pg_schema, pg_unavailable, wire
+
+PG_WHY_NOT = pg_unavailable()
+NOW = float(int(time.time()))  # whole seconds: the wire keeps milliseconds
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db(request, tmp_path):
+    if request.param == "sqlite":
+        fleet = FleetDB.open(str(tmp_path / "fleet.db"))
+        yield fleet
+        fleet.close()
+        return
+    if PG_WHY_NOT:
+        pytest.skip(PG_WHY_NOT)
+    from _fleet_records import PG_URL
+
+    with pg_schema() as schema:
+        fleet = FleetDB.open(PG_URL, pg_schema=schema)
+        yield fleet
+        fleet.close()
+
+
+def rows(records, vehicle="car-001"):
+    result = validate_batch(batch(records), vehicle, Limits(10**8, 10**6))
+    assert result.rejects == []
+    return result.rows
+
+
+def test_duplicates_are_ignored_and_counted(db):
+    first = db.insert_rows(rows([wire(seq=i, t_s=NOW - 100 + i) for i in range(50)]))
+    assert (first.inserted, first.duplicates) == (50, 0)
+    again = db.insert_rows(rows([wire(seq=i, t_s=NOW - 100 + i) for i in range(40, 60)]))
+    assert (again.inserted, again.duplicates) == (10, 10)
+    assert db.count() == 60
+    assert sorted(s for _, s, _ in db.stored_keys()) == list(range(60))
+
+
+def test_a_large_batch_spans_several_statements(db):
+    result = db.insert_rows(rows([wire(seq=i, t_s=NOW - 2000 + i) for i in range(1234)]))
+    assert result.inserted == 1234 and db.count() == 1234
+
+
+def test_latest_only_moves_forward(db):
+    db.insert_rows(rows([wire(seq=10, t_s=NOW - 10, heading_deg=10.0)]))
+    # An older record arriving late (another worker, a resend) does not replace it.
+    db.insert_rows(rows([wire(seq=5, t_s=NOW - 50, heading_deg=5.0)]))
+    state = db.latest("car-001")
+    assert state["seq"] == 10 and state["heading_deg"] == 10.0
+    db.insert_rows(rows([wire(seq=11, t_s=NOW - 9, heading_deg=11.0), wire(seq=9, t_s=NOW - 11)]))
+    assert db.latest("car-001")["seq"] == 11
+    assert db.latest("car-404") is None
+
+
+def test_track_is_the_time_range_in_order(db):
+    db.insert_rows(rows([wire(seq=i, t_s=NOW - 100 + i) for i in reversed(range(100))]))
+    track = db.track("car-001", NOW - 50, NOW - 40)
+    assert [r["seq"] for r in track] == list(range(50, 60))
+    assert track[0] == wire(seq=50, t_s=NOW - 50)
+    assert len(db.track("car-001", None, None)) == 100
+    assert db.track("car-002", None, None) == []
+
+
+def test_vehicles_lists_registered_and_heard(db):
+    db.insert_rows(rows([wire(vehicle="car-b", seq=1, t_s=NOW)], "car-b"))
+    db.add_vehicle("car-a")
+    listed = {v["vehicle"]: v for v in db.vehicles()}
+    assert set(listed) == {"car-a", "car-b"}
+    assert listed["car-a"]["registered"] and listed["car-a"]["latest"] is None
+    assert not listed["car-b"]["registered"] and listed["car-b"]["latest"]["seq"] == 1
+
+
+def test_tokens_are_stored_hashed_and_checked(db):
+    token = db.add_vehicle("car-001")
+    vehicle, secret = token.rsplit(".", 1)
+    assert vehicle == "car-001" and len(secret) >= 40
+    assert db.verify_token(token) == "car-001"
+    assert db.verify_token(token[:-1] + ("A" if token[-1] != "A" else "B")) is None
+    assert db.verify_token("car-002." + secret) is None
+    assert db.verify_token("nonsense") is None
+    with db.engine.connect() as conn:
+        row = conn.execute(vehicles.select()).one()
+    assert secret not in (row.token_hash, row.token_salt)
+    assert row.token_hash == hash_token(secret, row.token_salt)
+    # A new token replaces the old one.
+    new = db.add_vehicle("car-001")
+    assert db.verify_token(new) == "car-001" and db.verify_token(token) is None
+    with pytest.raises(ValueError):
+        db.add_vehicle("bad/id")
+
+
+def test_reject_counts_accumulate(db):
+    db.add_reject_counts({("out_of_range", "car-001"): 3, ("bad_json", "?"): 1})
+    db.add_reject_counts({("out_of_range", "car-001"): 2})
+    assert db.reject_totals() == {"out_of_range": 5, "bad_json": 1}
+
+
+def test_retention_deletes_by_age_and_keeps_latest(db):
+    db.insert_rows(rows([wire(seq=i, t_s=NOW - 86400 * (10 - i)) for i in range(10)]))
+    assert db.retention(5.5 * 86400, now_s=NOW) == 5
+    assert sorted(s for _, s, _ in db.stored_keys()) == [5, 6, 7, 8, 9]
+    assert db.latest("car-001")["seq"] == 9
+
+
+def test_concurrent_writers_store_each_record_once(db):
+    """Two writers (two workers) given overlapping records: every key once."""
+
+    def write(offset):
+        for start in range(0, 200, 20):
+            db.insert_rows(
+                rows(
+                    [
+                        wire(seq=i, t_s=NOW - 500 + i)
+                        for i in range(start + offset, start + offset + 30)
+                    ]
+                )
+            )
+
+    threads = [threading.Thread(target=write, args=(k,)) for k in (0, 10)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    keys = [s for _, s, _ in db.stored_keys()]
+    assert sorted(keys) == list(range(0, 220))
