@@ -125,7 +125,8 @@ class Socks5Server:
         self.handshake_timeout_s = handshake_timeout_s
         self.stats = Socks5Stats()
         self._server: asyncio.base_events.Server | None = None
-        self._tasks: set[asyncio.Task] = set()
+        self._tasks: set[asyncio.Future] = set()  # relay halves
+        self._writers: set[asyncio.StreamWriter] = set()
 
     async def __aenter__(self) -> Socks5Server:
         await self.start()
@@ -141,8 +142,12 @@ class Socks5Server:
     async def close(self) -> None:
         if self._server is not None:
             self._server.close()
+            # Cancelling a handler task itself trips asyncio's stream callback (3.11): end
+            # the relays and the client connections instead, and let the handlers return.
             for t in list(self._tasks):
                 t.cancel()
+            for w in list(self._writers):
+                w.close()
             with contextlib.suppress(Exception):
                 await self._server.wait_closed()
             self._server = None
@@ -169,9 +174,7 @@ class Socks5Server:
         return False
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        if task is not None:
-            self._tasks.add(task)
+        self._writers.add(writer)
         try:
             if not self.accept_peer(writer.get_extra_info("peername")):
                 return
@@ -209,8 +212,7 @@ class Socks5Server:
             writer.close()
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
-            if task is not None:
-                self._tasks.discard(task)
+            self._writers.discard(writer)
 
     async def _handshake(
         self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
@@ -259,6 +261,7 @@ class Socks5Server:
                 await writer.drain()
 
         tasks = [asyncio.ensure_future(up()), asyncio.ensure_future(down())]
+        self._tasks.update(tasks)
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
@@ -267,6 +270,7 @@ class Socks5Server:
             for t in tasks:
                 with contextlib.suppress(BaseException):
                     await t
+            self._tasks.difference_update(tasks)
 
 
 def _reply(code: int) -> bytes:

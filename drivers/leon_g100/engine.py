@@ -303,6 +303,7 @@ class AtEngine:
         for fut in (self._final, self._prompt):
             if fut is not None and not fut.done():
                 fut.set_exception(exc)
+                fut.exception()  # retrieved here: the waiter, if any, still gets it
 
 
 def _set_done(fut: asyncio.Future[None]) -> None:

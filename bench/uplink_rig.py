@@ -1,0 +1,135 @@
+"""The uplink rig shared by the tests and `gyrogate bench uplink`: a LEON-G100 emulator on a
+pty, a BlockStore outbox, the UplinkService over the modem, and an MQTT subscriber that
+records what reaches the broker (payload bytes, arrival time)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import threading
+import time
+from collections.abc import Iterable
+
+import paho.mqtt.client as mqtt
+from paho.mqtt.enums import CallbackAPIVersion
+
+from gyrogate.records import HeadingRecord
+from gyrogate.uplink.settings import (
+    ModemSettings,
+    MqttSettings,
+    PumpSettings,
+    UplinkSettings,
+)
+
+
+def make_record(i: int, vehicle: str = "car-001", t_unix_s: float | None = None) -> HeadingRecord:
+    """A plausible 1 Hz heading record number i (NaN-free, fields of realistic width)."""
+    t = time.time() if t_unix_s is None else t_unix_s
+    return HeadingRecord(
+        vehicle=vehicle,
+        t_unix_s=t,
+        lat_deg=42.6977 + 1e-5 * i,
+        lon_deg=23.3219 + 7e-6 * i,
+        speed_mps=13.9 + 0.01 * (i % 50),
+        cog_deg=(87.25 + 0.5 * i) % 360.0,
+        heading_deg=(88.125 + 0.5 * i) % 360.0,
+        heading_sigma_deg=0.85,
+        pitch_deg=-1.25,
+        roll_deg=0.5 + 0.001 * i,
+        gyro_bias_dps=(0.0123, -0.0045, 0.0331),
+        mag_ok=True,
+        gps_ok=i % 17 != 0,
+        method="fused",
+    )
+
+
+def rig_settings(broker_host: str, broker_port: int, **pump: float) -> UplinkSettings:
+    """Uplink settings for the emulator: short timeouts and supervision period."""
+    return UplinkSettings(
+        transport="modem",
+        protocol="mqtt",
+        modem=ModemSettings(
+            command_timeout_s=2.0,
+            connect_timeout_s=10.0,
+            dns_timeout_s=5.0,
+            registration_timeout_s=5.0,
+            poll_s=1.0,
+            backoff_initial_s=0.2,
+            backoff_max_s=2.0,
+            reset_after_failures=3,
+            reset_boot_s=1.0,
+            keepalive_s=60.0,
+        ),
+        mqtt=MqttSettings(host="localhost", port=broker_port, keepalive_s=30),
+        pump=dataclasses.replace(
+            PumpSettings(ack_timeout_s=8.0, idle_s=0.2, retry_initial_s=0.2, retry_max_s=2.0),
+            **pump,
+        ),
+    )
+
+
+class Subscriber:
+    """Subscribes directly to the broker; keeps every message with its arrival time."""
+
+    def __init__(self, host: str, port: int, topic: str = "gyrogate/v1/+/heading") -> None:
+        self.messages: list[tuple[float, str, bytes]] = []
+        self.status: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self._ready = threading.Event()
+        self.client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=f"sub-{id(self)}")
+        self.client.on_connect = lambda c, u, f, rc, p: (
+            c.subscribe([(topic, 1), ("gyrogate/v1/+/status", 1)]),
+            self._ready.set(),
+        )
+        self.client.on_message = self._on_message
+        self.client.connect(host, port)
+        self.client.loop_start()
+        if not self._ready.wait(10):
+            raise RuntimeError("subscriber could not connect")
+        time.sleep(0.2)
+
+    def _on_message(self, client, userdata, msg) -> None:
+        with self._lock:
+            if msg.topic.endswith("/status"):
+                self.status[msg.topic] = msg.payload
+            else:
+                self.messages.append((time.time(), msg.topic, bytes(msg.payload)))
+
+    def records(self) -> list[tuple[float, dict]]:
+        """(arrival time, wire record) for every record of every message, in arrival order."""
+        with self._lock:
+            msgs = list(self.messages)
+        out = []
+        for t, _, payload in msgs:
+            obj = json.loads(payload)
+            for rec in obj if isinstance(obj, list) else [obj]:
+                out.append((t, rec))
+        return out
+
+    def seqs(self) -> list[int]:
+        return [r["seq"] for _, r in self.records()]
+
+    def wait_for(self, n_unique: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if len(set(self.seqs())) >= n_unique:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+def latency_percentiles(latencies_s: Iterable[float]) -> tuple[float, float]:
+    xs = sorted(latencies_s)
+    if not xs:
+        return math.nan, math.nan
+
+    def pct(p: float) -> float:
+        k = min(len(xs) - 1, max(0, math.ceil(p * len(xs)) - 1))
+        return xs[k]
+
+    return pct(0.50), pct(0.95)
