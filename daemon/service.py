@@ -358,6 +358,7 @@ class GatewayService:
         self._blocks_seen += 1
         check = check_block(block.words)
         if self.sensor.observe(check, block.index) == "lost":
+            self._error(self.sensor.last_error or "sensor lost")
             self._start_reprobe()
         if check.alarm and time.monotonic() - self._last_diag_mono > 1.0:
             self._last_diag_mono = time.monotonic()
