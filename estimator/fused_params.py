@@ -15,7 +15,7 @@ class FusedParams:
     # --- Filter schedule ---------------------------------------------------------------------
     # Period of the filter's measurement updates (tilt, compass, GPS, standstill), seconds.
     # Between updates the gyro is integrated sample by sample with frozen tilt coefficients.
-    update_period_s: float = 0.1
+    update_period_s: float = 0.2
     # How far back the per-sample heading history reaches (for delayed GPS / compass), seconds.
     history_s: float = 3.0
     # A gap between samples longer than this is not integrated (a restart, a lost link), s.
