@@ -72,11 +72,13 @@ class AcquisitionThread:
         sleep: Callable[[float], None] = time.sleep,
         time_origin: tuple[float, float] | None = None,
         wait_for_sample: Callable[[float], bool] | None = None,
+        lateness_window: int = 4096,
     ) -> None:
         self.rate_hz = rate_hz
         self.block_frames = block_frames
         self.realtime_priority = realtime_priority
-        self.stats = AcquisitionStats()
+        # lateness_window: polls kept for the lateness percentiles (a benchmark keeps a run).
+        self.stats = AcquisitionStats(lateness=LatenessStats(lateness_window))
         self._read = read_burst_into
         self._on_block = on_block
         self._monotonic = monotonic

@@ -89,6 +89,7 @@ class GatewayService:
         store_options: dict[str, Any] | None = None,
         notifier: Notifier | None = None,
         mode: str = "car",
+        lateness_window: int = 4096,
     ) -> None:
         self.settings = settings
         self._open_devices = open_devices
@@ -99,6 +100,7 @@ class GatewayService:
         self.store_options = dict(store_options or {})
         self.notifier = notifier or Notifier()
         self.mode = mode
+        self.lateness_window = lateness_window
         self.sensor = SensorHealth()
         self.gps = GpsHealth()
         self.errors: deque[dict[str, Any]] = deque(maxlen=20)
@@ -234,6 +236,7 @@ class GatewayService:
             realtime_priority=prio,
             time_origin=dev.time_origin,
             wait_for_sample=dev.wait_for_sample,
+            lateness_window=self.lateness_window,
         )
         self._sensor_t0 = dev.now_s()
         self.acq.start()
