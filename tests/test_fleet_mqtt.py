@@ -1,0 +1,182 @@
+"""MQTT ingest against a real broker (mosquitto on a private port; amqtt when it is absent)."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import paho.mqtt.client as mqtt
+import pytest
+
+from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
+from gyrogate.fleet.settings import FleetSettings
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fleet_broker import running_broker
+from _fleet_records import PG_URL, batch, pg_schema, pg_unavailable, wire
+
+NOW = float(int(time.time()))
+
+
+@pytest.fixture(scope="module")
+def broker():
+    with running_broker() as b:
+        yield b
+
+
+def publisher(broker) -> mqtt.Client:
+    c = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
+    c.max_inflight_messages_set(1000)
+    c.connect(broker.host, broker.port)
+    c.loop_start()
+    return c
+
+
+def wait_for(pred, timeout_s=15.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def settings_for(broker, group, **kw) -> FleetSettings:
+    return replace(FleetSettings(), mqtt=broker.address, group=group, **kw)
+
+
+class SpyDB(FleetDB):
+    """Records the order of commits and lets a test hold commits back."""
+
+    def __init__(self, engine, events):
+        super().__init__(engine)
+        self.events = events
+        self.gate = threading.Event()
+        self.gate.set()
+
+    def insert_rows(self, rows, **kw):
+        self.gate.wait()
+        result = super().insert_rows(rows, **kw)
+        self.events.append(("commit", {(r["vehicle"], r["seq"]) for r in rows}))
+        return result
+
+
+def test_worker_stores_acks_after_commit_and_counts_rejects(broker, tmp_path):
+    events: list = []
+    base = FleetDB.open(str(tmp_path / "f.db"))
+    db = SpyDB(base.engine, events)
+    worker = MqttIngestWorker(db, settings_for(broker, "t1"), "t1-worker")
+    acked: list[int] = []
+    real_ack = worker.client.ack
+
+    def spy_ack(mid, qos):
+        events.append(("ack", mid))
+        acked.append(mid)
+        return real_ack(mid, qos)
+
+    worker.client.ack = spy_ack
+    worker.start()
+    pub = publisher(broker)
+    try:
+        assert worker.subscribed.wait(10)
+        db.gate.clear()  # hold commits: nothing may be acked meanwhile
+        infos = []
+        for v in range(3):
+            vid = f"car-{v}"
+            for k in range(4):
+                recs = [wire(vid, seq=k * 5 + i, t_s=NOW - 100 + k * 5 + i) for i in range(5)]
+                infos.append(pub.publish(f"gyrogate/v1/{vid}/heading", batch(recs), qos=1))
+        for info in infos:
+            info.wait_for_publish(5)
+        time.sleep(0.5)
+        assert acked == [] and base.count() == 0
+        db.gate.set()
+        wait_for(lambda: base.count() == 60, what="60 records")
+        wait_for(lambda: len(acked) == 12, what="12 acks")
+        # The first event is a commit: nothing was acknowledged before its records were stored.
+        assert events[0][0] == "commit"
+        assert {k for e in events if e[0] == "commit" for k in e[1]} >= {
+            (f"car-{v}", s) for v in range(3) for s in range(20)
+        }
+        assert base.latest("car-2")["seq"] == 19
+
+        # Bad input: counted by reason, the worker keeps going.
+        pub.publish("gyrogate/v1/car-0/heading", b"{not json", qos=1).wait_for_publish(5)
+        pub.publish("gyrogate/v1/car-0/heading", batch([wire("car-9", seq=1, t_s=NOW)]), qos=1)
+        pub.publish(
+            "gyrogate/v1/car-0/heading", batch([wire("car-0", seq=99, t_s=NOW, lat=123.0)]), qos=1
+        )
+        pub.publish("gyrogate/v1/car-0/heading", batch([wire("car-0", seq=100, t_s=NOW)]), qos=1)
+        wait_for(lambda: base.count() == 61, what="the good record after the bad ones")
+        wait_for(lambda: len(acked) == 16, what="bad messages acknowledged too")
+        assert worker.rejects.totals == {"bad_json": 1, "vehicle_mismatch": 1, "out_of_range": 1}
+    finally:
+        pub.disconnect()
+        worker.stop()
+    assert base.reject_totals() == {"bad_json": 1, "vehicle_mismatch": 1, "out_of_range": 1}
+    assert worker.stats.records == 61
+    base.close()
+
+
+def _start_worker(broker, db_args, group, client_id, log_path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", *db_args,
+           "--mqtt", broker.address, "--group", group, "--client-id", client_id]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(log_path, "ab"))
+
+
+@pytest.mark.slow
+def test_two_workers_one_killed_lose_nothing_store_nothing_twice(broker, tmp_path):
+    """SIGKILL one of two workers mid-stream, restart it under its client id (as systemd
+    would): every record stored exactly once."""
+    if pg_unavailable() is not None:
+        pytest.skip(pg_unavailable())
+    with pg_schema() as schema:
+        db_args = ["--db", PG_URL, "--pg-schema", schema]
+        db = FleetDB.open(PG_URL, pg_schema=schema)
+        group = "kill"
+        logs = tmp_path / "workers.log"
+        a = _start_worker(broker, db_args, group, "kill-a", logs)
+        b = _start_worker(broker, db_args, group, "kill-b", logs)
+        pub = publisher(broker)
+        try:
+            # Both subscribed before the stream starts: probe until each has taken messages.
+            time.sleep(2.0)
+            vehicles, rounds, per_batch = 20, 60, 5
+            expected = set()
+            killed = restarted = None
+            for k in range(rounds):
+                for v in range(vehicles):
+                    vid = f"car-{v:03d}"
+                    recs = [
+                        wire(vid, seq=k * per_batch + i, t_s=NOW - 1000 + k)
+                        for i in range(per_batch)
+                    ]
+                    expected |= {(vid, r["seq"]) for r in recs}
+                    pub.publish(f"gyrogate/v1/{vid}/heading", batch(recs), qos=1)
+                time.sleep(0.02)
+                if k == rounds // 3:
+                    a.send_signal(signal.SIGKILL)
+                    a.wait()
+                    killed = db.count()
+                if k == rounds // 2:
+                    a = _start_worker(broker, db_args, group, "kill-a", logs)
+                    restarted = db.count()
+            wait_for(lambda: db.count() >= len(expected), timeout_s=60, what="all records")
+            time.sleep(1.0)  # anything redelivered late would show up as an extra row
+            keys = [(v, s) for v, s, _ in db.stored_keys()]
+        finally:
+            pub.disconnect()
+            for p in (a, b):
+                p.send_signal(signal.SIGTERM)
+            for p in (a, b):
+                p.wait(20)
+            db.close()
+        assert 0 < killed < len(expected) and restarted is not None
+        assert len(keys) == len(set(keys))
+        assert set(keys) == expected
