@@ -1,0 +1,172 @@
+"""HTTP ingest, query API, OpenAPI and the live stream of the fleet app."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from gyrogate.fleet.app import create_app
+from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.settings import FleetSettings
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fleet_records import batch, wire
+from _fleet_server import running_server
+
+NOW = float(int(time.time()))
+
+
+@pytest.fixture
+def db(tmp_path):
+    fleet = FleetDB.open(str(tmp_path / "fleet.db"))
+    yield fleet
+    fleet.close()
+
+
+@pytest.fixture
+def client(db):
+    return TestClient(create_app(db, replace(FleetSettings(), max_payload_bytes=64 * 1024)))
+
+
+def post(client, token, body, **headers):
+    h = {"Content-Type": "application/json", **headers}
+    if token is not None:
+        h["Authorization"] = f"Bearer {token}"
+    return client.post("/api/v1/records", content=body, headers=h)
+
+
+def test_ingest_with_token_then_query(client, db):
+    token = db.add_vehicle("car-001")
+    recs = [wire(seq=i, t_s=NOW - 60 + i) for i in range(10)]
+    r = post(client, token, batch(recs))
+    assert r.status_code == 200, r.text
+    assert r.json() == {"accepted": 10, "inserted": 10, "duplicates": 0, "rejected": []}
+    # Committed before the answer: readable at once.
+    assert db.count() == 10
+    again = post(client, token, batch(recs[5:]))
+    assert again.json()["duplicates"] == 5 and again.json()["inserted"] == 0
+
+    vehicles = client.get("/api/v1/vehicles").json()
+    assert [v["vehicle"] for v in vehicles] == ["car-001"] and vehicles[0]["registered"]
+    latest = client.get("/api/v1/vehicles/car-001/latest").json()
+    assert latest["seq"] == 9 and latest["heading_deg"] == 88.5 and "ingested_at" in latest
+    track = client.get(
+        "/api/v1/vehicles/car-001/track",
+        params={"start": wire(t_s=NOW - 58)["t"], "end": str(NOW - 55)},
+    ).json()
+    assert [p["seq"] for p in track] == [2, 3, 4]
+    assert track[0] == recs[2]
+    assert client.get("/api/v1/vehicles/car-404/latest").status_code == 404
+    assert client.get("/api/v1/vehicles/car-001/track", params={"start": "soon"}).status_code == 422
+
+
+def test_tokens_are_checked(client, db):
+    token = db.add_vehicle("car-001")
+    other = db.add_vehicle("car-002")
+    body = batch([wire(seq=1, t_s=NOW)])
+    assert post(client, None, body).status_code == 401
+    assert post(client, token + "x", body).status_code == 401
+    assert post(client, "car-003.whatever", body).status_code == 401
+    # car-002's token cannot post car-001's records.
+    r = post(client, other, body)
+    assert r.status_code == 422
+    assert r.json()["rejected"][0]["reason"] == "vehicle_mismatch"
+    assert db.count() == 0
+
+
+def test_bad_payloads_get_their_status_and_are_counted(client, db):
+    token = db.add_vehicle("car-001")
+    assert post(client, token, b"{nope").status_code == 400
+    assert post(client, token, b"17").status_code == 400
+    assert post(client, token, b"[" + b" " * 70_000 + b"]").status_code == 413
+    mixed = batch([wire(seq=1, t_s=NOW), wire(seq=2, t_s=NOW, heading_deg=400)])
+    r = post(client, token, mixed)
+    assert r.status_code == 200
+    assert r.json()["accepted"] == 1
+    assert r.json()["rejected"] == [
+        {"index": 1, "reason": "out_of_range", "detail": "heading_deg=400.0 not in [0.0, 360.0)"}
+    ]
+    counter = client.app.state.rejects
+    assert counter.totals == {"bad_json": 1, "bad_envelope": 1, "oversize": 1, "out_of_range": 1}
+
+
+def test_answer_is_503_when_the_database_fails(db):
+    token = db.add_vehicle("car-001")
+
+    class Broken(FleetDB):
+        def insert_rows(self, rows, **kw):
+            raise RuntimeError("disk on fire")
+
+    client = TestClient(create_app(Broken(db.engine)))
+    assert post(client, token, batch([wire(seq=1, t_s=NOW)])).status_code == 503
+
+
+def test_openapi_describes_the_api(client):
+    spec = client.get("/openapi.json").json()
+    paths = spec["paths"]
+    for p in (
+        "/api/v1/records",
+        "/api/v1/vehicles",
+        "/api/v1/vehicles/{vehicle}/latest",
+        "/api/v1/vehicles/{vehicle}/track",
+        "/api/v1/stream",
+        "/live",
+    ):
+        assert p in paths
+    assert "Heading" in spec["components"]["schemas"]
+    assert "requestBody" in paths["/api/v1/records"]["post"]
+
+
+def test_live_page_is_self_contained(client):
+    html = client.get("/live").text
+    assert 'EventSource("/api/v1/stream")' in html and "<svg" in html
+    assert "http://" not in html.replace("http://www.w3.org/2000/svg", "")
+    assert "https://" not in html
+
+
+def test_stream_sends_a_snapshot_then_new_states(db):
+    db.insert_rows([])  # nothing: a no-op
+    token = db.add_vehicle("car-001")
+    settings = replace(FleetSettings(), live_poll_s=0.1)
+    with running_server(db, settings) as base, httpx.Client(base_url=base, timeout=10) as http:
+        http.post(
+            "/api/v1/records",
+            content=batch([wire(seq=1, t_s=NOW - 5)]),
+            headers={"Authorization": f"Bearer {token}"},
+        ).raise_for_status()
+        with http.stream("GET", "/api/v1/stream") as response:
+            assert response.headers["content-type"].startswith("text/event-stream")
+            lines = response.iter_lines()
+            (snapshot,) = read_events_from(lines, 1)
+            assert snapshot["event"] == "snapshot"
+            assert [s["seq"] for s in snapshot["data"]["states"]] == [1]
+            http.post(
+                "/api/v1/records",
+                content=batch([wire(seq=2, t_s=NOW - 4, heading_deg=200.0)]),
+                headers={"Authorization": f"Bearer {token}"},
+            ).raise_for_status()
+            (state,) = read_events_from(lines, 1)
+            assert state["event"] == "state"
+            assert state["data"]["seq"] == 2 and state["data"]["heading_deg"] == 200.0
+
+
+def read_events_from(lines, n):
+    events, event = [], {}
+    for line in lines:
+        if line.startswith("event: "):
+            event["event"] = line[7:]
+        elif line.startswith("data: "):
+            event["data"] = json.loads(line[6:])
+        elif line == "" and event:
+            events.append(event)
+            event = {}
+            if len(events) == n:
+                return events
+    raise AssertionError(f"stream ended after {events}")
