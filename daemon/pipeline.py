@@ -109,7 +109,9 @@ class Pipeline:
             if len(self._blocks) >= 2:
                 boundary = float(self._blocks[1].t_s[0])
                 newest = float(self._blocks[-1].t_s[-1])
-                ready = self._newest_fix_t >= boundary or newest - boundary >= self.gps_hold_s
+                ready = (
+                    final or self._newest_fix_t >= boundary or newest - boundary >= self.gps_hold_s
+                )
             elif final:
                 boundary = math.inf
                 ready = True
