@@ -215,6 +215,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         return asyncio.run(main())
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:
+        # A device that cannot be opened at all (no spidev, no node, no permission): one line,
+        # exit 1, and systemd's Restart= tries again.
         print(f"gyrogate run: {exc}", file=sys.stderr)
         return 1
