@@ -18,9 +18,9 @@ state_save_interval_s = 2.0
 """
 
 
-def write_config(directory: Path, extra: str = "") -> Path:
+def write_config(directory: Path, extra: str = "", daemon_extra: str = "") -> Path:
     path = directory / "sim.toml"
-    path.write_text(FAST_CONFIG + extra, encoding="utf-8")
+    path.write_text(FAST_CONFIG + daemon_extra + "\n" + extra, encoding="utf-8")
     return path
 
 
