@@ -103,9 +103,34 @@ rejects = Table(
 )
 
 RECORD_KEYS = [c.name for c in headings.columns]
-# Rows per INSERT statement: ~25 parameters a row stays below both dialects' limits
-# (SQLite 32766 variables, PostgreSQL 65535).
-CHUNK_ROWS = 500
+_PG_TYPES = {
+    "vehicle": "text",
+    "seq": "bigint",
+    "t": "timestamptz",
+    "ingested_at": "timestamptz",
+    "mag_ok": "boolean",
+    "gps_ok": "boolean",
+    "method": "text",
+}
+# PostgreSQL: one array parameter per column and INSERT ... SELECT FROM unnest(...): a single
+# statement of fixed text whatever the batch size (4x cheaper than a multi-row VALUES, which
+# SQLAlchemy compiles anew for each size, and no parameter-count limit).
+_UNNEST = "SELECT * FROM unnest({})".format(
+    ", ".join(f"%s::{_PG_TYPES.get(k, 'float8')}[]" for k in RECORD_KEYS)
+)
+_COLS = ", ".join(RECORD_KEYS)
+_PG_INSERT = f"INSERT INTO headings ({_COLS}) {_UNNEST} ON CONFLICT (vehicle, seq) DO NOTHING"
+_PG_LATEST = (
+    f"INSERT INTO latest ({_COLS}) {_UNNEST} ON CONFLICT (vehicle) DO UPDATE SET "
+    + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
+    + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)"
+)
+
+
+def _columns(rows: list[dict[str, Any]]) -> tuple[list, ...]:
+    return tuple([r[k] for r in rows] for k in RECORD_KEYS)
+
+
 SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
 TOKEN_CACHE_S = 300.0
 
@@ -157,6 +182,8 @@ class FleetDB:
         """Store validated rows (fleet.schema) in one transaction; duplicates are ignored.
 
         Returns once the transaction is committed: only then may the sender be acknowledged.
+        Rows are written in (vehicle, seq) order and latest states in vehicle order, so
+        concurrent workers take row locks in the same order and do not deadlock.
         """
         if not rows:
             return InsertResult(0, 0)
@@ -171,32 +198,36 @@ class FleetDB:
             best = newest.get(d["vehicle"])
             if best is None or (d["t"], d["seq"]) > (best["t"], best["seq"]):
                 newest[d["vehicle"]] = d
-        inserted = 0
+        db_rows.sort(key=lambda d: (d["vehicle"], d["seq"]))
+        states = sorted(newest.values(), key=lambda d: d["vehicle"])
         with self._writer.begin() as conn:
-            for i in range(0, len(db_rows), CHUNK_ROWS):
-                chunk = db_rows[i : i + CHUNK_ROWS]
-                stmt = (
-                    self._insert(headings)
-                    .values(chunk)
-                    .on_conflict_do_nothing(index_elements=["vehicle", "seq"])
-                    .returning(headings.c.seq)
-                )
-                # RETURNING lists only the rows really inserted (rowcount is not reliable
-                # for a multi-row VALUES through every driver).
-                inserted += len(conn.execute(stmt).all())
-            self._upsert_latest(conn, sorted(newest.values(), key=lambda d: d["vehicle"]))
+            if self.dialect == "postgresql":
+                inserted = conn.exec_driver_sql(_PG_INSERT, _columns(db_rows)).rowcount
+                conn.exec_driver_sql(_PG_LATEST, _columns(states))
+            else:
+                inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
+                conn.execute(self._sqlite_latest, states)
         return InsertResult(inserted, len(db_rows) - inserted)
 
-    def _upsert_latest(self, conn, newest: list[dict[str, Any]]) -> None:
-        stmt = self._insert(latest).values(newest)
+    @property
+    def _sqlite_insert(self):
+        # RETURNING lists only the rows really inserted, through executemany too.
+        return (
+            sqlite.insert(headings)
+            .on_conflict_do_nothing(index_elements=["vehicle", "seq"])
+            .returning(headings.c.seq)
+        )
+
+    @property
+    def _sqlite_latest(self):
+        stmt = sqlite.insert(latest)
         ex = stmt.excluded
         newer = or_(ex.t > latest.c.t, (ex.t == latest.c.t) & (ex.seq > latest.c.seq))
-        stmt = stmt.on_conflict_do_update(
+        return stmt.on_conflict_do_update(
             index_elements=["vehicle"],
             set_={k: ex[k] for k in RECORD_KEYS if k != "vehicle"},
             where=newer,
         )
-        conn.execute(stmt)
 
     def add_reject_counts(self, counts: dict[tuple[str, str], int]) -> None:
         if not counts:
