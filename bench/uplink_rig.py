@@ -72,7 +72,10 @@ def rig_settings(broker_host: str, broker_port: int, **pump: float) -> UplinkSet
 class Subscriber:
     """Subscribes directly to the broker; keeps every message with its arrival time."""
 
-    def __init__(self, host: str, port: int, topic: str = "gyrogate/v1/+/heading") -> None:
+    def __init__(
+        self, host: str, port: int, topic: str = "gyrogate/v1/+/heading", now=time.time
+    ) -> None:
+        self.now = now
         self.messages: list[tuple[float, str, bytes]] = []
         self.status: dict[str, bytes] = {}
         self._lock = threading.Lock()
@@ -94,7 +97,7 @@ class Subscriber:
             if msg.topic.endswith("/status"):
                 self.status[msg.topic] = msg.payload
             else:
-                self.messages.append((time.time(), msg.topic, bytes(msg.payload)))
+                self.messages.append((self.now(), msg.topic, bytes(msg.payload)))
 
     def records(self) -> list[tuple[float, dict]]:
         """(arrival time, wire record) for every record of every message, in arrival order."""
@@ -133,3 +136,110 @@ def latency_percentiles(latencies_s: Iterable[float]) -> tuple[float, float]:
         return xs[k]
 
     return pct(0.50), pct(0.95)
+
+
+@dataclasses.dataclass
+class DriveResult:
+    produced: list[int]  # seqs stored in the outbox, in order
+    created_s: dict[int, float]  # seq -> creation time (clock s)
+    received: list[int]  # seqs as they arrived at the subscriber (duplicates kept)
+    arrival_s: dict[int, float]  # seq -> first arrival (clock s)
+    outbox_left: int
+    service_alive: bool
+    status: dict
+    emulator: object  # LeonStats
+
+    @property
+    def lost(self) -> list[int]:
+        return sorted(set(self.produced) - set(self.received))
+
+    @property
+    def duplicates(self) -> int:
+        return len(self.received) - len(set(self.received))
+
+
+async def drive(
+    store,
+    broker_host: str,
+    broker_port: int,
+    *,
+    drive_s: float,
+    emulator_kwargs: dict,
+    clock,
+    settings: UplinkSettings | None = None,
+    vehicle: str = "car-001",
+    rate_hz: float = 1.0,
+    drain_timeout_s: float = 60.0,
+    during=None,
+) -> DriveResult:
+    """A drive of `drive_s` clock seconds: records at rate_hz into `store` (and offered live)
+    while the uplink runs over a LeonEmulator; then waits (real s) for the outbox to empty.
+
+    during: optional coroutine function(emulator, service, t_s) called after each record.
+    """
+    import asyncio
+
+    import serial
+
+    from gyrogate.sim.leon_g100 import LeonEmulator
+    from gyrogate.uplink.service import UplinkService
+
+    settings = settings or rig_settings(broker_host, broker_port)
+    sub = Subscriber(broker_host, broker_port, now=clock.now_s)
+    wall_offset = time.time() - clock.now_s()
+    produced: list[int] = []
+    created: dict[int, float] = {}
+    try:
+        with LeonEmulator(clock, **emulator_kwargs) as emu:
+            port = serial.Serial(emu.port, 115200, timeout=0)
+            try:
+                async with UplinkService(store, settings, vehicle, serial_port=port) as up:
+                    t0 = clock.now_s()
+                    i = 0
+                    while True:
+                        t_next = t0 + i / rate_hz
+                        if t_next > t0 + drive_s:
+                            break
+                        wait = t_next - clock.now_s()
+                        while wait > 0:
+                            await asyncio.sleep(min(wait / getattr(clock, "speed", 1.0), 0.05))
+                            wait = t_next - clock.now_s()
+                        rec = make_record(i, vehicle, t_unix_s=clock.now_s() + wall_offset)
+                        stored = await asyncio.to_thread(store.add_heading_record, rec)
+                        created[stored.seq] = clock.now_s()
+                        produced.append(stored.seq)
+                        up.offer(stored)
+                        if during is not None:
+                            await during(emu, up, clock.now_s() - t0)
+                        i += 1
+                    deadline = time.monotonic() + drain_timeout_s
+                    while time.monotonic() < deadline:
+                        if store.outbox_count() == 0 and len(set(sub.seqs())) >= len(produced):
+                            break
+                        await asyncio.sleep(0.1)
+                    await asyncio.sleep(0.3)  # late duplicates, if any
+                    alive = all(not t.done() for t in up._tasks)
+                    status = up.status()
+            finally:
+                port.close()
+            emu_stats = emu.stats
+    finally:
+        sub.close()
+    arrivals: dict[int, float] = {}
+    with sub._lock:
+        msgs = list(sub.messages)
+    received: list[int] = []
+    for t_arrival, _, payload in msgs:
+        for rec in json.loads(payload):
+            received.append(rec["seq"])
+            arrivals.setdefault(rec["seq"], t_arrival)
+    return DriveResult(
+        produced,
+        created,
+        received,
+        arrivals,
+        store.outbox_count(),
+        alive,
+        status,
+        emu_stats,
+    )

@@ -74,6 +74,7 @@ class MqttPublisher:
         self._connected = asyncio.Event()
         self._dead: asyncio.Event = asyncio.Event()
         self._pending: dict[int, asyncio.Future[None]] = {}
+        self._kick = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.connects = 0
         self.disconnects = 0
@@ -84,6 +85,10 @@ class MqttPublisher:
 
     def ready(self) -> bool:
         return self._connected.is_set()
+
+    def kick(self) -> None:
+        """The link is back (modem online): retry now instead of at the end of the backoff."""
+        self._kick.set()
 
     def status(self) -> dict[str, Any]:
         return {
@@ -149,8 +154,13 @@ class MqttPublisher:
                 elif not self._protocol_found:
                     # auto: the broker may not speak this version; try the other one next
                     self._protocol = mqtt.MQTTv311 if protocol == mqtt.MQTTv5 else mqtt.MQTTv5
-                await asyncio.sleep(random.uniform(delay / 2, delay))
-                delay = min(self.reconnect_max_s, delay * 2)
+                self._kick.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._kick.wait(), random.uniform(delay / 2, delay))
+                if self._kick.is_set():
+                    delay = self.reconnect_initial_s
+                else:
+                    delay = min(self.reconnect_max_s, delay * 2)
         finally:
             await self._drop_client(goodbye=True)
 

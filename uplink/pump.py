@@ -81,6 +81,9 @@ class Pump:
         self._in_flight: dict[Key, int] = {}  # key -> payload bytes of its share
         self._in_flight_bytes = 0
         self._ever_sent: set[Key] = set()  # sent and not acknowledged yet
+        # Acknowledged lately: a record offered after the backlog pass already took it from
+        # the outbox (stored, then offered) must not go a second time.
+        self._recent_acked: collections.OrderedDict[Key, None] = collections.OrderedDict()
         self._wake = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -136,9 +139,16 @@ class Pump:
     async def run(self) -> None:
         self._loop = asyncio.get_running_loop()
         try:
+            was_ready = False
             while True:
                 sent = False
-                if self.publisher.ready() and self._loop.time() >= self._retry_at:
+                ready = self.publisher.ready()
+                if ready and not was_ready:
+                    # A fresh connection: the failures behind the backoff are history.
+                    self._retry_at = 0.0
+                    self._retry_delay = self.settings.retry_initial_s
+                was_ready = ready
+                if ready and self._loop.time() >= self._retry_at:
                     sent = await self._round()
                 if not sent:
                     self._wake.clear()
@@ -160,7 +170,7 @@ class Pump:
         budget = s.batch_max_bytes
         now = time.monotonic()
         while self._live and (
-            now - self._live[0][0] > s.live_s or self._live[0][1].key in self._in_flight
+            now - self._live[0][0] > s.live_s or self._already_sent(self._live[0][1].key)
         ):
             self._live.popleft()  # too old for live: the backlog pass will take it
         if self._live and self._in_flight_bytes < s.window_bytes + budget:
@@ -193,12 +203,15 @@ class Pump:
         self._start(batch, live=False)
         return True
 
+    def _already_sent(self, key: Key) -> bool:
+        return key in self._in_flight or key in self._recent_acked or key in self._ever_sent
+
     def _take_live(self, budget: int) -> list[tuple[HeadingRecord, bytes]]:
         batch: list[tuple[HeadingRecord, bytes]] = []
         size = 2
         while self._live and len(batch) < self.publisher.max_records:
             rec = self._live[0][1]
-            if rec.key in self._in_flight:
+            if self._already_sent(rec.key):
                 self._live.popleft()
                 continue
             enc = encode_record(rec)
@@ -252,6 +265,10 @@ class Pump:
             self._retry_delay = self.settings.retry_initial_s
             await self._store(self.outbox.outbox_ack, keys)
             self._ever_sent.difference_update(keys)
+            for k in keys:
+                self._recent_acked[k] = None
+            while len(self._recent_acked) > 8192:
+                self._recent_acked.popitem(last=False)
         finally:
             for k in keys:
                 self._in_flight_bytes -= self._in_flight.pop(k, 0)

@@ -109,6 +109,8 @@ class UplinkService:
         self.publisher = self._make_publisher()
         if hasattr(self.publisher, "run"):
             self._spawn(self.publisher.run(), "publisher")
+        if self.modem is not None and hasattr(self.publisher, "kick"):
+            self.modem.on_online(self.publisher.kick)
         self.pump = Pump(self.outbox, self.publisher, s.pump)
         self._spawn(self.pump.run(), "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)

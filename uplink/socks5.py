@@ -148,6 +148,10 @@ class Socks5Server:
                 t.cancel()
             for w in list(self._writers):
                 w.close()
+            for _ in range(100):
+                if not self._writers:
+                    break
+                await asyncio.sleep(0.02)
             with contextlib.suppress(Exception):
                 await self._server.wait_closed()
             self._server = None
@@ -207,6 +211,10 @@ class Socks5Server:
                 with contextlib.suppress(Exception):
                     await remote.close()
         except (ConnectionError, OSError):
+            pass
+        except asyncio.CancelledError:
+            # The handler is the task's last frame: ending quietly is what cancelling asks,
+            # and asyncio's stream callback (3.11) logs a cancelled handler as an error.
             pass
         finally:
             writer.close()

@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -107,6 +108,8 @@ class Modem:
         self.bring_ups = 0
         self.last_error: str | None = None
         self._lost: asyncio.Future[LinkLost] | None = None
+        self._coverage = asyncio.Event()  # a +CREG URC said registered: cut a backoff short
+        self._on_online: list[Callable[[], None]] = []
         self._rng = random.Random()
         engine.on_urc(self._on_urc)
 
@@ -134,6 +137,10 @@ class Modem:
             "engine": self.engine.status(),
             "sockets": self.sockets.status(),
         }
+
+    def on_online(self, callback: Callable[[], None]) -> None:
+        """Call callback() (in the event loop) each time the modem comes online."""
+        self._on_online.append(callback)
 
     async def wait_online(self, timeout_s: float | None = None) -> bool:
         try:
@@ -168,7 +175,9 @@ class Modem:
                     self._set(ModemState.BACKOFF)
                     delay = self._rng.uniform(backoff / 2, backoff)
                     log.info("leon.backoff", delay_s=round(delay, 2), failures=self.failures)
-                    await asyncio.sleep(delay)
+                    self._coverage.clear()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._coverage.wait(), delay)
                     backoff = min(self.config.backoff_max_s, max(backoff * 2, 0.01))
         finally:
             self._go_offline("stopped")
@@ -246,6 +255,11 @@ class Modem:
             raise self._lost.result()
         self._set(ModemState.ONLINE)
         self.online.set()
+        for callback in self._on_online:
+            try:
+                callback()
+            except Exception:
+                log.exception("leon.on_online_failed")
         log.info("leon.online", ip=ip, rssi_dbm=self.rssi_dbm, registration=self.registration)
 
     async def _pdp_active(self) -> bool:
@@ -282,6 +296,8 @@ class Modem:
             with contextlib.suppress(ValueError):
                 reg = at.parse_creg(text)
                 self.registration = reg.stat
+                if reg.registered:
+                    self._coverage.set()
                 if not reg.registered and self.online.is_set():
                     self.registrations_lost += 1
                     lost = LinkLost(f"registration lost (+CREG: {reg.stat})")
