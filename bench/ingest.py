@@ -1,0 +1,325 @@
+"""Fleet ingest benchmark: simulated vehicles -> MQTT broker -> N ingest workers -> database.
+
+Each simulated vehicle makes one record a second and publishes them in batches of
+`batch_records` (one publish every `batch_records` seconds, as the gateway batches: a JSON
+array per publish), with the vehicles' phases spread evenly. A few publisher processes share
+the vehicles, one MQTT connection each. The workers are real `gyrogate fleet worker`
+processes on one shared subscription.
+
+Measured: records/s committed, latency from the publish of a record's batch to the commit of
+its row (`ingested_at`, stamped just before the commit), records lost (published, acknowledged
+by the broker, never stored) and stored twice (impossible by the primary key; counted anyway
+as rows minus distinct keys), plus how late the publishers ran against their schedule.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import pickle
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+MOSQUITTO = "/usr/sbin/mosquitto"
+
+
+@dataclass(frozen=True)
+class IngestBenchConfig:
+    """vehicles: simulated vehicles, one record/s each. seconds: publishing time.
+    workers: worker counts to run, one run each. batch_records: records per publish.
+    publishers: publisher processes. db_url: PostgreSQL URL (a fresh schema per run) or a
+    SQLite path. mqtt: HOST:PORT of a broker, None: a private mosquitto.
+    drain_timeout_s: how long to wait after publishing for the last rows."""
+
+    vehicles: int = 5000
+    seconds: float = 20.0
+    workers: tuple[int, ...] = (1, 2)
+    batch_records: int = 5
+    publishers: int = 2
+    db_url: str = DEFAULT_PG
+    mqtt: str | None = None
+    drain_timeout_s: float = 60.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def private_mosquitto() -> Iterator[str]:
+    """mosquitto on a free port with no in-flight or queue limit (the defaults, 20 in flight
+    and 1000 queued per client, would throttle or drop a batching worker's messages)."""
+    port = _free_port()
+    with tempfile.TemporaryDirectory(prefix="gg_bench_mqtt_") as tmp:
+        conf = Path(tmp) / "mosquitto.conf"
+        conf.write_text(
+            f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
+            "max_inflight_messages 0\nmax_queued_messages 0\nlog_dest stderr\nlog_type error\n"
+        )
+        proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stderr=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 10
+            while True:
+                try:
+                    socket.create_connection(("127.0.0.1", port), 0.2).close()
+                    break
+                except OSError:
+                    if time.monotonic() > deadline or proc.poll() is not None:
+                        raise RuntimeError("mosquitto did not start") from None
+                    time.sleep(0.05)
+            yield f"127.0.0.1:{port}"
+        finally:
+            proc.terminate()
+            proc.wait(10)
+
+
+def _iso(t_s: float) -> str:
+    ms = round(t_s * 1000)
+    return datetime.fromtimestamp(ms // 1000, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S") + (
+        f".{ms % 1000:03d}Z"
+    )
+
+
+_TEMPLATE = (
+    '{{"v":1,"vehicle":"{v}","seq":{seq},"t":"{t}","lat":{lat:.6f},"lon":{lon:.6f},'
+    '"speed_mps":13.4,"cog_deg":{h:.1f},"heading_deg":{h:.2f},"heading_sigma_deg":0.9,'
+    '"pitch_deg":1.2,"roll_deg":-0.4,"gyro_bias_dps":[0.012,-0.004,0.021],"mag_ok":true,'
+    '"gps_ok":true,"method":"fused"}}'
+)
+
+
+def _publisher(
+    address: str, names: list[str], seconds: float, batch: int, start_at: float, out: str
+) -> None:
+    import paho.mqtt.client as mqtt
+
+    host, port = address.rsplit(":", 1)
+    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
+    client.max_inflight_messages_set(65535)
+    client.max_queued_messages_set(0)
+    client.connect(host, int(port))
+    client.loop_start()
+    n = len(names)
+    schedule = []
+    for i in range(n):
+        phase = batch * i / n
+        k = 0
+        while phase + k * batch < seconds:
+            schedule.append((phase + k * batch, i, k))
+            k += 1
+    schedule.sort()
+    sent = np.zeros((len(schedule), 4))  # vehicle index, k, publish time, lateness
+    info = None
+    while time.time() < start_at:
+        time.sleep(0.001)
+    for row, (offset, i, k) in enumerate(schedule):
+        due = start_at + offset
+        delay = due - time.time()
+        if delay > 0:
+            time.sleep(delay)
+        name = names[i]
+        first = k * batch
+        now = time.time()
+        payload = (
+            "["
+            + ",".join(
+                _TEMPLATE.format(
+                    v=name,
+                    seq=first + j,
+                    t=_iso(now - (batch - 1 - j)),
+                    lat=48.1 + i * 1e-4,
+                    lon=11.5 + j * 1e-5,
+                    h=(i * 7.0 + first + j) % 360.0,
+                )
+                for j in range(batch)
+            )
+            + "]"
+        )
+        t_pub = time.time()
+        info = client.publish(f"gyrogate/v1/{name}/heading", payload, qos=1)
+        sent[row] = (i, k, t_pub, t_pub - due)
+    if info is not None:
+        info.wait_for_publish(60)
+    client.disconnect()
+    client.loop_stop()
+    with open(out, "wb") as f:
+        pickle.dump({"names": names, "sent": sent}, f)
+
+
+def _pg_schema(db_url: str, action: str, name: str) -> None:
+    import psycopg
+
+    dsn = db_url.replace("postgresql+psycopg://", "postgresql://")
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        if action == "create":
+            conn.execute(f"CREATE SCHEMA {name}")
+        else:
+            conn.execute(f"DROP SCHEMA IF EXISTS {name} CASCADE")
+
+
+def _start_workers(
+    n: int, address: str, db_url: str, schema: str | None, tmp: Path, run_id: str
+) -> list[tuple[subprocess.Popen, Path]]:
+    conf = tmp / "fleet.toml"
+    conf.write_text(
+        "[fleet]\n"
+        f'db_url = "{db_url}"\n'
+        f'pg_schema = "{schema or ""}"\n'
+        f'mqtt = "{address}"\n'
+        f'group = "bench-{run_id}"\n'
+        "session_expiry_s = 60\n"
+    )
+    procs = []
+    for i in range(n):
+        log = tmp / f"worker-{i}.log"
+        cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", "--config", str(conf),
+               "--client-id", f"bench-{run_id}-{i}"]  # fmt: skip
+        procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log.open("wb")), log))
+    deadline = time.monotonic() + 30
+    while not all('"connected"' in log.read_text() for _, log in procs):
+        if time.monotonic() > deadline:
+            raise RuntimeError("workers did not connect: " + procs[0][1].read_text()[-500:])
+        time.sleep(0.1)
+    time.sleep(0.5)  # the SUBACK follows the CONNACK
+    return procs
+
+
+def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
+    from gyrogate.fleet.db import FleetDB
+
+    run_id = uuid.uuid4().hex[:8]
+    is_pg = config.db_url.startswith("postgresql")
+    schema = f"gg_bench_{run_id}" if is_pg else None
+    with tempfile.TemporaryDirectory(prefix="gg_bench_ingest_") as tmp_name:
+        tmp = Path(tmp_name)
+        db_url = config.db_url if is_pg else str(tmp / "fleet.db")
+        if is_pg:
+            _pg_schema(db_url, "create", schema)
+        try:
+            db = FleetDB.open(db_url, pg_schema=schema)
+            procs = _start_workers(workers, address, db_url, schema, tmp, run_id)
+            try:
+                result = _publish_and_measure(config, workers, address, db, tmp, run_id)
+            finally:
+                for p, _ in procs:
+                    p.send_signal(signal.SIGTERM)
+                for p, _ in procs:
+                    try:
+                        p.wait(30)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                db.close()
+        finally:
+            if is_pg:
+                _pg_schema(db_url, "drop", schema)
+    return result
+
+
+def _publish_and_measure(
+    config: IngestBenchConfig, workers: int, address: str, db, tmp: Path, run_id: str
+) -> dict:
+    names = [f"b{run_id}-{i:05d}" for i in range(config.vehicles)]
+    ctx = mp.get_context("spawn")
+    start_at = time.time() + 2.0 + 0.3 * config.publishers  # after the publishers started
+    outs, procs = [], []
+    for p in range(config.publishers):
+        out = str(tmp / f"pub-{p}.pickle")
+        proc = ctx.Process(
+            target=_publisher,
+            args=(address, names[p :: config.publishers], config.seconds, config.batch_records,
+                  start_at, out),
+        )  # fmt: skip
+        proc.start()
+        outs.append(out)
+        procs.append(proc)
+    for proc in procs:
+        proc.join(config.seconds + 120)
+    published_at: dict[tuple[str, int], float] = {}
+    lateness = []
+    for out in outs:
+        with open(out, "rb") as f:
+            data = pickle.load(f)
+        for i, k, t_pub, late in data["sent"]:
+            name = data["names"][int(i)]
+            for j in range(config.batch_records):
+                published_at[(name, int(k) * config.batch_records + j)] = t_pub
+            lateness.append(late)
+    expected = len(published_at)
+    deadline = time.monotonic() + config.drain_timeout_s
+    while db.count() < expected and time.monotonic() < deadline:
+        time.sleep(0.2)
+    stored = db.stored_keys()
+    keys = {(v, s) for v, s, _ in stored}
+    latencies = np.array(
+        [ing.timestamp() - published_at[(v, s)] for v, s, ing in stored if (v, s) in published_at]
+    )
+    first_pub = min(published_at.values())
+    last_commit = max(ing.timestamp() for _, _, ing in stored) if stored else first_pub
+    lost = len(set(published_at) - keys)
+    return {
+        "vehicles": config.vehicles,
+        "workers": workers,
+        "batch_records": config.batch_records,
+        "seconds": config.seconds,
+        "records": expected,
+        "stored": len(keys),
+        "records_per_s": round(len(keys) / max(last_commit - first_pub, 1e-9), 1),
+        "offered_records_per_s": config.vehicles,
+        "messages_per_s": round(config.vehicles / config.batch_records, 1),
+        "lost": lost,
+        "duplicates": len(stored) - len(keys),
+        "unexpected": len(keys - set(published_at)),
+        "latency_p50_ms": _pct(latencies, 50),
+        "latency_p99_ms": _pct(latencies, 99),
+        "latency_max_ms": _pct(latencies, 100),
+        "publisher_lateness_p99_ms": _pct(np.array(lateness), 99),
+    }
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    return None if values.size == 0 else round(float(np.percentile(values, q)) * 1000.0, 1)
+
+
+def run(config: IngestBenchConfig) -> dict:
+    """One run per worker count; the top-level keys are those of the last (largest) run."""
+    if not Path(MOSQUITTO).exists() and config.mqtt is None:
+        raise RuntimeError(f"{MOSQUITTO} not found; pass --mqtt HOST:PORT")
+    broker = contextlib.nullcontext(config.mqtt) if config.mqtt else private_mosquitto()
+    runs = []
+    with broker as address:
+        for w in config.workers:
+            print(f"  {w} worker(s), {config.vehicles} vehicles ...", file=sys.stderr, flush=True)
+            runs.append(run_once(config, w, address))
+    report = {"bench": "ingest", **runs[-1], "runs": runs, "cpus": os.cpu_count()}
+    return report
+
+
+def format_table(report: dict) -> str:
+    head = (
+        f"{'workers':>7} {'vehicles':>8} {'batch':>5} {'rec/s':>8} {'lost':>5} {'dup':>4} "
+        f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'pub late p99':>12}"
+    )
+    lines = [head]
+    for r in report["runs"]:
+        lines.append(
+            f"{r['workers']:>7} {r['vehicles']:>8} {r['batch_records']:>5} "
+            f"{r['records_per_s']:>8.0f} {r['lost']:>5} {r['duplicates']:>4} "
+            f"{r['latency_p50_ms']!s:>7} {r['latency_p99_ms']!s:>7} {r['latency_max_ms']!s:>7} "
+            f"{r['publisher_lateness_p99_ms']!s:>12}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,53 @@
+"""`gyrogate bench ingest`: fleet ingest throughput, latency, loss and duplicates."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(benches: argparse._SubParsersAction) -> None:
+    p = benches.add_parser(
+        "ingest",
+        help="fleet ingest: simulated vehicles -> MQTT -> workers -> PostgreSQL",
+        description="N simulated vehicles (1 record/s each, batched per publish) against a "
+        "private mosquitto and PostgreSQL, once per worker count: records/s, p99 latency "
+        "publish -> committed row, lost and duplicated records.",
+    )
+    p.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    p.add_argument("--vehicles", type=int, default=5000, help="simulated vehicles (5000)")
+    p.add_argument("--seconds", type=float, default=20.0, help="publishing time, s (20)")
+    p.add_argument("--workers", default="1,2", help="worker counts, comma-separated (1,2)")
+    p.add_argument("--batch", type=int, default=5, help="records per publish (5)")
+    p.add_argument("--publishers", type=int, default=2, help="publisher processes (2)")
+    p.add_argument("--db", default=None, help="PostgreSQL URL (a fresh schema per run) or 'sqlite'")
+    p.add_argument("--mqtt", default=None, help="broker HOST:PORT (default: private mosquitto)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import json
+
+    from gyrogate.bench.ingest import DEFAULT_PG, IngestBenchConfig, format_table, run
+    from gyrogate.errors import UsageError
+
+    try:
+        workers = tuple(int(w) for w in args.workers.split(",") if w.strip())
+    except ValueError:
+        raise UsageError(f"--workers {args.workers!r}: comma-separated integers") from None
+    if not workers or min(workers) < 1 or args.vehicles < 1 or args.batch < 1:
+        raise UsageError("--workers, --vehicles and --batch must be >= 1")
+    db = args.db or DEFAULT_PG
+    config = IngestBenchConfig(
+        vehicles=args.vehicles,
+        seconds=args.seconds,
+        workers=workers,
+        batch_records=args.batch,
+        publishers=max(1, args.publishers),
+        db_url=db if db != "sqlite" else "sqlite",
+        mqtt=args.mqtt,
+    )
+    report = run(config)
+    print(format_table(report))
+    if args.json:
+        print(json.dumps(report, separators=(",", ":")))
+    return 0
