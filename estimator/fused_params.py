@@ -79,8 +79,9 @@ class FusedParams:
     still_rate_dps: float = 0.05
     # GPS speed below which the car may be standing, m/s.
     still_speed_mps: float = 0.3
-    # How long the conditions must hold before zero-rate updates start, s.
-    still_min_s: float = 0.5
+    # How long the conditions must hold before zero-rate updates start, s (long enough that a
+    # car rolling to a stop, still turning a little behind a stale GPS speed, has stopped).
+    still_min_s: float = 1.5
     # Floor of the zero-rate measurement noise (vibration, residual motion), deg/s.
     zupt_sigma_dps: float = 0.005
 
