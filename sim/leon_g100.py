@@ -10,7 +10,8 @@ CS-4: ~27 kbit/s) through a send buffer of `tx_buffer_bytes` (a write the buffer
 whole is taken in part, `+USOWR: <s>,<n>`), downlink at `down_bps`; each direction adds half
 of a round-trip time drawn uniformly in [rtt_min_s, rtt_max_s], order kept. `stats` counts
 payload bytes and "wire" bytes (payload + 40 bytes of TCP/IP header per segment, a segment
-being one AT write up and one TCP read down, at most 1460 bytes) both ways.
+being one AT write up and one TCP read down, at most 1460 bytes) both ways, and a 40-byte
+ACK the other way for every segment (no delayed or piggybacked ACKs: an upper bound).
 
 Faults, scripted by time (`faults=[LeonFault(t_s, kind, duration_s)]`) or injected while
 running (`inject(kind, duration_s)`):
@@ -584,6 +585,7 @@ class LeonEmulator:
         wire = len(data) + TCP_IP_HEADER_BYTES
         self.stats.up_payload_bytes += len(data)
         self.stats.up_wire_bytes += wire
+        self.stats.down_wire_bytes += TCP_IP_HEADER_BYTES  # the peer's ACK
         s.last_up_s = max(now, s.last_up_s) + wire * 8.0 / self.up_bps
         departed = s.last_up_s
         arrival = max(departed + self._rtt() / 2, s.last_up_arrival_s)
@@ -616,6 +618,10 @@ class LeonEmulator:
                     return
                 now = self.clock.now_s()
                 wire = len(data) + TCP_IP_HEADER_BYTES
+                if data:
+                    # our ACK of this segment takes its share of the slow uplink
+                    s.last_up_s = max(now, s.last_up_s) + TCP_IP_HEADER_BYTES * 8.0 / self.up_bps
+                    self.stats.up_wire_bytes += TCP_IP_HEADER_BYTES
                 s.last_down_s = max(now + self._rtt() / 2, s.last_down_s) + (
                     wire * 8.0 / self.down_bps
                 )
