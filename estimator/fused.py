@@ -126,6 +126,7 @@ class FusedEstimator:
             "no_fix": 0,
             "gaps": 0,
             "cog_reverse": 0,
+            "clock_resets": 0,
         }
         self._gap = False
         self._mag_ok = False
@@ -149,6 +150,8 @@ class FusedEstimator:
             g = np.where(np.isfinite(g), g, bias)
         if not self._started:
             self._start(t[0], g[0], a[0])
+        elif t[0] < self._t_prev - self.params.max_gap_s:
+            self._rebase(float(t[0]))
 
         period = self.params.update_period_s
         j = np.floor((t - self._t0) / period)
@@ -313,6 +316,23 @@ class FusedEstimator:
             self._xt[_T_ROLL] = math.degrees(math.atan2(-a0[1], -a0[2]))
             self._xt[_T_PITCH] = math.degrees(math.atan2(a0[0], math.hypot(a0[1], a0[2])))
         self._freeze_tilt()
+
+    def _rebase(self, t0: float) -> None:
+        """The sample clock went back (a sensor or clock reset): keep what was learned, forget
+        what was tied to the old time line, and treat it as a gap."""
+        self._t0 = t0
+        self._t_prev = t0
+        self._t_step = t0
+        self._j_prev = 0.0
+        self._hist = np.zeros((0, 2))
+        self._buf = []
+        self._pending = []
+        self._t_fix = -math.inf
+        self._t_cog = -math.inf
+        self._still_s = 0.0
+        self._magcal.t_last = -math.inf
+        self._gap = True
+        self.counts["clock_resets"] += 1
 
     def _queue_fix(self, gps: GpsSeries, i: int) -> None:
         self._pending.append(

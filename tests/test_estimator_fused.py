@@ -317,3 +317,20 @@ def test_reversing_course_does_not_turn_the_heading_round() -> None:
     assert est.counts["cog_reverse"] >= 9
     rms, mx = score(out, drive)
     assert rms < 0.3 and mx < 1.0
+
+
+def test_sample_clock_reset_keeps_what_was_learned() -> None:
+    drive = make_drive(duration_s=120.0, bias_dps=(0.3, -0.2, 0.5))
+    est, _ = run(drive)
+    bias = est.gyro_bias_dps
+    # The same drive again on a clock that restarted from zero.
+    imu, gps = drive.imu, drive.gps
+    shifted = ImuSeries(imu.t_s - imu.t_s[0], imu.gyro_dps, imu.accel_g, imu.mag_gauss)
+    gshift = GpsSeries(
+        gps.t_s - imu.t_s[0], gps.lat_deg, gps.lon_deg, gps.speed_mps, gps.cog_deg, gps.valid
+    )
+    out = run_method(est, shifted, gshift)
+    assert est.counts["clock_resets"] == 1
+    np.testing.assert_allclose(est.gyro_bias_dps, bias, atol=0.02)
+    rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
