@@ -116,6 +116,7 @@ class GatewayService:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._reprobe_task: asyncio.Task | None = None
         self._gps_task: asyncio.Task | None = None
+        self._startup_task: asyncio.Task | None = None
         self._storage_backlog = 0
         self._storage_dropped = 0
         self._last_seq: int | None = None
@@ -140,12 +141,15 @@ class GatewayService:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         try:
-            await self._start()
+            await self._open()
         except BaseException:
             await self._close_resources()
             raise
         self._tg = asyncio.TaskGroup()
         await self._tg.__aenter__()
+        # The sensor starts in a task of its own: an absent IMU delays READY=1 while status,
+        # the GPS and (later) the uplink run.
+        self._startup_task = self._tg.create_task(self._start_sensor(), name="startup")
         tasks = {
             "blocks": self._blocks_task(),
             "records": self._records_task(),
@@ -186,7 +190,7 @@ class GatewayService:
         assert self._loop is not None
         return await asyncio.wait_for(self._loop.run_in_executor(self._pool, fn, *args), timeout_s)
 
-    async def _start(self) -> None:
+    async def _open(self) -> None:
         s = self.settings
         opts = {"max_bytes": s.storage.max_bytes, **self.store_options}
         self.store = await self._in_storage(
@@ -194,8 +198,11 @@ class GatewayService:
         )
         self._last_seq = self.store.next_block_seq - 1
         self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
+        log.info("daemon.devices", devices=self.devices.description, data_dir=str(self.data_dir))
+
+    async def _start_sensor(self) -> None:
+        s = self.settings
         dev = self.devices
-        log.info("daemon.devices", devices=dev.description, data_dir=str(self.data_dir))
         await self._probe_until_ok()
         if self._stop.is_set():
             return
@@ -280,6 +287,11 @@ class GatewayService:
             await self._sleep(backoff.next_s())
 
     async def _stop_acquisition(self) -> None:
+        task = self._startup_task
+        if task is not None and not task.done():
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await asyncio.wait_for(asyncio.shield(task), 6.0)
         if self.acq is not None:
             await asyncio.wait_for(asyncio.to_thread(self.acq.stop, 2.0), 3.0)
         # Behind the partial block (call_soon_threadsafe keeps the order).

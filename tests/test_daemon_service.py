@@ -1,0 +1,65 @@
+"""GatewayService in-process on the emulators: it leaves no task or thread behind, and a
+sensor absent at start delays readiness without ending the service."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from pathlib import Path
+
+from gyrogate.config import GatewaySettings
+from gyrogate.daemon.devices import open_sim_devices
+from gyrogate.daemon.sdnotify import Notifier
+from gyrogate.daemon.service import GatewayService
+from gyrogate.storage import BlockStore
+from gyrogate.storage.recording import database_path
+
+_OUR_THREADS = ("acquisition", "storage", "gps-emu")
+
+
+def _ours() -> list[str]:
+    return [t.name for t in threading.enumerate() if t.name.startswith(_OUR_THREADS)]
+
+
+def _service(tmp_path: Path, **sim) -> GatewayService:
+    s = GatewaySettings()
+    return GatewayService(
+        s,
+        lambda: open_sim_devices(s, "paper10", speed=5.0, start_s=sim.pop("start_s", 30.0), **sim),
+        data_dir=tmp_path,
+        run_dir=tmp_path,
+        notifier=Notifier(""),
+        mode="sim",
+    )
+
+
+def test_service_runs_and_leaves_nothing_running(tmp_path: Path) -> None:
+    svc = _service(tmp_path)
+
+    async def main() -> set:
+        async with svc:
+            await asyncio.sleep(1.5)
+        return {t for t in asyncio.all_tasks() if t is not asyncio.current_task()}
+
+    left = asyncio.run(main())
+    assert left == set()
+    assert _ours() == []
+    assert svc.exit_code == 0
+    with BlockStore.open(database_path(tmp_path), read_only=True) as store:
+        frames = sum(len(b) for b in store.iter_blocks())
+        assert frames == svc.acq.stats.polls
+        assert store.outbox_count() >= 5  # 1.5 s at 5x: 7 s of sensor time
+
+
+def test_absent_sensor_delays_ready_and_stops_cleanly(tmp_path: Path) -> None:
+    svc = _service(tmp_path, start_s=0.0, imu_faults=[(0.0, "unplug")])
+
+    async def main() -> None:
+        async with svc:
+            await asyncio.sleep(1.0)
+            assert not svc.status()["ready"]
+            assert svc.sensor.state == "lost" and svc.sensor.reprobes >= 2
+
+    asyncio.run(main())
+    assert svc.acq is None and _ours() == []
+    assert any("probe failed" in e["error"] for e in svc.errors)
