@@ -39,7 +39,7 @@ class FleetSettings:
         2000, doc="records written in one transaction at most", min=1, max=100_000
     )
     batch_max_wait_s: float = setting(
-        0.05, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
+        0.01, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
     )
     http: str = setting("127.0.0.1:8080", doc="HTTP HOST:PORT (ingest, query API, live page)")
     workers: int = setting(1, doc="MQTT ingest worker processes on this machine", min=0)
