@@ -43,6 +43,8 @@ def make_drive(
     gps_loss: tuple[float, float] | None = None,
     gyro_noise_dps: float = 0.1,
     hard_iron_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    gps_latency_s: float = 0.0,
+    slip_lever_m: float = 0.0,
     seed: int = 1,
 ) -> Drive:
     rng = np.random.default_rng(seed)
@@ -90,7 +92,13 @@ def make_drive(
     lat = 42.0 + north[gi] / 111_320.0
     lon = -71.0 + east[gi] / (111_320.0 * math.cos(math.radians(42.0)))
     gspeed = np.abs(speed[gi] + rng.normal(0.0, 0.05, len(gi)))
-    cog = (heading[gi] + rng.normal(0.0, 0.5, len(gi))) % 360.0
+    # The receiver reports the course of `gps_latency_s` ago, of a point `slip_lever_m` ahead
+    # of the rear axle (kinematic side slip lever x yaw rate / speed).
+    lagged = np.clip(gi - round(gps_latency_s * rate_hz), 0, None)
+    slip = np.degrees(
+        np.arctan2(slip_lever_m * np.radians(yaw_rate[lagged]), np.maximum(speed[lagged], 0.1))
+    )
+    cog = (heading[lagged] + slip + rng.normal(0.0, 0.5, len(gi))) % 360.0
     valid = np.ones(len(gi), dtype=bool)
     if gps_loss is not None:
         rg = gt - t[0]
@@ -333,4 +341,14 @@ def test_sample_clock_reset_keeps_what_was_learned() -> None:
     assert est.counts["clock_resets"] == 1
     np.testing.assert_allclose(est.gyro_bias_dps, bias, atol=0.02)
     rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
+
+
+def test_gps_latency_and_side_slip_learned_from_turns() -> None:
+    drive = make_drive(duration_s=400.0, gps_latency_s=0.4, slip_lever_m=1.5)
+    est, out = run(drive)
+    state = est.get_state()
+    assert state["gps_latency_s"] == pytest.approx(0.4, abs=0.08)
+    assert state["slip_lever_m"] == pytest.approx(1.5, abs=0.5)
+    rms, mx = score(out, drive, after_s=100.0)
     assert rms < 0.3 and mx < 1.0
