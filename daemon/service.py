@@ -480,8 +480,7 @@ class GatewayService:
         from gyrogate.drivers.gps.receiver import GpsTimeoutError
 
         backoff = Backoff(0.2, 5.0)
-        scale = self.devices.time_scale
-        silence_wall_s = self.settings.daemon.gps_silence_s / scale
+        silence_wall_s = self._gps_silence_wall_s()
         while not self._stop.is_set():
             if self._gps_receiver is None:
                 try:
@@ -496,7 +495,7 @@ class GatewayService:
             try:
                 async for fix in self._gps_receiver.fixes(timeout_s=silence_wall_s):
                     self._on_fix(fix)
-                    silence_wall_s = self.settings.daemon.gps_silence_s / scale
+                    silence_wall_s = self._gps_silence_wall_s()
             except GpsTimeoutError:
                 self.gps.silent(f"no fix for {self.settings.daemon.gps_silence_s:g} s")
             except Exception as exc:  # the port failed (unplugged adapter): reopen it
@@ -508,6 +507,11 @@ class GatewayService:
                 self._gps_receiver = None
                 if await self._sleep(backoff.next_s()):
                     return
+
+    def _gps_silence_wall_s(self) -> float:
+        # gps_silence_s is sensor time; at least 1 s of wall time, because at --speed 20
+        # 3 s of sensor time is 0.15 s, less than a loaded host can hold a thread up.
+        return max(1.0, self.settings.daemon.gps_silence_s / self.devices.time_scale)
 
     def _on_fix(self, fix: GpsFix) -> None:
         self.gps.fix(
