@@ -82,7 +82,7 @@ class PumpSettings:
         2048, unit="bytes", doc="payload budget of one publish (records batched)", min=256
     )
     window_bytes: int = setting(
-        6144,
+        4096,
         unit="bytes",
         doc="payload bytes in flight (sent, not acknowledged); bounds what a live record "
         "queues behind on a slow link",
