@@ -263,6 +263,7 @@ class GatewayService:
         imu_s = self.settings.imu
         imu = self.devices.imu
         backoff = Backoff(0.2, self.settings.daemon.reprobe_max_s)
+        t_first = time.monotonic()
         while not self._stop.is_set():
             try:
                 await asyncio.wait_for(asyncio.to_thread(imu.probe, 1.0), 5.0)
@@ -276,6 +277,8 @@ class GatewayService:
                     ),
                     5.0,
                 )
+                if self.sensor.state == "lost":
+                    self.sensor.recovered(True, time.monotonic() - t_first)
                 return
             except (OSError, RuntimeError, TimeoutError) as exc:
                 self.sensor.reprobes += 1

@@ -63,3 +63,21 @@ def test_absent_sensor_delays_ready_and_stops_cleanly(tmp_path: Path) -> None:
     asyncio.run(main())
     assert svc.acq is None and _ours() == []
     assert any("probe failed" in e["error"] for e in svc.errors)
+
+
+def test_sensor_plugged_in_after_start_gets_ready(tmp_path: Path) -> None:
+    svc = _service(tmp_path, start_s=0.0, imu_faults=[(0.0, "unplug"), (3.0, "replug")])
+
+    async def main() -> None:
+        async with svc:
+            await asyncio.sleep(0.3)
+            assert not svc.status()["ready"]
+            for _ in range(60):
+                if svc.status()["ready"] and svc.acq.stats.blocks >= 3:
+                    break
+                await asyncio.sleep(0.1)
+            assert svc.status()["ready"]
+            assert svc.sensor.state == "ok" and svc.sensor.recoveries == 1
+
+    asyncio.run(main())
+    assert _ours() == []
