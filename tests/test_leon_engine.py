@@ -156,10 +156,7 @@ def test_binary_write_sends_exact_bytes_after_the_prompt():
 def test_usord_payload_sliced_by_length_during_urc_traffic():
     data = b'x"\r\nOK\r\n\x00y'
     answer = (
-        b"\r\n+UUSOCL: 3\r\n"
-        + f'\r\n+USORD: 1,{len(data)},"'.encode()
-        + data
-        + b'"\r\n\r\nOK\r\n'
+        b"\r\n+UUSOCL: 3\r\n" + f'\r\n+USORD: 1,{len(data)},"'.encode() + data + b'"\r\n\r\nOK\r\n'
     )
 
     async def body(engine, modem):
@@ -177,4 +174,4 @@ def test_timeouts_follow_the_reference_by_prefix():
     assert at.timeout_for("AT+CGATT=1") == 180.0
     assert at.timeout_for("AT+UPSDA=0,3") == 150.0
     assert at.timeout_for("AT+CSQ") == 5.0
-    assert at.timeout_for("AT+USOCO=0,\"1.2.3.4\",1", {"AT": 1.0, "AT+USOCO": 9.0}) == 9.0
+    assert at.timeout_for('AT+USOCO=0,"1.2.3.4",1', {"AT": 1.0, "AT+USOCO": 9.0}) == 9.0
