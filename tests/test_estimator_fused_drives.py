@@ -1,8 +1,8 @@
 """The fused estimator on the simulated scenarios and on the real VN-100 town drive.
 
-These pin the accuracy the product promises, with margins to the targets of issue 3 loose
-enough not to be tuned to one seed: simulated drives against truth (RMS <= 0.7 deg, max <= 2.5
-deg), the town drive under the masked-GPS protocol against the VN-100's own AHRS.
+These pin the accuracy the product promises (issue 3's targets), on the scenario's own seed and
+a fresh one: simulated drives against truth (RMS <= 0.7 deg, max <= 2.5 deg), the town drive
+under the masked-GPS protocol against the VN-100's own AHRS.
 """
 
 from __future__ import annotations
