@@ -352,3 +352,20 @@ def test_gps_latency_and_side_slip_learned_from_turns() -> None:
     assert state["slip_lever_m"] == pytest.approx(1.5, abs=0.5)
     rms, mx = score(out, drive, after_s=100.0)
     assert rms < 0.3 and mx < 1.0
+
+
+def test_bad_input_rows_do_not_crash_or_poison_the_output() -> None:
+    drive = make_drive(duration_s=120.0)
+    rng = np.random.default_rng(5)
+    n = len(drive.imu)
+    for arr in (drive.imu.gyro_dps, drive.imu.accel_g, drive.imu.mag_gauss):
+        arr[rng.choice(n, 50, replace=False)] = np.nan
+    g = drive.gps
+    bad = rng.choice(len(g), 10, replace=False)
+    g.cog_deg[bad[:5]] = np.nan
+    g.speed_mps[bad[5:]] = np.nan
+    _, out = run(drive)
+    for name in ("heading_deg", "pitch_deg", "roll_deg", "bias_dps", "heading_sigma_deg"):
+        assert np.isfinite(getattr(out, name)).all(), name
+    rms, mx = score(out, drive)
+    assert rms < 0.3 and mx < 1.0
