@@ -11,9 +11,13 @@ import argparse
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gyrogate.errors import UsageError
+
+if TYPE_CHECKING:
+    from gyrogate.estimator.api import EstimatorContext
+    from gyrogate.records import GpsSeries
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,10 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--declination",
-        type=float,
-        metavar="DEG",
-        help="magnetic declination, degrees east positive (default: unknown; the methods then "
-        "report heading against magnetic north, or learn the offset where they can)",
+        metavar="DEG|wmm",
+        help="magnetic declination, degrees east positive, or `wmm`: the World Magnetic "
+        "Model's at the first valid GPS fix (gps.csv times in UTC Unix seconds). Default: "
+        "unknown; the methods then report heading against magnetic north, or learn the "
+        "offset where they can",
     )
     parser.add_argument(
         "--mag-cal",
@@ -62,6 +67,49 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--out", required=True, help="heading.csv to write")
     parser.set_defaults(func=_replay)
+
+
+UNIX_2000_S = 946_684_800.0
+
+
+def replay_context(declination: str | None, gps: GpsSeries) -> EstimatorContext:
+    """The estimator context for `--declination DEG|wmm` (None: unknown)."""
+    import numpy as np
+
+    from gyrogate.estimator.api import EstimatorContext
+    from gyrogate.log import get_logger
+
+    if declination is None:
+        return EstimatorContext(declination_deg=None)
+    if declination.strip().lower() != "wmm":
+        try:
+            value = float(declination)
+        except ValueError:
+            raise UsageError(f"--declination {declination!r}: a number of degrees or wmm") from None
+        if not -180.0 <= value <= 180.0:
+            raise UsageError(f"--declination {value}: outside -180..180 degrees")
+        return EstimatorContext(declination_deg=value)
+    from gyrogate.estimator.declination import earth_field
+
+    valid = np.flatnonzero(gps.valid & np.isfinite(gps.lat_deg) & np.isfinite(gps.lon_deg))
+    if len(valid) == 0:
+        raise UsageError("--declination wmm needs a valid GPS fix in --gps")
+    i = int(valid[0])
+    if gps.t_s[i] < UNIX_2000_S:
+        raise UsageError(
+            "--declination wmm needs gps.csv times in UTC Unix seconds (these start at "
+            f"{gps.t_s[i]:.0f} s); give the declination in degrees instead"
+        )
+    f = earth_field(float(gps.lat_deg[i]), float(gps.lon_deg[i]), 0.0, float(gps.t_s[i]))
+    get_logger(__name__).info(
+        "declination from the World Magnetic Model",
+        model=f.model,
+        declination_deg=round(f.declination_deg, 3),
+        dip_deg=round(f.dip_deg, 2),
+    )
+    return EstimatorContext(
+        declination_deg=f.declination_deg, mag_field_gauss=f.total_gauss, mag_dip_deg=f.dip_deg
+    )
 
 
 def load_mag_calibration(path: str | Path) -> tuple[list[float], list[list[float]]]:
@@ -116,7 +164,7 @@ def _replay(args: argparse.Namespace) -> int:
     import numpy as np
 
     from gyrogate.csvio import read_gps_csv, read_imu_csv, write_heading_csv
-    from gyrogate.estimator.api import EstimatorContext, make_estimator
+    from gyrogate.estimator.api import make_estimator
     from gyrogate.estimator.compass import apply_mag_calibration
     from gyrogate.log import get_logger
     from gyrogate.progress import ProgressBar
@@ -146,7 +194,7 @@ def _replay(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: directory {out.parent} does not exist")
 
-    context = EstimatorContext(declination_deg=args.declination)
+    context = replay_context(args.declination, gps)
     params = parse_params(args.param)
     try:
         est = make_estimator(args.method, context, **params)
