@@ -4,7 +4,8 @@ Each simulated vehicle makes one record a second and publishes them in batches o
 `batch_records` (one publish every `batch_records` seconds, as the gateway batches: a JSON
 array per publish), with the vehicles' phases spread evenly. A few publisher processes share
 the vehicles, one MQTT connection each. The workers are real `gyrogate fleet worker`
-processes on one shared subscription.
+processes on one shared subscription. Each run has topics of its own (prefix
+bench-<run>/v1) so a finished run's lingering broker sessions never see the next run's load.
 
 Measured: records/s committed, latency from the publish of a record's batch to the commit of
 its row (`ingested_at`, stamped just before the commit), records lost (published, acknowledged
@@ -18,6 +19,7 @@ import contextlib
 import multiprocessing as mp
 import os
 import pickle
+import shutil
 import signal
 import socket
 import subprocess
@@ -104,7 +106,13 @@ _TEMPLATE = (
 
 
 def _publisher(
-    address: str, names: list[str], seconds: float, batch: int, start_at: float, out: str
+    address: str,
+    prefix: str,
+    names: list[str],
+    seconds: float,
+    batch: int,
+    start_at: float,
+    out: str,
 ) -> None:
     import paho.mqtt.client as mqtt
 
@@ -151,7 +159,7 @@ def _publisher(
             + "]"
         )
         t_pub = time.time()
-        info = client.publish(f"gyrogate/v1/{name}/heading", payload, qos=1)
+        info = client.publish(f"{prefix}/{name}/heading", payload, qos=1)
         sent[row] = (i, k, t_pub, t_pub - due)
     if info is not None:
         info.wait_for_publish(60)
@@ -182,6 +190,7 @@ def _start_workers(
         f'pg_schema = "{schema or ""}"\n'
         f'mqtt = "{address}"\n'
         f'group = "bench-{run_id}"\n'
+        f'topic_prefix = "bench-{run_id}/v1"\n'
         "session_expiry_s = 60\n"
     )
     procs = []
@@ -224,6 +233,12 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
                     except subprocess.TimeoutExpired:
                         p.kill()
                 db.close()
+            if result["lost"] or result["duplicates"]:
+                # Keep the workers' logs of a bad run for a look.
+                keep = Path(tempfile.mkdtemp(prefix="gg_bench_ingest_logs_"))
+                for _, log in procs:
+                    shutil.copy(log, keep / log.name)
+                result["worker_logs"] = str(keep)
         finally:
             if is_pg:
                 _pg_schema(db_url, "drop", schema)
@@ -241,8 +256,8 @@ def _publish_and_measure(
         out = str(tmp / f"pub-{p}.pickle")
         proc = ctx.Process(
             target=_publisher,
-            args=(address, names[p :: config.publishers], config.seconds, config.batch_records,
-                  start_at, out),
+            args=(address, f"bench-{run_id}/v1", names[p :: config.publishers], config.seconds,
+                  config.batch_records, start_at, out),
         )  # fmt: skip
         proc.start()
         outs.append(out)

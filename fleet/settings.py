@@ -32,8 +32,10 @@ class FleetSettings:
         86400, unit="s", doc="MQTT v5 session expiry of a worker (0: no persistent session)"
     )
     keepalive_s: int = setting(30, unit="s", doc="MQTT keep-alive", min=5, max=65535)
+    # mosquitto walks a client's in-flight list on every PUBACK: a few hundred keeps that
+    # cheap and is still far more than one commit's worth at thousands of messages/s.
     receive_maximum: int = setting(
-        2000, doc="unacknowledged messages the broker may have in flight to a worker", min=1
+        500, doc="unacknowledged messages the broker may have in flight to a worker", min=1
     )
     batch_max_records: int = setting(
         2000, doc="records written in one transaction at most", min=1, max=100_000
