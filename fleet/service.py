@@ -126,6 +126,9 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
         threading.Thread(
             target=_retention_loop, args=(settings, db, stop), daemon=True, name="retention"
         ).start()
+    # Our handlers first: uvicorn puts back the previous handlers after its graceful shutdown
+    # and re-raises the signal, which then only sets `stop` and the workers are stopped below.
+    _stop_on_signals(stop)
     try:
         if settings.http:
             import uvicorn
@@ -137,7 +140,6 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
             log.info("http listening", host=host, port=port)
             uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
         else:
-            _stop_on_signals(stop)
             while not stop.wait(1.0):
                 pass
     finally:

@@ -1,0 +1,119 @@
+"""`gyrogate fleet add-vehicle` and `gyrogate fleet serve` as a user runs them."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import paho.mqtt.client as mqtt
+import pytest
+
+from gyrogate.cli import main
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fleet_broker import running_broker
+from _fleet_records import batch, wire
+
+NOW = float(int(time.time()))
+
+
+def test_add_vehicle_prints_a_working_token_once(tmp_path, capsys):
+    db = str(tmp_path / "fleet.db")
+    assert main(["fleet", "add-vehicle", "--db", db, "car-007"]) == 0
+    token = capsys.readouterr().out.strip()
+    assert token.startswith("car-007.") and len(token) > 40
+    from gyrogate.fleet.db import FleetDB
+
+    fleet = FleetDB.open(db)
+    assert fleet.verify_token(token) == "car-007"
+    fleet.close()
+    assert main(["fleet", "add-vehicle", "--db", db, "bad/id"]) == 2
+
+
+def test_fleet_help_lists_the_commands(capsys):
+    with pytest.raises(SystemExit):
+        main(["fleet", "--help"])
+    out = capsys.readouterr().out
+    for cmd in ("serve", "worker", "add-vehicle", "retention"):
+        assert cmd in out
+
+
+@pytest.mark.slow
+def test_serve_ingests_mqtt_and_http_and_stops_on_sigterm(tmp_path):
+    db = str(tmp_path / "fleet.db")
+    assert main(["fleet", "add-vehicle", "--db", db, "car-h"]) == 0
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with running_broker() as broker:
+        cmd = [sys.executable, "-m", "gyrogate", "fleet", "serve", "--db", db,
+               "--mqtt", broker.address, "--group", "cli", "--http", f"127.0.0.1:{port}",
+               "--workers", "2", "--client-id", "cli-test"]  # fmt: skip
+        log = (tmp_path / "serve.log").open("wb")
+        proc = subprocess.Popen(cmd, stderr=log)
+        base = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 30
+            while True:
+                try:
+                    if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                assert time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
+                time.sleep(0.2)
+            time.sleep(2.0)  # the worker processes connect and subscribe
+            pub = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
+            pub.connect(broker.host, broker.port)
+            pub.loop_start()
+            for k in range(10):
+                recs = [wire("car-m", seq=k * 3 + i, t_s=NOW - 60 + k * 3 + i) for i in range(3)]
+                pub.publish("gyrogate/v1/car-m/heading", batch(recs), qos=1).wait_for_publish(5)
+            deadline = time.monotonic() + 20
+            while True:
+                track = httpx.get(f"{base}/api/v1/vehicles/car-m/track").json()
+                if len(track) == 30 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
+            assert [r["seq"] for r in track] == list(range(30))
+
+            # A worker killed outright is restarted by serve under its client id.
+            children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+            workers = [int(c) for c in children if "spawn_main" in _cmdline(c)]
+            assert len(workers) == 2
+            os.kill(workers[0], signal.SIGKILL)
+            pub.reconnect()
+            for k in range(10, 20):
+                recs = [wire("car-m", seq=k * 3 + i, t_s=NOW - 60 + k * 3 + i) for i in range(3)]
+                pub.publish("gyrogate/v1/car-m/heading", batch(recs), qos=1).wait_for_publish(5)
+            pub.disconnect()
+            deadline = time.monotonic() + 30
+            while True:
+                track = httpx.get(f"{base}/api/v1/vehicles/car-m/track").json()
+                if len(track) == 60 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
+            assert [r["seq"] for r in track] == list(range(60))
+            vehicles = {v["vehicle"] for v in httpx.get(f"{base}/api/v1/vehicles").json()}
+            assert vehicles == {"car-h", "car-m"}
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(30) == 0
+            log.close()
+        # The workers stopped with the server (they log their totals when they do).
+        text = (tmp_path / "serve.log").read_text()
+        assert text.count('"worker stopped"') == 2, text[-2000:]
+        assert text.count("worker died; restarting") == 1
+
+
+def _cmdline(pid: str) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return ""
