@@ -54,6 +54,12 @@ def _wait_listening(port: int, process: subprocess.Popen, timeout_s: float = 10.
 
 @contextlib.contextmanager
 def running_broker() -> Iterator[Broker]:
+    """A private broker; $GYROGATE_TEST_MQTT=HOST:PORT uses that broker instead (a cluster)."""
+    external = os.environ.get("GYROGATE_TEST_MQTT")
+    if external:
+        host, _, port_text = external.rpartition(":")
+        yield Broker(host, int(port_text), "external", None)  # type: ignore[arg-type]
+        return
     port = free_port()
     with tempfile.TemporaryDirectory(prefix="gg_fleet_broker_") as tmp:
         if Path(MOSQUITTO).exists():
