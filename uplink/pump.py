@@ -81,9 +81,10 @@ class Pump:
         self._in_flight: dict[Key, int] = {}  # key -> payload bytes of its share
         self._in_flight_bytes = 0
         self._ever_sent: set[Key] = set()  # sent and not acknowledged yet
-        # Acknowledged lately: a record offered after the backlog pass already took it from
-        # the outbox (stored, then offered) must not go a second time.
-        self._recent_acked: collections.OrderedDict[Key, None] = collections.OrderedDict()
+        # Acknowledged or parked lately: an outbox peek that ran while their delivery ended
+        # still lists them, and a record offered after the backlog pass already took it
+        # (stored, then offered) must not go a second time either.
+        self._recent_done: collections.OrderedDict[Key, None] = collections.OrderedDict()
         self._wake = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -188,10 +189,13 @@ class Pump:
         size = 2
         for entry in entries:
             rec = entry.record
-            if rec.key in self._in_flight or rec.key in live_keys:
+            if self._busy_or_done(rec.key) or rec.key in live_keys:
                 continue
             enc = encode_record(rec)
-            if batch and (size + len(enc) + 1 > room or len(batch) >= self.publisher.max_records):
+            if len(batch) >= self.publisher.max_records:
+                break
+            # over the room: stop, except for a first record when nothing is in flight
+            if size + len(enc) + 1 > room and (batch or self._in_flight):
                 break
             batch.append((rec, enc))
             size += len(enc) + 1
@@ -203,8 +207,18 @@ class Pump:
         self._start(batch, live=False)
         return True
 
+    def _done(self, keys: list[Key]) -> None:
+        for k in keys:
+            self._recent_done[k] = None
+        while len(self._recent_done) > 8192:
+            self._recent_done.popitem(last=False)
+
+    def _busy_or_done(self, key: Key) -> bool:
+        return key in self._in_flight or key in self._recent_done
+
     def _already_sent(self, key: Key) -> bool:
-        return key in self._in_flight or key in self._recent_acked or key in self._ever_sent
+        # a live record whose batch failed goes again with the backlog, in seq order
+        return self._busy_or_done(key) or key in self._ever_sent
 
     def _take_live(self, budget: int) -> list[tuple[HeadingRecord, bytes]]:
         batch: list[tuple[HeadingRecord, bytes]] = []
@@ -224,10 +238,10 @@ class Pump:
 
     def _start(self, batch: list[tuple[HeadingRecord, bytes]], live: bool) -> None:
         payload = encode_batch([enc for _, enc in batch])
-        share = max(1, len(payload) // len(batch))
-        for rec, _ in batch:
-            self._in_flight[rec.key] = share
-            self._in_flight_bytes += share
+        share, extra = divmod(len(payload), len(batch))
+        for n, (rec, _) in enumerate(batch):
+            self._in_flight[rec.key] = share + (extra if n == 0 else 0)
+            self._in_flight_bytes += self._in_flight[rec.key]
             if rec.key in self._ever_sent:
                 self.stats.records_resent += 1
             self._ever_sent.add(rec.key)
@@ -252,6 +266,8 @@ class Pump:
             self.last_error = str(exc)
             log.warning("uplink.rejected", records=len(keys), first=keys[0], error=str(exc))
             await self._store(self.outbox.outbox_park, keys, str(exc)[:200])
+            self._ever_sent.difference_update(keys)
+            self._done(keys)
         except (PublishError, OSError, TimeoutError) as exc:
             self.stats.batches_failed += 1
             self.last_error = str(exc)
@@ -265,10 +281,7 @@ class Pump:
             self._retry_delay = self.settings.retry_initial_s
             await self._store(self.outbox.outbox_ack, keys)
             self._ever_sent.difference_update(keys)
-            for k in keys:
-                self._recent_acked[k] = None
-            while len(self._recent_acked) > 8192:
-                self._recent_acked.popitem(last=False)
+            self._done(keys)
         finally:
             for k in keys:
                 self._in_flight_bytes -= self._in_flight.pop(k, 0)
