@@ -94,6 +94,7 @@ class MqttIngestWorker:
         )
         self.stats = IngestStats()
         self.subscribed = threading.Event()
+        self.failed = threading.Event()
         self._queue: queue.Queue[_Message] = queue.Queue()
         self._stop = threading.Event()
         self._generation = 0
@@ -224,6 +225,15 @@ class MqttIngestWorker:
             log.error("could not store reject counts", error=repr(exc))
 
     def _write_loop(self) -> None:
+        try:
+            self._write_loop_inner()
+        except Exception as exc:
+            # A bug, not input (input never raises): stop acking and let the process be
+            # restarted; the broker still holds every unacknowledged message.
+            log.exception("writer thread failed", error=repr(exc))
+            self.failed.set()
+
+    def _write_loop_inner(self) -> None:
         last_flush = time.monotonic()
         while True:
             stopping = self._stop.is_set()

@@ -45,7 +45,8 @@ def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | 
     worker.start()
     try:
         while not stop.wait(1.0):
-            pass
+            if worker.failed.is_set():
+                return 70  # restarted by the supervisor or systemd
     finally:
         worker.stop()
         db.close()
