@@ -138,6 +138,7 @@ def store(db, vid, seq, **fields):
     db.insert_rows(result.rows)
 
 
+@pytest.mark.slow
 def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     db = FleetDB.open(str(tmp_path / "fleet.db"))
     store(db, "car-001", 1, lat=48.1400, lon=11.5700, heading_deg=45.0, speed_mps=13.9)
