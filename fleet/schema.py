@@ -72,13 +72,13 @@ REASONS = (
 class Limits:
     """Bounds on what a sender may send.
 
-    max_payload_bytes: a batch larger than this is rejected unread, default 256 KiB.
+    max_payload_bytes: a batch larger than this is rejected unread, default 512 KiB (1000 records of ~300 bytes fit).
     max_records: records per batch, default 1000.
     max_future_s: how far a record's time may lie ahead of the server clock, default 600 s
         (GPS time is exact; this only catches nonsense).
     """
 
-    max_payload_bytes: int = 256 * 1024
+    max_payload_bytes: int = 512 * 1024
     max_records: int = 1000
     max_future_s: float = 600.0
 

@@ -52,7 +52,7 @@ class FleetSettings:
         3600.0, unit="s", doc="time between retention passes", min=1.0
     )
     max_payload_bytes: int = setting(
-        256 * 1024, unit="bytes", doc="largest accepted batch", min=1024
+        512 * 1024, unit="bytes", doc="largest accepted batch", min=1024
     )
     max_records: int = setting(1000, doc="most records in one batch", min=1)
     max_future_s: float = setting(
