@@ -47,7 +47,7 @@ def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
 
 
 def default_client_id(settings: FleetSettings) -> str:
-    return settings.client_id or f"gyrogate-{settings.group}-{socket.gethostname()}"
+    return settings.client_id or f"{settings.group}-{socket.gethostname()}"
 
 
 @dataclass
@@ -120,6 +120,7 @@ class MqttIngestWorker:
             client.tls_set(ca_certs=s.mqtt_ca_file, tls_version=ssl.PROTOCOL_TLS_CLIENT)
         client.reconnect_delay_set(0.5, 10)
         client.on_connect = self._on_connect
+        client.on_connect_fail = self._on_connect_fail
         client.on_disconnect = self._on_disconnect
         client.on_subscribe = self._on_subscribe
         client.on_message = self._on_message
@@ -139,6 +140,9 @@ class MqttIngestWorker:
             filter=self.topic_filter,
         )
         client.subscribe(self.topic_filter, qos=1)
+
+    def _on_connect_fail(self, _client, _userdata) -> None:
+        log.warning("broker unreachable; retrying", broker=self.settings.mqtt)
 
     def _on_subscribe(self, _client, _userdata, _mid, reason_codes, _properties) -> None:
         if all(not rc.is_failure for rc in reason_codes):

@@ -72,7 +72,8 @@ REASONS = (
 class Limits:
     """Bounds on what a sender may send.
 
-    max_payload_bytes: a batch larger than this is rejected unread, default 512 KiB (1000 records of ~300 bytes fit).
+    max_payload_bytes: a batch larger than this is rejected unread, default 512 KiB
+        (1000 records of ~300 bytes fit).
     max_records: records per batch, default 1000.
     max_future_s: how far a record's time may lie ahead of the server clock, default 600 s
         (GPS time is exact; this only catches nonsense).

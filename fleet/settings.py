@@ -24,7 +24,7 @@ class FleetSettings:
     topic_prefix: str = setting("gyrogate/v1", doc="topics: <prefix>/<vehicle>/heading")
     client_id: str = setting(
         "",
-        doc="MQTT client id prefix; empty: gyrogate-<group>-<hostname>. Worker i adds -i. "
+        doc="MQTT client id prefix; empty: <group>-<hostname>. Worker i of serve adds -i. "
         "Must be stable across restarts: the broker keeps a dead worker's unacknowledged "
         "messages in its session and hands them back when it reconnects",
     )
