@@ -180,3 +180,45 @@ def test_two_workers_one_killed_lose_nothing_store_nothing_twice(broker, tmp_pat
         assert 0 < killed < len(expected) and restarted is not None
         assert len(keys) == len(set(keys))
         assert set(keys) == expected
+
+
+class FlakyDB(FleetDB):
+    """Fails the first `failures` writes, like a database restarting."""
+
+    def __init__(self, engine, failures):
+        super().__init__(engine)
+        self.failures = failures
+
+    def insert_rows(self, rows, **kw):
+        if self.failures > 0:
+            self.failures -= 1
+            raise OSError("connection refused")
+        return super().insert_rows(rows, **kw)
+
+
+def test_database_errors_are_retried_and_nothing_is_acked_before(broker, tmp_path):
+    base = FleetDB.open(str(tmp_path / "f.db"))
+    db = FlakyDB(base.engine, failures=3)
+    worker = MqttIngestWorker(db, settings_for(broker, "t2"), "t2-worker")
+    acked_at_count: list[int] = []
+    real_ack = worker.client.ack
+
+    def spy_ack(mid, qos):
+        acked_at_count.append(base.count())
+        return real_ack(mid, qos)
+
+    worker.client.ack = spy_ack
+    worker.start()
+    pub = publisher(broker)
+    try:
+        assert worker.subscribed.wait(10)
+        recs = [wire("car-x", seq=i, t_s=NOW - 10 + i) for i in range(4)]
+        pub.publish("gyrogate/v1/car-x/heading", batch(recs), qos=1).wait_for_publish(5)
+        wait_for(lambda: base.count() == 4, what="the records after the database came back")
+        wait_for(lambda: len(acked_at_count) == 1, what="the ack")
+    finally:
+        pub.disconnect()
+        worker.stop()
+    assert worker.stats.db_errors == 3
+    assert acked_at_count == [4]  # acked once, with the rows already committed
+    base.close()
