@@ -27,6 +27,7 @@ from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.app")
 HEARTBEAT_S = 15.0
+LOOKBACK_S = 5.0
 
 
 def _time_param(text: str | None, name: str) -> float | None:
@@ -101,23 +102,39 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
 
     @app.get(
         "/api/v1/stream",
-        summary="Server-sent events: 'snapshot' (all states), then 'state' per new record",
+        summary="Server-sent events: 'snapshot' (all states and statuses), then 'state' per "
+        "new latest record and 'status' per gateway online/offline change",
         response_class=StreamingResponse,
     )
     async def stream(request: Request):
         async def events():
-            states, since = await run_in_threadpool(db.latest_since, None)
-            yield _sse("snapshot", {"server_time": time.time(), "states": states})
+            states, _ = await run_in_threadpool(db.latest_since, None)
+            links = await run_in_threadpool(db.statuses_since, None)
+            yield _sse(
+                "snapshot", {"server_time": time.time(), "states": states, "statuses": links}
+            )
+            # Rows are stamped just before their commit, so a slow commit can land behind a
+            # stamp already seen: look back LOOKBACK_S and send only what changed.
+            sent = {st["vehicle"]: (st["t"], st["seq"]) for st in states}
+            sent_links = {ln["vehicle"]: ln["received_at"] for ln in links}
             last_beat = time.monotonic()
             while not await request.is_disconnected():
                 await asyncio.sleep(settings.live_poll_s)
+                since = datetime.fromtimestamp(time.time() - LOOKBACK_S, tz=UTC)
                 try:
-                    states, since = await run_in_threadpool(db.latest_since, since)
+                    states, _ = await run_in_threadpool(db.latest_since, since)
+                    links = await run_in_threadpool(db.statuses_since, since)
                 except Exception as exc:
                     log.error("live stream query failed", error=repr(exc))
                     continue
-                for s in states:
-                    yield _sse("state", s)
+                for st in states:
+                    if sent.get(st["vehicle"]) != (st["t"], st["seq"]):
+                        sent[st["vehicle"]] = (st["t"], st["seq"])
+                        yield _sse("state", st)
+                for ln in links:
+                    if sent_links.get(ln["vehicle"]) != ln["received_at"]:
+                        sent_links[ln["vehicle"]] = ln["received_at"]
+                        yield _sse("status", ln)
                 if time.monotonic() - last_beat >= HEARTBEAT_S:
                     yield _sse("heartbeat", {"server_time": time.time()})
                     last_beat = time.monotonic()

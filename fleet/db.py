@@ -7,6 +7,7 @@ Tables:
 - latest: one row per vehicle, replaced only by a record with a later `t` (ties: higher seq),
   so an old record arriving late (shared subscriptions do not keep order) never wins.
 - vehicles: HTTP ingest tokens, stored as salted scrypt hashes.
+- status: each gateway's retained online/offline status (its last will says offline).
 - rejects: counts of rejected records by (reason, vehicle).
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
@@ -90,6 +91,15 @@ vehicles = Table(
     Column("token_salt", String(64), nullable=False),
     Column("token_hash", String(128), nullable=False),
     Column("created_at", TS, nullable=False),
+)
+
+status = Table(
+    "status",
+    metadata,
+    Column("vehicle", String(64), primary_key=True),
+    Column("online", Boolean, nullable=False),
+    Column("t", TS, nullable=False),  # the gateway's time of the status message
+    Column("received_at", TS, nullable=False),
 )
 
 rejects = Table(
@@ -245,6 +255,37 @@ class FleetDB:
         with self._writer.begin() as conn:
             conn.execute(stmt)
 
+    def upsert_statuses(self, statuses: Sequence[tuple[str, bool, float]]) -> None:
+        """(vehicle, online, t_unix_s) of status messages; a row only moves forward in t."""
+        if not statuses:
+            return
+        now = _utc(time.time())
+        newest: dict[str, tuple[str, bool, float]] = {}
+        for st in statuses:
+            if st[0] not in newest or st[2] >= newest[st[0]][2]:
+                newest[st[0]] = st
+        values = [
+            {"vehicle": v, "online": online, "t": _utc(t), "received_at": now}
+            for v, online, t in sorted(newest.values())
+        ]
+        stmt = self._insert(status)
+        ex = stmt.excluded
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["vehicle"],
+            set_={"online": ex.online, "t": ex.t, "received_at": ex.received_at},
+            where=ex.t >= status.c.t,
+        )
+        with self._writer.begin() as conn:
+            conn.execute(stmt, values)
+
+    def statuses_since(self, after: datetime | None) -> list[dict[str, Any]]:
+        """Status rows received after `after` (None: all)."""
+        q = select(status)
+        if after is not None:
+            q = q.where(status.c.received_at > after)
+        with self.engine.connect() as conn:
+            return [_status(r._mapping) for r in conn.execute(q)]
+
     def reject_totals(self) -> dict[str, int]:
         with self.engine.connect() as conn:
             q = select(rejects.c.reason, func.sum(rejects.c.count)).group_by(rejects.c.reason)
@@ -317,13 +358,16 @@ class FleetDB:
         with self.engine.connect() as conn:
             registered = {r.id for r in conn.execute(select(vehicles.c.id))}
             states = {r.vehicle: r._mapping for r in conn.execute(select(latest))}
+            links = {r.vehicle: _status(r._mapping) for r in conn.execute(select(status))}
         out = []
-        for vid in sorted(registered | set(states)):
+        for vid in sorted(registered | set(states) | set(links)):
             state = states.get(vid)
+            link = links.get(vid)
             out.append(
                 {
                     "vehicle": vid,
                     "registered": vid in registered,
+                    "online": None if link is None else link["online"],
                     "latest": _state(state) if state is not None else None,
                 }
             )
@@ -370,6 +414,19 @@ class FleetDB:
     def count(self) -> int:
         with self.engine.connect() as conn:
             return int(conn.execute(select(func.count()).select_from(headings)).scalar_one())
+
+
+def _iso(t: datetime) -> str:
+    return _aware(t).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _status(row) -> dict[str, Any]:
+    return {
+        "vehicle": row["vehicle"],
+        "online": bool(row["online"]),
+        "t": _iso(row["t"]),
+        "received_at": _iso(row["received_at"]),
+    }
 
 
 def _state(row) -> dict[str, Any]:

@@ -2,7 +2,8 @@
 
 Vehicles are drawn on an equirectangular plot fitted to their positions, each as an arrow
 pointing along its heading (course over ground when there is no heading), with its speed;
-the table beside it shows heading, sigma, speed, GPS and magnetometer state and last seen.
+the table beside it shows heading, sigma, speed, GPS and magnetometer state, the gateway's
+link (its retained MQTT status: online, or offline by its last will) and last seen.
 Updates arrive as server-sent events from /api/v1/stream.
 """
 
@@ -17,9 +18,9 @@ LIVE_PAGE = """<!doctype html>
  header h1{font-size:16px;margin:0} #conn{font-size:12px} .ok{color:#5fd38d} .bad{color:#ff6b6b}
  main{flex:1;display:flex;min-height:0}
  #map{flex:1;min-width:0;background:#0b1016}
- #side{width:520px;overflow:auto;border-left:1px solid #26313d}
+ #side{width:600px;overflow:auto;border-left:1px solid #26313d}
  table{border-collapse:collapse;width:100%;font-variant-numeric:tabular-nums}
- th,td{padding:4px 8px;border-bottom:1px solid #26313d;text-align:right}
+ th,td{padding:4px 8px;border-bottom:1px solid #26313d;text-align:right;white-space:nowrap}
  th:first-child,td:first-child{text-align:left} th{background:#18202a;position:sticky;top:0}
  .stale td{color:#7d8894} text{fill:#dde3ea;font-size:11px}
  .grid{stroke:#1e2833;stroke-width:1}
@@ -30,12 +31,13 @@ LIVE_PAGE = """<!doctype html>
 <main>
 <svg id="map" role="img" aria-label="vehicle positions and headings"></svg>
 <div id="side"><table><thead><tr><th>vehicle</th><th>heading</th><th>&sigma;</th>
-<th>speed km/h</th><th>GPS</th><th>mag</th><th>last seen</th></tr></thead>
+<th>speed km/h</th><th>GPS</th><th>mag</th><th>link</th><th>last seen</th></tr></thead>
 <tbody id="rows"></tbody></table></div>
 </main>
 <script>
 "use strict";
 const states = new Map();
+const links = new Map();  // vehicle -> online (the gateway's retained status)
 let skew = 0;  // server clock - browser clock, s
 const svg = document.getElementById("map");
 const NS = "http://www.w3.org/2000/svg";
@@ -97,11 +99,13 @@ function draw() {
     if (stale) tr.className = "stale";
     const cells = [s.vehicle, fmt(s.heading_deg, 1) + "\\u00b0", fmt(s.heading_sigma_deg, 1),
       fmt(s.speed_mps === null ? null : s.speed_mps * 3.6, 1),
-      s.gps_ok ? "ok" : "no fix", s.mag_ok ? "ok" : "rejected", age(s)];
+      s.gps_ok ? "ok" : "no fix", s.mag_ok ? "ok" : "rejected",
+      !links.has(s.vehicle) ? "-" : (links.get(s.vehicle) ? "online" : "offline"), age(s)];
     cells.forEach((c, i) => {
       const td = document.createElement("td"); td.textContent = c;
       if (i === 4) td.className = s.gps_ok ? "ok" : "bad";
       if (i === 5) td.className = s.mag_ok ? "ok" : "bad";
+      if (i === 6 && links.has(s.vehicle)) td.className = links.get(s.vehicle) ? "ok" : "bad";
       tr.appendChild(td);
     });
     return tr;
@@ -116,9 +120,13 @@ const es = new EventSource("/api/v1/stream");
 const conn = document.getElementById("conn");
 es.addEventListener("snapshot", e => {
   const d = JSON.parse(e.data); skew = d.server_time - Date.now() / 1000;
-  d.states.forEach(put); draw(); conn.textContent = "live"; conn.className = "ok";
+  d.states.forEach(put); d.statuses.forEach(l => links.set(l.vehicle, l.online));
+  draw(); conn.textContent = "live"; conn.className = "ok";
 });
 es.addEventListener("state", e => { put(JSON.parse(e.data)); draw(); });
+es.addEventListener("status", e => {
+  const l = JSON.parse(e.data); links.set(l.vehicle, l.online); draw();
+});
 es.addEventListener("heartbeat", e => {
   skew = JSON.parse(e.data).server_time - Date.now() / 1000;
 });

@@ -30,7 +30,7 @@ from paho.mqtt.properties import Properties
 
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.rejects import RejectCounter
-from gyrogate.fleet.schema import Limits, Reject, validate_batch
+from gyrogate.fleet.schema import Limits, Reject, validate_batch, validate_status
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.log import get_logger
 
@@ -58,6 +58,7 @@ class _Message:
     vehicle: str
     rows: list
     rejects: list[Reject]
+    statuses: list = field(default_factory=list)  # (vehicle, online, t_unix_s)
 
 
 @dataclass
@@ -106,6 +107,12 @@ class MqttIngestWorker:
     def topic_filter(self) -> str:
         return f"$share/{self.settings.group}/{self._prefix}+/heading"
 
+    @property
+    def status_filter(self) -> str:
+        # Not shared: retained messages reach only plain subscriptions. Every worker gets
+        # every status (a few per vehicle and connection); the upsert is idempotent.
+        return f"{self._prefix}+/status"
+
     def _make_client(self) -> mqtt.Client:
         s = self.settings
         client = mqtt.Client(
@@ -139,7 +146,7 @@ class MqttIngestWorker:
             session_present=flags.session_present,
             filter=self.topic_filter,
         )
-        client.subscribe(self.topic_filter, qos=1)
+        client.subscribe([(self.topic_filter, 1), (self.status_filter, 1)])
 
     def _on_connect_fail(self, _client, _userdata) -> None:
         log.warning("broker unreachable; retrying", broker=self.settings.mqtt)
@@ -160,12 +167,21 @@ class MqttIngestWorker:
         try:
             topic = msg.topic
             vehicle = "?"
-            if topic.startswith(self._prefix) and topic.endswith("/heading"):
-                vehicle = topic[len(self._prefix) : -len("/heading")] or "?"
-            result = validate_batch(msg.payload, vehicle, self.limits)
-            item = _Message(
-                msg.mid, msg.qos, self._generation, vehicle, result.rows, result.rejects
-            )
+            kind = topic.rpartition("/")[2]
+            if topic.startswith(self._prefix) and kind in ("heading", "status"):
+                vehicle = topic[len(self._prefix) : -len(kind) - 1] or "?"
+            if kind == "status":
+                status = validate_status(msg.payload, vehicle)
+                item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
+                if isinstance(status, Reject):
+                    item.rejects.append(status)
+                else:
+                    item.statuses.append((vehicle, *status))
+            else:
+                result = validate_batch(msg.payload, vehicle, self.limits)
+                item = _Message(
+                    msg.mid, msg.qos, self._generation, vehicle, result.rows, result.rejects
+                )
         except Exception as exc:  # never let input take the network thread down
             item = _Message(
                 msg.mid, msg.qos, self._generation, "?", [], [Reject("bad_envelope", repr(exc))]
@@ -196,10 +212,12 @@ class MqttIngestWorker:
 
     def _commit(self, batch: list[_Message]) -> None:
         rows = [r for m in batch for r in m.rows]
+        statuses = [st for m in batch for st in m.statuses]
         delay = 0.2
         while True:
             try:
                 result = self.db.insert_rows(rows)
+                self.db.upsert_statuses(statuses)
                 break
             except Exception as exc:
                 # Not acknowledged, so nothing is lost: retry until the database is back.

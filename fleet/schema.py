@@ -239,6 +239,36 @@ def validate_batch(
     return result
 
 
+def validate_status(
+    payload: bytes | str, expected_vehicle: str, clock: Callable[[], float] = time.time
+) -> tuple[bool, float] | Reject:
+    """A gateway status message `{"v":1,"vehicle":..,"online":bool,"t_unix_s":..}`:
+    (online, t_unix_s), or the Reject; never raises."""
+    try:
+        if len(payload) > 4096:
+            return Reject("oversize", f"status of {len(payload)} bytes")
+        try:
+            doc = json.loads(payload, parse_constant=_reject_constant)
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            return Reject("bad_json", str(exc)[:200])
+        if not isinstance(doc, dict):
+            return Reject("not_an_object", "a status must be an object")
+        if doc.get("v") != RECORD_VERSION:
+            return Reject("unknown_version", f"status v={doc.get('v')!r}")
+        if doc.get("vehicle") != expected_vehicle:
+            return Reject("vehicle_mismatch", "status of another vehicle than its topic")
+        online, t = doc.get("online"), doc.get("t_unix_s")
+        if not isinstance(online, bool):
+            return Reject("wrong_type", "online must be true or false")
+        if isinstance(t, bool) or not isinstance(t, int | float):
+            return Reject("wrong_type", "t_unix_s must be a number")
+        if not T_MIN <= t <= clock() + Limits().max_future_s:
+            return Reject("bad_time", f"status t_unix_s={t}")
+        return online, float(t)
+    except Exception as exc:
+        return Reject("bad_envelope", f"unexpected {type(exc).__name__}: {exc}")
+
+
 def row_to_wire(row: dict[str, Any]) -> dict[str, Any]:
     """A stored row back in the wire form (the query API and the live page speak it)."""
     t = row["t"]

@@ -138,3 +138,15 @@ def test_concurrent_writers_store_each_record_once(db):
         t.join()
     keys = [s for _, s, _ in db.stored_keys()]
     assert sorted(keys) == list(range(0, 220))
+
+
+def test_status_only_moves_forward_and_shows_in_vehicles(db):
+    db.upsert_statuses([("car-001", True, NOW - 10)])
+    db.upsert_statuses([("car-001", False, NOW - 20)])  # older: ignored
+    assert [s["online"] for s in db.statuses_since(None)] == [True]
+    db.upsert_statuses([("car-001", False, NOW - 5), ("car-001", True, NOW - 7)])
+    (st,) = db.statuses_since(None)
+    assert st["online"] is False and st["t"] == wire(t_s=NOW - 5)["t"]
+    assert db.vehicles() == [
+        {"vehicle": "car-001", "registered": False, "online": False, "latest": None}
+    ]

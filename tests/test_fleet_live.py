@@ -144,6 +144,7 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     store(db, "car-001", 1, lat=48.1400, lon=11.5700, heading_deg=45.0, speed_mps=13.9)
     store(db, "car-002", 7, lat=48.1350, lon=11.5800, heading_deg=180.0, mag_ok=False)
     store(db, "car-003", 3, lat=48.1380, lon=11.5620, heading_deg=300.0, gps_ok=False)
+    db.upsert_statuses([("car-001", True, NOW - 60), ("car-003", True, NOW - 60)])
     http, sess = webdriver
     settings = FleetSettings(live_poll_s=0.2)
     with running_server(db, settings) as base:
@@ -154,16 +155,22 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert by_id["car-001"][5] == "50.0"  # 13.9 m/s in km/h
         assert by_id["car-002"][7] == "rejected" and by_id["car-002"][6] == "ok"
         assert by_id["car-003"][6] == "no fix"
+        assert [by_id[v][8] for v in ("car-001", "car-002", "car-003")] == ["online", "-", "online"]
         arrows = dict(run_js(webdriver, ARROWS))
         assert arrows["car-002"] == "rotate(180.0)" and arrows["car-003"] == "rotate(300.0)"
 
         # A new record and a new vehicle reach the open page without a reload.
         store(db, "car-002", 8, lat=48.1352, lon=11.5801, heading_deg=270.0, mag_ok=True)
         store(db, "car-004", 1, lat=48.1420, lon=11.5760, heading_deg=90.0, speed_mps=25.0)
+        db.upsert_statuses([("car-003", False, NOW - 1)])  # its last will
         rows = wait_js(
             webdriver,
             ROWS,
-            lambda v: len(v) == 4 and dict((r[0], r[1]) for r in v).get("car-002") == 8,
+            lambda v: (
+                len(v) == 4
+                and dict((r[0], r[1]) for r in v).get("car-002") == 8
+                and dict((r[0], r[8]) for r in v).get("car-003") == "offline"
+            ),
         )
         by_id = {r[0]: r for r in rows}
         assert by_id["car-002"][3] == "270.0°" and by_id["car-002"][7] == "ok"

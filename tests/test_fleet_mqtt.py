@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import signal
 import subprocess
 import sys
@@ -222,3 +224,34 @@ def test_database_errors_are_retried_and_nothing_is_acked_before(broker, tmp_pat
     assert worker.stats.db_errors == 3
     assert acked_at_count == [4]  # acked once, with the rows already committed
     base.close()
+
+
+def test_retained_status_and_last_will_are_stored(broker, tmp_path):
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    status = {"v": 1, "vehicle": "car-s", "online": True, "t_unix_s": NOW - 30}
+    # A gateway online before the worker starts: its retained status arrives on subscribe.
+    gw = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
+    offline = json.dumps(dict(status, online=False, t_unix_s=NOW - 1))
+    gw.will_set("gyrogate/v1/car-s/status", offline, qos=1, retain=True)
+    gw.connect(broker.host, broker.port)
+    gw.loop_start()
+    gw.publish("gyrogate/v1/car-s/status", json.dumps(status), qos=1, retain=True).wait_for_publish(
+        5
+    )
+    worker = MqttIngestWorker(db, settings_for(broker, "t3"), "t3-worker")
+    worker.start()
+    try:
+        wait_for(lambda: [s["online"] for s in db.statuses_since(None)] == [True], what="online")
+        gw._sock.close()  # the connection drops without DISCONNECT: the broker sends the will
+        gw.loop_stop()
+        wait_for(lambda: [s["online"] for s in db.statuses_since(None)] == [False], what="will")
+        assert {v["vehicle"]: v["online"] for v in db.vehicles()} == {"car-s": False}
+    finally:
+        worker.stop()
+        with contextlib.suppress(Exception):
+            gw.disconnect()
+        # Clear the retained message for the other tests on this broker.
+        pub = publisher(broker)
+        pub.publish("gyrogate/v1/car-s/status", b"", qos=1, retain=True).wait_for_publish(5)
+        pub.disconnect()
+        db.close()

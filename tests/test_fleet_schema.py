@@ -20,6 +20,7 @@ from gyrogate.fleet.schema import (
     Reject,
     row_to_wire,
     validate_batch,
+    validate_status,
 )
 from gyrogate.records import HeadingRecord
 
@@ -292,3 +293,27 @@ def test_reject_counter_logs_once_per_reason_vehicle_and_interval():
     assert drained[("out_of_range", "car-001")] == 3000 and counter.drain() == {}
     counter.restore(drained)
     assert counter.drain() == drained
+
+
+@pytest.mark.parametrize(
+    ("payload", "expected"),
+    [
+        ({"v": 1, "vehicle": "car-001", "online": True, "t_unix_s": NOW - 1}, (True, NOW - 1)),
+        ({"v": 1, "vehicle": "car-001", "online": False, "t_unix_s": NOW}, (False, NOW)),
+        ({"v": 1, "vehicle": "car-002", "online": True, "t_unix_s": NOW}, "vehicle_mismatch"),
+        ({"v": 2, "vehicle": "car-001", "online": True, "t_unix_s": NOW}, "unknown_version"),
+        ({"v": 1, "vehicle": "car-001", "online": 1, "t_unix_s": NOW}, "wrong_type"),
+        ({"v": 1, "vehicle": "car-001", "online": True, "t_unix_s": "now"}, "wrong_type"),
+        ({"v": 1, "vehicle": "car-001", "online": True, "t_unix_s": NOW + 9999}, "bad_time"),
+        ([1], "not_an_object"),
+    ],
+)
+def test_status_messages(payload, expected):
+    got = validate_status(json.dumps(payload), "car-001", clock=lambda: NOW)
+    assert got == expected if isinstance(expected, tuple) else got.reason == expected
+
+
+@given(st.binary(max_size=200))
+def test_status_never_raises(data):
+    got = validate_status(data, "car-001", clock=lambda: NOW)
+    assert isinstance(got, tuple) or got.reason in REASONS
