@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import gc
 import json
 import math
 import os
@@ -245,6 +246,11 @@ class GatewayService:
             wait_for_sample=dev.wait_for_sample,
             lateness_window=self.lateness_window,
         )
+        # Everything built so far (modules, SQLAlchemy, the estimator) lives as long as the
+        # process: moved out of the collector's reach, a full collection no longer walks it
+        # while holding the GIL the acquisition thread is waiting for.
+        gc.collect()
+        gc.freeze()
         self._sensor_t0 = dev.now_s()
         self.acq.start()
         self._ready = True
