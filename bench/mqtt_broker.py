@@ -53,17 +53,41 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 10.0) 
 
 
 @contextlib.contextmanager
-def run_broker(prefer: str = "mosquitto") -> Iterator[Broker]:
+def run_broker(
+    prefer: str = "mosquitto",
+    *,
+    tls_cert_key: tuple[str, str] | None = None,
+    users: dict[str, str] | None = None,
+) -> Iterator[Broker]:
+    """A broker on a free port; tls_cert_key=(certfile, keyfile) serves TLS, users (name ->
+    password) turns anonymous access off. Both need mosquitto."""
     port = free_port()
     with tempfile.TemporaryDirectory(prefix="gyrogate-broker-") as tmp:
         binary = MOSQUITTO if os.path.exists(MOSQUITTO) else shutil.which("mosquitto")
         if prefer == "mosquitto" and binary:
             conf = Path(tmp) / "mosquitto.conf"
+            extra = ""
+            if tls_cert_key:
+                extra += f"certfile {tls_cert_key[0]}\nkeyfile {tls_cert_key[1]}\n"
+            if users:
+                pw = Path(tmp) / "passwd"
+                pw.touch(mode=0o600)
+                for name, password in users.items():
+                    subprocess.run(
+                        ["mosquitto_passwd", "-b", str(pw), name, password],
+                        check=True,
+                        capture_output=True,
+                    )
+                extra += f"password_file {pw}\n"
+            if extra and os.geteuid() == 0:
+                # mosquitto started as root drops to its own user, which cannot read our
+                # private temporary files; keep the user that started it.
+                extra += "user root\n"
             conf.write_text(
                 textwrap.dedent(
                     f"""\
                     listener {port} 127.0.0.1
-                    allow_anonymous true
+                    allow_anonymous {"false" if users else "true"}
                     persistence false
                     max_inflight_messages 0
                     max_queued_messages 100000
@@ -71,10 +95,13 @@ def run_broker(prefer: str = "mosquitto") -> Iterator[Broker]:
                     log_type error
                     """
                 )
+                + extra
             )
             cmd = [binary, "-c", str(conf)]
             kind = "mosquitto"
         else:
+            if tls_cert_key or users:
+                raise RuntimeError("TLS and users need mosquitto")
             conf = Path(tmp) / "amqtt.yaml"
             conf.write_text(
                 textwrap.dedent(

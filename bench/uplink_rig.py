@@ -44,7 +44,9 @@ def make_record(i: int, vehicle: str = "car-001", t_unix_s: float | None = None)
     )
 
 
-def rig_settings(broker_host: str, broker_port: int, **pump: float) -> UplinkSettings:
+def rig_settings(
+    broker_host: str, broker_port: int, mqtt_settings: MqttSettings | None = None, **pump: float
+) -> UplinkSettings:
     """Uplink settings for the emulator: short timeouts and supervision period."""
     return UplinkSettings(
         transport="modem",
@@ -61,7 +63,7 @@ def rig_settings(broker_host: str, broker_port: int, **pump: float) -> UplinkSet
             reset_boot_s=1.0,
             keepalive_s=60.0,
         ),
-        mqtt=MqttSettings(host="localhost", port=broker_port, keepalive_s=30),
+        mqtt=mqtt_settings or MqttSettings(host="localhost", port=broker_port, keepalive_s=30),
         pump=dataclasses.replace(
             PumpSettings(ack_timeout_s=8.0, idle_s=0.2, retry_initial_s=0.2, retry_max_s=2.0),
             **pump,
@@ -78,6 +80,7 @@ class Subscriber:
         self.now = now
         self.messages: list[tuple[float, str, bytes]] = []
         self.status: dict[str, bytes] = {}
+        self.status_history: list[tuple[str, bytes, bool]] = []  # topic, payload, retained
         self._lock = threading.Lock()
         self._ready = threading.Event()
         self.client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=f"sub-{id(self)}")
@@ -96,6 +99,7 @@ class Subscriber:
         with self._lock:
             if msg.topic.endswith("/status"):
                 self.status[msg.topic] = msg.payload
+                self.status_history.append((msg.topic, bytes(msg.payload), bool(msg.retain)))
             else:
                 self.messages.append((self.now(), msg.topic, bytes(msg.payload)))
 
