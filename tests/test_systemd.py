@@ -1,0 +1,157 @@
+"""The shipped units: sandboxing score, offline verification, and the directives the gateway
+cannot work without (its devices, the network, SCHED_FIFO, notify and the watchdog)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+UNITS = ROOT / "systemd"
+ANALYZE = shutil.which("systemd-analyze") or (
+    "/usr/bin/systemd-analyze" if Path("/usr/bin/systemd-analyze").exists() else None
+)
+needs_analyze = pytest.mark.skipif(
+    ANALYZE is None, reason="systemd-analyze is not installed: the exposure score is not checked"
+)
+MAX_EXPOSURE = 2.0
+
+
+def directives(path: Path) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith(("#", ";", "[")):
+            continue
+        key, _, value = line.partition("=")
+        out.setdefault(key.strip(), []).append(value.strip())
+    return out
+
+
+def exposure(unit: Path) -> float:
+    result = subprocess.run(
+        [ANALYZE, "security", "--offline=yes", str(unit)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    match = re.search(r"Overall exposure level for \S+: (\d+(?:\.\d+)?)", result.stdout)
+    assert match, f"no score in the output: {result.stdout[-500:]}{result.stderr}"
+    return float(match.group(1))
+
+
+@needs_analyze
+@pytest.mark.parametrize("name", ["gyrogate.service", "gyrogate-fleet.service"])
+def test_exposure_is_at_most_two(name):
+    score = exposure(UNITS / name)
+    assert score <= MAX_EXPOSURE, f"{name}: exposure {score} > {MAX_EXPOSURE}"
+
+
+@needs_analyze
+def test_a_weakened_unit_scores_worse(tmp_path):
+    # The scoring really reads the sandboxing: drop it and the score rises above the bound.
+    text = (UNITS / "gyrogate.service").read_text()
+    kept = [
+        line
+        for line in text.splitlines()
+        if not line.startswith(("Protect", "Private", "SystemCall", "Restrict", "Capability"))
+    ]
+    weak = tmp_path / "gyrogate.service"
+    weak.write_text("\n".join(kept) + "\n")
+    assert exposure(weak) > MAX_EXPOSURE
+
+
+def verify_problems(tmp_path: Path, name: str, extra: str = "") -> list[str]:
+    """What `systemd-analyze verify` says about the unit's own syntax (ExecStart pointed at an
+    executable that exists here, since verify checks it)."""
+    exe = Path(sys.executable).with_name("gyrogate")
+    if not exe.exists():
+        exe = Path(sys.executable)
+    text = (UNITS / name).read_text()
+    text = re.sub(r"^ExecStart=\S+", f"ExecStart={exe}", text, flags=re.M)
+    text = text.replace("[Service]\n", f"[Service]\n{extra}", 1)
+    unit = tmp_path / name
+    unit.write_text(text)
+    result = subprocess.run(
+        [ANALYZE, "verify", "--man=no", str(unit)], capture_output=True, text=True, timeout=60
+    )
+    # Offline, verify may still complain about the host (no such user, missing targets);
+    # what counts is a complaint about this unit's own lines.
+    words = ("Unknown key", "Unknown section", "Failed to parse", "Invalid", "bad-setting")
+    return [
+        line
+        for line in result.stderr.splitlines()
+        if name in line and any(w.lower() in line.lower() for w in words)
+    ]
+
+
+@needs_analyze
+@pytest.mark.parametrize("name", ["gyrogate.service", "gyrogate-fleet.service"])
+def test_units_verify_offline(tmp_path, name):
+    assert verify_problems(tmp_path, name) == []
+
+
+@needs_analyze
+def test_verify_catches_a_misspelt_directive(tmp_path):
+    assert verify_problems(tmp_path, "gyrogate.service", extra="ProtectSytem=strict\n")
+
+
+def test_gateway_unit_keeps_what_the_service_needs():
+    d = directives(UNITS / "gyrogate.service")
+    assert d["Type"] == ["notify"]
+    assert d["WatchdogSec"] and d["WatchdogSec"][0] != "0"
+    assert d["Restart"] == ["always"]
+    assert d["User"] == ["gyrogate"]
+    assert "DynamicUser" not in d
+    allowed = " ".join(d["DeviceAllow"])
+    for device in ("char-spidev", "/dev/ttyAMA0", "char-ttyS", "char-ttyUSB", "char-gpiochip"):
+        assert f"{device} rw" in allowed, device
+    assert d["DevicePolicy"] == ["closed"]
+    assert d.get("PrivateDevices", ["no"]) == ["no"]  # PrivateDevices would hide them
+    families = " ".join(d["RestrictAddressFamilies"]).split()
+    assert {"AF_INET", "AF_INET6", "AF_UNIX"} <= set(families)
+    assert "PrivateNetwork" not in d and "IPAddressDeny" not in d
+    assert "RestrictRealtime" not in d  # SCHED_FIFO for the acquisition thread
+    assert int(d["LimitRTPRIO"][0]) >= 20  # daemon.realtime_priority's default
+    assert "CAP_SYS_NICE" in d["AmbientCapabilities"][0]
+    assert "CAP_SYS_NICE" in d["CapabilityBoundingSet"][0]
+    # sched_setscheduler is in @resources: the filter must not take it away.
+    assert not any("@resources" in f for f in d["SystemCallFilter"] if f.startswith("~"))
+    groups = d["SupplementaryGroups"][0].split()
+    assert {"spi", "dialout", "gpio"} <= set(groups)
+    for key in ("RuntimeDirectory", "StateDirectory", "ConfigurationDirectory"):
+        assert d[key] == ["gyrogate"], key
+    assert d["UMask"] == ["0027"]
+    assert d["ProtectSystem"] == ["strict"]
+
+
+def test_udev_rules_give_the_service_groups_their_devices():
+    rules = (UNITS / "90-gyrogate.rules").read_text()
+    groups = directives(UNITS / "gyrogate.service")["SupplementaryGroups"][0].split()
+    for kernel, group in (
+        ("spidev*", "spi"),
+        ("ttyAMA0", "dialout"),
+        ("ttyS[0-9]*", "dialout"),
+        ("ttyUSB[0-9]*", "dialout"),
+        ("gpiochip*", "gpio"),
+    ):
+        line = next(x for x in rules.splitlines() if f'KERNEL=="{kernel}"' in x)
+        assert f'GROUP="{group}"' in line and 'MODE="0660"' in line
+        assert group in groups
+
+
+def test_sysusers_creates_the_user_in_the_device_groups():
+    lines = [x.split() for x in (UNITS / "sysusers.conf").read_text().splitlines()]
+    lines = [x for x in lines if x and not x[0].startswith("#")]
+    assert ["u", "gyrogate"] == lines[[x[:2] for x in lines].index(["u", "gyrogate"])][:2]
+    members = {x[2] for x in lines if x[:2] == ["m", "gyrogate"]}
+    assert members == {"spi", "dialout", "gpio"}
+    users = {x[1] for x in lines if x[0] == "u"}
+    assert "gyrogate-fleet" in users
+    fleet = directives(UNITS / "gyrogate-fleet.service")
+    assert fleet["User"][0] in users
