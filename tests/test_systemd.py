@@ -148,7 +148,7 @@ def test_udev_rules_give_the_service_groups_their_devices():
 def test_sysusers_creates_the_user_in_the_device_groups():
     lines = [x.split() for x in (UNITS / "sysusers.conf").read_text().splitlines()]
     lines = [x for x in lines if x and not x[0].startswith("#")]
-    assert ["u", "gyrogate"] == lines[[x[:2] for x in lines].index(["u", "gyrogate"])][:2]
+    assert any(x[:2] == ["u", "gyrogate"] for x in lines)
     members = {x[2] for x in lines if x[:2] == ["m", "gyrogate"]}
     assert members == {"spi", "dialout", "gpio"}
     users = {x[1] for x in lines if x[0] == "u"}
