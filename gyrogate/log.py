@@ -24,6 +24,8 @@ def configure_logging(level: str = "info", json_lines: bool | None = None) -> No
         if json_lines
         else structlog.dev.ConsoleRenderer(colors=sys.stderr.isatty())
     )
+    from gyrogate.secrets import redact_secrets
+
     structlog.configure(
         processors=[
             structlog.contextvars.merge_contextvars,
@@ -31,6 +33,8 @@ def configure_logging(level: str = "info", json_lines: bool | None = None) -> No
             structlog.processors.TimeStamper(fmt="iso", utc=True),
             structlog.processors.StackInfoRenderer(),
             structlog.processors.format_exc_info,
+            # Last before rendering: it sees the formatted exception text too.
+            redact_secrets,
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(level_no),
