@@ -19,6 +19,9 @@ class Notifier:
             # An address starting with "@" is in the abstract namespace.
             self._address = "\0" + address[1:] if address.startswith("@") else address
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            # Never block the caller (the event loop) on a receiver that does not read: a
+            # full queue drops the message (notify returns False).
+            self._sock.setblocking(False)
 
     @property
     def enabled(self) -> bool:
