@@ -108,8 +108,21 @@ def test_replay_from_raw_gives_the_live_headings(tmp_path: Path) -> None:
     assert np.allclose(replay.bias_dps[idx], live_bias, atol=1e-12, rtol=0)
     # The drive heads north-ish at 30-54 s of paper10 and the GPS was heard.
     assert sum(r.gps_ok for r in live) >= len(live) - 3
-    assert "late_fixes" in read_status(data)["gps"]
     assert read_status(data)["gps"]["late_fixes"] == 0
+    # export and replay --data-dir read the same recording from raw.
+    from gyrogate.cli import main
+    from gyrogate.csvio import read_gps_csv, read_heading_csv, read_imu_csv
+
+    out = tmp_path / "csv"
+    assert main(["export", "--data-dir", str(data), "--out", str(out)]) == 0
+    imu, gps = read_imu_csv(out / "imu.csv"), read_gps_csv(out / "gps.csv")
+    assert len(imu) == len(replay) and len(gps) >= 20
+    assert np.allclose(imu.t_s, replay.t_s, atol=1e-6, rtol=0)  # 1 us: the CSV's precision
+    assert main(["status", "--data-dir", str(data), "--json"]) == 0
+    heading_csv = tmp_path / "heading.csv"
+    args = ["replay", "--data-dir", str(data), "--method", "fused", "--out", str(heading_csv)]
+    assert main([*args, "--declination", str(world.declination_deg)]) == 0
+    assert len(read_heading_csv(heading_csv)) == len(replay)
 
 
 def test_sigkill_keeps_every_committed_block_and_seq_continues(tmp_path: Path) -> None:
