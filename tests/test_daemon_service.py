@@ -81,3 +81,50 @@ def test_sensor_plugged_in_after_start_gets_ready(tmp_path: Path) -> None:
 
     asyncio.run(main())
     assert _ours() == []
+
+
+def test_watchdog_pings_stop_when_acquisition_stalls(tmp_path: Path, monkeypatch) -> None:
+    import socket
+
+    path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.setblocking(False)
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # pings every 0.1 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    s = GatewaySettings()
+    svc = GatewayService(
+        s,
+        lambda: open_sim_devices(s, "paper10", speed=5.0, start_s=30.0),
+        data_dir=tmp_path,
+        run_dir=tmp_path,
+        notifier=Notifier(str(path)),
+        mode="sim",
+    )
+
+    def pings() -> int:
+        n = 0
+        while True:
+            try:
+                n += b"WATCHDOG=1" in sock.recv(4096)
+            except BlockingIOError:
+                return n
+
+    async def main() -> tuple[int, int]:
+        async with svc:
+            while not svc._ready:
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(1.0)
+            flowing = pings()
+            svc.acq.stop()  # the acquisition stalls: no more polls, no more blocks
+            await asyncio.sleep(0.3)
+            pings()
+            await asyncio.sleep(2.5)
+            return flowing, pings()
+
+    try:
+        flowing, stalled = asyncio.run(main())
+    finally:
+        sock.close()
+    assert flowing >= 5
+    assert stalled == 0
