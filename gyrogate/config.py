@@ -12,6 +12,7 @@ from typing import Literal
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.gpsd_settings import GpsdSettings
 from gyrogate.settings import section, setting
 from gyrogate.uplink.settings import UplinkSettings
 
@@ -101,3 +102,4 @@ class GatewaySettings:
     daemon: DaemonSettings = section(DaemonSettings)
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
+    gpsd: GpsdSettings = section(GpsdSettings)
