@@ -1,0 +1,246 @@
+"""The gpsd-compatible output: encoders (pure) and the server through real TCP and UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import socket
+import threading
+
+import pynmea2
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gyrogate import gpsd_json as gj
+from gyrogate.gpsd_server import GpsdServer, run_in_thread
+from gyrogate.gpsd_settings import GpsdSettings, parse_target
+from gyrogate.records import GpsFix, HeadingRecord
+
+T0 = 1_780_000_000.25  # 2026-05-28T20:26:40.250Z
+
+
+def _fix(valid: bool = True, alt: float = 550.0) -> GpsFix:
+    return GpsFix(T0, 42.6977, 23.3219, alt, 13.5, 361.5 if valid else math.nan, valid, 0.9, 8)
+
+
+def _record(heading: float = 87.25, mag_ok: bool = True) -> HeadingRecord:
+    return HeadingRecord(
+        vehicle="car-001",
+        t_unix_s=T0,
+        lat_deg=42.6977,
+        lon_deg=23.3219,
+        speed_mps=13.5,
+        cog_deg=88.0,
+        heading_deg=heading,
+        heading_sigma_deg=1.5,
+        pitch_deg=-1.25,
+        roll_deg=0.5,
+        gyro_bias_dps=(0.0, 0.0, 0.01),
+        mag_ok=mag_ok,
+        gps_ok=True,
+        method="fused",
+    )
+
+
+# --- encoders -----------------------------------------------------------------------------
+
+
+def test_tpv_of_a_3d_fix():
+    obj = gj.tpv(_fix(), "/dev/ttyAMA0")
+    assert obj["class"] == "TPV" and obj["device"] == "/dev/ttyAMA0"
+    assert obj["mode"] == 3 and obj["time"] == "2026-05-28T20:26:40.250Z"
+    assert obj["lat"] == pytest.approx(42.6977) and obj["lon"] == pytest.approx(23.3219)
+    assert obj["speed"] == 13.5 and obj["altMSL"] == 550.0
+    assert obj["track"] == pytest.approx(1.5)  # wrapped into [0, 360)
+
+
+def test_tpv_without_altitude_is_2d_and_without_fix_mode_1():
+    assert gj.tpv(_fix(alt=math.nan))["mode"] == 2
+    no_fix = gj.tpv(_fix(valid=False))
+    assert no_fix["mode"] == 1 and "lat" not in no_fix and "time" in no_fix
+    assert gj.tpv(None)["mode"] == 1
+
+
+def test_att_carries_heading_pitch_roll_and_magnetometer_status():
+    obj = gj.att(_record(heading=-0.5))
+    assert obj["class"] == "ATT" and obj["heading"] == 359.5
+    assert obj["pitch"] == -1.25 and obj["roll"] == 0.5 and obj["mag_st"] == "N"
+    assert gj.att(_record(mag_ok=False))["mag_st"] == "M"
+    assert "heading" not in gj.att(_record(heading=math.nan))
+
+
+def test_encode_is_one_json_line_and_refuses_nan():
+    line = gj.encode(gj.version())
+    assert line.endswith(b"\n") and line.count(b"\n") == 1
+    assert json.loads(line)["proto_major"] == 3
+    with pytest.raises(ValueError):
+        gj.encode({"class": "TPV", "lat": math.nan})
+
+
+@given(st.floats(min_value=-720, max_value=720, allow_nan=False))
+def test_hchdt_parses_with_pynmea2_and_its_checksum(heading):
+    line = gj.hchdt(heading).decode()
+    assert line.endswith("\r\n")
+    msg = pynmea2.parse(line.strip(), check=True)
+    assert msg.sentence_type == "HDT" and msg.talker == "HC"
+    value = float(msg.heading)
+    assert 0.0 <= value < 360.0
+    diff = (value - heading) % 360.0
+    assert min(diff, 360.0 - diff) <= 0.05 + 1e-9
+
+
+def test_hchdt_known_checksum_and_no_heading():
+    assert gj.hchdt(12.34) == b"$HCHDT,12.3,T*19\r\n"
+    with pytest.raises(ValueError):
+        gj.hchdt(math.nan)
+
+
+@pytest.mark.parametrize(
+    ("line", "expected"),
+    [
+        ('?WATCH={"enable":true,"json":true};', ("WATCH", {"enable": True, "json": True})),
+        ("?VERSION;", ("VERSION", {})),
+        ("?POLL;\n", ("POLL", {})),
+        ("?watch", ("WATCH", {})),
+    ],
+)
+def test_parse_command(line, expected):
+    assert gj.parse_command(line) == expected
+
+
+@given(st.text(max_size=60))
+def test_parse_command_never_raises_anything_but_value_error(text):
+    try:
+        gj.parse_command(text)
+    except ValueError:
+        pass
+
+
+def test_settings_target():
+    assert parse_target("127.0.0.1:10110") == ("127.0.0.1", 10110)
+    assert parse_target("[::1]:10110") == ("::1", 10110)
+    for bad in ("host", "host:", ":80", "h:99999"):
+        with pytest.raises(ValueError):
+            parse_target(bad)
+    with pytest.raises(ValueError):
+        GpsdSettings(hdt_udp="nowhere")
+
+
+# --- the server ---------------------------------------------------------------------------
+
+
+async def _read_json(reader: asyncio.StreamReader) -> dict:
+    return json.loads(await asyncio.wait_for(reader.readline(), 5.0))
+
+
+async def _until(reader: asyncio.StreamReader, cls: str) -> dict:
+    for _ in range(20):
+        obj = await _read_json(reader)
+        if obj["class"] == cls:
+            return obj
+    raise AssertionError(f"no {cls}")
+
+
+def test_watch_then_tpv_and_att_stream():
+    async def main() -> None:
+        async with GpsdServer(port=0, device_path="/dev/ttyAMA0") as server:
+            reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+            version = await _read_json(reader)
+            assert version["class"] == "VERSION" and version["proto_major"] == 3
+            server.publish(_fix(), _record())  # before WATCH: not sent to this client
+            writer.write(b'?WATCH={"enable":true,"json":true};\n')
+            devices = await _read_json(reader)
+            assert devices["class"] == "DEVICES"
+            assert devices["devices"][0]["path"] == "/dev/ttyAMA0"
+            watch = await _read_json(reader)
+            assert watch["class"] == "WATCH" and watch["enable"] is True
+            server.publish(_fix(), _record(heading=123.4))
+            tpv = await _read_json(reader)
+            att = await _read_json(reader)
+            assert tpv["class"] == "TPV" and tpv["mode"] == 3
+            assert att["class"] == "ATT" and att["heading"] == 123.4
+            writer.write(b"?POLL;\n")
+            poll = await _until(reader, "POLL")
+            assert poll["tpv"][0]["lat"] == pytest.approx(42.6977)
+            assert poll["att"][0]["heading"] == 123.4
+            writer.write(b'?WATCH={"enable":false};\n')
+            assert (await _until(reader, "WATCH"))["enable"] is False
+            server.publish(_fix(), _record())
+            writer.write(b"?VERSION;\n")
+            # Nothing streamed after the unwatch: the next line is the VERSION answer.
+            assert (await _read_json(reader))["class"] == "VERSION"
+            writer.write(b"?BOGUS;\n")
+            assert (await _read_json(reader))["class"] == "ERROR"
+            assert server.stats.bad_commands == 1
+            writer.close()
+
+    asyncio.run(main())
+
+
+def test_nmea_watchers_and_udp_target_get_hchdt():
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.settimeout(5.0)
+
+    async def main() -> None:
+        target = udp.getsockname()
+        async with GpsdServer(port=0, hdt_udp=target) as server:
+            reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+            await _read_json(reader)
+            writer.write(b'?WATCH={"enable":true,"json":true,"nmea":true}\n')
+            assert (await _until(reader, "WATCH"))["nmea"] is True
+            server.publish(None, _record(heading=45.0))
+            assert (await _read_json(reader))["class"] == "ATT"
+            line = await asyncio.wait_for(reader.readline(), 5.0)
+            assert line == gj.hchdt(45.0)
+            writer.close()
+        assert server.stats.hdt_datagrams == 1
+
+    asyncio.run(main())
+    assert udp.recv(100) == gj.hchdt(45.0)
+    udp.close()
+
+
+def test_a_client_that_does_not_read_loses_old_lines_not_the_server():
+    async def main() -> None:
+        async with GpsdServer(port=0, queue_lines=8) as server:
+            slow_r, slow_w = await asyncio.open_connection("127.0.0.1", server.port)
+            slow_w.write(b'?WATCH={"enable":true}\n')
+            await _until(slow_r, "WATCH")
+            # The kernel buffers absorb a few hundred kB; publish well beyond that.
+            for _ in range(20_000):
+                server.publish(_fix(), _record())
+                if server.stats.lines_dropped:
+                    break
+                await asyncio.sleep(0)
+            assert server.stats.lines_dropped > 0
+            fast_r, fast_w = await asyncio.open_connection("127.0.0.1", server.port)
+            assert (await _read_json(fast_r))["class"] == "VERSION"
+            fast_w.close()
+            slow_w.close()
+
+    asyncio.run(main())
+
+
+def test_publish_from_another_thread_with_the_server_in_its_own_thread():
+    server = GpsdServer(port=0)
+    thread, loop = run_in_thread(server)
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as sock:
+            f = sock.makefile("rwb")
+            assert json.loads(f.readline())["class"] == "VERSION"
+            f.write(b'?WATCH={"enable":true,"json":true};\n')
+            f.flush()
+            assert json.loads(f.readline())["class"] == "DEVICES"
+            assert json.loads(f.readline())["class"] == "WATCH"
+            publisher = threading.Thread(target=server.publish, args=(_fix(), None))
+            publisher.start()
+            publisher.join()
+            assert json.loads(f.readline())["class"] == "TPV"
+    finally:
+        asyncio.run_coroutine_threadsafe(server.stop(), loop).result(5.0)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
+    assert server.stats.clients == 0
