@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import socket
@@ -112,10 +113,8 @@ def test_parse_command(line, expected):
 
 @given(st.text(max_size=60))
 def test_parse_command_never_raises_anything_but_value_error(text):
-    try:
+    with contextlib.suppress(ValueError):
         gj.parse_command(text)
-    except ValueError:
-        pass
 
 
 def test_settings_target():
