@@ -506,7 +506,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--sim-fault needs --sim")
     options = _options(args)
     if args.sim:
-        with _sim_devices(args.sim_fault) as (settings, openers):
+        with sim_devices(args.sim_fault) as (settings, openers):
             rows = run_checks(*openers, settings, options)
     else:
         settings = _settings(args.config)
@@ -540,7 +540,7 @@ def _car_openers(settings: Any) -> tuple[Callable[[], Any], ...]:
 
 
 @contextlib.contextmanager
-def _sim_devices(faults: list[str]) -> Iterator[tuple[Any, tuple[Callable[[], Any], ...]]]:
+def sim_devices(faults: list[str]) -> Iterator[tuple[Any, tuple[Callable[[], Any], ...]]]:
     import dataclasses
 
     import serial
