@@ -155,3 +155,33 @@ def test_sysusers_creates_the_user_in_the_device_groups():
     assert "gyrogate-fleet" in users
     fleet = directives(UNITS / "gyrogate-fleet.service")
     assert fleet["User"][0] in users
+
+
+_MDWE_CHILD = """
+import ctypes, mmap, sys
+libc = ctypes.CDLL(None, use_errno=True)
+if libc.prctl(65, 1, 0, 0, 0) != 0:  # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN
+    sys.exit(77)
+try:
+    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+    sys.exit(78)  # the restriction is not in force: the test would prove nothing
+except OSError:
+    pass
+import numpy as np
+a = np.random.default_rng(0).normal(size=(50, 50))
+assert np.allclose(np.linalg.inv(a) @ a, np.eye(50), atol=1e-8)
+import gyrogate.estimator.api, gyrogate.fleet.app, gyrogate.uplink.service  # noqa: F401
+from gyrogate.cli import main
+sys.exit(main(["check", "--sim"]))
+"""
+
+
+def test_the_gateway_runs_without_writable_executable_memory():
+    # MemoryDenyWriteExecute= is the seccomp form of the kernel's PR_SET_MDWE (Linux >= 6.3):
+    # numpy, the estimator, the fleet app and a whole `check --sim` must work under it.
+    result = subprocess.run(
+        [sys.executable, "-c", _MDWE_CHILD], capture_output=True, text=True, timeout=120
+    )
+    if result.returncode == 77:
+        pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3)")
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
