@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from gyrogate import gpsd_json as gj
+from gyrogate.gpsd_settings import GpsdSettings, parse_target
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 
@@ -93,6 +94,12 @@ class GpsdServer:
         self._last_tpv: dict[str, Any] | None = None
         self._last_att: dict[str, Any] | None = None
         self._logged_udp_error = False
+
+    @classmethod
+    def from_settings(cls, settings: GpsdSettings, device_path: str = gj.DRIVER) -> GpsdServer:
+        """The server of a [gpsd] section (the caller checks `settings.enabled`)."""
+        hdt = parse_target(settings.hdt_udp) if settings.hdt_udp else None
+        return cls(settings.host, settings.port, device_path=device_path, hdt_udp=hdt)
 
     # --- life cycle -----------------------------------------------------------------------
 

@@ -243,3 +243,11 @@ def test_publish_from_another_thread_with_the_server_in_its_own_thread():
         loop.call_soon_threadsafe(loop.stop)
         thread.join(5.0)
     assert server.stats.clients == 0
+
+
+def test_server_from_settings():
+    settings = GpsdSettings(enabled=True, host="127.0.0.1", port=0, hdt_udp="127.0.0.1:10110")
+    server = GpsdServer.from_settings(settings, "/dev/ttyAMA0")
+    assert (server.host, server.port, server.hdt_udp) == ("127.0.0.1", 0, ("127.0.0.1", 10110))
+    assert server.device_path == "/dev/ttyAMA0"
+    assert GpsdServer.from_settings(GpsdSettings()).hdt_udp is None
