@@ -251,3 +251,33 @@ def test_server_from_settings():
     assert (server.host, server.port, server.hdt_udp) == ("127.0.0.1", 0, ("127.0.0.1", 10110))
     assert server.device_path == "/dev/ttyAMA0"
     assert GpsdServer.from_settings(GpsdSettings()).hdt_udp is None
+
+
+def test_a_real_gpsd_client_library_reads_tpv_and_att():
+    gpsdclient = pytest.importorskip("gpsdclient")
+    server = GpsdServer(port=0)
+    thread, loop = run_in_thread(server)
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.wait(0.05):
+            server.publish(_fix(), _record(heading=271.5))
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        seen: dict[str, dict] = {}
+        with gpsdclient.GPSDClient(port=server.port, timeout=5) as client:
+            for report in client.dict_stream(filter=["TPV", "ATT"]):
+                seen.setdefault(report["class"], report)
+                if len(seen) == 2:
+                    break
+        assert seen["TPV"]["lat"] == pytest.approx(42.6977)
+        assert seen["TPV"]["time"].year == 2026  # parsed as gpsd's time format
+        assert seen["ATT"]["heading"] == 271.5
+    finally:
+        stop.set()
+        publisher.join(5.0)
+        asyncio.run_coroutine_threadsafe(server.stop(), loop).result(5.0)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
