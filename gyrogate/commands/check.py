@@ -391,7 +391,7 @@ def run_checks(
 def _opened(group: str, check: str, opener: Callable[[], Any], rows: list[Row], where: str):
     try:
         return opener()
-    except (OSError, ImportError) as exc:
+    except Exception as exc:  # any failure to open is this row's answer, not a crash
         rows.append(Row(group, check, "FAIL", "cannot open", f"{exc}; check {where}"))
         return None
 
