@@ -185,3 +185,74 @@ def test_the_gateway_runs_without_writable_executable_memory():
     if result.returncode == 77:
         pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3)")
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+
+
+def _expand(group: str) -> set[str]:
+    out = subprocess.run(
+        [ANALYZE, "syscall-filter", group], capture_output=True, text=True, timeout=30
+    ).stdout
+    names: set[str] = set()
+    for line in out.splitlines()[1:]:
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        names |= _expand(line) if line.startswith("@") else {line}
+    return names
+
+
+def allowed_syscalls(unit: Path) -> set[str]:
+    """The allow list of the unit's SystemCallFilter= lines (an allow list, then ~ lines)."""
+    allowed: set[str] = set()
+    for value in directives(unit)["SystemCallFilter"]:
+        deny = value.startswith("~")
+        for item in value.lstrip("~").split():
+            names = _expand(item) if item.startswith("@") else {item}
+            allowed = allowed - names if deny else allowed | names
+    return allowed
+
+
+@needs_analyze
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace is not installed")
+def test_the_daemon_uses_only_system_calls_the_filter_allows(tmp_path):
+    # The daemon on the emulators for 20 simulated seconds, as an unprivileged user when
+    # this runs as root (SQLite fchowns its journal only as root), under strace -c.
+    import os
+    import tempfile
+
+    exe = Path(sys.executable).with_name("gyrogate")
+    data = Path(tempfile.mkdtemp(prefix="gyrogate-seccomp-"))
+    prefix: list[str] = []
+    if os.geteuid() == 0 and shutil.which("setpriv"):
+        os.chown(data, 65534, 65534)
+        data.chmod(0o755)
+        prefix = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+    counts = tmp_path / "strace.txt"
+    cmd = ["strace", "-f", "-qq", "-c", "-o", str(counts), *prefix, str(exe), "run"]
+    cmd += ["--sim", "paper10", "--data-dir", str(data), "--speed", "5", "--duration", "20"]
+    try:
+        result = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    finally:
+        shutil.rmtree(data, ignore_errors=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+    used = {
+        line.split()[-1]
+        for line in counts.read_text().splitlines()[2:]
+        if line.strip() and not line.startswith("-") and line.split()[-1] != "total"
+    }
+    # setpriv's own calls before it executes gyrogate (dropping to the user) are not the
+    # daemon's: systemd does that part itself.
+    setpriv_calls = {"setgroups", "setresuid", "setresgid", "capset"}
+    used -= setpriv_calls if prefix else set()
+    assert len(used) > 30, used  # strace really counted
+    assert used - allowed_syscalls(UNITS / "gyrogate.service") == set()
+
+
+@needs_analyze
+def test_the_filter_keeps_what_the_daemon_calls_and_drops_the_dangerous():
+    allowed = allowed_syscalls(UNITS / "gyrogate.service")
+    # SCHED_FIFO, serial ports and spidev (ioctl), sockets, the event loop, SQLite's locks.
+    for name in ("sched_setscheduler", "ioctl", "socket", "connect", "epoll_wait", "fcntl"):
+        assert name in allowed, name
+    for name in ("mount", "ptrace", "init_module", "reboot", "settimeofday", "setuid", "iopl"):
+        assert name not in allowed, name
