@@ -3,6 +3,7 @@ cannot work without (its devices, the network, SCHED_FIFO, notify and the watchd
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -217,7 +218,6 @@ def allowed_syscalls(unit: Path) -> set[str]:
 def test_the_daemon_uses_only_system_calls_the_filter_allows(tmp_path):
     # The daemon on the emulators for 20 simulated seconds, as an unprivileged user when
     # this runs as root (SQLite fchowns its journal only as root), under strace -c.
-    import os
     import tempfile
 
     exe = Path(sys.executable).with_name("gyrogate")
@@ -256,3 +256,34 @@ def test_the_filter_keeps_what_the_daemon_calls_and_drops_the_dangerous():
         assert name in allowed, name
     for name in ("mount", "ptrace", "init_module", "reboot", "settimeofday", "setuid", "iopl"):
         assert name not in allowed, name
+
+
+@pytest.mark.skipif(shutil.which("systemd-sysusers") is None, reason="no systemd-sysusers")
+def test_sysusers_and_tmpfiles_apply_to_a_fresh_root(tmp_path):
+    (tmp_path / "etc").mkdir()
+    sysusers = subprocess.run(
+        ["systemd-sysusers", f"--root={tmp_path}", str(UNITS / "sysusers.conf")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert sysusers.returncode == 0, sysusers.stderr
+    passwd = {line.split(":")[0]: line.split(":") for line in (tmp_path / "etc/passwd").open()}
+    assert passwd["gyrogate"][5] == "/var/lib/gyrogate"
+    assert "gyrogate-fleet" in passwd
+    groups = {
+        line.split(":")[0]: line.strip().split(":") for line in (tmp_path / "etc/group").open()
+    }
+    for group in ("spi", "gpio", "dialout"):
+        assert "gyrogate" in groups[group][3].split(","), group
+    if shutil.which("systemd-tmpfiles") is None or os.geteuid() != 0:
+        return  # tmpfiles chowns: only root can apply it
+    tmpfiles = subprocess.run(
+        ["systemd-tmpfiles", f"--root={tmp_path}", "--create", str(UNITS / "tmpfiles.conf")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert tmpfiles.returncode == 0, tmpfiles.stderr
+    for folder in ("etc/gyrogate", "etc/gyrogate/secrets", "var/lib/gyrogate"):
+        assert (tmp_path / folder).stat().st_mode & 0o777 == 0o750, folder
