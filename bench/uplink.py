@@ -130,6 +130,8 @@ def run_uplink_bench(
     ]
     p50, p95 = latency_percentiles(arrivals[s] - result.created_s[s] for s in live)
     drained_at = max((arrivals.get(s, float("nan")) for s in outage_seqs), default=t_back)
+    during_drain = [s for s in live if reconnect_at <= result.created_s[s] < drained_at]
+    _, drain_p95 = latency_percentiles(arrivals[s] - result.created_s[s] for s in during_drain)
     warm_bytes = up_bytes_at["outage"] - up_bytes_at["warm_from"]
     warm_bps = warm_bytes * 8.0 / (t_out - marks["warm_from"])
     delivered = len(set(result.received) & set(result.produced))
@@ -149,6 +151,8 @@ def run_uplink_bench(
         "live_records": len(live),
         "live_latency_p50_s": round(p50, 3),
         "live_latency_p95_s": round(p95, 3),
+        "live_latency_p95_during_drain_s": round(drain_p95, 3),
+        "live_records_during_drain": len(during_drain),
         "reconnect_s": round(reconnect_at - t_back, 2),
         "backlog_drain_s": round(drained_at - t_back, 2),
         "bytes_per_record": round(emu.up_wire_bytes / max(1, delivered), 1),
@@ -175,6 +179,7 @@ def format_report(r: dict[str, Any]) -> str:
         ("duplicates", r["duplicates"]),
         ("backlog records (outage)", r["backlog_records"]),
         ("live latency p50 / p95 (s)", f"{r['live_latency_p50_s']} / {r['live_latency_p95_s']}"),
+        ("  p95 while the backlog drains (s)", r["live_latency_p95_during_drain_s"]),
         ("reconnect after coverage (s)", r["reconnect_s"]),
         ("backlog drain (s)", r["backlog_drain_s"]),
         ("uplink wire bytes / record", r["bytes_per_record"]),

@@ -197,7 +197,9 @@ async def drive(
         with LeonEmulator(clock, **emulator_kwargs) as emu:
             port = serial.Serial(emu.port, 115200, timeout=0)
             try:
-                async with UplinkService(store, settings, vehicle, serial_port=port) as up:
+                async with UplinkService(
+                    store, settings, vehicle, serial_port=port, now_s=clock.now_s
+                ) as up:
                     t0 = clock.now_s()
                     i = 0
                     while True:

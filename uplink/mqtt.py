@@ -42,6 +42,7 @@ class MqttPublisher:
     socks_port: the local SOCKS5 bridge on 127.0.0.1; None connects directly.
     ack_timeout_s: a publish without PUBACK this long counts as failed and drops the
         connection (s).
+    connect_timeout_s: TCP (through the bridge) and MQTT connect, until CONNACK (s).
     reconnect_initial_s, reconnect_max_s: capped exponential retry delay with jitter (s).
     """
 
@@ -54,7 +55,7 @@ class MqttPublisher:
         *,
         socks_port: int | None = None,
         ack_timeout_s: float = 60.0,
-        connect_timeout_s: float = 90.0,
+        connect_timeout_s: float = 60.0,
         reconnect_initial_s: float = 1.0,
         reconnect_max_s: float = 60.0,
     ) -> None:
@@ -131,6 +132,8 @@ class MqttPublisher:
             ctx = ssl.create_default_context(cafile=s.ca_file or None)
             client.tls_set_context(ctx)
         client.will_set(self.status_topic, self._status_payload(False), qos=1, retain=True)
+        # DNS and TCP connect through the modem take several round trips (USOCO up to 20 s)
+        client.connect_timeout = self.connect_timeout_s
         client.max_inflight_messages_set(0)  # the pump's window bounds what is in flight
         client.max_queued_messages_set(0)
         client.on_connect = self._on_connect
@@ -154,7 +157,7 @@ class MqttPublisher:
                 elif not self._protocol_found:
                     # auto: the broker may not speak this version; try the other one next
                     self._protocol = mqtt.MQTTv311 if protocol == mqtt.MQTTv5 else mqtt.MQTTv5
-                self._kick.clear()
+                # a kick during the failed attempt (modem came online) skips the backoff
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._kick.wait(), random.uniform(delay / 2, delay))
                 if self._kick.is_set():
@@ -169,9 +172,11 @@ class MqttPublisher:
         s = self.settings
         self._dead = asyncio.Event()
         self._connected.clear()
+        self._kick.clear()
         client = self._make_client(protocol)
         self._client = client
         reached = False
+        log.debug("mqtt.connecting", host=s.host, port=s.port)
         try:
             client.connect_async(s.host, s.port, keepalive=s.keepalive_s)
             client.loop_start()

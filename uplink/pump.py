@@ -20,7 +20,7 @@ import collections
 import contextlib
 import random
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -65,14 +65,21 @@ class PumpStats:
 
 
 class Pump:
-    """Moves records from `outbox` to `publisher` until cancelled (run())."""
+    """Moves records from `outbox` to `publisher` until cancelled (run()).
+
+    now_s: the clock that ages live records (s), default time.monotonic; a simulation passes
+        its own clock so that an accelerated outage ages them as a real one would.
+    """
 
     def __init__(
         self,
         outbox: Outbox,
         publisher: Publisher,
         settings: PumpSettings | None = None,
+        *,
+        now_s: Callable[[], float] = time.monotonic,
     ) -> None:
+        self.now_s = now_s
         self.outbox = outbox
         self.publisher = publisher
         self.settings = settings or PumpSettings()
@@ -99,7 +106,7 @@ class Pump:
         """A record just stored in the outbox (with its seq): send it live. Thread-safe."""
         if record.seq is None:
             raise ValueError("offer() needs the stored record (with its seq)")
-        item = (time.monotonic(), record)
+        item = (self.now_s(), record)
         loop = self._loop
         if loop is None:
             self._live.append(item)
@@ -169,7 +176,7 @@ class Pump:
         """Start at most one batch; True if one was started."""
         s = self.settings
         budget = s.batch_max_bytes
-        now = time.monotonic()
+        now = self.now_s()
         while self._live and (
             now - self._live[0][0] > s.live_s or self._already_sent(self._live[0][1].key)
         ):

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
+from collections.abc import Callable
 from typing import Any
 
 from gyrogate.drivers.leon_g100.engine import AtEngine
@@ -59,6 +61,7 @@ class UplinkService:
     settings: the [uplink] section.
     vehicle: the vehicle id (topics, Traccar device id).
     serial_port: an open pyserial port for the modem; default: opened from settings.
+    now_s: the clock that ages live records (s); a simulation passes its own.
     """
 
     def __init__(
@@ -68,7 +71,9 @@ class UplinkService:
         vehicle: str,
         *,
         serial_port: Any = None,
+        now_s: Callable[[], float] = time.monotonic,
     ) -> None:
+        self.now_s = now_s
         self.outbox = outbox
         self.settings = settings
         self.vehicle = vehicle
@@ -111,7 +116,7 @@ class UplinkService:
             self._spawn(self.publisher.run(), "publisher")
         if self.modem is not None and hasattr(self.publisher, "kick"):
             self.modem.on_online(self.publisher.kick)
-        self.pump = Pump(self.outbox, self.publisher, s.pump)
+        self.pump = Pump(self.outbox, self.publisher, s.pump, now_s=self.now_s)
         self._spawn(self.pump.run(), "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)
 

@@ -63,9 +63,11 @@ class DirectConnector:
 
 
 class ModemConnector:
-    """Connections over the modem's sockets, once the modem is online."""
+    """Connections over the modem's sockets; a connect waits up to online_timeout_s (s) for
+    the modem to come online, so that an attempt made during a reconnection goes through
+    as soon as the link is back."""
 
-    def __init__(self, modem, online_timeout_s: float = 5.0) -> None:  # modem.Modem
+    def __init__(self, modem, online_timeout_s: float = 30.0) -> None:  # modem.Modem
         self.modem = modem
         self.online_timeout_s = online_timeout_s
 
