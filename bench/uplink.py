@@ -17,7 +17,8 @@ modem supervisor, MQTT client and pump cut their backoffs short when coverage co
 (+CREG URC, modem online), so the recovery starts as it would after a real-time outage.
 
 Figures: live latency is creation to arrival at the subscriber, over the records created
-while the uplink was connected (warm-up, and recovery after the reconnection); the backlog
+while the uplink was connected (warm-up after the first connection and not caught by the
+outage, and recovery after the reconnection); the backlog
 drain time runs from coverage returning to the arrival of the last record of the outage
 (reconnection included); bytes per record are the emulator's uplink wire bytes (MQTT
 payload + MQTT framing + TCP/IP headers + ACKs) over records delivered; the live share is the
@@ -123,11 +124,17 @@ def run_uplink_bench(
     outage_seqs = [s for s in result.produced if t_out <= result.created_s[s] < t_back]
     after = [arrivals[s] for s in arrivals if arrivals[s] >= t_back]
     reconnect_at = min(after) if after else float("nan")
-    live = [
-        s
-        for s in result.produced
-        if s in arrivals and (result.created_s[s] < t_out or result.created_s[s] >= reconnect_at)
-    ]
+    first_arrival = min(arrivals.values()) if arrivals else float("nan")
+
+    def is_live(seq: int) -> bool:
+        created = result.created_s[seq]
+        if seq not in arrivals or created < first_arrival:
+            return False  # before the first connection of the run (start-up)
+        if created < t_out:
+            return arrivals[seq] < t_out  # not caught by the outage
+        return created >= reconnect_at
+
+    live = [s for s in result.produced if is_live(s)]
     p50, p95 = latency_percentiles(arrivals[s] - result.created_s[s] for s in live)
     drained_at = max((arrivals.get(s, float("nan")) for s in outage_seqs), default=t_back)
     during_drain = [s for s in live if reconnect_at <= result.created_s[s] < drained_at]
