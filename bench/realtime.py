@@ -74,6 +74,34 @@ def bare_loop(rate_hz: float, seconds: float, realtime_priority: int | None = 20
     return out
 
 
+def emulator_loop(rate_hz: float, seconds: float, scenario: str = "paper10") -> dict:
+    """The acquisition thread reading the emulated sensor through the driver, nothing else:
+    what the emulator itself costs (on the car this is a 26-byte SPI transfer)."""
+    from gyrogate.config import GatewaySettings
+    from gyrogate.daemon.acquisition import AcquisitionThread
+    from gyrogate.daemon.devices import open_sim_devices
+
+    dev = open_sim_devices(GatewaySettings(), scenario, speed=1.0, start_s=30.0)
+    try:
+        dev.imu.configure()
+        acq = AcquisitionThread(
+            dev.imu.read_burst_into,
+            lambda block: None,
+            rate_hz=rate_hz,
+            lateness_window=int(rate_hz * seconds) + 1024,
+        )
+        cpu0, t0 = _cpu_s(), time.monotonic()
+        acq.start()
+        time.sleep(seconds)
+        acq.stop()
+        wall = time.monotonic() - t0
+        out = _lateness(acq.stats, rate_hz, seconds, wall)
+        out["cpu_percent"] = 100.0 * (_cpu_s() - cpu0) / wall
+    finally:
+        dev.close()
+    return out
+
+
 def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dict:
     """The whole service on the emulators at speed 1 for `seconds`."""
     from dataclasses import replace
@@ -165,7 +193,8 @@ def run_realtime(rate_hz: float, seconds: float, bare_seconds: float | None = No
 
 def main(argv: list[str]) -> int:
     kind, rate, seconds = argv[0], float(argv[1]), float(argv[2])
-    result = bare_loop(rate, seconds) if kind == "bare" else daemon_run(rate, seconds)
+    runs = {"bare": bare_loop, "emulator": emulator_loop, "daemon": daemon_run}
+    result = runs[kind](rate, seconds)
     print(json.dumps(result))
     return 0
 
