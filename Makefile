@@ -14,18 +14,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-DEMO_DIR := build/demo
-
-# The daemon on the emulators (5 simulated minutes at 5x, a live status line), then what it
-# recorded: status, export from the raw blocks, and the report figure.
+# The whole system on emulated devices: the daemon, the modem emulator, a local MQTT broker
+# and fleet server, an accelerated drive with a live status line, then the report PNG.
 demo: $(STAMP)
-	rm -rf $(DEMO_DIR)
-	$(BIN)/gyrogate run --sim paper10 --data-dir $(DEMO_DIR) --speed 5 --duration 300
-	$(BIN)/gyrogate status --data-dir $(DEMO_DIR)
-	$(BIN)/gyrogate export --data-dir $(DEMO_DIR) --out $(DEMO_DIR)/csv
-	$(BIN)/gyrogate report --imu $(DEMO_DIR)/csv/imu.csv --gps $(DEMO_DIR)/csv/gps.csv \
-		--out $(DEMO_DIR)/report.png
-	@echo "report: $(DEMO_DIR)/report.png"
+	$(BIN)/gyrogate demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -4,7 +4,7 @@ from gyrogate.cli import main
 
 
 def test_demo_reads_both_emulated_devices(capsys):
-    assert main(["--log-level", "warning", "demo", "--seconds", "2"]) == 0
+    assert main(["--log-level", "warning", "demo", "--devices-only", "--seconds", "2"]) == 0
     out = capsys.readouterr().out
     assert "PROD_ID 0x4015, self-test passed" in out
     assert "CFG-RATE 5 Hz acknowledged" in out
@@ -17,5 +17,5 @@ def test_demo_reads_both_emulated_devices(capsys):
 
 
 def test_demo_rejects_a_bad_rate(capsys):
-    assert main(["demo", "--rate-hz", "1000"]) == 2
+    assert main(["demo", "--devices-only", "--rate-hz", "1000"]) == 2
     assert "outside 1..819.2 Hz" in capsys.readouterr().err

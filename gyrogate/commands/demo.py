@@ -15,10 +15,24 @@ import time
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "demo",
-        help="run the gateway's devices on simulated hardware",
-        description="Read the simulated ADIS16405 through the real SPI driver at --rate-hz and "
-        "the simulated LEA-6S through the real NMEA/UBX driver on a pseudo-terminal, then "
-        "print what was achieved.",
+        help="the whole system on simulated devices, embedded defaults",
+        description="Without --devices-only: the daemon on the emulated ADIS16405 and LEA-6S, "
+        "its records sent through the emulated LEON-G100 modem to a local MQTT broker and a "
+        "local fleet server on SQLite, through an accelerated drive with a live status line; "
+        "then the report PNG of what was recorded. With --devices-only: read the simulated "
+        "ADIS16405 through the real SPI driver at --rate-hz and the simulated LEA-6S through "
+        "the real NMEA/UBX driver on a pseudo-terminal for --seconds, and print what was "
+        "achieved.",
+    )
+    parser.add_argument(
+        "--devices-only", action="store_true", help="only read the two emulated devices"
+    )
+    parser.add_argument("--out", default="build/demo", help="where the demo writes (replaced)")
+    parser.add_argument(
+        "--minutes", type=float, default=5.0, help="simulated minutes of driving (full demo)"
+    )
+    parser.add_argument(
+        "--speed", type=float, default=5.0, help="simulated seconds per second (full demo)"
     )
     parser.add_argument("--seconds", type=float, default=6.0, help="how long to read (s)")
     parser.add_argument("--rate-hz", type=float, default=240.0, help="IMU poll rate (Hz)")
@@ -37,6 +51,14 @@ def _status_line(text: str, final: bool = False) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    if args.devices_only:
+        return _devices(args)
+    from gyrogate.commands.demo_system import run_system_demo
+
+    return run_system_demo(args)
+
+
+def _devices(args: argparse.Namespace) -> int:
     import numpy as np
 
     from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
