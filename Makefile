@@ -16,8 +16,9 @@ venv: $(STAMP)
 
 # The whole system on emulated devices: the daemon, the modem emulator, a local MQTT broker
 # and fleet server, an accelerated drive with a live status line, then the report PNG.
+DEMO_ARGS ?=
 demo: $(STAMP)
-	$(BIN)/gyrogate demo
+	$(BIN)/gyrogate demo $(DEMO_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
