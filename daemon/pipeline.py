@@ -20,6 +20,7 @@ import numpy as np
 
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.estimator.api import HeadingEstimator
+from gyrogate.estimator.compass import apply_mag_calibration
 from gyrogate.records import GpsFix, HeadingRecord, HeadingSeries, ImuSeries
 from gyrogate.storage.recording import frames_to_imu, gps_series
 
@@ -41,7 +42,9 @@ class Pipeline:
     """estimator: a HeadingEstimator. gyro_range_dps, mounting: to decode raw words.
     vehicle, method: for the records. heading_interval_s: sensor seconds between records.
     gps_hold_s: longest wait of a block for its fixes (sensor s). fix_valid_s: a fix older
-    than this (sensor s) does not count as current for gps_ok."""
+    than this (sensor s) does not count as current for gps_ok. mag_cal: (hard_iron_gauss (3,),
+    soft_iron (3, 3)) of `gyrogate calibrate mag`, applied as m_cal = S (m - h) to the
+    decoded car-frame magnetometer before the estimator; None: the field as measured."""
 
     def __init__(
         self,
@@ -54,8 +57,10 @@ class Pipeline:
         heading_interval_s: float = 1.0,
         gps_hold_s: float = 2.0,
         fix_valid_s: float = 2.0,
+        mag_cal: tuple[list[float], list[list[float]]] | None = None,
     ) -> None:
         self.estimator = estimator
+        self.mag_cal = mag_cal
         self.gyro_range_dps = gyro_range_dps
         self.mounting = mounting
         self.vehicle = vehicle
@@ -91,6 +96,8 @@ class Pipeline:
         """Decode one raw block; returns the heading records that became due."""
         imu, dropped = frames_to_imu(words, t_unix_s, self.gyro_range_dps, self.mounting)
         self.dropped_frames += dropped
+        if self.mag_cal is not None:
+            imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, *self.mag_cal)
         if len(imu):
             self._blocks.append(imu)
         return self.advance()
@@ -205,13 +212,20 @@ class Pipeline:
         )
 
 
-def replay_recording(store, estimator: HeadingEstimator) -> HeadingSeries:
+def replay_recording(
+    store,
+    estimator: HeadingEstimator,
+    mag_cal: tuple[list[float], list[list[float]]] | None = None,
+) -> HeadingSeries:
     """Run a stored recording (a BlockStore) through `estimator` block by block, each block
     with the fixes the daemon gave it (storage.recording.block_fix_windows): a replay from
-    raw that gives the live run's headings, sample for sample."""
+    raw that gives the live run's headings, sample for sample. mag_cal: as Pipeline's."""
     from gyrogate.storage.recording import block_fix_windows, iter_recording
 
     parts = [imu for _, imu in iter_recording(store)]
+    if mag_cal is not None:
+        for p in parts:
+            p.mag_gauss = apply_mag_calibration(p.mag_gauss, *mag_cal)
     fixes = gps_series(store.fixes())
     windows = block_fix_windows([float(p.t_s[0]) for p in parts])
     out = [

@@ -52,6 +52,7 @@ from gyrogate.daemon.status import status_line, write_atomic, write_status
 from gyrogate.estimator.api import make_estimator
 from gyrogate.log import configure_logging, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
+from gyrogate.secrets import redact_mapping
 from gyrogate.storage import BlockStore, ImuConfig, StorageError
 from gyrogate.storage.recording import database_path
 
@@ -91,6 +92,8 @@ class GatewayService:
         notifier: Notifier | None = None,
         mode: str = "car",
         lateness_window: int = 4096,
+        drain_s: float = 0.0,
+        declination_from_wmm: bool | None = None,
     ) -> None:
         self.settings = settings
         self._open_devices = open_devices
@@ -102,6 +105,22 @@ class GatewayService:
         self.notifier = notifier or Notifier()
         self.mode = mode
         self.lateness_window = lateness_window
+        self.drain_s = drain_s
+        # Unset declination: the WMM's (the car); in --sim the scenario's unless asked.
+        self.declination_from_wmm = (
+            settings.estimator.declination_deg is None
+            if declination_from_wmm is None
+            else declination_from_wmm
+        )
+        self.uplink: Any = None
+        self.gpsd: Any = None
+        self._uplink_error: str | None = None
+        self._mag_cal: tuple[list[float], list[list[float]]] | None = None
+        self.declination: dict[str, Any] = {"declination_deg": None, "source": None}
+        self._wmm_pending = False
+        self._duration_reached = False
+        self._draining = False
+        self._drain_abort = asyncio.Event()
         self.sensor = SensorHealth()
         self.gps = GpsHealth()
         self.errors: deque[dict[str, Any]] = deque(maxlen=20)
@@ -133,6 +152,8 @@ class GatewayService:
         self._outbox = 0
         self._storage_size: dict[str, Any] = {}
         self._gps_receiver = None
+        self._uplink_running = False
+        self._context: Any = None
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -160,6 +181,8 @@ class GatewayService:
         }
         if self.duration_s is not None:
             tasks["deadline"] = self._deadline_task()
+        if self.uplink is not None:
+            tasks["uplink"] = self._uplink_task()
         for name, coro in tasks.items():
             self._tg.create_task(coro, name=name)
         self._gps_task = self._tg.create_task(self._gps_loop(), name="gps")
@@ -175,7 +198,10 @@ class GatewayService:
             await self._finish()
 
     def request_stop(self) -> None:
-        """Ask the service to stop (signal handlers, the duration, tests)."""
+        """Ask the service to stop (signal handlers, the duration, tests). While the outbox
+        drains after the duration (drain_s), a stop request ends the drain."""
+        if self._draining:
+            self._drain_abort.set()
         self._stop.set()
 
     async def wait_stopped(self) -> None:
@@ -198,8 +224,25 @@ class GatewayService:
             lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
         )
         self._last_seq = self.store.next_block_seq - 1
+        if s.estimator.mag_cal_file:
+            from gyrogate.commands.replay import load_mag_calibration
+
+            self._mag_cal = load_mag_calibration(s.estimator.mag_cal_file)
+            log.info(
+                "magcal.loaded", path=s.estimator.mag_cal_file, hard_iron_gauss=self._mag_cal[0]
+            )
+        if s.uplink.enabled:
+            from gyrogate.uplink.service import UplinkService
+
+            # The secret specs are read here, once: a bad one ends the start (exit 2).
+            self.uplink = UplinkService(self.store, s.uplink, s.vehicle.id, secret_specs=True)
         self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
         log.info("daemon.devices", devices=self.devices.description, data_dir=str(self.data_dir))
+        if s.gpsd.enabled:
+            from gyrogate.gpsd_server import GpsdServer
+
+            self.gpsd = GpsdServer.from_settings(s.gpsd, self.devices.gps_port)
+            await self.gpsd.start()
 
     async def _start_sensor(self) -> None:
         s = self.settings
@@ -217,7 +260,8 @@ class GatewayService:
         )
         await self._in_storage(self.store.set_config, cfg)
         method = s.estimator.method
-        est = make_estimator(method, dev.context)
+        context = await self._declination_context(dev.context)
+        est = make_estimator(method, context)
         self._restore_state(est, method)
         self.pipeline = Pipeline(
             est,
@@ -227,7 +271,9 @@ class GatewayService:
             method=method,
             heading_interval_s=s.daemon.heading_interval_s,
             gps_hold_s=s.daemon.gps_hold_s,
+            mag_cal=self._mag_cal,
         )
+        self._context = context
         loop = self._loop
         assert loop is not None
 
@@ -321,8 +367,10 @@ class GatewayService:
                 # Everything queued for the storage thread before this point is committed.
                 await self._in_storage(lambda: None, timeout_s=_STOP_STEP_TIMEOUT_S)
             self._save_state()
+            await self._drain_outbox()
             with contextlib.suppress(Exception):
                 await self._publish_status()
+            await self._close_outputs()
         except Exception as exc:
             log.error("daemon.shutdown_error", error=str(exc))
             self.exit_code = 1
@@ -335,7 +383,47 @@ class GatewayService:
             records=self._records_written,
         )
 
+    async def _drain_outbox(self) -> None:
+        """After the duration, with drain_s: wait (at most drain_s, a stop request ends it)
+        until the uplink has every record acknowledged."""
+        if not (self.drain_s > 0 and self._duration_reached and self.uplink is not None):
+            return
+        self._draining = True
+        deadline = time.monotonic() + self.drain_s
+        left = -1
+        try:
+            while time.monotonic() < deadline and not self._drain_abort.is_set():
+                left = await self._in_storage(
+                    lambda: self.store.outbox_count(include_parked=False), timeout_s=5.0
+                )
+                self._outbox = left
+                if left == 0:
+                    break
+                with contextlib.suppress(Exception):
+                    await self._publish_status()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._drain_abort.wait(), 0.5)
+        finally:
+            self._draining = False
+        log.info("daemon.drained", outbox=left, drain_s=self.drain_s)
+
+    async def _close_outputs(self) -> None:
+        """The uplink (after the last record went to the outbox: what it has not sent stays
+        there for the next start) and the gpsd server; each bounded in time."""
+        uplink, self._uplink_running = self.uplink, False
+        if uplink is not None:
+            try:
+                await asyncio.wait_for(uplink.close(), _STOP_STEP_TIMEOUT_S)
+            except (TimeoutError, Exception) as exc:
+                log.warning("uplink.close_failed", error=repr(exc))
+        if self.gpsd is not None:
+            gpsd, self.gpsd = self.gpsd, None
+            with contextlib.suppress(TimeoutError, Exception):
+                await asyncio.wait_for(gpsd.stop(), 1.0)
+
     async def _close_resources(self) -> None:
+        if self.gpsd is not None or (self.uplink is not None and self._uplink_running):
+            await self._close_outputs()
         if self._gps_receiver is not None:
             with contextlib.suppress(Exception):
                 self._gps_receiver.close()
@@ -460,9 +548,13 @@ class GatewayService:
 
     async def _write_record(self, rec: HeadingRecord) -> None:
         try:
-            await self._in_storage(self.store.add_heading_record, rec)
+            stored = await self._in_storage(self.store.add_heading_record, rec)
             self._records_written += 1
             self._outbox += 1
+            if self._uplink_running:
+                self.uplink.offer(stored)
+            if self.gpsd is not None:
+                self.gpsd.publish(heading=stored)
         except (StorageError, TimeoutError) as exc:
             self._error(f"heading record not stored: {exc}")
             log.warning("storage.record_failed", error=str(exc))
@@ -541,6 +633,10 @@ class GatewayService:
             self.gps.late_fixes += self.pipeline.late_fixes - late
         fut = self._loop.run_in_executor(self._pool, self.store.add_fixes, [fix])
         fut.add_done_callback(self._fix_stored)
+        if self.gpsd is not None:
+            self.gpsd.publish(fix=fix)
+        if self._wmm_pending and fix.valid and self.pipeline is not None:
+            self._declination_at_fix(fix)
 
     def _fix_stored(self, fut: asyncio.Future) -> None:
         if not fut.cancelled() and fut.exception() is not None:
@@ -561,7 +657,7 @@ class GatewayService:
                 self._storage_size, self._outbox = await self._in_storage(
                     self._storage_snapshot, timeout_s=2.0
                 )
-        st = self.status()
+        st = redact_mapping(self.status())
         await asyncio.to_thread(write_status, self.run_dir, st)
         self.notifier.status(status_line(st))
 
@@ -615,7 +711,7 @@ class GatewayService:
                 queue=self._blocks.qsize(),
             )
         p = self.pipeline
-        e: dict[str, Any] = {"method": self.settings.estimator.method}
+        e: dict[str, Any] = {"method": self.settings.estimator.method, **self.declination}
         if p is not None:
             x = p.latest
             e.update(
@@ -658,6 +754,8 @@ class GatewayService:
             "sensor": self.sensor.as_dict(),
             "storage": storage,
             "outbox": {"backlog": self._outbox, "records_written": self._records_written},
+            "uplink": self._uplink_status(),
+            "gpsd": self._gpsd_status(),
             "errors": list(self.errors),
         }
 
@@ -677,6 +775,7 @@ class GatewayService:
                 "method": self.pipeline.method,
                 "saved_unix_s": time.time(),
                 "sensor_t_unix_s": self.pipeline.latest.t_s,
+                "declination": self.declination,
                 "state": self.pipeline.estimator.get_state(),
             }
             text = json.dumps(doc, default=_jsonable)
@@ -723,8 +822,142 @@ class GatewayService:
         while not await self._sleep(0.05):
             if self.devices.now_s() - self._sensor_t0 >= self.duration_s:
                 log.info("daemon.duration_reached", duration_s=self.duration_s)
+                self._duration_reached = True
                 self.request_stop()
                 return
+
+    # -- uplink, gpsd -----------------------------------------------------------------
+
+    async def _uplink_task(self) -> None:
+        """Starts the uplink, retrying with backoff (an absent modem port must not end the
+        recording: the outbox keeps the records). It then runs in tasks of its own until
+        _finish closes it, after the last record is stored."""
+        backoff = Backoff(1.0, 30.0)
+        while not self._stop.is_set():
+            try:
+                await asyncio.wait_for(self.uplink.start(), 30.0)
+            except Exception as exc:
+                self._uplink_error = f"{type(exc).__name__}: {exc}"
+                self._error(f"uplink: {self._uplink_error}")
+                log.warning("uplink.start_failed", error=self._uplink_error, note="retrying")
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(self.uplink.close(), _STOP_STEP_TIMEOUT_S)
+                if await self._sleep(backoff.next_s()):
+                    return
+                continue
+            self._uplink_error = None
+            self._uplink_running = True
+            return
+
+    def _uplink_status(self) -> dict[str, Any]:
+        if self.uplink is None:
+            return {"enabled": False}
+        out: dict[str, Any] = {"enabled": True, "running": self._uplink_running}
+        if self._uplink_error:
+            out["error"] = self._uplink_error
+        with contextlib.suppress(Exception):
+            out.update(self.uplink.status())
+        return out
+
+    def _gpsd_status(self) -> dict[str, Any]:
+        g = self.gpsd
+        if g is None:
+            return {"enabled": False}
+        stats = getattr(g, "stats", None)
+        out: dict[str, Any] = {"enabled": True, "host": g.host, "port": g.port}
+        if stats is not None:
+            with contextlib.suppress(Exception):
+                out["stats"] = dict(vars(stats))
+        return out
+
+    # -- declination ------------------------------------------------------------------
+
+    async def _declination_context(self, context: Any) -> Any:
+        """The estimator's context with the declination: the configuration's; in --sim the
+        scenario's (unless asked for the WMM); otherwise the World Magnetic Model's at the
+        newest stored fix, else the one saved with the estimator state, else unknown until
+        the first valid fix (_declination_at_fix)."""
+        from dataclasses import replace
+
+        conf = self.settings.estimator.declination_deg
+        if conf is not None:
+            self.declination = {"declination_deg": conf, "source": "config"}
+            return replace(context, declination_deg=conf)
+        if not self.declination_from_wmm:
+            self.declination = {"declination_deg": context.declination_deg, "source": "scenario"}
+            return context
+        fix = await self._in_storage(self._newest_valid_fix, timeout_s=30.0)
+        if fix is not None:
+            return self._wmm_context(context, fix, "stored fix")
+        saved = self._saved_declination()
+        if saved is not None:
+            self.declination = {"declination_deg": saved, "source": "wmm", "at": "saved state"}
+            return replace(context, declination_deg=saved)
+        self._wmm_pending = True
+        self.declination = {"declination_deg": None, "source": "learned"}
+        return replace(context, declination_deg=None)
+
+    def _newest_valid_fix(self) -> GpsFix | None:
+        for fix in reversed(self.store.fixes()):
+            if fix.valid and math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg):
+                return fix
+        return None
+
+    def _saved_declination(self) -> float | None:
+        try:
+            doc = json.loads(self._state_path().read_text(encoding="utf-8"))
+            d = doc.get("declination") or {}
+            if d.get("source") == "wmm" and d.get("declination_deg") is not None:
+                return float(d["declination_deg"])
+        except (OSError, ValueError, TypeError, AttributeError):
+            pass
+        return None
+
+    def _wmm_context(self, context: Any, fix: GpsFix, at: str) -> Any:
+        from dataclasses import replace
+
+        from gyrogate.estimator.declination import earth_field
+
+        alt = fix.alt_m if math.isfinite(getattr(fix, "alt_m", math.nan)) else 0.0
+        f = earth_field(fix.lat_deg, fix.lon_deg, alt, fix.t_unix_s)
+        self.declination = {
+            "declination_deg": f.declination_deg,
+            "source": "wmm",
+            "at": at,
+            "model": f.model,
+        }
+        log.info(
+            "declination.wmm",
+            declination_deg=round(f.declination_deg, 3),
+            model=f.model,
+            lat_deg=round(fix.lat_deg, 4),
+            lon_deg=round(fix.lon_deg, 4),
+            at=at,
+        )
+        return replace(
+            context,
+            declination_deg=f.declination_deg,
+            mag_field_gauss=context.mag_field_gauss or f.total_gauss,
+            mag_dip_deg=context.mag_dip_deg if context.mag_dip_deg is not None else f.dip_deg,
+        )
+
+    def _declination_at_fix(self, fix: GpsFix) -> None:
+        """The first valid fix of a run that started without a declination: a new estimator
+        with the WMM's, carrying the learned state over (get_state/set_state), so heading,
+        biases and tilt continue where they were."""
+        self._wmm_pending = False
+        pipe = self.pipeline
+        try:
+            context = self._wmm_context(self._context, fix, "first fix")
+            new = make_estimator(pipe.method, context)
+            new.set_state(json.loads(json.dumps(pipe.estimator.get_state(), default=_jsonable)))
+        except Exception as exc:
+            self.declination = {"declination_deg": None, "source": "learned"}
+            self._error(f"declination from the WMM not applied: {exc}")
+            log.warning("declination.not_applied", error=str(exc))
+            return
+        self._context = context
+        pipe.estimator = new
 
     # -- SIGHUP -----------------------------------------------------------------------
 
@@ -749,7 +982,7 @@ class GatewayService:
         old = self.settings
         restart = [
             name
-            for name in ("imu", "gps", "uplink")
+            for name in ("imu", "gps", "uplink", "gpsd")
             if getattr(old, name, None) != getattr(new, name, None)
         ]
         if old.estimator != new.estimator:
@@ -768,24 +1001,19 @@ class GatewayService:
             self.pipeline.vehicle = new.vehicle.id
             self.pipeline.heading_interval_s = new.daemon.heading_interval_s
             self.pipeline.gps_hold_s = new.daemon.gps_hold_s
-        self.settings = GatewaySettings(
+        from dataclasses import replace
+
+        self.settings = replace(
+            old,
             vehicle=new.vehicle,
-            imu=old.imu,
-            gps=old.gps,
-            estimator=old.estimator,
-            storage=type(old.storage)(
-                data_dir=old.storage.data_dir, max_bytes=new.storage.max_bytes
-            ),
+            storage=replace(old.storage, max_bytes=new.storage.max_bytes),
             log=new.log,
-            daemon=type(old.daemon)(
-                **{
-                    **new.daemon.__dict__,
-                    "realtime_priority": old.daemon.realtime_priority,
-                    "data_ready_chip": old.daemon.data_ready_chip,
-                    "data_ready_line": old.daemon.data_ready_line,
-                }
+            daemon=replace(
+                new.daemon,
+                realtime_priority=old.daemon.realtime_priority,
+                data_ready_chip=old.daemon.data_ready_chip,
+                data_ready_line=old.daemon.data_ready_line,
             ),
-            **({"uplink": old.uplink} if hasattr(old, "uplink") else {}),
         )
         log.info("daemon.reloaded", needs_restart=restart or None)
         self.notifier.ready()

@@ -18,7 +18,9 @@ class FleetSettings:
         "127.0.0.1:1883", doc="broker HOST:PORT (any node of a cluster); empty: no MQTT ingest"
     )
     mqtt_username: str = setting("", doc="broker user; empty: anonymous")
-    mqtt_password: str = setting("", doc="broker password")
+    mqtt_password: str = setting(
+        "", doc="broker password as a secret spec (file:/path or credential:NAME); empty: none"
+    )
     mqtt_ca_file: str = setting("", doc="CA file: connect with TLS when set")
     group: str = setting("gyrogate-fleet", doc="shared-subscription group of the workers")
     topic_prefix: str = setting("gyrogate/v1", doc="topics: <prefix>/<vehicle>/heading")

@@ -103,3 +103,17 @@ class GatewaySettings:
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
     gpsd: GpsdSettings = section(GpsdSettings)
+
+    def __post_init__(self) -> None:
+        from gyrogate.secrets import SECRET_SETTINGS, spec_error
+
+        problems = []
+        for key in SECRET_SETTINGS:
+            value: object = self
+            for part in key.split("."):
+                value = getattr(value, part)
+            problem = spec_error(key, str(value))
+            if problem:
+                problems.append(problem)
+        if problems:
+            raise ValueError("; ".join(problems))

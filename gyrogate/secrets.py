@@ -201,3 +201,40 @@ redact_secrets = RedactSecrets()
 def _registered(secret: Secret) -> Secret:
     redact_secrets.register(secret)
     return secret
+
+
+# Settings that hold a secret spec (documented in docs/install.md, checked at load).
+SECRET_SETTINGS = (
+    "uplink.mqtt.password",
+    "uplink.modem.password",
+    "uplink.http.token",
+    "fleet.mqtt_password",
+)
+
+
+def spec_error(key: str, spec: str) -> str | None:
+    """Why `spec` (the value of setting `key`) is not a secret spec, or None when it is one
+    (or empty). Only the form is checked here: the file itself is read at start."""
+    spec = spec.strip()
+    if not spec:
+        return None
+    kind, sep, rest = spec.partition(":")
+    if sep and rest and kind in ("file", "credential"):
+        return None
+    return (
+        f"{key} holds a value, not a secret spec: put the secret in a 0600 file and write "
+        f'{key} = "file:/etc/gyrogate/secrets/NAME" (or "credential:NAME" with '
+        "LoadCredential= in the unit)"
+    )
+
+
+def resolve_spec(key: str, spec: str, *, environ: Mapping[str, str] | None = None) -> str:
+    """The secret text of setting `key` (read once, at start); "" for an empty spec.
+    SecretError names the key and the reason."""
+    problem = spec_error(key, spec)
+    if problem:
+        raise SecretError(problem)
+    try:
+        return read_secret(spec, environ=environ).reveal()
+    except SecretError as exc:
+        raise SecretError(f"{key}: {exc}") from None

@@ -124,6 +124,10 @@ class HttpPublisher:
         if not settings.url:
             raise ValueError("uplink.http.url is empty")
         self._conn = _Connection(settings.url, socks_port, settings.timeout_s, settings.ca_file)
+        # settings.token is the token itself here (UplinkService resolves the spec).
+        self._headers = {"Content-Type": "application/json"}
+        if settings.token:
+            self._headers["Authorization"] = f"Bearer {settings.token}"
         self.requests = 0
         self.failures = 0
         self.last_status: int | None = None
@@ -136,9 +140,7 @@ class HttpPublisher:
 
     def _post(self, payload: bytes) -> None:
         path = self._conn.path + (f"?{self._conn.query}" if self._conn.query else "")
-        status, body = self._conn.request(
-            "POST", path, payload, {"Content-Type": "application/json"}
-        )
+        status, body = self._conn.request("POST", path, payload, dict(self._headers))
         self.last_status = status
         _check_status(status, body, "fleet endpoint")
 

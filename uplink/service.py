@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from gyrogate.drivers.leon_g100.engine import AtEngine
@@ -54,6 +55,29 @@ def engine_timeouts(s: ModemSettings) -> dict[str, float]:
     }
 
 
+def resolve_secrets(
+    s: UplinkSettings, *, environ: Mapping[str, str] | None = None
+) -> UplinkSettings:
+    """The settings with the secret specs (uplink.mqtt.password, uplink.modem.password,
+    uplink.http.token) replaced by the secrets they name, read once; SecretError (exit 2)
+    names the key and the reason. The result lives only inside the running service."""
+    from gyrogate.secrets import resolve_spec
+
+    return dataclasses.replace(
+        s,
+        modem=dataclasses.replace(
+            s.modem,
+            password=resolve_spec("uplink.modem.password", s.modem.password, environ=environ),
+        ),
+        mqtt=dataclasses.replace(
+            s.mqtt, password=resolve_spec("uplink.mqtt.password", s.mqtt.password, environ=environ)
+        ),
+        http=dataclasses.replace(
+            s.http, token=resolve_spec("uplink.http.token", s.http.token, environ=environ)
+        ),
+    )
+
+
 class UplinkService:
     """Runs modem (or direct), SOCKS5 bridge, publisher and pump as tasks.
 
@@ -62,6 +86,8 @@ class UplinkService:
     vehicle: the vehicle id (topics, Traccar device id).
     serial_port: an open pyserial port for the modem; default: opened from settings.
     now_s: the clock that ages live records (s); a simulation passes its own.
+    secret_specs: settings hold secret specs (the configuration file's): read them here,
+        once. False: they hold the values themselves (tests, benches).
     """
 
     def __init__(
@@ -72,10 +98,11 @@ class UplinkService:
         *,
         serial_port: Any = None,
         now_s: Callable[[], float] = time.monotonic,
+        secret_specs: bool = False,
     ) -> None:
         self.now_s = now_s
         self.outbox = outbox
-        self.settings = settings
+        self.settings = resolve_secrets(settings) if secret_specs else settings
         self.vehicle = vehicle
         self._serial = serial_port
         self._own_serial = serial_port is None
@@ -159,6 +186,7 @@ class UplinkService:
             await self.engine.close()
         if self._own_serial and self._serial is not None:
             self._serial.close()
+            self._serial = None  # a later start() opens the port again
 
     def offer(self, record: HeadingRecord) -> None:
         """A record just stored (with its seq): send it live. Thread-safe."""

@@ -14,7 +14,9 @@ class ModemSettings:
     baud: int = setting(115200, unit="baud", doc="UART speed of the modem")
     apn: str = setting("internet", doc="GPRS access point name (validated, never spliced raw)")
     user: str = setting("", doc="PDP user name; empty: none")
-    password: str = setting("", doc="PDP password; empty: none")
+    password: str = setting(
+        "", doc="PDP password as a secret spec (file:/path or credential:NAME); empty: none"
+    )
     command_timeout_s: float = setting(
         5.0, unit="s", doc="timeout of an ordinary AT command", min=0.05, max=600
     )
@@ -56,7 +58,9 @@ class MqttSettings:
     host: str = setting("localhost", doc="broker host name (resolved through the modem)")
     port: int = setting(1883, doc="broker port (8883 with TLS)", min=1, max=65535)
     username: str = setting("", doc="per-vehicle user name; empty: none")
-    password: str = setting("", doc="per-vehicle password")
+    password: str = setting(
+        "", doc="per-vehicle password as a secret spec (file:/path or credential:NAME)"
+    )
     tls: bool = setting(False, doc="TLS to the broker (the modem has no TLS of its own)")
     ca_file: str = setting("", doc="CA certificates file for TLS; empty: the system's")
     protocol: Literal["auto", "5", "3.1.1"] = setting(
@@ -71,6 +75,11 @@ class HttpSettings:
     url: str = setting("", doc="fleet endpoint for JSON batches (POST); empty: not used")
     traccar_url: str = setting(
         "", doc="Traccar OsmAnd endpoint, e.g. http://host:5055/; empty: not used"
+    )
+    token: str = setting(
+        "",
+        doc="fleet ingest token (`gyrogate fleet add-vehicle ID` prints it) as a secret spec "
+        "(file:/path or credential:NAME), sent as Authorization: Bearer; empty: none",
     )
     ca_file: str = setting("", doc="CA certificates file for https; empty: the system's")
     timeout_s: float = setting(60.0, unit="s", doc="timeout of one HTTP request", min=0.1)

@@ -333,7 +333,9 @@ async def _check_pdp(engine: Any, ms: Any, options: CheckOptions) -> Row:
             if ms.user:
                 await cmd(at.cmd_set_user(ms.user))
             if ms.password:
-                await cmd(at.cmd_set_password(ms.password))
+                from gyrogate.secrets import resolve_spec
+
+                await cmd(at.cmd_set_password(resolve_spec("uplink.modem.password", ms.password)))
             await cmd(at.cmd_pdp_auth(3 if ms.user else 0))
             await cmd(at.cmd_pdp_dynamic_ip())
             await cmd(at.cmd_pdp_activate(), timeout_s=options.pdp_timeout_s)

@@ -61,6 +61,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="stop after S seconds of sensor time (simulated seconds with --sim)",
     )
+    parser.add_argument(
+        "--drain-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --duration and the uplink: after the duration, wait up to S seconds for "
+        "the outbox to empty (every record acknowledged) before exiting; a signal ends the "
+        "wait. Default 0: exit at once (what is not sent stays in the outbox)",
+    )
+    parser.add_argument(
+        "--declination",
+        metavar="DEG|wmm",
+        help="override estimator.declination_deg: degrees east positive, or `wmm`: from the "
+        "World Magnetic Model as on the car (with --sim: instead of the scenario's)",
+    )
     parser.add_argument("--rate-hz", type=float, help="override imu.rate_hz (Hz)")
     parser.add_argument("--method", help="override estimator.method")
     parser.add_argument(
@@ -125,6 +140,21 @@ def _settings(args: argparse.Namespace):
 
     path = args.config or args.sim_config
     settings = load_settings_file(GatewaySettings, path) if path else GatewaySettings()
+    if args.sim and not _has_table(path, "uplink"):
+        # The car's modem port means nothing on the emulators: --sim runs the uplink only
+        # when --sim-config has an [uplink] table (a LeonEmulator pty, or transport direct).
+        settings = replace(settings, uplink=replace(settings.uplink, enabled=False))
+    decl = getattr(args, "declination", None)
+    if decl is not None and decl.strip().lower() != "wmm":
+        try:
+            value = float(decl)
+        except ValueError:
+            raise UsageError(f"--declination {decl!r}: a number of degrees or wmm") from None
+        if not -180.0 <= value <= 180.0:
+            raise UsageError(f"--declination {value}: outside -180..180 degrees")
+        settings = replace(settings, estimator=replace(settings.estimator, declination_deg=value))
+    elif decl is not None:
+        settings = replace(settings, estimator=replace(settings.estimator, declination_deg=None))
     if args.rate_hz is not None:
         if not 1.0 <= args.rate_hz <= 819.2:
             raise UsageError(f"--rate-hz {args.rate_hz} is outside 1..819.2 Hz")
@@ -136,6 +166,17 @@ def _settings(args: argparse.Namespace):
             raise UsageError(f"--method {args.method}: known are {', '.join(METHODS)}")
         settings = replace(settings, estimator=replace(settings.estimator, method=args.method))
     return settings
+
+
+def _has_table(path: str | None, name: str) -> bool:
+    import tomllib
+
+    if not path:
+        return False
+    try:
+        return isinstance(tomllib.loads(Path(path).read_text(encoding="utf-8")).get(name), dict)
+    except (OSError, tomllib.TOMLDecodeError):
+        return False
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -150,10 +191,16 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--speed must be positive")
     if args.duration is not None and args.duration <= 0:
         raise UsageError("--duration must be positive")
+    if args.drain_s < 0:
+        raise UsageError("--drain-s must not be negative")
     if args.config and (args.imu_fault or args.gps_fault or args.speed != 1.0):
         raise UsageError("--speed, --imu-fault and --gps-fault go with --sim")
     settings = _settings(args)
     configure_logging(settings.log.level)
+    if settings.estimator.mag_cal_file:
+        from gyrogate.commands.replay import load_mag_calibration
+
+        load_mag_calibration(settings.estimator.mag_cal_file)  # UsageError: exit 2
     if args.sim:
         from gyrogate.sim.scenario import load_scenario
 
@@ -198,6 +245,13 @@ def _run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         store_options=store_options,
         mode=mode,
+        drain_s=args.drain_s,
+        # The car: an unset declination comes from the WMM. --sim: the scenario's, unless
+        # --declination wmm.
+        declination_from_wmm=(
+            settings.estimator.declination_deg is None
+            and (not args.sim or (args.declination or "").strip().lower() == "wmm")
+        ),
     )
     live = sys.stdout.isatty() and not args.quiet
 
