@@ -359,3 +359,88 @@ def test_without_the_wmm_flag_the_scenario_declination_stays(tmp_path: Path) -> 
     e = status_of(data)["estimate"]
     assert e["source"] == "scenario"
     assert e["declination_deg"] == pytest.approx(World.from_scenario("paper10").declination_deg)
+
+
+class _Capture:
+    """An estimator that keeps the magnetometer it is fed (and returns level zeros)."""
+
+    name = "capture"
+
+    def __init__(self) -> None:
+        self.mag: list[np.ndarray] = []
+
+    def update(self, imu, gps):
+        from gyrogate.records import HeadingSeries
+
+        self.mag.append(imu.mag_gauss.copy())
+        n = len(imu)
+        z = np.zeros(n)
+        return HeadingSeries(imu.t_s.copy(), z, z, z, np.zeros((n, 3)), z + 1.0)
+
+    def get_state(self):
+        return {}
+
+    def set_state(self, state) -> None:
+        pass
+
+
+HARD = [0.031, -0.052, 0.017]
+SOFT = [[1.08, 0.02, 0.0], [0.02, 0.93, 0.01], [0.0, 0.01, 1.0]]
+
+
+def test_pipeline_gives_the_estimator_the_calibrated_magnetometer() -> None:
+    from gyrogate.daemon.pipeline import Pipeline
+    from gyrogate.drivers.adis16405 import registers as r
+    from gyrogate.drivers.adis16405.codec import encode_signed
+    from gyrogate.drivers.adis16405.mounting import Mounting
+
+    mounting = Mounting.parse(["+x", "+y", "+z"])
+    rng = np.random.default_rng(3)
+    mag = rng.uniform(-0.4, 0.4, (80, 3))
+
+    def frame(m: np.ndarray) -> list[int]:
+        az = encode_signed(round(-1.0 / r.ACCEL_G_PER_LSB), 14)
+        mw = [encode_signed(round(v / r.MAG_GAUSS_PER_LSB), 14) for v in m]
+        body = [round(5.0 / r.SUPPLY_V_PER_LSB), 0, 0, 0, 0, 0, az, *mw, 0, 0]
+        return [r.FLAG_ND | w for w in body]
+
+    words = np.array([frame(m) for m in mag], dtype=np.uint16)
+    t = 1.7e9 + np.arange(80) / 240.0
+    raw, cal = _Capture(), _Capture()
+    for est, mag_cal in ((raw, None), (cal, (HARD, SOFT))):
+        p = Pipeline(
+            est, gyro_range_dps=300, mounting=mounting, vehicle="v", method="x", mag_cal=mag_cal
+        )
+        p.add_block(words[:40], t[:40])
+        p.add_block(words[40:], t[40:])
+        p.advance(final=True)
+    measured = np.vstack(raw.mag)
+    expected = (measured - np.array(HARD)) @ np.array(SOFT).T
+    assert np.allclose(np.vstack(cal.mag), expected, atol=1e-12)
+    assert not np.allclose(measured, expected, atol=0.01)
+
+
+@pytest.mark.slow
+def test_mag_cal_file_is_applied_live_as_replay_applies_it(tmp_path: Path) -> None:
+    from gyrogate.daemon.pipeline import replay_recording
+    from gyrogate.estimator.api import EstimatorContext, make_estimator
+    from gyrogate.sim.world import World
+
+    cal_file = tmp_path / "magcal.json"
+    cal_file.write_text(json.dumps({"hard_iron_gauss": HARD, "soft_iron": SOFT}), "utf-8")
+    config = f'gps_hold_s = 10.0\n[estimator]\nmag_cal_file = "{cal_file}"\n'
+    proc, data = run_daemon(tmp_path, config, "--speed", "4", "--duration", "16")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    world = World.from_scenario("paper10")
+    ctx = EstimatorContext(world.declination_deg, world.field_norm_gauss, world.dip_deg)
+    with BlockStore.open(database_path(data), read_only=True) as store:
+        live = store.heading_records()
+        calibrated = replay_recording(store, make_estimator("fused", ctx), (HARD, SOFT))
+        uncalibrated = replay_recording(store, make_estimator("fused", ctx))
+    t = np.array([r.t_unix_s for r in live])
+    heading = np.array([r.heading_deg for r in live])
+    assert len(live) >= 12
+    idx = np.searchsorted(calibrated.t_s, t)
+    assert np.allclose(calibrated.heading_deg[idx], heading, atol=1e-9, rtol=0)
+    # Without the calibration the same recording gives other headings: it was applied.
+    assert not np.allclose(uncalibrated.heading_deg[idx], heading, atol=1e-3)
