@@ -98,7 +98,8 @@ class _Subscriber:
         self._lock = threading.Lock()
         ready = threading.Event()
         self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="wiring-sub")
-        self.client.username_pw_set(user, password)
+        if user:
+            self.client.username_pw_set(user, password)
 
         def on_connect(c, _u, _f, rc, _p):
             if not rc.is_failure:
@@ -171,7 +172,14 @@ def test_mqtt_over_the_modem_emulator_with_a_password_file(tmp_path: Path) -> No
     up = st["uplink"]
     assert up["enabled"] and up["transport"] == "modem" and up["protocol"] == "mqtt"
     assert up["modem"]["state"] == "online"
-    assert up["pump"]
+    assert up["pump"]["records_acked"] == len(records)
+    text_status = subprocess.run(
+        [sys.executable, "-m", "gyrogate", "status", "--data-dir", str(data)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    ).stdout
+    assert "uplink modem/mqtt" in text_status
     # The password (logged in with) is nowhere in the log nor the status.
     assert password not in proc.stdout + proc.stderr
     assert password not in (data / "status.json").read_text(encoding="utf-8")
@@ -444,3 +452,52 @@ def test_mag_cal_file_is_applied_live_as_replay_applies_it(tmp_path: Path) -> No
     assert np.allclose(calibrated.heading_deg[idx], heading, atol=1e-9, rtol=0)
     # Without the calibration the same recording gives other headings: it was applied.
     assert not np.allclose(uncalibrated.heading_deg[idx], heading, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_sigterm_with_the_uplink_exits_in_time_and_loses_nothing(tmp_path: Path) -> None:
+    """The emulator's GPRS link (27 kbit/s, RTT 0.5-1 s) with records in flight: SIGTERM
+    exits 0 within 5 s, and every stored record either reached the broker or is still in
+    the outbox for the next start."""
+    import signal
+
+    from gyrogate.sim.leon_g100 import LeonEmulator
+
+    with run_broker() as broker, LeonEmulator() as emu:
+        sub = _Subscriber(broker.host, broker.port, "", "")
+        data = tmp_path / "data"
+        cfg = tmp_path / "sim.toml"
+        cfg.write_text(
+            FAST
+            + "[uplink]\nenabled = true\n"
+            + MODEM.format(port=emu.port)
+            + f'[uplink.mqtt]\nhost = "localhost"\nport = {broker.port}\n'
+            + PUMP,
+            encoding="utf-8",
+        )
+        cmd = [sys.executable, "-m", "gyrogate", "run", "--sim", "paper10", "--quiet"]
+        cmd += ["--data-dir", str(data), "--sim-config", str(cfg), "--speed", "20"]
+        with open(tmp_path / "daemon.log", "w") as log:
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            try:
+                deadline = time.monotonic() + 40
+                while len(set(sub.seqs())) < 20 and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                assert len(set(sub.seqs())) >= 20, (tmp_path / "daemon.log").read_text()
+                t0 = time.monotonic()
+                proc.send_signal(signal.SIGTERM)
+                rc = proc.wait(10)
+                exit_s = time.monotonic() - t0
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+        time.sleep(1.0)  # acknowledged publishes still on their way to the subscriber
+        received = set(sub.seqs())
+        sub.close()
+    assert rc == 0 and exit_s < 5.0, exit_s
+    with BlockStore.open(database_path(data), read_only=True) as store:
+        stored = [r.seq for r in store.heading_records()]
+        waiting = {e.record.seq for e in store.outbox_peek(100_000, include_parked=True)}
+    assert stored == list(range(1, len(stored) + 1))
+    assert set(stored) <= received | waiting
+    assert not (received - set(stored))

@@ -58,7 +58,22 @@ def format_status(s: dict[str, Any], now_unix_s: float | None = None) -> str:
         f" last block {st.get('last_seq')}, backlog {st.get('backlog_blocks', 0)} blocks,"
         f" evicted {st.get('blocks_evicted', 0)}, full events {st.get('full_events', 0)}",
         f"  outbox backlog {s.get('outbox', {}).get('backlog', 0)} records",
+        f"  declination {_num(e.get('declination_deg'), '.2f', ' deg')} ({e.get('source')})",
     ]
+    up = s.get("uplink") or {}
+    if up.get("enabled"):
+        modem = up.get("modem") or {}
+        pump = up.get("pump") or {}
+        lines.append(
+            f"  uplink {up.get('transport')}/{up.get('protocol')},"
+            f" {'running' if up.get('running') else 'not running'}"
+            + (f", modem {modem.get('state')}" if modem else "")
+            + (f", pump {json.dumps(pump, sort_keys=True)[:120]}" if pump else "")
+            + (f", error {up['error']}" if up.get("error") else "")
+        )
+    gpsd = s.get("gpsd") or {}
+    if gpsd.get("enabled"):
+        lines.append(f"  gpsd on {gpsd.get('host')}:{gpsd.get('port')}")
     if st.get("last_error"):
         lines.append(f"  storage error: {st['last_error']}")
     for err in s.get("errors", [])[-5:]:
