@@ -39,13 +39,13 @@ def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | 
     """One MQTT ingest worker until SIGTERM/SIGINT (or `stop`); returns an exit code."""
     from gyrogate.secrets import resolve_spec
 
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        _stop_on_signals(stop)
     # fleet.mqtt_password is a secret spec, read once here (in the worker process).
     settings = replace(
         settings, mqtt_password=resolve_spec("fleet.mqtt_password", settings.mqtt_password)
     )
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        _stop_on_signals(stop)
     db = open_db(settings)
     worker = MqttIngestWorker(db, settings, client_id)
     worker.start()
