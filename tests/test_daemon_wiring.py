@@ -501,3 +501,20 @@ def test_sigterm_with_the_uplink_exits_in_time_and_loses_nothing(tmp_path: Path)
     assert stored == list(range(1, len(stored) + 1))
     assert set(stored) <= received | waiting
     assert not (received - set(stored))
+
+
+def test_a_restart_takes_the_wmm_declination_from_the_newest_stored_fix(tmp_path: Path) -> None:
+    from gyrogate.estimator.declination import earth_field
+
+    args = ("--speed", "10", "--duration", "5", "--declination", "wmm")
+    first, data = run_daemon(tmp_path, "", *args)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert status_of(data)["estimate"]["at"] == "first fix"
+    with BlockStore.open(database_path(data), read_only=True) as store:
+        newest = [f for f in store.fixes() if f.valid][-1]
+    again, _ = run_daemon(tmp_path, "", *args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    e = status_of(data)["estimate"]
+    expected = earth_field(newest.lat_deg, newest.lon_deg, newest.alt_m, newest.t_unix_s)
+    assert e["source"] == "wmm" and e["at"] == "stored fix"
+    assert e["declination_deg"] == pytest.approx(expected.declination_deg, abs=1e-9)
