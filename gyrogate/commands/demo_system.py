@@ -67,10 +67,16 @@ def _status(recording: Path) -> dict:
         return {}
 
 
+_last_plain_line_s = 0.0
+
+
 def _line(text: str, final: bool = False) -> None:
+    """A status line rewritten in place on a terminal; every 10 s a new line otherwise."""
+    global _last_plain_line_s
     if sys.stdout.isatty():
         print("\r" + text[:118].ljust(118), end="\n" if final else "", flush=True)
-    elif final:
+    elif final or time.monotonic() - _last_plain_line_s >= 10.0:
+        _last_plain_line_s = time.monotonic()
         print(text, flush=True)
 
 
@@ -211,19 +217,25 @@ def run_system_demo(args: argparse.Namespace) -> int:
             f"{latest.get('heading_deg')} deg, {latest.get('speed_mps')} m/s"
         )
     csv_dir = out / "csv"
-    cli_main(
-        ["--log-level", "warning", "export", "--data-dir", str(recording), "--out", str(csv_dir)]
-    )
+    quiet = ["--log-level", "warning"]
+    cli_main([*quiet, "export", "--data-dir", str(recording), "--out", str(csv_dir)])
+    # The raw magnetometer carries the car's iron: fit it from the drive itself when the
+    # drive turned enough (`calibrate mag` refuses otherwise, and says why).
+    cal = out / "mag-cal.json"
+    imu_csv = str(csv_dir / "imu.csv")
+    calibrated = cli_main([*quiet, "calibrate", "mag", "--imu", imu_csv, "--out", str(cal)]) == 0
+    declination = final.get("estimate", {}).get("declination_deg")
     report = out / "report.png"
     cli_main(
         [
-            "--log-level",
-            "warning",
+            *quiet,
             "report",
             "--imu",
-            str(csv_dir / "imu.csv"),
+            imu_csv,
             "--gps",
             str(csv_dir / "gps.csv"),
+            *(["--mag-cal", str(cal)] if calibrated else []),
+            *(["--declination", f"{declination:.3f}"] if declination is not None else []),
             "--title",
             f"gyrogate demo: what the daemon recorded ({SCENARIO} at {args.speed:g}x)",
             "--out",
