@@ -163,8 +163,11 @@ class Pump:
                     wait = self.settings.idle_s
                     if self._retry_at > self._loop.time():
                         wait = min(wait, self._retry_at - self._loop.time())
+                    # asyncio.timeout, not wait_for: Python 3.11's wait_for can swallow a
+                    # cancellation that lands as the event is set, and the pump never ends.
                     with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._wake.wait(), max(wait, 0.001))
+                        async with asyncio.timeout(max(wait, 0.001)):
+                            await self._wake.wait()
         finally:
             for t in list(self._tasks):
                 t.cancel()
