@@ -8,11 +8,17 @@ for what --speed means), with the database and status.json under --data-dir.
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
+import os
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 from gyrogate.errors import UsageError
+from gyrogate.log import get_logger
 
 IMU_FAULT_HELP = (
     "FakeSpiDev fault at simulated time T (s of the drive): T:unplug, T:replug, T:stuck, "
@@ -180,7 +186,6 @@ def _has_table(path: str | None, name: str) -> bool:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import asyncio
 
     from gyrogate.daemon.devices import open_car_devices, open_sim_devices
     from gyrogate.daemon.service import GatewayService
@@ -268,9 +273,42 @@ def _run(args: argparse.Namespace) -> int:
         return service.exit_code
 
     try:
-        return asyncio.run(main())
+        code = _run_loop(main())
     except (OSError, RuntimeError) as exc:
         # A device that cannot be opened at all (no spidev, no node, no permission): one line,
         # exit 1, and systemd's Restart= tries again.
         print(f"gyrogate run: {exc}", file=sys.stderr)
         return 1
+    _exit_past_stuck_threads(code)
+    return code
+
+
+def _run_loop(coro: Any) -> int:
+    """asyncio.run without its wait for the default executor's threads at the end: a worker
+    thread can sit in a third-party blocking call (paho's loop_stop joining a network thread
+    stuck on the modem link) long after everything of ours is closed."""
+    loop = asyncio.new_event_loop()
+    try:
+        return loop.run_until_complete(coro)
+    finally:
+        with contextlib.suppress(Exception):
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        loop.close()  # shuts the executor down without waiting
+
+
+def _exit_past_stuck_threads(code: int) -> None:
+    """The service has stopped, committed and closed everything; if a non-daemon thread is
+    still alive it is such a stuck call, and the interpreter's exit would join it forever
+    (systemd's stop timeout, a SIGKILL). Exit now instead."""
+    main = threading.main_thread()
+    deadline = time.monotonic() + 1.0  # idle executor workers take a moment to wind down
+    for t in [t for t in threading.enumerate() if t is not main and not t.daemon]:
+        t.join(max(0.0, deadline - time.monotonic()))
+    stuck = [t for t in threading.enumerate() if t is not main and not t.daemon and t.is_alive()]
+    if stuck:
+        get_logger(__name__).warning(
+            "daemon.exit_past_stuck_threads", threads=[t.name for t in stuck][:8]
+        )
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
