@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
+from gyrogate.vehicle_id import VEHICLE_ID_RE
+
 RECORD_VERSION = 1
 # Field -> (min, max, max_inclusive). None on the wire means "no value" (no fix, no estimate).
 NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
@@ -46,8 +48,8 @@ REQUIRED = (
     "gps_ok",
     "method",
 )
-# Topic-safe (no MQTT wildcards or separators), bounded.
-VEHICLE_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+# Topic-safe (no MQTT wildcards or separators), bounded: the rule the gateway applies too.
+VEHICLE_RE = VEHICLE_ID_RE
 METHOD_RE = re.compile(r"[a-z0-9_]{1,32}")
 SEQ_MAX = 2**63 - 1
 T_MIN = datetime(2010, 1, 1, tzinfo=UTC).timestamp()
