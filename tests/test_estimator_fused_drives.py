@@ -1,8 +1,10 @@
 """The fused estimator on the simulated scenarios and on the real VN-100 town drive.
 
-These pin the accuracy the product promises (issue 3's targets), on the scenario's own seed and
-a fresh one: simulated drives against truth (RMS <= 0.7 deg, max <= 2.5 deg), the town drive
-under the masked-GPS protocol against the VN-100's own AHRS.
+These pin the accuracy the estimator has, on the scenario's own seed and a fresh one: simulated
+drives against truth, with limits close to the measured figures (0.14 / 0.17 deg RMS and 0.77 /
+0.78 deg max on paper10 with its own seed and seed 7) so that a regression fails instead of
+hiding under the product's looser promise (RMS 0.7, max 2.5 deg); the town drive under the
+masked-GPS protocol against the VN-100's own AHRS.
 """
 
 from __future__ import annotations
@@ -36,8 +38,8 @@ def test_simulated_drive_within_targets(scenario: str, seed: int | None) -> None
         np.unwrap(drive.truth["heading_deg"], period=360.0),
     )
     err = _angle_err(out.heading_deg, truth)[out.t_s - out.t_s[0] > 10.0]
-    assert np.sqrt(np.mean(err * err)) < 0.7
-    assert np.abs(err).max() < 2.5
+    assert np.sqrt(np.mean(err * err)) < 0.25
+    assert np.abs(err).max() < 1.2
     # The learned biases follow the truth's (which drifts with temperature).
     true_bias = np.column_stack([drive.truth[f"bias_{a}_dps"] for a in "xyz"])[-1]
     np.testing.assert_allclose(out.bias_dps[-1, 2], true_bias[2], atol=0.02)
@@ -46,10 +48,11 @@ def test_simulated_drive_within_targets(scenario: str, seed: int | None) -> None
 def test_town_drive_masked_gps_beats_the_vn100() -> None:
     drives = pytest.importorskip("gyrogate.bench.drives")
     compare = pytest.importorskip("gyrogate.bench.compare")
-    try:
-        drive = drives.town_drive()
-    except Exception as exc:  # the recording lives outside the repository
-        pytest.skip(f"VN-100 town drive not available: {exc}")
+    data_dir = drives.default_data_dir()
+    if not (data_dir / "town_imu.csv").is_file():
+        # Only a missing recording skips: a loader bug must fail the test.
+        pytest.skip(f"VN-100 town drive not in {data_dir} (set GYROGATE_VN100_DIR)")
+    drive = drives.town_drive(data_dir)
     out = run_method("fused", drive.imu, drive.gps_fed, EstimatorContext(declination_deg=None))
     ours = compare.score_series(drive, out)
     vn100 = compare.score_series(drive, drive.recorded_peers["vn100"])
