@@ -44,6 +44,10 @@ def _lateness(stats, rate_hz: float, seconds: float, wall_s: float) -> dict[str,
         "lateness_p95_ms": p95,
         "lateness_p99_ms": p99,
         "lateness_max_ms": float(ring.max()) if n else math.nan,
+        "longest_gap_ms": stats.longest_gap_s * 1e3,
+        "gaps_over_10ms": stats.gaps_over_10ms,
+        "gaps_over_50ms": stats.gaps_over_50ms,
+        "gaps_over_100ms": stats.gaps_over_100ms,
         "realtime": stats.realtime,
     }
 
@@ -185,6 +189,11 @@ def run_realtime(rate_hz: float, seconds: float, bare_seconds: float | None = No
         bare_lateness_p99_ms=0.5 * (before["lateness_p99_ms"] + after["lateness_p99_ms"]),
         bare_lateness_max_ms=max(before["lateness_max_ms"], after["lateness_max_ms"]),
         bare_cpu_percent=0.5 * (before["cpu_percent"] + after["cpu_percent"]),
+        bare_longest_gap_ms=max(before["longest_gap_ms"], after["longest_gap_ms"]),
+        **{
+            f"bare_gaps_over_{ms}ms": before[f"gaps_over_{ms}ms"] + after[f"gaps_over_{ms}ms"]
+            for ms in (10, 50, 100)
+        },
         bare_before=before,
         bare_after=after,
     )

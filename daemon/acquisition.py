@@ -51,6 +51,33 @@ class AcquisitionStats:
     lateness: LatenessStats = field(default_factory=LatenessStats)
     realtime: bool = False
     ready_timeouts: int = 0  # data-ready mode: no DIO1 edge within two periods
+    # Time between two successive reads: what a host stall costs, in one number and as counts
+    # over thresholds (computed per block from the read times, not per sample).
+    longest_gap_s: float = 0.0
+    gaps_over_10ms: int = 0
+    gaps_over_50ms: int = 0
+    gaps_over_100ms: int = 0
+    last_read_s: float | None = None
+
+    def add_read_times(self, t_mono_s: np.ndarray) -> None:
+        if not len(t_mono_s):
+            return
+        gaps = np.diff(t_mono_s)
+        longest = float(gaps.max()) if len(gaps) else 0.0
+        n10 = int(np.count_nonzero(gaps > 0.010))
+        n50 = int(np.count_nonzero(gaps > 0.050))
+        n100 = int(np.count_nonzero(gaps > 0.100))
+        if self.last_read_s is not None:
+            first = float(t_mono_s[0]) - self.last_read_s
+            longest = max(longest, first)
+            n10 += first > 0.010
+            n50 += first > 0.050
+            n100 += first > 0.100
+        self.longest_gap_s = max(self.longest_gap_s, longest)
+        self.gaps_over_10ms += n10
+        self.gaps_over_50ms += n50
+        self.gaps_over_100ms += n100
+        self.last_read_s = float(t_mono_s[-1])
 
 
 class AcquisitionThread:
@@ -172,5 +199,6 @@ class AcquisitionThread:
 
     def _hand_on(self, index: int, words: np.ndarray, t_mono: np.ndarray, missed: int) -> None:
         self.stats.blocks += 1
+        self.stats.add_read_times(t_mono)
         t_unix = self._unix0 + (t_mono - self._mono0)
         self._on_block(RawBlock(index, words, t_mono, t_unix, missed))

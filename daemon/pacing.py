@@ -20,7 +20,7 @@ import numpy as np
 class Tick:
     index: int  # deadline number since start
     deadline_s: float  # on the pacing clock
-    lateness_s: float  # wake-up time minus deadline (>= 0 unless the sleep returned early)
+    lateness_s: float  # wake-up time minus the deadline waited for (before any skip)
     missed: int  # deadlines skipped just before this one
 
 
@@ -51,7 +51,10 @@ class DeadlineTicker:
             self._sleep(deadline - now)
             now = self._clock()
         missed = 0
-        behind = int((now - deadline) / self.period_s)
+        # Lateness counts from the deadline this wake-up was for, not from the one skipped to:
+        # a 55 ms stall is 55 ms late, whatever the period.
+        lateness_s = now - deadline
+        behind = int(lateness_s / self.period_s)
         if behind >= 1:
             # Skip to the latest deadline that has passed; the skipped ones are missed.
             missed = behind
@@ -59,7 +62,7 @@ class DeadlineTicker:
             deadline = self.start_s + index * self.period_s
             self.missed_total += missed
         self._next_index = index + 1
-        return Tick(index, deadline, now - deadline, missed)
+        return Tick(index, deadline, lateness_s, missed)
 
 
 class LatenessStats:

@@ -35,7 +35,8 @@ def test_a_stall_skips_and_counts_the_deadlines_it_covered():
     stalled = ticks[10]  # tick 0 needs no sleep, so the 10th sleep is tick 10's
     assert stalled.missed == 5  # deadlines 10..14 passed during the stall
     assert stalled.index == 10 + 5
-    assert stalled.lateness_s == pytest.approx(0.0055, abs=1e-9)
+    # Late by the whole stall, measured from the deadline it woke for, not the one skipped to.
+    assert stalled.lateness_s == pytest.approx(0.0555, abs=1e-9)
     assert ticker.missed_total == 5
     # After the stall the schedule is the original one, not shifted.
     assert ticks[11].deadline_s == pytest.approx(100.0 + 16 * 0.01)
@@ -51,3 +52,15 @@ def test_lateness_percentiles():
     assert p50 == pytest.approx(149.5)  # only the last 100 (100..199 ms) count
     assert p99 == pytest.approx(198.01)
     assert LatenessStats().percentiles_ms(50)[0] != LatenessStats().percentiles_ms(50)[0]
+
+
+def test_read_gaps_are_counted_across_blocks():
+    import numpy as np
+
+    from gyrogate.daemon.acquisition import AcquisitionStats
+
+    st = AcquisitionStats()
+    st.add_read_times(np.array([0.0, 0.004, 0.008, 0.070]))  # a 62 ms gap inside the block
+    st.add_read_times(np.array([0.180, 0.184]))  # a 110 ms gap between two blocks
+    assert st.longest_gap_s == pytest.approx(0.110)
+    assert (st.gaps_over_10ms, st.gaps_over_50ms, st.gaps_over_100ms) == (2, 2, 1)

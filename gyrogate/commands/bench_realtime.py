@@ -57,7 +57,11 @@ def _bench(args: argparse.Namespace) -> int:
             f"{r['lateness_p50_ms']:.3f}/{r['lateness_p95_ms']:.3f}/{r['lateness_p99_ms']:.2f}/"
             f"{r['lateness_max_ms']:.1f} ms (bare p95 {r['bare_lateness_p95_ms']:.3f}, p99 "
             f"{r['bare_lateness_p99_ms']:.2f}), CPU {r['cpu_percent']:.1f} % "
-            f"(bare {r['bare_cpu_percent']:.1f} %), storage "
+            f"(bare {r['bare_cpu_percent']:.1f} %), longest gap {r['longest_gap_ms']:.1f} ms "
+            f"(bare {r['bare_longest_gap_ms']:.1f}), gaps > 10/50/100 ms "
+            f"{r['gaps_over_10ms']}/{r['gaps_over_50ms']}/{r['gaps_over_100ms']} (bare "
+            f"{r['bare_gaps_over_10ms']}/{r['bare_gaps_over_50ms']}/{r['bare_gaps_over_100ms']}), "
+            "storage "
             f"{r['storage_bytes_per_hour'] / 1e6:.1f} MB/h",
             flush=True,
         )
