@@ -279,3 +279,16 @@ def test_message_rates_long_form_and_fixes_without_gga(
     assert [f.t_unix_s - fixes[0].t_unix_s for f in fixes] == pytest.approx([0, 1, 2])
     assert all(f.valid and math.isnan(f.alt_m) for f in fixes)  # altitude only comes in GGA
     assert all(f.num_sats == 8 for f in fixes)  # from the GSA's satellite list
+
+
+def test_unsolicited_acks_are_counted_not_kept() -> None:
+    """A receiver that acknowledges on its own (or a replayed capture) must not grow memory."""
+    with GpsEmulator() as emu, serial.Serial(emu.port, 9600, timeout=0.05) as port:
+        rx = GpsReceiver(port)
+        burst = ubx.ack_bytes(True, 0x06, 0x01) * 1000
+        for _ in range(100):
+            rx.feed(burst)
+        assert rx.stats.unsolicited_acks == 100_000
+        assert len(rx._acks) <= 8
+        rx.command(ubx.cfg_msg("GLL", 0))  # the awaited ACK still gets through
+        assert rx.stats.acks == 1

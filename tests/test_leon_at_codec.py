@@ -1,7 +1,8 @@
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
+from gyrogate.drivers.leon_g100 import at
 from gyrogate.drivers.leon_g100.at import (
     LineKind,
     ResponseFramer,
@@ -128,3 +129,109 @@ def test_builders_produce_the_documented_commands():
     ):
         with pytest.raises(UnsafeParameter):
             call()
+
+
+# --- malformed replies: bounded, iterative, resynchronised --------------------------------
+
+BAD_HEADER = b'\r\n+USORD: 0,99999999,"'
+
+
+def test_a_payload_length_beyond_the_socket_api_is_malformed_not_awaited():
+    framer = ResponseFramer()
+    framer.command_in_flight = "AT+USORD=0,64"
+    lines = framer.feed(BAD_HEADER + b"\r\n" + b"\r\nOK\r\n" * 9)
+    assert [ln.kind for ln in lines] == [LineKind.FINAL_OK] * 9
+    assert framer.malformed == 1
+    assert framer.last_malformed.startswith(b'+USORD: 0,99999999,"')
+
+
+def test_the_largest_read_the_modem_can_answer_is_still_sliced():
+    payload = b"\r\n" * (at.MAX_READ_BYTES // 2)
+    framer = ResponseFramer()
+    lines = framer.feed(f'\r\n+USORD: 0,{at.MAX_READ_BYTES},"'.encode() + payload + b'"\r\nOK\r\n')
+    assert [(ln.kind, ln.data) for ln in lines] == [
+        (LineKind.DATA, payload),
+        (LineKind.FINAL_OK, b""),
+    ]
+    assert framer.malformed == 0
+
+
+def test_thousands_of_blank_lines_in_one_read_do_not_recurse():
+    framer = ResponseFramer()
+    lines = framer.feed(b"\t\r\n" * 1000 + b"OK\r\n")
+    assert [ln.text for ln in lines] == ["OK"]
+
+
+def test_thousands_of_echoes_in_one_read_do_not_recurse():
+    framer = ResponseFramer()
+    framer.command_in_flight = "AT"
+    assert [ln.text for ln in framer.feed(b"AT\r\n" * 1000 + b"OK\r\n")] == ["OK"]
+
+
+def test_a_payload_without_its_closing_quote_is_counted():
+    framer = ResponseFramer()
+    lines = framer.feed(b'\r\n+USORD: 0,3,"abcX\r\nOK\r\n')
+    assert lines[0].data == b"abc" and lines[-1].kind is LineKind.FINAL_OK
+    assert framer.malformed == 1
+
+
+def test_a_stale_payload_header_does_not_swallow_the_next_command():
+    framer = ResponseFramer()
+    framer.command_in_flight = "AT+USORD=0,500"
+    framer.feed(b'\r\n+USORD: 0,500,"only a little')  # then the modem stopped
+    framer.begin("AT+CSQ")
+    lines = framer.feed(b"\r\n+CSQ: 17,0\r\n\r\nOK\r\n")
+    assert [ln.text for ln in lines] == ["+CSQ: 17,0", "OK"]
+    assert framer.malformed == 1
+
+
+def test_resync_drops_a_half_reply():
+    framer = ResponseFramer()
+    framer.feed(b'\r\n+USORD: 0,500,"partial')
+    assert framer.resync() == len(b'+USORD: 0,500,"partial')
+    assert [ln.text for ln in framer.feed(b"\r\nOK\r\n")] == ["OK"]
+
+
+def test_a_creg_after_the_final_in_the_same_read_is_a_urc():
+    framer = ResponseFramer()
+    framer.command_in_flight = "AT+CREG?"
+    lines = framer.feed(b"\r\n+CREG: 0,1\r\n\r\nOK\r\n\r\n+CREG: 5\r\n")
+    assert [ln.kind for ln in lines] == [LineKind.INFO, LineKind.FINAL_OK, LineKind.URC]
+
+
+REPLY_PIECES = st.sampled_from(
+    [
+        b"\r\n",
+        b"\r",
+        b"\n",
+        b"\t\r\n",
+        b"OK\r\n",
+        b"ERROR\r\n",
+        b"+CME ERROR: 4\r\n",
+        b"+UUSORD: 0,12\r\n",
+        b'+USORD: 0,99999999,"',
+        b'+USORD: 0,5,"',
+        b'+USORF: 0,"1.2.3.4",7,4,"',
+        b'"',
+        b"@",
+        b"\x00",
+        b"\xff",
+    ]
+)
+
+
+@given(st.lists(st.one_of(REPLY_PIECES, st.binary(max_size=64)), max_size=60), st.booleans())
+@example([b"\t\r\n"] * 1000, False)
+@example([BAD_HEADER] + [b"\r\nOK\r\n"] * 9, False)
+@example([b'+USORD: 0,1024,"'], True)
+def test_fuzz_any_reply_then_resync_frames_the_next_ok(pieces, resync):
+    framer = ResponseFramer()
+    framer.command_in_flight = "AT+USORD=0,1024"
+    for piece in pieces:
+        framer.feed(piece)
+        assert len(framer._buf) <= at.MAX_LINE_BYTES
+    if resync:
+        framer.resync()
+    framer.begin("AT")
+    lines = framer.feed(b"\r\nOK\r\n")
+    assert lines and lines[-1].kind is LineKind.FINAL_OK

@@ -4,11 +4,14 @@ timeouts, stray and garbage input, the @ write mode."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import tty
 
 import pytest
 import serial
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 from gyrogate.drivers.leon_g100 import at
 from gyrogate.drivers.leon_g100.engine import AtCommandError, AtEngine, AtTimeout
@@ -175,3 +178,65 @@ def test_timeouts_follow_the_reference_by_prefix():
     assert at.timeout_for("AT+UPSDA=0,3") == 150.0
     assert at.timeout_for("AT+CSQ") == 5.0
     assert at.timeout_for('AT+USOCO=0,"1.2.3.4",1', {"AT": 1.0, "AT+USOCO": 9.0}) == 9.0
+
+
+def test_one_corrupt_payload_length_does_not_wedge_the_commands_behind_it():
+    async def body(engine, modem):
+        modem.answers["AT+USORD=0,64"] = b'\r\n+USORD: 0,99999999,"\r\n\r\nOK\r\n'
+        for i in range(9):
+            modem.answers[f"AT+UPSND=0,{i}"] = b"\r\nOK\r\n"
+        first = await engine.command("AT+USORD=0,64", timeout_s=2.0)
+        finals = [(await engine.command(f"AT+UPSND=0,{i}", timeout_s=5.0)).final for i in range(9)]
+        return first, finals, engine.status()
+
+    first, finals, status = run_with({}, body)
+    assert first.final == "OK" and first.lines == ()
+    assert finals == ["OK"] * 9
+    assert status["malformed"] == 1 and status["timeouts"] == 0
+
+
+def test_a_payload_cut_short_costs_one_timeout_not_the_next_command():
+    async def body(engine, modem):
+        modem.answers["AT+USORD=0,500"] = b'\r\n+USORD: 0,500,"only part of it'
+        modem.answers["AT+CSQ"] = b"\r\n+CSQ: 9,0\r\n\r\nOK\r\n"
+        with pytest.raises(AtTimeout):
+            await engine.command("AT+USORD=0,500", timeout_s=0.3)
+        return await engine.command("AT+CSQ", timeout_s=5.0), engine.status()
+
+    response, status = run_with({}, body)
+    assert response.info("+CSQ:") == "+CSQ: 9,0"
+    assert status["timeouts"] == 1
+
+
+FUZZ_PIECES = st.sampled_from(
+    [
+        b"\r\n",
+        b"\t\r\n",
+        b"OK\r\n",
+        b"ERROR\r\n",
+        b"+CME ERROR: 3\r\n",
+        b"+UUSOCL: 1\r\n",
+        b'+USORD: 0,99999999,"',
+        b'+USORD: 0,9,"',
+        b'+USORF: 0,"1.2.3.4",7,4,"',
+        b'"',
+        b"\x00\xff",
+    ]
+)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(FUZZ_PIECES, st.binary(max_size=40)), max_size=40))
+@example([b'+USORD: 0,99999999,"', b"\r\n"] + [b"\r\nOK\r\n"] * 9)
+@example([b"\t\r\n"] * 1000 + [b"OK\r\n"])
+def test_fuzz_any_reply_to_one_command_never_costs_the_next_one(pieces):
+    """Whatever one command gets back (answer, error, garbage, nothing), the next is answered."""
+
+    async def body(engine, modem):
+        modem.answers["AT+USORD=0,16"] = b"\r\n" + b"".join(pieces)
+        modem.answers["AT"] = b"\r\nOK\r\n"
+        with contextlib.suppress(AtTimeout, AtCommandError):
+            await engine.command("AT+USORD=0,16", timeout_s=0.2)
+        return await engine.command("AT", timeout_s=10.0)
+
+    assert run_with({}, body).final == "OK"

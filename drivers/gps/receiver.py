@@ -74,6 +74,7 @@ class GpsStats:
     ubx_bad_checksums: int
     acks: int
     naks: int
+    unsolicited_acks: int  # ACK/NAK frames for no command being waited on (dropped)
     last_fix_t_unix_s: float  # receiver UTC of the last fix; NaN before the first
     last_fix_monotonic_s: float  # time.monotonic() when it arrived; NaN before the first
 
@@ -114,7 +115,11 @@ class GpsReceiver:
         self._epochs = EpochAssembler()
         self._rates = dict.fromkeys(DEFAULT_SENTENCES, 1)
         self._pending: collections.deque[GpsFix] = collections.deque()
-        self._acks: collections.deque[ubx.Ack] = collections.deque()
+        # Only acknowledgements of the command being waited on are kept (at most a handful
+        # per command): a receiver that ACKs on its own must not grow memory.
+        self._acks: collections.deque[ubx.Ack] = collections.deque(maxlen=8)
+        self._awaiting: tuple[int, int] | None = None
+        self._n_unsolicited_acks = 0
         self._bytes_read = 0
         self._fixes = 0
         self._valid_fixes = 0
@@ -161,12 +166,29 @@ class GpsReceiver:
                     new.extend(self._epochs.push(delta))
             else:
                 ack = ubx.parse_ack(item)
-                if ack is not None:
+                if ack is None:
+                    continue
+                if (ack.msg_class, ack.msg_id) == self._awaiting:
                     self._acks.append(ack)
+                else:
+                    self._unsolicited(ack)
         self._note_problems()
         for fix in new:
             self._accept(fix)
         return new
+
+    def _unsolicited(self, ack: ubx.Ack) -> None:
+        self._n_unsolicited_acks += 1
+        if "unsolicited_ack" not in self._logged:
+            self._logged.add("unsolicited_ack")
+            log.warning(
+                "gps_unsolicited_ack",
+                port=self.name,
+                acked=ack.acked,
+                msg_class=f"0x{ack.msg_class:02X}",
+                msg_id=f"0x{ack.msg_id:02X}",
+                note="counted in stats.unsolicited_acks; logged once",
+            )
 
     def _accept(self, fix: GpsFix) -> None:
         self._fixes += 1
@@ -315,14 +337,20 @@ class GpsReceiver:
         )
         limit_s = self.ack_timeout_s if timeout_s is None else timeout_s
         self._acks.clear()
+        self._awaiting = (request.msg_class, request.msg_id)
+        try:
+            self._await_ack(frame, request, what, limit_s)
+        finally:
+            self._awaiting = None
+            self._acks.clear()
+
+    def _await_ack(self, frame: bytes, request: ubx.UbxFrame, what: str, limit_s: float) -> None:
         self.port.write(frame)
         self.port.flush()
         deadline = time.monotonic() + limit_s
         while True:
             while self._acks:
                 ack = self._acks.popleft()
-                if (ack.msg_class, ack.msg_id) != (request.msg_class, request.msg_id):
-                    continue
                 if ack.acked:
                     self._n_acks += 1
                     log.info("gps_configured", port=self.name, command=what)
@@ -420,6 +448,7 @@ class GpsReceiver:
             ubx_bad_checksums=self._framer.ubx_bad_checksum,
             acks=self._n_acks,
             naks=self._n_naks,
+            unsolicited_acks=self._n_unsolicited_acks,
             last_fix_t_unix_s=last.t_unix_s if last is not None else math.nan,
             last_fix_monotonic_s=self._last_fix_mono_s,
         )

@@ -78,6 +78,13 @@ class ResponseFramer:
 
     Bytes of an over-long line (no CR LF within MAX_LINE_BYTES) are dropped and counted in
     `garbage_bytes`, so a babbling modem cannot grow the buffer without bound.
+
+    Replies that cannot be what the modem sends are dropped and counted in `malformed`, the
+    last one kept in `last_malformed` (bytes, for the log): a +USORD/+USORF header announcing
+    more than MAX_READ_BYTES (the socket API never returns more, so the length is corrupt and
+    waiting for it would swallow every later reply as payload) and a payload not followed by
+    its closing quote. `resync()` drops a half-received reply: after a timeout nothing of it
+    can be trusted, and a stale payload header must not eat the next command's answer.
     """
 
     def __init__(self) -> None:
@@ -85,6 +92,8 @@ class ResponseFramer:
         self.command_in_flight: str | None = None
         self.expect_prompt = False
         self.garbage_bytes = 0
+        self.malformed = 0
+        self.last_malformed = b""
 
     def feed(self, chunk: bytes) -> list[Line]:
         self._buf += chunk
@@ -99,40 +108,83 @@ class ResponseFramer:
             self._buf.clear()
         return out
 
-    def _next(self) -> Line | None:
-        buf = self._buf
-        # Skip blank line endings between responses.
-        while buf[:2] == b"\r\n" or buf[:1] in (b"\r", b"\n"):
-            del buf[: 2 if buf[:2] == b"\r\n" else 1]
-        if not buf:
-            return None
-        if self.expect_prompt and buf[:1] == WRITE_PROMPT:
-            del buf[:1]
-            self.expect_prompt = False
-            return Line(LineKind.PROMPT, "@")
+    def begin(self, command: str) -> None:
+        """A new command goes out: a payload still awaited belongs to no command any more."""
+        if self._payload_head() is not None:
+            self._malformed(bytes(self._buf))
+            self._buf.clear()
+        self.command_in_flight = command
+        self.expect_prompt = False
+
+    def resync(self) -> int:
+        """Drop whatever partial reply is buffered; returns the number of bytes dropped."""
+        dropped = len(self._buf)
+        self.garbage_bytes += dropped
+        self._buf.clear()
+        return dropped
+
+    def _malformed(self, raw: bytes) -> None:
+        self.malformed += 1
+        self.last_malformed = raw[:80]
+
+    def _payload_head(self) -> tuple[re.Match[bytes], int] | None:
         for head_re, groups_before_len in ((_USORD_HEAD, 1), (_USORF_HEAD, 3)):
-            m = head_re.match(buf)
+            m = head_re.match(self._buf)
             if m:
-                length = int(m.group(groups_before_len + 1))
+                return m, int(m.group(groups_before_len + 1))
+        return None
+
+    def _next(self) -> Line | None:
+        # A loop, not recursion: a modem may send thousands of blank or echoed lines at once.
+        buf = self._buf
+        while True:
+            # Skip blank line endings between responses.
+            while buf[:2] == b"\r\n" or buf[:1] in (b"\r", b"\n"):
+                del buf[: 2 if buf[:2] == b"\r\n" else 1]
+            if not buf:
+                return None
+            if self.expect_prompt and buf[:1] == WRITE_PROMPT:
+                del buf[:1]
+                self.expect_prompt = False
+                return Line(LineKind.PROMPT, "@")
+            head = self._payload_head()
+            if head is not None:
+                m, length = head
+                if length > MAX_READ_BYTES:
+                    nl = buf.find(b"\r\n", m.end())
+                    if nl < 0:
+                        return None  # drop the whole bad line once it has ended
+                    self._malformed(bytes(buf[: nl + 2]))
+                    del buf[: nl + 2]
+                    continue
                 end = m.end() + length
                 if len(buf) < end + 1:
                     return None  # wait for the whole payload and its closing quote
                 data = bytes(buf[m.end() : end])
                 header = buf[: m.end() - 1].decode("ascii", "replace")
-                closing = end + 1 if buf[end : end + 1] == b'"' else end
-                del buf[:closing]
+                if buf[end : end + 1] == b'"':
+                    del buf[: end + 1]
+                else:
+                    self._malformed(bytes(buf[: end + 1]))
+                    del buf[:end]
                 return Line(LineKind.DATA, header, data)
-        nl = buf.find(b"\r\n")
-        if nl < 0:
-            return None
-        raw = bytes(buf[:nl])
-        del buf[: nl + 2]
-        text = raw.decode("ascii", "replace").strip()
-        if not text:
-            return None if not buf else self._next()
-        if text.upper() == (self.command_in_flight or "").upper():
-            return self._next()  # echo of our own command (ATE0 not yet in effect)
-        return Line(classify(text, self.command_in_flight), text)
+            nl = buf.find(b"\r\n")
+            if nl < 0:
+                return None
+            raw = bytes(buf[:nl])
+            del buf[: nl + 2]
+            text = raw.decode("ascii", "replace").strip()
+            if not text:
+                continue
+            if text.upper() == (self.command_in_flight or "").upper():
+                continue  # echo of our own command (ATE0 not yet in effect)
+            kind = classify(text, self.command_in_flight)
+            if kind in (LineKind.FINAL_OK, LineKind.FINAL_ERROR):
+                # Nothing after the final result code belongs to the command: a +CREG: that
+                # follows in the same read is a URC.
+                self.command_in_flight = None
+                self.expect_prompt = False
+            return Line(kind, text)
 
 
 # --- command builders: nothing untrusted is spliced into a command line -------------------

@@ -8,7 +8,9 @@ they arrive. A command that gets no final result within its timeout (at.timeout_
 overridable per prefix) raises AtTimeout; input is then discarded for a short quiet period
 so that a late reply is not taken for the answer to the next command. Finals and responses
 that arrive with no command in flight are counted (`stats.stray_lines`) and dropped; bytes
-the framer could not frame are counted in `stats.garbage_bytes`.
+the framer could not frame are counted in `stats.garbage_bytes`; replies the modem cannot
+have sent (a +USORD length beyond the socket API's limit, a payload without its closing
+quote) are dropped, counted (`status()["malformed"]`) and logged once with the reply.
 """
 
 from __future__ import annotations
@@ -122,6 +124,8 @@ class AtEngine:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closed = False
         self._logged_stray = False
+        self._logged_malformed = False
+        self._command = ""
 
     # --- life cycle ---------------------------------------------------------------------
 
@@ -155,6 +159,7 @@ class AtEngine:
             "timeouts": self.stats.timeouts,
             "urcs": self.stats.urcs,
             "stray_lines": self.stats.stray_lines,
+            "malformed": self.framer.malformed,
             "garbage_bytes": self.framer.garbage_bytes + self.stats.discarded_bytes,
             "bytes_in": self.stats.bytes_in,
             "bytes_out": self.stats.bytes_out,
@@ -183,9 +188,10 @@ class AtEngine:
             await asyncio.sleep(wait_quiet)
         timeout = timeout_s if timeout_s is not None else timeout_for(command, self.timeouts_s)
         self.stats.commands += 1
+        self._command = command
         self._lines = []
         self._final = loop.create_future()
-        self.framer.command_in_flight = command
+        self.framer.begin(command)
         try:
             if payload is not None:
                 self._prompt = loop.create_future()
@@ -213,6 +219,8 @@ class AtEngine:
         except AtTimeout:
             self.stats.timeouts += 1
             self._quiet_until = loop.time() + self.quiet_after_timeout_s
+            # A reply cut short (or a corrupt payload length) must not frame the next one.
+            self.framer.resync()
             raise
         finally:
             self.framer.command_in_flight = None
@@ -269,8 +277,17 @@ class AtEngine:
         if self._quiet_until and self._loop.time() < self._quiet_until:  # type: ignore[union-attr]
             self.stats.discarded_bytes += len(chunk)
             return
+        malformed_before = self.framer.malformed
         for line in self.framer.feed(chunk):
             self._dispatch(line)
+        if self.framer.malformed != malformed_before and not self._logged_malformed:
+            self._logged_malformed = True
+            log.warning(
+                "leon.malformed_reply",
+                reply=self.framer.last_malformed,
+                command=self._command or None,
+                note="dropped and counted in status 'malformed'; logged once",
+            )
 
     def _dispatch(self, line: Line) -> None:
         kind = line.kind
