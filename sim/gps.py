@@ -1,10 +1,13 @@
-"""A u-blox LEA-6S on a pseudo-terminal: NMEA out, UBX configuration in.
+"""A u-blox LEA-6S on a pseudo-terminal: NMEA and UBX out, UBX configuration in.
 
 `GpsEmulator` owns the master side of a real pty; the driver opens the slave path (`.port`)
 with pyserial exactly as it opens `/dev/ttyAMA0` on the car. A background thread writes, per
-navigation epoch of the clock, the receiver's NMEA (RMC VTG GGA GSA GSV.. GLL, after the $GPTXT
-banner) for the source's fix; another reads UBX commands (CFG-RATE, CFG-MSG, CFG-PRT, CFG-CFG)
-and answers ACK-ACK or ACK-NAK.
+navigation epoch of the clock, the receiver's output for the source's fix: the UBX-NAV
+messages that are switched on (none at power-up), then the NMEA sentences that are on (RMC VTG
+GGA GSA GSV.. GLL at power-up, after the $GPTXT banner). Another thread reads UBX commands and
+answers them as the u-blox 6 does (`gyrogate.sim.gps_ubx`: CFG-MSG, CFG-PRT, CFG-RATE,
+CFG-NAV5, CFG-SBAS, CFG-CFG, MON-VER; ACK-ACK, ACK-NAK), so gpsd can identify the receiver,
+switch it to binary output and get fixes, and the gateway's own driver can configure it.
 
 Timing model (all in the clock's simulated seconds):
 - The UART sends 10 bits per byte at the emulated baud. A sentence is written to the pty when
@@ -15,8 +18,9 @@ Timing model (all in the clock's simulated seconds):
   sentences do not fit, whole sentences are dropped, as the receiver does: at 5 Hz and 9600
   baud the default six sentences (~2.5 kB/s) exceed the line (960 B/s), so output first falls
   behind (latency grows to ~4 s) and then sentences are dropped (`stats.sentences_dropped`).
-- ACKs join the same buffer (never dropped) and so wait behind queued NMEA. CFG-PRT is
-  acknowledged at the old baud; the new baud applies from the next byte after the ACK.
+- UBX-NAV messages are queued and dropped like sentences. Answers to commands join the same
+  buffer (never dropped) and so wait behind queued output. CFG-PRT is acknowledged at the old
+  baud; the new baud applies from the next byte after the ACK.
 - When the slave's configured speed (termios on the pty, which Linux shares between master and
   slave) differs from the emulated baud, the reader gets random bytes instead of the
   sentences, as from a real UART at the wrong speed, and commands it sends are not understood.
@@ -25,9 +29,11 @@ Faults, scripted by time (`faults=[GpsFault(t_s, kind, ...)]`) or called while r
 garbage bytes, truncated lines, bad checksums, silence (nothing written, commands ignored)
 and no-fix periods.
 
-Emulator simplifications: polls (zero-length CFG messages) and CFG-MSG for sentences other
-than the six default ones are NAKed; a UBX frame with a bad checksum is ignored (a receiver
-cannot tell whom to NAK); CFG-CFG is acknowledged without storing anything.
+Emulator simplifications: only the six default NMEA sentences can be switched on (CFG-MSG
+for GST, ZDA, GBS and the others is ACKed when it switches them off, their power-up state,
+and NAKed otherwise); NMEA input ($PUBX) is ignored; a UBX frame with a bad checksum is
+ignored (a receiver cannot tell whom to NAK); CFG-CFG is acknowledged without storing
+anything.
 """
 
 from __future__ import annotations
@@ -56,13 +62,15 @@ from gyrogate.sim.gps_sentences import (
     sentence_bytes,
     sky,
 )
+from gyrogate.sim.gps_ubx import NavInput, Ublox6Config, nav_frames
 from gyrogate.sim.source import GpsSource, ParkedGps
 
 log = get_logger(__name__)
 
 BITS_PER_BYTE = 10  # start + 8 data + stop (8N1)
 DEFAULT_TX_BUFFER_BYTES = 4096
-MIN_MEAS_RATE_MS = 200  # 5 Hz, the u-blox 6 limit
+# Sentences the u-blox 6 has but the emulator does not write: CFG-MSG may switch them off.
+_OFF_ONLY_SENTENCES = ("GST", "ZDA", "GBS", "GRS", "DTM")
 
 FaultKind = Literal["garbage", "truncate", "bad_checksum", "silence", "no_fix"]
 
@@ -93,6 +101,8 @@ class GpsEmulatorStats:
     sentences_queued: int = 0
     sentences_written: int = 0
     sentences_dropped: int = 0  # transmit buffer full
+    nav_messages_written: int = 0  # UBX-NAV frames
+    nav_messages_dropped: int = 0  # transmit buffer full
     bytes_written: int = 0
     bytes_scrambled: int = 0  # written while the reader's baud did not match
     bytes_lost_no_reader: int = 0  # the pty buffer was full (nobody reading)
@@ -104,6 +114,8 @@ class GpsEmulatorStats:
     input_bytes_ignored: int = 0
     acks: int = 0
     naks: int = 0
+    polls_answered: int = 0
+    ubx_ignored: int = 0  # frames of classes the receiver does not answer
 
 
 @dataclass(slots=True)
@@ -112,6 +124,7 @@ class _TxItem:
     ready_s: float  # when it entered the transmit buffer (simulated s)
     counts_as_sentence: bool = True
     after: Callable[[], None] | None = None
+    is_nav: bool = False
 
 
 class GpsEmulator:
@@ -152,7 +165,15 @@ class GpsEmulator:
         self.stats = GpsEmulatorStats()
         self._period_s = round(1000.0 / rate_hz) / 1000.0
         self._baud = baud
-        self._msg_rates = dict.fromkeys(SENTENCE_ORDER, 1)
+        self._cfg = Ublox6Config(
+            SENTENCE_ORDER,
+            SENTENCE_ORDER,
+            _OFF_ONLY_SENTENCES,
+            baud=baud,
+            meas_rate_ms=round(self._period_s * 1000.0),
+        )
+        self._last_alt: tuple[float, float] | None = None  # (t_s, alt_m) of the last fix
+        self._start_s: float | None = None
         self._script = collections.deque(sorted(faults))
         self._rng = random.Random(seed)
         self._lock = threading.Lock()
@@ -214,9 +235,23 @@ class GpsEmulator:
 
     @property
     def message_rates(self) -> dict[str, int]:
-        """Output rate (every n epochs, 0 = off) per NMEA sentence type."""
+        """Output rate (every n epochs, 0 = off) per NMEA sentence type the receiver writes."""
         with self._lock:
-            return dict(self._msg_rates)
+            rates = self._cfg.nmea_rates()
+        return {kind: rates[kind] for kind in SENTENCE_ORDER}
+
+    @property
+    def nav_rates(self) -> dict[str, int]:
+        """Output rate (every n epochs, 0 = off) per UBX-NAV message ("SOL", "SVINFO", ...)."""
+        with self._lock:
+            return self._cfg.nav_rates()
+
+    @property
+    def protocols_out(self) -> frozenset[str]:
+        """What UART1 outputs ("UBX", "NMEA"), after CFG-PRT."""
+        with self._lock:
+            on = {"UBX": self._cfg.ubx_out, "NMEA": self._cfg.nmea_out}
+        return frozenset(name for name, yes in on.items() if yes)
 
     # --- faults (callable from any thread) ---
 
@@ -279,6 +314,7 @@ class GpsEmulator:
 
     def _tx_loop(self) -> None:
         now = self.clock.now_s()
+        self._start_s = now
         if self.banner:
             with self._lock:
                 for body in BANNER:
@@ -316,7 +352,13 @@ class GpsEmulator:
                 return
             no_fix = t_s < self._no_fix_until_s
             keep_time = self._no_fix_keep_time
-            enabled = {k for k, n in self._msg_rates.items() if n and index % n == 0}
+            enabled: set[str] = set()
+            nav: list[str] = []
+            if self._cfg.nmea_out:
+                rates = self._cfg.nmea_rates()
+                enabled = {k for k in SENTENCE_ORDER if rates[k] and index % rates[k] == 0}
+            if self._cfg.ubx_out:
+                nav = [k for k, n in self._cfg.nav_rates().items() if n and index % n == 0]
         fix = self.source.fix(t_s)
         if no_fix:
             fix = replace(
@@ -331,14 +373,36 @@ class GpsEmulator:
                 num_sats=0,
             )
         sats = sky(fix.num_sats if fix.valid else 0, t_s)
-        bodies = epoch_bodies(
-            fix, sats, keep_time=keep_time or not no_fix, enabled=frozenset(enabled)
+        has_time = keep_time or not no_fix
+        bodies = epoch_bodies(fix, sats, keep_time=has_time, enabled=frozenset(enabled))
+        frames = nav_frames(
+            NavInput(
+                fix,
+                sats,
+                climb_mps=self._climb_mps(t_s, fix.alt_m if fix.valid else math.nan),
+                has_time=has_time,
+                msss=round((t_s - (self._start_s or 0.0)) * 1000.0),
+            ),
+            nav,
         )
         with self._lock:
             self.stats.epochs += 1
+            for frame in frames:
+                if self._queued_bytes + len(frame) > self.tx_buffer_bytes:
+                    self.stats.nav_messages_dropped += 1
+                    continue
+                self._queue.append(_TxItem(frame, t_s, is_nav=True))
+                self._queued_bytes += len(frame)
             for body in bodies:
                 self._enqueue_sentence(self._apply_line_faults(sentence_bytes(body)), t_s)
         self._wake.set()
+
+    def _climb_mps(self, t_s: float, alt_m: float) -> float:
+        """Vertical speed from the altitude of the previous fix (0 without one)."""
+        last, self._last_alt = self._last_alt, (t_s, alt_m) if math.isfinite(alt_m) else None
+        if last is None or not math.isfinite(alt_m) or t_s <= last[0]:
+            return 0.0
+        return (alt_m - last[1]) / (t_s - last[0])
 
     def _apply_line_faults(self, line: bytes) -> bytes:
         if self._pending_bad_checksum:
@@ -376,15 +440,20 @@ class GpsEmulator:
             if item.counts_as_sentence:
                 self._queued_bytes -= len(item.data)
             silent = self.clock.now_s() < self._silence_until_s
-        if not silent:
-            self._write(item.data)
-            if item.counts_as_sentence:
-                self.stats.sentences_written += 1
+        # Judged before `after` runs: the ACK of a baud change leaves at the old speed, and
+        # the new one is in effect by the time the reader has the ACK.
+        scramble = not self._reader_speed_matches()
         if item.after is not None:
             item.after()
+        if not silent:
+            self._write(item.data, scramble)
+            if item.is_nav:
+                self.stats.nav_messages_written += 1
+            elif item.counts_as_sentence:
+                self.stats.sentences_written += 1
 
-    def _write(self, data: bytes) -> None:
-        if not self._reader_speed_matches():
+    def _write(self, data: bytes, scramble: bool) -> None:
+        if scramble:
             self.stats.bytes_scrambled += len(data)
             data = bytes(self._rng.randrange(256) for _ in range(len(data)))
         view = memoryview(data)
@@ -470,53 +539,33 @@ class GpsEmulator:
             self._execute(frame)
 
     def _execute(self, frame: ubx.UbxFrame) -> None:
-        after: Callable[[], None] | None = None
-        key = (frame.msg_class, frame.msg_id)
-        p = frame.payload
-        ok = False
-        if key == (ubx.CLASS_CFG, ubx.ID_CFG_RATE) and len(p) == 6:
-            meas_ms, nav_rate, time_ref = struct.unpack("<HHH", p)
-            ok = meas_ms >= MIN_MEAS_RATE_MS and nav_rate == 1 and time_ref in (0, 1)
-            if ok:
-                self._period_s = meas_ms / 1000.0
-                self._period_changed = True
-        elif key == (ubx.CLASS_CFG, ubx.ID_CFG_MSG) and len(p) in (3, 8):
-            kind = next((k for k, v in ubx.NMEA_MSG_IDS.items() if v == p[1]), None)
-            ok = p[0] == ubx.CLASS_NMEA_STD and kind in self._msg_rates
-            if ok and kind is not None:
-                with self._lock:
-                    # The short form addresses this port; in the long one UART1 is byte 3.
-                    self._msg_rates[kind] = p[2] if len(p) == 3 else p[3]
-        elif key == (ubx.CLASS_CFG, ubx.ID_CFG_PRT) and len(p) == 20:
-            port_id = p[0]
-            mode, baud = struct.unpack_from("<II", p, 4)
-            out_proto = struct.unpack_from("<H", p, 14)[0]
-            char_len, parity, stop_bits = (mode >> 6) & 3, (mode >> 9) & 7, (mode >> 12) & 3
-            ok = (
-                port_id == ubx.UART1_PORT_ID
-                and baud in ubx.STANDARD_BAUDS
-                and (char_len, stop_bits) == (3, 0)
-                and parity in (4, 5)
-                and bool(out_proto & ubx.PROTO_NMEA)
-            )
-            if ok:
-                after = lambda: self._set_baud(baud)  # noqa: E731
-        elif key == (ubx.CLASS_CFG, ubx.ID_CFG_CFG) and len(p) in (12, 13):
-            ok = True
         with self._lock:
-            if ok:
+            reply = self._cfg.handle(frame)
+            if reply.acked is True:
                 self.stats.acks += 1
-            else:
+            elif reply.acked is False:
                 self.stats.naks += 1
-            self._queue.append(
-                _TxItem(
-                    ubx.ack_bytes(ok, *key),
-                    self.clock.now_s(),
-                    counts_as_sentence=False,
-                    after=after,
-                )
-            )
-        log.debug("gps_emulator_command", msg_class=key[0], msg_id=key[1], acked=ok)
+            elif not reply.frames:
+                self.stats.ubx_ignored += 1
+            if len(reply.frames) > (reply.acked is not None):
+                self.stats.polls_answered += 1
+            if reply.period_changed:
+                self._period_s = self._cfg.meas_rate_ms / 1000.0
+                self._period_changed = True
+            new_baud = reply.new_baud
+            now = self.clock.now_s()
+            for k, data in enumerate(reply.frames):
+                last = k == len(reply.frames) - 1
+                after = (lambda: self._set_baud(new_baud)) if last and new_baud else None
+                self._queue.append(_TxItem(data, now, counts_as_sentence=False, after=after))
+            if new_baud and not reply.frames:
+                self._baud = new_baud
+        log.debug(
+            "gps_emulator_command",
+            msg_class=frame.msg_class,
+            msg_id=frame.msg_id,
+            acked=reply.acked,
+        )
         self._wake.set()
 
     def _set_baud(self, baud: int) -> None:

@@ -73,6 +73,41 @@ def sky(num_used: int, t_s: float) -> list[SkySatellite]:
     return out
 
 
+@dataclass(frozen=True, slots=True)
+class Dops:
+    """Dilutions of precision of one epoch (dimensionless)."""
+
+    gdop: float
+    pdop: float
+    tdop: float
+    vdop: float
+    hdop: float
+    ndop: float
+    edop: float
+
+
+def dops(hdop: float) -> Dops:
+    """The DOPs of the emulated constellation for a fix's HDOP (NaN: no fix, all 99.99).
+
+    The geometry is fixed: PDOP 1.6 x HDOP, TDOP 0.8 x PDOP, HDOP split evenly north/east;
+    the NMEA GSA and the UBX NAV-DOP carry the same figures.
+    """
+    if not math.isfinite(hdop):
+        return Dops(*(NO_FIX_DOP,) * 7)
+    pdop = max(hdop * 1.6, hdop)
+    vdop = math.sqrt(max(pdop * pdop - hdop * hdop, 0.0))
+    tdop = 0.8 * pdop
+    return Dops(
+        gdop=math.hypot(pdop, tdop),
+        pdop=pdop,
+        tdop=tdop,
+        vdop=vdop,
+        hdop=hdop,
+        ndop=hdop / math.sqrt(2.0),
+        edop=hdop / math.sqrt(2.0),
+    )
+
+
 def _time_field(t_unix_s: float) -> tuple[str, str]:
     """(hhmmss.ss, ddmmyy) of a UTC time, rounded to the centisecond like the receiver."""
     centis = round(t_unix_s * 100.0)
@@ -126,9 +161,8 @@ def epoch_bodies(
         alt = _num(fix.alt_m, 1)
         sep = _num(geoid_sep_m, 1) if alt else ""
         used = [s for s in sky_sats if s.used]
-        hdop = fix.hdop if math.isfinite(fix.hdop) else 1.0
-        pdop = max(hdop * 1.6, hdop)
-        vdop = math.sqrt(max(pdop * pdop - hdop * hdop, 0.0))
+        d = dops(fix.hdop if math.isfinite(fix.hdop) else 1.0)
+        hdop, pdop, vdop = d.hdop, d.pdop, d.vdop
         sentences = {
             "RMC": f"GPRMC,{tod},A,{lat},{ns},{lon},{ew},{kn},{cog},{date},,,A",
             "VTG": f"GPVTG,{cog},T,,M,{kn},N,{kmh},K,A",

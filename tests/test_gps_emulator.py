@@ -11,7 +11,7 @@ from collections.abc import Iterator
 
 import pytest
 import serial
-from pyubx2 import SET, UBXMessage
+from pyubx2 import NMEA_PROTOCOL, SET, UBX_PROTOCOL, UBXMessage, UBXReader
 
 from gyrogate.drivers.gps import GpsConfigError, GpsReceiver, GpsTimeoutError, ubx
 from gyrogate.drivers.gps.nmea import KNOT_MPS
@@ -170,7 +170,7 @@ def test_nak_on_invalid_commands_raises(receiver: GpsReceiver) -> None:
     with pytest.raises(GpsConfigError, match="ACK-NAK"):
         receiver.command(ubx.cfg_rate_ms(100))  # 10 Hz: beyond the u-blox 6
     with pytest.raises(GpsConfigError, match=r"CFG-MSG.*ACK-NAK"):
-        receiver.command(ubx.frame_bytes(0x06, 0x01, b"\xf0\x04"))  # a poll: unsupported
+        receiver.command(ubx.frame_bytes(0x06, 0x01, b"\x01\x07\x01"))  # NAV-PVT: not on u-blox 6
     with pytest.raises(GpsConfigError, match="ACK-NAK"):
         receiver.command(ubx.cfg_prt_uart(115200, port_id=2))
     with pytest.raises(ValueError):
@@ -292,3 +292,53 @@ def test_unsolicited_acks_are_counted_not_kept() -> None:
         assert len(rx._acks) <= 8
         rx.command(ubx.cfg_msg("GLL", 0))  # the awaited ACK still gets through
         assert rx.stats.acks == 1
+
+
+def nav_set(name: str, rate: int) -> bytes:
+    from gyrogate.sim.gps_ubx import NAV_IDS
+
+    return ubx.frame_bytes(0x06, 0x01, bytes((0x01, NAV_IDS[name], rate)))
+
+
+def test_binary_mode_nmea_off_nav_on_at_the_configured_rates(
+    emulator: GpsEmulator, receiver: GpsReceiver
+) -> None:
+    """What gpsd does with a u-blox: NMEA off, NAV messages on (here POSLLH every 2nd epoch)."""
+    for sentence in ("RMC", "VTG", "GGA", "GSA", "GSV", "GLL"):
+        receiver.set_message_rate(sentence, 0)
+    receiver.command(nav_set("SOL", 1))
+    receiver.command(nav_set("POSLLH", 2))
+    assert emulator.nav_rates["SOL"] == 1 and emulator.nav_rates["POSLLH"] == 2
+    port = receiver.port
+    sol_tows: list[int] = []
+    llh_tows: list[int] = []
+    other = bytearray()
+    reader = UBXReader(port, protfilter=UBX_PROTOCOL | NMEA_PROTOCOL)
+    deadline = time.monotonic() + 10.0
+    while len(sol_tows) < 6 and time.monotonic() < deadline:
+        raw, msg = reader.read()
+        if msg is None:
+            continue
+        if raw[:1] == b"$":
+            other += raw
+        elif msg.identity == "NAV-SOL":
+            sol_tows.append(msg.iTOW)
+        elif msg.identity == "NAV-POSLLH":
+            assert msg.lat == pytest.approx(42.6977, abs=0.01)
+            llh_tows.append(msg.iTOW)
+    assert len(sol_tows) == 6 and other == b""  # no NMEA once it is off
+    assert set(llh_tows) <= set(sol_tows) and {b - a for a, b in itertools.pairwise(llh_tows)} == {
+        2000
+    }
+
+
+def test_driver_reads_nmea_fixes_while_nav_messages_flow(
+    emulator: GpsEmulator, receiver: GpsReceiver
+) -> None:
+    receiver.command(nav_set("SOL", 1))
+    receiver.command(nav_set("SVINFO", 1))
+    receiver.poll(0.1)
+    fixes = list(receiver.read_fixes(count=3))
+    assert all(f.valid for f in fixes)
+    assert receiver.stats.ubx_frames >= 3 and receiver.stats.ubx_bad_checksums == 0
+    assert receiver.stats.nonsense == 0 and receiver.stats.garbage_bytes == 0
