@@ -20,7 +20,8 @@ ANALYZE = shutil.which("systemd-analyze") or (
 needs_analyze = pytest.mark.skipif(
     ANALYZE is None, reason="systemd-analyze is not installed: the exposure score is not checked"
 )
-MAX_EXPOSURE = 2.0
+# `systemd-analyze security` of the shipped units; the gateway scores 1.5, the fleet 1.1.
+MAX_EXPOSURE = 1.5
 
 
 def directives(path: Path) -> dict[str, list[str]]:
@@ -48,7 +49,7 @@ def exposure(unit: Path) -> float:
 
 @needs_analyze
 @pytest.mark.parametrize("name", ["gyrogate.service", "gyrogate-fleet.service"])
-def test_exposure_is_at_most_two(name):
+def test_exposure_is_at_most_one_and_a_half(name):
     score = exposure(UNITS / name)
     assert score <= MAX_EXPOSURE, f"{name}: exposure {score} > {MAX_EXPOSURE}"
 
@@ -109,18 +110,19 @@ def test_gateway_unit_keeps_what_the_service_needs():
     assert d["Restart"] == ["always"]
     assert d["User"] == ["gyrogate"]
     assert "DynamicUser" not in d
-    allowed = " ".join(d["DeviceAllow"])
-    for device in ("char-spidev", "/dev/ttyAMA0", "char-ttyS", "char-ttyUSB", "char-gpiochip"):
-        assert f"{device} rw" in allowed, device
+    # The default configuration's devices by path, not whole classes of them.
+    assert d["DeviceAllow"] == ["/dev/spidev0.0 rw", "/dev/ttyAMA0 rw", "/dev/ttyUSB0 rw"]
     assert d["DevicePolicy"] == ["closed"]
     assert d.get("PrivateDevices", ["no"]) == ["no"]  # PrivateDevices would hide them
     families = " ".join(d["RestrictAddressFamilies"]).split()
     assert {"AF_INET", "AF_INET6", "AF_UNIX"} <= set(families)
-    assert "PrivateNetwork" not in d and "IPAddressDeny" not in d
+    # The modem's sockets are its own: the service's IP traffic stays on localhost.
+    assert "PrivateNetwork" not in d
+    assert d["IPAddressDeny"] == ["any"] and d["IPAddressAllow"] == ["localhost"]
     assert "RestrictRealtime" not in d  # SCHED_FIFO for the acquisition thread
     assert int(d["LimitRTPRIO"][0]) >= 20  # daemon.realtime_priority's default
-    assert "CAP_SYS_NICE" in d["AmbientCapabilities"][0]
-    assert "CAP_SYS_NICE" in d["CapabilityBoundingSet"][0]
+    # RLIMIT_RTPRIO alone gives an unprivileged process SCHED_FIFO: no capability at all.
+    assert d["AmbientCapabilities"] == [""] and d["CapabilityBoundingSet"] == [""]
     # sched_setscheduler is in @resources: the filter must not take it away.
     assert not any("@resources" in f for f in d["SystemCallFilter"] if f.startswith("~"))
     groups = d["SupplementaryGroups"][0].split()
