@@ -1,12 +1,21 @@
 """Logging through structlog, configured once per process.
 
-JSON lines when stderr is not a terminal (journald, CI), readable console lines otherwise.
+Under systemd, with stderr connected to the journal, each event goes to journald natively, as
+fields of its own (GYROGATE_EVENT, GYROGATE_<KEY>, PRIORITY by level), so `journalctl -o
+json` and `journalctl GYROGATE_EVENT=...` see them. Otherwise JSON lines when stderr is not a
+terminal (CI, a pipe), readable console lines on a terminal.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import re
+import socket
+import struct
 import sys
+from typing import Any
 
 import structlog
 
@@ -19,11 +28,13 @@ def configure_logging(level: str = "info", json_lines: bool | None = None) -> No
     level_no = logging.getLevelNamesMapping()[level.upper()]
     if json_lines is None:
         json_lines = not sys.stderr.isatty()
-    renderer = (
+    renderer: Any = (
         structlog.processors.JSONRenderer()
         if json_lines
         else structlog.dev.ConsoleRenderer(colors=sys.stderr.isatty())
     )
+    if json_lines and stderr_is_journal():
+        renderer = JournalRenderer(fallback=renderer)
     from gyrogate.secrets import redact_secrets
 
     structlog.configure(
@@ -51,3 +62,76 @@ def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
     if not _configured:
         configure_logging()
     return structlog.get_logger(name)
+
+
+JOURNAL_SOCKET = "/run/systemd/journal/socket"
+# syslog(3) priorities by structlog level.
+PRIORITIES = {"debug": 7, "info": 6, "warning": 4, "warn": 4, "error": 3, "critical": 2}
+
+
+def stderr_is_journal() -> bool:
+    """systemd's test (sd_journal_stream_fd(3)): $JOURNAL_STREAM names stderr's device:inode."""
+    stream = os.environ.get("JOURNAL_STREAM", "")
+    try:
+        st = os.fstat(sys.stderr.fileno())
+    except (OSError, ValueError, AttributeError):
+        return False
+    return stream == f"{st.st_dev}:{st.st_ino}"
+
+
+def journal_fields(event_dict: dict[str, Any]) -> list[tuple[str, str]]:
+    """(name, value) pairs for journald: MESSAGE, PRIORITY, SYSLOG_IDENTIFIER and one
+    GYROGATE_<KEY> per key of the event (values that are not strings as JSON)."""
+    event = dict(event_dict)
+    level = str(event.pop("level", "info"))
+    name = str(event.pop("event", ""))
+    event.pop("timestamp", None)  # journald stamps every entry itself
+    rest = " ".join(f"{k}={_text(v)}" for k, v in event.items())
+    fields = [
+        ("MESSAGE", f"{name} {rest}".strip()),
+        ("PRIORITY", str(PRIORITIES.get(level, 6))),
+        ("SYSLOG_IDENTIFIER", "gyrogate"),
+        ("GYROGATE_EVENT", name),
+        ("GYROGATE_LEVEL", level),
+    ]
+    for key, value in event.items():
+        field = "GYROGATE_" + re.sub(r"[^A-Z0-9_]", "_", str(key).upper())
+        fields.append((field[:64], _text(value)))
+    return fields
+
+
+def _text(value: Any) -> str:
+    return value if isinstance(value, str) else json.dumps(value, default=str)
+
+
+def journal_datagram(fields: list[tuple[str, str]]) -> bytes:
+    """journald's native protocol: KEY=value lines; a value with a newline as KEY, newline,
+    64-bit little-endian length, the bytes, newline."""
+    out = bytearray()
+    for key, value in fields:
+        data = value.encode("utf-8", "replace")
+        if b"\n" in data:
+            out += key.encode() + b"\n" + struct.pack("<Q", len(data)) + data + b"\n"
+        else:
+            out += key.encode() + b"=" + data + b"\n"
+    return bytes(out)
+
+
+class JournalRenderer:
+    """The last processor: sends the event to journald and drops it; when the journal cannot
+    take it (no socket, a datagram too large), the fallback renders it for stderr."""
+
+    def __init__(self, fallback: Any, address: str = JOURNAL_SOCKET) -> None:
+        self.fallback = fallback
+        self.address = address
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        # The event loop logs too: a journald that does not keep up costs a stderr line, not
+        # a stall.
+        self._sock.setblocking(False)
+
+    def __call__(self, logger: Any, method_name: str, event_dict: Any) -> Any:
+        try:
+            self._sock.sendto(journal_datagram(journal_fields(event_dict)), self.address)
+        except OSError:
+            return self.fallback(logger, method_name, event_dict)
+        raise structlog.DropEvent

@@ -134,6 +134,10 @@ def wheels(into: Path) -> Path:
         _pip("wheel", "--quiet", "-w", str(cache), *deps)
         (cache / ".complete").write_text("\n".join(deps) + "\n")
     into.mkdir(parents=True, exist_ok=True)
+    # setuptools builds in build/lib of the tree: a module deleted since the last build
+    # would otherwise still be in the wheel.
+    for scratch in (BUILD / "lib", *BUILD.glob("bdist.*")):
+        shutil.rmtree(scratch, ignore_errors=True)
     _pip("wheel", "--quiet", "--no-deps", "-w", str(into), str(ROOT))
     for wheel in cache.glob("*.whl"):
         shutil.copy2(wheel, into / wheel.name)
