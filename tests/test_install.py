@@ -142,3 +142,72 @@ def test_the_wheel_carries_the_units(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for source in {p.source for p in layout("/", fleet=True)}:
         assert f"gyrogate/systemd/{source}" in names, source
+
+
+DROPIN = "etc/systemd/system/gyrogate.service.d/50-devices.conf"
+
+
+def _dropin(tmp_path) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for line in (tmp_path / DROPIN).read_text().splitlines():
+        if line and not line.startswith(("#", "[")):
+            key, _, value = line.partition("=")
+            out.setdefault(key, []).append(value)
+    return out
+
+
+def test_the_dropin_admits_the_default_configurations_devices_only(tmp_path, capsys):
+    assert _install(tmp_path) == 0
+    assert f"installed /{DROPIN}" in capsys.readouterr().out
+    d = _dropin(tmp_path)
+    # The empty assignment first: the drop-in replaces the unit's list, it does not add.
+    assert d["DeviceAllow"] == ["", "/dev/spidev0.0 rw", "/dev/ttyAMA0 rw", "/dev/ttyUSB0 rw"]
+    assert "IPAddressAllow" not in d  # the modem carries the uplink: localhost is enough
+
+
+def test_the_dropin_follows_the_configuration_in_place(tmp_path, capsys):
+    config = tmp_path / "etc/gyrogate/gyrogate.toml"
+    config.parent.mkdir(parents=True)
+    config.write_text(
+        '[imu]\nspi_bus = 1\nspi_device = 2\n[gps]\nport = "/dev/ttyS0"\n'
+        '[daemon]\ndata_ready_chip = "/dev/gpiochip0"\ndata_ready_line = 17\n'
+        '[uplink.modem]\nport = "/dev/ttyACM0"\n'
+    )
+    assert _install(tmp_path) == 0
+    assert _dropin(tmp_path)["DeviceAllow"] == [
+        "",
+        "/dev/spidev1.2 rw",
+        "/dev/ttyS0 rw",
+        "/dev/ttyACM0 rw",
+        "/dev/gpiochip0 rw",
+    ]
+    # A direct uplink to the fleet's host: the modem port is not used, other hosts are.
+    config.write_text('[uplink]\ntransport = "direct"\n[uplink.mqtt]\nhost = "fleet.example.org"\n')
+    assert _install(tmp_path) == 0
+    d = _dropin(tmp_path)
+    assert d["DeviceAllow"] == ["", "/dev/spidev0.0 rw", "/dev/ttyAMA0 rw"]
+    assert d["IPAddressAllow"] == ["any"]
+    # ... but a broker on this machine needs no more than localhost.
+    config.write_text('[uplink]\ntransport = "direct"\n[uplink.mqtt]\nhost = "127.0.0.1"\n')
+    assert _install(tmp_path) == 0
+    assert "IPAddressAllow" not in _dropin(tmp_path)
+
+
+def test_a_configuration_that_does_not_load_writes_nothing(tmp_path, capsys):
+    config = tmp_path / "etc/gyrogate/gyrogate.toml"
+    config.parent.mkdir(parents=True)
+    config.write_text('[gps]\nbaud = "fast"\n')
+    assert _install(tmp_path) == 2
+    assert "gps.baud" in capsys.readouterr().err
+    assert not (tmp_path / "etc/systemd").exists()
+
+
+def test_the_output_names_the_credentials_the_unit_loads(tmp_path, capsys):
+    _install(tmp_path)
+    out = capsys.readouterr().out
+    unit = (tmp_path / "etc/systemd/system/gyrogate.service").read_text()
+    loaded = dict(re.findall(r"^LoadCredential=([^:\s]+):(\S+)$", unit, re.M))
+    for name in ("mqtt-password", "http-token", "modem-password"):
+        assert loaded[name] == f"gyrogate.{name}"  # searched for in /etc/credstore
+        assert f'"credential:{name}"' in out and f"/etc/credstore/gyrogate.{name}" in out
+    assert "install -d -m 0700 /etc/credstore" in out

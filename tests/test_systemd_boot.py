@@ -144,6 +144,18 @@ def wheels(into: Path) -> Path:
     return into
 
 
+def next_steps(out: str) -> list[str]:
+    """The commands install-service prints under "next:"."""
+    lines = out.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("next"))
+    steps = []
+    for line in lines[start + 1 :]:
+        if not line.startswith("  "):
+            break
+        steps.append(line.strip())
+    return steps
+
+
 def wait_for(what: str, probe: Callable[[], object], timeout: float, every: float = 0.5):
     """probe() until it returns something true; fail naming `what` and the last value."""
     deadline = time.monotonic() + timeout
@@ -224,8 +236,14 @@ class Container:
         self.run("install", "-D", "-m", mode, "/dev/stdin", path, input=text)
 
     def show(self, *props: str) -> dict[str, str]:
+        """Unit properties; one listed on several lines (DeviceAllow=) as those lines."""
         out = self.run("systemctl", "show", UNIT, *(f"-p{p}" for p in props)).stdout
-        return dict(line.split("=", 1) for line in out.splitlines() if "=" in line)
+        found: dict[str, list[str]] = {}
+        for line in out.splitlines():
+            key, sep, value = line.partition("=")
+            if sep:
+                found.setdefault(key, []).append(value)
+        return {key: "\n".join(values) for key, values in found.items()}
 
     def stop(self) -> None:
         """Power the container off (nspawn turns SIGTERM into an orderly shutdown), then
@@ -308,8 +326,7 @@ def box(tmp_path_factory) -> Iterator[Container]:
             f"printf %s '{PASSWORD}' > /etc/credstore/gyrogate.mqtt-password"
         )
         out = container.run(f"{VENV}/bin/gyrogate", "install-service").stdout
-        steps = [line.strip() for line in out.splitlines() if line.startswith("  ")]
-        for step in steps:
+        for step in next_steps(out):
             if step.startswith(("udevadm", "gyrogate check", "systemctl enable")):
                 continue  # no udev in a container; the sim drop-in comes first
             container.sh(step)
@@ -349,6 +366,11 @@ def test_ready_within_the_start_timeout_with_a_status_line(box):
 
     text = wait_for("a STATUS= line with the sample rate", status_text, 60)
     assert "backlog" in text
+    # install-service's drop-in: this configuration's devices only, and no host but this.
+    sandbox = box.show("DeviceAllow", "IPAddressAllow", "IPAddressDeny")
+    assert "/dev/ttyAMA0" in sandbox["DeviceAllow"], sandbox
+    assert "ttyUSB" not in sandbox["DeviceAllow"], sandbox
+    assert "127.0.0.0/8" in sandbox["IPAddressAllow"], sandbox
     # The service runs as its own user, with no capability left.
     status = box.run("cat", f"/proc/{state['MainPID']}/status").stdout
     uid = box.run("id", "-u", "gyrogate").stdout.strip()

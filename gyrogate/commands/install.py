@@ -6,21 +6,39 @@ venv under /opt carries them. ExecStart= of the units is pointed at the gyrogate
 the running installation. An existing /etc/gyrogate/gyrogate.toml is never overwritten, and
 neither the configuration nor the recordings are removed by --uninstall. No systemctl is run:
 the commands that activate the files are printed, for the installer (or a package script).
+
+The shipped unit admits the default configuration's devices and IP on localhost only; a
+drop-in (gyrogate.service.d/50-devices.conf) written from the configuration in place admits
+the devices it names instead, and any address when the uplink or the gpsd output needs other
+hosts. Run install-service again after changing a device or the uplink.
 """
 
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import os
 import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
 
 from gyrogate.errors import UsageError
 
 GATEWAY_UNIT = "gyrogate.service"
 FLEET_UNIT = "gyrogate-fleet.service"
+CONFIG = Path("/etc/gyrogate/gyrogate.toml")
+# Machine-local (it follows this machine's configuration), so in /etc whatever the prefix.
+DEVICES_DROPIN = Path("/etc/systemd/system") / f"{GATEWAY_UNIT}.d" / "50-devices.conf"
+# The gateway's secret settings and the credential each is read from by default: the unit
+# loads credential NAME from /etc/credstore/gyrogate.NAME.
+CREDENTIALS = {
+    "uplink.mqtt.password": "mqtt-password",
+    "uplink.http.token": "http-token",
+    "uplink.modem.password": "modem-password",
+}
 
 
 @dataclass(frozen=True)
@@ -85,6 +103,79 @@ def render_unit(text: str, executable: Path) -> str:
     return out
 
 
+def _is_loopback(host: str | None) -> bool:
+    if not host or host == "localhost":
+        return host == "localhost"
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def remote_hosts(settings: Any) -> list[str]:
+    """The hosts other than this one that the service sends to: the fleet over a direct
+    uplink, a gpsd output on a wider address, the heading datagrams' target. Through the
+    modem the uplink's IP never leaves the process (the bridge is on localhost)."""
+    hosts: list[str] = []
+    up = settings.uplink
+    if up.enabled and up.transport == "direct":
+        if up.protocol == "mqtt":
+            hosts.append(up.mqtt.host)
+        for url in (up.http.url, up.http.traccar_url):
+            if url:
+                hosts.append(urlsplit(url).hostname or url)
+    if settings.gpsd.enabled:
+        hosts.append(settings.gpsd.host)
+        if settings.gpsd.hdt_udp:
+            hosts.append(settings.gpsd.hdt_udp.rpartition(":")[0])
+    return [h for h in hosts if not _is_loopback(h)]
+
+
+def device_paths(settings: Any) -> list[str]:
+    """The device nodes the configuration names, in the order the service opens them."""
+    paths = [f"/dev/spidev{settings.imu.spi_bus}.{settings.imu.spi_device}", settings.gps.port]
+    if settings.uplink.enabled and settings.uplink.transport == "modem":
+        paths.append(settings.uplink.modem.port)
+    if settings.daemon.data_ready_chip:
+        paths.append(settings.daemon.data_ready_chip)
+    return list(dict.fromkeys(paths))
+
+
+def devices_dropin(settings: Any, source: Path) -> str:
+    """The drop-in that narrows the unit to this configuration's devices and network."""
+    lines = [
+        f"# Written by `gyrogate install-service` from {source}: the devices and the network",
+        "# that configuration uses. Run install-service again after changing them.",
+        "[Service]",
+        "DeviceAllow=",
+        *(f"DeviceAllow={path} rw" for path in device_paths(settings)),
+    ]
+    remote = remote_hosts(settings)
+    if remote:
+        lines += [f"# Other hosts: {', '.join(sorted(set(remote)))}.", "IPAddressAllow=any"]
+    return "\n".join(lines) + "\n"
+
+
+def _configuration(root: Path) -> tuple[Any, Path]:
+    """The settings install-service derives the drop-in from: the configuration in place,
+    else the example it is about to install (the defaults)."""
+    from gyrogate.config import GatewaySettings
+    from gyrogate.settings import load_settings_file
+
+    path = _under(root, CONFIG)
+    if not path.exists():
+        return GatewaySettings(), CONFIG
+    return load_settings_file(GatewaySettings, path), CONFIG
+
+
+def _write(dest: Path, text: str, mode: int) -> None:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".tmp")
+    tmp.write_text(text)
+    tmp.chmod(mode)
+    os.replace(tmp, dest)
+
+
 def _read_shipped(name: str) -> str:
     from gyrogate.systemd import data_file
 
@@ -112,7 +203,9 @@ def _fix_group(path: Path) -> None:
 def install(
     root: Path, prefix: str, executable: Path, *, fleet: bool = False
 ) -> list[tuple[str, Path]]:
-    """Write the files under `root`; returns (what was done, target path) per file."""
+    """Write the files under `root`; returns (what was done, target path) per file. A
+    configuration in place that does not load is an error before anything is written."""
+    settings, source = _configuration(root)
     done = []
     for p in layout(prefix, fleet):
         dest = _under(root, p.target)
@@ -122,17 +215,15 @@ def install(
         text = _read_shipped(p.source)
         if p.source.endswith(".service"):
             text = render_unit(text, executable)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(dest.name + ".tmp")
-        tmp.write_text(text)
-        tmp.chmod(p.mode)
-        os.replace(tmp, dest)
+        _write(dest, text, p.mode)
         if p.target.parent == Path("/etc/gyrogate"):
             dest.parent.chmod(0o750)
             if root == Path("/"):
                 _fix_group(dest.parent)
                 _fix_group(dest)
         done.append(("created" if p.keep_existing else "installed", p.target))
+    _write(_under(root, DEVICES_DROPIN), devices_dropin(settings, source), 0o644)
+    done.append(("installed", DEVICES_DROPIN))
     return done
 
 
@@ -148,6 +239,12 @@ def uninstall(root: Path, prefix: str) -> list[tuple[str, Path]]:
         if dest.exists():
             dest.unlink()
             done.append(("removed", p.target))
+    dropin = _under(root, DEVICES_DROPIN)
+    if dropin.exists():
+        dropin.unlink()
+        done.append(("removed", DEVICES_DROPIN))
+        if not any(dropin.parent.iterdir()):
+            dropin.parent.rmdir()
     return done
 
 
@@ -163,6 +260,7 @@ def next_steps(fleet: bool, uninstalling: bool) -> list[str]:
         "systemd-sysusers",
         "systemd-tmpfiles --create",
         "udevadm control --reload && udevadm trigger",
+        "install -d -m 0700 /etc/credstore",
         "systemctl daemon-reload",
         "gyrogate check --config /etc/gyrogate/gyrogate.toml",
         "systemctl enable --now gyrogate",
@@ -170,6 +268,16 @@ def next_steps(fleet: bool, uninstalling: bool) -> list[str]:
     if fleet:
         steps.append("systemctl enable --now gyrogate-fleet")
     return steps
+
+
+def secrets_help() -> list[str]:
+    """How each secret setting reaches the service: a systemd credential by default."""
+    out = [
+        "secrets (systemd credentials: root-only files that the service reads but cannot rewrite):"
+    ]
+    for key, name in CREDENTIALS.items():
+        out.append(f'  {key} = "credential:{name}"  <- /etc/credstore/gyrogate.{name} (0600 root)')
+    return out
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -223,4 +331,7 @@ def _run(args: argparse.Namespace) -> int:
     print(f"next{where}:")
     for step in next_steps(fleet, args.uninstall):
         print(f"  {step}")
+    if not args.uninstall:
+        for line in secrets_help():
+            print(line)
     return 0
