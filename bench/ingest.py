@@ -221,6 +221,8 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
             _pg_schema(db_url, "create", schema)
         try:
             db = FleetDB.open(db_url, pg_schema=schema)
+            # The workers take records of registered vehicles only.
+            db.register_vehicles(_vehicle_names(config, run_id))
             procs = _start_workers(workers, address, db_url, schema, tmp, run_id)
             try:
                 result = _publish_and_measure(config, workers, address, db, tmp, run_id)
@@ -245,10 +247,14 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
     return result
 
 
+def _vehicle_names(config: IngestBenchConfig, run_id: str) -> list[str]:
+    return [f"b{run_id}-{i:05d}" for i in range(config.vehicles)]
+
+
 def _publish_and_measure(
     config: IngestBenchConfig, workers: int, address: str, db, tmp: Path, run_id: str
 ) -> dict:
-    names = [f"b{run_id}-{i:05d}" for i in range(config.vehicles)]
+    names = _vehicle_names(config, run_id)
     ctx = mp.get_context("spawn")
     start_at = time.time() + 2.0 + 0.3 * config.publishers  # after the publishers started
     outs, procs = [], []

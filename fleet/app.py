@@ -7,7 +7,9 @@ of MQTT workers) can run behind a load balancer on one database.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import math
 import time
 from datetime import UTC, datetime
 
@@ -28,20 +30,28 @@ from gyrogate.log import get_logger
 log = get_logger("gyrogate.fleet.app")
 HEARTBEAT_S = 15.0
 LOOKBACK_S = 5.0
+T_PARAM_MAX_S = 253402300799.0  # 9999-12-31T23:59:59Z, the last second a datetime holds
 
 
 def _time_param(text: str | None, name: str) -> float | None:
-    """ISO-8601 UTC or Unix seconds."""
+    """ISO-8601 UTC or Unix seconds in [0, T_PARAM_MAX_S]; anything else is a 422."""
     if text is None or text == "":
         return None
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
-        pass
-    try:
-        return parse_time(text)
-    except Exception:
-        raise HTTPException(422, f"{name}: ISO-8601 UTC or Unix seconds, got {text!r}") from None
+        try:
+            value = parse_time(text)
+        except ValueError:
+            raise HTTPException(
+                422, f"{name}: ISO-8601 UTC or Unix seconds, got {text[:40]!r}"
+            ) from None
+    # float() also takes nan, inf and 1e20, which no timestamp column can hold.
+    if not math.isfinite(value) or not 0.0 <= value <= T_PARAM_MAX_S:
+        raise HTTPException(
+            422, f"{name}: Unix seconds in [0, {T_PARAM_MAX_S:.0f}], got {text[:40]!r}"
+        )
+    return value
 
 
 def _sse(event: str, data) -> bytes:
@@ -52,7 +62,26 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     settings = settings or FleetSettings()
     limits = Limits(settings.max_payload_bytes, settings.max_records, settings.max_future_s)
     counter = RejectCounter(settings.reject_log_interval_s)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        # HTTP rejects go to the rejects table like the MQTT workers' (one write per interval).
+        async def flush_loop() -> None:
+            while True:
+                await asyncio.sleep(settings.reject_flush_s)
+                await run_in_threadpool(counter.flush_to, db)
+
+        task = asyncio.create_task(flush_loop())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            await run_in_threadpool(counter.flush_to, db)
+
     app = FastAPI(
+        lifespan=lifespan,
         title="gyrogate fleet server",
         version=__version__,
         description="Ingest of heading records from gyrogate gateways, query API and live view.",

@@ -6,7 +6,8 @@ Tables:
   number of workers may write at once.
 - latest: one row per vehicle, replaced only by a record with a later `t` (ties: higher seq),
   so an old record arriving late (shared subscriptions do not keep order) never wins.
-- vehicles: HTTP ingest tokens, stored as salted scrypt hashes.
+- vehicles: the registered vehicles (ingest refuses any other) and their HTTP ingest tokens,
+  stored as salted scrypt hashes (empty for a vehicle registered without a token).
 - status: each gateway's retained online/offline status (its last will says offline).
 - rejects: counts of rejected records by (reason, vehicle).
 
@@ -22,7 +23,7 @@ import secrets
 import threading
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
@@ -43,10 +44,12 @@ from sqlalchemy import (
     or_,
     select,
 )
+from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
 from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, row_to_wire
 from gyrogate.storage.engine import make_engine, writer
+from gyrogate.vehicle_id import vehicle_id_problem
 
 metadata = MetaData()
 TS = DateTime(timezone=True)
@@ -143,6 +146,8 @@ def _columns(rows: list[dict[str, Any]]) -> tuple[list, ...]:
 
 SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
 TOKEN_CACHE_S = 300.0
+TOKEN_REFUSED_S = 60.0
+TOKEN_REFUSED_MAX = 100_000  # bounded memory under a flood of distinct bad tokens
 
 
 @dataclass(frozen=True)
@@ -151,12 +156,48 @@ class InsertResult:
     duplicates: int
 
 
+@dataclass
+class StoreResult:
+    """What `FleetDB.store` committed, and what the database refused for good."""
+
+    inserted: int = 0
+    duplicates: int = 0
+    unstorable_rows: list[tuple[dict[str, Any], str]] = field(default_factory=list)
+    unstorable_statuses: list[tuple[tuple[str, bool, float], str]] = field(default_factory=list)
+
+
+class VehicleExists(ValueError):
+    """add_vehicle of a registered id without rotate=True."""
+
+
+def is_permanent_error(exc: BaseException) -> bool:
+    """True when retrying the same write cannot succeed: the data itself is refused.
+
+    Data and integrity errors (a value too long for its column, out of a type's range, a
+    check constraint) and a driver's refusal to adapt a value. Everything else (connection
+    lost, server restarting, lock timeout, disk full) may pass and is worth a retry.
+    """
+    if isinstance(exc, sa_exc.DataError | sa_exc.IntegrityError):
+        return True
+    if isinstance(exc, sa_exc.StatementError) and not isinstance(exc, sa_exc.DBAPIError):
+        exc = exc.orig if exc.orig is not None else exc
+    return isinstance(exc, ValueError | TypeError | OverflowError)
+
+
 def _utc(ts: float) -> datetime:
     return datetime.fromtimestamp(ts, tz=UTC)
 
 
 def _aware(t: datetime) -> datetime:
     return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
+
+
+def _parse_token(token: str) -> tuple[str, tuple[str, str]] | None:
+    """(vehicle, cache key) of a well-formed `<vehicle>.<secret>` token, else None."""
+    vehicle, sep, secret = token.rpartition(".")
+    if not sep or not VEHICLE_RE.fullmatch(vehicle) or not 0 < len(secret) <= 128:
+        return None
+    return vehicle, (vehicle, hashlib.sha256(secret.encode()).hexdigest())
 
 
 def hash_token(secret: str, salt: str) -> str:
@@ -172,6 +213,7 @@ class FleetDB:
         self.dialect = engine.dialect.name
         self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
         self._token_cache: dict[tuple[str, str], float] = {}
+        self._token_refused: dict[tuple[str, str], float] = {}
         self._token_lock = threading.Lock()
 
     @classmethod
@@ -239,6 +281,40 @@ class FleetDB:
             where=newer,
         )
 
+    def store(
+        self, rows: Sequence[dict[str, Any]], statuses: Sequence[tuple[str, bool, float]] = ()
+    ) -> StoreResult:
+        """insert_rows and upsert_statuses, isolating what the database refuses for good.
+
+        A write refused for a permanent reason (is_permanent_error) is split in halves until
+        the refused rows or statuses stand alone; those come back in `unstorable_*` with the
+        error, everything else is committed. A transient error propagates (nothing of the
+        failing part is committed; resend or retry it).
+        """
+        out = StoreResult()
+        self._store_part(list(rows), self.insert_rows, out.unstorable_rows, out)
+        self._store_part(list(statuses), self.upsert_statuses, out.unstorable_statuses, out)
+        return out
+
+    def _store_part(self, items: list, write, refused: list, out: StoreResult) -> None:
+        if not items:
+            return
+        try:
+            result = write(items)
+        except Exception as exc:  # classified below; anything not permanent is re-raised
+            if not is_permanent_error(exc):
+                raise
+            if len(items) == 1:
+                refused.append((items[0], _short(exc)))
+                return
+            half = len(items) // 2
+            self._store_part(items[:half], write, refused, out)
+            self._store_part(items[half:], write, refused, out)
+            return
+        if isinstance(result, InsertResult):
+            out.inserted += result.inserted
+            out.duplicates += result.duplicates
+
     def add_reject_counts(self, counts: dict[tuple[str, str], int]) -> None:
         if not counts:
             return
@@ -299,14 +375,20 @@ class FleetDB:
 
     # --- vehicles and tokens -------------------------------------------------------------
 
-    def add_vehicle(self, vehicle: str) -> str:
-        """Register a vehicle (or replace its token); returns the new token, shown only once.
+    def add_vehicle(self, vehicle: str, *, rotate: bool = False) -> str:
+        """Register a vehicle and return its new token, shown only once.
 
-        The token is `<vehicle>.<secret>`: the vehicle part finds the row whose salted hash
-        the secret must match.
+        A registered vehicle keeps its token (VehicleExists) unless `rotate`: then the token
+        is replaced and the old one stops working at once. The token is `<vehicle>.<secret>`:
+        the vehicle part finds the row whose salted hash the secret must match.
         """
-        if not VEHICLE_RE.fullmatch(vehicle):
-            raise ValueError(f"vehicle id {vehicle!r}: letters, digits, . _ - (1-64)")
+        problem = vehicle_id_problem(vehicle)
+        if problem is not None:
+            raise ValueError(problem)
+        with self.engine.connect() as conn:
+            exists = conn.execute(select(vehicles.c.id).where(vehicles.c.id == vehicle)).first()
+        if exists is not None and not rotate:
+            raise VehicleExists(f"vehicle {vehicle} is registered already (rotate its token?)")
         secret = secrets.token_urlsafe(32)
         salt = secrets.token_hex(16)
         row = {
@@ -323,29 +405,75 @@ class FleetDB:
             conn.execute(stmt)
         with self._token_lock:
             self._token_cache = {k: v for k, v in self._token_cache.items() if k[0] != vehicle}
+            self._token_refused = {k: v for k, v in self._token_refused.items() if k[0] != vehicle}
         return f"{vehicle}.{secret}"
+
+    def register_vehicles(self, ids: Iterable[str]) -> None:
+        """Register vehicles without an HTTP token (MQTT only); registered ones are kept."""
+        values = []
+        now = _utc(time.time())
+        for vid in sorted(set(ids)):
+            problem = vehicle_id_problem(vid)
+            if problem is not None:
+                raise ValueError(problem)
+            values.append({"id": vid, "token_salt": "", "token_hash": "", "created_at": now})
+        if not values:
+            return
+        stmt = self._insert(vehicles).on_conflict_do_nothing(index_elements=["id"])
+        with self._writer.begin() as conn:
+            conn.execute(stmt, values)
+
+    def registered(self, ids: Iterable[str]) -> set[str]:
+        """Those of `ids` that are registered vehicles."""
+        wanted = sorted(set(ids))
+        if not wanted:
+            return set()
+        with self.engine.connect() as conn:
+            q = select(vehicles.c.id).where(vehicles.c.id.in_(wanted))
+            return {r.id for r in conn.execute(q)}
+
+    def cached_token(self, token: str) -> str | bool | None:
+        """What is known of a token without hashing: its vehicle when verified recently,
+        False when malformed or refused recently, None when only verify_token can tell."""
+        parsed = _parse_token(token)
+        if parsed is None:
+            return False
+        vehicle, key = parsed
+        now = time.monotonic()
+        with self._token_lock:
+            if self._token_cache.get(key, 0.0) > now:
+                return vehicle
+            if self._token_refused.get(key, 0.0) > now:
+                return False
+        return None
 
     def verify_token(self, token: str) -> str | None:
         """The vehicle a bearer token belongs to, or None.
 
         scrypt costs ~50 ms by design; a verified token is remembered (as its SHA-256) for
-        TOKEN_CACHE_S so a gateway posting every second does not pay it each time.
+        TOKEN_CACHE_S so a gateway posting every second does not pay it each time, and a
+        refused one for TOKEN_REFUSED_S so one sent again and again costs nothing either. An
+        unknown vehicle is refused without hashing.
         """
-        vehicle, sep, secret = token.rpartition(".")
-        if not sep or not VEHICLE_RE.fullmatch(vehicle) or not 0 < len(secret) <= 128:
-            return None
-        key = (vehicle, hashlib.sha256(secret.encode()).hexdigest())
-        now = time.monotonic()
-        with self._token_lock:
-            if self._token_cache.get(key, 0.0) > now:
-                return vehicle
+        known = self.cached_token(token)
+        if known is not None:
+            return known or None
+        vehicle, key = _parse_token(token)  # type: ignore[misc]
+        secret = token.rpartition(".")[2]
         with self.engine.connect() as conn:
             row = conn.execute(
                 select(vehicles.c.token_salt, vehicles.c.token_hash).where(vehicles.c.id == vehicle)
             ).first()
-        if row is None or not hmac.compare_digest(
-            hash_token(secret, row.token_salt), row.token_hash
-        ):
+        now = time.monotonic()
+        if row is None or not row.token_hash:  # unknown, or registered without a token
+            return None
+        if not hmac.compare_digest(hash_token(secret, row.token_salt), row.token_hash):
+            with self._token_lock:
+                if len(self._token_refused) >= TOKEN_REFUSED_MAX:
+                    self._token_refused = {k: t for k, t in self._token_refused.items() if t > now}
+                    if len(self._token_refused) >= TOKEN_REFUSED_MAX:
+                        self._token_refused.clear()
+                self._token_refused[key] = now + TOKEN_REFUSED_S
             return None
         with self._token_lock:
             self._token_cache[key] = now + TOKEN_CACHE_S
@@ -414,6 +542,12 @@ class FleetDB:
     def count(self) -> int:
         with self.engine.connect() as conn:
             return int(conn.execute(select(func.count()).select_from(headings)).scalar_one())
+
+
+def _short(exc: BaseException) -> str:
+    """An error in one line, without the statement and parameters SQLAlchemy appends."""
+    orig = getattr(exc, "orig", None) or exc
+    return f"{type(orig).__name__}: {str(orig).splitlines()[0] if str(orig) else ''}"[:200]
 
 
 def _iso(t: datetime) -> str:

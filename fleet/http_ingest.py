@@ -97,17 +97,28 @@ def make_router(db: FleetDB, limits: Limits, counter: RejectCounter) -> APIRoute
             status = WHOLE_PAYLOAD_STATUS.get(whole[0].reason, 400)
             return JSONResponse({"rejected": _rejects_json(whole)}, status_code=status)
         try:
-            stored = await run_in_threadpool(db.insert_rows, result.rows)
-        except Exception as exc:
-            log.error("database write failed", error=repr(exc), vehicle=vehicle)
+            stored = await run_in_threadpool(db.store, result.rows)
+        except Exception as exc:  # store() raises only what a resend may cure
+            log.error("database write failed", error=repr(exc)[:300], vehicle=vehicle)
             return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        if stored.unstorable_rows:
+            # Refused by the database for good: answered like invalid records, so the
+            # gateway drops them instead of resending them forever.
+            index_of = {id(row): i for i, row in zip(result.row_indexes, result.rows, strict=True)}
+            refused = [
+                Reject("unstorable", why, index_of.get(id(row)))
+                for row, why in stored.unstorable_rows
+            ]
+            counter.add(refused, vehicle, "http")
+            result.rejects = sorted([*result.rejects, *refused], key=lambda r: r.index or 0)
+        accepted = len(result.rows) - len(stored.unstorable_rows)
         body_out = {
-            "accepted": len(result.rows),
+            "accepted": accepted,
             "inserted": stored.inserted,
             "duplicates": stored.duplicates,
             "rejected": _rejects_json(result.rejects),
         }
-        status = 422 if result.rejects and not result.rows else 200
+        status = 422 if result.rejects and not accepted else 200
         return JSONResponse(body_out, status_code=status)
 
     return router

@@ -35,7 +35,7 @@ from gyrogate.fleet.settings import FleetSettings
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.mqtt")
-REJECT_FLUSH_S = 5.0
+RETRY_MIN_S = 0.2
 RETRY_MAX_S = 10.0
 
 
@@ -59,6 +59,38 @@ class _Message:
     rows: list
     rejects: list[Reject]
     statuses: list = field(default_factory=list)  # (vehicle, online, t_unix_s)
+
+
+class VehicleRegistry:
+    """Which vehicle ids are registered, cached for the writer thread.
+
+    A registered id is remembered for good; an unknown one is looked up again at most every
+    `recheck_s`, so a flood of messages for made-up ids costs one query per id and interval.
+    """
+
+    def __init__(self, db: FleetDB, recheck_s: float = 2.0, max_unknown: int = 100_000):
+        self.db = db
+        self.recheck_s = recheck_s
+        self.max_unknown = max_unknown
+        self._known: set[str] = set()
+        self._unknown_until: dict[str, float] = {}
+
+    def unknown(self, ids: set[str]) -> set[str]:
+        now = time.monotonic()
+        ask = {v for v in ids - self._known if self._unknown_until.get(v, 0.0) <= now}
+        if ask:
+            found = self.db.registered(ask)
+            self._known |= found
+            if len(self._unknown_until) + len(ask) > self.max_unknown:
+                self._unknown_until.clear()
+            for v in ask - found:
+                self._unknown_until[v] = now + self.recheck_s
+        return ids - self._known
+
+    def learn(self, ids: set[str]) -> None:
+        self._known |= ids
+        for v in ids:
+            self._unknown_until.pop(v, None)
 
 
 @dataclass
@@ -100,6 +132,7 @@ class MqttIngestWorker:
         self._stop = threading.Event()
         self._generation = 0
         self._prefix = settings.topic_prefix.rstrip("/") + "/"
+        self._vehicles = VehicleRegistry(db)
         self._writer = threading.Thread(target=self._write_loop, name="fleet-writer", daemon=True)
         self.client = self._make_client()
 
@@ -154,6 +187,7 @@ class MqttIngestWorker:
     def _on_subscribe(self, _client, _userdata, _mid, reason_codes, _properties) -> None:
         if all(not rc.is_failure for rc in reason_codes):
             self.subscribed.set()
+            log.info("subscribed", client_id=self.client_id)
         else:
             log.error("subscription refused", reasons=[str(rc) for rc in reason_codes])
 
@@ -211,40 +245,69 @@ class MqttIngestWorker:
         return batch
 
     def _commit(self, batch: list[_Message]) -> None:
-        rows = [r for m in batch for r in m.rows]
-        statuses = [st for m in batch for st in m.statuses]
-        delay = 0.2
+        """Store a batch, retrying only transient database errors; then ack every message.
+
+        What the database refuses for good (FleetDB.store isolates it down to the single row
+        or status) is counted as `unstorable` and acked with the rest: retrying it could only
+        hold back every message behind it, here and in the session after a restart.
+        """
+        delay_s = RETRY_MIN_S
         while True:
             try:
-                result = self.db.insert_rows(rows)
-                self.db.upsert_statuses(statuses)
+                self._screen_vehicles(batch)
+                rows = [r for m in batch for r in m.rows]
+                statuses = [st for m in batch for st in m.statuses]
+                result = self.db.store(rows, statuses)
                 break
-            except Exception as exc:
+            except Exception as exc:  # store() raises only what a retry may cure
                 # Not acknowledged, so nothing is lost: retry until the database is back.
                 self.stats.db_errors += 1
-                log.error("database write failed; retrying", error=repr(exc), records=len(rows))
-                if self._stop.wait(delay):
+                log.error(
+                    "database write failed; retrying",
+                    error=repr(exc)[:300],
+                    records=sum(len(m.rows) for m in batch),
+                    retry_in_s=delay_s,
+                )
+                if self._stop.wait(delay_s):
                     return  # stopping: unacknowledged, so the broker delivers them again
-                delay = min(delay * 2, RETRY_MAX_S)
+                delay_s = min(delay_s * 2, RETRY_MAX_S)
         self.stats.batches += 1
         self.stats.messages += len(batch)
         self.stats.records += result.inserted
         self.stats.duplicates += result.duplicates
+        for row, why in result.unstorable_rows:
+            self._count([Reject("unstorable", why)], row["vehicle"])
+        for st, why in result.unstorable_statuses:
+            self._count([Reject("unstorable", "status: " + why)], st[0])
         generation = self._generation
         for m in batch:
             if m.rejects:
-                self.stats.rejected += len(m.rejects)
-                self.rejects.add(m.rejects, m.vehicle, "mqtt")
+                self._count(m.rejects, m.vehicle)
             if m.qos > 0 and m.generation == generation:
                 self.client.ack(m.mid, m.qos)
 
+    def _count(self, rejects: list[Reject], vehicle: str) -> None:
+        self.stats.rejected += len(rejects)
+        self.rejects.add(rejects, vehicle, "mqtt")
+
+    def _screen_vehicles(self, batch: list[_Message]) -> None:
+        """Turn the rows and statuses of unregistered vehicles into unknown_vehicle rejects
+        (or register them, with auto_register). Raises on a database error (retried)."""
+        wanted = {m.vehicle for m in batch if m.rows or m.statuses}
+        unknown = self._vehicles.unknown(wanted)
+        if unknown and self.settings.auto_register:
+            self.db.register_vehicles(unknown)
+            log.info("vehicles registered on first message", vehicles=sorted(unknown)[:20])
+            self._vehicles.learn(unknown)
+            unknown = set()
+        for m in batch:
+            if m.vehicle in unknown and (m.rows or m.statuses):
+                what = f"{len(m.rows)} records" if m.rows else "a status"
+                m.rejects.append(Reject("unknown_vehicle", f"{what} of unregistered {m.vehicle}"))
+                m.rows, m.statuses = [], []
+
     def _flush_rejects(self) -> None:
-        counts = self.rejects.drain()
-        try:
-            self.db.add_reject_counts(counts)
-        except Exception as exc:
-            self.rejects.restore(counts)
-            log.error("could not store reject counts", error=repr(exc))
+        self.rejects.flush_to(self.db)
 
     def _write_loop(self) -> None:
         try:
@@ -266,7 +329,7 @@ class MqttIngestWorker:
             # arrives later stays unacknowledged and comes back to the session.
             if stopping:
                 break
-            if time.monotonic() - last_flush >= REJECT_FLUSH_S:
+            if time.monotonic() - last_flush >= self.settings.reject_flush_s:
                 self._flush_rejects()
                 last_flush = time.monotonic()
         self._flush_rejects()

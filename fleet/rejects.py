@@ -2,7 +2,11 @@
 
 A misbehaving gateway may send thousands of bad records a second: each (reason, vehicle)
 pair is logged at most once per `log_interval_s`, with how many were suppressed since.
-Counts accumulate in memory and are drained into the database's rejects table by the worker.
+Counts accumulate in memory and are drained into the database's rejects table by the MQTT
+worker and the HTTP server alike (`flush_to`).
+
+Rejects of an invalid or unregistered vehicle id are counted under the vehicle "?" (the id
+is in the logged detail): made-up ids must not grow the table or this counter without bound.
 """
 
 from __future__ import annotations
@@ -12,8 +16,11 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 
+from sqlalchemy.exc import SQLAlchemyError
+
 from gyrogate.fleet.schema import Reject
 from gyrogate.log import get_logger
+from gyrogate.vehicle_id import is_vehicle_id
 
 log = get_logger("gyrogate.fleet.rejects")
 
@@ -36,12 +43,12 @@ class RejectCounter:
 
     def add(self, rejects: Iterable[Reject], vehicle: str, source: str) -> None:
         """Count and (rate-limited) log; `vehicle` is who sent it (topic or token), may be '?'."""
-        vehicle = vehicle[:64]
         now = self._clock()
         to_log = []
         with self._lock:
             for r in rejects:
-                key = (r.reason, vehicle)
+                who = vehicle if is_vehicle_id(vehicle) and r.reason != "unknown_vehicle" else "?"
+                key = (r.reason, who)
                 self.totals[r.reason] += 1
                 self._pending[key] += 1
                 last = self._last_log.get(key)
@@ -56,7 +63,7 @@ class RejectCounter:
                 "record rejected",
                 reason=r.reason,
                 detail=r.detail,
-                vehicle=vehicle,
+                vehicle=vehicle[:80],
                 index=r.index,
                 source=source,
                 suppressed_since_last=suppressed,
@@ -73,3 +80,15 @@ class RejectCounter:
         """Put drained counts back after a failed database write."""
         with self._lock:
             self._pending.update(counts)
+
+    def flush_to(self, db) -> None:
+        """Add the counts since the last flush to `db`'s rejects table (FleetDB); on a
+        database error they are kept for the next flush."""
+        counts = self.drain()
+        if not counts:
+            return
+        try:
+            db.add_reject_counts(counts)
+        except (SQLAlchemyError, OSError) as exc:
+            self.restore(counts)
+            log.error("could not store reject counts", error=repr(exc)[:300])

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
-from gyrogate.vehicle_id import VEHICLE_ID_RE
+from gyrogate.vehicle_id import VEHICLE_ID_RE, vehicle_id_problem
 
 RECORD_VERSION = 1
 # Field -> (min, max, max_inclusive). None on the wire means "no value" (no fix, no estimate).
@@ -67,6 +67,8 @@ REASONS = (
     "bad_vehicle",
     "vehicle_mismatch",
     "bad_time",
+    "unknown_vehicle",
+    "unstorable",
 )
 
 
@@ -99,9 +101,10 @@ class BatchResult:
 
     rows: list[dict[str, Any]] = field(default_factory=list)
     rejects: list[Reject] = field(default_factory=list)
+    row_indexes: list[int] = field(default_factory=list)  # position in the batch of each row
 
 
-class _Invalid(Exception):
+class _Invalid(ValueError):
     def __init__(self, reason: str, detail: str):
         self.reason = reason
         self.detail = detail
@@ -117,7 +120,10 @@ def _number(obj: dict, key: str) -> float | None:
         return None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _Invalid("wrong_type", f"{key} must be a number or null, got {type(value).__name__}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer literal beyond any double, e.g. 10**400
+        raise _Invalid("out_of_range", f"{key} is an integer beyond any float") from None
     lo, hi, hi_inclusive = NUMBER_RANGES[key]
     if not (lo <= value <= hi) or (not hi_inclusive and value == hi):
         bracket = "]" if hi_inclusive else ")"
@@ -157,8 +163,9 @@ def validate_record(
     vehicle = obj["vehicle"]
     if not isinstance(vehicle, str):
         raise _Invalid("wrong_type", "vehicle must be a string")
-    if not VEHICLE_RE.fullmatch(vehicle):
-        raise _Invalid("bad_vehicle", f"vehicle {vehicle[:80]!r} is not a valid id")
+    problem = vehicle_id_problem(vehicle)
+    if problem is not None:
+        raise _Invalid("bad_vehicle", problem)
     if expected_vehicle is not None and vehicle != expected_vehicle:
         raise _Invalid("vehicle_mismatch", f"record of {vehicle!r} under {expected_vehicle!r}")
     seq = obj["seq"]
@@ -206,6 +213,10 @@ def validate_batch(
     """
     result = BatchResult()
     try:
+        if expected_vehicle is not None and vehicle_id_problem(expected_vehicle) is not None:
+            # The topic (or token) itself names no valid vehicle: nothing under it can be stored.
+            result.rejects.append(Reject("bad_vehicle", vehicle_id_problem(expected_vehicle)))
+            return result
         if len(payload) > limits.max_payload_bytes:
             result.rejects.append(
                 Reject("oversize", f"{len(payload)} bytes > {limits.max_payload_bytes}")
@@ -234,8 +245,13 @@ def validate_batch(
         for i, obj in enumerate(doc):
             try:
                 result.rows.append(validate_record(obj, expected_vehicle, limits, now_s))
+                result.row_indexes.append(i)
             except _Invalid as exc:
                 result.rejects.append(Reject(exc.reason, exc.detail, i))
+            except Exception as exc:  # a bug must cost this record only, not its batch
+                result.rejects.append(
+                    Reject("wrong_type", f"unexpected {type(exc).__name__}: {exc}"[:200], i)
+                )
     except Exception as exc:  # a bug here must not take a worker down: count it as bad input
         result.rejects.append(Reject("bad_envelope", f"unexpected {type(exc).__name__}: {exc}"))
     return result
@@ -253,11 +269,19 @@ def validate_status(
             doc = json.loads(payload, parse_constant=_reject_constant)
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             return Reject("bad_json", str(exc)[:200])
+        problem = vehicle_id_problem(expected_vehicle)
+        if problem is not None:
+            return Reject("bad_vehicle", problem)
         if not isinstance(doc, dict):
             return Reject("not_an_object", "a status must be an object")
-        if doc.get("v") != RECORD_VERSION:
-            return Reject("unknown_version", f"status v={doc.get('v')!r}")
-        if doc.get("vehicle") != expected_vehicle:
+        v = doc.get("v")
+        if isinstance(v, bool) or v != RECORD_VERSION:
+            return Reject("unknown_version", f"status v={str(v)[:20]!r}")
+        vehicle = doc.get("vehicle")
+        problem = vehicle_id_problem(vehicle)
+        if problem is not None:
+            return Reject("bad_vehicle", problem)
+        if vehicle != expected_vehicle:
             return Reject("vehicle_mismatch", "status of another vehicle than its topic")
         online, t = doc.get("online"), doc.get("t_unix_s")
         if not isinstance(online, bool):
@@ -265,7 +289,7 @@ def validate_status(
         if isinstance(t, bool) or not isinstance(t, int | float):
             return Reject("wrong_type", "t_unix_s must be a number")
         if not T_MIN <= t <= clock() + Limits().max_future_s:
-            return Reject("bad_time", f"status t_unix_s={t}")
+            return Reject("bad_time", f"status t_unix_s={str(t)[:40]}")
         return online, float(t)
     except Exception as exc:
         return Reject("bad_envelope", f"unexpected {type(exc).__name__}: {exc}")

@@ -45,6 +45,12 @@ class FleetSettings:
     batch_max_wait_s: float = setting(
         0.01, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
     )
+    auto_register: bool = setting(
+        False,
+        doc="register an unknown (valid) vehicle id on its first MQTT message instead of "
+        "rejecting it as unknown_vehicle; for small closed fleets only: anyone who may "
+        "publish on the broker can then add vehicles",
+    )
     http: str = setting("127.0.0.1:8080", doc="HTTP HOST:PORT (ingest, query API, live page)")
     workers: int = setting(1, doc="MQTT ingest worker processes on this machine", min=0)
     retention_days: float = setting(
@@ -62,6 +68,9 @@ class FleetSettings:
     )
     reject_log_interval_s: float = setting(
         60.0, unit="s", doc="one log line per reject reason and vehicle per interval"
+    )
+    reject_flush_s: float = setting(
+        5.0, unit="s", doc="how often reject counts are added to the rejects table", min=0.05
     )
     live_poll_s: float = setting(
         0.5, unit="s", doc="how often the live stream looks for new states", min=0.05

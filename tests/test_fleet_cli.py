@@ -48,6 +48,7 @@ def test_fleet_help_lists_the_commands(capsys):
 def test_serve_ingests_mqtt_and_http_and_stops_on_sigterm(tmp_path):
     db = str(tmp_path / "fleet.db")
     assert main(["fleet", "add-vehicle", "--db", db, "car-h"]) == 0
+    assert main(["fleet", "add-vehicle", "--db", db, "car-m"]) == 0  # MQTT only: token unused
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from gyrogate.fleet.db import FleetDB, hash_token, vehicles
+from gyrogate.fleet.db import FleetDB, VehicleExists, hash_token, is_permanent_error, vehicles
 from gyrogate.fleet.schema import Limits, validate_batch
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -97,8 +97,11 @@ def test_tokens_are_stored_hashed_and_checked(db):
         row = conn.execute(vehicles.select()).one()
     assert secret not in (row.token_hash, row.token_salt)
     assert row.token_hash == hash_token(secret, row.token_salt)
-    # A new token replaces the old one.
-    new = db.add_vehicle("car-001")
+    # Registering again is refused and keeps the token; a rotation replaces it.
+    with pytest.raises(VehicleExists):
+        db.add_vehicle("car-001")
+    assert db.verify_token(token) == "car-001"
+    new = db.add_vehicle("car-001", rotate=True)
     assert db.verify_token(new) == "car-001" and db.verify_token(token) is None
     with pytest.raises(ValueError):
         db.add_vehicle("bad/id")
@@ -150,3 +153,68 @@ def test_status_only_moves_forward_and_shows_in_vehicles(db):
     assert db.vehicles() == [
         {"vehicle": "car-001", "registered": False, "online": False, "latest": None}
     ]
+
+
+def refuse_seq(db, seq: int) -> None:
+    """A real constraint of the database that refuses one record for good."""
+    with db.engine.begin() as conn:
+        if db.dialect == "postgresql":
+            conn.exec_driver_sql(
+                f"ALTER TABLE headings ADD CONSTRAINT no_{seq} CHECK (seq <> {seq})"
+            )
+        else:
+            conn.exec_driver_sql(
+                f"CREATE TRIGGER no_{seq} BEFORE INSERT ON headings WHEN NEW.seq = {seq} "
+                "BEGIN SELECT RAISE(ABORT, 'seq refused'); END"
+            )
+
+
+def test_store_isolates_what_the_database_refuses_for_good(db):
+    refuse_seq(db, 13)
+    good = rows([wire(seq=i, t_s=NOW - 100 + i) for i in range(40)])
+    with pytest.raises(Exception) as raised:
+        db.insert_rows(good)
+    assert is_permanent_error(raised.value)
+    assert db.count() == 0
+    result = db.store(good, [("car-001", True, NOW)])
+    assert (result.inserted, result.duplicates) == (39, 0)
+    assert [(row["seq"], "Violation" in why or "Integrity" in why)
+            for row, why in result.unstorable_rows] == [(13, True)]  # fmt: skip
+    assert db.count() == 39 and db.statuses_since(None)[0]["online"] is True
+    assert db.store(good).duplicates == 39
+
+
+def test_transient_errors_are_not_permanent():
+    from sqlalchemy import exc as sa_exc
+
+    assert not is_permanent_error(OSError("connection refused"))
+    assert not is_permanent_error(sa_exc.OperationalError("SELECT 1", {}, Exception("down")))
+    assert is_permanent_error(sa_exc.DataError("INSERT", {}, Exception("too long")))
+
+
+def test_registered_vehicles_without_token_cannot_post(db):
+    db.register_vehicles(["car-a", "car-b"])
+    db.register_vehicles(["car-a"])  # again: kept
+    assert db.registered(["car-a", "car-b", "ghost-999"]) == {"car-a", "car-b"}
+    assert db.verify_token("car-a.") is None and db.verify_token("car-a.anything") is None
+    db.add_vehicle("car-c")
+    assert db.registered(["car-c"]) == {"car-c"}
+    with pytest.raises(ValueError):
+        db.register_vehicles(["x" * 70])
+
+
+def test_a_refused_token_is_remembered_and_not_hashed_again(db, monkeypatch):
+    token = db.add_vehicle("car-001")
+    wrong = token[:-3] + "xyz"
+    calls = []
+    import gyrogate.fleet.db as fleet_db
+
+    real = fleet_db.hash_token
+    monkeypatch.setattr(fleet_db, "hash_token", lambda s, salt: calls.append(1) or real(s, salt))
+    for _ in range(5):
+        assert db.verify_token(wrong) is None
+    assert len(calls) == 1 and db.cached_token(wrong) is False
+    assert db.verify_token(token) == "car-001" and len(calls) == 2
+    assert db.cached_token(token) == "car-001"
+    # An unknown vehicle costs no hash at all.
+    assert db.verify_token("car-404." + "a" * 40) is None and len(calls) == 2

@@ -170,3 +170,52 @@ def read_events_from(lines, n):
             if len(events) == n:
                 return events
     raise AssertionError(f"stream ended after {events}")
+
+
+def test_a_huge_integer_rejects_its_record_not_the_batch(client, db):
+    token = db.add_vehicle("car-001")
+    texts = [json.dumps(wire(seq=i, t_s=NOW - 10 + i)) for i in range(4)]
+    # 10**400 is valid JSON, beyond any double.
+    texts[2] = texts[2].replace('"speed_mps": 12.5', '"speed_mps": 1' + "0" * 400)
+    assert "0" * 400 in texts[2]
+    r = post(client, token, ("[" + ",".join(texts) + "]").encode())
+    assert r.status_code == 200, r.text
+    assert r.json()["accepted"] == 3 and db.count() == 3
+    assert [(x["index"], x["reason"]) for x in r.json()["rejected"]] == [(2, "out_of_range")]
+
+
+@pytest.mark.parametrize("start", ["nan", "inf", "-inf", "1e20", "-1", "NaN"])
+def test_track_refuses_times_no_timestamp_holds(client, db, start):
+    r = client.get("/api/v1/vehicles/car-001/track", params={"start": start})
+    assert r.status_code == 422, r.text
+    r = client.get("/api/v1/vehicles/car-001/track", params={"end": start})
+    assert r.status_code == 422, r.text
+
+
+def test_http_rejects_are_counted_in_the_rejects_table(db):
+    token = db.add_vehicle("car-001")
+    settings = replace(FleetSettings(), reject_flush_s=0.1)
+    with running_server(db, settings) as base, httpx.Client(base_url=base, timeout=10) as http:
+        auth = {"Authorization": f"Bearer {token}"}
+        assert http.post("/api/v1/records", content=b"{nope", headers=auth).status_code == 400
+        mixed = batch([wire(seq=1, t_s=NOW), wire(seq=2, t_s=NOW, lat=99.0)])
+        assert http.post("/api/v1/records", content=mixed, headers=auth).status_code == 200
+        deadline = time.monotonic() + 15
+        while db.reject_totals() != {"bad_json": 1, "out_of_range": 1}:
+            assert time.monotonic() < deadline, db.reject_totals()
+            time.sleep(0.05)
+
+
+def test_a_record_the_database_refuses_is_rejected_alone(client, db):
+    token = db.add_vehicle("car-001")
+    with db.engine.begin() as conn:
+        conn.exec_driver_sql(
+            "CREATE TRIGGER no_2 BEFORE INSERT ON headings WHEN NEW.seq = 2 "
+            "BEGIN SELECT RAISE(ABORT, 'seq 2 refused'); END"
+        )
+    r = post(client, token, batch([wire(seq=i, t_s=NOW - 10 + i) for i in range(4)]))
+    assert r.status_code == 200, r.text
+    assert r.json()["accepted"] == 3 and r.json()["inserted"] == 3
+    assert [(x["index"], x["reason"]) for x in r.json()["rejected"]] == [(2, "unstorable")]
+    only = post(client, token, batch([wire(seq=2, t_s=NOW - 8)]))
+    assert only.status_code == 422 and only.json()["rejected"][0]["reason"] == "unstorable"

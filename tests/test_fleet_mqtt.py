@@ -72,6 +72,7 @@ class SpyDB(FleetDB):
 def test_worker_stores_acks_after_commit_and_counts_rejects(broker, tmp_path):
     events: list = []
     base = FleetDB.open(str(tmp_path / "f.db"))
+    base.register_vehicles([f"car-{v}" for v in range(3)])
     db = SpyDB(base.engine, events)
     worker = MqttIngestWorker(db, settings_for(broker, "t1"), "t1-worker")
     acked: list[int] = []
@@ -141,14 +142,18 @@ def test_two_workers_one_killed_lose_nothing_store_nothing_twice(broker, tmp_pat
     with pg_schema() as schema:
         db_args = ["--db", PG_URL, "--pg-schema", schema]
         db = FleetDB.open(PG_URL, pg_schema=schema)
+        db.register_vehicles([f"car-{v:03d}" for v in range(20)])
         group = "kill"
         logs = tmp_path / "workers.log"
         a = _start_worker(broker, db_args, group, "kill-a", logs)
         b = _start_worker(broker, db_args, group, "kill-b", logs)
         pub = publisher(broker)
         try:
-            # Both subscribed before the stream starts: probe until each has taken messages.
-            time.sleep(2.0)
+            # Both subscribed before the stream starts (a share group without a member drops
+            # what is published to it).
+            wait_for(
+                lambda: logs.read_text().count('"subscribed"') >= 2, 60, "both workers subscribed"
+            )
             vehicles, rounds, per_batch = 20, 60, 5
             expected = set()
             killed = restarted = None
@@ -200,6 +205,7 @@ class FlakyDB(FleetDB):
 
 def test_database_errors_are_retried_and_nothing_is_acked_before(broker, tmp_path):
     base = FleetDB.open(str(tmp_path / "f.db"))
+    base.register_vehicles(["car-x"])
     db = FlakyDB(base.engine, failures=3)
     worker = MqttIngestWorker(db, settings_for(broker, "t2"), "t2-worker")
     acked_at_count: list[int] = []
@@ -228,6 +234,7 @@ def test_database_errors_are_retried_and_nothing_is_acked_before(broker, tmp_pat
 
 def test_retained_status_and_last_will_are_stored(broker, tmp_path):
     db = FleetDB.open(str(tmp_path / "f.db"))
+    db.register_vehicles(["car-s"])
     status = {"v": 1, "vehicle": "car-s", "online": True, "t_unix_s": NOW - 30}
     # A gateway online before the worker starts: its retained status arrives on subscribe.
     gw = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
@@ -255,3 +262,129 @@ def test_retained_status_and_last_will_are_stored(broker, tmp_path):
         pub.publish("gyrogate/v1/car-s/status", b"", qos=1, retain=True).wait_for_publish(5)
         pub.disconnect()
         db.close()
+
+
+def publish_all(pub, messages, timeout_s=30.0):
+    infos = [pub.publish(topic, payload, qos=1) for topic, payload in messages]
+    for info in infos:
+        info.wait_for_publish(timeout_s)
+
+
+def good_messages(vehicle, n_records, per_message=5, t0_s=NOW - 2000):
+    return [
+        (f"gyrogate/v1/{vehicle}/heading",
+         batch([wire(vehicle, seq=s, t_s=t0_s + s) for s in range(k, k + per_message)]))
+        for k in range(0, n_records, per_message)
+    ]  # fmt: skip
+
+
+def pg_db_or_skip():
+    why = pg_unavailable()
+    if why is not None:
+        pytest.skip(why)
+    return pg_schema()
+
+
+def test_poison_status_does_not_stop_ingest_of_two_workers(broker):
+    """A 70-character vehicle id in a status topic once made both workers fail every commit
+    (varchar(64)) and retry forever, holding back every record behind it."""
+    with pg_db_or_skip() as schema:
+        db = FleetDB.open(PG_URL, pg_schema=schema)
+        db.register_vehicles(["car-p"])
+        settings = settings_for(broker, "poison")
+        workers = [MqttIngestWorker(db, settings, f"poison-{i}") for i in range(2)]
+        for w in workers:
+            w.start()
+        pub = publisher(broker)
+        try:
+            for w in workers:
+                assert w.subscribed.wait(10)
+            poison = {"v": 1, "vehicle": "x" * 70, "online": True, "t_unix_s": NOW}
+            publish_all(pub, [(f"gyrogate/v1/{'x' * 70}/status", json.dumps(poison))])
+            publish_all(pub, good_messages("car-p", 1000))
+            wait_for(lambda: db.count() == 1000, timeout_s=30, what="1000 records")
+            # The status subscription is not shared: each worker saw the poison once.
+            wait_for(
+                lambda: sum(w.rejects.totals["bad_vehicle"] for w in workers) == 2,
+                what="the poison counted",
+            )
+        finally:
+            pub.disconnect()
+            for w in workers:
+                w.stop()
+        assert db.reject_totals() == {"bad_vehicle": 2}
+        db.close()
+
+
+def test_a_record_the_database_refuses_is_counted_acked_and_the_rest_stored(broker, tmp_path):
+    """Whatever validation lets through and the database refuses for good (here a real
+    trigger) is isolated down to the record: counted, acked, and no retry holds the rest."""
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    db.register_vehicles(["car-r"])
+    with db.engine.begin() as conn:
+        conn.exec_driver_sql(
+            "CREATE TRIGGER no_7 BEFORE INSERT ON headings WHEN NEW.seq = 7 "
+            "BEGIN SELECT RAISE(ABORT, 'seq 7 refused'); END"
+        )
+    worker = MqttIngestWorker(db, settings_for(broker, "refuse"), "refuse-worker")
+    acked: list[int] = []
+    real_ack = worker.client.ack
+    worker.client.ack = lambda mid, qos: acked.append(mid) or real_ack(mid, qos)
+    worker.start()
+    pub = publisher(broker)
+    try:
+        assert worker.subscribed.wait(10)
+        publish_all(pub, good_messages("car-r", 100))
+        wait_for(lambda: db.count() == 99, what="every record but seq 7")
+        wait_for(lambda: len(acked) == 20, what="every message acked")
+    finally:
+        pub.disconnect()
+        worker.stop()
+    assert sorted(s for _, s, _ in db.stored_keys()) == [s for s in range(100) if s != 7]
+    assert worker.rejects.totals == {"unstorable": 1}
+    assert db.reject_totals() == {"unstorable": 1}
+    db.close()
+
+
+def test_unregistered_vehicles_are_rejected_and_counted(broker, tmp_path):
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    db.register_vehicles(["car-ok"])
+    worker = MqttIngestWorker(db, settings_for(broker, "ghosts"), "ghosts-worker")
+    worker.start()
+    pub = publisher(broker)
+    xss = "<img src=x onerror=alert(1)>"
+    try:
+        assert worker.subscribed.wait(10)
+        status = {"v": 1, "online": True, "t_unix_s": NOW}
+        publish_all(pub, [
+            *good_messages("ghost-999", 10),
+            ("gyrogate/v1/ghost-999/status", json.dumps(dict(status, vehicle="ghost-999"))),
+            (f"gyrogate/v1/{xss}/status", json.dumps(dict(status, vehicle=xss))),
+            *good_messages("car-ok", 10),
+        ])  # fmt: skip
+        wait_for(lambda: db.count() == 10, what="the registered vehicle's records")
+        wait_for(lambda: sum(worker.rejects.totals.values()) == 4, what="4 rejects")
+    finally:
+        pub.disconnect()
+        worker.stop()
+    assert worker.rejects.totals == {"unknown_vehicle": 3, "bad_vehicle": 1}
+    assert {k[0] for k in db.stored_keys()} == {"car-ok"}
+    assert [v["vehicle"] for v in db.vehicles()] == ["car-ok"]
+    db.close()
+
+
+def test_auto_register_takes_new_vehicles_when_turned_on(broker, tmp_path):
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    worker = MqttIngestWorker(db, settings_for(broker, "auto", auto_register=True), "auto-w")
+    worker.start()
+    pub = publisher(broker)
+    try:
+        assert worker.subscribed.wait(10)
+        publish_all(pub, good_messages("car-new", 10))
+        wait_for(lambda: db.count() == 10, what="the new vehicle's records")
+    finally:
+        pub.disconnect()
+        worker.stop()
+    assert db.registered(["car-new"]) == {"car-new"}
+    assert db.vehicles()[0]["registered"] is True
+    db.close()

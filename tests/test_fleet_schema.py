@@ -317,3 +317,38 @@ def test_status_messages(payload, expected):
 def test_status_never_raises(data):
     got = validate_status(data, "car-001", clock=lambda: NOW)
     assert isinstance(got, tuple) or got.reason in REASONS
+
+
+LONG_ID = "x" * 70
+XSS = "<img src=x onerror=alert(1)>"
+
+
+@pytest.mark.parametrize(
+    ("payload", "topic_vehicle"),
+    [
+        # A topic level too long for the vehicle column, named alike in the status.
+        ({"v": 1, "vehicle": LONG_ID, "online": True, "t_unix_s": NOW}, LONG_ID),
+        ({"v": 1, "vehicle": XSS, "online": True, "t_unix_s": NOW}, XSS),
+        ({"v": 1, "vehicle": 17, "online": True, "t_unix_s": NOW}, "car-001"),
+    ],
+)
+def test_status_vehicle_follows_the_record_rule(payload, topic_vehicle):
+    got = validate_status(json.dumps(payload), topic_vehicle, clock=lambda: NOW)
+    assert isinstance(got, Reject) and got.reason == "bad_vehicle"
+
+
+def test_a_topic_naming_no_valid_vehicle_rejects_the_whole_batch():
+    payload = batch([wire(LONG_ID, seq=1, t_s=NOW)])
+    result = validate_batch(payload, LONG_ID, clock=lambda: NOW)
+    assert result.rows == []
+    assert [(r.reason, r.index) for r in result.rejects] == [("bad_vehicle", None)]
+
+
+def test_a_huge_integer_rejects_its_record_only():
+    # 10**400 is valid JSON but beyond any double: float() raises OverflowError.
+    recs = [wire(seq=1, t_s=NOW), wire(seq=2, t_s=NOW), wire(seq=3, t_s=NOW)]
+    text = batch(recs).decode().replace('"lat":48.13701', '"lat":1' + "0" * 400, 1)
+    assert "0" * 400 in text
+    result = validate_batch(text, "car-001", clock=lambda: NOW)
+    assert [r["seq"] for r in result.rows] == [2, 3]
+    assert [(r.reason, r.index) for r in result.rejects] == [("out_of_range", 0)]

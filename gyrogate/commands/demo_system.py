@@ -45,6 +45,17 @@ def _wait_http(url: str, timeout_s: float, proc: subprocess.Popen) -> None:
     raise RuntimeError(f"the fleet server did not answer {url} within {timeout_s:.0f} s")
 
 
+def _register_vehicle(db_path: Path) -> None:
+    """The fleet server takes records of registered vehicles only (MQTT: no token needed)."""
+    from gyrogate.fleet.db import FleetDB
+
+    db = FleetDB.open(str(db_path))
+    try:
+        db.register_vehicles([VEHICLE])
+    finally:
+        db.close()
+
+
 def _fleet_rows(db_path: Path) -> tuple[int, int]:
     """(records stored, distinct seq) for the demo vehicle; (0, 0) before the first."""
     if not db_path.exists():
@@ -123,6 +134,7 @@ def run_system_demo(args: argparse.Namespace) -> int:
         f"{args.speed:g}x, everything under {out}/"
     )
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    _register_vehicle(fleet_db)
     with run_broker() as broker, contextlib.ExitStack() as stack:
         print(f"  MQTT broker: {broker.kind} on {broker.host}:{broker.port}")
         http_port = free_port()
