@@ -10,10 +10,15 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
+import socket
 import threading
 import time
 from dataclasses import replace
 
+from sqlalchemy import exc as sa_exc
+from sqlalchemy.engine import make_url
+
+from gyrogate.errors import UsageError
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.mqtt_ingest import MqttIngestWorker, default_client_id, parse_hostport
 from gyrogate.fleet.settings import FleetSettings
@@ -21,10 +26,66 @@ from gyrogate.log import configure_logging, get_logger
 
 log = get_logger("gyrogate.fleet.service")
 RESTART_DELAY_S = 1.0
+DB_URL_FORMS = "use postgresql+psycopg://user@host/db or a SQLite file path"
 
 
 def open_db(settings: FleetSettings) -> FleetDB:
-    return FleetDB.open(settings.db_url, pg_schema=settings.pg_schema or None)
+    """FleetDB.open, with every start-up failure as one UsageError line (exit 2)."""
+    where = _safe_url(settings.db_url)
+    if settings.pg_schema:
+        where += f" (schema {settings.pg_schema})"
+    scheme = settings.db_url.partition("://")[0] if "://" in settings.db_url else "sqlite"
+    if scheme.partition("+")[0] not in ("postgresql", "sqlite"):
+        raise UsageError(f"database {where}: unsupported URL; {DB_URL_FORMS}")
+    try:
+        return FleetDB.open(settings.db_url, pg_schema=settings.pg_schema or None)
+    except sa_exc.NoSuchModuleError:
+        raise UsageError(f"database {where}: unsupported URL; {DB_URL_FORMS}") from None
+    except sa_exc.ArgumentError as exc:
+        raise UsageError(f"database {where}: {_first_line(exc)}") from None
+    except sa_exc.OperationalError as exc:
+        raise UsageError(f"database {where} unavailable: {_first_line(exc)}") from None
+    except sa_exc.ProgrammingError as exc:
+        # e.g. a pg_schema that does not exist: there is nowhere to create the tables.
+        hint = f" (does schema {settings.pg_schema} exist?)" if settings.pg_schema else ""
+        raise UsageError(f"database {where}: {_first_line(exc)}{hint}") from None
+    except ValueError as exc:  # make_engine: an unsupported URL or a bad schema name
+        raise UsageError(f"database {where}: {exc}") from None
+
+
+def _safe_url(text: str) -> str:
+    """A database URL for a message: without its password."""
+    if "://" not in text:
+        return text
+    try:
+        return make_url(text).render_as_string(hide_password=True)
+    except sa_exc.ArgumentError:
+        return text.split("://", 1)[0] + "://..."
+
+
+def _first_line(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None) or exc
+    lines = str(orig).strip().splitlines()
+    return lines[0][:300] if lines else type(orig).__name__
+
+
+def bind_http(address: str) -> socket.socket:
+    """A listening socket on HOST:PORT; a UsageError (exit 2) when it cannot be had."""
+    host, port = parse_hostport(address, 8080)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise UsageError(f"http {address}: {exc}") from None
+    family, _, _, _, sockaddr = infos[0]
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(sockaddr)
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        raise UsageError(f"http {address}: cannot listen: {exc.strerror or exc}") from None
+    return sock
 
 
 def _stop_on_signals(stop: threading.Event) -> None:
@@ -44,9 +105,10 @@ def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | 
         settings, mqtt_password=resolve_spec("fleet.mqtt_password", settings.mqtt_password)
     )
     stop = stop or threading.Event()
+    parse_mqtt_address(settings.mqtt)
+    db = open_db(settings)
     if threading.current_thread() is threading.main_thread():
         _stop_on_signals(stop)
-    db = open_db(settings)
     worker = MqttIngestWorker(db, settings, client_id)
     worker.start()
     try:
@@ -122,8 +184,19 @@ def _retention_loop(settings: FleetSettings, db: FleetDB, stop: threading.Event)
 
 
 def serve(settings: FleetSettings, log_level: str = "info") -> int:
-    """HTTP server + supervised MQTT workers + retention, until SIGTERM/SIGINT."""
+    """HTTP server + supervised MQTT workers + retention, until SIGTERM/SIGINT.
+
+    Everything that can fail at start (the database, the HTTP port) is tried before any
+    worker starts, and fails with one UsageError line (exit 2).
+    """
+    if settings.mqtt:
+        parse_mqtt_address(settings.mqtt)
     db = open_db(settings)
+    try:
+        sock = bind_http(settings.http) if settings.http else None
+    except UsageError:
+        db.close()
+        raise
     stop = threading.Event()
     supervisor = None
     if settings.mqtt and settings.workers > 0:
@@ -142,10 +215,12 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
 
             from gyrogate.fleet.app import create_app
 
-            host, port = parse_hostport(settings.http, 8080)
+            host, port = sock.getsockname()[:2]
             app = create_app(db, settings)
+            config = uvicorn.Config(app, log_level="warning", access_log=False)
+            server = uvicorn.Server(config)
             log.info("http listening", host=host, port=port)
-            uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
+            server.run(sockets=[sock])
         else:
             while not stop.wait(1.0):
                 pass
@@ -153,8 +228,21 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
         stop.set()
         if supervisor is not None:
             supervisor.stop()
+        if sock is not None:
+            sock.close()
         db.close()
     return 0
+
+
+def parse_mqtt_address(address: str) -> tuple[str, int]:
+    """HOST:PORT of the broker, or a UsageError naming what is wrong."""
+    try:
+        host, port = parse_hostport(address, 1883)
+    except ValueError:
+        raise UsageError(f"mqtt {address!r}: not HOST:PORT") from None
+    if not host or not 0 < port < 65536:
+        raise UsageError(f"mqtt {address!r}: not HOST:PORT")
+    return host, port
 
 
 def with_overrides(settings: FleetSettings, **overrides) -> FleetSettings:

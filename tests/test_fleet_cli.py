@@ -118,3 +118,49 @@ def _cmdline(pid: str) -> str:
         return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
     except OSError:
         return ""
+
+
+def test_add_vehicle_refuses_a_registered_id_unless_rotate(tmp_path, capsys):
+    db = str(tmp_path / "fleet.db")
+    assert main(["fleet", "add-vehicle", "--db", db, "car-007"]) == 0
+    first = capsys.readouterr().out.strip()
+    assert main(["fleet", "add-vehicle", "--db", db, "car-007"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "registered already" in out.err
+    assert main(["fleet", "add-vehicle", "--db", db, "car-007", "--rotate"]) == 0
+    second = capsys.readouterr().out.strip()
+    from gyrogate.fleet.db import FleetDB
+
+    fleet = FleetDB.open(db)
+    assert fleet.verify_token(second) == "car-007" and fleet.verify_token(first) is None
+    fleet.close()
+
+
+def _start_failure(tmp_path, *args) -> str:
+    """stderr of a `fleet serve` that must fail at start with exit 2 and one line."""
+    cmd = [sys.executable, "-m", "gyrogate", "fleet", "serve", "--mqtt", "", *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and "http listening" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+@pytest.mark.slow
+def test_start_up_failures_are_one_line_and_exit_2(tmp_path):
+    from _fleet_records import PG_URL, pg_unavailable
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        line = _start_failure(tmp_path, "--db", "f.db", "--http", f"127.0.0.1:{port}")
+        assert f"127.0.0.1:{port}" in line and "in use" in line
+    line = _start_failure(tmp_path, "--db", "postgres://fleet:s3cret@127.0.0.1/fleet")
+    assert "unsupported URL" in line and "s3cret" not in line
+    line = _start_failure(tmp_path, "--db", "postgresql+psycopg://fleet:s3cret@127.0.0.1:1/x")
+    assert "unavailable" in line and "s3cret" not in line
+    if pg_unavailable() is None:
+        line = _start_failure(tmp_path, "--db", PG_URL, "--pg-schema", "gg_no_such_schema")
+        assert "gg_no_such_schema" in line

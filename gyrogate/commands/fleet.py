@@ -39,6 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add = cmds.add_parser("add-vehicle", help="register a vehicle and print its new HTTP token")
     _common(add)
     add.add_argument("vehicle", help="vehicle id (letters, digits, . _ -)")
+    add.add_argument(
+        "--rotate",
+        action="store_true",
+        help="the vehicle is registered already: replace its token (the old one stops working)",
+    )
     add.set_defaults(func=_add_vehicle)
 
     ret = cmds.add_parser("retention", help="delete records older than --days now")
@@ -98,8 +103,8 @@ def _add_vehicle(args: argparse.Namespace) -> int:
 
     db = open_db(_settings(args))
     try:
-        token = db.add_vehicle(args.vehicle)
-    except ValueError as exc:
+        token = db.add_vehicle(args.vehicle, rotate=args.rotate)
+    except ValueError as exc:  # a bad id, or VehicleExists without --rotate
         raise UsageError(str(exc)) from None
     finally:
         db.close()
