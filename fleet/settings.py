@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from gyrogate.settings import setting
+from gyrogate.secrets import check_secret_setting
+from gyrogate.settings import checked_by, setting
+
+
+def _db_url_problem(value: str) -> str | None:
+    # sqlalchemy is imported only when a [fleet] table is loaded, not by every command.
+    from gyrogate.storage.engine import database_url_problem
+
+    return database_url_problem(value)
 
 
 @dataclass(frozen=True)
@@ -12,6 +20,7 @@ class FleetSettings:
     db_url: str = setting(
         "fleet.db",
         doc="database: postgresql+psycopg://user@host/db, or a SQLite file path (embedded)",
+        check=checked_by(_db_url_problem),
     )
     pg_schema: str = setting("", doc="PostgreSQL schema to use; empty: the server's default")
     mqtt: str = setting(
@@ -19,7 +28,9 @@ class FleetSettings:
     )
     mqtt_username: str = setting("", doc="broker user; empty: anonymous")
     mqtt_password: str = setting(
-        "", doc="broker password as a secret spec (file:/path or credential:NAME); empty: none"
+        "",
+        doc="broker password as a secret spec (file:/path or credential:NAME); empty: none",
+        check=check_secret_setting,
     )
     mqtt_ca_file: str = setting("", doc="CA file: connect with TLS when set")
     group: str = setting("gyrogate-fleet", doc="shared-subscription group of the workers")

@@ -75,7 +75,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UsageError as exc:
-        print(f"gyrogate {args.command}: {exc}", file=sys.stderr)
+        errors = getattr(exc, "errors", None)
+        if isinstance(errors, list) and len(errors) > 1:
+            # every configuration error on a line of its own, as `config check` lists them
+            print(f"gyrogate {args.command}: {len(errors)} errors:", file=sys.stderr)
+            for error in errors:
+                print(f"  {error}", file=sys.stderr)
+        else:
+            print(f"gyrogate {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

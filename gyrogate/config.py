@@ -11,15 +11,22 @@ from typing import Literal
 
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.mounting import Mounting
+from gyrogate.drivers.gps.ubx import STANDARD_BAUDS
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.gpsd_settings import GpsdSettings
-from gyrogate.settings import section, setting
+from gyrogate.settings import checked_by, section, setting
 from gyrogate.uplink.settings import UplinkSettings
+from gyrogate.vehicle_id import vehicle_id_problem
 
 
 @dataclass(frozen=True)
 class VehicleSettings:
-    id: str = setting("car-001", doc="vehicle identifier used in records and MQTT topics")
+    # The fleet applies the same rule (bad_vehicle): a bad id would lose every record.
+    id: str = setting(
+        "car-001",
+        doc="vehicle identifier used in records and MQTT topics",
+        check=checked_by(vehicle_id_problem),
+    )
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,12 @@ class ImuSettings:
 @dataclass(frozen=True)
 class GpsSettings:
     port: str = setting("/dev/ttyAMA0", doc="serial device of the LEA-6S")
-    baud: int = setting(9600, unit="baud", doc="UART speed (the receiver's default is 9600)")
+    baud: int = setting(
+        9600,
+        unit="baud",
+        doc="UART speed (the receiver's default is 9600)",
+        choices=STANDARD_BAUDS,
+    )
     rate_hz: float = setting(
         1.0, unit="Hz", doc="navigation rate set through UBX CFG-RATE", min=0.1, max=5.0
     )
@@ -103,17 +115,3 @@ class GatewaySettings:
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
     gpsd: GpsdSettings = section(GpsdSettings)
-
-    def __post_init__(self) -> None:
-        from gyrogate.secrets import SECRET_SETTINGS, spec_error
-
-        problems = []
-        for key in SECRET_SETTINGS:
-            value: object = self
-            for part in key.split("."):
-                value = getattr(value, part)
-            problem = spec_error(key, str(value))
-            if problem:
-                problems.append(problem)
-        if problems:
-            raise ValueError("; ".join(problems))

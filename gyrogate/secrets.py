@@ -228,6 +228,33 @@ def spec_error(key: str, spec: str) -> str | None:
     )
 
 
+def spec_problem(key: str, spec: str, *, environ: Mapping[str, str] | None = None) -> str | None:
+    """Why setting `key` with `spec` would stop the daemon at start, or None: the form, and for
+    a file the same checks as reading it (absolute, present, a regular file, owner-only,
+    readable). A credential is looked up only where $CREDENTIALS_DIRECTORY is set (under the
+    systemd unit); elsewhere only its form can be checked. The settings call it at load, so
+    `config check` and `run` refuse the same specs."""
+    problem = spec_error(key, spec)
+    if problem:
+        return problem
+    spec = spec.strip()
+    if not spec:
+        return None
+    env = os.environ if environ is None else environ
+    if spec.startswith("credential:") and not env.get("CREDENTIALS_DIRECTORY"):
+        return None
+    try:
+        read_secret(spec, environ=env)
+    except SecretError as exc:
+        return f"{key}: {exc}"
+    return None
+
+
+def check_secret_setting(key: str, spec: Any) -> str | None:
+    """`setting(check=...)` of a secret spec (see spec_problem)."""
+    return spec_problem(key, str(spec))
+
+
 def resolve_spec(key: str, spec: str, *, environ: Mapping[str, str] | None = None) -> str:
     """The secret text of setting `key` (read once, at start); "" for an empty spec.
     SecretError names the key and the reason."""

@@ -2,16 +2,23 @@
 
 A settings section is a frozen dataclass whose fields are declared with `setting(...)`.
 `load_settings` checks a parsed TOML table against the tree of dataclasses and rejects an
-unknown key or a bad value with the key path and the reason (all errors at once).
+unknown key or a bad value with the key path and the reason (all errors at once, every
+section checked even when another one failed).
+
+What a field accepts is declared beside it: its type, inclusive bounds (`min`, `max`), a set
+of `choices`, and a `check` for a rule of its own (a vehicle id, a database URL, a secret
+spec). A float is never NaN (TOML writes `nan`) unless the field says `allow_nan=True`: a NaN
+passes every comparison with a bound and would only fail later, deep inside the daemon.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
@@ -35,12 +42,41 @@ def setting(
     doc: str,
     min: float | None = None,
     max: float | None = None,
+    choices: Collection[Any] | None = None,
+    check: Callable[[str, Any], str | None] | None = None,
+    allow_nan: bool = False,
 ) -> Any:
-    """Declare a settings field with its unit, meaning and (optionally) inclusive bounds."""
-    meta = {"unit": unit, "doc": doc, "min": min, "max": max}
+    """Declare a settings field with its unit, meaning and what it accepts.
+
+    min, max: inclusive bounds of a number.
+    choices: the only values allowed (e.g. the baud rates a UART supports).
+    check: `check(key_path, value)` returns the error line (naming the key) or None; it runs
+        at load only, so code and tests may still build a section with any value.
+    allow_nan: a float may be NaN (refused otherwise).
+    """
+    meta = {
+        "unit": unit,
+        "doc": doc,
+        "min": min,
+        "max": max,
+        "choices": None if choices is None else tuple(choices),
+        "check": check,
+        "allow_nan": allow_nan,
+    }
     if isinstance(default, list | dict):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+def checked_by(problem: Callable[[Any], str | None]) -> Callable[[str, Any], str | None]:
+    """A `check` from a rule that gives the reason a value is bad (or None), e.g.
+    `setting(..., check=checked_by(vehicle_id_problem))`."""
+
+    def check(path: str, value: Any) -> str | None:
+        reason = problem(value)
+        return f"{path}: {reason}" if reason else None
+
+    return check
 
 
 def section(cls: type[T]) -> type[T]:
@@ -110,27 +146,50 @@ def _convert(value: Any, tp: Any, path: str, errors: list[str]) -> Any:
     raise TypeError(f"unsupported settings type {tp!r} at {path}")
 
 
+def _check_value(value: Any, meta: Mapping[str, Any], path: str, errors: list[str]) -> None:
+    """The field's own rules (NaN, bounds, choices, check) on a value of the right type."""
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        if isinstance(value, float) and math.isnan(value) and not meta.get("allow_nan"):
+            wanted = f"a number of {meta['unit']}" if meta.get("unit") else "a number"
+            errors.append(f"{path}: NaN is not allowed here ({wanted} is expected)")
+            return
+        lo, hi = meta.get("min"), meta.get("max")
+        if lo is not None and value < lo:
+            errors.append(f"{path}: {value}{unit} is below the minimum {lo}{unit}")
+        if hi is not None and value > hi:
+            errors.append(f"{path}: {value}{unit} is above the maximum {hi}{unit}")
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        allowed = ", ".join(str(c) for c in choices)
+        errors.append(f"{path}: {value!r}{unit} is not one of {allowed}")
+    check = meta.get("check")
+    if check is not None:
+        problem = check(path, value)
+        if problem:
+            errors.append(problem)
+
+
 def _build(cls: type[T], table: Mapping[str, Any], prefix: str, errors: list[str]) -> T:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     kwargs: dict[str, Any] = {}
+    errors_before = len(errors)
     for key, value in table.items():
         path = f"{prefix}.{key}" if prefix else key
         if key not in fields:
             known = ", ".join(sorted(fields))
             errors.append(f"{path}: unknown key (known here: {known})")
             continue
-        converted = _convert(value, hints[key], path, errors)
-        meta = fields[key].metadata
-        if isinstance(converted, int | float) and not isinstance(converted, bool):
-            lo, hi = meta.get("min"), meta.get("max")
-            unit = f" {meta['unit']}" if meta.get("unit") else ""
-            if lo is not None and converted < lo:
-                errors.append(f"{path}: {converted}{unit} is below the minimum {lo}{unit}")
-            if hi is not None and converted > hi:
-                errors.append(f"{path}: {converted}{unit} is above the maximum {hi}{unit}")
+        field_errors: list[str] = []
+        converted = _convert(value, hints[key], path, field_errors)
+        if not field_errors and converted is not None:
+            _check_value(converted, fields[key].metadata, path, field_errors)
+        errors.extend(field_errors)
         kwargs[key] = converted
-    if errors:
+    # Only this section's own errors stop it here: its siblings are still built and checked
+    # (their cross-field rules too), so one pass reports everything.
+    if len(errors) > errors_before:
         return None  # type: ignore[return-value]
     try:
         return cls(**kwargs)

@@ -24,6 +24,33 @@ from sqlalchemy.engine import make_url
 
 Synchronous = Literal["FULL", "NORMAL", "OFF", "EXTRA"]
 BEGIN_OPTION = "gyrogate_begin"
+# What make_engine opens: backend -> the drivers installed for it.
+SUPPORTED_DRIVERS = {"sqlite": ("pysqlite",), "postgresql": ("psycopg",)}
+
+
+def database_url_problem(target: str) -> str | None:
+    """Why make_engine cannot open `target` (a SQLite path or a database URL), or None."""
+    from sqlalchemy.exc import ArgumentError
+
+    if not target.strip():
+        return "a database is a SQLite file path or a postgresql+psycopg:// URL, not empty"
+    if "://" not in target:
+        return None
+    try:
+        url = make_url(target)
+    except ArgumentError:
+        return f"{target[:80]!r} is not a database URL"
+    drivers = SUPPORTED_DRIVERS.get(url.get_backend_name())
+    if drivers is None:
+        return (
+            f"unsupported database {url.drivername!r}: a SQLite file path (or sqlite:///PATH)"
+            " or postgresql+psycopg://user@host/db"
+        )
+    if url.get_driver_name() not in drivers:
+        return f"database driver {url.drivername!r} is not installed: use " + " or ".join(
+            f"{url.get_backend_name()}+{d}://" for d in drivers
+        )
+    return None
 
 
 def make_engine(

@@ -39,3 +39,78 @@ def test_check_accepts_a_good_file_and_lists_what_differs(tmp_path, capsys):
     assert main(["config", "check", str(good)]) == 0
     out = capsys.readouterr().out
     assert "ok, 1 setting(s) differ" in out and 'vehicle.id = "van-7"' in out
+
+
+def _bad_secrets(tmp_path):
+    loose = tmp_path / "loose"
+    loose.write_text("pw\n")
+    loose.chmod(0o644)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    return loose, folder
+
+
+BAD_LINES = (
+    "vehicle.id: 'car 001!' is not a vehicle id",
+    "imu.rate_hz: NaN is not allowed",
+    "daemon.status_interval_s: NaN is not allowed",
+    "gps.baud: 9601 baud is not one of",
+    "fleet.db_url: unsupported database 'mysql'",
+    "uplink.mqtt.password: secret {loose}: mode 0644",
+    "uplink.http.token: secret 'file:relative/token': the path must be absolute",
+    "uplink.modem.password: secret {folder}: not a regular file",
+    "fleet.mqtt_password: secret 'file:{missing}': {missing} does not exist",
+)
+
+
+def _write_bad(tmp_path):
+    loose, folder = _bad_secrets(tmp_path)
+    missing = tmp_path / "missing"
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        '[vehicle]\nid = "car 001!"\n[imu]\nrate_hz = nan\n[gps]\nbaud = 9601\n'
+        "[daemon]\nstatus_interval_s = nan\n"
+        f'[fleet]\ndb_url = "mysql://x"\nmqtt_password = "file:{missing}"\n'
+        f'[uplink.mqtt]\npassword = "file:{loose}"\n'
+        '[uplink.http]\ntoken = "file:relative/token"\n'
+        f'[uplink.modem]\npassword = "file:{folder}"\n'
+    )
+    lines = [line.format(loose=loose, folder=folder, missing=missing) for line in BAD_LINES]
+    return bad, lines
+
+
+def test_check_and_run_refuse_the_same_file_with_every_error(tmp_path, capsys):
+    bad, lines = _write_bad(tmp_path)
+    assert main(["config", "check", str(bad)]) == 2
+    out = capsys.readouterr().out
+    for line in lines:
+        assert line in out, line
+    assert f"{len(lines)} error(s)" in out
+    # run refuses it before opening anything, with the same lines, each on its own
+    data = tmp_path / "data"
+    run = ["run", "--config", str(bad), "--data-dir", str(data), "--run-dir", str(data)]
+    assert main(run) == 2
+    err = capsys.readouterr().err
+    for line in lines:
+        assert line in err, line
+    assert not data.exists()
+
+
+def test_run_on_the_emulators_refuses_nan_as_check_does(tmp_path, capsys):
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text("[imu]\nrate_hz = nan\n[daemon]\ngps_hold_s = nan\n")
+    data = tmp_path / "data"
+    assert main(["run", "--sim", "paper10", "--sim-config", str(cfg), "--data-dir", str(data)]) == 2
+    err = capsys.readouterr().err
+    assert "imu.rate_hz: NaN is not allowed" in err and "daemon.gps_hold_s" in err
+    assert "Traceback" not in err
+
+
+def test_check_passes_an_owner_only_secret_file(tmp_path, capsys):
+    secret = tmp_path / "pw"
+    secret.write_text("s3cret\n")
+    secret.chmod(0o600)
+    good = tmp_path / "good.toml"
+    good.write_text(f'[uplink.mqtt]\npassword = "file:{secret}"\n')
+    assert main(["config", "check", str(good)]) == 0
+    assert "s3cret" not in capsys.readouterr().out

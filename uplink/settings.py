@@ -5,17 +5,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from gyrogate.secrets import check_secret_setting
 from gyrogate.settings import section, setting
+
+# AT+IPR rates of the LEON-G100's UART (bit/s).
+MODEM_BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200)
 
 
 @dataclass(frozen=True)
 class ModemSettings:
     port: str = setting("/dev/ttyUSB0", doc="serial device of the LEON-G100")
-    baud: int = setting(115200, unit="baud", doc="UART speed of the modem")
+    baud: int = setting(115200, unit="baud", doc="UART speed of the modem", choices=MODEM_BAUDS)
     apn: str = setting("internet", doc="GPRS access point name (validated, never spliced raw)")
     user: str = setting("", doc="PDP user name; empty: none")
     password: str = setting(
-        "", doc="PDP password as a secret spec (file:/path or credential:NAME); empty: none"
+        "",
+        doc="PDP password as a secret spec (file:/path or credential:NAME); empty: none",
+        check=check_secret_setting,
     )
     command_timeout_s: float = setting(
         5.0, unit="s", doc="timeout of an ordinary AT command", min=0.05, max=600
@@ -59,7 +65,9 @@ class MqttSettings:
     port: int = setting(1883, doc="broker port (8883 with TLS)", min=1, max=65535)
     username: str = setting("", doc="per-vehicle user name; empty: none")
     password: str = setting(
-        "", doc="per-vehicle password as a secret spec (file:/path or credential:NAME)"
+        "",
+        doc="per-vehicle password as a secret spec (file:/path or credential:NAME)",
+        check=check_secret_setting,
     )
     tls: bool = setting(False, doc="TLS to the broker (the modem has no TLS of its own)")
     ca_file: str = setting("", doc="CA certificates file for TLS; empty: the system's")
@@ -80,6 +88,7 @@ class HttpSettings:
         "",
         doc="fleet ingest token (`gyrogate fleet add-vehicle ID` prints it) as a secret spec "
         "(file:/path or credential:NAME), sent as Authorization: Bearer; empty: none",
+        check=check_secret_setting,
     )
     ca_file: str = setting("", doc="CA certificates file for https; empty: the system's")
     timeout_s: float = setting(60.0, unit="s", doc="timeout of one HTTP request", min=0.1)
