@@ -413,7 +413,9 @@ class GatewayService:
         uplink, self._uplink_running = self.uplink, False
         if uplink is not None:
             try:
-                await asyncio.wait_for(uplink.close(), _STOP_STEP_TIMEOUT_S)
+                # the MQTT goodbye (offline status, waiting for its PUBACK) is part of it
+                budget_s = max(_STOP_STEP_TIMEOUT_S, getattr(uplink, "close_timeout_s", 0.0))
+                await asyncio.wait_for(uplink.close(), budget_s)
             except (TimeoutError, Exception) as exc:
                 log.warning("uplink.close_failed", error=repr(exc))
         if self.gpsd is not None:

@@ -3,7 +3,13 @@
 QoS 1 on `<prefix>/<vehicle>/heading`; `send` returns only on the PUBACK of its publish, so a
 record leaves the outbox only when the broker has it. A retained status message on
 `<prefix>/<vehicle>/status` says online (published on each connect) and a last will with the
-same topic, retained, says offline when the link dies without a goodbye.
+same topic, retained, says offline when the link dies without a goodbye. A clean stop (the
+publisher's task cancelled: SIGTERM) publishes the offline status itself, retained, QoS 1, and
+waits up to `goodbye_timeout_s` for its PUBACK before the DISCONNECT, because a clean
+DISCONNECT discards the will: without the goodbye the broker would keep "online" forever.
+When that PUBACK does not come in time, the connection ends so that the broker still
+publishes the will (MQTT 5: DISCONNECT with reason "with will message"; 3.1.1: the socket is
+closed without a DISCONNECT).
 
 One paho client per connection: when a connection dies, the client is discarded with the
 publishes it still held, and the pump sends those records again (a duplicate only when the
@@ -25,6 +31,8 @@ from typing import Any
 import paho.mqtt.client as mqtt
 import socks
 from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.reasoncodes import ReasonCode
 
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
@@ -32,6 +40,8 @@ from gyrogate.uplink.settings import MqttSettings
 from gyrogate.uplink.wire import PublishError, PublishRejected
 
 log = get_logger(__name__)
+
+GOODBYE_TIMEOUT_S = 2.0  # default wait for the PUBACK of the offline status on a clean stop
 
 
 class MqttPublisher:
@@ -44,6 +54,8 @@ class MqttPublisher:
         connection (s).
     connect_timeout_s: TCP (through the bridge) and MQTT connect, until CONNACK (s).
     reconnect_initial_s, reconnect_max_s: capped exponential retry delay with jitter (s).
+    goodbye_timeout_s: on a clean stop, how long to wait for the PUBACK of the offline
+        status (s); a stop takes at most about this much longer.
     """
 
     max_records = 1000
@@ -58,6 +70,7 @@ class MqttPublisher:
         connect_timeout_s: float = 60.0,
         reconnect_initial_s: float = 1.0,
         reconnect_max_s: float = 60.0,
+        goodbye_timeout_s: float = GOODBYE_TIMEOUT_S,
     ) -> None:
         self.vehicle = vehicle
         self.settings = settings
@@ -66,6 +79,7 @@ class MqttPublisher:
         self.connect_timeout_s = connect_timeout_s
         self.reconnect_initial_s = reconnect_initial_s
         self.reconnect_max_s = reconnect_max_s
+        self.goodbye_timeout_s = goodbye_timeout_s
         prefix = settings.topic_prefix.rstrip("/")
         self.topic = f"{prefix}/{vehicle}/heading"
         self.status_topic = f"{prefix}/{vehicle}/status"
@@ -83,6 +97,7 @@ class MqttPublisher:
         self.acks = 0
         self.last_error: str | None = None
         self.protocol_in_use: str | None = None
+        self.goodbye: str | None = None  # how the last clean stop ended (acked / will / ...)
 
     def ready(self) -> bool:
         return self._connected.is_set()
@@ -101,6 +116,7 @@ class MqttPublisher:
             "acks": self.acks,
             "in_flight": len(self._pending),
             "last_error": self.last_error,
+            "goodbye": self.goodbye,
         }
 
     # --- the connection ------------------------------------------------------------------
@@ -176,6 +192,7 @@ class MqttPublisher:
         client = self._make_client(protocol)
         self._client = client
         reached = False
+        stopping = False
         log.debug("mqtt.connecting", host=s.host, port=s.port)
         try:
             client.connect_async(s.host, s.port, keepalive=s.keepalive_s)
@@ -196,29 +213,76 @@ class MqttPublisher:
             else:
                 dead.cancel()
                 self.last_error = self.last_error or "connect timed out"
+        except asyncio.CancelledError:
+            stopping = True  # a clean stop: say goodbye while the connection is still up
+            raise
         finally:
-            await self._drop_client(goodbye=False)
+            await self._drop_client(goodbye=stopping)
         return reached
 
     async def _drop_client(self, goodbye: bool) -> None:
-        client, self._client = self._client, None
-        was_connected = self._connected.is_set()
-        self._connected.clear()
+        client = self._client
+        was_connected = self._connected.is_set() and not self._dead.is_set()
+        self._connected.clear()  # no new sends from here on
         for fut in self._pending.values():
             if not fut.done():
                 fut.set_exception(PublishError(f"connection lost: {self.last_error}"))
         self._pending.clear()
         if client is None:
             return
+        acked = False
         if goodbye and was_connected:
-            with contextlib.suppress(Exception):
-                info = client.publish(
-                    self.status_topic, self._status_payload(False), qos=1, retain=True
-                )
-                await asyncio.to_thread(info.wait_for_publish, 2.0)
-        with contextlib.suppress(Exception):
-            client.disconnect()
+            try:
+                acked = await self._say_offline(client)
+            except asyncio.CancelledError:
+                # the stop's own time ran out: leave so that the will says offline
+                self._client = None
+                self._end_with_will(client)
+                raise
+        self._client = None
+        if goodbye and was_connected and not acked:
+            self._end_with_will(client)
+        else:
+            with contextlib.suppress(OSError, ValueError, RuntimeError):
+                client.disconnect()
         await asyncio.to_thread(client.loop_stop)
+
+    async def _say_offline(self, client: mqtt.Client) -> bool:
+        """Publish the retained offline status; True when the broker acknowledged it within
+        goodbye_timeout_s. Runs while the task is being cancelled, so it shields its wait."""
+        fut = asyncio.get_running_loop().create_future()
+        info = client.publish(self.status_topic, self._status_payload(False), qos=1, retain=True)
+        if info.rc != mqtt.MQTT_ERR_SUCCESS:
+            self.goodbye = f"not sent: {mqtt.error_string(info.rc)}"
+            return False
+        self._pending[info.mid] = fut
+        try:
+            async with asyncio.timeout(self.goodbye_timeout_s):
+                await asyncio.shield(fut)
+        except TimeoutError:
+            self.goodbye = f"no PUBACK within {self.goodbye_timeout_s:g} s"
+            log.warning("mqtt.goodbye_unacknowledged", timeout_s=self.goodbye_timeout_s)
+            return False
+        except (PublishError, PublishRejected) as exc:
+            self.goodbye = f"not acknowledged: {exc}"
+            return False
+        finally:
+            self._pending.pop(info.mid, None)
+        self.goodbye = "acknowledged"
+        log.info("mqtt.offline_published", topic=self.status_topic)
+        return True
+
+    def _end_with_will(self, client: mqtt.Client) -> None:
+        """End the connection so that the broker publishes the will (offline)."""
+        if self.protocol_in_use == "5":
+            with contextlib.suppress(OSError, ValueError, RuntimeError):
+                client.disconnect(reasoncode=ReasonCode(PacketTypes.DISCONNECT, identifier=4))
+            return
+        # MQTT 3.1.1 has no such DISCONNECT: a connection lost without one fires the will.
+        sock = client.socket()
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.close()
 
     # --- paho callbacks (paho's thread) -------------------------------------------------
 

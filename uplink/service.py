@@ -30,6 +30,9 @@ from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, S
 
 log = get_logger(__name__)
 
+CLOSE_TIMEOUT_S = 2.0  # the pump, the bridge and the modem link
+GOODBYE_TIMEOUT_S = 2.0  # MQTT: the wait for the PUBACK of the offline status at a clean stop
+
 
 def modem_config(s: ModemSettings) -> ModemConfig:
     return ModemConfig(
@@ -112,6 +115,11 @@ class UplinkService:
         self.publisher: Any = None
         self.pump: Pump | None = None
         self._tasks: list[asyncio.Task] = []
+        # close(): the publisher's goodbye (MQTT: the offline status and its PUBACK) plus the
+        # rest; the daemon gives close() this long.
+        self.close_timeout_s = CLOSE_TIMEOUT_S + (
+            GOODBYE_TIMEOUT_S if self.settings.protocol == "mqtt" else 0.0
+        )
 
     async def __aenter__(self) -> UplinkService:
         await self.start()
@@ -154,7 +162,11 @@ class UplinkService:
             from gyrogate.uplink.mqtt import MqttPublisher
 
             return MqttPublisher(
-                self.vehicle, s.mqtt, socks_port=port, ack_timeout_s=s.pump.ack_timeout_s
+                self.vehicle,
+                s.mqtt,
+                socks_port=port,
+                ack_timeout_s=s.pump.ack_timeout_s,
+                goodbye_timeout_s=GOODBYE_TIMEOUT_S,
             )
         from gyrogate.uplink.http import HttpPublisher, TraccarPublisher
 
