@@ -49,7 +49,7 @@ from gyrogate.daemon.health import Backoff, GpsHealth, SensorHealth, check_block
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
-from gyrogate.estimator.api import make_estimator
+from gyrogate.estimator.api import InvalidStateError, make_estimator
 from gyrogate.log import configure_logging, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 from gyrogate.secrets import redact_mapping
@@ -154,6 +154,7 @@ class GatewayService:
         self._gps_receiver = None
         self._uplink_running = False
         self._context: Any = None
+        self.state_restore: dict[str, Any] = {"restored": False}
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -262,7 +263,8 @@ class GatewayService:
         method = s.estimator.method
         context = await self._declination_context(dev.context)
         est = make_estimator(method, context)
-        self._restore_state(est, method)
+        if not self._restore_state(est, method):
+            est = make_estimator(method, context)
         self.pipeline = Pipeline(
             est,
             gyro_range_dps=imu.config.gyro_range_dps,
@@ -750,6 +752,7 @@ class GatewayService:
             "sensor_time_s": sensor_s,
             "acquisition": a,
             "estimate": e,
+            "estimator_state": self.state_restore,
             "gps": self.gps.as_dict(),
             "sensor": self.sensor.as_dict(),
             "storage": storage,
@@ -784,24 +787,53 @@ class GatewayService:
             self._error(f"estimator state not saved: {exc}")
             log.warning("state.save_failed", error=str(exc))
 
-    def _restore_state(self, est: Any, method: str) -> None:
+    def _restore_state(self, est: Any, method: str) -> bool:
+        """Restore the saved state into `est`. False when the file was refused (unreadable,
+        or a state the estimator's check rejects): it is set aside, once, and the caller
+        starts a fresh estimator; True otherwise (restored, absent, or of another method)."""
         path = self._state_path()
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
+            if not isinstance(doc, dict):
+                raise InvalidStateError("not a JSON object")
         except FileNotFoundError:
-            return
+            return True
         except (OSError, ValueError) as exc:
-            log.warning("state.unreadable", path=str(path), error=str(exc))
-            return
+            self._refuse_state(path, f"unreadable: {exc}")
+            return False
         if doc.get("version") != STATE_VERSION or doc.get("method") != method:
             log.info("state.ignored", path=str(path), method=doc.get("method"), now=method)
-            return
+            return True
         try:
-            est.set_state(doc["state"])
-        except Exception as exc:
-            log.warning("state.not_restored", path=str(path), error=str(exc))
-            return
+            est.set_state(doc.get("state"))
+        except (InvalidStateError, KeyError, TypeError, ValueError, AttributeError) as exc:
+            self._refuse_state(path, f"{type(exc).__name__}: {exc}")
+            return False
+        self.state_restore = {"restored": True, "saved_unix_s": doc.get("saved_unix_s")}
         log.info("state.restored", path=str(path), saved_unix_s=doc.get("saved_unix_s"))
+        return True
+
+    def _refuse_state(self, path: Path, why: str) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        aside = path.with_name(f"{path.name}.bad-{stamp}")
+        try:
+            path.replace(aside)
+        except OSError as exc:
+            aside = None
+            why += f" (not set aside: {exc})"
+        self.state_restore = {
+            "restored": False,
+            "error": why,
+            "set_aside": str(aside) if aside else None,
+        }
+        self._error(f"estimator state not restored, starting fresh: {why}")
+        log.error(
+            "state.refused",
+            path=str(path),
+            error=why,
+            set_aside=str(aside) if aside else None,
+            note="starting with a fresh estimator",
+        )
 
     async def _watchdog_task(self) -> None:
         interval = watchdog_interval_s()
@@ -908,7 +940,10 @@ class GatewayService:
             doc = json.loads(self._state_path().read_text(encoding="utf-8"))
             d = doc.get("declination") or {}
             if d.get("source") == "wmm" and d.get("declination_deg") is not None:
-                return float(d["declination_deg"])
+                value = float(d["declination_deg"])
+                # Same rule as the estimator state: a value that is not a declination is
+                # not used (the state check then refuses the file as a whole, if need be).
+                return value if math.isfinite(value) and abs(value) <= 180.0 else None
         except (OSError, ValueError, TypeError, AttributeError):
             pass
         return None

@@ -88,3 +88,8 @@ def run_method(
         t_start = block.t_s[0] if start > 0 else float("-inf")
         parts.append(est.update(block, gps.between(t_start, t_stop)))
     return HeadingSeries.concatenate(parts)
+
+
+class InvalidStateError(ValueError):
+    """A saved estimator state that must not be restored (wrong shape, not finite, out of
+    range, missing fields): the estimator starts fresh instead."""

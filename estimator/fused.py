@@ -36,11 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from gyrogate.estimator.api import EstimatorContext
+from gyrogate.estimator.api import EstimatorContext, InvalidStateError
 from gyrogate.estimator.fused_kalman import predict, scalar_update, wrap180
 from gyrogate.estimator.fused_magcal import MagCalibrator
 from gyrogate.estimator.fused_magcheck import MagMonitor, tilt_compensate
 from gyrogate.estimator.fused_params import FusedParams
+from gyrogate.estimator.state_check import StateReader
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
 G_MPS2 = 9.80665
@@ -53,6 +54,71 @@ _BUF_COLS = 11
 _H_PSI, _H_BZ, _H_SZ, _H_MAG, _H_MOUNT, _H_LAT, _H_LEVER = range(7)
 _NH = 7
 _T_ROLL, _T_PITCH, _T_BX, _T_BY = range(4)
+
+
+# Bounds of a restorable state: wide enough for any real drive, far from float overflow.
+_T_ABS_S = 1e11  # sample times (UTC Unix seconds, or a simulation's)
+_ANGLE_ABS_DEG = 1e9  # unwrapped integrated angles
+_RATE_ABS_DPS = 1e4  # gyro rates and biases
+_BIG = 1e12
+_TILT_BOUND = np.array([360.0, 360.0, _RATE_ABS_DPS, _RATE_ABS_DPS])
+_HEADING_BOUND = np.array([_ANGLE_ABS_DEG, _RATE_ABS_DPS, 10.0, 360.0, 360.0, 60.0, 1e3])
+# t, gyro (3), accel (3), mag (3), yaw: accel and mag may be missing (NaN) in a sample.
+_BUF_NAN_OK = np.array([False] * 4 + [True] * 6 + [False])
+_BUF_BOUND = np.array([_T_ABS_S] + [_RATE_ABS_DPS] * 3 + [_BIG] * 6 + [_ANGLE_ABS_DEG])
+
+
+def check_state(state: Any) -> None:
+    """Raise InvalidStateError unless `state` is a fused state that set_state may restore:
+    every field present, of the right shape, finite (NaN only where a sample may lack a
+    value) and within range. The one place a saved state is judged."""
+    r = StateReader(state)
+    version = state.get("version") if isinstance(state, Mapping) else None
+    if version != STATE_VERSION:
+        raise InvalidStateError(f"fused state version {version!r} not supported")
+    r.flag("started")
+    for name in ("t0", "t_prev", "t_step"):
+        r.number(name, -_T_ABS_S, _T_ABS_S)
+    r.number("j_prev", -_BIG, _BIG)
+    r.array("g_prev", (3,), _RATE_ABS_DPS)
+    r.number("yaw_int", -_ANGLE_ABS_DEG, _ANGLE_ABS_DEG)
+    r.number("yaw_int_step", -_ANGLE_ABS_DEG, _ANGLE_ABS_DEG)
+    r.array("tilt_x", (4,), _TILT_BOUND)
+    r.covariance("tilt_p", 4)
+    r.array("heading_x", (_NH,), _HEADING_BOUND)
+    r.covariance("heading_p", _NH)
+    r.array("buf", (-1, _BUF_COLS), _BUF_BOUND, nan_ok=_BUF_NAN_OK)
+    r.array("coef", (4,), 1e6)
+    r.array("hist", (-1, 2), np.array([_T_ABS_S, _ANGLE_ABS_DEG]))
+    r.number("sigma_out", 0.0, _BIG)
+    # A queued fix: t, speed, course, valid; speed and course may be missing.
+    r.array(
+        "pending", (-1, 4), np.array([_T_ABS_S, 1e4, 1e4, 1.0]), nan_ok=np.array([0, 1, 1, 0], bool)
+    )
+    r.number("t_fix", -_T_ABS_S, _T_ABS_S, optional=True)
+    r.number("t_cog", -_T_ABS_S, _T_ABS_S, optional=True)
+    r.number("v_fix", -1e4, 1e4)
+    r.number("a_long", -1e4, 1e4)
+    r.count("cog_rejects")
+    r.number("still_s", 0.0, _BIG)
+    r.flag("gap")
+    r.flag("mag_ok")
+    mag = r.sub("mag")
+    mag.number("ref_norm", 0.0, 1e3, optional=True)
+    mag.number("ref_dip", -90.0, 90.0, optional=True)
+    mag.number("ref_age_s", 0.0, _BIG)
+    mag.number("err_var_deg2", 0.0, _BIG)
+    for name in ("disturbed", "accepted", "gated"):
+        mag.count(name)
+    cal = r.sub("magcal")
+    cal.array("x", (6,), 1e3)
+    cal.covariance("P", 6)
+    cal.number("t_last", -_T_ABS_S, _T_ABS_S, optional=True)
+    cal.count("updates")
+    cal.count("rejected")
+    counts = r.sub("counts")
+    for name in counts.state:
+        counts.count(name)
 
 
 def _nan_to_none(rows: np.ndarray) -> list[list[float | None]]:
@@ -232,8 +298,9 @@ class FusedEstimator:
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
-        if int(state.get("version", -1)) != STATE_VERSION:
-            raise ValueError(f"fused state version {state.get('version')!r} not supported")
+        """Restore a state from get_state; InvalidStateError (nothing restored) when it
+        does not pass check_state."""
+        check_state(state)
         self._started = bool(state["started"])
         self._t0 = float(state["t0"])
         self._j_prev = float(state["j_prev"])

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from gyrogate.estimator.api import EstimatorContext, run_method
+from gyrogate.estimator.api import EstimatorContext, InvalidStateError, run_method
 from gyrogate.estimator.fused import FusedEstimator
 from gyrogate.estimator.fused_magcheck import tilt_compensate
 from gyrogate.records import GpsSeries, ImuSeries
@@ -248,6 +248,64 @@ def test_state_of_other_version_refused() -> None:
     state = est.get_state()
     state["version"] = 999
     with pytest.raises(ValueError):
+        FusedEstimator(EstimatorContext()).set_state(state)
+
+
+def _learned_state() -> dict:
+    drive = make_drive(duration_s=60.0, mag_loss=(20.0, 30.0))
+    est = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    run_method(est, drive.imu.slice(0, 2501), drive.gps.between(-np.inf, drive.imu.t_s[2501]))
+    return json.loads(json.dumps(est.get_state(), allow_nan=False))
+
+
+def _set(state: dict, path: str, value) -> None:
+    *parents, last = path.split(".")
+    for p in parents:
+        state = state[int(p)] if isinstance(state, list) else state[p]
+    if isinstance(state, list):
+        state[int(last)] = value
+    else:
+        state[last] = value
+
+
+@pytest.mark.parametrize(
+    ("path", "value"),
+    [
+        ("tilt_x.0", math.nan),
+        ("tilt_x", [0.0, 0.0, 0.0]),
+        ("heading_p.0.0", 1e308),
+        ("heading_x.1", math.inf),
+        ("heading_p.2.2", -1.0),
+        ("g_prev", "abc"),
+        ("mag.ref_dip", 1e308),
+        ("magcal.P", [[1.0] * 5] * 6),
+        ("hist", [[1.0, 2.0, 3.0]]),
+        ("buf.0.0", None),
+        ("pending", [[1.0, 2.0]]),
+        ("counts.zupt", -1),
+        ("started", "yes"),
+    ],
+)
+def test_bad_state_is_refused_before_any_of_it_is_used(path: str, value) -> None:
+    good = _learned_state()
+    bad = json.loads(json.dumps(good))
+    if path == "buf.0.0" and not bad["buf"]:
+        bad["buf"] = [[None] * 11]
+    else:
+        _set(bad, path, value)
+    est = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    before = json.dumps(est.get_state())
+    field = [p for p in path.split(".") if not p.isdigit()][-1]
+    with pytest.raises(InvalidStateError, match=field):
+        est.set_state(bad)
+    assert json.dumps(est.get_state()) == before  # nothing of it was applied
+    est.set_state(good)  # and the good one still is
+
+
+def test_bad_state_missing_field_is_refused() -> None:
+    state = _learned_state()
+    del state["heading_x"]
+    with pytest.raises(InvalidStateError, match="heading_x: missing"):
         FusedEstimator(EstimatorContext()).set_state(state)
 
 
