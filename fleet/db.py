@@ -10,6 +10,8 @@ Tables:
   stored as salted scrypt hashes (empty for a vehicle registered without a token).
 - status: each gateway's retained online/offline status (its last will says offline).
 - rejects: counts of rejected records by (reason, vehicle).
+- ingest_sessions: the MQTT client ids `serve` runs its workers under, per host and group, so
+  a start with fewer workers or another prefix knows which persistent sessions to drain.
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken just before its commit.
@@ -113,6 +115,15 @@ rejects = Table(
     Column("count", BigInteger, nullable=False),
     Column("last_at", TS, nullable=False),
     PrimaryKeyConstraint("reason", "vehicle", name="rejects_pk"),
+)
+
+ingest_sessions = Table(
+    "ingest_sessions",
+    metadata,
+    Column("client_id", String(128), primary_key=True),
+    Column("grp", String(128), nullable=False),  # shared-subscription group
+    Column("host", String(255), nullable=False),  # the machine whose `serve` supervises it
+    Column("claimed_at", TS, nullable=False),
 )
 
 RECORD_KEYS = [c.name for c in headings.columns]
@@ -372,6 +383,35 @@ class FleetDB:
         cutoff = _utc((time.time() if now_s is None else now_s) - max_age_s)
         with self._writer.begin() as conn:
             return conn.execute(delete(headings).where(headings.c.t < cutoff)).rowcount
+
+    # --- MQTT sessions of supervised workers --------------------------------------------
+
+    def claim_sessions(self, group: str, host: str, client_ids: Sequence[str]) -> list[str]:
+        """Record `client_ids` as the sessions this host runs in `group`; returns the ids
+        recorded before that are no longer among them (their sessions need a drain)."""
+        now = _utc(time.time())
+        with self._writer.begin() as conn:
+            q = select(ingest_sessions.c.client_id).where(
+                (ingest_sessions.c.grp == group) & (ingest_sessions.c.host == host)
+            )
+            stale = sorted({r.client_id for r in conn.execute(q)} - set(client_ids))
+            if client_ids:
+                stmt = self._insert(ingest_sessions)
+                stmt = stmt.on_conflict_do_update(
+                    index_elements=["client_id"],
+                    set_={"grp": group, "host": host, "claimed_at": now},
+                )
+                conn.execute(
+                    stmt,
+                    [{"client_id": c, "grp": group, "host": host, "claimed_at": now}
+                     for c in sorted(client_ids)],
+                )  # fmt: skip
+        return stale
+
+    def forget_session(self, client_id: str) -> None:
+        """A drained and closed session: no longer to be drained."""
+        with self._writer.begin() as conn:
+            conn.execute(delete(ingest_sessions).where(ingest_sessions.c.client_id == client_id))
 
     # --- vehicles and tokens -------------------------------------------------------------
 

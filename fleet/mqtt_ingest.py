@@ -117,8 +117,11 @@ class MqttIngestWorker:
         settings: FleetSettings,
         client_id: str,
         rejects: RejectCounter | None = None,
+        *,
+        drain: bool = False,
     ):
         self.db = db
+        self.drain_only = drain
         self.settings = settings
         self.client_id = client_id
         self.rejects = rejects or RejectCounter(settings.reject_log_interval_s)
@@ -133,6 +136,12 @@ class MqttIngestWorker:
         self._generation = 0
         self._prefix = settings.topic_prefix.rstrip("/") + "/"
         self._vehicles = VehicleRegistry(db)
+        # Drain mode: messages received and not yet acked, when the last one came, and
+        # whether the session's subscriptions are gone (or there was no session at all).
+        self._unacked = 0
+        self._unacked_lock = threading.Lock()
+        self._last_message_at = time.monotonic()
+        self._drain_unsubscribed = threading.Event()
         self._writer = threading.Thread(target=self._write_loop, name="fleet-writer", daemon=True)
         self.client = self._make_client()
 
@@ -163,6 +172,7 @@ class MqttIngestWorker:
         client.on_connect_fail = self._on_connect_fail
         client.on_disconnect = self._on_disconnect
         client.on_subscribe = self._on_subscribe
+        client.on_unsubscribe = self._on_unsubscribe
         client.on_message = self._on_message
         return client
 
@@ -179,7 +189,14 @@ class MqttIngestWorker:
             session_present=flags.session_present,
             filter=self.topic_filter,
         )
-        client.subscribe([(self.topic_filter, 1), (self.status_filter, 1)])
+        if not self.drain_only:
+            client.subscribe([(self.topic_filter, 1), (self.status_filter, 1)])
+        elif flags.session_present:
+            # Leave the group first so the broker queues nothing new here; what it queued
+            # already stays in the session and keeps coming until it is all acked.
+            client.unsubscribe([self.topic_filter, self.status_filter])
+        else:
+            self._drain_unsubscribed.set()  # no session on the broker: nothing to drain
 
     def _on_connect_fail(self, _client, _userdata) -> None:
         log.warning("broker unreachable; retrying", broker=self.settings.mqtt)
@@ -191,6 +208,9 @@ class MqttIngestWorker:
         else:
             log.error("subscription refused", reasons=[str(rc) for rc in reason_codes])
 
+    def _on_unsubscribe(self, _client, _userdata, _mid, _reason_codes, _properties) -> None:
+        self._drain_unsubscribed.set()
+
     def _on_disconnect(self, _client, _userdata, _flags, reason_code, _properties) -> None:
         self._generation += 1
         self.subscribed.clear()
@@ -198,6 +218,9 @@ class MqttIngestWorker:
             log.warning("disconnected from the broker", reason=str(reason_code))
 
     def _on_message(self, _client, _userdata, msg: mqtt.MQTTMessage) -> None:
+        with self._unacked_lock:
+            self._unacked += 1
+            self._last_message_at = time.monotonic()
         try:
             topic = msg.topic
             vehicle = "?"
@@ -285,6 +308,8 @@ class MqttIngestWorker:
                 self._count(m.rejects, m.vehicle)
             if m.qos > 0 and m.generation == generation:
                 self.client.ack(m.mid, m.qos)
+        with self._unacked_lock:
+            self._unacked -= len(batch)
 
     def _count(self, rejects: list[Reject], vehicle: str) -> None:
         self.stats.rejected += len(rejects)
@@ -351,9 +376,41 @@ class MqttIngestWorker:
         )
         self.client.loop_start()
 
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """Stop taking messages, commit and ack what was received, then disconnect."""
+    def stop(self, timeout_s: float = 10.0, *, end_session: bool = False) -> None:
+        """Stop taking messages, commit and ack what was received, then disconnect.
+
+        end_session: disconnect with session expiry 0, so the broker discards the session
+        (only once it holds nothing more: see drain).
+        """
         self._stop.set()
         self._writer.join(timeout_s)
-        self.client.disconnect()
+        props = None
+        if end_session:
+            props = Properties(PacketTypes.DISCONNECT)
+            props.SessionExpiryInterval = 0
+        self.client.disconnect(properties=props)
         self.client.loop_stop()
+
+    def drain(self, idle_s: float, stop: threading.Event) -> bool:
+        """Empty and close this client id's persistent session (one no worker uses now).
+
+        Connects to the session, unsubscribes it from the group, stores and acks what the
+        broker had queued for it, and once nothing has come for `idle_s` after that (and
+        everything received is acked) disconnects with session expiry 0. Returns True when
+        the session is gone; False when `stop` came first (the session is kept, so a later
+        drain finds what is left).
+        """
+        if not self.drain_only:
+            raise RuntimeError("drain() needs MqttIngestWorker(..., drain=True)")
+        self.start()
+        while not stop.wait(min(0.2, idle_s)):
+            with self._unacked_lock:
+                quiet_s = time.monotonic() - self._last_message_at
+                idle = self._unacked == 0 and self._queue.empty()
+            if self._drain_unsubscribed.is_set() and idle and quiet_s >= idle_s:
+                self.stop(end_session=True)
+                log.info("session drained and closed", client_id=self.client_id,
+                         messages=self.stats.messages, records=self.stats.records)  # fmt: skip
+                return True
+        self.stop()
+        return False

@@ -14,6 +14,7 @@ import socket
 import threading
 import time
 from dataclasses import replace
+from typing import Any
 
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.engine import make_url
@@ -96,14 +97,26 @@ def _stop_on_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
-def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | None = None) -> int:
-    """One MQTT ingest worker until SIGTERM/SIGINT (or `stop`); returns an exit code."""
+def with_broker_secret(settings: FleetSettings) -> FleetSettings:
+    """fleet.mqtt_password is a secret spec: resolved once, in the process that connects."""
     from gyrogate.secrets import resolve_spec
 
-    # fleet.mqtt_password is a secret spec, read once here (in the worker process).
-    settings = replace(
+    return replace(
         settings, mqtt_password=resolve_spec("fleet.mqtt_password", settings.mqtt_password)
     )
+
+
+def run_worker(
+    settings: FleetSettings,
+    client_id: str,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> int:
+    """One MQTT ingest worker until SIGTERM/SIGINT (or `stop`); returns an exit code.
+
+    ready: an Event (threading or multiprocessing) set once the worker is subscribed.
+    """
+    settings = with_broker_secret(settings)
     stop = stop or threading.Event()
     parse_mqtt_address(settings.mqtt)
     db = open_db(settings)
@@ -112,9 +125,11 @@ def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | 
     worker = MqttIngestWorker(db, settings, client_id)
     worker.start()
     try:
-        while not stop.wait(1.0):
+        while not stop.wait(0.2):
             if worker.failed.is_set():
                 return 70  # restarted by the supervisor or systemd
+            if ready is not None and worker.subscribed.is_set():
+                ready.set()
     finally:
         worker.stop()
         db.close()
@@ -122,37 +137,71 @@ def run_worker(settings: FleetSettings, client_id: str, stop: threading.Event | 
     return 0
 
 
-def _worker_main(settings: FleetSettings, client_id: str, log_level: str) -> None:
+def _worker_main(settings: FleetSettings, client_id: str, log_level: str, ready) -> None:
     configure_logging(log_level)
-    raise SystemExit(run_worker(settings, client_id))
+    raise SystemExit(run_worker(settings, client_id, ready=ready))
 
 
 class Supervisor:
-    """Keeps `settings.workers` worker processes alive, each under a fixed client id."""
+    """Keeps `settings.workers` worker processes alive, each under a fixed client id.
 
-    def __init__(self, settings: FleetSettings, log_level: str = "info"):
+    The ids (`<prefix>-0` .. `<prefix>-<N-1>`) are recorded in the database per host and
+    group. A start with fewer workers or another prefix finds the ids of the last start that
+    are no longer used and drains their persistent sessions (drain_session): otherwise the
+    broker would keep queueing a share of every message for them, messages it already
+    acknowledged to the gateways and no worker would ever read.
+    """
+
+    def __init__(self, settings: FleetSettings, log_level: str = "info", db: FleetDB | None = None):
         self.settings = settings
         self.log_level = log_level
+        self.db = db
         prefix = default_client_id(settings)
         self.client_ids = [f"{prefix}-{i}" for i in range(settings.workers)]
         self._ctx = mp.get_context("spawn")
+        # Set by each worker once subscribed: a drain may take the old sessions out of the
+        # group only then, or the group would have no member and the broker would drop
+        # (after acknowledging them) what is published meanwhile.
+        self.ready = {cid: self._ctx.Event() for cid in self.client_ids}
         self.processes: dict[str, mp.process.BaseProcess] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="fleet-supervisor", daemon=True)
+        self._drainer: threading.Thread | None = None
 
     def _spawn(self, client_id: str) -> None:
         p = self._ctx.Process(
             target=_worker_main,
-            args=(self.settings, client_id, self.log_level),
+            args=(self.settings, client_id, self.log_level, self.ready[client_id]),
             name=f"fleet-worker-{client_id}",
         )
         p.start()
         self.processes[client_id] = p
 
     def start(self) -> None:
+        stale: list[str] = []
+        if self.db is not None:
+            stale = self.db.claim_sessions(
+                self.settings.group, socket.gethostname(), self.client_ids
+            )
         for cid in self.client_ids:
             self._spawn(cid)
         self._thread.start()
+        if stale:
+            log.warning("sessions no longer used; draining them", client_ids=stale)
+            self._drainer = threading.Thread(
+                target=self._drain_all, args=(stale,), name="fleet-drain", daemon=True
+            )
+            self._drainer.start()
+
+    def _drain_all(self, client_ids: list[str]) -> None:
+        for event in self.ready.values():
+            while not event.wait(0.5):
+                if self._stop.is_set():
+                    return
+        for cid in client_ids:
+            if self._stop.is_set():
+                return
+            drain_session(self.settings, self.db, cid, self._stop)
 
     def _watch(self) -> None:
         while not self._stop.wait(RESTART_DELAY_S):
@@ -171,6 +220,20 @@ class Supervisor:
             p.join(max(0.0, deadline - time.monotonic()))
             if p.is_alive():
                 p.kill()
+        if self._drainer is not None:
+            self._drainer.join(max(0.0, deadline - time.monotonic()))
+
+
+def drain_session(
+    settings: FleetSettings, db: FleetDB, client_id: str, stop: threading.Event
+) -> bool:
+    """Store what the broker holds in `client_id`'s session, then close the session and
+    forget the id; False when stopped first (the id stays recorded for the next start)."""
+    worker = MqttIngestWorker(db, with_broker_secret(settings), client_id, drain=True)
+    if not worker.drain(settings.drain_idle_s, stop):
+        return False
+    db.forget_session(client_id)
+    return True
 
 
 def _retention_loop(settings: FleetSettings, db: FleetDB, stop: threading.Event) -> None:
@@ -200,7 +263,7 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
     stop = threading.Event()
     supervisor = None
     if settings.mqtt and settings.workers > 0:
-        supervisor = Supervisor(settings, log_level)
+        supervisor = Supervisor(settings, log_level, db)
         supervisor.start()
     if settings.retention_days > 0:
         threading.Thread(

@@ -33,6 +33,13 @@ class FleetSettings:
     session_expiry_s: int = setting(
         86400, unit="s", doc="MQTT v5 session expiry of a worker (0: no persistent session)"
     )
+    drain_idle_s: float = setting(
+        2.0,
+        unit="s",
+        doc="draining a session no worker uses any more: it is empty once nothing has come "
+        "for this long after it left the group",
+        min=0.1,
+    )
     keepalive_s: int = setting(30, unit="s", doc="MQTT keep-alive", min=5, max=65535)
     # mosquitto walks a client's in-flight list on every PUBACK: a few hundred keeps that
     # cheap and is still far more than one commit's worth at thousands of messages/s.

@@ -36,6 +36,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     _mqtt(worker)
     worker.set_defaults(func=_worker)
 
+    drain = cmds.add_parser(
+        "drain-session",
+        help="store what the broker still holds for worker client ids no longer in use, "
+        "then close their sessions (after removing or renaming a worker)",
+    )
+    _common(drain)
+    _mqtt(drain)
+    drain.add_argument("client_ids", nargs="+", metavar="CLIENT_ID", help="client id to drain")
+    drain.set_defaults(func=_drain_session)
+
     add = cmds.add_parser("add-vehicle", help="register a vehicle and print its new HTTP token")
     _common(add)
     add.add_argument("vehicle", help="vehicle id (letters, digits, . _ -)")
@@ -95,6 +105,31 @@ def _worker(args: argparse.Namespace) -> int:
     if not settings.mqtt:
         raise UsageError("--mqtt is empty")
     return run_worker(settings, default_client_id(settings))
+
+
+def _drain_session(args: argparse.Namespace) -> int:
+    import threading
+
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.service import drain_session, open_db, parse_mqtt_address
+
+    settings = _settings(args)
+    if not settings.mqtt:
+        raise UsageError("--mqtt is empty")
+    parse_mqtt_address(settings.mqtt)
+    db = open_db(settings)
+    stop = threading.Event()
+    try:
+        for cid in args.client_ids:
+            if not drain_session(settings, db, cid, stop):
+                return 1
+            print(f"{cid}: drained and closed")
+    except KeyboardInterrupt:
+        stop.set()
+        return 130
+    finally:
+        db.close()
+    return 0
 
 
 def _add_vehicle(args: argparse.Namespace) -> int:
