@@ -90,7 +90,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     )
     app.state.db = db
     app.state.rejects = counter
-    app.include_router(make_router(db, limits, counter))
+    app.include_router(make_router(db, settings, limits, counter))
 
     def check_vehicle(vehicle: str) -> None:
         if not VEHICLE_RE.fullmatch(vehicle):

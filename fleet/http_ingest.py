@@ -5,10 +5,23 @@ The body is a wire batch (fleet.schema). Answers:
   the body says how many were new, how many were duplicates, and which were rejected and why.
 - 422 when the batch held records but none was valid (resending it cannot help).
 - 400 unreadable JSON or envelope, 413 oversize, 401 bad or missing token.
+- 408 when the body did not arrive within `http_body_timeout_s`.
+- 429 when this client address sent too many refused tokens lately, or too many token
+  checks are waiting for a hashing slot (Retry-After says when to come back).
 - 503 when the database could not commit: nothing was stored, send again later.
+
+A token check that must hash (scrypt, ~50 ms of a core: not cached as verified or refused)
+is what an unauthenticated client can make expensive, so it is bounded: at most
+`auth_hash_concurrency` hash at once (the threads of the query API stay free), at most
+`auth_queue_max` wait, and each client address may have `auth_failures_per_min` tokens
+refused (token bucket, `auth_failures_burst` at once) before it gets 429 without a check.
 """
 
 from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
@@ -18,6 +31,7 @@ from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.models import IngestResult
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_batch
+from gyrogate.fleet.settings import FleetSettings
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.http")
@@ -43,8 +57,72 @@ def _rejects_json(rejects: list[Reject]) -> list[dict]:
     return [{"index": r.index, "reason": r.reason, "detail": r.detail} for r in rejects]
 
 
-def make_router(db: FleetDB, limits: Limits, counter: RejectCounter) -> APIRouter:
+class FailureLimiter:
+    """A token bucket of refused tokens per client address: `per_min` a minute, `burst`
+    at once. Bounded: beyond `max_clients` addresses the buckets start over."""
+
+    def __init__(
+        self,
+        per_min: float,
+        burst: int,
+        max_clients: int = 100_000,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.rate_per_s = per_min / 60.0
+        self.burst = float(burst)
+        self.max_clients = max_clients
+        self._clock = clock
+        self._buckets: dict[str, tuple[float, float]] = {}  # client -> (level, at)
+
+    def _level(self, client: str) -> float:
+        level, at = self._buckets.get(client, (self.burst, self._clock()))
+        return min(self.burst, level + (self._clock() - at) * self.rate_per_s)
+
+    def allowed(self, client: str) -> bool:
+        return self._level(client) >= 1.0
+
+    def failed(self, client: str) -> None:
+        if client not in self._buckets and len(self._buckets) >= self.max_clients:
+            self._buckets.clear()
+        self._buckets[client] = (self._level(client) - 1.0, self._clock())
+
+
+class TokenGate:
+    """Bearer token checks with a bounded cost (see the module doc); asyncio, one loop."""
+
+    def __init__(self, db: FleetDB, settings: FleetSettings):
+        self.db = db
+        # Checks hashing or waiting to hash at the most; beyond, 429 at once.
+        self.in_check_max = settings.auth_hash_concurrency + settings.auth_queue_max
+        self.failures = FailureLimiter(settings.auth_failures_per_min, settings.auth_failures_burst)
+        self._slots = asyncio.Semaphore(settings.auth_hash_concurrency)
+        self._waiting = 0
+
+    async def check(self, token: str, client: str) -> tuple[str | None, int]:
+        """(vehicle, 200), or (None, 401 | 429)."""
+        known = self.db.cached_token(token)
+        if known is None:
+            if not self.failures.allowed(client):
+                return None, 429
+            if self._waiting >= self.in_check_max:
+                return None, 429
+            self._waiting += 1
+            try:
+                async with self._slots:
+                    known = await run_in_threadpool(self.db.verify_token, token) or False
+            finally:
+                self._waiting -= 1
+        if known is False:
+            self.failures.failed(client)
+            return None, 401
+        return known, 200
+
+
+def make_router(
+    db: FleetDB, settings: FleetSettings, limits: Limits, counter: RejectCounter
+) -> APIRouter:
     router = APIRouter()
+    gate = TokenGate(db, settings)
 
     @router.post(
         "/api/v1/records",
@@ -62,17 +140,26 @@ def make_router(db: FleetDB, limits: Limits, counter: RejectCounter) -> APIRoute
         responses={
             400: {"description": "not JSON, or not an array of records"},
             401: {"description": "missing or invalid bearer token"},
+            408: {"description": "the body came too slowly"},
             413: {"description": "payload too large"},
             422: {"description": "no record of the batch was valid"},
+            429: {"description": "too many refused tokens, or token checks busy: retry later"},
             503: {"description": "database unavailable; nothing stored"},
         },
     )
     async def post_records(request: Request) -> JSONResponse:
         auth = request.headers.get("authorization", "")
         scheme, _, token = auth.partition(" ")
-        vehicle = None
+        vehicle, status = None, 401
         if scheme.lower() == "bearer" and token:
-            vehicle = await run_in_threadpool(db.verify_token, token.strip())
+            client = request.client.host if request.client else "?"
+            vehicle, status = await gate.check(token.strip(), client)
+        if status == 429:
+            return JSONResponse(
+                {"detail": "too many refused tokens or token checks; retry later"},
+                status_code=429,
+                headers={"Retry-After": "2"},
+            )
         if vehicle is None:
             return JSONResponse(
                 {"detail": "missing or invalid bearer token"},
@@ -85,10 +172,18 @@ def make_router(db: FleetDB, limits: Limits, counter: RejectCounter) -> APIRoute
             counter.add(result_rejects, vehicle, "http")
             return JSONResponse({"rejected": _rejects_json(result_rejects)}, status_code=413)
         body = b""
-        async for chunk in request.stream():
-            body += chunk
-            if len(body) > limits.max_payload_bytes:
-                break
+        try:
+            async with asyncio.timeout(settings.http_body_timeout_s):
+                async for chunk in request.stream():
+                    body += chunk
+                    if len(body) > limits.max_payload_bytes:
+                        break
+        except TimeoutError:
+            return JSONResponse(
+                {"detail": f"body not received within {settings.http_body_timeout_s:g} s"},
+                status_code=408,
+                headers={"Connection": "close"},
+            )
         result = validate_batch(body, vehicle, limits)
         if result.rejects:
             counter.add(result.rejects, vehicle, "http")

@@ -277,11 +277,10 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
             import uvicorn
 
             from gyrogate.fleet.app import create_app
+            from gyrogate.fleet.http_server import server_config
 
             host, port = sock.getsockname()[:2]
-            app = create_app(db, settings)
-            config = uvicorn.Config(app, log_level="warning", access_log=False)
-            server = uvicorn.Server(config)
+            server = uvicorn.Server(server_config(create_app(db, settings), settings))
             log.info("http listening", host=host, port=port)
             server.run(sockets=[sock])
         else:

@@ -59,6 +59,32 @@ class FleetSettings:
         "publish on the broker can then add vehicles",
     )
     http: str = setting("127.0.0.1:8080", doc="HTTP HOST:PORT (ingest, query API, live page)")
+    http_header_timeout_s: float = setting(
+        10.0,
+        unit="s",
+        doc="a request's headers must be complete this long after the connection opened "
+        "(or the previous response); later, the connection is closed",
+        min=0.1,
+    )
+    http_body_timeout_s: float = setting(
+        30.0,
+        unit="s",
+        doc="longest the reading of an ingest request's body may take (408)",
+        min=0.1,
+    )
+    auth_hash_concurrency: int = setting(
+        2, doc="token checks that hash (scrypt, ~50 ms of a core each) at the same time", min=1
+    )
+    auth_queue_max: int = setting(
+        32, doc="token checks waiting for a hashing slot; beyond, the answer is 429", min=0
+    )
+    auth_failures_per_min: float = setting(
+        30.0,
+        doc="refused tokens a client address may send a minute before it gets 429 without a "
+        "check (a burst of auth_failures_burst is allowed)",
+        min=0.1,
+    )
+    auth_failures_burst: int = setting(10, doc="refused tokens a client may send at once", min=1)
     workers: int = setting(1, doc="MQTT ingest worker processes on this machine", min=0)
     retention_days: float = setting(
         90.0, unit="days", doc="records older than this are deleted (0: kept)", min=0.0

@@ -12,6 +12,7 @@ import uvicorn
 
 from gyrogate.fleet.app import create_app
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.http_server import server_config
 from gyrogate.fleet.settings import FleetSettings
 
 
@@ -20,9 +21,9 @@ def running_server(db: FleetDB, settings: FleetSettings | None = None) -> Iterat
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    config = uvicorn.Config(
-        create_app(db, settings), host="127.0.0.1", port=port, log_level="warning"
-    )
+    settings = settings or FleetSettings()
+    # The server configuration `fleet serve` uses (header deadlines included).
+    config = server_config(create_app(db, settings), settings, host="127.0.0.1", port=port)
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

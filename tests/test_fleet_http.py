@@ -219,3 +219,113 @@ def test_a_record_the_database_refuses_is_rejected_alone(client, db):
     assert [(x["index"], x["reason"]) for x in r.json()["rejected"]] == [(2, "unstorable")]
     only = post(client, token, batch([wire(seq=2, t_s=NOW - 8)]))
     assert only.status_code == 422 and only.json()["rejected"][0]["reason"] == "unstorable"
+
+
+def test_a_flood_of_bad_tokens_costs_a_bounded_number_of_hashes(db, monkeypatch):
+    """300 concurrent requests with distinct wrong secrets of a registered vehicle: each was
+    an scrypt hash and together they starved the API."""
+    import asyncio
+
+    import gyrogate.fleet.db as fleet_db
+
+    hashes = []
+    real_hash = fleet_db.hash_token
+    monkeypatch.setattr(
+        fleet_db, "hash_token", lambda s, salt: hashes.append(1) or real_hash(s, salt)
+    )
+    token = db.add_vehicle("car-001")
+    settings = FleetSettings()
+    body = batch([wire(seq=1, t_s=NOW)])
+
+    async def flood(base):
+        limits = httpx.Limits(max_connections=400)
+        async with httpx.AsyncClient(base_url=base, timeout=120, limits=limits) as http:
+            good = await http.post("/api/v1/records", content=body,
+                                   headers={"Authorization": f"Bearer {token}"})  # fmt: skip
+            assert good.status_code == 200
+            bad = [
+                http.post("/api/v1/records", content=body,
+                          headers={"Authorization": f"Bearer car-001.wrong{i:04d}"})
+                for i in range(300)
+            ]  # fmt: skip
+            answers = await asyncio.gather(*bad, http.get("/api/v1/vehicles"))
+            again = await http.post("/api/v1/records", content=body,
+                                    headers={"Authorization": f"Bearer {token}"})  # fmt: skip
+            return answers, again
+
+    with running_server(db, settings) as base:
+        hashes.clear()
+        answers, again = asyncio.run(flood(base))
+    statuses = [r.status_code for r in answers[:-1]]
+    assert set(statuses) <= {401, 429} and statuses.count(429) > 0
+    assert answers[-1].status_code == 200  # the query API answered through the flood
+    assert again.status_code == 200  # a verified token is still taken (from the cache)
+    # Hashing slots + queue + the burst of one address: a bound, not one hash per request.
+    bound = settings.auth_hash_concurrency + settings.auth_queue_max + settings.auth_failures_burst
+    assert len(hashes) <= bound, len(hashes)
+
+
+def test_failure_limiter_refills_at_its_rate():
+    from gyrogate.fleet.http_ingest import FailureLimiter
+
+    now = [0.0]
+    limiter = FailureLimiter(per_min=60.0, burst=3, max_clients=2, clock=lambda: now[0])
+    for _ in range(3):
+        assert limiter.allowed("10.0.0.1")
+        limiter.failed("10.0.0.1")
+    assert not limiter.allowed("10.0.0.1") and limiter.allowed("10.0.0.2")
+    now[0] = 1.0  # 60 a minute: one more a second
+    assert limiter.allowed("10.0.0.1")
+    limiter.failed("10.0.0.1")
+    assert not limiter.allowed("10.0.0.1")
+
+
+def _closed_by_server(sock, timeout_s: float) -> bool:
+    """Keep sending a header byte now and then, as a slow client does, until the server
+    closes the connection (True) or timeout_s passes (False)."""
+    import select
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        readable, _, _ = select.select([sock], [], [], 0.3)
+        try:
+            if readable and sock.recv(4096) == b"":
+                return True
+            sock.send(b"x")
+        except OSError:  # reset or broken pipe: closed
+            return True
+    return False
+
+
+def test_slow_headers_and_slow_bodies_are_cut_off(db):
+    import socket
+
+    settings = replace(FleetSettings(), http_header_timeout_s=1.0, http_body_timeout_s=1.0)
+    with running_server(db, settings) as base:
+        port = int(base.rsplit(":", 1)[1])
+        slow = []
+        for _ in range(20):
+            s = socket.create_connection(("127.0.0.1", port), timeout=5)
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+            slow.append(s)
+        try:
+            assert all(_closed_by_server(s, 30.0) for s in slow)
+        finally:
+            for s in slow:
+                s.close()
+        # A keep-alive connection: after a first answer the next headers have a deadline too.
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+            assert s.recv(4096).startswith(b"HTTP/1.1 200")
+            s.sendall(b"GET /healthz HTTP/1.1\r\n")
+            assert _closed_by_server(s, 30.0)
+        # A body that stops coming: 408.
+        token = db.add_vehicle("car-001")
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+            s.sendall(
+                f"POST /api/v1/records HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\n"
+                "Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n[{".encode()
+            )
+            assert s.recv(4096).startswith(b"HTTP/1.1 408")
+        # Ordinary requests are untouched.
+        assert httpx.get(f"{base}/healthz", timeout=10).status_code == 200
