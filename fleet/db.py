@@ -10,8 +10,8 @@ Tables:
   stored as salted scrypt hashes (empty for a vehicle registered without a token).
 - status: each gateway's retained online/offline status (its last will says offline).
 - rejects: counts of rejected records by (reason, vehicle).
-- ingest_sessions: the MQTT client ids `serve` runs its workers under, per host and group, so
-  a start with fewer workers or another prefix knows which persistent sessions to drain.
+- ingest_sessions: the MQTT client ids `serve` runs its workers under, per group, so a start
+  with fewer workers or another prefix knows which persistent sessions to drain.
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken just before its commit.
@@ -122,7 +122,7 @@ ingest_sessions = Table(
     metadata,
     Column("client_id", String(128), primary_key=True),
     Column("grp", String(128), nullable=False),  # shared-subscription group
-    Column("host", String(255), nullable=False),  # the machine whose `serve` supervises it
+    Column("host", String(255), nullable=False),  # where the `serve` that claimed it ran
     Column("claimed_at", TS, nullable=False),
 )
 
@@ -387,13 +387,16 @@ class FleetDB:
     # --- MQTT sessions of supervised workers --------------------------------------------
 
     def claim_sessions(self, group: str, host: str, client_ids: Sequence[str]) -> list[str]:
-        """Record `client_ids` as the sessions this host runs in `group`; returns the ids
-        recorded before that are no longer among them (their sessions need a drain)."""
+        """Record `client_ids` as the sessions `serve` runs in `group` (from `host`); returns
+        the ids recorded before that are no longer among them (their sessions need a drain).
+
+        Scoped by group, not by host: a changed hostname (a new container) changes the
+        default client-id prefix, and those old sessions must be found too. So one `serve`
+        with workers per group; workers on more machines are `fleet worker` units.
+        """
         now = _utc(time.time())
         with self._writer.begin() as conn:
-            q = select(ingest_sessions.c.client_id).where(
-                (ingest_sessions.c.grp == group) & (ingest_sessions.c.host == host)
-            )
+            q = select(ingest_sessions.c.client_id).where(ingest_sessions.c.grp == group)
             stale = sorted({r.client_id for r in conn.execute(q)} - set(client_ids))
             if client_ids:
                 stmt = self._insert(ingest_sessions)

@@ -145,11 +145,11 @@ def _worker_main(settings: FleetSettings, client_id: str, log_level: str, ready)
 class Supervisor:
     """Keeps `settings.workers` worker processes alive, each under a fixed client id.
 
-    The ids (`<prefix>-0` .. `<prefix>-<N-1>`) are recorded in the database per host and
-    group. A start with fewer workers or another prefix finds the ids of the last start that
-    are no longer used and drains their persistent sessions (drain_session): otherwise the
-    broker would keep queueing a share of every message for them, messages it already
-    acknowledged to the gateways and no worker would ever read.
+    The ids (`<prefix>-0` .. `<prefix>-<N-1>`) are recorded in the database per group. A
+    start with fewer workers or another prefix finds the ids of the last start that are no
+    longer used and drains their persistent sessions (drain_session): otherwise the broker
+    would keep queueing a share of every message for them, messages it already acknowledged
+    to the gateways and no worker would ever read.
     """
 
     def __init__(self, settings: FleetSettings, log_level: str = "info", db: FleetDB | None = None):

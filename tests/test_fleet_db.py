@@ -218,3 +218,16 @@ def test_a_refused_token_is_remembered_and_not_hashed_again(db, monkeypatch):
     assert db.cached_token(token) == "car-001"
     # An unknown vehicle costs no hash at all.
     assert db.verify_token("car-404." + "a" * 40) is None and len(calls) == 2
+
+
+def test_claimed_sessions_report_the_ones_a_new_start_no_longer_uses(db):
+    assert db.claim_sessions("g", "host-a", ["sd-0", "sd-1"]) == []
+    assert db.claim_sessions("other", "host-a", ["x-0"]) == []
+    assert db.claim_sessions("g", "host-a", ["sd-0", "sd-1"]) == []  # the same set again
+    # Fewer workers, and a new host name (a new container): the old ids are still found.
+    assert db.claim_sessions("g", "host-b", ["sd-0"]) == ["sd-1"]
+    assert db.claim_sessions("g", "host-b", ["new-0"]) == ["sd-0", "sd-1"]
+    db.forget_session("sd-1")
+    db.forget_session("sd-0")
+    assert db.claim_sessions("g", "host-b", ["new-0"]) == []
+    assert db.claim_sessions("other", "host-a", []) == ["x-0"]
