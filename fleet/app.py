@@ -174,6 +174,14 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         )
 
+    @app.get(
+        "/api/v1/rejects",
+        summary="Rejected records and messages by reason since the database was created "
+        "(MQTT and HTTP; added every reject_flush_s)",
+    )
+    async def get_rejects():
+        return JSONResponse({"totals": await run_in_threadpool(db.reject_totals)})
+
     @app.get("/live", response_class=HTMLResponse, summary="Live page of the fleet")
     async def live():
         return HTMLResponse(LIVE_PAGE)

@@ -1,4 +1,4 @@
-"""Helpers of the fleet tests: wire records and a private PostgreSQL schema."""
+"""Helpers of the fleet tests: wire records, a private PostgreSQL schema, waiting."""
 
 from __future__ import annotations
 
@@ -72,3 +72,13 @@ def pg_schema() -> Iterator[str]:
     finally:
         with psycopg.connect(dsn, autocommit=True) as conn:
             conn.execute(f"DROP SCHEMA IF EXISTS {name} CASCADE")
+
+
+def wait_for(pred, timeout_s: float = 15.0, what: str = "condition") -> None:
+    """Poll `pred` until true; a generous timeout, never a timing assertion."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")

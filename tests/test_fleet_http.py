@@ -204,6 +204,8 @@ def test_http_rejects_are_counted_in_the_rejects_table(db):
         while db.reject_totals() != {"bad_json": 1, "out_of_range": 1}:
             assert time.monotonic() < deadline, db.reject_totals()
             time.sleep(0.05)
+        totals = http.get("/api/v1/rejects").json()["totals"]
+        assert totals == {"bad_json": 1, "out_of_range": 1}
 
 
 def test_a_record_the_database_refuses_is_rejected_alone(client, db):

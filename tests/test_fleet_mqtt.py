@@ -21,7 +21,7 @@ from gyrogate.fleet.settings import FleetSettings
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_broker import running_broker
-from _fleet_records import PG_URL, batch, pg_schema, pg_unavailable, wire
+from _fleet_records import PG_URL, batch, pg_schema, pg_unavailable, wait_for, wire
 
 NOW = float(int(time.time()))
 
@@ -38,15 +38,6 @@ def publisher(broker) -> mqtt.Client:
     c.connect(broker.host, broker.port)
     c.loop_start()
     return c
-
-
-def wait_for(pred, timeout_s=15.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def settings_for(broker, group, **kw) -> FleetSettings:

@@ -22,18 +22,9 @@ from gyrogate.fleet.db import FleetDB
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_broker import running_broker
-from _fleet_records import batch, wire
+from _fleet_records import batch, wait_for, wire
 
 VEHICLES = [f"car-{i:02d}" for i in range(10)]
-
-
-def wait_for(pred, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class Stream:
