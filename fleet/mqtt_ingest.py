@@ -228,11 +228,13 @@ class MqttIngestWorker:
             if topic.startswith(self._prefix) and kind in ("heading", "status"):
                 vehicle = topic[len(self._prefix) : -len(kind) - 1] or "?"
             if kind == "status":
-                status = validate_status(msg.payload, vehicle)
                 item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
+                # An empty payload deletes a retained message (MQTT's way): nothing to store,
+                # nothing wrong. Acked like any other.
+                status = validate_status(msg.payload, vehicle) if msg.payload else None
                 if isinstance(status, Reject):
                     item.rejects.append(status)
-                else:
+                elif status is not None:
                     item.statuses.append((vehicle, *status))
             else:
                 result = validate_batch(msg.payload, vehicle, self.limits)

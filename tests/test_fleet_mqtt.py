@@ -261,11 +261,11 @@ def publish_all(pub, messages, timeout_s=30.0):
         info.wait_for_publish(timeout_s)
 
 
-def good_messages(vehicle, n_records, per_message=5, t0_s=NOW - 2000):
+def good_messages(vehicle, n_records, per_message=5, t0_s=NOW - 2000, first_seq=0):
     return [
         (f"gyrogate/v1/{vehicle}/heading",
          batch([wire(vehicle, seq=s, t_s=t0_s + s) for s in range(k, k + per_message)]))
-        for k in range(0, n_records, per_message)
+        for k in range(first_seq, first_seq + n_records, per_message)
     ]  # fmt: skip
 
 
@@ -278,7 +278,8 @@ def pg_db_or_skip():
 
 def test_poison_status_does_not_stop_ingest_of_two_workers(broker):
     """A 70-character vehicle id in a status topic once made both workers fail every commit
-    (varchar(64)) and retry forever, holding back every record behind it."""
+    (varchar(64)) and retry forever, holding back every record behind it; retained, it came
+    back to a restarted worker, which stuck again."""
     with pg_db_or_skip() as schema:
         db = FleetDB.open(PG_URL, pg_schema=schema)
         db.register_vehicles(["car-p"])
@@ -287,11 +288,12 @@ def test_poison_status_does_not_stop_ingest_of_two_workers(broker):
         for w in workers:
             w.start()
         pub = publisher(broker)
+        poison_topic = f"gyrogate/v1/{'x' * 70}/status"
         try:
             for w in workers:
                 assert w.subscribed.wait(10)
             poison = {"v": 1, "vehicle": "x" * 70, "online": True, "t_unix_s": NOW}
-            publish_all(pub, [(f"gyrogate/v1/{'x' * 70}/status", json.dumps(poison))])
+            pub.publish(poison_topic, json.dumps(poison), qos=1, retain=True).wait_for_publish(5)
             publish_all(pub, good_messages("car-p", 1000))
             wait_for(lambda: db.count() == 1000, timeout_s=30, what="1000 records")
             # The status subscription is not shared: each worker saw the poison once.
@@ -299,11 +301,20 @@ def test_poison_status_does_not_stop_ingest_of_two_workers(broker):
                 lambda: sum(w.rejects.totals["bad_vehicle"] for w in workers) == 2,
                 what="the poison counted",
             )
+            # A restarted worker gets the retained poison again, and keeps storing.
+            workers[0].stop()
+            workers[0] = MqttIngestWorker(db, settings, "poison-0")
+            workers[0].start()
+            assert workers[0].subscribed.wait(10)
+            wait_for(lambda: workers[0].rejects.totals["bad_vehicle"] == 1, what="poison again")
+            publish_all(pub, good_messages("car-p", 100, first_seq=1000))
+            wait_for(lambda: db.count() == 1100, timeout_s=30, what="100 more records")
         finally:
-            pub.disconnect()
             for w in workers:
                 w.stop()
-        assert db.reject_totals() == {"bad_vehicle": 2}
+            pub.publish(poison_topic, b"", qos=1, retain=True).wait_for_publish(5)
+            pub.disconnect()
+        assert db.reject_totals() == {"bad_vehicle": 3}
         db.close()
 
 
