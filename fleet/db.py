@@ -182,17 +182,18 @@ class VehicleExists(ValueError):
 
 
 def is_permanent_error(exc: BaseException) -> bool:
-    """True when retrying the same write cannot succeed: the data itself is refused.
+    """True when retrying the same write cannot succeed: the database refuses the data.
 
     Data and integrity errors (a value too long for its column, out of a type's range, a
-    check constraint) and a driver's refusal to adapt a value. Everything else (connection
-    lost, server restarting, lock timeout, disk full) may pass and is worth a retry.
+    check constraint) and an integer no driver can adapt (OverflowError). Everything else
+    is worth a retry (connection lost, server restarting, lock timeout, disk full) or is a
+    bug, never a reason to drop what was sent.
     """
     if isinstance(exc, sa_exc.DataError | sa_exc.IntegrityError):
         return True
     if isinstance(exc, sa_exc.StatementError) and not isinstance(exc, sa_exc.DBAPIError):
         exc = exc.orig if exc.orig is not None else exc
-    return isinstance(exc, ValueError | TypeError | OverflowError)
+    return isinstance(exc, OverflowError)
 
 
 def _utc(ts: float) -> datetime:

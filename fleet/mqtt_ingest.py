@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import paho.mqtt.client as mqtt
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
+from sqlalchemy.exc import SQLAlchemyError
 
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.rejects import RejectCounter
@@ -284,7 +285,7 @@ class MqttIngestWorker:
                 statuses = [st for m in batch for st in m.statuses]
                 result = self.db.store(rows, statuses)
                 break
-            except Exception as exc:  # store() raises only what a retry may cure
+            except (SQLAlchemyError, OSError) as exc:  # store() raised what a retry may cure
                 # Not acknowledged, so nothing is lost: retry until the database is back.
                 self.stats.db_errors += 1
                 log.error(

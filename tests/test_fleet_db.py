@@ -190,6 +190,9 @@ def test_transient_errors_are_not_permanent():
     assert not is_permanent_error(OSError("connection refused"))
     assert not is_permanent_error(sa_exc.OperationalError("SELECT 1", {}, Exception("down")))
     assert is_permanent_error(sa_exc.DataError("INSERT", {}, Exception("too long")))
+    assert is_permanent_error(OverflowError("Python int too large to convert to SQLite INTEGER"))
+    # A bug in the code is no reason to drop what was sent as unstorable.
+    assert not is_permanent_error(TypeError("unsupported operand"))
 
 
 def test_registered_vehicles_without_token_cannot_post(db):
