@@ -193,7 +193,7 @@ def make_router(
             return JSONResponse({"rejected": _rejects_json(whole)}, status_code=status)
         try:
             stored = await run_in_threadpool(db.store, result.rows)
-        except Exception as exc:  # store() raises only what a resend may cure
+        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
             log.error("database write failed", error=repr(exc)[:300], vehicle=vehicle)
             return JSONResponse({"detail": "database unavailable"}, status_code=503)
         if stored.unstorable_rows:
