@@ -27,8 +27,9 @@ class FleetSettings:
     client_id: str = setting(
         "",
         doc="MQTT client id prefix; empty: <group>-<hostname>. Worker i of serve adds -i. "
-        "Must be stable across restarts: the broker keeps a dead worker's unacknowledged "
-        "messages in its session and hands them back when it reconnects",
+        "Keep it stable: the broker keeps a worker's unacknowledged and queued messages in "
+        "its session for that id; after a change of prefix or worker count serve drains the "
+        "sessions it no longer uses (fleet drain-session for workers run outside serve)",
     )
     session_expiry_s: int = setting(
         86400, unit="s", doc="MQTT v5 session expiry of a worker (0: no persistent session)"
