@@ -164,3 +164,18 @@ def test_start_up_failures_are_one_line_and_exit_2(tmp_path):
     if pg_unavailable() is None:
         line = _start_failure(tmp_path, "--db", PG_URL, "--pg-schema", "gg_no_such_schema")
         assert "gg_no_such_schema" in line
+
+
+def test_every_fleet_command_names_a_bad_database_in_one_line(tmp_path, capsys):
+    bad = "postgresql+psycopg://fleet:s3cret@127.0.0.1:1/x"
+    for cmd in (
+        ["worker", "--mqtt", "127.0.0.1:1883"],
+        ["add-vehicle", "car-001"],
+        ["retention"],
+        ["drain-session", "--mqtt", "127.0.0.1:1883", "old-0"],
+    ):
+        assert main(["fleet", *cmd, "--db", bad]) == 2, cmd
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "unavailable" in err[0] and "s3cret" not in err[0], err
+    assert main(["fleet", "worker", "--mqtt", "host:notaport", "--db", "f.db"]) == 2
+    assert "not HOST:PORT" in capsys.readouterr().err
