@@ -232,7 +232,11 @@ class MqttIngestWorker:
                 item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
                 # An empty payload deletes a retained message (MQTT's way): nothing to store,
                 # nothing wrong. Acked like any other.
-                status = validate_status(msg.payload, vehicle) if msg.payload else None
+                status = (
+                    validate_status(msg.payload, vehicle, limits=self.limits)
+                    if msg.payload
+                    else None
+                )
                 if isinstance(status, Reject):
                     item.rejects.append(status)
                 elif status is not None:

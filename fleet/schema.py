@@ -258,10 +258,14 @@ def validate_batch(
 
 
 def validate_status(
-    payload: bytes | str, expected_vehicle: str, clock: Callable[[], float] = time.time
+    payload: bytes | str,
+    expected_vehicle: str,
+    clock: Callable[[], float] = time.time,
+    limits: Limits = Limits(),
 ) -> tuple[bool, float] | Reject:
     """A gateway status message `{"v":1,"vehicle":..,"online":bool,"t_unix_s":..}`:
-    (online, t_unix_s), or the Reject; never raises."""
+    (online, t_unix_s), or the Reject; never raises. The vehicle follows the record rule,
+    and the time the records' bounds (limits.max_future_s)."""
     try:
         if len(payload) > 4096:
             return Reject("oversize", f"status of {len(payload)} bytes")
@@ -288,7 +292,7 @@ def validate_status(
             return Reject("wrong_type", "online must be true or false")
         if isinstance(t, bool) or not isinstance(t, int | float):
             return Reject("wrong_type", "t_unix_s must be a number")
-        if not T_MIN <= t <= clock() + Limits().max_future_s:
+        if not T_MIN <= t <= clock() + limits.max_future_s:
             return Reject("bad_time", f"status t_unix_s={str(t)[:40]}")
         return online, float(t)
     except Exception as exc:
