@@ -90,7 +90,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     )
     app.state.db = db
     app.state.rejects = counter
-    app.include_router(make_router(db, limits, counter))
+    app.include_router(make_router(db, settings, limits, counter))
 
     def check_vehicle(vehicle: str) -> None:
         if not VEHICLE_RE.fullmatch(vehicle):
@@ -173,6 +173,14 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
             media_type="text/event-stream",
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         )
+
+    @app.get(
+        "/api/v1/rejects",
+        summary="Rejected records and messages by reason since the database was created "
+        "(MQTT and HTTP; added every reject_flush_s)",
+    )
+    async def get_rejects():
+        return JSONResponse({"totals": await run_in_threadpool(db.reject_totals)})
 
     @app.get("/live", response_class=HTMLResponse, summary="Live page of the fleet")
     async def live():

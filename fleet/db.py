@@ -10,6 +10,8 @@ Tables:
   stored as salted scrypt hashes (empty for a vehicle registered without a token).
 - status: each gateway's retained online/offline status (its last will says offline).
 - rejects: counts of rejected records by (reason, vehicle).
+- ingest_sessions: the MQTT client ids `serve` runs its workers under, per group, so a start
+  with fewer workers or another prefix knows which persistent sessions to drain.
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken just before its commit.
@@ -115,6 +117,15 @@ rejects = Table(
     PrimaryKeyConstraint("reason", "vehicle", name="rejects_pk"),
 )
 
+ingest_sessions = Table(
+    "ingest_sessions",
+    metadata,
+    Column("client_id", String(128), primary_key=True),
+    Column("grp", String(128), nullable=False),  # shared-subscription group
+    Column("host", String(255), nullable=False),  # where the `serve` that claimed it ran
+    Column("claimed_at", TS, nullable=False),
+)
+
 RECORD_KEYS = [c.name for c in headings.columns]
 _PG_TYPES = {
     "vehicle": "text",
@@ -171,17 +182,18 @@ class VehicleExists(ValueError):
 
 
 def is_permanent_error(exc: BaseException) -> bool:
-    """True when retrying the same write cannot succeed: the data itself is refused.
+    """True when retrying the same write cannot succeed: the database refuses the data.
 
     Data and integrity errors (a value too long for its column, out of a type's range, a
-    check constraint) and a driver's refusal to adapt a value. Everything else (connection
-    lost, server restarting, lock timeout, disk full) may pass and is worth a retry.
+    check constraint) and an integer no driver can adapt (OverflowError). Everything else
+    is worth a retry (connection lost, server restarting, lock timeout, disk full) or is a
+    bug, never a reason to drop what was sent.
     """
     if isinstance(exc, sa_exc.DataError | sa_exc.IntegrityError):
         return True
     if isinstance(exc, sa_exc.StatementError) and not isinstance(exc, sa_exc.DBAPIError):
         exc = exc.orig if exc.orig is not None else exc
-    return isinstance(exc, ValueError | TypeError | OverflowError)
+    return isinstance(exc, OverflowError)
 
 
 def _utc(ts: float) -> datetime:
@@ -372,6 +384,38 @@ class FleetDB:
         cutoff = _utc((time.time() if now_s is None else now_s) - max_age_s)
         with self._writer.begin() as conn:
             return conn.execute(delete(headings).where(headings.c.t < cutoff)).rowcount
+
+    # --- MQTT sessions of supervised workers --------------------------------------------
+
+    def claim_sessions(self, group: str, host: str, client_ids: Sequence[str]) -> list[str]:
+        """Record `client_ids` as the sessions `serve` runs in `group` (from `host`); returns
+        the ids recorded before that are no longer among them (their sessions need a drain).
+
+        Scoped by group, not by host: a changed hostname (a new container) changes the
+        default client-id prefix, and those old sessions must be found too. So one `serve`
+        with workers per group; workers on more machines are `fleet worker` units.
+        """
+        now = _utc(time.time())
+        with self._writer.begin() as conn:
+            q = select(ingest_sessions.c.client_id).where(ingest_sessions.c.grp == group)
+            stale = sorted({r.client_id for r in conn.execute(q)} - set(client_ids))
+            if client_ids:
+                stmt = self._insert(ingest_sessions)
+                stmt = stmt.on_conflict_do_update(
+                    index_elements=["client_id"],
+                    set_={"grp": group, "host": host, "claimed_at": now},
+                )
+                conn.execute(
+                    stmt,
+                    [{"client_id": c, "grp": group, "host": host, "claimed_at": now}
+                     for c in sorted(client_ids)],
+                )  # fmt: skip
+        return stale
+
+    def forget_session(self, client_id: str) -> None:
+        """A drained and closed session: no longer to be drained."""
+        with self._writer.begin() as conn:
+            conn.execute(delete(ingest_sessions).where(ingest_sessions.c.client_id == client_id))
 
     # --- vehicles and tokens -------------------------------------------------------------
 

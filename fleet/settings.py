@@ -38,11 +38,19 @@ class FleetSettings:
     client_id: str = setting(
         "",
         doc="MQTT client id prefix; empty: <group>-<hostname>. Worker i of serve adds -i. "
-        "Must be stable across restarts: the broker keeps a dead worker's unacknowledged "
-        "messages in its session and hands them back when it reconnects",
+        "Keep it stable: the broker keeps a worker's unacknowledged and queued messages in "
+        "its session for that id; after a change of prefix or worker count serve drains the "
+        "sessions it no longer uses (fleet drain-session for workers run outside serve)",
     )
     session_expiry_s: int = setting(
         86400, unit="s", doc="MQTT v5 session expiry of a worker (0: no persistent session)"
+    )
+    drain_idle_s: float = setting(
+        2.0,
+        unit="s",
+        doc="draining a session no worker uses any more: it is empty once nothing has come "
+        "for this long after it left the group",
+        min=0.1,
     )
     keepalive_s: int = setting(30, unit="s", doc="MQTT keep-alive", min=5, max=65535)
     # mosquitto walks a client's in-flight list on every PUBACK: a few hundred keeps that
@@ -63,6 +71,32 @@ class FleetSettings:
         "publish on the broker can then add vehicles",
     )
     http: str = setting("127.0.0.1:8080", doc="HTTP HOST:PORT (ingest, query API, live page)")
+    http_header_timeout_s: float = setting(
+        10.0,
+        unit="s",
+        doc="a request's headers must be complete this long after the connection opened "
+        "(or the previous response); later, the connection is closed",
+        min=0.1,
+    )
+    http_body_timeout_s: float = setting(
+        30.0,
+        unit="s",
+        doc="longest the reading of an ingest request's body may take (408)",
+        min=0.1,
+    )
+    auth_hash_concurrency: int = setting(
+        2, doc="token checks that hash (scrypt, ~50 ms of a core each) at the same time", min=1
+    )
+    auth_queue_max: int = setting(
+        32, doc="token checks waiting for a hashing slot; beyond, the answer is 429", min=0
+    )
+    auth_failures_per_min: float = setting(
+        30.0,
+        doc="refused tokens a client address may send a minute before it gets 429 without a "
+        "check (a burst of auth_failures_burst is allowed)",
+        min=0.1,
+    )
+    auth_failures_burst: int = setting(10, doc="refused tokens a client may send at once", min=1)
     workers: int = setting(1, doc="MQTT ingest worker processes on this machine", min=0)
     retention_days: float = setting(
         90.0, unit="days", doc="records older than this are deleted (0: kept)", min=0.0
