@@ -38,6 +38,7 @@ anything.
 
 from __future__ import annotations
 
+import argparse
 import collections
 import contextlib
 import math
@@ -585,3 +586,52 @@ class GpsEmulator:
         except (termios.error, OSError):
             return True
         return speed == getattr(termios, f"B{self._baud}", speed)
+
+
+# --- standalone: python -m gyrogate.sim.gps ---------------------------------------------
+
+
+_DESCRIPTION = (
+    "A u-blox LEA-6S (firmware 7.03) on a pseudo-terminal: prints the pty's path, then writes "
+    "NMEA (and UBX once configured) and answers UBX commands until Ctrl-C. Open the path like "
+    "the receiver's UART, e.g. `gpsd -N -n <pty>`."
+)
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenario",
+        default=None,
+        help="drive of a shipped scenario (paper10, city30, long60, ...) or a TOML file; "
+        "default: parked in Sofia with a fix",
+    )
+    parser.add_argument(
+        "--rate-hz", type=float, default=1.0, help="navigation rate at power-up (Hz, 1..5)"
+    )
+    parser.add_argument(
+        "--baud", type=int, default=9600, help="UART speed at power-up (default 9600)"
+    )
+
+
+def _build(args: argparse.Namespace) -> tuple[GpsEmulator, str]:
+    from gyrogate.sim.standalone import clock_for
+
+    source: GpsSource | None = None
+    if args.scenario is not None:
+        from gyrogate.sim.world import World
+
+        source = World.from_scenario(args.scenario, seed=args.seed).gps_source()
+    emulator = GpsEmulator(
+        source, clock_for(args.speed), rate_hz=args.rate_hz, baud=args.baud, seed=args.seed or 0
+    )
+    return emulator, "u-blox LEA-6S on {port}; Ctrl-C stops it"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gyrogate.sim import standalone
+
+    return standalone.main("gyrogate.sim.gps", _DESCRIPTION, _arguments, _build, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

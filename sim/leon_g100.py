@@ -27,6 +27,7 @@ running (`inject(kind, duration_s)`):
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import heapq
 import itertools
@@ -669,3 +670,64 @@ class LeonEmulator:
             with contextlib.suppress(OSError):
                 tcp.shutdown(socket.SHUT_RDWR)
             tcp.close()
+
+
+# --- standalone: python -m gyrogate.sim.leon_g100 ---------------------------------------
+
+
+_DESCRIPTION = (
+    "A u-blox LEON-G100 GPRS modem on a pseudo-terminal: prints the pty's path, then answers "
+    "AT commands until Ctrl-C; its sockets (AT+USOCR/USOCO) are real TCP connections from "
+    "this machine. Try `picocom -c <pty>` and type AT."
+)
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        metavar="NAME=IP",
+        help="a name AT+UDNSRN resolves (repeatable; localhost is 127.0.0.1; other names go "
+        "to this machine's resolver)",
+    )
+    parser.add_argument(
+        "--rtt-ms",
+        type=float,
+        nargs=2,
+        default=(500.0, 1000.0),
+        metavar=("MIN", "MAX"),
+        help="round-trip time range of the link (ms, default 500 1000)",
+    )
+
+
+def _build(args: argparse.Namespace) -> tuple[LeonEmulator, str]:
+    from gyrogate.sim.standalone import clock_for
+
+    hosts: dict[str, str] = {}
+    for item in args.host:
+        name, sep, ip = item.partition("=")
+        if not sep or not name or not ip:
+            raise ValueError(f"--host {item!r}: expected NAME=IP")
+        hosts[name] = ip
+    rtt_min_ms, rtt_max_ms = args.rtt_ms
+    if not 0 <= rtt_min_ms <= rtt_max_ms:
+        raise ValueError(f"--rtt-ms {rtt_min_ms:g} {rtt_max_ms:g}: need 0 <= MIN <= MAX")
+    emulator = LeonEmulator(
+        clock_for(args.speed),
+        rtt_min_s=rtt_min_ms / 1000.0,
+        rtt_max_s=rtt_max_ms / 1000.0,
+        hosts=hosts,
+        seed=args.seed or 0,
+    )
+    return emulator, "u-blox LEON-G100 on {port}; Ctrl-C stops it"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gyrogate.sim import standalone
+
+    return standalone.main("gyrogate.sim.leon_g100", _DESCRIPTION, _arguments, _build, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
