@@ -2,11 +2,12 @@
 
 `GpsdServer` listens (default 127.0.0.1:2947, gpsd's port) and speaks the JSON protocol of
 gyrogate.gpsd_json: VERSION on connect; `?WATCH={"enable":true,"json":true}` answers DEVICES
-and WATCH and starts the stream of TPV (each GPS fix) and ATT (each heading record);
-`?WATCH={"enable":false}` stops it; `?POLL;` answers the latest TPV and ATT; `?VERSION;` and
-`?DEVICES;` as gpsd. A watcher that asks `"nmea":true` also gets $HCHDT lines. Optionally
-every heading goes as a $HCHDT datagram to a UDP target, for a real gpsd started with
-`gpsd udp://127.0.0.1:<port>`.
+and WATCH and starts the stream of TPV (each GPS fix), SKY (each view of the satellites) and
+ATT (each heading record); `?WATCH={"enable":false}` stops it; `?POLL;` answers the latest
+TPV, SKY and ATT; `?VERSION;` and `?DEVICES;` as gpsd. As with gpsd, `?WATCH={"nmea":true}`
+answers `"json":false` and streams pure NMEA ($GPRMC and $GPGGA of each fix, $HCHDT of each
+heading); with `"json":true` as well a watcher gets both. Optionally every heading goes as a
+$HCHDT datagram to a UDP target, for a real gpsd started with `gpsd udp://127.0.0.1:<port>`.
 
 A slow client never holds the publisher back: each client has a bounded queue, and when it
 is full the oldest line is dropped (counted in `stats`). `publish` may be called from any
@@ -41,6 +42,7 @@ class GpsdStats:
     clients: int = 0  # connected now
     connections: int = 0  # since start
     tpv_sent: int = 0
+    sky_sent: int = 0
     att_sent: int = 0
     lines_dropped: int = 0  # a client's queue was full
     bad_commands: int = 0
@@ -51,6 +53,7 @@ class _Client:
     def __init__(self, writer: asyncio.StreamWriter, queue_lines: int) -> None:
         self.writer = writer
         self.watching = False
+        self.json = True
         self.nmea = False
         self.queue: deque[bytes] = deque()
         self.queue_lines = queue_lines
@@ -92,7 +95,10 @@ class GpsdServer:
         self._udp: socket.socket | None = None
         self._started_unix_s = time.time()
         self._last_tpv: dict[str, Any] | None = None
+        self._last_sky: dict[str, Any] | None = None
         self._last_att: dict[str, Any] | None = None
+        self._sky_view: gj.SkyView | None = None
+        self._previous_fix: GpsFix | None = None
         self._logged_udp_error = False
 
     @classmethod
@@ -137,9 +143,15 @@ class GpsdServer:
 
     # --- publishing -----------------------------------------------------------------------
 
-    def publish(self, fix: GpsFix | None = None, heading: HeadingRecord | None = None) -> None:
-        """Send a fix (as TPV) and/or a heading record (as ATT, and $HCHDT) to the watchers.
-        Thread-safe; does nothing before start()."""
+    def publish(
+        self,
+        fix: GpsFix | None = None,
+        heading: HeadingRecord | None = None,
+        sky: gj.SkyView | None = None,
+    ) -> None:
+        """Send a fix (as TPV, or RMC and GGA), the receiver's sky (as SKY; its DOPs and
+        geoid separation also complete the TPV) and/or a heading record (as ATT, or $HCHDT)
+        to the watchers. Thread-safe; does nothing before start()."""
         loop = self._loop
         if loop is None or loop.is_closed():
             return
@@ -148,30 +160,46 @@ class GpsdServer:
         except RuntimeError:
             running = None
         if running is loop:
-            self._publish(fix, heading)
+            self._publish(fix, heading, sky)
         else:
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
-                loop.call_soon_threadsafe(self._publish, fix, heading)
+                loop.call_soon_threadsafe(self._publish, fix, heading, sky)
 
-    def _publish(self, fix: GpsFix | None, heading: HeadingRecord | None) -> None:
+    def _publish(
+        self, fix: GpsFix | None, heading: HeadingRecord | None, sky: gj.SkyView | None
+    ) -> None:
         lines: list[bytes] = []
+        nmea: list[bytes] = []
         hdt: bytes | None = None
+        if sky is not None:
+            self._sky_view = sky
         if fix is not None:
-            self._last_tpv = gj.tpv(fix, self.device_path)
+            self._last_tpv = gj.tpv(
+                fix, self.device_path, sky=self._sky_view, previous=self._previous_fix
+            )
+            self._previous_fix = fix
             lines.append(gj.encode(self._last_tpv))
             self.stats.tpv_sent += 1
+            nmea = gj.nmea(fix, self._sky_view)
+        if sky is not None:
+            t_unix_s = fix.t_unix_s if fix is not None else None
+            self._last_sky = gj.sky(sky, t_unix_s, self.device_path)
+            lines.append(gj.encode(self._last_sky))
+            self.stats.sky_sent += 1
         if heading is not None:
             self._last_att = gj.att(heading, self.device_path)
             lines.append(gj.encode(self._last_att))
             self.stats.att_sent += 1
             with contextlib.suppress(ValueError):  # no estimate yet: nothing to send
                 hdt = gj.hchdt(heading.heading_deg)
+        if hdt is not None:
+            nmea.append(hdt)
         for client in self._clients:
             if client.watching:
-                for line in lines:
+                for line in lines if client.json else ():
                     self._queue(client, line)
-                if hdt is not None and client.nmea:
-                    self._queue(client, hdt)
+                for line in nmea if client.nmea else ():
+                    self._queue(client, line)
         if hdt is not None and self._udp is not None and self.hdt_udp is not None:
             try:
                 self._udp.sendto(hdt, self.hdt_udp)
@@ -271,7 +299,11 @@ class GpsdServer:
             elif args:
                 client.watching = True
             client.nmea = bool(args.get("nmea", client.nmea)) and client.watching
-            answer = gj.watch(client.watching, bool(args.get("json", True)), client.nmea)
+            if "json" in args:
+                client.json = bool(args["json"])
+            elif "nmea" in args:
+                client.json = not client.nmea  # as gpsd: asking for NMEA alone means no JSON
+            answer = gj.watch(client.watching, client.json, client.nmea)
             return [self._devices(), answer] if client.watching else [answer]
         if name == "POLL":
             return [
@@ -281,7 +313,7 @@ class GpsdServer:
                     "active": 1,
                     "tpv": [self._last_tpv] if self._last_tpv else [],
                     "att": [self._last_att] if self._last_att else [],
-                    "sky": [],
+                    "sky": [self._last_sky] if self._last_sky else [],
                 }
             ]
         self.stats.bad_commands += 1

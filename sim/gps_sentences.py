@@ -9,11 +9,11 @@ fix the receiver empties the position fields (REFERENCE.md: `$GPRMC,,V,,,,,,,,,,
 
 from __future__ import annotations
 
-import datetime as dt
 import math
 from dataclasses import dataclass
 
-from gyrogate.drivers.gps.nmea import KNOT_MPS, format_sentence
+from gyrogate.drivers.gps.nmea import format_sentence
+from gyrogate.drivers.gps.nmea_encode import NO_FIX_DOP, fix_fields, gga_body, rmc_body
 from gyrogate.records import GpsFix
 
 SENTENCE_ORDER = ("RMC", "VTG", "GGA", "GSA", "GSV", "GLL")
@@ -28,7 +28,6 @@ BANNER = (
 
 # EGM96 geoid height near Sofia (m): GGA gives altitude above mean sea level plus this.
 DEFAULT_GEOID_SEP_M = 40.0
-NO_FIX_DOP = 99.99
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,29 +107,6 @@ def dops(hdop: float) -> Dops:
     )
 
 
-def _time_field(t_unix_s: float) -> tuple[str, str]:
-    """(hhmmss.ss, ddmmyy) of a UTC time, rounded to the centisecond like the receiver."""
-    centis = round(t_unix_s * 100.0)
-    seconds, cc = divmod(centis, 100)
-    moment = dt.datetime.fromtimestamp(seconds, tz=dt.UTC)
-    return (
-        f"{moment.hour:02d}{moment.minute:02d}{moment.second:02d}.{cc:02d}",
-        f"{moment.day:02d}{moment.month:02d}{moment.year % 100:02d}",
-    )
-
-
-def _coordinate(deg: float, width: int, positive: str, negative: str) -> tuple[str, str]:
-    hemisphere = positive if deg >= 0 else negative
-    scaled = round(abs(deg) * 60.0 * 100000.0)  # 1e-5 minutes
-    whole_deg, minutes_e5 = divmod(scaled, 60 * 100000)
-    minutes, frac = divmod(minutes_e5, 100000)
-    return f"{whole_deg:0{width}d}{minutes:02d}.{frac:05d}", hemisphere
-
-
-def _num(value: float, decimals: int) -> str:
-    return "" if math.isnan(value) else f"{value:.{decimals}f}"
-
-
 def epoch_bodies(
     fix: GpsFix,
     sky_sats: list[SkySatellite],
@@ -145,31 +121,18 @@ def epoch_bodies(
     receiver does after it once had a fix); False gives the cold-start forms without time.
     """
     has_time = math.isfinite(fix.t_unix_s) and (fix.valid or keep_time)
-    tod, date = _time_field(fix.t_unix_s) if has_time else ("", "")
-    valid = fix.valid and math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg)
+    f = fix_fields(fix, has_time)
+    tod, valid = f.tod, f.valid
     out: list[str] = []
     if valid:
-        lat, ns = _coordinate(fix.lat_deg, 2, "N", "S")
-        lon, ew = _coordinate(fix.lon_deg, 3, "E", "W")
-        speed_kn = max(fix.speed_mps, 0.0) / KNOT_MPS if math.isfinite(fix.speed_mps) else math.nan
-        kn, kmh = _num(speed_kn, 3), _num(speed_kn * KNOT_MPS * 3.6, 3)
-        cog = (
-            _num(round(fix.course_deg % 360.0, 2) % 360.0, 2)
-            if math.isfinite(fix.course_deg)
-            else ""
-        )
-        alt = _num(fix.alt_m, 1)
-        sep = _num(geoid_sep_m, 1) if alt else ""
+        lat, ns, lon, ew, kn, cog = f.lat, f.ns, f.lon, f.ew, f.knots, f.course
         used = [s for s in sky_sats if s.used]
         d = dops(fix.hdop if math.isfinite(fix.hdop) else 1.0)
         hdop, pdop, vdop = d.hdop, d.pdop, d.vdop
         sentences = {
-            "RMC": f"GPRMC,{tod},A,{lat},{ns},{lon},{ew},{kn},{cog},{date},,,A",
-            "VTG": f"GPVTG,{cog},T,,M,{kn},N,{kmh},K,A",
-            "GGA": (
-                f"GPGGA,{tod},{lat},{ns},{lon},{ew},1,{fix.num_sats:02d},{hdop:.2f},"
-                f"{alt},M,{sep},M,,"
-            ),
+            "RMC": rmc_body(f),
+            "VTG": f"GPVTG,{cog},T,,M,{kn},N,{f.kmh},K,A",
+            "GGA": gga_body(f, fix.num_sats, hdop, geoid_sep_m),
             "GSA": "GPGSA,A,3,"
             + ",".join([f"{s.prn:02d}" for s in used[:12]] + [""] * (12 - len(used[:12])))
             + f",{pdop:.2f},{hdop:.2f},{vdop:.2f}",
@@ -178,9 +141,9 @@ def epoch_bodies(
     else:
         d = f"{NO_FIX_DOP:.2f}"
         sentences = {
-            "RMC": f"GPRMC,{tod},V,,,,,,,{date},,,N",
+            "RMC": rmc_body(f),
             "VTG": "GPVTG,,,,,,,,,N",
-            "GGA": f"GPGGA,{tod},,,,,0,00,{d},,,,,,",
+            "GGA": gga_body(f, 0, math.nan, geoid_sep_m),
             "GSA": "GPGSA,A,1,,,,,,,,,,,,," + f"{d},{d},{d}",
             "GLL": f"GPGLL,,,,,{tod},V,N",
         }

@@ -342,3 +342,12 @@ def test_driver_reads_nmea_fixes_while_nav_messages_flow(
     assert all(f.valid for f in fixes)
     assert receiver.stats.ubx_frames >= 3 and receiver.stats.ubx_bad_checksums == 0
     assert receiver.stats.nonsense == 0 and receiver.stats.garbage_bytes == 0
+
+
+def test_receiver_keeps_the_sky_of_the_latest_epoch(receiver: GpsReceiver) -> None:
+    list(receiver.read_fixes(count=2))
+    sky = receiver.sky
+    assert sky.used == 8 and len(sky.satellites) == 11  # CruisingGps: 8 used, 3 more in view
+    assert sky.hdop == pytest.approx(1.1) and sky.pdop == pytest.approx(1.76)
+    assert sky.geoid_sep_m == 40.0
+    assert all(s.prn > 0 and 0 <= s.elevation_deg <= 90 for s in sky.satellites)

@@ -344,3 +344,23 @@ def test_flush_emits_once_and_keeps_absorbing() -> None:
     assert fix is not None and fix.t_unix_s % 60 == pytest.approx(20.0)
     assert assembler.flush() is None
     assert _push_all(assembler, lines[2:]) == []
+
+
+def test_sky_tracker_keeps_a_whole_gsv_group_only():
+    from gyrogate.drivers.gps.nmea import decode_sentence, format_sentence
+    from gyrogate.drivers.gps.sky import SkyTracker
+
+    def push(tracker, body):
+        tracker.push(decode_sentence(format_sentence(body)))
+
+    tracker = SkyTracker()
+    push(tracker, "GPGSA,A,3,12,25,,,,,,,,,,,1.44,0.90,1.12")
+    push(tracker, "GPGSV,2,1,05,12,71,156,47,25,63,287,45,14,52,052,43,31,45,210,41")
+    assert tracker.sky.satellites == ()  # half a group: nothing yet
+    push(tracker, "GPGSV,2,2,05,18,12,015,")
+    assert [s.prn for s in tracker.sky.satellites] == [12, 25, 14, 31, 18]
+    assert tracker.sky.used == 2 and math.isnan(tracker.sky.satellites[-1].snr_dbhz)
+    push(tracker, "GPGSV,2,2,05,18,12,015,")  # a second half without its first: ignored
+    assert len(tracker.sky.satellites) == 5
+    push(tracker, "GPGGA,092725.00,4717.11399,N,00833.91590,E,1,08,1.01,499.6,M,48.0,M,,")
+    assert tracker.sky.geoid_sep_m == 48.0 and tracker.sky.pdop == 1.44

@@ -6,9 +6,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
-import select
-import shutil
 import socket
 import subprocess
 import tempfile
@@ -22,39 +19,15 @@ from pyubx2 import ecef2llh
 from gyrogate.records import GpsFix
 from gyrogate.sim.gps import GpsEmulator
 from gyrogate.sim.world import World
+from tests._gpsd_tools import lines_until, process, tool
 
 pytestmark = pytest.mark.slow
-
-NEEDS = "needs gpsd: apt-get install gpsd gpsd-clients"
-
-
-def tool(name: str) -> str:
-    path = shutil.which(name) or (
-        f"/usr/sbin/{name}" if os.path.exists(f"/usr/sbin/{name}") else None
-    )
-    if path is None:
-        pytest.skip(NEEDS)
-    return path
 
 
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
-
-
-@contextmanager
-def process(args: list[str], **kwargs) -> Iterator[subprocess.Popen]:
-    proc = subprocess.Popen(args, **kwargs)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10.0)
 
 
 @contextmanager
@@ -80,26 +53,20 @@ def read_until(
     proc: subprocess.Popen, done: Callable[[dict], bool], timeout_s: float = 60.0
 ) -> list[dict]:
     """JSON objects from a gpspipe -w until `done` says so (AssertionError on timeout)."""
-    seen: list[dict] = []
-    buf = b""
-    deadline = time.monotonic() + timeout_s
-    fd = proc.stdout.fileno()
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fd], [], [], 0.5)
-        if not ready:
-            continue
-        chunk = os.read(fd, 65536)
-        if not chunk:
-            break
-        buf += chunk
-        *lines, buf = buf.split(b"\n")
-        for line in lines:
+    objs: list[dict] = []
+
+    def more(lines: list[bytes]) -> bool:
+        for line in lines[len(objs_lines) :]:
+            objs_lines.append(line)
             if line.startswith(b"{"):
-                obj = json.loads(line)
-                seen.append(obj)
-                if done(obj):
-                    return seen
-    raise AssertionError(f"condition not met; classes seen: {[o['class'] for o in seen][-20:]}")
+                objs.append(json.loads(line))
+                if done(objs[-1]):
+                    return True
+        return False
+
+    objs_lines: list[bytes] = []
+    lines_until(proc, more, timeout_s)
+    return objs
 
 
 class Recording:

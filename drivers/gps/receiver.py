@@ -30,6 +30,7 @@ import serial
 from gyrogate.drivers.gps import ubx
 from gyrogate.drivers.gps.epoch import EpochAssembler
 from gyrogate.drivers.gps.nmea import DEFAULT_MAX_LINE_BYTES, NmeaDecoder, NmeaFramer
+from gyrogate.drivers.gps.sky import GpsSky, SkyTracker
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 
@@ -113,6 +114,7 @@ class GpsReceiver:
         self._decoder = NmeaDecoder(max_line_bytes)
         self._framer = ubx.MixedStreamFramer(NmeaFramer(max_line_bytes, self._decoder.stats))
         self._epochs = EpochAssembler()
+        self._sky = SkyTracker()
         self._rates = dict.fromkeys(DEFAULT_SENTENCES, 1)
         self._pending: collections.deque[GpsFix] = collections.deque()
         # Only acknowledgements of the command being waited on are kept (at most a handful
@@ -163,6 +165,7 @@ class GpsReceiver:
             if isinstance(item, str):
                 delta = self._decoder.decode_line(item)
                 if delta is not None:
+                    self._sky.push(delta)
                     new.extend(self._epochs.push(delta))
             else:
                 ack = ubx.parse_ack(item)
@@ -426,6 +429,12 @@ class GpsReceiver:
     def save_config(self) -> None:
         """Save the current configuration to battery-backed RAM and flash (CFG-CFG)."""
         self.command(ubx.cfg_cfg_save())
+
+    @property
+    def sky(self) -> GpsSky:
+        """The satellites in view (GSV), those used and the DOPs (GSA), the geoid separation
+        (GGA), as of the latest sentences."""
+        return self._sky.sky
 
     # --- statistics ---
 
