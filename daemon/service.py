@@ -634,7 +634,8 @@ class GatewayService:
         fut = self._loop.run_in_executor(self._pool, self.store.add_fixes, [fix])
         fut.add_done_callback(self._fix_stored)
         if self.gpsd is not None:
-            self.gpsd.publish(fix=fix)
+            # The receiver's sky completes the TPV (DOPs, geoid separation) and goes as SKY.
+            self.gpsd.publish(fix=fix, sky=getattr(self._gps_receiver, "sky", None))
         if self._wmm_pending and fix.valid and self.pipeline is not None:
             self._declination_at_fix(fix)
 
