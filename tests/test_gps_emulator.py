@@ -351,3 +351,36 @@ def test_receiver_keeps_the_sky_of_the_latest_epoch(receiver: GpsReceiver) -> No
     assert sky.hdop == pytest.approx(1.1) and sky.pdop == pytest.approx(1.76)
     assert sky.geoid_sep_m == 40.0
     assert all(s.prn > 0 and 0 <= s.elevation_deg <= 90 for s in sky.satellites)
+
+
+@pytest.mark.parametrize(
+    "nav",
+    [
+        ("DOP", "SOL", "TIMEGPS", "SVINFO"),  # what gpsd asks a u-blox 6 for
+        ("POSLLH", "VELNED", "SOL", "TIMEUTC", "DOP"),
+    ],
+)
+def test_driver_reads_fixes_from_a_receiver_in_binary_mode(
+    emulator: GpsEmulator, receiver: GpsReceiver, nav: tuple[str, ...]
+) -> None:
+    first = receiver.read_fix()  # NMEA: also teaches the geoid separation (GGA)
+    for name in nav:
+        receiver.command(nav_set(name, 1))
+    for sentence in ("RMC", "VTG", "GGA", "GSA", "GSV", "GLL"):
+        receiver.set_message_rate(sentence, 0)
+    receiver.poll(0.2)
+    before = receiver.stats.sentences
+    fixes = list(receiver.read_fixes(count=4))
+    assert receiver.stats.sentences == before  # nothing but UBX any more
+    source = CruisingGps()
+    for fix in fixes:
+        want = source.fix(fix.t_unix_s - T0_UNIX_S)
+        assert fix.valid and fix.t_unix_s > first.t_unix_s
+        assert fix.lat_deg == pytest.approx(want.lat_deg, abs=1e-6)
+        assert fix.lon_deg == pytest.approx(want.lon_deg, abs=1e-6)
+        assert fix.alt_m == pytest.approx(want.alt_m, abs=0.05)
+        assert fix.speed_mps == pytest.approx(13.4, abs=0.02)
+        assert fix.course_deg == pytest.approx(63.5, abs=0.1)
+        assert fix.num_sats == 8 and fix.hdop == pytest.approx(1.1)
+    times = [f.t_unix_s for f in fixes]
+    assert times == sorted(times) and len(set(times)) == 4

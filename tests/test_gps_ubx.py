@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import struct
 
 import pytest
@@ -141,3 +142,45 @@ def test_a_frame_inside_noise_is_found(
     frame = ubx.frame_bytes(cls, msg_id, payload)
     items = framer.feed(before + frame + after)
     assert ubx.UbxFrame(cls, msg_id, payload) in items
+
+
+def test_nav_epoch_from_sol_alone_and_malformed_frames_counted() -> None:
+    from pyubx2 import GET, UBXMessage, llh2ecef
+
+    from gyrogate.drivers.gps.ubx_nav import NavEpochAssembler
+
+    x, y, z = llh2ecef(42.6977, 23.3219, 590.0)
+
+    def sol(itow_ms: int) -> ubx.UbxFrame:
+        msg = UBXMessage(
+            "NAV",
+            "NAV-SOL",
+            GET,
+            iTOW=itow_ms,
+            week=2288,
+            gpsFix=3,
+            gpsfixOK=1,
+            wknSet=1,
+            towSet=1,
+            ecefX=round(x * 100),
+            ecefY=round(y * 100),
+            ecefZ=round(z * 100),
+            ecefVX=100,
+            numSV=7,
+        )
+        return ubx.parse_frame(msg.serialize())
+
+    nav = NavEpochAssembler()
+    nav.geoid_sep_m = 40.0
+    assert nav.push(sol(252_818_000)) == []
+    assert nav.push(ubx.UbxFrame(0x01, 0x06, b"\x00" * 10)) == []  # runt NAV-SOL
+    assert nav.malformed == 1
+    (fix,) = nav.push(sol(252_819_000))  # the next epoch ends the first
+    assert fix.t_unix_s == 1_700_000_000.0  # week 2288 + 252818 s, 18 leap seconds
+    assert (fix.lat_deg, fix.lon_deg) == pytest.approx((42.6977, 23.3219), abs=1e-7)
+    assert fix.alt_m == pytest.approx(550.0, abs=0.02)
+    # 1 m/s along ECEF x, seen from there: its horizontal part
+    lat, lon = math.radians(42.6977), math.radians(23.3219)
+    horizontal = math.hypot(math.sin(lat) * math.cos(lon), math.sin(lon))
+    assert fix.valid and fix.num_sats == 7 and fix.speed_mps == pytest.approx(horizontal, abs=0.01)
+    assert nav.flush() is not None and nav.flush() is None

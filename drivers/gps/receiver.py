@@ -3,7 +3,9 @@
 `GpsReceiver` wraps an open `serial.Serial` (on the car `/dev/ttyAMA0`; in tests the slave side
 of the GPS emulator's pseudo-terminal). Bytes go through `MixedStreamFramer` (NMEA lines and
 UBX frames), `NmeaDecoder` (typed deltas, bad input counted and dropped) and `EpochAssembler`
-(one `GpsFix` per navigation epoch).
+(one `GpsFix` per navigation epoch). A receiver in binary mode (NMEA off, UBX-NAV on, as gpsd
+leaves it) gives its fixes through `NavEpochAssembler`; with both on, each epoch's fix comes
+once (the first to complete). `sky` keeps the satellites and DOPs of the NMEA GSV/GSA.
 
 Reading, blocking: `read_fix()`, `read_fixes()`, `poll()`. Reading from asyncio: `fixes()`, an
 async iterator driven by `loop.add_reader` on the port's file descriptor, so a daemon task
@@ -31,12 +33,15 @@ from gyrogate.drivers.gps import ubx
 from gyrogate.drivers.gps.epoch import EpochAssembler
 from gyrogate.drivers.gps.nmea import DEFAULT_MAX_LINE_BYTES, NmeaDecoder, NmeaFramer
 from gyrogate.drivers.gps.sky import GpsSky, SkyTracker
+from gyrogate.drivers.gps.ubx_nav import NavEpochAssembler
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 
 log = get_logger(__name__)
 
 DEFAULT_SENTENCES = frozenset({"RMC", "VTG", "GGA", "GSA", "GSV", "GLL"})
+CLASS_NAV = 0x01
+SAME_EPOCH_S = 0.005  # NMEA times have 10 ms resolution
 _COMMAND_NAMES = {
     (ubx.CLASS_CFG, ubx.ID_CFG_PRT): "CFG-PRT",
     (ubx.CLASS_CFG, ubx.ID_CFG_MSG): "CFG-MSG",
@@ -115,6 +120,7 @@ class GpsReceiver:
         self._framer = ubx.MixedStreamFramer(NmeaFramer(max_line_bytes, self._decoder.stats))
         self._epochs = EpochAssembler()
         self._sky = SkyTracker()
+        self._nav = NavEpochAssembler()
         self._rates = dict.fromkeys(DEFAULT_SENTENCES, 1)
         self._pending: collections.deque[GpsFix] = collections.deque()
         # Only acknowledgements of the command being waited on are kept (at most a handful
@@ -168,6 +174,10 @@ class GpsReceiver:
                     self._sky.push(delta)
                     new.extend(self._epochs.push(delta))
             else:
+                if item.msg_class == CLASS_NAV:
+                    self._nav.geoid_sep_m = _known(self._sky.sky.geoid_sep_m, self._nav.geoid_sep_m)
+                    new.extend(self._nav.push(item))
+                    continue
                 ack = ubx.parse_ack(item)
                 if ack is None:
                     continue
@@ -194,6 +204,10 @@ class GpsReceiver:
             )
 
     def _accept(self, fix: GpsFix) -> None:
+        last = self._last_fix
+        if last is not None and abs(fix.t_unix_s - last.t_unix_s) < SAME_EPOCH_S:
+            # NMEA and UBX-NAV both on: the epoch's second fix is the same fix.
+            return
         self._fixes += 1
         self._valid_fixes += fix.valid
         self._last_fix = fix
@@ -202,9 +216,9 @@ class GpsReceiver:
 
     def _flush_if_quiet(self) -> None:
         if time.monotonic() - self._last_byte_mono_s >= self.quiet_flush_s:
-            fix = self._epochs.flush()
-            if fix is not None:
-                self._accept(fix)
+            for fix in (self._epochs.flush(), self._nav.flush()):
+                if fix is not None:
+                    self._accept(fix)
 
     def _note_problems(self) -> None:
         stats = self._decoder.stats
@@ -461,3 +475,7 @@ class GpsReceiver:
             last_fix_t_unix_s=last.t_unix_s if last is not None else math.nan,
             last_fix_monotonic_s=self._last_fix_mono_s,
         )
+
+
+def _known(value: float, fallback: float) -> float:
+    return value if math.isfinite(value) else fallback
