@@ -5,8 +5,8 @@ Installed with the `gyrogate` distribution and loaded automatically (entry point
 Fixtures
 - `fake_adis16405`: a `FakeSpiDev` (drop-in for `spidev.SpiDev`) with an ADIS16405 on it,
   opened as bus 0, device 0.
-- `gps_emulator`: a running `GpsEmulator` writing u-blox 6 NMEA on a pseudo-terminal;
-  `gps_emulator.port` is the path to open with pyserial.
+- `gps_emulator`: a running `GpsEmulator`, a u-blox 6 on a pseudo-terminal (NMEA at
+  power-up, UBX as configured); `gps_emulator.port` is the path to open with pyserial.
 - `gps_serial`: a `serial.Serial` already opened on that port at the emulator's baud.
 - `adis16405_factory`, `gps_emulator_factory`: make more of them, with keyword arguments;
   everything made is closed at teardown.
