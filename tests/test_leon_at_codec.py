@@ -1,5 +1,5 @@
 import pytest
-from hypothesis import example, given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from gyrogate.drivers.leon_g100 import at
@@ -220,6 +220,7 @@ REPLY_PIECES = st.sampled_from(
 )
 
 
+@settings(deadline=None)  # the 1000-line example must not depend on the machine's load
 @given(st.lists(st.one_of(REPLY_PIECES, st.binary(max_size=64)), max_size=60), st.booleans())
 @example([b"\t\r\n"] * 1000, False)
 @example([BAD_HEADER] + [b"\r\nOK\r\n"] * 9, False)

@@ -32,7 +32,7 @@ URC_PREFIXES = (
 )
 MAX_LINE_BYTES = 2048
 MAX_WRITE_BYTES = 1024
-MAX_READ_BYTES = 1024
+MAX_READ_BYTES = 1024  # AT+USORD/USORF return at most this many bytes (LEON-G100)
 
 
 class LineKind(Enum):

@@ -284,7 +284,7 @@ class AtEngine:
             self._logged_malformed = True
             log.warning(
                 "leon.malformed_reply",
-                reply=self.framer.last_malformed,
+                reply=self.framer.last_malformed.decode("ascii", "backslashreplace"),
                 command=self._command or None,
                 note="dropped and counted in status 'malformed'; logged once",
             )
