@@ -40,10 +40,10 @@ from dataclasses import dataclass, field
 from pyubx2 import GET, UBXMessage
 
 from gyrogate.drivers.gps import ubx
+from gyrogate.drivers.gps.ubx_nav import CLASS_NAV, DEFAULT_LEAP_S, GPS_EPOCH_UNIX_S
 from gyrogate.records import GpsFix
 from gyrogate.sim.gps_sentences import DEFAULT_GEOID_SEP_M, SkySatellite, dops
 
-CLASS_NAV = 0x01
 CLASS_MON = 0x0A
 ID_MON_VER = 0x04
 ID_CFG_NAV5 = 0x24
@@ -55,8 +55,7 @@ SW_VERSION = "7.03 (45969)"
 HW_VERSION = "00040007"
 ROM_VERSION = "7.03 (45969)"
 
-GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
-LEAP_SECONDS = 18  # GPS - UTC since 2017-01-01
+LEAP_SECONDS = DEFAULT_LEAP_S  # GPS - UTC since 2017-01-01
 UERE_M = 2.5  # user equivalent range error behind the accuracy estimates (m, 1 sigma)
 SPEED_ACC_MPS = 0.15
 TIME_ACC_NS = 20
@@ -248,7 +247,8 @@ class Ublox6Config:
         self.in_proto = in_proto & IN_PROTO_BITS
         self.out_proto = out_proto & OUT_PROTO_BITS
         if baud != self.baud:
-            reply.new_baud = baud
+            reply.new_baud = baud  # the emulator switches once the ACK has left
+            self.baud = baud
         return True, None
 
     def _cfg_msg(self, p: bytes, reply: Reply) -> tuple[bool, bytes | None]:

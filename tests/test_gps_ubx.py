@@ -184,3 +184,21 @@ def test_nav_epoch_from_sol_alone_and_malformed_frames_counted() -> None:
     horizontal = math.hypot(math.sin(lat) * math.cos(lon), math.sin(lon))
     assert fix.valid and fix.num_sats == 7 and fix.speed_mps == pytest.approx(horizontal, abs=0.01)
     assert nav.flush() is not None and nav.flush() is None
+
+
+@settings(deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from([0x02, 0x04, 0x06, 0x12, 0x20, 0x21, 0x30]), st.binary(max_size=60)
+        ),
+        max_size=20,
+    )
+)
+def test_nav_assembler_never_raises_on_any_nav_frames(frames) -> None:
+    from gyrogate.drivers.gps.ubx_nav import NavEpochAssembler
+
+    nav = NavEpochAssembler()
+    for msg_id, payload in frames:
+        nav.push(ubx.UbxFrame(0x01, msg_id, payload))
+    nav.flush()

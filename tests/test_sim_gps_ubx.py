@@ -7,6 +7,8 @@ import math
 import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pyubx2 import POLL, SET, UBXMessage, UBXReader, ecef2llh
 
 from gyrogate.drivers.gps import ubx
@@ -89,6 +91,7 @@ def test_cfg_prt_poll_then_set_protocols_and_baud():
     reply = cfg.handle(ubx.parse_frame(set_ubx_only.serialize()))
     assert reply.acked and reply.new_baud == 38400
     assert not cfg.nmea_out and cfg.ubx_out
+    assert answer(cfg, ubx.frame_bytes(0x06, 0x00))[0].baudRate == 38400
     assert cfg.handle(ubx.parse_frame(ubx.cfg_prt_uart(9600, port_id=2))).acked is False
 
 
@@ -172,3 +175,19 @@ def test_cfg_prt_payload_layout_matches_pyubx2():
     payload = cfg.handle(ubx.parse_frame(ubx.frame_bytes(0x06, 0x00))).frames[0][6:-2]
     assert len(payload) == 20
     assert struct.unpack_from("<I", payload, 8)[0] == 9600
+
+
+@settings(deadline=None, max_examples=300)
+@given(
+    st.integers(0, 255),
+    st.integers(0, 255),
+    st.one_of(st.binary(max_size=48), st.sampled_from([b"", b"\xf0\x04", b"\x01\x06\x01"])),
+)
+def test_any_command_gets_a_well_formed_answer_or_none(msg_class, msg_id, payload):
+    cfg = config()
+    reply = cfg.handle(ubx.UbxFrame(msg_class, msg_id, payload))
+    for frame in reply.frames:
+        ubx.parse_frame(frame)  # checksums and lengths right
+    acks = [f for f in reply.frames if f[2] == ubx.CLASS_ACK]
+    assert len(acks) == (1 if msg_class == ubx.CLASS_CFG else 0)
+    assert cfg.meas_rate_ms >= 200 and cfg.baud in ubx.STANDARD_BAUDS

@@ -33,14 +33,13 @@ from gyrogate.drivers.gps import ubx
 from gyrogate.drivers.gps.epoch import EpochAssembler
 from gyrogate.drivers.gps.nmea import DEFAULT_MAX_LINE_BYTES, NmeaDecoder, NmeaFramer
 from gyrogate.drivers.gps.sky import GpsSky, SkyTracker
-from gyrogate.drivers.gps.ubx_nav import NavEpochAssembler
+from gyrogate.drivers.gps.ubx_nav import CLASS_NAV, NavEpochAssembler
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 
 log = get_logger(__name__)
 
 DEFAULT_SENTENCES = frozenset({"RMC", "VTG", "GGA", "GSA", "GSV", "GLL"})
-CLASS_NAV = 0x01
 SAME_EPOCH_S = 0.005  # NMEA times have 10 ms resolution
 _COMMAND_NAMES = {
     (ubx.CLASS_CFG, ubx.ID_CFG_PRT): "CFG-PRT",
