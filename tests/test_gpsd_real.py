@@ -105,12 +105,14 @@ def test_gpsd_default_mode_gets_3d_fixes_and_sky_from_the_emulator():
 
             read_until(pipe, done)
         nmea_rates = emu.message_rates
+        protocols = emu.protocols_out
         nav_rates = emu.nav_rates
         naks = emu.stats.naks
     device, tpv, sky = state["device"], state["tpv"], state["sky"]
     assert "7.03" in device["subtype"] and "00040007" in device["subtype"]
     # gpsd switched the receiver to binary: NMEA off, NAV-SOL and NAV-SVINFO on.
     assert set(nmea_rates.values()) == {0}
+    assert protocols == {"UBX", "NMEA"}  # gpsd leaves the port's NMEA out on, each sentence off
     assert nav_rates["SOL"] == 1 and nav_rates["SVINFO"] == 1 and nav_rates["DOP"] == 1
     assert naks > 0  # what a u-blox 6 lacks (NAV-PVT, NAV-SAT, NAV-EOE, NAV-TIMELS)
 
