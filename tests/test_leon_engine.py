@@ -225,6 +225,7 @@ FUZZ_PIECES = st.sampled_from(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.one_of(FUZZ_PIECES, st.binary(max_size=40)), max_size=40))
 @example([b'+USORD: 0,99999999,"', b"\r\n"] + [b"\r\nOK\r\n"] * 9)
