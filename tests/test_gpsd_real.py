@@ -31,11 +31,12 @@ def free_port() -> int:
 
 
 @contextmanager
-def gpsd_on(device: str) -> Iterator[int]:
+def gpsd_on(device: str, *options: str) -> Iterator[int]:
     """gpsd in the foreground on `device`, polling it without waiting for a client."""
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
-        args = [tool("gpsd"), "-N", "-n", "-S", str(port), "-F", f"{tmp}/gpsd.sock", device]
+        args = [tool("gpsd"), "-N", "-n", "-S", str(port), "-F", f"{tmp}/gpsd.sock", *options]
+        args.append(device)
         with process(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
             deadline = time.monotonic() + 30.0
             while True:
@@ -141,3 +142,16 @@ def test_gpsd_default_mode_gets_3d_fixes_and_sky_from_the_emulator():
     used = [s for s in sky["satellites"] if s["used"]]
     assert len(used) == sent.num_sats and len(sky["satellites"]) > len(used)
     assert sky["hdop"] == pytest.approx(sent.hdop, abs=0.01)
+
+
+def test_gpsd_read_only_leaves_the_receiver_in_nmea():
+    """gpsd -b sends nothing: the receiver stays as it powered up and gpsd reads its NMEA."""
+    with GpsEmulator() as emu, gpsd_on(emu.port, "-b") as port:
+        with process([tool("gpspipe"), "-w", f"127.0.0.1:{port}"], stdout=subprocess.PIPE) as pipe:
+            seen = read_until(pipe, lambda o: o["class"] == "TPV" and o.get("mode") == 3)
+        received = emu.stats.ubx_received
+        rates = emu.message_rates
+    tpv = seen[-1]
+    assert tpv["lat"] == pytest.approx(42.6977, abs=1e-6)
+    assert tpv["lon"] == pytest.approx(23.3219, abs=1e-6)
+    assert received == 0 and set(rates.values()) == {1}
