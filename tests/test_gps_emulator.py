@@ -384,3 +384,5 @@ def test_driver_reads_fixes_from_a_receiver_in_binary_mode(
         assert fix.num_sats == 8 and fix.hdop == pytest.approx(1.1)
     times = [f.t_unix_s for f in fixes]
     assert times == sorted(times) and len(set(times)) == 4
+    receiver.feed(ubx.frame_bytes(0x01, 0x06, b"\x00" * 10))  # a runt NAV-SOL
+    assert receiver.stats.nav_malformed == 1

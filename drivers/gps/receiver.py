@@ -80,6 +80,7 @@ class GpsStats:
     acks: int
     naks: int
     unsolicited_acks: int  # ACK/NAK frames for no command being waited on (dropped)
+    nav_malformed: int  # UBX-NAV frames of the wrong length (dropped)
     last_fix_t_unix_s: float  # receiver UTC of the last fix; NaN before the first
     last_fix_monotonic_s: float  # time.monotonic() when it arrived; NaN before the first
 
@@ -229,6 +230,7 @@ class GpsReceiver:
             ("nonsense", stats.nonsense),
             ("garbage", stats.garbage_bytes),
             ("ubx_bad_checksum", self._framer.ubx_bad_checksum),
+            ("ubx_nav_malformed", self._nav.malformed),
         ):
             if count and kind not in self._logged:
                 self._logged.add(kind)
@@ -471,6 +473,7 @@ class GpsReceiver:
             acks=self._n_acks,
             naks=self._n_naks,
             unsolicited_acks=self._n_unsolicited_acks,
+            nav_malformed=self._nav.malformed,
             last_fix_t_unix_s=last.t_unix_s if last is not None else math.nan,
             last_fix_monotonic_s=self._last_fix_mono_s,
         )
