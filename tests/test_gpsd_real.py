@@ -6,9 +6,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
-import select
-import shutil
 import socket
 import subprocess
 import tempfile
@@ -22,19 +19,9 @@ from pyubx2 import ecef2llh
 from gyrogate.records import GpsFix
 from gyrogate.sim.gps import GpsEmulator
 from gyrogate.sim.world import World
+from tests._gpsd_tools import lines_until, process, tool
 
 pytestmark = pytest.mark.slow
-
-NEEDS = "needs gpsd: apt-get install gpsd gpsd-clients"
-
-
-def tool(name: str) -> str:
-    path = shutil.which(name) or (
-        f"/usr/sbin/{name}" if os.path.exists(f"/usr/sbin/{name}") else None
-    )
-    if path is None:
-        pytest.skip(NEEDS)
-    return path
 
 
 def free_port() -> int:
@@ -44,25 +31,12 @@ def free_port() -> int:
 
 
 @contextmanager
-def process(args: list[str], **kwargs) -> Iterator[subprocess.Popen]:
-    proc = subprocess.Popen(args, **kwargs)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10.0)
-
-
-@contextmanager
-def gpsd_on(device: str) -> Iterator[int]:
+def gpsd_on(device: str, *options: str) -> Iterator[int]:
     """gpsd in the foreground on `device`, polling it without waiting for a client."""
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
-        args = [tool("gpsd"), "-N", "-n", "-S", str(port), "-F", f"{tmp}/gpsd.sock", device]
+        args = [tool("gpsd"), "-N", "-n", "-S", str(port), "-F", f"{tmp}/gpsd.sock", *options]
+        args.append(device)
         with process(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
             deadline = time.monotonic() + 30.0
             while True:
@@ -80,26 +54,20 @@ def read_until(
     proc: subprocess.Popen, done: Callable[[dict], bool], timeout_s: float = 60.0
 ) -> list[dict]:
     """JSON objects from a gpspipe -w until `done` says so (AssertionError on timeout)."""
-    seen: list[dict] = []
-    buf = b""
-    deadline = time.monotonic() + timeout_s
-    fd = proc.stdout.fileno()
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fd], [], [], 0.5)
-        if not ready:
-            continue
-        chunk = os.read(fd, 65536)
-        if not chunk:
-            break
-        buf += chunk
-        *lines, buf = buf.split(b"\n")
-        for line in lines:
+    objs: list[dict] = []
+
+    def more(lines: list[bytes]) -> bool:
+        for line in lines[len(objs_lines) :]:
+            objs_lines.append(line)
             if line.startswith(b"{"):
-                obj = json.loads(line)
-                seen.append(obj)
-                if done(obj):
-                    return seen
-    raise AssertionError(f"condition not met; classes seen: {[o['class'] for o in seen][-20:]}")
+                objs.append(json.loads(line))
+                if done(objs[-1]):
+                    return True
+        return False
+
+    objs_lines: list[bytes] = []
+    lines_until(proc, more, timeout_s)
+    return objs
 
 
 class Recording:
@@ -138,12 +106,14 @@ def test_gpsd_default_mode_gets_3d_fixes_and_sky_from_the_emulator():
 
             read_until(pipe, done)
         nmea_rates = emu.message_rates
+        protocols = emu.protocols_out
         nav_rates = emu.nav_rates
         naks = emu.stats.naks
     device, tpv, sky = state["device"], state["tpv"], state["sky"]
     assert "7.03" in device["subtype"] and "00040007" in device["subtype"]
     # gpsd switched the receiver to binary: NMEA off, NAV-SOL and NAV-SVINFO on.
     assert set(nmea_rates.values()) == {0}
+    assert protocols == {"UBX", "NMEA"}  # gpsd leaves the port's NMEA out on, each sentence off
     assert nav_rates["SOL"] == 1 and nav_rates["SVINFO"] == 1 and nav_rates["DOP"] == 1
     assert naks > 0  # what a u-blox 6 lacks (NAV-PVT, NAV-SAT, NAV-EOE, NAV-TIMELS)
 
@@ -172,3 +142,16 @@ def test_gpsd_default_mode_gets_3d_fixes_and_sky_from_the_emulator():
     used = [s for s in sky["satellites"] if s["used"]]
     assert len(used) == sent.num_sats and len(sky["satellites"]) > len(used)
     assert sky["hdop"] == pytest.approx(sent.hdop, abs=0.01)
+
+
+def test_gpsd_read_only_leaves_the_receiver_in_nmea():
+    """gpsd -b sends nothing: the receiver stays as it powered up and gpsd reads its NMEA."""
+    with GpsEmulator() as emu, gpsd_on(emu.port, "-b") as port:
+        with process([tool("gpspipe"), "-w", f"127.0.0.1:{port}"], stdout=subprocess.PIPE) as pipe:
+            seen = read_until(pipe, lambda o: o["class"] == "TPV" and o.get("mode") == 3)
+        received = emu.stats.ubx_received
+        rates = emu.message_rates
+    tpv = seen[-1]
+    assert tpv["lat"] == pytest.approx(42.6977, abs=1e-6)
+    assert tpv["lon"] == pytest.approx(23.3219, abs=1e-6)
+    assert received == 0 and set(rates.values()) == {1}
