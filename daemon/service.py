@@ -150,6 +150,7 @@ class GatewayService:
         self._last_diag_mono = -math.inf
         self._ready = False
         self._outbox = 0
+        self._parked: tuple[int, list[tuple[str, int]]] = (0, [])
         self._storage_size: dict[str, Any] = {}
         self._gps_receiver = None
         self._uplink_running = False
@@ -656,14 +657,14 @@ class GatewayService:
     async def _publish_status(self) -> None:
         if self.store is not None:
             with contextlib.suppress(Exception):
-                self._storage_size, self._outbox = await self._in_storage(
+                self._storage_size, self._outbox, self._parked = await self._in_storage(
                     self._storage_snapshot, timeout_s=2.0
                 )
         st = redact_mapping(self.status())
         await asyncio.to_thread(write_status, self.run_dir, st)
         self.notifier.status(status_line(st))
 
-    def _storage_snapshot(self) -> tuple[dict[str, Any], int]:
+    def _storage_snapshot(self) -> tuple[dict[str, Any], int, tuple[int, list]]:
         store = self.store
         size = store.size()
         budget, reason = store.budget_bytes(size)
@@ -684,6 +685,7 @@ class GatewayService:
                 "last_error_s": ss.last_error_s,
             },
             store.outbox_count(),
+            store.outbox_parked(),
         )
 
     def status(self) -> dict[str, Any]:
@@ -755,7 +757,13 @@ class GatewayService:
             "gps": self.gps.as_dict(),
             "sensor": self.sensor.as_dict(),
             "storage": storage,
-            "outbox": {"backlog": self._outbox, "records_written": self._records_written},
+            "outbox": {
+                "backlog": self._outbox,
+                "records_written": self._records_written,
+                # refused (by the fleet, or by its rules before sending): kept, not sent
+                "parked": self._parked[0],
+                "parked_reasons": [{"reason": r, "records": n} for r, n in self._parked[1]],
+            },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),
             "errors": list(self.errors),

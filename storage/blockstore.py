@@ -708,8 +708,21 @@ class BlockStore:
         stmt = update(outbox_t).where(self._outbox_where(ks)).values(parked=True, last_error=reason)
         with self._lock:
             n = self._write(lambda c: c.execute(stmt).rowcount, "park")
-        log.warning("storage.outbox_parked", count=n, reason=reason)
+        # the uplink logs refusals itself, rate-limited: a bad stream would flood this line
+        log.debug("storage.outbox_parked", count=n, reason=reason)
         return n
+
+    def outbox_parked(self, top: int = 5) -> tuple[int, list[tuple[str, int]]]:
+        """How many records are parked, and the `top` commonest reasons with their counts."""
+        q = (
+            select(outbox_t.c.last_error, func.count())
+            .where(outbox_t.c.parked.is_(True))
+            .group_by(outbox_t.c.last_error)
+            .order_by(func.count().desc(), outbox_t.c.last_error)
+        )
+        rows = self._read(lambda c: c.execute(q).all())
+        total = sum(int(n) for _, n in rows)
+        return total, [(str(reason or ""), int(n)) for reason, n in rows[:top]]
 
     def outbox_unpark(self) -> int:
         """Put every parked record back in line (e.g. after a server fix)."""

@@ -4,7 +4,10 @@ Both go through the local SOCKS5 bridge (host names resolved on the far side, so
 the real name for SNI and certificate checks) on one kept-alive connection, from a worker
 thread (http.client is blocking). A 2xx acknowledges the batch; a 4xx other than 408/429 is
 a refusal for good (the pump parks the records and logs it); anything else, a timeout or a
-broken connection is retried by the pump with backoff.
+broken connection is retried by the pump with backoff. The fleet's answer lists the records
+it refused (`"rejected": [{"index", "reason", "detail"}]`, in a 200 when others were taken,
+in a 422 when none was): those are parked with the fleet's reason, one by one, and only the
+others count as delivered.
 
 Traccar (OsmAnd, port 5055): one request per record,
 `?id=<vehicle>&lat=&lon=&timestamp=<unix s>&speed=<knots>&bearing=<heading deg>` plus the
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import http.client
+import json
 import math
 import socket
 import ssl
@@ -106,12 +110,31 @@ class _Connection:
                 self._conn = None
 
 
-def _check_status(status: int, body: bytes, what: str) -> None:
+def refused_records(body: bytes) -> dict[int, str]:
+    """The records a fleet answer lists as rejected: index in the batch -> "reason: detail".
+    An answer without that list (another server, not JSON) refuses none of them."""
+    try:
+        doc = json.loads(body)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return {}
+    rejected = doc.get("rejected") if isinstance(doc, dict) else None
+    out: dict[int, str] = {}
+    for item in rejected if isinstance(rejected, list) else []:
+        if not isinstance(item, dict):
+            continue
+        index = item.get("index")
+        if isinstance(index, int) and not isinstance(index, bool):
+            out[index] = f"{item.get('reason', 'rejected')}: {item.get('detail', '')}"[:200]
+    return out
+
+
+def _check_status(status: int, body: bytes, what: str) -> dict[int, str]:
+    """The per-record refusals of an accepted batch, or PublishRejected / PublishError."""
     if 200 <= status < 300:
-        return
+        return refused_records(body)
     text = body[:200].decode("utf-8", "replace")
     if 400 <= status < 500 and status not in RETRYABLE_4XX:
-        raise PublishRejected(f"{what}: HTTP {status} {text}")
+        raise PublishRejected(f"{what}: HTTP {status} {text}", refused_records(body))
     raise PublishError(f"{what}: HTTP {status} {text}")
 
 
@@ -138,16 +161,16 @@ class HttpPublisher:
     def status(self) -> dict[str, Any]:
         return {"requests": self.requests, "failures": self.failures, "last": self.last_status}
 
-    def _post(self, payload: bytes) -> None:
+    def _post(self, payload: bytes) -> dict[int, str]:
         path = self._conn.path + (f"?{self._conn.query}" if self._conn.query else "")
         status, body = self._conn.request("POST", path, payload, dict(self._headers))
         self.last_status = status
-        _check_status(status, body, "fleet endpoint")
+        return _check_status(status, body, "fleet endpoint")
 
-    async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
+    async def send(self, records: list[HeadingRecord], payload: bytes) -> dict[int, str]:
         self.requests += 1
         try:
-            await asyncio.to_thread(self._post, payload)
+            return await asyncio.to_thread(self._post, payload)
         except Exception:
             self.failures += 1
             raise

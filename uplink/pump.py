@@ -1,8 +1,17 @@
 """Store-and-forward: the outbox to a publisher, live records first, the backlog behind them.
 
 The outbox (storage.BlockStore) is the only truth: a record is deleted from it when its batch
-was acknowledged (PUBACK, HTTP 2xx), parked when the server refused it for good, and left in
-place otherwise. Restarting therefore resumes exactly where the acknowledgements stopped.
+was acknowledged (PUBACK, HTTP 2xx) and the server did not refuse it, parked when the server
+refused it for good (the whole batch, or that record inside an accepted batch: the fleet's
+HTTP answer lists them with reasons), and left in place otherwise. Restarting therefore
+resumes exactly where the acknowledgements stopped.
+
+A record the fleet would refuse is never sent: each one is checked against the fleet's own
+rules (gyrogate.record_rules, with the publisher's vehicle as the topic's) before it goes
+into a batch, and parked with the reason when it fails. Over MQTT this is the only place it
+can be caught: the broker's PUBACK says nothing about what the fleet makes of the message.
+Parked records stay in the outbox (counted in status with their reasons) until
+`outbox_unpark` puts them back in line.
 
 Live records are those `offer`ed by the daemon as they are stored, younger than `live_s`:
 each round sends them first, batched within `batch_max_bytes`. The backlog (outbox_peek,
@@ -20,11 +29,13 @@ import collections
 import contextlib
 import random
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from gyrogate.log import get_logger
+from gyrogate.record_rules import RecordInvalid, check_record
 from gyrogate.records import HeadingRecord
 from gyrogate.uplink.settings import PumpSettings
 from gyrogate.uplink.wire import (
@@ -32,12 +43,13 @@ from gyrogate.uplink.wire import (
     PublishError,
     PublishRejected,
     encode_batch,
-    encode_record,
+    encode_wire,
 )
 
 log = get_logger(__name__)
 
 Key = tuple[str, int]
+REFUSAL_LOG_INTERVAL_S = 60.0  # one log line per refusal reason per this long, at most
 
 
 class Outbox(Protocol):
@@ -58,7 +70,8 @@ class PumpStats:
     records_sent: int = 0
     records_acked: int = 0
     records_resent: int = 0
-    records_parked: int = 0
+    records_parked: int = 0  # by the server, or before sending (records_invalid)
+    records_invalid: int = 0  # failed the fleet's rules here: parked, never sent
     live_sent: int = 0
     backlog_sent: int = 0
     payload_bytes_sent: int = 0
@@ -99,6 +112,12 @@ class Pump:
         self._retry_delay = self.settings.retry_initial_s
         self.backlog_empty_since: float | None = None
         self.last_error: str | None = None
+        # The MQTT topic's vehicle: the fleet refuses a record of another one under it.
+        self.expected_vehicle: str | None = getattr(publisher, "vehicle", None)
+        self._invalid: list[tuple[Key, str]] = []  # found while batching, to park
+        self.parked_reasons: Counter[str] = Counter()  # reason code -> records, since start
+        self.last_park_reason: str | None = None
+        self._refusal_logged: dict[str, tuple[float, int]] = {}  # code -> (mono s, suppressed)
 
     # --- inputs -------------------------------------------------------------------------
 
@@ -137,6 +156,9 @@ class Pump:
             "records_acked": s.records_acked,
             "records_resent": s.records_resent,
             "records_parked": s.records_parked,
+            "records_invalid": s.records_invalid,
+            "parked_reasons": dict(self.parked_reasons),
+            "last_park_reason": self.last_park_reason,
             "live_sent": s.live_sent,
             "backlog_sent": s.backlog_sent,
             "last_error": self.last_error,
@@ -186,6 +208,7 @@ class Pump:
             self._live.popleft()  # too old for live: the backlog pass will take it
         if self._live and self._in_flight_bytes < s.window_bytes + budget:
             batch = self._take_live(budget)
+            await self._park_invalid()
             if batch:
                 self._start(batch, live=True)
                 return True
@@ -201,14 +224,17 @@ class Pump:
             rec = entry.record
             if self._busy_or_done(rec.key) or rec.key in live_keys:
                 continue
-            enc = encode_record(rec)
             if len(batch) >= self.publisher.max_records:
                 break
+            enc = self._encode_valid(rec)
+            if enc is None:
+                continue
             # over the room: stop, except for a first record when nothing is in flight
             if size + len(enc) + 1 > room and (batch or self._in_flight):
                 break
             batch.append((rec, enc))
             size += len(enc) + 1
+        await self._park_invalid()
         if not batch:
             if self.backlog_empty_since is None:
                 self.backlog_empty_since = time.time()
@@ -238,13 +264,68 @@ class Pump:
             if self._already_sent(rec.key):
                 self._live.popleft()
                 continue
-            enc = encode_record(rec)
+            enc = self._encode_valid(rec)
+            if enc is None:
+                self._live.popleft()
+                continue
             if batch and size + len(enc) + 1 > budget:
                 break
             self._live.popleft()
             batch.append((rec, enc))
             size += len(enc) + 1
         return batch
+
+    def _encode_valid(self, rec: HeadingRecord) -> bytes | None:
+        """The record's wire JSON, or None when the fleet would refuse it (set aside for
+        _park_invalid, and marked done so that it is not taken again meanwhile)."""
+        wire = rec.to_wire()
+        try:
+            check_record(wire, expected_vehicle=self.expected_vehicle)
+        except RecordInvalid as exc:
+            self._invalid.append((rec.key, str(exc)))
+            self._done([rec.key])
+            return None
+        return encode_wire(wire)
+
+    async def _park_invalid(self) -> None:
+        if not self._invalid:
+            return
+        invalid, self._invalid = self._invalid, []
+        self.stats.records_invalid += len(invalid)
+        await self._park(dict(invalid), source="gateway check")
+
+    async def _park(self, reasons: dict[Key, str], source: str) -> None:
+        """Park records with their reasons (one outbox write per reason), count and log."""
+        by_reason: dict[str, list[Key]] = {}
+        for key, reason in reasons.items():
+            by_reason.setdefault(reason[:200], []).append(key)
+        for reason, keys in by_reason.items():
+            code = reason.split(":", 1)[0].strip() or "refused"
+            self.stats.records_parked += len(keys)
+            self.parked_reasons[code] += len(keys)
+            self.last_park_reason = reason
+            self._log_refusal(code, reason, keys, source)
+            await self._store(self.outbox.outbox_park, keys, reason)
+            self._ever_sent.difference_update(keys)
+            self._done(keys)
+
+    def _log_refusal(self, code: str, reason: str, keys: list[Key], source: str) -> None:
+        # A vehicle whose every record is refused must not flood the log: one line per
+        # reason code per interval, saying how many went unlogged since.
+        now = time.monotonic()
+        last, suppressed = self._refusal_logged.get(code, (-float("inf"), 0))
+        if now - last < REFUSAL_LOG_INTERVAL_S:
+            self._refusal_logged[code] = (last, suppressed + len(keys))
+            return
+        self._refusal_logged[code] = (now, 0)
+        log.warning(
+            "uplink.parked",
+            records=len(keys),
+            first=keys[0],
+            reason=reason,
+            by=source,
+            unlogged_since_last=suppressed,
+        )
 
     def _start(self, batch: list[tuple[HeadingRecord, bytes]], live: bool) -> None:
         payload = encode_batch([enc for _, enc in batch])
@@ -269,15 +350,13 @@ class Pump:
     async def _deliver(self, records: list[HeadingRecord], payload: bytes) -> None:
         keys = [r.key for r in records]
         try:
-            await self.publisher.send(records, payload)
+            refused = await self.publisher.send(records, payload)
         except PublishRejected as exc:
             self.stats.batches_parked += 1
-            self.stats.records_parked += len(keys)
             self.last_error = str(exc)
-            log.warning("uplink.rejected", records=len(keys), first=keys[0], error=str(exc))
-            await self._store(self.outbox.outbox_park, keys, str(exc)[:200])
-            self._ever_sent.difference_update(keys)
-            self._done(keys)
+            await self._park(
+                {k: exc.reasons.get(i) or str(exc) for i, k in enumerate(keys)}, source="server"
+            )
         except (PublishError, OSError, TimeoutError) as exc:
             self.stats.batches_failed += 1
             self.last_error = str(exc)
@@ -286,12 +365,18 @@ class Pump:
             self._retry_delay = min(self.settings.retry_max_s, max(self._retry_delay * 2, 0.01))
             await self._store(self.outbox.outbox_attempted, keys, str(exc)[:200])
         else:
+            # Refused inside an accepted batch: parked with the server's reason, never
+            # deleted as delivered.
+            parked = {keys[i]: r for i, r in (refused or {}).items() if 0 <= i < len(keys)}
+            accepted = [k for k in keys if k not in parked]
             self.stats.batches_acked += 1
-            self.stats.records_acked += len(keys)
+            self.stats.records_acked += len(accepted)
             self._retry_delay = self.settings.retry_initial_s
-            await self._store(self.outbox.outbox_ack, keys)
-            self._ever_sent.difference_update(keys)
-            self._done(keys)
+            if parked:
+                await self._park(parked, source="server")
+            await self._store(self.outbox.outbox_ack, accepted)
+            self._ever_sent.difference_update(accepted)
+            self._done(accepted)
         finally:
             for k in keys:
                 self._in_flight_bytes -= self._in_flight.pop(k, 0)

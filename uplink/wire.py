@@ -1,6 +1,6 @@
 """What the publishers put on the wire, and the interface the pump drives them through.
 
-A batch is a JSON array of heading records (DESIGN.md "Heading record", version 1), compact
+A batch is a JSON array of heading records (gyrogate.record_rules, version 1), compact
 separators, UTF-8: `[{"v":1,"vehicle":...,"seq":N,...},...]`. The fleet side takes either an
 array or a single object and deduplicates on (vehicle, seq).
 """
@@ -18,7 +18,14 @@ class PublishError(Exception):
 
 
 class PublishRejected(Exception):
-    """The server refused the batch for good (4xx, not authorised): park it."""
+    """The server refused the batch for good (4xx, not authorised): park it.
+
+    reasons: the server's reason per record (index in the batch -> text) where it gave one;
+    the other records are parked with the message."""
+
+    def __init__(self, message: str, reasons: dict[int, str] | None = None) -> None:
+        super().__init__(message)
+        self.reasons = dict(reasons or {})
 
 
 class Publisher(Protocol):
@@ -28,15 +35,22 @@ class Publisher(Protocol):
         """True when a send can start now (connected)."""
         ...
 
-    async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
-        """Deliver one batch; returns when the server acknowledged it."""
+    async def send(self, records: list[HeadingRecord], payload: bytes) -> dict[int, str] | None:
+        """Deliver one batch; returns when the server acknowledged it, with the records it
+        refused inside the accepted batch (index in the batch -> reason; None or empty:
+        it took all). The refused ones are parked, the others deleted from the outbox."""
         ...
 
     def status(self) -> dict: ...
 
 
+def encode_wire(obj: dict) -> bytes:
+    """One record's wire object (HeadingRecord.to_wire) as compact JSON."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
 def encode_record(record: HeadingRecord) -> bytes:
-    return json.dumps(record.to_wire(), separators=(",", ":"), allow_nan=False).encode()
+    return encode_wire(record.to_wire())
 
 
 def encode_batch(encoded: list[bytes]) -> bytes:

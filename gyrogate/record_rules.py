@@ -1,0 +1,170 @@
+"""What makes a heading record valid on the wire: the rules the fleet applies on ingest.
+
+The gateway checks every record against them before it sends it (uplink.pump), the fleet on
+receipt (fleet.schema), so that a record the fleet would refuse is parked in the gateway's
+outbox with the fleet's reason instead of being acknowledged by the broker and lost: an MQTT
+PUBACK only says that the broker has the message, not that the fleet took it.
+
+`check_record(obj)` takes the JSON object of one record (HeadingRecord.to_wire, or a decoded
+payload) and returns it as a row for the fleet database, or raises RecordInvalid with one
+reason of REASONS and a detail. Pure: no I/O, no clock (the caller passes the latest time it
+accepts).
+"""
+
+from __future__ import annotations
+
+import re
+from datetime import UTC, datetime
+from typing import Any
+
+from gyrogate.vehicle_id import vehicle_id_problem
+
+RECORD_VERSION = 1
+# Field -> (min, max, max_inclusive). None on the wire means "no value" (no fix, no estimate).
+NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
+    "lat": (-90.0, 90.0, True),
+    "lon": (-180.0, 180.0, True),
+    "speed_mps": (0.0, 150.0, True),
+    "cog_deg": (0.0, 360.0, False),
+    "heading_deg": (0.0, 360.0, False),
+    "heading_sigma_deg": (0.0, 360.0, True),
+    "pitch_deg": (-90.0, 90.0, True),
+    "roll_deg": (-180.0, 180.0, True),
+}
+GYRO_BIAS_MAX_DPS = 500.0
+REQUIRED = (
+    "v",
+    "vehicle",
+    "seq",
+    "t",
+    *NUMBER_RANGES,
+    "gyro_bias_dps",
+    "mag_ok",
+    "gps_ok",
+    "method",
+)
+METHOD_RE = re.compile(r"[a-z0-9_]{1,32}")
+SEQ_MAX = 2**63 - 1
+T_MIN = datetime(2010, 1, 1, tzinfo=UTC).timestamp()
+
+# The reasons of one record (a whole payload has more: see fleet.schema.REASONS).
+RECORD_REASONS = (
+    "not_an_object",
+    "missing_field",
+    "wrong_type",
+    "out_of_range",
+    "unknown_version",
+    "bad_vehicle",
+    "vehicle_mismatch",
+    "bad_time",
+)
+
+
+class RecordInvalid(Exception):
+    """A record the fleet refuses: `reason` (one of RECORD_REASONS) and a `detail`."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def _number(obj: dict, key: str) -> float | None:
+    value = obj[key]
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise RecordInvalid(
+            "wrong_type", f"{key} must be a number or null, got {type(value).__name__}"
+        )
+    value = float(value)
+    lo, hi, hi_inclusive = NUMBER_RANGES[key]
+    if not (lo <= value <= hi) or (not hi_inclusive and value == hi):
+        bracket = "]" if hi_inclusive else ")"
+        raise RecordInvalid("out_of_range", f"{key}={value} not in [{lo}, {hi}{bracket}")
+    return value
+
+
+def parse_time(text: Any) -> float:
+    """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
+    if not isinstance(text, str):
+        raise RecordInvalid("wrong_type", f"t must be a string, got {type(text).__name__}")
+    if len(text) > 40:
+        raise RecordInvalid("bad_time", "t is too long")
+    try:
+        t = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text)
+    except ValueError:
+        raise RecordInvalid("bad_time", f"t={text!r} is not ISO-8601") from None
+    if t.tzinfo is None or t.utcoffset().total_seconds() != 0:  # type: ignore[union-attr]
+        raise RecordInvalid("bad_time", f"t={text!r} is not UTC")
+    return t.timestamp()
+
+
+def check_record(
+    obj: Any, *, expected_vehicle: str | None = None, latest_t_s: float | None = None
+) -> dict[str, Any]:
+    """One record as a fleet database row; raises RecordInvalid.
+
+    expected_vehicle: the vehicle of the MQTT topic or of the HTTP token (None: any).
+    latest_t_s: the latest record time accepted (UTC Unix s; the fleet: its clock plus
+        max_future_s). None: no upper bound, for a gateway whose own clock may be wrong.
+    """
+    if not isinstance(obj, dict):
+        raise RecordInvalid(
+            "not_an_object", f"a record must be an object, got {type(obj).__name__}"
+        )
+    missing = [k for k in REQUIRED if k not in obj]
+    if missing:
+        raise RecordInvalid("missing_field", "missing " + ", ".join(missing))
+    v = obj["v"]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise RecordInvalid("wrong_type", "v must be an integer")
+    if v != RECORD_VERSION:
+        raise RecordInvalid("unknown_version", f"v={v} (this server speaks {RECORD_VERSION})")
+    vehicle = obj["vehicle"]
+    if not isinstance(vehicle, str):
+        raise RecordInvalid("wrong_type", "vehicle must be a string")
+    if vehicle_id_problem(vehicle):
+        raise RecordInvalid("bad_vehicle", f"vehicle {vehicle[:80]!r} is not a valid id")
+    if expected_vehicle is not None and vehicle != expected_vehicle:
+        raise RecordInvalid("vehicle_mismatch", f"record of {vehicle!r} under {expected_vehicle!r}")
+    seq = obj["seq"]
+    if isinstance(seq, bool) or not isinstance(seq, int):
+        raise RecordInvalid("wrong_type", "seq must be an integer")
+    if not 0 <= seq <= SEQ_MAX:
+        raise RecordInvalid("out_of_range", f"seq={seq} not in [0, 2^63)")
+    t_s = parse_time(obj["t"])
+    if t_s < T_MIN or (latest_t_s is not None and t_s > latest_t_s):
+        raise RecordInvalid("bad_time", f"t={obj['t']!r} outside [2010-01-01, now + max_future_s]")
+    row: dict[str, Any] = {"vehicle": vehicle, "seq": seq, "t": t_s}
+    for key in NUMBER_RANGES:
+        row[key] = _number(obj, key)
+    bias = obj["gyro_bias_dps"]
+    if not isinstance(bias, list) or len(bias) != 3:
+        raise RecordInvalid("wrong_type", "gyro_bias_dps must be a list of 3")
+    for axis, b in zip("xyz", bias, strict=True):
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
+            raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
+        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
+            raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
+        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
+    for key in ("mag_ok", "gps_ok"):
+        if not isinstance(obj[key], bool):
+            raise RecordInvalid("wrong_type", f"{key} must be true or false")
+        row[key] = obj[key]
+    method = obj["method"]
+    if not isinstance(method, str):
+        raise RecordInvalid("wrong_type", "method must be a string")
+    if not METHOD_RE.fullmatch(method):
+        raise RecordInvalid("out_of_range", f"method {method[:40]!r} is not a method name")
+    row["method"] = method
+    return row
+
+
+def record_problem(obj: Any, expected_vehicle: str | None = None) -> str | None:
+    """`reason: detail` when the fleet would refuse this record (no time bound), else None."""
+    try:
+        check_record(obj, expected_vehicle=expected_vehicle)
+    except RecordInvalid as exc:
+        return str(exc)
+    return None
