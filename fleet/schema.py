@@ -15,44 +15,50 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
+# The per-record rules live in the root package: the gateway checks its records against the
+# same ones before sending (a record the fleet would refuse is parked there, not lost).
+from gyrogate.record_rules import (
+    GYRO_BIAS_MAX_DPS,
+    METHOD_RE,
+    NUMBER_RANGES,
+    RECORD_VERSION,
+    REQUIRED,
+    SEQ_MAX,
+    T_MIN,
+    check_record,
+    parse_time,
+)
+from gyrogate.record_rules import RecordInvalid as _Invalid
 from gyrogate.vehicle_id import VEHICLE_ID_RE
 
-RECORD_VERSION = 1
-# Field -> (min, max, max_inclusive). None on the wire means "no value" (no fix, no estimate).
-NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
-    "lat": (-90.0, 90.0, True),
-    "lon": (-180.0, 180.0, True),
-    "speed_mps": (0.0, 150.0, True),
-    "cog_deg": (0.0, 360.0, False),
-    "heading_deg": (0.0, 360.0, False),
-    "heading_sigma_deg": (0.0, 360.0, True),
-    "pitch_deg": (-90.0, 90.0, True),
-    "roll_deg": (-180.0, 180.0, True),
-}
-GYRO_BIAS_MAX_DPS = 500.0
-REQUIRED = (
-    "v",
-    "vehicle",
-    "seq",
-    "t",
-    *NUMBER_RANGES,
-    "gyro_bias_dps",
-    "mag_ok",
-    "gps_ok",
-    "method",
-)
+__all__ = [
+    "GYRO_BIAS_MAX_DPS",
+    "METHOD_RE",
+    "NUMBER_RANGES",
+    "REASONS",
+    "RECORD_VERSION",
+    "REQUIRED",
+    "SEQ_MAX",
+    "T_MIN",
+    "VEHICLE_RE",
+    "BatchResult",
+    "Limits",
+    "Reject",
+    "parse_time",
+    "row_to_wire",
+    "validate_batch",
+    "validate_record",
+    "validate_status",
+]
+
 # Topic-safe (no MQTT wildcards or separators), bounded: the rule the gateway applies too.
 VEHICLE_RE = VEHICLE_ID_RE
-METHOD_RE = re.compile(r"[a-z0-9_]{1,32}")
-SEQ_MAX = 2**63 - 1
-T_MIN = datetime(2010, 1, 1, tzinfo=UTC).timestamp()
 
 REASONS = (
     "oversize",
@@ -101,97 +107,17 @@ class BatchResult:
     rejects: list[Reject] = field(default_factory=list)
 
 
-class _Invalid(Exception):
-    def __init__(self, reason: str, detail: str):
-        self.reason = reason
-        self.detail = detail
-
-
 def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not JSON")
-
-
-def _number(obj: dict, key: str) -> float | None:
-    value = obj[key]
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise _Invalid("wrong_type", f"{key} must be a number or null, got {type(value).__name__}")
-    value = float(value)
-    lo, hi, hi_inclusive = NUMBER_RANGES[key]
-    if not (lo <= value <= hi) or (not hi_inclusive and value == hi):
-        bracket = "]" if hi_inclusive else ")"
-        raise _Invalid("out_of_range", f"{key}={value} not in [{lo}, {hi}{bracket}")
-    return value
-
-
-def parse_time(text: Any) -> float:
-    """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
-    if not isinstance(text, str):
-        raise _Invalid("wrong_type", f"t must be a string, got {type(text).__name__}")
-    if len(text) > 40:
-        raise _Invalid("bad_time", "t is too long")
-    try:
-        t = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text)
-    except ValueError:
-        raise _Invalid("bad_time", f"t={text!r} is not ISO-8601") from None
-    if t.tzinfo is None or t.utcoffset().total_seconds() != 0:  # type: ignore[union-attr]
-        raise _Invalid("bad_time", f"t={text!r} is not UTC")
-    return t.timestamp()
 
 
 def validate_record(
     obj: Any, expected_vehicle: str | None, limits: Limits, now_s: float
 ) -> dict[str, Any]:
     """One record as a database row (fleet.db column names); raises _Invalid."""
-    if not isinstance(obj, dict):
-        raise _Invalid("not_an_object", f"a record must be an object, got {type(obj).__name__}")
-    missing = [k for k in REQUIRED if k not in obj]
-    if missing:
-        raise _Invalid("missing_field", "missing " + ", ".join(missing))
-    v = obj["v"]
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise _Invalid("wrong_type", "v must be an integer")
-    if v != RECORD_VERSION:
-        raise _Invalid("unknown_version", f"v={v} (this server speaks {RECORD_VERSION})")
-    vehicle = obj["vehicle"]
-    if not isinstance(vehicle, str):
-        raise _Invalid("wrong_type", "vehicle must be a string")
-    if not VEHICLE_RE.fullmatch(vehicle):
-        raise _Invalid("bad_vehicle", f"vehicle {vehicle[:80]!r} is not a valid id")
-    if expected_vehicle is not None and vehicle != expected_vehicle:
-        raise _Invalid("vehicle_mismatch", f"record of {vehicle!r} under {expected_vehicle!r}")
-    seq = obj["seq"]
-    if isinstance(seq, bool) or not isinstance(seq, int):
-        raise _Invalid("wrong_type", "seq must be an integer")
-    if not 0 <= seq <= SEQ_MAX:
-        raise _Invalid("out_of_range", f"seq={seq} not in [0, 2^63)")
-    t_s = parse_time(obj["t"])
-    if not T_MIN <= t_s <= now_s + limits.max_future_s:
-        raise _Invalid("bad_time", f"t={obj['t']!r} outside [2010-01-01, now + max_future_s]")
-    row: dict[str, Any] = {"vehicle": vehicle, "seq": seq, "t": t_s}
-    for key in NUMBER_RANGES:
-        row[key] = _number(obj, key)
-    bias = obj["gyro_bias_dps"]
-    if not isinstance(bias, list) or len(bias) != 3:
-        raise _Invalid("wrong_type", "gyro_bias_dps must be a list of 3")
-    for axis, b in zip("xyz", bias, strict=True):
-        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
-            raise _Invalid("wrong_type", "gyro_bias_dps items must be numbers or null")
-        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
-            raise _Invalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
-        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
-    for key in ("mag_ok", "gps_ok"):
-        if not isinstance(obj[key], bool):
-            raise _Invalid("wrong_type", f"{key} must be true or false")
-        row[key] = obj[key]
-    method = obj["method"]
-    if not isinstance(method, str):
-        raise _Invalid("wrong_type", "method must be a string")
-    if not METHOD_RE.fullmatch(method):
-        raise _Invalid("out_of_range", f"method {method[:40]!r} is not a method name")
-    row["method"] = method
-    return row
+    return check_record(
+        obj, expected_vehicle=expected_vehicle, latest_t_s=now_s + limits.max_future_s
+    )
 
 
 def validate_batch(
