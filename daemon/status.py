@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,10 @@ def _clean(value: Any) -> Any:
 def write_atomic(path: Path, text: str, *, fsync: bool = False) -> None:
     """Replace `path` with `text` in one rename (fsync: also flush the data and the
     directory, for files that must survive a power cut)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    # A temporary file of its own per call: two writers in one process (a status write still
+    # in its thread when the final one starts) must never share one, or the rename publishes
+    # a file the other is still writing.
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     with open(tmp, "w", encoding="utf-8") as fh:
         fh.write(text)
         if fsync:
@@ -63,6 +67,13 @@ def read_status(run_dir: Path) -> dict[str, Any]:
     return json.loads((Path(run_dir) / STATUS_NAME).read_text(encoding="utf-8"))
 
 
+def heading_text(heading_deg: float | None, digits: int = 1) -> str:
+    """A heading for people: rounded, then wrapped, so 359.96 reads 0.0 and never 360.0."""
+    if heading_deg is None or not math.isfinite(heading_deg):
+        return "-"
+    return f"{round(heading_deg, digits) % 360.0:.{digits}f}"
+
+
 def status_line(s: dict[str, Any]) -> str:
     """The short form for systemd's STATUS= and the console: rate, missed, backlog."""
     acq = s.get("acquisition", {})
@@ -71,6 +82,6 @@ def status_line(s: dict[str, Any]) -> str:
     return (
         f"{acq.get('rate_hz') or 0:.1f} Hz, missed {acq.get('missed', 0)}, "
         f"backlog {s.get('outbox', {}).get('backlog', 0)}, "
-        f"heading {'-' if heading is None else f'{heading:.1f}'}, "
+        f"heading {heading_text(heading)}, "
         f"imu {s.get('sensor', {}).get('state', '?')}, gps {s.get('gps', {}).get('state', '?')}"
     )

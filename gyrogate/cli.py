@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import types
 from collections.abc import Sequence
@@ -73,7 +74,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     configure_logging(args.log_level)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, not at exit: a closed pipe is handled below
+        return code
+    except BrokenPipeError:
+        # The reader stopped reading (`gyrogate status --json | head -c 10`): not a failure
+        # to report. Send what is still buffered nowhere, or Python complains at exit.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141  # what a writer killed by SIGPIPE gives, as `cat` would
     except UsageError as exc:
         errors = getattr(exc, "errors", None)
         if isinstance(errors, list) and len(errors) > 1:

@@ -1,13 +1,20 @@
-"""`gyrogate status`: what a running daemon publishes in its status.json."""
+"""`gyrogate status`: what a running daemon publishes in its status.json.
+
+The file outlives the daemon (a crash, a stop, a reboot of a persistent run dir), so the
+status says first whether the process that wrote it is still there: a stopped daemon's last
+status reads "not running", never "ready True".
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
 
+from gyrogate.daemon.status import heading_text
 from gyrogate.errors import UsageError
 
 
@@ -21,7 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--data-dir", help="the data directory of a `run --sim` daemon")
     where.add_argument("--run-dir", help="the daemon's run directory")
-    parser.add_argument("--json", action="store_true", help="print the status JSON as is")
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print the status JSON as the daemon wrote it, plus `running` (true or false)",
+    )
     parser.set_defaults(func=_status)
 
 
@@ -29,24 +40,82 @@ def _num(v: Any, fmt: str = ".1f", unit: str = "") -> str:
     return "-" if v is None else f"{v:{fmt}}{unit}"
 
 
-def format_status(s: dict[str, Any], now_unix_s: float | None = None) -> str:
-    """A human-readable summary of a status object."""
+def daemon_running(s: dict[str, Any]) -> bool:
+    """Whether the process that wrote status `s` is still alive (a gyrogate process: its pid
+    may have been reused since)."""
+    pid = s.get("pid")
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # alive, another user's (the service user's)
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:
+        return False  # gone between the two looks
+    except OSError:
+        return True  # no /proc to ask: the signal check has to do
+    # a zombie's cmdline is empty: it has exited
+    return b"gyrogate" in cmdline
+
+
+def _pump_text(pump: dict[str, Any]) -> str:
+    parts = [
+        f"acked {pump.get('records_acked', 0)}",
+        f"in flight {pump.get('in_flight_records', 0)}",
+        f"resent {pump.get('records_resent', 0)}",
+        f"parked {pump.get('records_parked', 0)}",
+    ]
+    if pump.get("last_error"):
+        parts.append(f"last error {pump['last_error']}")
+    return ", ".join(parts)
+
+
+def _outbox_text(outbox: dict[str, Any]) -> str:
+    text = f"  outbox backlog {outbox.get('backlog', 0)} records"
+    parked = outbox.get("parked") or 0
+    if parked:
+        reasons = "; ".join(
+            f"{r.get('records')} x {r.get('reason')}" for r in outbox.get("parked_reasons") or []
+        )
+        text += f", {parked} parked (refused, kept: {reasons})"
+    return text
+
+
+def format_status(
+    s: dict[str, Any], now_unix_s: float | None = None, *, running: bool = True
+) -> str:
+    """A human-readable summary of a status object (running: is its daemon still alive)."""
     now = time.time() if now_unix_s is None else now_unix_s
-    a, e, g, st = s.get("acquisition", {}), s.get("estimate", {}), s.get("gps", {}), s["storage"]
+    a, e, g = s.get("acquisition", {}), s.get("estimate", {}), s.get("gps", {})
+    st = s.get("storage", {})
     sensor = s.get("sensor", {})
     age = now - s.get("updated_unix_s", now)
     bias = e.get("bias_dps") or [None] * 3
     fix = g.get("last_fix") or {}
+    if running:
+        head = f"gyrogate {s.get('mode')} pid {s.get('pid')}: {s.get('devices')}" + (
+            f"  (status {age:.0f} s old)" if age > 5 else ""
+        )
+        state = f"  uptime {_num(s.get('uptime_s'), '.0f', ' s')}, ready {s.get('ready')}"
+    else:
+        head = (
+            f"gyrogate {s.get('mode')}: not running (pid {s.get('pid')} is gone);"
+            f" its last status, {age:.0f} s old:"
+        )
+        state = f"  ran {_num(s.get('uptime_s'), '.0f', ' s')}, stopped"
     lines = [
-        f"gyrogate {s.get('mode')} pid {s.get('pid')}: {s.get('devices')}"
-        + (f"  (status {age:.0f} s old)" if age > 5 else ""),
-        f"  uptime {_num(s.get('uptime_s'), '.0f', ' s')}, ready {s.get('ready')}",
+        head,
+        state,
         f"  acquisition {_num(a.get('rate_hz'), '.1f')} Hz of {a.get('target_rate_hz')} Hz,"
         f" missed {a.get('missed', 0)} ({_num(100 * a.get('missed_fraction', 0), '.2f')} %),"
         f" late {a.get('late', 0)}, repeated {a.get('repeated', 0)},"
         f" jitter p50 {_num(a.get('jitter_p50_ms'), '.3f')} ms"
         f" p99 {_num(a.get('jitter_p99_ms'), '.3f')} ms",
-        f"  heading {_num(e.get('heading_deg'), '.1f', ' deg')}"
+        f"  heading {heading_text(e.get('heading_deg'))} deg"
         f" +- {_num(e.get('heading_sigma_deg'), '.1f', ' deg')} ({e.get('method')}),"
         f" bias {', '.join(_num(b, '.3f') for b in bias)} deg/s",
         f"  sensor {sensor.get('state')} {sensor.get('detail') or ''}"
@@ -57,7 +126,7 @@ def format_status(s: dict[str, Any], now_unix_s: float | None = None) -> str:
         f"  storage {_num((st.get('used_bytes') or 0) / 1e6, '.1f', ' MB')} used,"
         f" last block {st.get('last_seq')}, backlog {st.get('backlog_blocks', 0)} blocks,"
         f" evicted {st.get('blocks_evicted', 0)}, full events {st.get('full_events', 0)}",
-        f"  outbox backlog {s.get('outbox', {}).get('backlog', 0)} records",
+        _outbox_text(s.get("outbox") or {}),
         f"  declination {_num(e.get('declination_deg'), '.2f', ' deg')} ({e.get('source')})",
     ]
     up = s.get("uplink") or {}
@@ -68,7 +137,7 @@ def format_status(s: dict[str, Any], now_unix_s: float | None = None) -> str:
             f"  uplink {up.get('transport')}/{up.get('protocol')},"
             f" {'running' if up.get('running') else 'not running'}"
             + (f", modem {modem.get('state')}" if modem else "")
-            + (f", pump {json.dumps(pump, sort_keys=True)[:120]}" if pump else "")
+            + (f", pump {_pump_text(pump)}" if pump else "")
             + (f", error {up['error']}" if up.get("error") else "")
         )
     gpsd = s.get("gpsd") or {}
@@ -91,8 +160,9 @@ def _status(args: argparse.Namespace) -> int:
         raise UsageError(f"no daemon status in {run_dir} ({STATUS_NAME} not found)") from None
     except json.JSONDecodeError as exc:
         raise UsageError(f"{run_dir / STATUS_NAME}: not JSON ({exc})") from None
+    running = daemon_running(s)
     if args.json:
-        print(json.dumps(s, sort_keys=True))
+        print(json.dumps({**s, "running": running}, sort_keys=True))
     else:
-        print(format_status(s))
+        print(format_status(s, running=running))
     return 0
