@@ -1,6 +1,8 @@
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from gyrogate.cli import main
 from gyrogate.commands.config_cmd import example_toml
 from gyrogate.config import GatewaySettings
@@ -114,3 +116,16 @@ def test_check_passes_an_owner_only_secret_file(tmp_path, capsys):
     good.write_text(f'[uplink.mqtt]\npassword = "file:{secret}"\n')
     assert main(["config", "check", str(good)]) == 0
     assert "s3cret" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flag", ["--speed", "--duration", "--drain-s", "--start-s", "--rate-hz"])
+def test_run_refuses_nan_on_its_command_line(tmp_path, flag):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "gyrogate", "run", "--sim", "paper10", "--quiet"]
+    cmd += ["--data-dir", str(tmp_path / "data"), "--duration", "2", flag, "nan"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "'nan' is not a finite number" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import math
 import os
 import sys
 import threading
@@ -28,6 +29,17 @@ GPS_FAULT_HELP = (
     "GPS emulator fault at simulated time T: T:silence:DURATION_S, T:no_fix:DURATION_S, "
     "T:garbage:N_BYTES, T:truncate:COUNT, T:bad_checksum:COUNT; repeatable"
 )
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a number, never NaN or infinite (both slip past every `<=` check)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,21 +67,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         "with --sim: the data directory)",
     )
     parser.add_argument(
-        "--speed", type=float, default=1.0, help="with --sim: simulated seconds per second"
+        "--speed", type=finite_float, default=1.0, help="with --sim: simulated seconds per second"
     )
     parser.add_argument(
-        "--start-s", type=float, default=0.0, help="with --sim: where in the drive to start (s)"
+        "--start-s",
+        type=finite_float,
+        default=0.0,
+        help="with --sim: where in the drive to start (s)",
     )
     parser.add_argument("--seed", type=int, help="with --sim: override the scenario's seed")
     parser.add_argument(
         "--duration",
-        type=float,
+        type=finite_float,
         metavar="S",
         help="stop after S seconds of sensor time (simulated seconds with --sim)",
     )
     parser.add_argument(
         "--drain-s",
-        type=float,
+        type=finite_float,
         default=0.0,
         metavar="S",
         help="with --duration and the uplink: after the duration, wait up to S seconds for "
@@ -82,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="override estimator.declination_deg: degrees east positive, or `wmm`: from the "
         "World Magnetic Model as on the car (with --sim: instead of the scenario's)",
     )
-    parser.add_argument("--rate-hz", type=float, help="override imu.rate_hz (Hz)")
+    parser.add_argument("--rate-hz", type=finite_float, help="override imu.rate_hz (Hz)")
     parser.add_argument("--method", help="override estimator.method")
     parser.add_argument(
         "--max-page-count",
@@ -153,8 +168,8 @@ def _settings(args: argparse.Namespace):
     decl = getattr(args, "declination", None)
     if decl is not None and decl.strip().lower() != "wmm":
         try:
-            value = float(decl)
-        except ValueError:
+            value = finite_float(decl)
+        except argparse.ArgumentTypeError:
             raise UsageError(f"--declination {decl!r}: a number of degrees or wmm") from None
         if not -180.0 <= value <= 180.0:
             raise UsageError(f"--declination {value}: outside -180..180 degrees")
