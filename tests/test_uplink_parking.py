@@ -14,6 +14,7 @@ import pytest
 from gyrogate.bench.uplink_rig import Subscriber, make_record
 from gyrogate.record_rules import RecordInvalid, check_record
 from gyrogate.storage import BlockStore
+from gyrogate.storage.recording import database_path
 from gyrogate.uplink.service import UplinkService
 from gyrogate.uplink.settings import HttpSettings, MqttSettings, PumpSettings, UplinkSettings
 from tests._broker import mqtt_broker  # noqa: F401
@@ -183,3 +184,60 @@ def test_the_rules_are_those_the_fleet_applies():
             ours = exc.reason
         theirs = fleet.rejects[0].reason if fleet.rejects else None
         assert ours == theirs, obj
+
+
+@pytest.mark.slow
+def test_the_daemon_shows_what_the_fleet_refused_in_status(tmp_path):
+    """A token of another vehicle: the fleet refuses every record (vehicle_mismatch, 422);
+    they stay in the outbox, and `gyrogate status` says how many and why."""
+    import socket
+    import subprocess
+    import sys
+
+    from gyrogate.bench.mqtt_broker import free_port
+    from tests.test_daemon_wiring import FLEET_SERVE, PUMP, run_daemon, secret_file, status_of
+
+    fleet_db = tmp_path / "fleet.db"
+    add = [sys.executable, "-m", "gyrogate", "fleet", "add-vehicle", "car-002"]
+    token = subprocess.run(
+        [*add, "--db", str(fleet_db)], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.strip()
+    token_file = secret_file(tmp_path, "http-token", token)
+    port = free_port()
+    server = subprocess.Popen(
+        [*FLEET_SERVE, "--db", str(fleet_db), "--http", f"127.0.0.1:{port}", "--mqtt", ""],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        config = (
+            '[uplink]\nenabled = true\ntransport = "direct"\nprotocol = "http"\n'
+            f'[uplink.http]\nurl = "http://127.0.0.1:{port}/api/v1/records"\n'
+            f'token = "file:{token_file}"\ntimeout_s = 5.0\n' + PUMP
+        )
+        args = ("--speed", "10", "--duration", "20", "--drain-s", "30")
+        proc, data = run_daemon(tmp_path, config, *args)
+    finally:
+        server.terminate()
+        server.wait(15)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with BlockStore.open(database_path(data), read_only=True) as store:
+        stored = len(store.heading_records())
+        parked = _parked(store)
+    assert stored >= 10 and len(parked) == stored  # every record kept, none deleted
+    assert all(r.startswith("vehicle_mismatch: record of 'car-001'") for r in parked.values())
+    st = status_of(data)
+    assert st["outbox"]["parked"] == stored and st["outbox"]["backlog"] == stored
+    text = subprocess.run(
+        [sys.executable, "-m", "gyrogate", "status", "--data-dir", str(data)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    ).stdout
+    assert "parked (refused, kept: " in text and "x vehicle_mismatch: record of" in text
