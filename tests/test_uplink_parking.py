@@ -190,42 +190,27 @@ def test_the_rules_are_those_the_fleet_applies():
 def test_the_daemon_shows_what_the_fleet_refused_in_status(tmp_path):
     """A token of another vehicle: the fleet refuses every record (vehicle_mismatch, 422);
     they stay in the outbox, and `gyrogate status` says how many and why."""
-    import socket
     import subprocess
     import sys
 
-    from gyrogate.bench.mqtt_broker import free_port
-    from tests.test_daemon_wiring import FLEET_SERVE, PUMP, run_daemon, secret_file, status_of
+    from gyrogate.fleet.db import FleetDB
+    from tests._fleet_server import running_server
+    from tests.test_daemon_wiring import PUMP, run_daemon, secret_file, status_of
 
-    fleet_db = tmp_path / "fleet.db"
-    add = [sys.executable, "-m", "gyrogate", "fleet", "add-vehicle", "car-002"]
-    token = subprocess.run(
-        [*add, "--db", str(fleet_db)], capture_output=True, text=True, timeout=60, check=True
-    ).stdout.strip()
-    token_file = secret_file(tmp_path, "http-token", token)
-    port = free_port()
-    server = subprocess.Popen(
-        [*FLEET_SERVE, "--db", str(fleet_db), "--http", f"127.0.0.1:{port}", "--mqtt", ""],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    db = FleetDB.open(str(tmp_path / "fleet.db"))
+    token_file = secret_file(tmp_path, "http-token", db.add_vehicle("car-002"))
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
-        config = (
-            '[uplink]\nenabled = true\ntransport = "direct"\nprotocol = "http"\n'
-            f'[uplink.http]\nurl = "http://127.0.0.1:{port}/api/v1/records"\n'
-            f'token = "file:{token_file}"\ntimeout_s = 5.0\n' + PUMP
-        )
-        args = ("--speed", "10", "--duration", "20", "--drain-s", "30")
-        proc, data = run_daemon(tmp_path, config, *args)
+        with running_server(db) as base:
+            config = (
+                '[uplink]\nenabled = true\ntransport = "direct"\nprotocol = "http"\n'
+                f'[uplink.http]\nurl = "{base}/api/v1/records"\n'
+                f'token = "file:{token_file}"\ntimeout_s = 5.0\n' + PUMP
+            )
+            args = ("--speed", "10", "--duration", "20", "--drain-s", "30")
+            proc, data = run_daemon(tmp_path, config, *args)
+        assert not _fleet_rows(db)
     finally:
-        server.terminate()
-        server.wait(15)
+        db.close()
     assert proc.returncode == 0, proc.stderr[-3000:]
     with BlockStore.open(database_path(data), read_only=True) as store:
         stored = len(store.heading_records())
