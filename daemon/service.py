@@ -600,6 +600,10 @@ class GatewayService:
                 async for fix in self._gps_receiver.fixes(timeout_s=silence_wall_s):
                     self._on_fix(fix)
                     silence_wall_s = self._gps_silence_wall_s()
+                    if self._stop.is_set():
+                        # Python 3.11's wait_for inside the receiver can swallow this task's
+                        # cancellation; with fixes still coming the stop would wait forever.
+                        return
             except GpsTimeoutError:
                 self.gps.silent(f"no fix for {self.settings.daemon.gps_silence_s:g} s")
             except Exception as exc:  # the port failed (unplugged adapter): reopen it
