@@ -150,6 +150,7 @@ class GatewayService:
         self._last_diag_mono = -math.inf
         self._ready = False
         self._outbox = 0
+        self._parked: tuple[int, list[tuple[str, int]]] = (0, [])
         self._storage_size: dict[str, Any] = {}
         self._gps_receiver = None
         self._uplink_running = False
@@ -601,6 +602,10 @@ class GatewayService:
                 async for fix in self._gps_receiver.fixes(timeout_s=silence_wall_s):
                     self._on_fix(fix)
                     silence_wall_s = self._gps_silence_wall_s()
+                    if self._stop.is_set():
+                        # Python 3.11's wait_for inside the receiver can swallow this task's
+                        # cancellation; with fixes still coming the stop would wait forever.
+                        return
             except GpsTimeoutError:
                 self.gps.silent(f"no fix for {self.settings.daemon.gps_silence_s:g} s")
             except Exception as exc:  # the port failed (unplugged adapter): reopen it
@@ -659,14 +664,14 @@ class GatewayService:
     async def _publish_status(self) -> None:
         if self.store is not None:
             with contextlib.suppress(Exception):
-                self._storage_size, self._outbox = await self._in_storage(
+                self._storage_size, self._outbox, self._parked = await self._in_storage(
                     self._storage_snapshot, timeout_s=2.0
                 )
         st = redact_mapping(self.status())
         await asyncio.to_thread(write_status, self.run_dir, st)
         self.notifier.status(status_line(st))
 
-    def _storage_snapshot(self) -> tuple[dict[str, Any], int]:
+    def _storage_snapshot(self) -> tuple[dict[str, Any], int, tuple[int, list]]:
         store = self.store
         size = store.size()
         budget, reason = store.budget_bytes(size)
@@ -687,6 +692,7 @@ class GatewayService:
                 "last_error_s": ss.last_error_s,
             },
             store.outbox_count(),
+            store.outbox_parked(),
         )
 
     def status(self) -> dict[str, Any]:
@@ -759,7 +765,13 @@ class GatewayService:
             "gps": self.gps.as_dict(),
             "sensor": self.sensor.as_dict(),
             "storage": storage,
-            "outbox": {"backlog": self._outbox, "records_written": self._records_written},
+            "outbox": {
+                "backlog": self._outbox,
+                "records_written": self._records_written,
+                # refused (by the fleet, or by its rules before sending): kept, not sent
+                "parked": self._parked[0],
+                "parked_reasons": [{"reason": r, "records": n} for r, n in self._parked[1]],
+            },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),
             "errors": list(self.errors),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -257,13 +258,22 @@ def test_a_flood_of_bad_tokens_costs_a_bounded_number_of_hashes(db, monkeypatch)
 
     with running_server(db, settings) as base:
         hashes.clear()
+        t0 = time.monotonic()
         answers, again = asyncio.run(flood(base))
+        flood_s = time.monotonic() - t0
     statuses = [r.status_code for r in answers[:-1]]
     assert set(statuses) <= {401, 429} and statuses.count(429) > 0
     assert answers[-1].status_code == 200  # the query API answered through the flood
     assert again.status_code == 200  # a verified token is still taken (from the cache)
-    # Hashing slots + queue + the burst of one address: a bound, not one hash per request.
-    bound = settings.auth_hash_concurrency + settings.auth_queue_max + settings.auth_failures_burst
+    # Hashing slots + queue + the burst of one address, plus what the address's budget refilled
+    # while the flood lasted (a slow machine takes longer): a bound, not one hash per request.
+    refill = settings.auth_failures_per_min * flood_s / 60.0
+    bound = (
+        settings.auth_hash_concurrency
+        + settings.auth_queue_max
+        + settings.auth_failures_burst
+        + math.ceil(refill)
+    )
     assert len(hashes) <= bound, len(hashes)
 
 
