@@ -50,7 +50,7 @@ from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
 from gyrogate.estimator.api import InvalidStateError, make_estimator
-from gyrogate.log import configure_logging, get_logger
+from gyrogate.log import RepeatLimiter, configure_logging, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 from gyrogate.secrets import redact_mapping
 from gyrogate.storage import BlockStore, ImuConfig, StorageError
@@ -62,6 +62,11 @@ STATE_NAME = "estimator-state.json"
 STATE_VERSION = 1
 MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck storage thread
 _STOP_STEP_TIMEOUT_S = 2.0
+# From a stop request to the exit, everything included: under systemd's TimeoutStopSec=10s
+# (systemd/gyrogate.service), with room for the interpreter's own exit.
+STOP_BUDGET_S = 8.0
+# Filesystem slack on top of a file's size, for a write-and-rename beside the database.
+_FILE_SLACK_BYTES = 8192
 
 
 def _jsonable(x: Any) -> Any:
@@ -141,6 +146,7 @@ class GatewayService:
         self._storage_dropped = 0
         self._last_seq: int | None = None
         self._records_written = 0
+        self._records_failed = 0
         self._last_block_mono = time.monotonic()
         self._blocks_seen = 0
         self._started_unix = time.time()
@@ -155,6 +161,8 @@ class GatewayService:
         self._uplink_running = False
         self._context: Any = None
         self.state_restore: dict[str, Any] = {"restored": False}
+        self._limiter = RepeatLimiter(log)
+        self._stop_deadline: float | None = None
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -265,6 +273,7 @@ class GatewayService:
         est = make_estimator(method, context)
         if not self._restore_state(est, method):
             est = make_estimator(method, context)
+        self._keep_room_for("estimator state", self._state_path())
         self.pipeline = Pipeline(
             est,
             gyro_range_dps=imu.config.gyro_range_dps,
@@ -503,10 +512,14 @@ class GatewayService:
         exc = fut.exception()
         if exc is None:
             self._last_seq = fut.result()
+            if self._storage_dropped:
+                self._limiter.resolve("storage.block_failed")
             return
         self._storage_dropped += 1
-        self._error(f"block not stored: {exc}")
-        log.error("storage.block_failed", error=str(exc), note="estimation goes on")
+        if self._limiter.log(
+            "error", "storage.block_failed", error=str(exc), note="estimation goes on"
+        ):
+            self._error(f"block not stored: {exc}")
 
     async def _read_diag(self) -> None:
         try:
@@ -558,8 +571,12 @@ class GatewayService:
             if self.gpsd is not None:
                 self.gpsd.publish(heading=stored)
         except (StorageError, TimeoutError) as exc:
-            self._error(f"heading record not stored: {exc}")
-            log.warning("storage.record_failed", error=str(exc))
+            self._records_failed += 1
+            if self._limiter.log("error", "storage.record_failed", error=repr(exc)):
+                self._error(f"heading record not stored: {exc!r}")
+            return
+        if self._records_failed:
+            self._limiter.resolve("storage.record_failed")
 
     # -- GPS --------------------------------------------------------------------------
 
@@ -651,7 +668,9 @@ class GatewayService:
             try:
                 await self._publish_status()
             except Exception as exc:
-                log.warning("status.publish_failed", error=str(exc))
+                self._limiter.log("warning", "status.publish_failed", error=str(exc))
+            else:
+                self._limiter.resolve("status.publish_failed")
 
     async def _publish_status(self) -> None:
         if self.store is not None:
@@ -660,8 +679,23 @@ class GatewayService:
                     self._storage_snapshot, timeout_s=2.0
                 )
         st = redact_mapping(self.status())
-        await asyncio.to_thread(write_status, self.run_dir, st)
+        path = await asyncio.to_thread(write_status, self.run_dir, st)
+        self._keep_room_for("status", path)
         self.notifier.status(status_line(st))
+
+    def _keep_room_for(self, name: str, path: Path) -> None:
+        """Tell the store how much room a file of ours beside the database needs to be
+        replaced (a write and a rename), so that retention leaves it free: otherwise the
+        database grows into the last free byte and the state and status writes fail."""
+        store = self.store
+        if store is None:
+            return
+        try:
+            same_fs = path.stat().st_dev == self.data_dir.stat().st_dev
+            nbytes = path.stat().st_size + _FILE_SLACK_BYTES if same_fs else 0
+        except OSError:
+            return
+        store.keep_free_for(name, nbytes)
 
     def _storage_snapshot(self) -> tuple[dict[str, Any], int]:
         store = self.store
@@ -756,7 +790,11 @@ class GatewayService:
             "gps": self.gps.as_dict(),
             "sensor": self.sensor.as_dict(),
             "storage": storage,
-            "outbox": {"backlog": self._outbox, "records_written": self._records_written},
+            "outbox": {
+                "backlog": self._outbox,
+                "records_written": self._records_written,
+                "records_failed": self._records_failed,
+            },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),
             "errors": list(self.errors),
@@ -784,8 +822,11 @@ class GatewayService:
             text = json.dumps(doc, default=_jsonable)
             write_atomic(self._state_path(), text, fsync=True)
         except (OSError, TypeError, ValueError) as exc:
-            self._error(f"estimator state not saved: {exc}")
-            log.warning("state.save_failed", error=str(exc))
+            if self._limiter.log("warning", "state.save_failed", error=str(exc)):
+                self._error(f"estimator state not saved: {exc}")
+            return
+        self._limiter.resolve("state.save_failed")
+        self._keep_room_for("estimator state", self._state_path())
 
     def _restore_state(self, est: Any, method: str) -> bool:
         """Restore the saved state into `est`. False when the file was refused (unreadable,

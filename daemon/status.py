@@ -38,12 +38,18 @@ def write_atomic(path: Path, text: str, *, fsync: bool = False) -> None:
     """Replace `path` with `text` in one rename (fsync: also flush the data and the
     directory, for files that must survive a power cut)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        if fsync:
-            fh.flush()
-            os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk fails the write half-way: a left-over temporary file would hold on to
+        # the very room the next attempt needs.
+        tmp.unlink(missing_ok=True)
+        raise
     if fsync:
         fd = os.open(path.parent, os.O_RDONLY)
         try:

@@ -44,7 +44,7 @@ from sqlalchemy import (
 )
 from sqlalchemy import exc as sa_exc
 
-from gyrogate.log import get_logger
+from gyrogate.log import RepeatLimiter, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 from gyrogate.storage.blockcodec import decode_block, encode_block
 from gyrogate.storage.engine import Synchronous, is_sqlite, make_engine, sqlite_path, writer
@@ -148,6 +148,10 @@ class BlockStore:
         self._block_bytes = 40 * 32
         self._corrupt_seen: set[int] = set()
         self._over_budget_logged = False
+        # A full disk fails every write until eviction catches up: one line, then a count.
+        self._limiter = RepeatLimiter(log)
+        self._full_pending = False
+        self._keep_free: dict[str, int] = {}
         self.read_only = read_only
         self._lock_fd: int | None = None
         if self._path is not None and not read_only:
@@ -274,7 +278,11 @@ class BlockStore:
         while True:
             try:
                 with self._w.begin() as conn:
-                    return fn(conn)
+                    out = fn(conn)
+                if self._full_pending:
+                    self._full_pending = False
+                    self._limiter.resolve("storage.full")
+                return out
             except sa_exc.DBAPIError as e:
                 typed = translate(e)
                 if typed is None:
@@ -284,14 +292,20 @@ class BlockStore:
                 self.stats.full_events += 1
                 self.stats.last_error = f"storage full: {typed}"
                 self.stats.last_error_s = time.time()
-                log.warning("storage.full", what=what, attempt=attempt, error=str(typed))
+                self._full_pending = True
+                self._limiter.log(
+                    "warning", "storage.full", what=what, attempt=attempt, error=str(typed)
+                )
+                # The reserve is room held back for this moment: an eviction, too, needs
+                # room in the WAL to delete rows.
+                if self._release_reserve():
+                    continue
                 if not evict_on_full or attempt >= self.full_retries:
                     raise typed from e
-                # Room first (the reserve), then a checkpoint: it lets the next writer reuse
-                # the WAL file from its start instead of growing it, which is what the
-                # eviction itself needs.
-                self._release_reserve()
-                self.checkpoint("TRUNCATE")
+                # RESTART, not TRUNCATE: the next writer reuses the WAL file from its start,
+                # in room the WAL already holds; a truncated WAL would have to grow again into
+                # free space that another writer may take first.
+                self.checkpoint("RESTART")
                 if self._evict_for_space() == 0:
                     raise typed from e
                 attempt += 1
@@ -421,7 +435,7 @@ class BlockStore:
                     # The block is committed; retention will run again at the next check.
                     self.stats.last_error = f"retention: {e}"
                     self.stats.last_error_s = time.time()
-                    log.warning("storage.retention_failed", error=str(e))
+                    self._limiter.log("warning", "storage.retention_failed", error=str(e))
         return seq
 
     def iter_blocks(
@@ -773,7 +787,9 @@ class BlockStore:
         finally:
             raw.close()
 
-    def checkpoint(self, mode: Literal["PASSIVE", "FULL", "TRUNCATE"] = "PASSIVE") -> None:
+    def checkpoint(
+        self, mode: Literal["PASSIVE", "FULL", "RESTART", "TRUNCATE"] = "PASSIVE"
+    ) -> None:
         """Copy the WAL into the main file (SQLite; TRUNCATE also empties the WAL file).
         Skipped, with a debug line, when readers keep it from running now."""
         if self._path is None:
@@ -809,7 +825,7 @@ class BlockStore:
             if path.exists() and path.stat().st_size >= self.reserve_bytes:
                 return
             fs = os.statvfs(path.parent)
-            if fs.f_bavail * fs.f_frsize < self.reserve_bytes + self.min_free_bytes:
+            if fs.f_bavail * fs.f_frsize < self.reserve_bytes + self.free_bytes_kept():
                 return
             fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
             try:
@@ -820,12 +836,26 @@ class BlockStore:
             path.unlink(missing_ok=True)
             log.warning("storage.reserve_failed", path=str(path), error=str(e))
 
-    def _release_reserve(self) -> None:
+    def _release_reserve(self) -> bool:
+        """Delete the reserve file; True when there was one."""
         path = self._reserve_path
-        if path is not None and path.exists():
-            size = path.stat().st_size
-            path.unlink(missing_ok=True)
-            log.warning("storage.reserve_released", path=str(path), bytes=size)
+        if path is None or not path.exists():
+            return False
+        size = path.stat().st_size
+        path.unlink(missing_ok=True)
+        log.warning("storage.reserve_released", path=str(path), bytes=size)
+        return True
+
+    def keep_free_for(self, name: str, nbytes: int) -> None:
+        """Leave `nbytes` more free on the database's filesystem for another file written
+        there (`name`: e.g. the estimator state, replaced by a write and a rename), on top of
+        min_free_bytes; a later call for the same name replaces the figure."""
+        self._keep_free[name] = max(0, int(nbytes))
+
+    def free_bytes_kept(self) -> int:
+        """The room retention leaves free on the filesystem: min_free_bytes plus what
+        keep_free_for asked for."""
+        return self.min_free_bytes + sum(self._keep_free.values())
 
     def budget_bytes(self, size: StorageSize | None = None) -> tuple[int | None, str]:
         """The bound used_bytes must stay under now, and what sets it.
@@ -835,13 +865,14 @@ class BlockStore:
         Returns (None, "unbounded") when neither applies.
         """
         bound, reason = self.max_bytes, "retention"
-        if self._path is not None and self.min_free_bytes:
+        keep = self.free_bytes_kept()
+        if self._path is not None and keep:
             size = size or self.size()
             try:
                 fs = os.statvfs(self._path.parent)
             except OSError:
                 return bound, reason
-            room = size.total_bytes + fs.f_bavail * fs.f_frsize - self.min_free_bytes
+            room = size.total_bytes + fs.f_bavail * fs.f_frsize - keep
             if bound is None or room < bound:
                 bound, reason = room, "disk space"
         return bound, ("unbounded" if bound is None else reason)
@@ -904,7 +935,7 @@ class BlockStore:
             if got == 0:
                 got = self._evict_sent_records("disk full", size)
             if got and self._path is not None:
-                self.checkpoint("TRUNCATE")
+                self.checkpoint("RESTART")
             return got
 
     def _evict_oldest_blocks(self, n: int, reason: str, size: StorageSize) -> int:

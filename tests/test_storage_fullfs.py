@@ -4,12 +4,21 @@ Two ways a card fills: the recording itself grows into the last free byte, or an
 process takes it. Either way writes go on (old blocks evicted), and the file stays sound.
 """
 
+import contextlib
+import json
 import os
 import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
 import structlog
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _daemon_proc import log_text, read_status, start_daemon, stop, wait_status, write_config
 
 from gyrogate.storage import BlockStore
 
@@ -88,3 +97,58 @@ def test_another_process_takes_the_last_byte(card):
     with BlockStore.open(db) as store:  # and it opens again, full card and all
         _check(store, 700)
         assert store.next_block_seq == 701
+
+
+def _events(log: str) -> list[dict]:
+    out = []
+    for line in log.splitlines():
+        with contextlib.suppress(ValueError):
+            out.append(json.loads(line))
+    return out
+
+
+def test_daemon_on_a_full_card_keeps_every_record_and_stops_in_time(card, tmp_path) -> None:
+    # The card is the data directory: the database, the estimator state and status.json
+    # share its 1 MiB, as on a car whose card is its only disk. Records every 0.2 s and no
+    # uplink: the outbox grows while the blocks fill the rest.
+    config = write_config(tmp_path, daemon_extra="heading_interval_s = 0.2\n")
+    proc = start_daemon(card, "--rate-hz", "819.2", config=config)
+    t_start = time.monotonic()
+    try:
+        wait_status(proc, card, lambda s: s["ready"], timeout_s=60.0)
+        s = wait_status(proc, card, lambda s: s["storage"]["blocks_evicted"] > 0, timeout_s=300.0)
+        evicted, written = s["storage"]["blocks_evicted"], s["outbox"]["records_written"]
+        # Well into the full card: blocks evicted again and again, records still coming, and
+        # status.json still replaced with fresh figures.
+        s = wait_status(
+            proc,
+            card,
+            lambda s: (
+                s["storage"]["blocks_evicted"] > evicted + 200
+                and s["outbox"]["records_written"] > written + 50
+            ),
+            timeout_s=300.0,
+        )
+    finally:
+        t_term = time.monotonic()
+        code = stop(proc, timeout_s=60.0)
+        stop_s = time.monotonic() - t_term
+    log = log_text(card)
+    assert code == 0, log[-3000:]
+    assert stop_s < 10.0, f"SIGTERM took {stop_s:.1f} s (TimeoutStopSec=10s)"
+    final = read_status(card)
+    assert final is not None and final["pid"] == proc.pid
+    assert final["outbox"]["records_failed"] == 0, final["errors"]
+    events = _events(log)
+    assert not [e for e in events if e["event"] == "storage.record_failed"]
+    # Every record is still in the outbox (no uplink): records outrank raw blocks.
+    with BlockStore.open(card / "gyrogate.db", read_only=True) as store:
+        assert store.integrity_check() == "ok"
+        assert store.outbox_count() == final["outbox"]["records_written"]
+        assert store.block_count() > 0
+    assert not [p.name for p in card.iterdir() if p.name.endswith(".tmp")]
+    # Repeated warnings are rate-limited: a line, then a summary a minute.
+    minutes = (time.monotonic() - t_start) / 60.0
+    counts = Counter(e["event"] for e in events if e.get("level") in ("warning", "error"))
+    assert all(n <= 3 + 2 * minutes for n in counts.values()), counts
+    assert "Traceback" not in log
