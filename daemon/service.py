@@ -163,6 +163,7 @@ class GatewayService:
         self.state_restore: dict[str, Any] = {"restored": False}
         self._limiter = RepeatLimiter(log)
         self._stop_deadline: float | None = None
+        self._pending_blocks: set[asyncio.Future] = set()
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -209,9 +210,23 @@ class GatewayService:
     def request_stop(self) -> None:
         """Ask the service to stop (signal handlers, the duration, tests). While the outbox
         drains after the duration (drain_s), a stop request ends the drain."""
+        now = time.monotonic()
+        if self._stop_deadline is None:
+            # One deadline for the whole stop; after the duration the drain comes on top.
+            drain_s = self.drain_s if self._duration_reached and self.uplink is not None else 0
+            self._stop_deadline = now + STOP_BUDGET_S + drain_s
+        elif self._draining:
+            self._stop_deadline = min(self._stop_deadline, now + STOP_BUDGET_S)
         if self._draining:
             self._drain_abort.set()
         self._stop.set()
+
+    def _bounded_s(self, timeout_s: float, keep_s: float = 0.0) -> float:
+        """timeout_s, or less once stopping: what is left to the stop deadline after keep_s
+        for the steps that follow (at least a moment, so a step can still finish)."""
+        if self._stop_deadline is None:
+            return timeout_s
+        return min(timeout_s, max(0.05, self._stop_deadline - keep_s - time.monotonic()))
 
     async def wait_stopped(self) -> None:
         await self._stop.wait()
@@ -222,9 +237,14 @@ class GatewayService:
         loop.add_signal_handler(signal.SIGINT, self.request_stop)
         loop.add_signal_handler(signal.SIGHUP, self.reload)
 
-    async def _in_storage(self, fn: Callable, *args: Any, timeout_s: float = 10.0) -> Any:
+    async def _in_storage(
+        self, fn: Callable, *args: Any, timeout_s: float = 10.0, keep_s: float = 2.5
+    ) -> Any:
+        """fn(*args) in the storage thread; once stopping, bounded by the stop deadline less
+        keep_s (the state, the status and the closing come after)."""
         assert self._loop is not None
-        return await asyncio.wait_for(self._loop.run_in_executor(self._pool, fn, *args), timeout_s)
+        fut = self._loop.run_in_executor(self._pool, fn, *args)
+        return await asyncio.wait_for(fut, self._bounded_s(timeout_s, keep_s))
 
     async def _open(self) -> None:
         s = self.settings
@@ -357,9 +377,14 @@ class GatewayService:
         if task is not None and not task.done():
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
-                await asyncio.wait_for(asyncio.shield(task), 6.0)
+                await asyncio.wait_for(asyncio.shield(task), self._bounded_s(6.0, keep_s=5.0))
         if self.acq is not None:
-            await asyncio.wait_for(asyncio.to_thread(self.acq.stop, 2.0), 3.0)
+            try:
+                await asyncio.wait_for(
+                    asyncio.to_thread(self.acq.stop, 2.0), self._bounded_s(3.0, keep_s=4.0)
+                )
+            except TimeoutError:
+                log.warning("daemon.acquisition_stop_timeout", note="stopping without it")
         # Behind the partial block (call_soon_threadsafe keeps the order).
         if self._loop is not None:
             self._loop.call_soon(self._blocks.put_nowait, None)
@@ -375,12 +400,15 @@ class GatewayService:
                 for rec in self.pipeline.advance(final=True):
                     await self._write_record(rec)
             if self.store is not None:
-                # Everything queued for the storage thread before this point is committed.
-                await self._in_storage(lambda: None, timeout_s=_STOP_STEP_TIMEOUT_S)
-            self._save_state()
+                await self._wait_storage_backlog()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(
+                    asyncio.to_thread(self._save_state), self._bounded_s(5.0, keep_s=2.0)
+                )
             await self._drain_outbox()
+            self._limiter.flush()
             with contextlib.suppress(Exception):
-                await self._publish_status()
+                await asyncio.wait_for(self._publish_status(), self._bounded_s(2.0, keep_s=1.5))
             await self._close_outputs()
         except Exception as exc:
             log.error("daemon.shutdown_error", error=str(exc))
@@ -392,6 +420,25 @@ class GatewayService:
             blocks=self.acq.stats.blocks if self.acq else 0,
             last_seq=self._last_seq,
             records=self._records_written,
+        )
+
+    async def _wait_storage_backlog(self) -> None:
+        """Wait until everything queued for the storage thread is committed, or until the
+        stop deadline says no more: blocks still waiting then are not stored (counted and
+        logged), so that the records queued behind them and the stop keep their time."""
+        try:
+            await self._in_storage(lambda: None, timeout_s=_STOP_STEP_TIMEOUT_S * 3)
+            return
+        except TimeoutError:
+            pass
+        dropped = [f for f in self._pending_blocks if f.cancel()]
+        self._storage_dropped += len(dropped)
+        self._error(f"stopping: {len(dropped)} queued blocks not stored")
+        log.error(
+            "storage.not_stored_at_stop",
+            blocks=len(dropped),
+            still_writing=len(self._pending_blocks) - len(dropped),
+            note="the storage thread was behind at the stop deadline",
         )
 
     async def _drain_outbox(self) -> None:
@@ -424,13 +471,15 @@ class GatewayService:
         uplink, self._uplink_running = self.uplink, False
         if uplink is not None:
             try:
-                await asyncio.wait_for(uplink.close(), _STOP_STEP_TIMEOUT_S)
+                await asyncio.wait_for(
+                    uplink.close(), self._bounded_s(_STOP_STEP_TIMEOUT_S, keep_s=1.0)
+                )
             except (TimeoutError, Exception) as exc:
                 log.warning("uplink.close_failed", error=repr(exc))
         if self.gpsd is not None:
             gpsd, self.gpsd = self.gpsd, None
             with contextlib.suppress(TimeoutError, Exception):
-                await asyncio.wait_for(gpsd.stop(), 1.0)
+                await asyncio.wait_for(gpsd.stop(), self._bounded_s(1.0, keep_s=0.5))
 
     async def _close_resources(self) -> None:
         if self.gpsd is not None or (self.uplink is not None and self._uplink_running):
@@ -442,10 +491,13 @@ class GatewayService:
         if self.store is not None:
             store, self.store = self.store, None
             with contextlib.suppress(Exception):
-                await self._in_storage(store.close, timeout_s=_STOP_STEP_TIMEOUT_S)
+                await self._in_storage(store.close, timeout_s=_STOP_STEP_TIMEOUT_S, keep_s=0.3)
         if self.devices is not None:
-            await asyncio.to_thread(self.devices.close)
-            self.devices = None
+            devices, self.devices = self.devices, None
+            try:
+                await asyncio.wait_for(asyncio.to_thread(devices.close), self._bounded_s(2.0))
+            except TimeoutError:
+                log.warning("daemon.devices_close_timeout", note="exiting without it")
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     async def _sleep(self, seconds: float) -> bool:
@@ -503,10 +555,12 @@ class GatewayService:
         fut = self._loop.run_in_executor(
             self._pool, self.store.append_block, block.words, block.t_unix_s
         )
+        self._pending_blocks.add(fut)
         fut.add_done_callback(self._block_stored)
 
     def _block_stored(self, fut: asyncio.Future) -> None:
         self._storage_backlog -= 1
+        self._pending_blocks.discard(fut)
         if fut.cancelled():
             return
         exc = fut.exception()
