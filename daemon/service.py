@@ -164,6 +164,7 @@ class GatewayService:
         self._limiter = RepeatLimiter(log)
         self._stop_deadline: float | None = None
         self._pending_blocks: set[asyncio.Future] = set()
+        self._recoveries_seen = 0
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -248,7 +249,9 @@ class GatewayService:
 
     async def _open(self) -> None:
         s = self.settings
-        opts = {"max_bytes": s.storage.max_bytes, **self.store_options}
+        # A corrupt card must not stop the recording (nor loop under Restart=): the file is
+        # set aside and a new database started, at open and while running.
+        opts = {"max_bytes": s.storage.max_bytes, "on_corrupt": "recover", **self.store_options}
         self.store = await self._in_storage(
             lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
         )
@@ -732,6 +735,9 @@ class GatewayService:
                 self._storage_size, self._outbox = await self._in_storage(
                     self._storage_snapshot, timeout_s=2.0
                 )
+            for r in self._storage_size.get("recoveries", [])[self._recoveries_seen :]:
+                self._error(f"database corrupt, set aside as {r['set_aside']}: {r['reason']}")
+                self._recoveries_seen += 1
         st = redact_mapping(self.status())
         path = await asyncio.to_thread(write_status, self.run_dir, st)
         self._keep_room_for("status", path)
@@ -768,6 +774,7 @@ class GatewayService:
                 "records_evicted": ss.records_evicted,
                 "full_events": ss.full_events,
                 "corrupt_blocks": ss.corrupt_blocks,
+                "recoveries": list(ss.recoveries),
                 "last_error": ss.last_error,
                 "last_error_s": ss.last_error_s,
             },

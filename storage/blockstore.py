@@ -22,6 +22,7 @@ from __future__ import annotations
 import fcntl
 import math
 import os
+import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -46,10 +47,12 @@ from sqlalchemy import exc as sa_exc
 
 from gyrogate.log import RepeatLimiter, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
+from gyrogate.storage import recovery
 from gyrogate.storage.blockcodec import decode_block, encode_block
 from gyrogate.storage.engine import Synchronous, is_sqlite, make_engine, sqlite_path, writer
 from gyrogate.storage.errors import (
     CorruptBlockError,
+    DatabaseCorruptError,
     SchemaTooNewError,
     StorageError,
     StorageFullError,
@@ -67,6 +70,7 @@ RecordKey = tuple[str, int]
 
 _BLOCKS_EVICTED = "blocks.evicted_through"
 _HEADINGS_EVICTED = "headings.evicted_through:"
+_HEADINGS_FLOOR = "headings.seq_floor"  # every vehicle's next seq is above it (recovery)
 _ROW_OVERHEAD_BYTES = 64  # record header, cell pointer and page slack per block row
 
 
@@ -144,6 +148,9 @@ class BlockStore:
         self._path = sqlite_path(engine)
         self._heading_next: dict[str, int] = {}
         self._config_id: int | None = None
+        self._config: ImuConfig | None = None
+        self.on_corrupt: Literal["raise", "recover"] = "raise"
+        self._engine_factory: Callable[[], Engine] | None = None
         self._since_check = 0
         self._block_bytes = 40 * 32
         self._corrupt_seen: set[int] = set()
@@ -219,30 +226,65 @@ class BlockStore:
         synchronous: Synchronous = "FULL",
         max_page_count: int | None = None,
         pg_schema: str | None = None,
+        on_corrupt: Literal["raise", "recover"] = "raise",
+        quick_check_s: float = 10.0,
         **kwargs,
     ) -> BlockStore:
         """Open (creating or upgrading) the database at a SQLite path or database URL.
 
-        synchronous, max_page_count, pg_schema: see engine.make_engine. Other keyword
-        arguments go to BlockStore().
+        synchronous, max_page_count, pg_schema: see engine.make_engine.
+        on_corrupt: "raise" (default): a corrupt SQLite file raises DatabaseCorruptError.
+            "recover" (the daemon): a file that is no database, fails PRAGMA quick_check
+            at open (at most quick_check_s), or turns out corrupt later, is set aside and a
+            new database started (recover_from_corruption).
+        Other keyword arguments go to BlockStore().
         """
         wal_pages = wal_pages_for(_bound_for_wal(target, max_bytes))
-        engine = make_engine(
-            target,
-            synchronous=synchronous,
-            max_page_count=max_page_count,
-            pg_schema=pg_schema,
-            wal_autocheckpoint_pages=wal_pages,
-            journal_size_limit_bytes=wal_pages * 4096,
-        )
+
+        def make() -> Engine:
+            return make_engine(
+                target,
+                synchronous=synchronous,
+                max_page_count=max_page_count,
+                pg_schema=pg_schema,
+                wal_autocheckpoint_pages=wal_pages,
+                journal_size_limit_bytes=wal_pages * 4096,
+            )
+
+        engine = make()
+        path = sqlite_path(engine)
+        recover = on_corrupt == "recover" and path is not None and not kwargs.get("read_only")
+        reason = None
         try:
             if pg_schema is not None and not kwargs.get("read_only"):
                 with engine.begin() as conn:
                     conn.execute(text(f"CREATE SCHEMA IF NOT EXISTS {pg_schema}"))
-            return cls(engine, max_bytes=max_bytes, **kwargs)
+            store = cls(engine, max_bytes=max_bytes, **kwargs)
+        except DatabaseCorruptError as e:
+            engine.dispose()
+            if not recover:
+                raise
+            reason = f"at open: {e}"
+            aside = recovery.set_aside(path)
+            engine = make()
+            try:
+                store = cls(engine, max_bytes=max_bytes, **kwargs)
+                store._adopt(recovery.salvage(aside), reason, aside)
+            except BaseException:
+                engine.dispose()
+                raise
         except BaseException:
             engine.dispose()
             raise
+        store._engine_factory = make
+        store.on_corrupt = on_corrupt
+        if recover and reason is None:
+            verdict = store.quick_check(quick_check_s)
+            if verdict not in ("ok", "not finished"):
+                store.recover_from_corruption(f"quick_check at open: {verdict[:500]}")
+            elif verdict != "ok":
+                log.warning("storage.quick_check_unfinished", timeout_s=quick_check_s)
+        return store
 
     def close(self) -> None:
         """Checkpoint the WAL into the main file (SQLite) and close every connection."""
@@ -260,7 +302,9 @@ class BlockStore:
 
     # -- transactions ---------------------------------------------------------------------
 
-    def _read(self, fn: Callable[[Connection], T]) -> T:
+    def _read(self, fn: Callable[[Connection], T], *, recover: bool = True) -> T:
+        """fn in a read transaction. A corrupt file: with on_corrupt="recover" (and
+        `recover`), it is set aside, a new database started and fn run again there."""
         try:
             with self.engine.connect() as conn:
                 return fn(conn)
@@ -268,13 +312,18 @@ class BlockStore:
             typed = translate(e)
             if typed is None:
                 raise
-            raise typed from e
+            if not (recover and isinstance(typed, DatabaseCorruptError) and self._can_recover()):
+                raise typed from e
+            self.recover_from_corruption(str(typed))
+        with self.engine.connect() as conn:
+            return fn(conn)
 
     def _write(self, fn: Callable[[Connection], T], what: str, evict_on_full: bool = True) -> T:
         """Run fn in one write transaction; on a full disk, evict and retry."""
         if self.read_only:
             raise StorageError(f"store opened read-only: cannot write ({what})")
         attempt = 0
+        recovered = False
         while True:
             try:
                 with self._w.begin() as conn:
@@ -287,6 +336,15 @@ class BlockStore:
                 typed = translate(e)
                 if typed is None:
                     raise
+                if (
+                    isinstance(typed, DatabaseCorruptError)
+                    and self._can_recover()
+                    and not recovered
+                ):
+                    # Once per write: a new database that is corrupt at once is not ours to fix.
+                    recovered = True
+                    self.recover_from_corruption(str(typed))
+                    continue
                 if not isinstance(typed, StorageFullError):
                     raise typed from e
                 self.stats.full_events += 1
@@ -347,7 +405,8 @@ class BlockStore:
                         select(func.max(headings.c.seq)).where(headings.c.vehicle == vehicle)
                     ).scalar()
                     evicted = self._counter(conn, _HEADINGS_EVICTED + vehicle)
-                    return max(top or 0, evicted or 0) + 1
+                    floor = self._counter(conn, _HEADINGS_FLOOR)
+                    return max(top or 0, evicted or 0, floor or 0) + 1
 
                 self._heading_next[vehicle] = self._read(q)
             return self._heading_next[vehicle]
@@ -382,6 +441,7 @@ class BlockStore:
 
         with self._lock:
             self._config_id = self._write(fn, "config")
+            self._config = config
             return self._config_id
 
     def config(self, config_id: int) -> ImuConfig:
@@ -418,9 +478,12 @@ class BlockStore:
                 "words": enc.words,
                 "t_s": enc.t_s,
                 "crc32": enc.crc32,
-                "config_id": self._config_id,
             }
-            self._write(lambda conn: conn.execute(insert(blocks), row), "block")
+            # The config id is read inside: after a recovery it is the new database's.
+            self._write(
+                lambda conn: conn.execute(insert(blocks), {**row, "config_id": self._config_id}),
+                "block",
+            )
             self._next_seq = seq + 1
             self._block_bytes = len(enc.words) + len(enc.t_s)
             self.stats.blocks_written += 1
@@ -466,30 +529,59 @@ class BlockStore:
     def _rows(self, start_seq, stop_seq, t_start_s, t_stop_s, batch):
         """(row, words, t_s, None) for sound rows, (row, None, None, reason) for corrupt ones
         (each reported once per store)."""
-        last = (start_seq if start_seq is not None else 0) - 1
-        while True:
-            conds = [blocks.c.seq > last]
-            if stop_seq is not None:
-                conds.append(blocks.c.seq < stop_seq)
-            if t_start_s is not None:
-                conds.append(blocks.c.t_last_s >= t_start_s)
-            if t_stop_s is not None:
-                conds.append(blocks.c.t_first_s < t_stop_s)
-            q = select(blocks).where(and_(*conds)).order_by(blocks.c.seq).limit(batch)
-            rows = self._read(lambda conn, q=q: conn.execute(q).all())
-            if not rows:
-                return
-            for r in rows:
-                last = r.seq
-                try:
-                    w, t = decode_block(r.words, r.t_s, r.n_frames, r.crc32)
-                    if t[0] != r.t_first_s or t[-1] != r.t_last_s:
-                        raise ValueError("t_first_s/t_last_s do not match the time blob")
-                except ValueError as e:
-                    self._report_corrupt(r.seq, str(e))
-                    yield r, None, None, str(e)
-                    continue
-                yield r, w, t, None
+        conds = []
+        if stop_seq is not None:
+            conds.append(blocks.c.seq < stop_seq)
+        if t_start_s is not None:
+            conds.append(blocks.c.t_last_s >= t_start_s)
+        if t_stop_s is not None:
+            conds.append(blocks.c.t_first_s < t_stop_s)
+        start_after = (start_seq if start_seq is not None else 0) - 1
+        for r in self._scan(blocks, blocks.c.seq, conds, start_after, batch):
+            try:
+                w, t = decode_block(r.words, r.t_s, r.n_frames, r.crc32)
+                if t[0] != r.t_first_s or t[-1] != r.t_last_s:
+                    raise ValueError("t_first_s/t_last_s do not match the time blob")
+            except ValueError as e:
+                self._report_corrupt(r.seq, str(e))
+                yield r, None, None, str(e)
+                continue
+            yield r, w, t, None
+
+    def _scan(self, table, key, conds: list, start_after: int, batch: int) -> Iterator:
+        """Rows of `table` in `key` order after start_after, `batch` per read transaction;
+        past a page of the file that cannot be read, key by key (recovery.scan_rows): every
+        readable row is returned, the unreadable keys are logged and listed in
+        stats.unreadable."""
+
+        def fetch_batch(after: int, n: int) -> list:
+            q = select(table).where(and_(key > after, *conds)).order_by(key).limit(n)
+            return self._read(lambda conn: conn.execute(q).all(), recover=False)
+
+        def fetch_one(k: int):
+            q = select(table).where(and_(key == k, *conds))
+            return self._read(lambda conn: conn.execute(q).first(), recover=False)
+
+        def top_key() -> int | None:
+            return self._read(
+                lambda conn: conn.execute(select(func.max(key))).scalar(), recover=False
+            )
+
+        def unreadable(first: int, last: int) -> None:
+            what = f"{table.name} {key.name} {first}-{last}"
+            self.stats.unreadable.append(what)
+            log.error("storage.unreadable_rows", table=table.name, first=first, last=last)
+
+        yield from recovery.scan_rows(
+            fetch_batch,
+            fetch_one,
+            lambda r: getattr(r, key.name),
+            top_key,
+            unreadable,
+            start_after=start_after,
+            batch=batch,
+            corrupt=DatabaseCorruptError,
+        )
 
     def _report_corrupt(self, seq: int, reason: str) -> None:
         if seq in self._corrupt_seen:
@@ -546,7 +638,21 @@ class BlockStore:
             q = q.where(fixes.c.t_s >= t_start_s)
         if t_stop_s is not None:
             q = q.where(fixes.c.t_s < t_stop_s)
-        rows = self._read(lambda c: c.execute(q.order_by(fixes.c.t_s, fixes.c.id)).all())
+        try:
+            rows = self._read(
+                lambda c: c.execute(q.order_by(fixes.c.t_s, fixes.c.id)).all(), recover=False
+            )
+        except DatabaseCorruptError:
+            # The time index or a page of the table is unreadable: every row that can be
+            # read, through the table itself.
+            conds = []
+            if t_start_s is not None:
+                conds.append(fixes.c.t_s >= t_start_s)
+            if t_stop_s is not None:
+                conds.append(fixes.c.t_s < t_stop_s)
+            rows = sorted(
+                self._scan(fixes, fixes.c.id, conds, 0, 1024), key=lambda r: (r.t_s, r.id)
+            )
         return [
             GpsFix(
                 r.t_s,
@@ -816,6 +922,106 @@ class BlockStore:
             return "\n".join(str(r[0]) for r in cur.fetchall())
         finally:
             raw.close()
+
+    def quick_check(self, timeout_s: float = 10.0) -> str:
+        """SQLite's PRAGMA quick_check, stopped after timeout_s: "ok", the problems found,
+        or "not finished" when time ran out (a large file on a slow card: it is then not
+        judged). "ok" on PostgreSQL."""
+        if not is_sqlite(self.engine):
+            return "ok"
+        deadline = time.monotonic() + timeout_s
+        raw = self.engine.raw_connection()
+        try:
+            dbapi = raw.driver_connection
+            dbapi.set_progress_handler(lambda: int(time.monotonic() > deadline), 10000)
+            try:
+                cur = raw.cursor()
+                cur.execute("PRAGMA quick_check")
+                return "\n".join(str(r[0]) for r in cur.fetchall())
+            except sqlite3.OperationalError as e:
+                if time.monotonic() > deadline and "interrupt" in str(e):
+                    return "not finished"
+                raise
+            except sqlite3.DatabaseError as e:
+                # A check that cannot even read the file has found what it looks for.
+                return f"unreadable: {e}"
+            finally:
+                dbapi.set_progress_handler(None, 0)
+        finally:
+            raw.close()
+
+    def _can_recover(self) -> bool:
+        return (
+            self.on_corrupt == "recover"
+            and not self.read_only
+            and self._path is not None
+            and self._engine_factory is not None
+        )
+
+    def recover_from_corruption(self, reason: str) -> dict:
+        """The database file is corrupt: set it aside (recovery.set_aside), start a new one
+        at the same path and carry over what it can read of the old one (the next block and
+        heading seqs, every readable record still in the outbox, the current acquisition
+        settings). Logged (storage.corrupt_recovered) and listed in stats.recoveries; returns
+        that entry. Only for a writer opened with on_corrupt="recover"."""
+        if not self._can_recover():
+            raise StorageError(f"cannot recover {self._path}: {reason}")
+        with self._lock:
+            self.engine.dispose()
+            aside = recovery.set_aside(self._path)
+            carry = recovery.salvage(aside)
+            # This writer's own counters are exact (one writer per file): they win over what
+            # salvage could read or had to guess.
+            carry.next_block_seq = self._next_seq
+            carry.next_heading_seq.update(self._heading_next)
+            self.engine = self._engine_factory()
+            self._w = writer(self.engine)
+            migrate(self.engine)
+            entry = self._adopt(carry, reason, aside)
+            if self._config is not None:
+                self._config_id = None
+                self.set_config(self._config)
+        return entry
+
+    def _adopt(self, carry: recovery.Carry, reason: str, aside: Path) -> dict:
+        """Seed a new, empty database with what was carried over from a corrupt one."""
+        with self._w.begin() as conn:
+            self._set_counter(conn, _BLOCKS_EVICTED, carry.next_block_seq - 1)
+            for vehicle, nxt in carry.next_heading_seq.items():
+                self._set_counter(conn, _HEADINGS_EVICTED + vehicle, nxt - 1)
+            if carry.heading_seq_floor:
+                self._set_counter(conn, _HEADINGS_FLOOR, carry.heading_seq_floor)
+            heading_cols = {c.name for c in headings.c}
+            outbox_cols = {c.name for c in outbox_t.c}
+            for h, o in carry.outbox:
+                conn.execute(insert(headings), {k: v for k, v in h.items() if k in heading_cols})
+                conn.execute(insert(outbox_t), {k: v for k, v in o.items() if k in outbox_cols})
+        self._next_seq = carry.next_block_seq
+        self._heading_next = dict(carry.next_heading_seq)
+        self._corrupt_seen.clear()
+        entry = {
+            "t_unix_s": time.time(),
+            "reason": reason,
+            "set_aside": str(aside),
+            "records_carried": len(carry.outbox),
+            "next_block_seq": carry.next_block_seq,
+            "heading_seq_floor": carry.heading_seq_floor or None,
+            "unreadable": carry.unreadable[:20],
+        }
+        self.stats.recoveries.append(entry)
+        self.stats.last_error = f"database corrupt, set aside as {aside.name}: {reason}"
+        self.stats.last_error_s = entry["t_unix_s"]
+        log.error(
+            "storage.corrupt_recovered",
+            path=str(self._path),
+            reason=reason,
+            set_aside=str(aside),
+            records_carried=len(carry.outbox),
+            next_block_seq=carry.next_block_seq,
+            unreadable=carry.unreadable[:20] or None,
+            note="recording goes on in a new database",
+        )
+        return entry
 
     def _ensure_reserve(self) -> None:
         path = self._reserve_path

@@ -108,3 +108,8 @@ class StoreStats:
     last_error: str | None = None
     last_error_s: float | None = None  # Unix time of last_error
     corrupt_seqs: list[int] = field(default_factory=list)
+    # Stretches of rows a corrupt file would not give up ("blocks seq 277-282").
+    unreadable: list[str] = field(default_factory=list)
+    # Each time a corrupt database was set aside and a new one started: when, why, where
+    # the old file went, what was carried over.
+    recoveries: list[dict] = field(default_factory=list)

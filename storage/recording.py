@@ -92,20 +92,30 @@ def iter_recording(store: BlockStore) -> Iterator[tuple[Block, ImuSeries]]:
             yield block, imu
 
 
-def open_recording(data_dir: str | os.PathLike) -> BlockStore:
-    """The data directory's database, read-only (a running daemon may keep recording)."""
-    path = database_path(data_dir)
+def open_recording(where: str | os.PathLike) -> BlockStore:
+    """A data directory's database (or a database file), read-only (a running daemon may
+    keep recording)."""
+    path = Path(where)
+    if path.is_dir() or not path.exists():
+        path = database_path(where)
     if not path.exists():
-        raise FileNotFoundError(f"no recording in {data_dir}: {path} does not exist")
+        raise FileNotFoundError(f"no recording in {where}: {path} does not exist")
     return BlockStore.open(path, read_only=True)
 
 
-def load_recording(data_dir: str | os.PathLike) -> tuple[ImuSeries, GpsSeries]:
-    """The whole recording of a data directory: (IMU samples in the car's frame, UTC Unix s;
-    GPS fixes)."""
-    with open_recording(data_dir) as store:
+def load_recording(
+    where: str | os.PathLike, *, skipped: list[str] | None = None
+) -> tuple[ImuSeries, GpsSeries]:
+    """The whole recording of a data directory or database file: (IMU samples in the car's
+    frame, UTC Unix s; GPS fixes). From a damaged file, every readable block and fix: what
+    could not be read (unreadable rows, blocks failing their checksum) is appended to
+    `skipped`."""
+    with open_recording(where) as store:
         parts = [imu for _, imu in iter_recording(store)]
         fixes = store.fixes()
+        if skipped is not None:
+            skipped.extend(store.stats.unreadable)
+            skipped.extend(f"block seq {seq}: checksum" for seq in store.stats.corrupt_seqs)
     if not parts:
         z3 = np.zeros((0, 3))
         imu = ImuSeries(np.zeros(0), z3, z3.copy(), z3.copy())
