@@ -71,6 +71,8 @@ RecordKey = tuple[str, int]
 _BLOCKS_EVICTED = "blocks.evicted_through"
 _HEADINGS_EVICTED = "headings.evicted_through:"
 _HEADINGS_FLOOR = "headings.seq_floor"  # every vehicle's next seq is above it (recovery)
+_MAX_RECOVERIES = 5  # corrupt files set aside by one store
+_RECOVERY_INTERVAL_S = 60.0
 _ROW_OVERHEAD_BYTES = 64  # record header, cell pointer and page slack per block row
 
 
@@ -951,11 +953,16 @@ class BlockStore:
             raw.close()
 
     def _can_recover(self) -> bool:
+        # A card that corrupts every new file too would otherwise set one aside per write:
+        # at most one recovery a minute, and a few in all; then the errors reach the caller.
+        recent = self.stats.recoveries[-1]["t_unix_s"] if self.stats.recoveries else None
         return (
             self.on_corrupt == "recover"
             and not self.read_only
             and self._path is not None
             and self._engine_factory is not None
+            and len(self.stats.recoveries) < _MAX_RECOVERIES
+            and (recent is None or time.time() - recent >= _RECOVERY_INTERVAL_S)
         )
 
     def recover_from_corruption(self, reason: str) -> dict:

@@ -170,11 +170,7 @@ def test_recording_store_sets_a_corrupt_file_aside_and_goes_on(db: Path, damage)
 def test_corruption_found_while_writing_sets_the_file_aside_once(db: Path) -> None:
     with BlockStore.open(db, on_corrupt="recover") as store:
         assert store.stats.recoveries == []
-        store.checkpoint("TRUNCATE")
-        store.engine.dispose()  # the next write reads the pages from the card again
-        with open(db, "r+b") as fh:  # every page but the header's goes bad
-            fh.seek(4096)
-            fh.write(np.random.default_rng(2).bytes(db.stat().st_size - 4096))
+        _ruin_all_but_the_header(store, db)
         seq = store.append_block(*block_for(1))  # no exception: a new database
         assert seq == N_BLOCKS + 1
         assert len(store.stats.recoveries) == 1
@@ -184,6 +180,22 @@ def test_corruption_found_while_writing_sets_the_file_aside_once(db: Path) -> No
         assert store.add_heading_record(record(100)).seq > N_RECORDS
         assert len(store.stats.recoveries) == 1
         assert store.quick_check() == "ok"
+        # A card that corrupts the new file at once: not a file set aside per write, the
+        # error reaches the caller (the daemon counts it and logs it once).
+        _ruin_all_but_the_header(store, db)
+        with pytest.raises(DatabaseCorruptError):
+            store.append_block(*block_for(50))
+        assert len(store.stats.recoveries) == 1
+        aside = [p for p in db.parent.iterdir() if ".corrupt-" in p.name]
+        assert len([p for p in aside if not p.name.endswith(("-wal", "-shm"))]) == 1
+
+
+def _ruin_all_but_the_header(store: BlockStore, db: Path) -> None:
+    store.checkpoint("TRUNCATE")
+    store.engine.dispose()  # the next write reads the pages from the card again
+    with open(db, "r+b") as fh:
+        fh.seek(4096)
+        fh.write(np.random.default_rng(2).bytes(max(4096, db.stat().st_size - 4096)))
 
 
 @pytest.mark.parametrize("damage", [garbage_in_the_middle, truncate_to_half, bad_header])
