@@ -153,6 +153,7 @@ class BlockStore:
         self._config: ImuConfig | None = None
         self.on_corrupt: Literal["raise", "recover"] = "raise"
         self._engine_factory: Callable[[], Engine] | None = None
+        self._generation = 0  # new database files started by recovery
         self._since_check = 0
         self._block_bytes = 40 * 32
         self._corrupt_seen: set[int] = set()
@@ -307,6 +308,7 @@ class BlockStore:
     def _read(self, fn: Callable[[Connection], T], *, recover: bool = True) -> T:
         """fn in a read transaction. A corrupt file: with on_corrupt="recover" (and
         `recover`), it is set aside, a new database started and fn run again there."""
+        generation = self._generation
         try:
             with self.engine.connect() as conn:
                 return fn(conn)
@@ -314,11 +316,21 @@ class BlockStore:
             typed = translate(e)
             if typed is None:
                 raise
-            if not (recover and isinstance(typed, DatabaseCorruptError) and self._can_recover()):
+            if not (recover and isinstance(typed, DatabaseCorruptError)):
                 raise typed from e
-            self.recover_from_corruption(str(typed))
+            self._recover_once(typed, generation, e)
         with self.engine.connect() as conn:
             return fn(conn)
+
+    def _recover_once(self, typed: StorageError, generation: int, cause: BaseException) -> None:
+        """A call that found the file corrupt: recover, unless another thread already did
+        since the call began (then the call just runs again, on the new file)."""
+        with self._lock:
+            if self._generation != generation:
+                return
+            if not self._can_recover():
+                raise typed from cause
+            self.recover_from_corruption(str(typed))
 
     def _write(self, fn: Callable[[Connection], T], what: str, evict_on_full: bool = True) -> T:
         """Run fn in one write transaction; on a full disk, evict and retry."""
@@ -327,6 +339,7 @@ class BlockStore:
         attempt = 0
         recovered = False
         while True:
+            generation = self._generation
             try:
                 with self._w.begin() as conn:
                     out = fn(conn)
@@ -338,14 +351,10 @@ class BlockStore:
                 typed = translate(e)
                 if typed is None:
                     raise
-                if (
-                    isinstance(typed, DatabaseCorruptError)
-                    and self._can_recover()
-                    and not recovered
-                ):
+                if isinstance(typed, DatabaseCorruptError) and not recovered:
                     # Once per write: a new database that is corrupt at once is not ours to fix.
                     recovered = True
-                    self.recover_from_corruption(str(typed))
+                    self._recover_once(typed, generation, e)
                     continue
                 if not isinstance(typed, StorageFullError):
                     raise typed from e
@@ -983,6 +992,7 @@ class BlockStore:
             carry.next_heading_seq.update(self._heading_next)
             self.engine = self._engine_factory()
             self._w = writer(self.engine)
+            self._generation += 1
             migrate(self.engine)
             entry = self._adopt(carry, reason, aside)
             if self._config is not None:
