@@ -64,7 +64,7 @@ MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck stor
 _STOP_STEP_TIMEOUT_S = 2.0
 # From a stop request to the exit, everything included: under systemd's TimeoutStopSec=10s
 # (systemd/gyrogate.service), with room for the interpreter's own exit.
-STOP_BUDGET_S = 8.0
+STOP_BUDGET_S = 7.0
 # Filesystem slack on top of a file's size, for a write-and-rename beside the database.
 _FILE_SLACK_BYTES = 8192
 
@@ -216,6 +216,7 @@ class GatewayService:
             # One deadline for the whole stop; after the duration the drain comes on top.
             drain_s = self.drain_s if self._duration_reached and self.uplink is not None else 0
             self._stop_deadline = now + STOP_BUDGET_S + drain_s
+            log.info("daemon.stopping", budget_s=STOP_BUDGET_S + drain_s)
         elif self._draining:
             self._stop_deadline = min(self._stop_deadline, now + STOP_BUDGET_S)
         if self._draining:
@@ -245,7 +246,23 @@ class GatewayService:
         keep_s (the state, the status and the closing come after)."""
         assert self._loop is not None
         fut = self._loop.run_in_executor(self._pool, fn, *args)
-        return await asyncio.wait_for(fut, self._bounded_s(timeout_s, keep_s))
+        t_start_s = time.monotonic()
+        # Polled, not one wait_for: a wait begun before a stop request must end by the stop
+        # deadline too, not run out the timeout it began with.
+        try:
+            while True:
+                end_s = t_start_s + timeout_s
+                if self._stop_deadline is not None:
+                    end_s = min(end_s, max(self._stop_deadline - keep_s, t_start_s + 0.05))
+                left_s = end_s - time.monotonic()
+                if left_s <= 0:
+                    raise TimeoutError(f"storage thread: no answer within {timeout_s:g} s")
+                done, _ = await asyncio.wait({fut}, timeout=min(left_s, 0.25))
+                if done:
+                    return fut.result()
+        except BaseException:
+            fut.cancel()
+            raise
 
     async def _open(self) -> None:
         s = self.settings

@@ -8,6 +8,7 @@ from gyrogate.storage.blockstore import BlockStore, RecordKey
 from gyrogate.storage.engine import make_engine
 from gyrogate.storage.errors import (
     CorruptBlockError,
+    DatabaseBusyError,
     DatabaseCorruptError,
     SchemaTooNewError,
     StorageError,
@@ -22,6 +23,7 @@ __all__ = [
     "Block",
     "BlockStore",
     "CorruptBlockError",
+    "DatabaseBusyError",
     "DatabaseCorruptError",
     "ImuConfig",
     "OutboxEntry",

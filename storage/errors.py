@@ -10,6 +10,8 @@ import sqlite3
 
 from sqlalchemy import exc as sa_exc
 
+SQLITE_BUSY = 5
+SQLITE_LOCKED = 6
 SQLITE_CORRUPT = 11
 SQLITE_FULL = 13
 SQLITE_NOTADB = 26
@@ -26,6 +28,11 @@ class StorageFullError(StorageError):
 
 class DatabaseCorruptError(StorageError):
     """SQLite reports a malformed database file (SQLITE_CORRUPT, SQLITE_NOTADB)."""
+
+
+class DatabaseBusyError(StorageError):
+    """Another connection held the database's lock past the busy timeout (SQLITE_BUSY,
+    SQLITE_LOCKED): the write did not happen and may be tried again."""
 
 
 class CorruptBlockError(StorageError):
@@ -52,6 +59,8 @@ def translate(error: BaseException) -> StorageError | None:
             return StorageFullError(text)
         if primary in (SQLITE_CORRUPT, SQLITE_NOTADB) or "malformed" in text:
             return DatabaseCorruptError(text)
+        if primary in (SQLITE_BUSY, SQLITE_LOCKED) or "database is locked" in text:
+            return DatabaseBusyError(text)
         return None
     if getattr(orig, "sqlstate", None) == PG_DISK_FULL:
         return StorageFullError(str(orig))

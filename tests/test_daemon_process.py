@@ -265,3 +265,46 @@ def test_sighup_reloads_live_settings(tmp_path: Path) -> None:
     finally:
         assert stop(proc) == 0
     assert '"daemon.reloaded"' in log_text(data) and "imu" in log_text(data)
+
+
+def test_sigterm_while_another_process_holds_the_database_stops_in_time(tmp_path: Path) -> None:
+    # A real second process takes SQLite's write lock and keeps it: every write of the
+    # daemon's storage thread waits out its busy timeout, blocks queue up behind it. The stop
+    # must still end within the unit's TimeoutStopSec=10s.
+    import sqlite3
+    import subprocess
+
+    data = tmp_path / "data"
+    proc = start_daemon(data, "--rate-hz", "819.2")
+    holder = None
+    try:
+        wait_status(proc, data, lambda s: s["ready"] and s["outbox"]["records_written"] >= 2)
+        holder = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                "import sqlite3, sys, time\n"
+                f"c = sqlite3.connect({str(database_path(data))!r}, isolation_level=None)\n"
+                "c.execute('BEGIN IMMEDIATE')\n"
+                "print('locked', flush=True)\n"
+                "time.sleep(600)\n",
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert holder.stdout.readline().strip() == "locked"
+        wait_status(proc, data, lambda s: s["storage"]["backlog_blocks"] > 40, timeout_s=60.0)
+    finally:
+        t_term = time.monotonic()
+        code = stop(proc, timeout_s=60.0)
+        stop_s = time.monotonic() - t_term
+        if holder is not None:
+            holder.kill()
+            holder.wait(5)
+    log = log_text(data)
+    assert stop_s < 10.0, f"SIGTERM took {stop_s:.1f} s (TimeoutStopSec=10s)\n{log[-3000:]}"
+    assert code == 0, log[-3000:]
+    assert "Traceback" not in log
+    assert log.count('"storage.not_stored_at_stop"') == 1
+    with sqlite3.connect(database_path(data)) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
