@@ -64,7 +64,7 @@ MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck stor
 _STOP_STEP_TIMEOUT_S = 2.0
 # From a stop request to the exit, everything included: under systemd's TimeoutStopSec=10s
 # (systemd/gyrogate.service), with room for the interpreter's own exit.
-STOP_BUDGET_S = 7.0
+STOP_BUDGET_S = 6.5
 # Filesystem slack on top of a file's size, for a write-and-rename beside the database.
 _FILE_SLACK_BYTES = 8192
 
