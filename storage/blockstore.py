@@ -176,7 +176,13 @@ class BlockStore:
                         + ("" if version > HEAD else ": open it once read-write to upgrade it")
                     )
             else:
-                migrate(engine)
+                try:
+                    migrate(engine)
+                except sa_exc.DBAPIError as e:  # a corrupt schema page: typed, like a read
+                    typed = translate(e)
+                    if typed is None:
+                        raise
+                    raise typed from e
             self._next_seq = self._load_next_block_seq()
             self._wal_cap_bytes = 0
             if self._path is not None:
