@@ -50,7 +50,7 @@ from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
 from gyrogate.estimator.api import InvalidStateError, make_estimator
-from gyrogate.log import configure_logging, get_logger
+from gyrogate.log import RepeatLimiter, configure_logging, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 from gyrogate.secrets import redact_mapping
 from gyrogate.storage import BlockStore, ImuConfig, StorageError
@@ -62,6 +62,11 @@ STATE_NAME = "estimator-state.json"
 STATE_VERSION = 1
 MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck storage thread
 _STOP_STEP_TIMEOUT_S = 2.0
+# From a stop request to the exit, everything included: under systemd's TimeoutStopSec=10s
+# (systemd/gyrogate.service), with room for the interpreter's own exit.
+STOP_BUDGET_S = 6.5
+# Filesystem slack on top of a file's size, for a write-and-rename beside the database.
+_FILE_SLACK_BYTES = 8192
 
 
 def _jsonable(x: Any) -> Any:
@@ -141,6 +146,7 @@ class GatewayService:
         self._storage_dropped = 0
         self._last_seq: int | None = None
         self._records_written = 0
+        self._records_failed = 0
         self._last_block_mono = time.monotonic()
         self._blocks_seen = 0
         self._started_unix = time.time()
@@ -156,6 +162,10 @@ class GatewayService:
         self._uplink_running = False
         self._context: Any = None
         self.state_restore: dict[str, Any] = {"restored": False}
+        self._limiter = RepeatLimiter(log)
+        self._stop_deadline: float | None = None
+        self._pending_blocks: set[asyncio.Future] = set()
+        self._recoveries_seen = 0
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -202,9 +212,24 @@ class GatewayService:
     def request_stop(self) -> None:
         """Ask the service to stop (signal handlers, the duration, tests). While the outbox
         drains after the duration (drain_s), a stop request ends the drain."""
+        now = time.monotonic()
+        if self._stop_deadline is None:
+            # One deadline for the whole stop; after the duration the drain comes on top.
+            drain_s = self.drain_s if self._duration_reached and self.uplink is not None else 0
+            self._stop_deadline = now + STOP_BUDGET_S + drain_s
+            log.info("daemon.stopping", budget_s=STOP_BUDGET_S + drain_s)
+        elif self._draining:
+            self._stop_deadline = min(self._stop_deadline, now + STOP_BUDGET_S)
         if self._draining:
             self._drain_abort.set()
         self._stop.set()
+
+    def _bounded_s(self, timeout_s: float, keep_s: float = 0.0) -> float:
+        """timeout_s, or less once stopping: what is left to the stop deadline after keep_s
+        for the steps that follow (at least a moment, so a step can still finish)."""
+        if self._stop_deadline is None:
+            return timeout_s
+        return min(timeout_s, max(0.05, self._stop_deadline - keep_s - time.monotonic()))
 
     async def wait_stopped(self) -> None:
         await self._stop.wait()
@@ -215,13 +240,36 @@ class GatewayService:
         loop.add_signal_handler(signal.SIGINT, self.request_stop)
         loop.add_signal_handler(signal.SIGHUP, self.reload)
 
-    async def _in_storage(self, fn: Callable, *args: Any, timeout_s: float = 10.0) -> Any:
+    async def _in_storage(
+        self, fn: Callable, *args: Any, timeout_s: float = 10.0, keep_s: float = 2.5
+    ) -> Any:
+        """fn(*args) in the storage thread; once stopping, bounded by the stop deadline less
+        keep_s (the state, the status and the closing come after)."""
         assert self._loop is not None
-        return await asyncio.wait_for(self._loop.run_in_executor(self._pool, fn, *args), timeout_s)
+        fut = self._loop.run_in_executor(self._pool, fn, *args)
+        t_start_s = time.monotonic()
+        # Polled, not one wait_for: a wait begun before a stop request must end by the stop
+        # deadline too, not run out the timeout it began with.
+        try:
+            while True:
+                end_s = t_start_s + timeout_s
+                if self._stop_deadline is not None:
+                    end_s = min(end_s, max(self._stop_deadline - keep_s, t_start_s + 0.05))
+                left_s = end_s - time.monotonic()
+                if left_s <= 0:
+                    raise TimeoutError(f"storage thread: no answer within {timeout_s:g} s")
+                done, _ = await asyncio.wait({fut}, timeout=min(left_s, 0.25))
+                if done:
+                    return fut.result()
+        except BaseException:
+            fut.cancel()
+            raise
 
     async def _open(self) -> None:
         s = self.settings
-        opts = {"max_bytes": s.storage.max_bytes, **self.store_options}
+        # A corrupt card must not stop the recording (nor loop under Restart=): the file is
+        # set aside and a new database started, at open and while running.
+        opts = {"max_bytes": s.storage.max_bytes, "on_corrupt": "recover", **self.store_options}
         self.store = await self._in_storage(
             lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
         )
@@ -266,6 +314,7 @@ class GatewayService:
         est = make_estimator(method, context)
         if not self._restore_state(est, method):
             est = make_estimator(method, context)
+        self._keep_room_for("estimator state", self._state_path())
         self.pipeline = Pipeline(
             est,
             gyro_range_dps=imu.config.gyro_range_dps,
@@ -349,9 +398,14 @@ class GatewayService:
         if task is not None and not task.done():
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
-                await asyncio.wait_for(asyncio.shield(task), 6.0)
+                await asyncio.wait_for(asyncio.shield(task), self._bounded_s(6.0, keep_s=5.0))
         if self.acq is not None:
-            await asyncio.wait_for(asyncio.to_thread(self.acq.stop, 2.0), 3.0)
+            try:
+                await asyncio.wait_for(
+                    asyncio.to_thread(self.acq.stop, 2.0), self._bounded_s(3.0, keep_s=4.0)
+                )
+            except TimeoutError:
+                log.warning("daemon.acquisition_stop_timeout", note="stopping without it")
         # Behind the partial block (call_soon_threadsafe keeps the order).
         if self._loop is not None:
             self._loop.call_soon(self._blocks.put_nowait, None)
@@ -367,12 +421,15 @@ class GatewayService:
                 for rec in self.pipeline.advance(final=True):
                     await self._write_record(rec)
             if self.store is not None:
-                # Everything queued for the storage thread before this point is committed.
-                await self._in_storage(lambda: None, timeout_s=_STOP_STEP_TIMEOUT_S)
-            self._save_state()
+                await self._wait_storage_backlog()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(
+                    asyncio.to_thread(self._save_state), self._bounded_s(5.0, keep_s=2.0)
+                )
             await self._drain_outbox()
+            self._limiter.flush()
             with contextlib.suppress(Exception):
-                await self._publish_status()
+                await asyncio.wait_for(self._publish_status(), self._bounded_s(2.0, keep_s=1.5))
             await self._close_outputs()
         except Exception as exc:
             log.error("daemon.shutdown_error", error=str(exc))
@@ -384,6 +441,25 @@ class GatewayService:
             blocks=self.acq.stats.blocks if self.acq else 0,
             last_seq=self._last_seq,
             records=self._records_written,
+        )
+
+    async def _wait_storage_backlog(self) -> None:
+        """Wait until everything queued for the storage thread is committed, or until the
+        stop deadline says no more: blocks still waiting then are not stored (counted and
+        logged), so that the records queued behind them and the stop keep their time."""
+        try:
+            await self._in_storage(lambda: None, timeout_s=_STOP_STEP_TIMEOUT_S * 3)
+            return
+        except TimeoutError:
+            pass
+        dropped = [f for f in self._pending_blocks if f.cancel()]
+        self._storage_dropped += len(dropped)
+        self._error(f"stopping: {len(dropped)} queued blocks not stored")
+        log.error(
+            "storage.not_stored_at_stop",
+            blocks=len(dropped),
+            still_writing=len(self._pending_blocks) - len(dropped),
+            note="the storage thread was behind at the stop deadline",
         )
 
     async def _drain_outbox(self) -> None:
@@ -418,13 +494,13 @@ class GatewayService:
             try:
                 # the MQTT goodbye (offline status, waiting for its PUBACK) is part of it
                 budget_s = max(_STOP_STEP_TIMEOUT_S, getattr(uplink, "close_timeout_s", 0.0))
-                await asyncio.wait_for(uplink.close(), budget_s)
+                await asyncio.wait_for(uplink.close(), self._bounded_s(budget_s, keep_s=1.0))
             except (TimeoutError, Exception) as exc:
                 log.warning("uplink.close_failed", error=repr(exc))
         if self.gpsd is not None:
             gpsd, self.gpsd = self.gpsd, None
             with contextlib.suppress(TimeoutError, Exception):
-                await asyncio.wait_for(gpsd.stop(), 1.0)
+                await asyncio.wait_for(gpsd.stop(), self._bounded_s(1.0, keep_s=0.5))
 
     async def _close_resources(self) -> None:
         if self.gpsd is not None or (self.uplink is not None and self._uplink_running):
@@ -436,10 +512,13 @@ class GatewayService:
         if self.store is not None:
             store, self.store = self.store, None
             with contextlib.suppress(Exception):
-                await self._in_storage(store.close, timeout_s=_STOP_STEP_TIMEOUT_S)
+                await self._in_storage(store.close, timeout_s=_STOP_STEP_TIMEOUT_S, keep_s=0.3)
         if self.devices is not None:
-            await asyncio.to_thread(self.devices.close)
-            self.devices = None
+            devices, self.devices = self.devices, None
+            try:
+                await asyncio.wait_for(asyncio.to_thread(devices.close), self._bounded_s(2.0))
+            except TimeoutError:
+                log.warning("daemon.devices_close_timeout", note="exiting without it")
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     async def _sleep(self, seconds: float) -> bool:
@@ -497,19 +576,25 @@ class GatewayService:
         fut = self._loop.run_in_executor(
             self._pool, self.store.append_block, block.words, block.t_unix_s
         )
+        self._pending_blocks.add(fut)
         fut.add_done_callback(self._block_stored)
 
     def _block_stored(self, fut: asyncio.Future) -> None:
         self._storage_backlog -= 1
+        self._pending_blocks.discard(fut)
         if fut.cancelled():
             return
         exc = fut.exception()
         if exc is None:
             self._last_seq = fut.result()
+            if self._storage_dropped:
+                self._limiter.resolve("storage.block_failed")
             return
         self._storage_dropped += 1
-        self._error(f"block not stored: {exc}")
-        log.error("storage.block_failed", error=str(exc), note="estimation goes on")
+        if self._limiter.log(
+            "error", "storage.block_failed", error=str(exc), note="estimation goes on"
+        ):
+            self._error(f"block not stored: {exc}")
 
     async def _read_diag(self) -> None:
         try:
@@ -561,8 +646,12 @@ class GatewayService:
             if self.gpsd is not None:
                 self.gpsd.publish(heading=stored)
         except (StorageError, TimeoutError) as exc:
-            self._error(f"heading record not stored: {exc}")
-            log.warning("storage.record_failed", error=str(exc))
+            self._records_failed += 1
+            if self._limiter.log("error", "storage.record_failed", error=repr(exc)):
+                self._error(f"heading record not stored: {exc!r}")
+            return
+        if self._records_failed:
+            self._limiter.resolve("storage.record_failed")
 
     # -- GPS --------------------------------------------------------------------------
 
@@ -659,7 +748,9 @@ class GatewayService:
             try:
                 await self._publish_status()
             except Exception as exc:
-                log.warning("status.publish_failed", error=str(exc))
+                self._limiter.log("warning", "status.publish_failed", error=str(exc))
+            else:
+                self._limiter.resolve("status.publish_failed")
 
     async def _publish_status(self) -> None:
         if self.store is not None:
@@ -667,9 +758,27 @@ class GatewayService:
                 self._storage_size, self._outbox, self._parked = await self._in_storage(
                     self._storage_snapshot, timeout_s=2.0
                 )
+            for r in self._storage_size.get("recoveries", [])[self._recoveries_seen :]:
+                self._error(f"database corrupt, set aside as {r['set_aside']}: {r['reason']}")
+                self._recoveries_seen += 1
         st = redact_mapping(self.status())
-        await asyncio.to_thread(write_status, self.run_dir, st)
+        path = await asyncio.to_thread(write_status, self.run_dir, st)
+        self._keep_room_for("status", path)
         self.notifier.status(status_line(st))
+
+    def _keep_room_for(self, name: str, path: Path) -> None:
+        """Tell the store how much room a file of ours beside the database needs to be
+        replaced (a write and a rename), so that retention leaves it free: otherwise the
+        database grows into the last free byte and the state and status writes fail."""
+        store = self.store
+        if store is None:
+            return
+        try:
+            same_fs = path.stat().st_dev == self.data_dir.stat().st_dev
+            nbytes = path.stat().st_size + _FILE_SLACK_BYTES if same_fs else 0
+        except OSError:
+            return
+        store.keep_free_for(name, nbytes)
 
     def _storage_snapshot(self) -> tuple[dict[str, Any], int, tuple[int, list]]:
         store = self.store
@@ -688,6 +797,7 @@ class GatewayService:
                 "records_evicted": ss.records_evicted,
                 "full_events": ss.full_events,
                 "corrupt_blocks": ss.corrupt_blocks,
+                "recoveries": list(ss.recoveries),
                 "last_error": ss.last_error,
                 "last_error_s": ss.last_error_s,
             },
@@ -771,6 +881,7 @@ class GatewayService:
                 # refused (by the fleet, or by its rules before sending): kept, not sent
                 "parked": self._parked[0],
                 "parked_reasons": [{"reason": r, "records": n} for r, n in self._parked[1]],
+                "records_failed": self._records_failed,
             },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),
@@ -799,8 +910,11 @@ class GatewayService:
             text = json.dumps(doc, default=_jsonable)
             write_atomic(self._state_path(), text, fsync=True)
         except (OSError, TypeError, ValueError) as exc:
-            self._error(f"estimator state not saved: {exc}")
-            log.warning("state.save_failed", error=str(exc))
+            if self._limiter.log("warning", "state.save_failed", error=str(exc)):
+                self._error(f"estimator state not saved: {exc}")
+            return
+        self._limiter.resolve("state.save_failed")
+        self._keep_room_for("estimator state", self._state_path())
 
     def _restore_state(self, est: Any, method: str) -> bool:
         """Restore the saved state into `est`. False when the file was refused (unreadable,

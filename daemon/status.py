@@ -42,12 +42,18 @@ def write_atomic(path: Path, text: str, *, fsync: bool = False) -> None:
     # in its thread when the final one starts) must never share one, or the rename publishes
     # a file the other is still writing.
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        if fsync:
-            fh.flush()
-            os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk fails the write half-way: a left-over temporary file would hold on to
+        # the very room the next attempt needs.
+        tmp.unlink(missing_ok=True)
+        raise
     if fsync:
         fd = os.open(path.parent, os.O_RDONLY)
         try:
