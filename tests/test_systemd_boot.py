@@ -55,6 +55,8 @@ WATCHDOG_S = _unit_seconds("WatchdogSec")
 
 pytestmark = [
     pytest.mark.slow,
+    # The first test also makes the Debian root and the wheels when build/ has none.
+    pytest.mark.timeout(1800),
     pytest.mark.skipif(sys.platform != "linux", reason="systemd-nspawn is Linux only"),
     pytest.mark.skipif(
         os.name != "posix" or os.geteuid() != 0,
@@ -347,6 +349,8 @@ def wait_active(box: Container, timeout: float = START_TIMEOUT_S) -> dict[str, s
         s = box.show("ActiveState", "SubState", "MainPID", "NRestarts", "StatusText")
         if s["ActiveState"] == "failed":
             pytest.fail(f"{UNIT} failed:\n{journal(box)}")
+        if s["ActiveState"] == "inactive":  # an earlier test stopped it
+            box.run("systemctl", "start", "--no-block", UNIT)
         return s if s["ActiveState"] == "active" and s["SubState"] == "running" else None
 
     return wait_for(f"{UNIT} to report READY", probe, timeout)
@@ -448,6 +452,44 @@ def test_a_stopped_acquisition_is_killed_by_the_watchdog_and_restarted(box):
     assert after["MainPID"] != pid
     journal = box.run("journalctl", "-u", UNIT, "--no-pager", "-o", "cat").stdout
     assert "Watchdog timeout" in journal or "watchdog" in journal.lower()
+
+
+def test_the_acquisition_thread_gets_sched_fifo_without_a_capability(box):
+    state = wait_active(box)
+    pid = state["MainPID"]
+
+    def journal_event(name: str) -> list[dict]:
+        out = box.run("journalctl", "-u", UNIT, "-o", "json", f"GYROGATE_EVENT={name}").stdout
+        return [json.loads(line) for line in out.splitlines() if line.strip()]
+
+    outcome = wait_for(
+        "the acquisition thread's scheduling outcome in the journal",
+        lambda: (
+            journal_event("realtime_scheduling") or journal_event("realtime_scheduling_unavailable")
+        ),
+        60,
+    )
+    limits = box.run("cat", f"/proc/{pid}/limits").stdout
+    rtprio = re.search(r"^Max realtime priority\s+(\S+)\s+(\S+)", limits, re.M).groups()
+    if outcome[-1]["GYROGATE_EVENT"] == "realtime_scheduling_unavailable":
+        reason = outcome[-1].get("GYROGATE_REASON")
+        # Two things outside the unit can refuse it: a container manager that keeps the
+        # hard RLIMIT_RTPRIO below the unit's (systemd cannot raise it without
+        # CAP_SYS_RESOURCE), and RT group scheduling (CONFIG_RT_GROUP_SCHED), under which a
+        # cgroup without a real-time budget refuses SCHED_FIFO to every process.
+        if rtprio != ("20", "20"):
+            pytest.skip(f"RLIMIT_RTPRIO is {rtprio} here, not the unit's 20: {reason}")
+        if Path("/sys/fs/cgroup/cpu/cpu.rt_runtime_us").exists():
+            pytest.skip(f"RT group scheduling on this kernel: {reason}")
+        pytest.fail(f"no SCHED_FIFO with RLIMIT_RTPRIO {rtprio}: {outcome[-1]}")
+    # stat(5): field 40 is rt_priority, 41 the policy (1: SCHED_FIFO).
+    fifo = []
+    for task in box.run("ls", f"/proc/{pid}/task").stdout.split():
+        stat = box.run("cat", f"/proc/{pid}/task/{task}/stat", check=False).stdout
+        fields = stat.rpartition(")")[2].split()
+        if fields and fields[41 - 3] == "1":
+            fifo.append(int(fields[40 - 3]))
+    assert fifo == [20], fifo
 
 
 def test_stop_ends_it_within_the_stop_timeout_with_the_records_safe(box):
