@@ -513,3 +513,34 @@ def test_stop_ends_it_within_the_stop_timeout_with_the_records_safe(box):
     ).stdout.split()
     assert check[0] == "ok"
     assert int(check[1]) > 0
+
+
+def test_ci_installs_missing_packages_once_and_starts_no_daemon():
+    # .ci/install-packages on a bare Debian root (the cached one, on a tmpfs overlay; its
+    # apt has the mirror debootstrap used), with gpsd alone: its package enables
+    # gpsd.socket, which on a host booted with systemd listens on port 2947.
+    script = (
+        "CI=true CI_PACKAGES=gpsd /ci/install-packages </dev/null\n"
+        "echo '--- again'\n"
+        "CI=true CI_PACKAGES=gpsd /ci/install-packages </dev/null\n"
+        "echo '--- after'\n"
+        "test ! -e /usr/sbin/policy-rc.d && echo policy-removed\n"
+        "test -x /usr/sbin/gpsd && echo gpsd-installed\n"
+        "test ! -e /etc/systemd/system/sockets.target.wants/gpsd.socket && echo socket-off\n"
+        "for c in /proc/[0-9]*/comm; do cat $c; done 2>/dev/null | grep -x gpsd"
+        " && echo GPSD-RUNNING || true\n"
+    )
+    cmd = ["systemd-nspawn", "--register=no", "--keep-unit", "--quiet", "-D", str(debian_root())]
+    cmd += ["--volatile=overlay", f"--bind-ro={ROOT / '.ci'}:/ci", "/bin/bash", "-euc", script]
+    result = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL
+    )
+    out = result.stdout
+    assert result.returncode == 0, out[-3000:] + result.stderr[-3000:]
+    first, _, rest = out.partition("--- again")
+    again, _, after = rest.partition("--- after")
+    assert "installing gpsd" in first
+    assert "all present" in again and "Get:" not in again  # a re-run asks apt nothing
+    assert "policy-removed" in after and "gpsd-installed" in after
+    assert "socket-off" in after
+    assert "GPSD-RUNNING" not in after
