@@ -89,7 +89,7 @@ def test_uninstall_removes_exactly_what_install_put(tmp_path, capsys):
     left = {p for p in tmp_path.rglob("*") if p.is_file()} - before
     assert {p.relative_to(tmp_path).as_posix() for p in left} == {
         "etc/gyrogate/gyrogate.toml",
-        "etc/gyrogate/fleet.toml",
+        "etc/gyrogate-fleet/fleet.toml",
     }
     assert "disable --now gyrogate gyrogate-fleet" in out
 
@@ -211,3 +211,17 @@ def test_the_output_names_the_credentials_the_unit_loads(tmp_path, capsys):
         assert loaded[name] == f"gyrogate.{name}"  # searched for in /etc/credstore
         assert f'"credential:{name}"' in out and f"/etc/credstore/gyrogate.{name}" in out
     assert "install -d -m 0700 /etc/credstore" in out
+
+
+def test_the_fleet_configuration_has_a_folder_of_its_own(tmp_path, capsys):
+    old = tmp_path / "etc/gyrogate/fleet.toml"
+    old.parent.mkdir(parents=True)
+    old.write_text("[fleet]\n")
+    assert _install(tmp_path, "--fleet") == 0
+    assert "/etc/gyrogate/fleet.toml is no longer read" in capsys.readouterr().err
+    fleet = (tmp_path / "etc/systemd/system/gyrogate-fleet.service").read_text()
+    assert "--config /etc/gyrogate-fleet/fleet.toml" in fleet
+    assert "ConfigurationDirectory=gyrogate-fleet" in fleet
+    assert (tmp_path / "etc/gyrogate-fleet/fleet.toml").stat().st_mode & 0o777 == 0o640
+    tmpfiles = (tmp_path / "etc/tmpfiles.d/gyrogate-fleet.conf").read_text()
+    assert "z /etc/gyrogate-fleet/fleet.toml 0640 root           gyrogate-fleet" in tmpfiles

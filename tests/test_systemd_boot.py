@@ -322,12 +322,15 @@ def box(tmp_path_factory) -> Iterator[Container]:
         )
         # The configuration and the secret first, as an administrator would: install-service
         # keeps an existing configuration and derives the unit's devices and network from it.
-        container.write("/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-1"))
+        # Written root-only: tmpfiles' z line is what must give it to the service's group.
+        container.write(
+            "/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-1"), "0600"
+        )
         container.sh(
             "install -d -m 0700 /etc/credstore && umask 077 && "
             f"printf %s '{PASSWORD}' > /etc/credstore/gyrogate.mqtt-password"
         )
-        out = container.run(f"{VENV}/bin/gyrogate", "install-service").stdout
+        out = container.run(f"{VENV}/bin/gyrogate", "install-service", "--fleet").stdout
         for step in next_steps(out):
             if step.startswith(("udevadm", "gyrogate check", "systemctl enable")):
                 continue  # no udev in a container; the sim drop-in comes first
@@ -391,7 +394,8 @@ def test_reload_applies_a_changed_setting(box):
     )
     assert status_json(box)["vehicle"] == "car-boot-1"
     pid = box.show("MainPID")["MainPID"]
-    box.write("/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-2"))
+    box.write("/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-2"), "0600")
+    box.run("systemd-tmpfiles", "--create")  # the group again, as after any edit as root
     reload = box.run("systemctl", "reload", UNIT, check=False)
     assert reload.returncode == 0, reload.stderr + journal(box)
     wait_for(
@@ -544,3 +548,17 @@ def test_ci_installs_missing_packages_once_and_starts_no_daemon():
     assert "policy-removed" in after and "gpsd-installed" in after
     assert "socket-off" in after
     assert "GPSD-RUNNING" not in after
+
+
+def test_each_service_user_reads_its_own_configuration_only(box):
+    # After install-service --fleet, sysusers and tmpfiles: /etc/gyrogate is the gateway's
+    # group's, /etc/gyrogate-fleet the fleet server's.
+    def reads(user: str, path: str) -> bool:
+        cmd = ["setpriv", f"--reuid={user}", f"--regid={user}", "--init-groups", "cat", path]
+        return box.run(*cmd, check=False).returncode == 0
+
+    assert reads("gyrogate", "/etc/gyrogate/gyrogate.toml")
+    assert reads("gyrogate-fleet", "/etc/gyrogate-fleet/fleet.toml")
+    assert not reads("gyrogate-fleet", "/etc/gyrogate/gyrogate.toml")
+    assert not reads("gyrogate", "/etc/gyrogate-fleet/fleet.toml")
+    assert not reads("nobody", "/etc/gyrogate/gyrogate.toml")

@@ -30,6 +30,8 @@ from gyrogate.errors import UsageError
 GATEWAY_UNIT = "gyrogate.service"
 FLEET_UNIT = "gyrogate-fleet.service"
 CONFIG = Path("/etc/gyrogate/gyrogate.toml")
+# Where the fleet server's configuration was, in /etc/gyrogate, whose mode keeps it out.
+OLD_FLEET_CONFIG = Path("/etc/gyrogate/fleet.toml")
 # Machine-local (it follows this machine's configuration), so in /etc whatever the prefix.
 DEVICES_DROPIN = Path("/etc/systemd/system") / f"{GATEWAY_UNIT}.d" / "50-devices.conf"
 # The gateway's secret settings and the credential each is read from by default: the unit
@@ -72,8 +74,12 @@ def layout(prefix: str = "/", fleet: bool = False) -> list[Placement]:
     if fleet:
         out += [
             Placement(FLEET_UNIT, units / FLEET_UNIT),
+            Placement("tmpfiles-fleet.conf", lib / "tmpfiles.d" / "gyrogate-fleet.conf"),
             Placement(
-                "gyrogate.example.toml", Path("/etc/gyrogate/fleet.toml"), 0o640, keep_existing=True
+                "gyrogate.example.toml",
+                Path("/etc/gyrogate-fleet/fleet.toml"),
+                0o640,
+                keep_existing=True,
             ),
         ]
     return out
@@ -186,15 +192,20 @@ def _under(root: Path, target: Path) -> Path:
     return root / target.relative_to("/")
 
 
-def _fix_group(path: Path) -> None:
-    # On the board (as root) the configuration belongs to root:gyrogate, readable by the
-    # service only; elsewhere (a --root staging tree, tests) ownership is left alone.
+# Each configuration folder and the group of the service that reads it.
+CONFIG_GROUPS = {Path("/etc/gyrogate"): "gyrogate", Path("/etc/gyrogate-fleet"): "gyrogate-fleet"}
+
+
+def _fix_group(path: Path, group: str) -> None:
+    # On the board (as root) the configuration belongs to root:<service group>, readable by
+    # the service only; elsewhere (a --root staging tree, tests) ownership is left alone.
+    # Before systemd-sysusers has made the group, tmpfiles' z lines do it afterwards.
     if os.geteuid() != 0:
         return
     import grp
 
     try:
-        gid = grp.getgrnam("gyrogate").gr_gid
+        gid = grp.getgrnam(group).gr_gid
     except KeyError:
         return
     os.chown(path, 0, gid)
@@ -216,11 +227,12 @@ def install(
         if p.source.endswith(".service"):
             text = render_unit(text, executable)
         _write(dest, text, p.mode)
-        if p.target.parent == Path("/etc/gyrogate"):
+        group = CONFIG_GROUPS.get(p.target.parent)
+        if group:
             dest.parent.chmod(0o750)
             if root == Path("/"):
-                _fix_group(dest.parent)
-                _fix_group(dest)
+                _fix_group(dest.parent, group)
+                _fix_group(dest, group)
         done.append(("created" if p.keep_existing else "installed", p.target))
     _write(_under(root, DEVICES_DROPIN), devices_dropin(settings, source), 0o644)
     done.append(("installed", DEVICES_DROPIN))
@@ -321,6 +333,12 @@ def _run(args: argparse.Namespace) -> int:
                 )
             done = install(root, args.prefix, exe, fleet=args.fleet)
             fleet = args.fleet
+            if fleet and _under(root, OLD_FLEET_CONFIG).exists():
+                print(
+                    f"warning: {OLD_FLEET_CONFIG} is no longer read: the fleet server's "
+                    "configuration is /etc/gyrogate-fleet/fleet.toml (move it there)",
+                    file=sys.stderr,
+                )
     except PermissionError as exc:
         raise UsageError(
             f"{exc.filename}: permission denied (run as root, or use --root)"
