@@ -37,6 +37,7 @@ PACKAGES = ("systemd", "systemd-sysv", "dbus", "python3", "python3-venv")
 INSTALL_HINT = "apt-get install -y --no-install-recommends systemd-container debootstrap"
 VENV = "/opt/gyrogate"
 UNIT = "gyrogate.service"
+FLEET_UNIT = "gyrogate-fleet.service"
 PASSWORD = "s3cret-boot-test-pw"
 # From the shipped unit: how long systemd waits for READY=1, and for the exit after SIGTERM.
 UNIT_TEXT = (ROOT / "systemd" / UNIT).read_text()
@@ -126,9 +127,11 @@ def _pip(*args: str, timeout: float = 900) -> None:
 
 
 def wheels(into: Path) -> Path:
-    """The project's wheel (built now) and its runtime dependencies' (kept under build/,
-    keyed on the dependency list) in one folder for `pip install --no-index`."""
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    """The project's wheel (built now) and its runtime dependencies' with the fleet
+    server's (kept under build/, keyed on the dependency list) in one folder for `pip
+    install --no-index`."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    deps = project["dependencies"] + project["optional-dependencies"]["fleet"]
     key = hashlib.sha256("\n".join(deps).encode()).hexdigest()[:12]
     cache = BUILD / f"nspawn-wheels-{key}"
     if not (cache / ".complete").exists():
@@ -144,6 +147,15 @@ def wheels(into: Path) -> Path:
     for wheel in cache.glob("*.whl"):
         shutil.copy2(wheel, into / wheel.name)
     return into
+
+
+def free_port() -> int:
+    # The container shares this machine's network: a port free here is free there.
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def next_steps(out: str) -> list[str]:
@@ -237,9 +249,9 @@ class Container:
     def write(self, path: str, text: str, mode: str = "0644") -> None:
         self.run("install", "-D", "-m", mode, "/dev/stdin", path, input=text)
 
-    def show(self, *props: str) -> dict[str, str]:
+    def show(self, *props: str, unit: str = UNIT) -> dict[str, str]:
         """Unit properties; one listed on several lines (DeviceAllow=) as those lines."""
-        out = self.run("systemctl", "show", UNIT, *(f"-p{p}" for p in props)).stdout
+        out = self.run("systemctl", "show", unit, *(f"-p{p}" for p in props)).stdout
         found: dict[str, list[str]] = {}
         for line in out.splitlines():
             key, sep, value = line.partition("=")
@@ -260,6 +272,12 @@ class Container:
         self._log_fh.close()
 
 
+# The broker is this machine's, shared with other tests: topics and the fleet's
+# subscription group of this run alone.
+RUN_TAG = f"boot-{os.getpid()}-{int(time.time())}"
+TOPICS = f"gyrogate-{RUN_TAG}/v1"
+FLEET_HTTP_PORT = 0  # chosen when the container starts
+
 SIM_CONFIG = """\
 [vehicle]
 id = "{vehicle}"
@@ -279,6 +297,18 @@ host = "127.0.0.1"
 port = 1883
 username = "car-boot"
 password = "credential:mqtt-password"
+topic_prefix = "{topics}"
+"""
+
+FLEET_CONFIG = """\
+[fleet]
+db_url = "fleet.db"
+mqtt = "127.0.0.1:1883"
+group = "{tag}"
+client_id = "{tag}"
+topic_prefix = "{topics}"
+http = "127.0.0.1:{port}"
+workers = 1
 """
 
 SIM_DROPIN = f"""\
@@ -317,14 +347,16 @@ def box(tmp_path_factory) -> Iterator[Container]:
             "--no-index",
             "--find-links",
             "/wheels",
-            "gyrogate",
+            "gyrogate[fleet]",
             timeout=600,
         )
         # The configuration and the secret first, as an administrator would: install-service
         # keeps an existing configuration and derives the unit's devices and network from it.
         # Written root-only: tmpfiles' z line is what must give it to the service's group.
         container.write(
-            "/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-1"), "0600"
+            "/etc/gyrogate/gyrogate.toml",
+            SIM_CONFIG.format(vehicle="car-boot-1", topics=TOPICS),
+            "0600",
         )
         container.sh(
             "install -d -m 0700 /etc/credstore && umask 077 && "
@@ -336,8 +368,14 @@ def box(tmp_path_factory) -> Iterator[Container]:
                 continue  # no udev in a container; the sim drop-in comes first
             container.sh(step)
         container.write(f"/etc/systemd/system/{UNIT}.d/50-sim.conf", SIM_DROPIN)
+        container.write(
+            "/etc/gyrogate-fleet/fleet.toml",
+            FLEET_CONFIG.format(tag=RUN_TAG, topics=TOPICS, port=free_port()),
+            "0600",
+        )
+        container.run("systemd-tmpfiles", "--create")
         container.run("systemctl", "daemon-reload")
-        container.run("systemctl", "start", "--no-block", UNIT)
+        container.run("systemctl", "start", "--no-block", UNIT, FLEET_UNIT)
         yield container
     finally:
         container.stop()
@@ -394,7 +432,11 @@ def test_reload_applies_a_changed_setting(box):
     )
     assert status_json(box)["vehicle"] == "car-boot-1"
     pid = box.show("MainPID")["MainPID"]
-    box.write("/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-2"), "0600")
+    box.write(
+        "/etc/gyrogate/gyrogate.toml",
+        SIM_CONFIG.format(vehicle="car-boot-2", topics=TOPICS),
+        "0600",
+    )
     box.run("systemd-tmpfiles", "--create")  # the group again, as after any edit as root
     reload = box.run("systemctl", "reload", UNIT, check=False)
     assert reload.returncode == 0, reload.stderr + journal(box)
@@ -562,3 +604,34 @@ def test_each_service_user_reads_its_own_configuration_only(box):
     assert not reads("gyrogate-fleet", "/etc/gyrogate/gyrogate.toml")
     assert not reads("gyrogate", "/etc/gyrogate-fleet/fleet.toml")
     assert not reads("nobody", "/etc/gyrogate/gyrogate.toml")
+
+
+def test_the_fleet_server_ingests_the_gateways_records(box):
+    # Both units as shipped, sandboxed, in one booted system: the gateway publishes through
+    # the broker, the fleet server stores and serves what it heard.
+    import urllib.request
+
+    wait_active(box)
+    config = box.run("cat", "/etc/gyrogate-fleet/fleet.toml").stdout
+    port = int(re.search(r'^http = "127.0.0.1:(\d+)"', config, re.M).group(1))
+
+    def fleet_active():
+        s = box.show("ActiveState", "SubState", unit=FLEET_UNIT)
+        if s["ActiveState"] == "failed":
+            out = box.run("journalctl", "-u", FLEET_UNIT, "-n", "40", "--no-pager").stdout
+            pytest.fail(f"{FLEET_UNIT} failed:\n{out}")
+        return s["SubState"] == "running"
+
+    wait_for(f"{FLEET_UNIT} to run", fleet_active, 120)
+
+    def vehicles():
+        try:
+            url = f"http://127.0.0.1:{port}/api/v1/vehicles"
+            with urllib.request.urlopen(url, timeout=10) as r:
+                found = {v["vehicle"]: v for v in json.load(r)}
+        except OSError:
+            return None
+        return found if {"car-boot-1", "car-boot-2"} & set(found) else None
+
+    found = wait_for("the gateway's vehicle in the fleet's API", vehicles, 180, every=2)
+    assert set(found) <= {"car-boot-1", "car-boot-2"}, found  # nothing but this run's
