@@ -182,6 +182,15 @@ def wait_for(what: str, probe: Callable[[], object], timeout: float, every: floa
     pytest.fail(f"timed out after {timeout:.0f} s waiting for {what} (last: {last!r})")
 
 
+def _powered_off_with_us() -> None:
+    # Should this process die without its finally (SIGKILL, a CI time limit), the kernel
+    # sends nspawn SIGTERM, which powers the container off: no booted system is left behind.
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+
+
 # The environment of commands run inside: none of this side's (its venv, its pip settings).
 INSIDE_ENV = {"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "LANG": "C.UTF-8", "SYSTEMD_PAGER": ""}
 
@@ -197,7 +206,11 @@ class Container:
         cmd[1:1] = [f"--bind-ro={host}:{inside}" for host, inside in binds.items()]
         self._log_fh = log.open("wb")
         self.proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=self._log_fh, stderr=subprocess.STDOUT
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log_fh,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_powered_off_with_us,
         )
         self.leader = 0
 
