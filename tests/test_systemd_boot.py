@@ -1,15 +1,18 @@
 """gyrogate.service under a real systemd: a Debian root booted with systemd as PID 1 in a
 container (systemd-nspawn --boot), the project installed in it from wheels built here,
-`gyrogate install-service`, and the daemon on the emulators through a drop-in that changes
-ExecStart= only (the sandbox stays the shipped one). Then what the unit promises: READY
-within the start timeout, the STATUS= line, SIGHUP applying a changed setting, the watchdog
-killing a stopped acquisition and systemd restarting it, an orderly stop within
+`gyrogate install-service --fleet`, and the daemon on the emulators through a drop-in that
+changes ExecStart= only (the sandbox stays the shipped one). Then what the unit promises:
+READY within the start timeout, the STATUS= line, SIGHUP applying a changed setting, the
+watchdog killing a stopped acquisition and systemd restarting it, an orderly stop within
 TimeoutStopSec with the recording intact, the MQTT password delivered as a credential the
-service cannot rewrite, and structured fields in the journal.
+service cannot rewrite, structured fields in the journal, SCHED_FIFO without a capability,
+and the fleet unit ingesting the gateway's records. Also .ci/install-packages on the bare
+root.
 
-Root, systemd-nspawn and debootstrap are needed. The Debian root (about a minute to make)
-is kept under build/ keyed on its package list; the container runs on a tmpfs overlay of it
-(--volatile=overlay), so the cached tree is never modified.
+Root, systemd-nspawn, debootstrap and nsenter are needed. The Debian root (a minute or two
+to make) and the dependency wheels are kept under build/, keyed on their package lists; the
+container runs on a tmpfs overlay of the root (--volatile=overlay), so the cached tree is
+never modified.
 """
 
 from __future__ import annotations
@@ -289,7 +292,6 @@ class Container:
 # subscription group of this run alone.
 RUN_TAG = f"boot-{os.getpid()}-{int(time.time())}"
 TOPICS = f"gyrogate-{RUN_TAG}/v1"
-FLEET_HTTP_PORT = 0  # chosen when the container starts
 
 SIM_CONFIG = """\
 [vehicle]
@@ -341,17 +343,13 @@ def box(tmp_path_factory) -> Iterator[Container]:
     container = Container(root, {wheel_dir: "/wheels"}, work / "console.log")
     try:
         container.find_leader()
-        state = wait_for(
-            "the container's systemd to finish booting",
-            lambda: (
-                container.run("systemctl", "is-system-running", check=False).stdout.strip()
-                in ("running", "degraded")
-                and "booted"
-            ),
-            timeout=120,
-            every=1,
-        )
-        assert state
+
+        def booted() -> bool:
+            # "degraded": booted, with some unit failed (one a container cannot run).
+            state = container.run("systemctl", "is-system-running", check=False).stdout
+            return state.strip() in ("running", "degraded")
+
+        wait_for("the container's systemd to finish booting", booted, timeout=120, every=1)
         container.run("python3", "-m", "venv", VENV)
         container.run(
             f"{VENV}/bin/pip",
