@@ -507,8 +507,9 @@ def test_a_stopped_acquisition_is_killed_by_the_watchdog_and_restarted(box):
 
     after = wait_for("the watchdog to restart the service", restarted, bound)
     assert after["MainPID"] != pid
+    # systemd's own words: the restart came from the watchdog, not from an exit.
     journal = box.run("journalctl", "-u", UNIT, "--no-pager", "-o", "cat").stdout
-    assert "Watchdog timeout" in journal or "watchdog" in journal.lower()
+    assert "Watchdog timeout" in journal, journal[-2000:]
 
 
 def test_the_acquisition_thread_gets_sched_fifo_without_a_capability(box):
