@@ -550,9 +550,29 @@ def test_the_acquisition_thread_gets_sched_fifo_without_a_capability(box):
     assert fifo == [20], fifo
 
 
+def record_counts(box: Container) -> tuple[str, int, int]:
+    """integrity_check, blocks and heading records of the gateway's database, read-only."""
+    out = box.run(
+        f"{VENV}/bin/python",
+        "-c",
+        "import sqlite3, sys; c = sqlite3.connect(f'file:{sys.argv[1]}?mode=ro', uri=True); "
+        "print(c.execute('pragma integrity_check').fetchone()[0]); "
+        "print(*(c.execute(f'select count(*) from {t}').fetchone()[0] "
+        "for t in ('blocks', 'headings')))",
+        "/var/lib/gyrogate/gyrogate.db",
+        check=False,
+    ).stdout.split()
+    return (out[0], int(out[1]), int(out[2])) if len(out) == 3 else ("unreadable", 0, 0)
+
+
 def test_stop_ends_it_within_the_stop_timeout_with_the_records_safe(box):
     wait_active(box)
-    db = "/var/lib/gyrogate/gyrogate.db"
+
+    def with_headings():
+        counts = record_counts(box)
+        return counts if counts[2] > 0 else None
+
+    before = wait_for("the first heading records in the database", with_headings, 120, every=1)
     started = time.monotonic()
     box.run("systemctl", "stop", UNIT, timeout=STOP_TIMEOUT_S + 60)
     took = time.monotonic() - started
@@ -560,17 +580,10 @@ def test_stop_ends_it_within_the_stop_timeout_with_the_records_safe(box):
     assert s["ActiveState"] == "inactive", s
     assert s["Result"] == "success", s  # exited by itself, not SIGKILLed at the timeout
     assert took < STOP_TIMEOUT_S + 5, took
-    check = box.run(
-        f"{VENV}/bin/python",
-        "-c",
-        "import sqlite3, sys; c = sqlite3.connect(f'file:{sys.argv[1]}?mode=ro', uri=True); "
-        "print(c.execute('pragma integrity_check').fetchone()[0]); "
-        "print(sum(c.execute(f'select count(*) from {t}').fetchone()[0] for (t,) in "
-        "c.execute(\"select name from sqlite_master where type='table'\")))",
-        db,
-    ).stdout.split()
-    assert check[0] == "ok"
-    assert int(check[1]) > 0
+    integrity, blocks, headings = record_counts(box)
+    assert integrity == "ok"
+    # Everything committed before the stop is still there, and the partial block with it.
+    assert blocks >= before[1] and headings >= before[2], (before, blocks, headings)
 
 
 def test_ci_installs_missing_packages_once_and_starts_no_daemon():
