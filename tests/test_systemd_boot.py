@@ -1,15 +1,18 @@
 """gyrogate.service under a real systemd: a Debian root booted with systemd as PID 1 in a
 container (systemd-nspawn --boot), the project installed in it from wheels built here,
-`gyrogate install-service`, and the daemon on the emulators through a drop-in that changes
-ExecStart= only (the sandbox stays the shipped one). Then what the unit promises: READY
-within the start timeout, the STATUS= line, SIGHUP applying a changed setting, the watchdog
-killing a stopped acquisition and systemd restarting it, an orderly stop within
+`gyrogate install-service --fleet`, and the daemon on the emulators through a drop-in that
+changes ExecStart= only (the sandbox stays the shipped one). Then what the unit promises:
+READY within the start timeout, the STATUS= line, SIGHUP applying a changed setting, the
+watchdog killing a stopped acquisition and systemd restarting it, an orderly stop within
 TimeoutStopSec with the recording intact, the MQTT password delivered as a credential the
-service cannot rewrite, and structured fields in the journal.
+service cannot rewrite, structured fields in the journal, SCHED_FIFO without a capability,
+and the fleet unit ingesting the gateway's records. Also .ci/install-packages on the bare
+root.
 
-Root, systemd-nspawn and debootstrap are needed. The Debian root (about a minute to make)
-is kept under build/ keyed on its package list; the container runs on a tmpfs overlay of it
-(--volatile=overlay), so the cached tree is never modified.
+Root, systemd-nspawn, debootstrap and nsenter are needed. The Debian root (a minute or two
+to make) and the dependency wheels are kept under build/, keyed on their package lists; the
+container runs on a tmpfs overlay of the root (--volatile=overlay), so the cached tree is
+never modified.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ PACKAGES = ("systemd", "systemd-sysv", "dbus", "python3", "python3-venv")
 INSTALL_HINT = "apt-get install -y --no-install-recommends systemd-container debootstrap"
 VENV = "/opt/gyrogate"
 UNIT = "gyrogate.service"
+FLEET_UNIT = "gyrogate-fleet.service"
 PASSWORD = "s3cret-boot-test-pw"
 # From the shipped unit: how long systemd waits for READY=1, and for the exit after SIGTERM.
 UNIT_TEXT = (ROOT / "systemd" / UNIT).read_text()
@@ -55,6 +59,8 @@ WATCHDOG_S = _unit_seconds("WatchdogSec")
 
 pytestmark = [
     pytest.mark.slow,
+    # The first test also makes the Debian root and the wheels when build/ has none.
+    pytest.mark.timeout(1800),
     pytest.mark.skipif(sys.platform != "linux", reason="systemd-nspawn is Linux only"),
     pytest.mark.skipif(
         os.name != "posix" or os.geteuid() != 0,
@@ -124,9 +130,11 @@ def _pip(*args: str, timeout: float = 900) -> None:
 
 
 def wheels(into: Path) -> Path:
-    """The project's wheel (built now) and its runtime dependencies' (kept under build/,
-    keyed on the dependency list) in one folder for `pip install --no-index`."""
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    """The project's wheel (built now) and its runtime dependencies' with the fleet
+    server's (kept under build/, keyed on the dependency list) in one folder for `pip
+    install --no-index`."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    deps = project["dependencies"] + project["optional-dependencies"]["fleet"]
     key = hashlib.sha256("\n".join(deps).encode()).hexdigest()[:12]
     cache = BUILD / f"nspawn-wheels-{key}"
     if not (cache / ".complete").exists():
@@ -142,6 +150,15 @@ def wheels(into: Path) -> Path:
     for wheel in cache.glob("*.whl"):
         shutil.copy2(wheel, into / wheel.name)
     return into
+
+
+def free_port() -> int:
+    # The container shares this machine's network: a port free here is free there.
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def next_steps(out: str) -> list[str]:
@@ -168,6 +185,15 @@ def wait_for(what: str, probe: Callable[[], object], timeout: float, every: floa
     pytest.fail(f"timed out after {timeout:.0f} s waiting for {what} (last: {last!r})")
 
 
+def _powered_off_with_us() -> None:
+    # Should this process die without its finally (SIGKILL, a CI time limit), the kernel
+    # sends nspawn SIGTERM, which powers the container off: no booted system is left behind.
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+
+
 # The environment of commands run inside: none of this side's (its venv, its pip settings).
 INSIDE_ENV = {"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "LANG": "C.UTF-8", "SYSTEMD_PAGER": ""}
 
@@ -183,7 +209,11 @@ class Container:
         cmd[1:1] = [f"--bind-ro={host}:{inside}" for host, inside in binds.items()]
         self._log_fh = log.open("wb")
         self.proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=self._log_fh, stderr=subprocess.STDOUT
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log_fh,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_powered_off_with_us,
         )
         self.leader = 0
 
@@ -235,9 +265,9 @@ class Container:
     def write(self, path: str, text: str, mode: str = "0644") -> None:
         self.run("install", "-D", "-m", mode, "/dev/stdin", path, input=text)
 
-    def show(self, *props: str) -> dict[str, str]:
+    def show(self, *props: str, unit: str = UNIT) -> dict[str, str]:
         """Unit properties; one listed on several lines (DeviceAllow=) as those lines."""
-        out = self.run("systemctl", "show", UNIT, *(f"-p{p}" for p in props)).stdout
+        out = self.run("systemctl", "show", unit, *(f"-p{p}" for p in props)).stdout
         found: dict[str, list[str]] = {}
         for line in out.splitlines():
             key, sep, value = line.partition("=")
@@ -258,6 +288,11 @@ class Container:
         self._log_fh.close()
 
 
+# The broker is this machine's, shared with other tests: topics and the fleet's
+# subscription group of this run alone.
+RUN_TAG = f"boot-{os.getpid()}-{int(time.time())}"
+TOPICS = f"gyrogate-{RUN_TAG}/v1"
+
 SIM_CONFIG = """\
 [vehicle]
 id = "{vehicle}"
@@ -277,6 +312,18 @@ host = "127.0.0.1"
 port = 1883
 username = "car-boot"
 password = "credential:mqtt-password"
+topic_prefix = "{topics}"
+"""
+
+FLEET_CONFIG = """\
+[fleet]
+db_url = "fleet.db"
+mqtt = "127.0.0.1:1883"
+group = "{tag}"
+client_id = "{tag}"
+topic_prefix = "{topics}"
+http = "127.0.0.1:{port}"
+workers = 1
 """
 
 SIM_DROPIN = f"""\
@@ -296,17 +343,13 @@ def box(tmp_path_factory) -> Iterator[Container]:
     container = Container(root, {wheel_dir: "/wheels"}, work / "console.log")
     try:
         container.find_leader()
-        state = wait_for(
-            "the container's systemd to finish booting",
-            lambda: (
-                container.run("systemctl", "is-system-running", check=False).stdout.strip()
-                in ("running", "degraded")
-                and "booted"
-            ),
-            timeout=120,
-            every=1,
-        )
-        assert state
+
+        def booted() -> bool:
+            # "degraded": booted, with some unit failed (one a container cannot run).
+            state = container.run("systemctl", "is-system-running", check=False).stdout
+            return state.strip() in ("running", "degraded")
+
+        wait_for("the container's systemd to finish booting", booted, timeout=120, every=1)
         container.run("python3", "-m", "venv", VENV)
         container.run(
             f"{VENV}/bin/pip",
@@ -315,24 +358,35 @@ def box(tmp_path_factory) -> Iterator[Container]:
             "--no-index",
             "--find-links",
             "/wheels",
-            "gyrogate",
+            "gyrogate[fleet]",
             timeout=600,
         )
         # The configuration and the secret first, as an administrator would: install-service
         # keeps an existing configuration and derives the unit's devices and network from it.
-        container.write("/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-1"))
+        # Written root-only: tmpfiles' z line is what must give it to the service's group.
+        container.write(
+            "/etc/gyrogate/gyrogate.toml",
+            SIM_CONFIG.format(vehicle="car-boot-1", topics=TOPICS),
+            "0600",
+        )
         container.sh(
             "install -d -m 0700 /etc/credstore && umask 077 && "
             f"printf %s '{PASSWORD}' > /etc/credstore/gyrogate.mqtt-password"
         )
-        out = container.run(f"{VENV}/bin/gyrogate", "install-service").stdout
+        out = container.run(f"{VENV}/bin/gyrogate", "install-service", "--fleet").stdout
         for step in next_steps(out):
             if step.startswith(("udevadm", "gyrogate check", "systemctl enable")):
                 continue  # no udev in a container; the sim drop-in comes first
             container.sh(step)
         container.write(f"/etc/systemd/system/{UNIT}.d/50-sim.conf", SIM_DROPIN)
+        container.write(
+            "/etc/gyrogate-fleet/fleet.toml",
+            FLEET_CONFIG.format(tag=RUN_TAG, topics=TOPICS, port=free_port()),
+            "0600",
+        )
+        container.run("systemd-tmpfiles", "--create")
         container.run("systemctl", "daemon-reload")
-        container.run("systemctl", "start", "--no-block", UNIT)
+        container.run("systemctl", "start", "--no-block", UNIT, FLEET_UNIT)
         yield container
     finally:
         container.stop()
@@ -347,6 +401,8 @@ def wait_active(box: Container, timeout: float = START_TIMEOUT_S) -> dict[str, s
         s = box.show("ActiveState", "SubState", "MainPID", "NRestarts", "StatusText")
         if s["ActiveState"] == "failed":
             pytest.fail(f"{UNIT} failed:\n{journal(box)}")
+        if s["ActiveState"] == "inactive":  # an earlier test stopped it
+            box.run("systemctl", "start", "--no-block", UNIT)
         return s if s["ActiveState"] == "active" and s["SubState"] == "running" else None
 
     return wait_for(f"{UNIT} to report READY", probe, timeout)
@@ -387,7 +443,12 @@ def test_reload_applies_a_changed_setting(box):
     )
     assert status_json(box)["vehicle"] == "car-boot-1"
     pid = box.show("MainPID")["MainPID"]
-    box.write("/etc/gyrogate/gyrogate.toml", SIM_CONFIG.format(vehicle="car-boot-2"))
+    box.write(
+        "/etc/gyrogate/gyrogate.toml",
+        SIM_CONFIG.format(vehicle="car-boot-2", topics=TOPICS),
+        "0600",
+    )
+    box.run("systemd-tmpfiles", "--create")  # the group again, as after any edit as root
     reload = box.run("systemctl", "reload", UNIT, check=False)
     assert reload.returncode == 0, reload.stderr + journal(box)
     wait_for(
@@ -446,13 +507,72 @@ def test_a_stopped_acquisition_is_killed_by_the_watchdog_and_restarted(box):
 
     after = wait_for("the watchdog to restart the service", restarted, bound)
     assert after["MainPID"] != pid
+    # systemd's own words: the restart came from the watchdog, not from an exit.
     journal = box.run("journalctl", "-u", UNIT, "--no-pager", "-o", "cat").stdout
-    assert "Watchdog timeout" in journal or "watchdog" in journal.lower()
+    assert "Watchdog timeout" in journal, journal[-2000:]
+
+
+def test_the_acquisition_thread_gets_sched_fifo_without_a_capability(box):
+    state = wait_active(box)
+    pid = state["MainPID"]
+
+    def journal_event(name: str) -> list[dict]:
+        out = box.run("journalctl", "-u", UNIT, "-o", "json", f"GYROGATE_EVENT={name}").stdout
+        return [json.loads(line) for line in out.splitlines() if line.strip()]
+
+    outcome = wait_for(
+        "the acquisition thread's scheduling outcome in the journal",
+        lambda: (
+            journal_event("realtime_scheduling") or journal_event("realtime_scheduling_unavailable")
+        ),
+        60,
+    )
+    limits = box.run("cat", f"/proc/{pid}/limits").stdout
+    rtprio = re.search(r"^Max realtime priority\s+(\S+)\s+(\S+)", limits, re.M).groups()
+    if outcome[-1]["GYROGATE_EVENT"] == "realtime_scheduling_unavailable":
+        reason = outcome[-1].get("GYROGATE_REASON")
+        # Two things outside the unit can refuse it: a container manager that keeps the
+        # hard RLIMIT_RTPRIO below the unit's (systemd cannot raise it without
+        # CAP_SYS_RESOURCE), and RT group scheduling (CONFIG_RT_GROUP_SCHED), under which a
+        # cgroup without a real-time budget refuses SCHED_FIFO to every process.
+        if rtprio != ("20", "20"):
+            pytest.skip(f"RLIMIT_RTPRIO is {rtprio} here, not the unit's 20: {reason}")
+        if Path("/sys/fs/cgroup/cpu/cpu.rt_runtime_us").exists():
+            pytest.skip(f"RT group scheduling on this kernel: {reason}")
+        pytest.fail(f"no SCHED_FIFO with RLIMIT_RTPRIO {rtprio}: {outcome[-1]}")
+    # stat(5): field 40 is rt_priority, 41 the policy (1: SCHED_FIFO).
+    fifo = []
+    for task in box.run("ls", f"/proc/{pid}/task").stdout.split():
+        stat = box.run("cat", f"/proc/{pid}/task/{task}/stat", check=False).stdout
+        fields = stat.rpartition(")")[2].split()
+        if fields and fields[41 - 3] == "1":
+            fifo.append(int(fields[40 - 3]))
+    assert fifo == [20], fifo
+
+
+def record_counts(box: Container) -> tuple[str, int, int]:
+    """integrity_check, blocks and heading records of the gateway's database, read-only."""
+    out = box.run(
+        f"{VENV}/bin/python",
+        "-c",
+        "import sqlite3, sys; c = sqlite3.connect(f'file:{sys.argv[1]}?mode=ro', uri=True); "
+        "print(c.execute('pragma integrity_check').fetchone()[0]); "
+        "print(*(c.execute(f'select count(*) from {t}').fetchone()[0] "
+        "for t in ('blocks', 'headings')))",
+        "/var/lib/gyrogate/gyrogate.db",
+        check=False,
+    ).stdout.split()
+    return (out[0], int(out[1]), int(out[2])) if len(out) == 3 else ("unreadable", 0, 0)
 
 
 def test_stop_ends_it_within_the_stop_timeout_with_the_records_safe(box):
     wait_active(box)
-    db = "/var/lib/gyrogate/gyrogate.db"
+
+    def with_headings():
+        counts = record_counts(box)
+        return counts if counts[2] > 0 else None
+
+    before = wait_for("the first heading records in the database", with_headings, 120, every=1)
     started = time.monotonic()
     box.run("systemctl", "stop", UNIT, timeout=STOP_TIMEOUT_S + 60)
     took = time.monotonic() - started
@@ -460,14 +580,83 @@ def test_stop_ends_it_within_the_stop_timeout_with_the_records_safe(box):
     assert s["ActiveState"] == "inactive", s
     assert s["Result"] == "success", s  # exited by itself, not SIGKILLed at the timeout
     assert took < STOP_TIMEOUT_S + 5, took
-    check = box.run(
-        f"{VENV}/bin/python",
-        "-c",
-        "import sqlite3, sys; c = sqlite3.connect(f'file:{sys.argv[1]}?mode=ro', uri=True); "
-        "print(c.execute('pragma integrity_check').fetchone()[0]); "
-        "print(sum(c.execute(f'select count(*) from {t}').fetchone()[0] for (t,) in "
-        "c.execute(\"select name from sqlite_master where type='table'\")))",
-        db,
-    ).stdout.split()
-    assert check[0] == "ok"
-    assert int(check[1]) > 0
+    integrity, blocks, headings = record_counts(box)
+    assert integrity == "ok"
+    # Everything committed before the stop is still there, and the partial block with it.
+    assert blocks >= before[1] and headings >= before[2], (before, blocks, headings)
+
+
+def test_ci_installs_missing_packages_once_and_starts_no_daemon():
+    # .ci/install-packages on a bare Debian root (the cached one, on a tmpfs overlay; its
+    # apt has the mirror debootstrap used), with gpsd alone: its package enables
+    # gpsd.socket, which on a host booted with systemd listens on port 2947.
+    script = (
+        "CI=true CI_PACKAGES=gpsd /ci/install-packages </dev/null\n"
+        "echo '--- again'\n"
+        "CI=true CI_PACKAGES=gpsd /ci/install-packages </dev/null\n"
+        "echo '--- after'\n"
+        "test ! -e /usr/sbin/policy-rc.d && echo policy-removed\n"
+        "test -x /usr/sbin/gpsd && echo gpsd-installed\n"
+        "test ! -e /etc/systemd/system/sockets.target.wants/gpsd.socket && echo socket-off\n"
+        "for c in /proc/[0-9]*/comm; do cat $c; done 2>/dev/null | grep -x gpsd"
+        " && echo GPSD-RUNNING || true\n"
+    )
+    cmd = ["systemd-nspawn", "--register=no", "--keep-unit", "--quiet", "-D", str(debian_root())]
+    cmd += ["--volatile=overlay", f"--bind-ro={ROOT / '.ci'}:/ci", "/bin/bash", "-euc", script]
+    result = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL
+    )
+    out = result.stdout
+    assert result.returncode == 0, out[-3000:] + result.stderr[-3000:]
+    first, _, rest = out.partition("--- again")
+    again, _, after = rest.partition("--- after")
+    assert "installing gpsd" in first
+    assert "all present" in again and "Get:" not in again  # a re-run asks apt nothing
+    assert "policy-removed" in after and "gpsd-installed" in after
+    assert "socket-off" in after
+    assert "GPSD-RUNNING" not in after
+
+
+def test_each_service_user_reads_its_own_configuration_only(box):
+    # After install-service --fleet, sysusers and tmpfiles: /etc/gyrogate is the gateway's
+    # group's, /etc/gyrogate-fleet the fleet server's.
+    def reads(user: str, path: str) -> bool:
+        cmd = ["setpriv", f"--reuid={user}", f"--regid={user}", "--init-groups", "cat", path]
+        return box.run(*cmd, check=False).returncode == 0
+
+    assert reads("gyrogate", "/etc/gyrogate/gyrogate.toml")
+    assert reads("gyrogate-fleet", "/etc/gyrogate-fleet/fleet.toml")
+    assert not reads("gyrogate-fleet", "/etc/gyrogate/gyrogate.toml")
+    assert not reads("gyrogate", "/etc/gyrogate-fleet/fleet.toml")
+    assert not reads("nobody", "/etc/gyrogate/gyrogate.toml")
+
+
+def test_the_fleet_server_ingests_the_gateways_records(box):
+    # Both units as shipped, sandboxed, in one booted system: the gateway publishes through
+    # the broker, the fleet server stores and serves what it heard.
+    import urllib.request
+
+    wait_active(box)
+    config = box.run("cat", "/etc/gyrogate-fleet/fleet.toml").stdout
+    port = int(re.search(r'^http = "127.0.0.1:(\d+)"', config, re.M).group(1))
+
+    def fleet_active():
+        s = box.show("ActiveState", "SubState", unit=FLEET_UNIT)
+        if s["ActiveState"] == "failed":
+            out = box.run("journalctl", "-u", FLEET_UNIT, "-n", "40", "--no-pager").stdout
+            pytest.fail(f"{FLEET_UNIT} failed:\n{out}")
+        return s["SubState"] == "running"
+
+    wait_for(f"{FLEET_UNIT} to run", fleet_active, 120)
+
+    def vehicles():
+        try:
+            url = f"http://127.0.0.1:{port}/api/v1/vehicles"
+            with urllib.request.urlopen(url, timeout=10) as r:
+                found = {v["vehicle"]: v for v in json.load(r)}
+        except OSError:
+            return None
+        return found if {"car-boot-1", "car-boot-2"} & set(found) else None
+
+    found = wait_for("the gateway's vehicle in the fleet's API", vehicles, 180, every=2)
+    assert set(found) <= {"car-boot-1", "car-boot-2"}, found  # nothing but this run's
