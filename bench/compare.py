@@ -16,8 +16,24 @@ from gyrogate.estimator.api import METHODS, EstimatorContext, run_method
 from gyrogate.records import HeadingSeries
 
 from .drives import Drive
-from .heading import HeadingScore, in_windows, score_against_course, score_against_truth
+from .heading import (
+    HeadingScore,
+    in_windows,
+    score_against_course,
+    score_against_truth,
+    scoring_start,
+)
 from .peers import PEERS, PeerOptions, peer_available, run_peer
+
+# Our methods that are fed the GPS (the peers say so in PEERS).
+OURS_GPS_AIDED = frozenset({"fused"})
+
+
+def gps_aided(name: str) -> bool:
+    """Whether a method or peer uses the GPS it is fed."""
+    if name in PEERS:
+        return PEERS[name].gps_aided
+    return name in OURS_GPS_AIDED
 
 
 @dataclass
@@ -32,12 +48,24 @@ class MethodResult:
 
 
 def score_series(drive: Drive, series: HeadingSeries) -> HeadingScore:
+    """Every method of a drive over the same window (gyrogate.bench.heading.scoring_start),
+    inside the masked windows when the drive has them."""
+    t_from = scoring_start(float(drive.imu.t_s[0]), drive.gps_ref)
     if drive.truth_heading_deg is not None and drive.truth_t_s is not None:
+        within = in_windows(series.t_s, drive.windows) if drive.windows is not None else None
         return score_against_truth(
-            series.t_s, series.heading_deg, drive.truth_t_s, drive.truth_heading_deg
+            series.t_s,
+            series.heading_deg,
+            drive.truth_t_s,
+            drive.truth_heading_deg,
+            sigma_deg=series.heading_sigma_deg,
+            t_from_s=t_from,
+            within=within,
         )
     within = in_windows(drive.gps_ref.t_s, drive.windows) if drive.windows is not None else None
-    return score_against_course(series.t_s, series.heading_deg, drive.gps_ref, within=within)
+    return score_against_course(
+        series.t_s, series.heading_deg, drive.gps_ref, within=within, t_from_s=t_from
+    )
 
 
 def _run_ours(drive: Drive, method: str) -> MethodResult:
@@ -65,7 +93,9 @@ def _run_peer(drive: Drive, name: str) -> MethodResult:
         return MethodResult(
             name, "peer", skipped=f"package {PEERS[name].package} not installed (bench extra)"
         )
-    opts = PeerOptions(drive.peer_declination_deg, drive.gyro_range_dps)
+    opts = PeerOptions(
+        drive.peer_declination_deg, drive.gyro_range_dps, drive.gps_fed, drive.ins_spec
+    )
     t0 = time.perf_counter()
     series = run_peer(name, drive.imu, opts)
     elapsed = time.perf_counter() - t0
@@ -97,27 +127,33 @@ def _fmt(x: float | None, width: int = 7, nd: int = 2) -> str:
     return f"{'-':>{width}}" if x is None else f"{x:>{width}.{nd}f}"
 
 
+def _pct(x: float | None) -> str:
+    return _fmt(None if x is None else 100.0 * x, nd=1)
+
+
 def format_table(drive: Drive, results: list[MethodResult]) -> str:
     """A plain text table of one drive's results."""
     course = drive.scoring != "truth"
-    head = f"{'method':<10} {'kind':<8} {'rms':>7} {'max':>7}"
+    head = f"{'method':<10} {'kind':<8} {'gps':<3} {'rms':>7} {'max':>7}"
     head += (
         f" {'offset':>7} {'rms_abs':>7}"
         if course
         else "".join(f" {f'@{m}min':>7}" for m in (5, 10, 30, 60))
     )
-    head += f" {'us/smp':>7} {'n':>7}"
-    lines = [f"== {drive.name} ({drive.scoring}) {drive.note}".rstrip(), head]
+    head += f" {'<=2sig':>7} {'<=3sig':>7} {'t_1deg':>7} {'us/smp':>7} {'n':>7}"
+    lines = [f"== {drive.name} ({drive.scoring}, {drive.protocol}) {drive.note}".rstrip(), head]
     for r in results:
         if r.skipped or r.score is None:
             lines.append(f"{r.name:<10} {r.kind:<8} skipped: {r.skipped}")
             continue
         s = r.score
-        row = f"{r.name:<10} {r.kind:<8} {_fmt(s.rms_deg)} {_fmt(s.max_deg)}"
+        gps = "yes" if gps_aided(r.name) else "no"
+        row = f"{r.name:<10} {r.kind:<8} {gps:<3} {_fmt(s.rms_deg)} {_fmt(s.max_deg)}"
         if course:
             row += f" {_fmt(s.offset_deg)} {_fmt(s.rms_abs_deg)}"
         else:
             row += "".join(f" {_fmt(s.at_min.get(m))}" for m in (5, 10, 30, 60))
+        row += f" {_pct(s.within_2sigma)} {_pct(s.within_3sigma)} {_fmt(s.t_to_1deg_s, nd=1)}"
         row += f" {_fmt(s.us_per_sample, nd=1)} {s.samples:>7d}"
         lines.append(row)
     return "\n".join(lines)
@@ -126,9 +162,180 @@ def format_table(drive: Drive, results: list[MethodResult]) -> str:
 def drive_json(drive: Drive, results: list[MethodResult]) -> dict[str, object]:
     return {
         "scoring": drive.scoring,
+        "protocol": drive.protocol,
+        "seed": drive.seed,
+        "gps_aided": {r.name: gps_aided(r.name) for r in results},
         "note": drive.note,
         "samples": len(drive.imu),
         "duration_s": round(float(drive.imu.t_s[-1] - drive.imu.t_s[0]), 3),
         "methods": {r.name: r.score.as_json() for r in results if r.score is not None},
         "skipped": {r.name: r.skipped for r in results if r.skipped},
     }
+
+
+# Drives that are the same whatever the seed.
+SEEDLESS_DRIVES = ("exact", "town")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One drive (on one seed) under each protocol."""
+
+    drive: str
+    seed: int | None
+    protocols: tuple[str, ...]
+    methods: tuple[str, ...]
+    peers: tuple[str, ...]
+    calibrate_mag: bool = True
+    workdir: str | None = None
+
+
+def tasks_for(
+    drive_names: list[str],
+    seeds: list[int],
+    protocols: list[str],
+    methods: list[str],
+    peers: list[str],
+    calibrate_mag: bool = True,
+    workdir=None,
+) -> list[Task]:
+    """Simulated drives on every seed; the clean sanity drive on the first; the exact drive,
+    the town drive and replay directories once."""
+    from pathlib import Path
+
+    out = []
+    for name in drive_names:
+        if name in SEEDLESS_DRIVES or Path(name).is_dir():
+            run_seeds: list[int | None] = [None]
+        elif name == "clean":
+            run_seeds = [seeds[0] if seeds else None]
+        else:
+            run_seeds = list(seeds) or [None]
+        for seed in run_seeds:
+            out.append(
+                Task(
+                    name,
+                    seed,
+                    tuple(protocols),
+                    tuple(methods),
+                    tuple(peers),
+                    calibrate_mag,
+                    None if workdir is None else str(workdir),
+                )
+            )
+    return out
+
+
+def run_task(task: Task, progress=None) -> tuple[Task, dict[str, dict], list[str], str | None]:
+    """(task, {protocol: drive_json}, tables, reason it is unavailable or None)."""
+    from pathlib import Path
+
+    from gyrogate.errors import UsageError
+
+    from .drives import get_drive, under_protocol
+
+    label = task.drive if task.seed is None else f"{task.drive} seed {task.seed}"
+    if progress:
+        progress(f"{label}: loading")
+    try:
+        base = get_drive(
+            task.drive,
+            task.seed,
+            None if task.workdir is None else Path(task.workdir),
+            task.calibrate_mag,
+        )
+    except UsageError as exc:
+        return task, {}, [], str(exc)
+    out: dict[str, dict] = {}
+    tables = []
+    for protocol in task.protocols:
+        if base.truth_heading_deg is None and protocol != "masked":
+            # Without truth the reference is the GPS course: scoring a method against the
+            # course it is fed would be circular.
+            continue
+        drive = under_protocol(base, protocol)
+        results = run_drive(
+            drive,
+            list(task.methods),
+            list(task.peers),
+            (lambda lab, p=protocol: progress(f"{lab} ({p})")) if progress else None,
+        )
+        tables.append(format_table(drive, results))
+        out[protocol] = drive_json(drive, results)
+    return task, out, tables, None
+
+
+def _run_task_quiet(task: Task):
+    return run_task(task)
+
+
+def run_tasks(tasks: list[Task], jobs: int = 1, progress=None, emit=print):
+    """Run every task (in `jobs` processes when > 1); returns
+    ({drive: {protocol: {seed: drive_json}}}, {drive: why unavailable})."""
+    drives: dict[str, dict[str, dict[str, object]]] = {}
+    unavailable: dict[str, str] = {}
+
+    def collect(result) -> None:
+        task, per_protocol, tables, why = result
+        if why is not None:
+            unavailable[task.drive] = why
+            emit(f"== {task.drive}: not available: {why}\n")
+            return
+        for table in tables:
+            emit(table + "\n")
+        seed_key = "-" if task.seed is None else str(task.seed)
+        name = "clean" if task.drive == "clean" else task.drive
+        for protocol, js in per_protocol.items():
+            drives.setdefault(name, {}).setdefault(protocol, {})[seed_key] = js
+
+    if jobs <= 1:
+        for task in tasks:
+            collect(run_task(task, progress))
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for result in pool.map(_run_task_quiet, tasks):
+                collect(result)
+    return drives, unavailable
+
+
+def summarize(drives: dict[str, dict[str, dict[str, dict]]]) -> dict[str, object]:
+    """Per drive and protocol, per method over the seeds: mean and worst RMS and max, the
+    worst sigma coverage and the worst time to 1 deg."""
+
+    def vals(rows, key):
+        v = [r.get(key) for r in rows]
+        return [x for x in v if x is not None]
+
+    out: dict[str, object] = {}
+    for name, per_protocol in drives.items():
+        for protocol, per_seed in per_protocol.items():
+            methods: dict[str, list[dict]] = {}
+            for js in per_seed.values():
+                for m, score in js["methods"].items():  # type: ignore[union-attr]
+                    methods.setdefault(m, []).append(score)
+            summary = {}
+            for m, rows in methods.items():
+                rms, mx = vals(rows, "rms_deg"), vals(rows, "max_deg")
+                s: dict[str, object] = {
+                    "seeds": len(rows),
+                    "rms_mean_deg": _mean(rms),
+                    "rms_worst_deg": max(rms) if rms else None,
+                    "max_mean_deg": _mean(mx),
+                    "max_worst_deg": max(mx) if mx else None,
+                }
+                for key in ("within_2sigma", "within_3sigma"):
+                    v = vals(rows, key)
+                    if v:
+                        s[f"{key}_worst"] = min(v)
+                t1 = [r.get("t_to_1deg_s") for r in rows if "t_to_1deg_s" in r]
+                if t1:
+                    s["t_to_1deg_worst_s"] = None if None in t1 else max(t1)
+                summary[m] = s
+            out.setdefault(name, {})[protocol] = summary  # type: ignore[union-attr]
+    return out
+
+
+def _mean(v: list[float]) -> float | None:
+    return round(float(sum(v) / len(v)), 3) if v else None

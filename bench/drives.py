@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,14 @@ from gyrogate.errors import UsageError
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
 from .heading import mask_windows, masked_gps
+from .peer_ins import VN100_SPEC, InsSensorSpec
+
+# Seeds the estimator and the bench were tuned and tested on: each scenario's own seed (paper10
+# and clean10 2011, city30 30, long60 60) and 7. Never scored.
+TUNING_SEEDS = (2011, 30, 60, 7)
+# The scored seeds: never used for tuning.
+SCORED_SEEDS = (101, 102, 103, 104, 105)
+PROTOCOLS = ("fed", "masked")
 
 ADIS16405_GYRO_RANGE_DPS = 300.0
 VN100_GYRO_RANGE_DPS = 2000.0
@@ -56,12 +65,32 @@ class Drive:
     windows: list[tuple[float, float]] | None = None
     recorded_peers: dict[str, HeadingSeries] = field(default_factory=dict)
     note: str = ""
+    seed: int | None = None
+    ins_spec: InsSensorSpec = field(default_factory=InsSensorSpec)
+    protocol: str = "fed"
 
     @property
     def scoring(self) -> str:
         if self.truth_heading_deg is not None:
             return "truth"
         return "course-masked" if self.windows is not None else "course"
+
+
+def under_protocol(
+    drive: Drive, protocol: str, period_s: float = 120.0, masked_s: float = 60.0
+) -> Drive:
+    """The drive as fed under a protocol: `fed`, the GPS as recorded; `masked`, no fix for
+    masked_s of every period_s, scored inside those windows."""
+    if protocol == drive.protocol:
+        return drive
+    if protocol == "fed":
+        return dataclasses.replace(drive, gps_fed=drive.gps_ref, windows=None, protocol="fed")
+    if protocol != "masked":
+        raise UsageError(f"unknown protocol {protocol!r} (known: {', '.join(PROTOCOLS)})")
+    windows = mask_windows(drive.gps_ref, period_s, masked_s)
+    return dataclasses.replace(
+        drive, gps_fed=masked_gps(drive.gps_ref, windows), windows=windows, protocol="masked"
+    )
 
 
 def default_data_dir() -> Path:
@@ -183,6 +212,23 @@ def sim_drive(
         mag_field_gauss=float(np.linalg.norm([n, e, d])),
         mag_dip_deg=float(np.degrees(np.arctan2(d, np.hypot(n, e)))),
         note=f"simulated, seed {scenario.seed}, {sim.rate_hz:g} Hz, {mag_note}",
+        seed=scenario.seed,
+        ins_spec=_sim_ins_spec(scenario),
+    )
+
+
+def _sim_ins_spec(scenario) -> InsSensorSpec:
+    """The simulated IMU's own specification (what its datasheet says about it)."""
+    gyro, accel, temp = scenario.imu.gyro, scenario.imu.accel, scenario.imu.temperature
+    warmup_c = abs(temp.end_c - temp.start_c)
+    return InsSensorSpec(
+        gyro_temp_walk_dps_rts=gyro.temp_coeff_dps_per_c * warmup_c / np.sqrt(temp.tau_s),
+        gyro_noise_dps_rthz=max(gyro.noise_density_dps_rthz, 1e-4),
+        gyro_bias_dps=max(gyro.bias_dps, 0.01),
+        gyro_bias_instability_dps=max(gyro.bias_instability_dps, 1e-4),
+        accel_noise_mg_rthz=max(accel.noise_density_mg_rthz, 0.01),
+        accel_bias_mg=max(accel.bias_mg, 0.1),
+        accel_bias_instability_mg=max(accel.bias_instability_mg, 0.01),
     )
 
 
@@ -260,6 +306,8 @@ def town_drive(data_dir: Path | None = None, period_s: float = 120.0, masked_s: 
         VN100_GYRO_RANGE_DPS,
         windows=windows,
         recorded_peers={"vn100": vn},
+        ins_spec=VN100_SPEC,
+        protocol="masked",
         note=f"real VN-100 drive, GPS masked {masked_s:.0f} s of every {period_s:.0f} s, "
         f"{note}, declination not given",
     )

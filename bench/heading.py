@@ -11,10 +11,23 @@ mostly noise), again after `skip_s`. A fixed offset between a method's heading a
 error the method can know about, so each method's own circular-median offset is removed before
 RMS and max; the offset and the RMS without removing it are reported too.
 
-Masked-GPS protocol (a real drive, where scoring a GPS-aided method while it sees GPS would be
-circular): GPS is fed with `masked_s` of every `period_s` masked out (no fix), the first window
-starting `period_s - masked_s` after the first fix, and methods are scored only inside those
-windows against the unmasked course.
+Two protocols for every drive. `fed`: the GPS as recorded, scored over the whole drive (after
+the common start below). `masked`: GPS fed with `masked_s` of every `period_s` masked out (no
+fix), the first window starting `period_s - masked_s` after the first GPS row, and every method
+scored only inside those windows (against truth, or against the unmasked course on a real
+drive): there a GPS-aided method and a method that never sees GPS stand on the same ground.
+On a real drive only `masked` is scored (scoring against the course a method is fed is
+circular).
+
+Every method of one drive is scored over the same window: from `skip_s` after the first GPS fix
+faster than `start_speed_mps` (5 m/s: the GPS-aided peer has no magnetometer and starts there,
+with the GPS course), or after the first sample when there is no such fix.
+
+Where a method reports its own 1-sigma (`heading_sigma_deg`), the fraction of scored samples
+with |error| <= 2 sigma and <= 3 sigma says whether an operator can trust it (a Gaussian error
+gives 95.4 % and 99.7 %). The time to 1 deg is from the first sample of the drive (a cold
+start, standstill included) to the first sample from which the error stays within 1 deg for
+`hold_s`.
 """
 
 from __future__ import annotations
@@ -27,6 +40,18 @@ from gyrogate.estimator.angles import angle_diff_deg, circular_median_deg, unwra
 from gyrogate.records import GpsSeries
 
 CHECKPOINTS_MIN = (5, 10, 30, 60)
+SKIP_S = 10.0
+START_SPEED_MPS = 5.0
+
+
+def scoring_start(
+    t0_s: float, gps: GpsSeries, skip_s: float = SKIP_S, start_speed_mps: float = START_SPEED_MPS
+) -> float:
+    """Where every method of a drive starts being scored: skip_s after the first valid GPS fix
+    faster than start_speed_mps with a course, never before skip_s after t0_s."""
+    ok = gps.valid & np.isfinite(gps.cog_deg) & (np.nan_to_num(gps.speed_mps) > start_speed_mps)
+    first = float(gps.t_s[np.argmax(ok)]) if ok.any() else t0_s
+    return max(t0_s, first) + skip_s
 
 
 @dataclass
@@ -43,6 +68,9 @@ class HeadingScore:
     offset_deg: float | None = None
     rms_abs_deg: float | None = None
     us_per_sample: float | None = None
+    within_2sigma: float | None = None
+    within_3sigma: float | None = None
+    t_to_1deg_s: float | None = None
 
     def as_json(self) -> dict[str, object]:
         out: dict[str, object] = {
@@ -56,6 +84,11 @@ class HeadingScore:
         if self.offset_deg is not None:
             out["offset_deg"] = _r(self.offset_deg)
             out["rms_abs_deg"] = _r(self.rms_abs_deg)
+        if self.within_2sigma is not None:
+            out["within_2sigma"] = _r(self.within_2sigma, 4)
+            out["within_3sigma"] = _r(self.within_3sigma, 4)
+        if self.t_to_1deg_s is not None or self.offset_deg is None:
+            out["t_to_1deg_s"] = _r(self.t_to_1deg_s, 1)
         return out
 
 
@@ -80,15 +113,51 @@ def heading_at(t_s: np.ndarray, heading_deg: np.ndarray, t_query_s: np.ndarray) 
     return np.mod(out, 360.0)
 
 
+def sigma_coverage(
+    err_deg: np.ndarray, sigma_deg: np.ndarray | None
+) -> tuple[float | None, float | None]:
+    """Fractions of samples with |err| <= 2 sigma and <= 3 sigma (None: no sigma reported).
+    A sample whose error is known but whose sigma is not counts as outside."""
+    if sigma_deg is None:
+        return None, None
+    sig = np.asarray(sigma_deg, dtype=float)
+    err = np.asarray(err_deg, dtype=float)
+    known = np.isfinite(err)
+    if not np.isfinite(sig[known]).any():
+        return None, None
+    e, s = np.abs(err[known]), np.nan_to_num(sig[known], nan=-1.0)
+    return float(np.mean(e <= 2.0 * s)), float(np.mean(e <= 3.0 * s))
+
+
+def time_to_within(
+    t_s: np.ndarray, err_deg: np.ndarray, limit_deg: float = 1.0, hold_s: float = 30.0
+) -> float | None:
+    """Seconds from t_s[0] to the first sample from which |err| stays <= limit_deg for hold_s
+    (an unknown error counts as outside); None if it never does."""
+    t = np.asarray(t_s, dtype=float)
+    bad = ~(np.abs(np.asarray(err_deg, dtype=float)) <= limit_deg)
+    # Time of the next bad sample at or after each sample (inf when there is none).
+    nxt = np.where(bad, t, np.inf)
+    nxt = np.minimum.accumulate(nxt[::-1])[::-1]
+    ok = (nxt > t + hold_s) & (t + hold_s <= t[-1])
+    if not ok.any():
+        return None
+    return float(t[int(np.argmax(ok))] - t[0])
+
+
 def score_against_truth(
     t_s: np.ndarray,
     heading_deg: np.ndarray,
     truth_t_s: np.ndarray,
     truth_heading_deg: np.ndarray,
     skip_s: float = 10.0,
+    sigma_deg: np.ndarray | None = None,
+    t_from_s: float | None = None,
+    within: np.ndarray | None = None,
 ) -> HeadingScore:
     """Error against a true heading. truth_* may be sampled at other times: it is
-    interpolated to t_s."""
+    interpolated to t_s. Scored from t_from_s (default: skip_s after the first sample), only
+    where `within` (a mask over t_s) is True when given."""
     t = np.asarray(t_s, dtype=float)
     truth = (
         np.asarray(truth_heading_deg, dtype=float)
@@ -96,8 +165,11 @@ def score_against_truth(
         else heading_at(np.asarray(truth_t_s), np.asarray(truth_heading_deg), t)
     )
     err = np.asarray(angle_diff_deg(heading_deg, truth), dtype=float)
-    scored = t >= t[0] + skip_s
+    scored = t >= (t[0] + skip_s if t_from_s is None else t_from_s)
+    if within is not None:
+        scored &= within
     rms, mx = _stats(err[scored])
+    cov2, cov3 = sigma_coverage(err[scored], None if sigma_deg is None else sigma_deg[scored])
     at_min: dict[int, float | None] = {}
     for minute in CHECKPOINTS_MIN:
         target = t[0] + 60.0 * minute
@@ -106,7 +178,15 @@ def score_against_truth(
         else:
             i = int(np.searchsorted(t, target))
             at_min[minute] = float(abs(err[min(i, len(t) - 1)]))
-    return HeadingScore(rms, mx, int(np.isfinite(err[scored]).sum()), at_min)
+    return HeadingScore(
+        rms,
+        mx,
+        int(np.isfinite(err[scored]).sum()),
+        at_min,
+        within_2sigma=cov2,
+        within_3sigma=cov3,
+        t_to_1deg_s=time_to_within(t, err),
+    )
 
 
 def course_rows(
@@ -126,13 +206,15 @@ def score_against_course(
     min_speed_mps: float = 4.0,
     skip_s: float = 10.0,
     within: np.ndarray | None = None,
+    t_from_s: float | None = None,
 ) -> HeadingScore:
     """Error against GPS course after removing the method's circular-median offset.
 
     within: optional mask over gps rows (the masked-GPS windows) to restrict scoring to.
+    t_from_s: score from here (default: skip_s after the first sample).
     """
     t = np.asarray(t_s, dtype=float)
-    rows = course_rows(gps, min_speed_mps, t[0] + skip_s)
+    rows = course_rows(gps, min_speed_mps, t[0] + skip_s if t_from_s is None else t_from_s)
     if within is not None:
         rows &= within
     h = heading_at(t, np.asarray(heading_deg, dtype=float), gps.t_s[rows])

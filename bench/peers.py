@@ -18,7 +18,13 @@ recommend. Each returns a HeadingSeries like our own methods: heading clockwise 
   default MARG gain 0.041. Inputs rad/s, m/s^2, mag in any unit. Its Earth frame has z along the
   measured specific force (up) and x along horizontal magnetic north: NWU.
 
-Magnetometer loss (NaN rows) is passed to each peer as its authors' no-magnetometer update.
+- `pyins`: the GPS-aided peer, pyins' feedback EKF with GNSS position and velocity, the land
+  vehicle's non-holonomic constraint and gyro and accelerometer bias states
+  (gyrogate.bench.peer_ins). It needs the GPS it is fed and the IMU's specification, both told
+  through PeerOptions; it has no magnetometer.
+
+Magnetometer loss (NaN rows) is passed to each magnetometer peer as its authors'
+no-magnetometer update.
 """
 
 from __future__ import annotations
@@ -29,7 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gyrogate.records import HeadingSeries, ImuSeries
+from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
+
+from .peer_ins import InsSensorSpec, run_ins
 
 STANDARD_GRAVITY_MPS2 = 9.80665
 
@@ -45,10 +53,15 @@ class PeerOptions:
     declination_deg: east positive (deg), added to each peer's magnetic heading; None as 0.
     gyro_range_dps: the gyroscope's datasheet range (deg/s), for Fusion's angular rate recovery
         (ADIS16405: 300, VN-100: 2000).
+
+    gps: the GPS as fed under the protocol (GPS-aided peers only; None: no GPS).
+    ins_spec: the IMU's noise and bias specification (the INS peer's sensor models).
     """
 
     declination_deg: float | None = 0.0
     gyro_range_dps: float = 2000.0
+    gps: GpsSeries | None = None
+    ins_spec: InsSensorSpec | None = None
 
 
 @dataclass(frozen=True)
@@ -56,6 +69,7 @@ class Peer:
     name: str
     package: str
     run: Callable[[ImuSeries, PeerOptions], HeadingSeries]
+    gps_aided: bool = False
 
 
 def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
@@ -258,10 +272,16 @@ def run_madgwick(imu: ImuSeries, opts: PeerOptions) -> HeadingSeries:
     return _series(imu, r, None, opts)
 
 
+def run_pyins(imu: ImuSeries, opts: PeerOptions) -> HeadingSeries:
+    gps = opts.gps if opts.gps is not None else GpsSeries.empty()
+    return run_ins(imu, gps, opts.ins_spec or InsSensorSpec())
+
+
 PEERS: dict[str, Peer] = {
     "vqf": Peer("vqf", "vqf", run_vqf),
     "fusion": Peer("fusion", "imufusion", run_fusion),
     "madgwick": Peer("madgwick", "ahrs", run_madgwick),
+    "pyins": Peer("pyins", "pyins", run_pyins, gps_aided=True),
 }
 
 

@@ -377,9 +377,15 @@ class FusedEstimator:
         half_dt = tt[1:] - tt[:-1]
         np.maximum(half_dt, 0.0, out=half_dt)
         gap = half_dt > self.params.max_gap_s
+        first_after_gap = -1
+        sigma_before_gap = self._sigma_out
         if gap.any():
-            # Nothing is known about the rotation over a gap in the samples: integrate nothing
-            # and let the next filter update open the uncertainty instead.
+            # Nothing is known about the rotation over a gap in the samples: integrate nothing,
+            # and open the heading at once by what the car could have turned in it, so the
+            # samples after the gap already say so and the next compass or GPS course is
+            # believed rather than gated out.
+            self._open_heading_for_gap(float(half_dt[gap].sum()))
+            first_after_gap = int(np.flatnonzero(gap)[0])
             half_dt[gap] = 0.0
             self._gap = True
         half_dt *= 0.5
@@ -395,6 +401,8 @@ class FusedEstimator:
         heading[i0:i1] = (cum[1:, 2] + xh[_H_MOUNT]) % 360.0
         bias[i0:i1] = (xt[_T_BX], xt[_T_BY], xh[_H_BZ])
         sigma[i0:i1] = self._sigma_out
+        if first_after_gap > 0:
+            sigma[i0 : i0 + first_after_gap] = sigma_before_gap
 
         xt[_T_ROLL] = cum[-1, 0]
         xt[_T_PITCH] = cum[-1, 1]
@@ -405,6 +413,14 @@ class FusedEstimator:
         # The raw samples wait for the next filter update, which reduces them in one piece, so
         # its statistics do not depend on how the samples were split into blocks.
         self._buf.append(np.concatenate((t[:, None], g, a, m, cum[1:, 3:4]), axis=1))
+
+    def _open_heading_for_gap(self, gap_s: float) -> None:
+        """Add to the heading variance what the car could have turned in gap_s seconds."""
+        prm = self.params
+        spread_deg = min(prm.gap_yaw_rate_max_dps * gap_s, 180.0)
+        var = max(spread_deg * spread_deg / 3.0, prm.gap_heading_sigma_deg**2)
+        self._ph[_H_PSI, _H_PSI] += var
+        self._sigma_out = math.sqrt(max(self._heading_var(), 0.0))
 
     def _buffer(self) -> np.ndarray:
         if not self._buf:
@@ -438,9 +454,10 @@ class FusedEstimator:
         turned = self._yaw_int - self._yaw_int_step
         if dt > 0.0:
             self._predict(dt, turned)
+        after_gap = self._gap
         if self._gap:
+            # The heading was opened when the gap was seen (_open_heading_for_gap).
             self._gap = False
-            self._ph[_H_PSI, _H_PSI] += prm.gap_heading_sigma_deg**2
             self._pt[_T_ROLL, _T_ROLL] += prm.tilt_sigma0_deg**2
             self._pt[_T_PITCH, _T_PITCH] += prm.tilt_sigma0_deg**2
             self.counts["gaps"] += 1
@@ -449,6 +466,13 @@ class FusedEstimator:
         self._buf = []
         if len(buf):
             self._hist = np.concatenate((self._hist, buf[:, (_BT, _BY)]))
+        if after_gap and len(self._hist) > 1:
+            # The IMU heading is unknown inside the gap: the history restarts after it, so a
+            # fix whose time of validity falls in the gap is not compared with a heading
+            # interpolated across it (its course saw the turn the gyro missed).
+            jumps = np.flatnonzero(np.diff(self._hist[:, 0]) > prm.max_gap_s)
+            if len(jumps):
+                self._hist = self._hist[int(jumps[-1]) + 1 :]
         n = len(buf)
         gm = gvar = am = avar = mm = None
         na = nm = 0
@@ -554,7 +578,10 @@ class FusedEstimator:
             return
         xh = self._xh
         tv = t_f - xh[_H_LAT]
-        if tv < self._t_prev - prm.history_s:
+        # Older than the history (or than a gap in it), or a fix timed inside a gap the IMU has
+        # not bridged yet: there is no IMU heading at its time to compare the course with.
+        stale = tv < self._t_prev - prm.history_s or (len(self._hist) and tv < self._hist[0, 0])
+        if stale or tv > self._t_prev + prm.max_gap_s:
             self.counts["gps_stale"] += 1
             return
         psi_v, lag, d, rate = self._lookup(tv)

@@ -20,8 +20,13 @@ class FusedParams:
     history_s: float = 3.0
     # A gap between samples longer than this is not integrated (a restart, a lost link), s.
     max_gap_s: float = 1.0
-    # Heading uncertainty added for such a gap (the car may have turned meanwhile), deg.
+    # Heading uncertainty added for such a gap, at the least, deg.
     gap_heading_sigma_deg: float = 20.0
+    # What the car could have turned in a gap: anything within +-(this rate x the gap), as a
+    # uniform spread (sigma = rate x gap / sqrt(3)), up to the whole circle (103.9 deg). A car
+    # holds 30 deg/s only in a tight junction turn or a roundabout (a 90 deg turn in 3 s);
+    # deg/s.
+    gap_yaw_rate_max_dps: float = 30.0
 
     # --- Gyro ----------------------------------------------------------------------------------
     # Angle random walk of the gyro, deg/rts.

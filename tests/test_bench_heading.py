@@ -13,6 +13,9 @@ from gyrogate.bench.heading import (
     masked_gps,
     score_against_course,
     score_against_truth,
+    scoring_start,
+    sigma_coverage,
+    time_to_within,
 )
 from gyrogate.bench.peers import peer_available
 from gyrogate.cli import main
@@ -104,7 +107,7 @@ def test_command_json_last_line(capsys):
     assert rc == 0
     out = capsys.readouterr().out.strip().splitlines()
     report = json.loads(out[-1])
-    clean = report["drives"]["exact"]
+    clean = report["drives"]["exact"]["fed"]["-"]
     assert clean["scoring"] == "truth"
     # No bias, no noise: the raw gyro integral is exact to the integration step.
     assert clean["methods"]["raw"]["rms_deg"] < 0.1
@@ -144,3 +147,90 @@ def test_simulated_drive_magnetometer_calibrated_with_the_true_iron(tmp_path):
     # Without iron the measured field has the local magnitude (up to noise and quantisation).
     assert np.abs(norm_cal[ok] - cal.mag_field_gauss).max() < 0.01
     assert np.abs(norm_raw[ok] - cal.mag_field_gauss).max() > 0.02
+
+
+def test_sigma_coverage_counts_errors_inside_two_and_three_sigma():
+    err = np.array([0.5, 1.5, 2.5, -3.5, np.nan])
+    sigma = np.full(5, 1.0)
+    assert sigma_coverage(err, sigma) == (pytest.approx(0.5), pytest.approx(0.75))
+    # A known error with an unknown sigma is not covered; no sigma at all is not scored.
+    sigma[0] = np.nan
+    assert sigma_coverage(err, sigma)[0] == pytest.approx(0.25)
+    assert sigma_coverage(err, None) == (None, None)
+    assert sigma_coverage(err, np.full(5, np.nan)) == (None, None)
+
+
+def test_overconfident_sigma_fails_the_coverage():
+    # An 18 deg error reported with sigma 1.7 (the case of a hole in the IMU stream) must show.
+    rng = np.random.default_rng(1)
+    err = rng.normal(0.0, 1.0, 10_000)
+    err[:1000] = 18.0
+    c2, c3 = sigma_coverage(err, np.full(err.size, 1.0))
+    assert c2 < 0.9 and c3 < 0.91
+
+
+def test_time_to_within_needs_the_error_to_stay_inside():
+    t = np.arange(0.0, 100.0, 0.5)
+    err = np.where(t < 12.0, 4.0, 0.3)
+    err[t == 20.0] = 1.5  # one excursion restarts the clock
+    assert time_to_within(t, err, 1.0, 30.0) == pytest.approx(20.5)
+    assert time_to_within(t, np.full(t.size, 2.0)) is None
+
+
+def test_every_method_scored_from_the_first_fast_fix():
+    t = np.arange(0.0, 100.0, 1.0)
+    gps = _gps(t, np.zeros(t.size), speed=2.0)
+    assert scoring_start(0.0, gps) == pytest.approx(10.0)  # never fast: skip from the start
+    gps.speed_mps[30:] = 8.0
+    gps.valid[30] = False
+    assert scoring_start(0.0, gps) == pytest.approx(41.0)
+
+
+def test_masked_protocol_scores_truth_inside_the_windows_only():
+    from gyrogate.bench.drives import under_protocol
+
+    drive = synthetic_clean_drive()
+    masked = under_protocol(drive, "masked")
+    assert masked.protocol == "masked" and masked.windows
+    assert not masked.gps_fed.valid[in_windows(masked.gps_fed.t_s, masked.windows)].any()
+    assert under_protocol(masked, "fed").windows is None
+    # An estimate wrong only outside the windows scores perfect under masked.
+    from gyrogate.records import HeadingSeries
+
+    t = drive.imu.t_s
+    wrong = np.where(in_windows(t, masked.windows), drive.truth_heading_deg, 0.0)
+    nan = np.full(t.size, np.nan)
+    series = HeadingSeries(t, wrong, nan, nan, np.full((t.size, 3), np.nan), nan)
+    assert compare.score_series(masked, series).max_deg == pytest.approx(0.0, abs=1e-9)
+    assert compare.score_series(drive, series).max_deg > 10.0
+
+
+def test_command_names_seeds_and_protocols(tmp_path, capsys):
+    out = tmp_path / "h.json"
+    rc = main(
+        [
+            "bench",
+            "heading",
+            "--drives",
+            "exact",
+            "--methods",
+            "raw,fused",
+            "--peers",
+            "",
+            "--seeds",
+            "101,102",
+            "--out",
+            str(out),
+            "--json",
+        ]
+    )
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report == json.loads(out.read_text())
+    assert report["seeds"] == [101, 102] and 101 not in report["tuning_seeds"]
+    exact = report["drives"]["exact"]
+    assert set(exact) == {"fed", "masked"}
+    assert exact["masked"]["-"]["gps_aided"] == {"raw": False, "fused": True}
+    summary = report["summary"]["exact"]["masked"]["fused"]
+    assert summary["seeds"] == 1 and summary["rms_worst_deg"] is not None
+    assert "within_2sigma_worst" in summary and "t_to_1deg_worst_s" in summary

@@ -30,6 +30,7 @@ def _peers():
             n, marks=pytest.mark.skipif(not peer_available(n), reason="bench extra missing")
         )
         for n in PEERS
+        if not PEERS[n].gps_aided
     ]
 
 
@@ -96,3 +97,31 @@ def test_fusion_settings_are_the_readme_recommendation():
     assert (s.sample_rate, s.gyroscope_range, s.rejection_timeout) == pytest.approx(
         (240.0, 300.0, 5.0)
     )
+
+
+@pytest.mark.skipif(not peer_available("pyins"), reason="bench extra missing")
+def test_pyins_starts_at_the_first_fast_fix_and_follows_the_turns():
+    # 12 m/s with two turns; GPS 1 Hz exact. The INS has no magnetometer: NaN until the first
+    # fix above 5 m/s, then the GPS course, then its own integration with GPS and the
+    # non-holonomic constraint.
+    drive = clean_drive(
+        duration_s=80.0, speed_mps=12.0, initial_heading_deg=30.0, turns=((20.0, 8.0, 10.0),)
+    )
+    gps = drive.gps
+    # At rest for 10 s, then accelerating at 2.4 m/s^2: 7.2 m/s at 13 s is the first fix > 5 m/s.
+    assert gps.speed_mps[12] < 5.0 < gps.speed_mps[13]
+    h = run_peer("pyins", drive.imu, PeerOptions(declination_deg=0.0, gps=gps))
+    t_start = gps.t_s[13]
+    assert np.isnan(h.heading_deg[drive.imu.t_s < t_start]).all()
+    after = drive.imu.t_s > t_start + 5.0
+    err = np.asarray(angle_diff_deg(h.heading_deg[after], drive.truth_heading_deg[after]))
+    assert np.abs(err).max() < 1.0
+    assert np.isfinite(h.heading_sigma_deg[after]).all()
+
+
+@pytest.mark.skipif(not peer_available("pyins"), reason="bench extra missing")
+def test_pyins_without_gps_reports_nothing():
+    drive = clean_drive(duration_s=20.0, speed_mps=12.0)
+    h = run_peer("pyins", drive.imu, PeerOptions(declination_deg=0.0, gps=None))
+    assert np.isnan(h.heading_deg).all()
+    assert PEERS["pyins"].gps_aided and not PEERS["vqf"].gps_aided

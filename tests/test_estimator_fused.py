@@ -369,3 +369,40 @@ def test_bad_input_rows_do_not_crash_or_poison_the_output() -> None:
         assert np.isfinite(getattr(out, name)).all(), name
     rms, mx = score(out, drive)
     assert rms < 0.3 and mx < 1.0
+
+
+def _cut_imu(drive: Drive, start_s: float, stop_s: float) -> tuple[ImuSeries, np.ndarray]:
+    rel = drive.imu.t_s - drive.imu.t_s[0]
+    keep = (rel < start_s) | (rel >= stop_s)
+    imu = drive.imu
+    cut = ImuSeries(imu.t_s[keep], imu.gyro_dps[keep], imu.accel_g[keep], imu.mag_gauss[keep])
+    return cut, keep
+
+
+@pytest.mark.parametrize("gps_dark", [True, False])
+def test_hole_during_a_turn_sigma_covers_the_error(gps_dark: bool) -> None:
+    # 8 s without IMU samples across a 90 deg turn (100-106 s). GPS dark from 95 to 160 s with
+    # the compass on, or GPS back right after the hole with no compass: either way the sigma
+    # must cover the error at every sample after the hole, and the next reference taken.
+    if gps_dark:
+        drive = make_drive(duration_s=170.0, gps_loss=(95.0, 160.0))
+    else:
+        drive = make_drive(duration_s=170.0, mag_loss=(0.0, 170.0))
+    cut, keep = _cut_imu(drive, 99.0, 107.0)
+    est = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    out = run_method(est, cut, drive.gps)
+    err = err_deg(out.heading_deg, drive.heading_deg[keep])
+    rel = cut.t_s - cut.t_s[0]
+    after = rel >= 107.0
+    assert np.abs(err[after][:5]).min() > 45.0  # the turn was missed: nothing measured it
+    assert np.all(np.abs(err[after]) <= 3.0 * out.heading_sigma_deg[after])
+    assert out.heading_sigma_deg[after][0] > 90.0  # up to 30 deg/s x 8 s: the whole circle
+    settled = rel >= 112.0
+    assert np.abs(err[settled & (rel < 160.0)]).max() < 5.0
+    if not gps_dark:
+        # The first course after the hole is taken, not gated out: no more rejections than the
+        # same drive without a hole has.
+        whole = FusedEstimator(EstimatorContext(declination_deg=0.0))
+        run_method(whole, drive.imu, drive.gps)
+        assert est.counts["cog_rejected"] <= whole.counts["cog_rejected"]
+        assert np.abs(err[rel >= 109.0][:100]).max() < 5.0

@@ -15,26 +15,44 @@ def register(sub: argparse._SubParsersAction) -> None:
         "heading",
         help="heading accuracy and cost of our methods and the peers, side by side",
         description="Runs every method of ours (raw, static, paper, fused) and the peers "
-        "(VQF, xio Fusion, Madgwick) on the same drives with the same declination. "
-        "Simulated drives are scored against truth after the first 10 s; the real town "
-        "drive with GPS masked 60 s of every 120 s, inside the masked windows, against GPS "
-        "course above 4 m/s after removing each method's median offset. The clean drive "
-        "(perfect sensors) comes first: a comparison is only worth trusting if every method "
-        "is near perfect there.",
+        "(VQF, xio Fusion, Madgwick, and the GPS-aided pyins EKF) on the same drives with the "
+        "same declination. Every simulated drive runs on each scored seed under two "
+        "protocols: GPS fed throughout (scored over the whole drive), and GPS masked 60 s of "
+        "every 120 s (scored inside the masked windows only), against truth, every method "
+        "from 10 s after the first GPS fix above 5 m/s. The real town drive runs masked only, "
+        "against GPS course above 4 m/s after removing each method's median offset. The clean "
+        "drive (perfect sensors) comes first: a comparison is only worth trusting if every "
+        "method is near perfect there.",
     )
     heading.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    heading.add_argument("--out", default=None, help="also write the JSON object to this file")
     heading.add_argument(
         "--drives",
         default=DEFAULT_DRIVES,
         help=f"comma-separated: clean, exact, town, simulator scenarios, or replay directories "
         f"(default {DEFAULT_DRIVES})",
     )
-    heading.add_argument("--seed", type=int, default=None, help="seed for the simulated drives")
+    heading.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated seeds for the simulated drives (default: the scored seeds "
+        "101-105, never used for tuning)",
+    )
+    heading.add_argument("--seed", type=int, default=None, help="one seed (as --seeds N)")
+    heading.add_argument(
+        "--quick", action="store_true", help="the first scored seed only (a small run)"
+    )
+    heading.add_argument(
+        "--protocols", default="fed,masked", help="comma-separated: fed, masked (default both)"
+    )
+    heading.add_argument(
+        "--jobs", type=int, default=1, help="drives run in this many processes (default 1)"
+    )
     heading.add_argument(
         "--methods", default=None, help="comma-separated methods of ours (default: all)"
     )
     heading.add_argument(
-        "--peers", default=None, help="comma-separated peers (default: vqf,fusion,madgwick)"
+        "--peers", default=None, help="comma-separated peers (default: vqf,fusion,madgwick,pyins)"
     )
     heading.add_argument(
         "--workdir",
@@ -68,46 +86,64 @@ def _split(text: str | None, known: list[str], what: str) -> list[str]:
     return names
 
 
+def _seeds(args: argparse.Namespace) -> list[int]:
+    from gyrogate.bench.drives import SCORED_SEEDS
+    from gyrogate.errors import UsageError
+
+    if args.seeds:
+        try:
+            return [int(x) for x in args.seeds.split(",") if x.strip()]
+        except ValueError:
+            raise UsageError(f"--seeds: not a list of integers: {args.seeds!r}") from None
+    if args.seed is not None:
+        return [args.seed]
+    return list(SCORED_SEEDS[:1] if args.quick else SCORED_SEEDS)
+
+
 def _heading(args: argparse.Namespace) -> int:
     import json
     import sys
     from pathlib import Path
 
-    from gyrogate.bench.compare import drive_json, format_table, run_drive
-    from gyrogate.bench.drives import get_drive
+    from gyrogate.bench.compare import run_tasks, summarize, tasks_for
+    from gyrogate.bench.drives import PROTOCOLS, TUNING_SEEDS
     from gyrogate.bench.peers import PEERS
     from gyrogate.errors import UsageError
     from gyrogate.estimator.api import METHODS
 
     methods = _split(args.methods, list(METHODS), "method(s)")
     peers = _split(args.peers, list(PEERS), "peer(s)")
+    protocols = _split(args.protocols, list(PROTOCOLS), "protocol(s)")
     drive_names = [d.strip() for d in args.drives.split(",") if d.strip()]
     if not drive_names:
         raise UsageError("--drives is empty")
+    seeds = _seeds(args)
     # The sanity drive first: nothing after it is worth reading if it fails.
     drive_names.sort(key=lambda n: n not in ("clean", "exact"))
+    workdir = Path(args.workdir) if args.workdir else None
+    if workdir is not None:
+        workdir.mkdir(parents=True, exist_ok=True)
 
     def progress(label: str) -> None:
         print(f"  running {label} ...", file=sys.stderr, flush=True)
 
-    report: dict[str, object] = {"bench": "heading", "seed": args.seed, "drives": {}}
-    unavailable: dict[str, str] = {}
-    workdir = Path(args.workdir) if args.workdir else None
-    if workdir is not None:
-        workdir.mkdir(parents=True, exist_ok=True)
-    for name in drive_names:
-        progress(f"{name}: loading")
-        try:
-            drive = get_drive(name, args.seed, workdir, not args.raw_mag)
-        except UsageError as exc:
-            unavailable[name] = str(exc)
-            print(f"== {name}: not available: {exc}\n", flush=True)
-            continue
-        results = run_drive(drive, methods, peers, progress)
-        print(format_table(drive, results) + "\n", flush=True)
-        report["drives"][drive.name] = drive_json(drive, results)  # type: ignore[index]
+    report: dict[str, object] = {
+        "bench": "heading",
+        "command": "gyrogate bench heading " + " ".join(sys.argv[3:]),
+        "seeds": seeds,
+        "tuning_seeds": list(TUNING_SEEDS),
+        "protocols": protocols,
+    }
+    tasks = tasks_for(drive_names, seeds, protocols, methods, peers, not args.raw_mag, workdir)
+    drives, unavailable = run_tasks(tasks, args.jobs, progress, print)
+    report["drives"] = drives
+    report["summary"] = summarize(drives)
     if unavailable:
         report["unavailable_drives"] = unavailable
+    text = json.dumps(report, separators=(",", ":"))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     if args.json:
-        print(json.dumps(report, separators=(",", ":")))
+        print(text)
     return 0
