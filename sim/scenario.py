@@ -265,6 +265,43 @@ class GpsSettings:
     no_fix_s: list[float] = setting(
         [2.0, 10.0], unit="s", doc="duration range of those short no-fix periods"
     )
+    # Errors a real receiver has beyond the white velocity noise and the constant latency above
+    # (all off by default; on in the town scenarios).
+    multipath_per_hour: float = setting(
+        0.0,
+        unit="1/h",
+        doc="multipath bursts in town: the velocity (so the course) turned for seconds",
+        min=0,
+    )
+    multipath_s: list[float] = setting(
+        [2.0, 8.0], unit="s", doc="duration range of a multipath burst"
+    )
+    multipath_course_deg: list[float] = setting(
+        [10.0, 40.0], unit="deg", doc="range of the peak course error of a burst (seeded sign)"
+    )
+    latency_jitter_s: float = setting(
+        0.0,
+        unit="s",
+        doc="latency varies by up to +- this from fix to fix (uniform, clipped at 0)",
+        min=0,
+        max=1.0,
+    )
+    low_speed_course_bias_deg: float = setting(
+        0.0,
+        unit="deg",
+        doc="course bias at 2 m/s and below, falling as 1/speed^2 above (the receiver's velocity filter); "
+        "seeded sign, one per drive",
+        min=0,
+    )
+    stale_per_hour: float = setting(
+        0.0,
+        unit="1/h",
+        doc="episodes of the last fix repeated as if new (a stalled solution)",
+        min=0,
+    )
+    stale_s: list[float] = setting(
+        [1.0, 4.0], unit="s", doc="duration range of a stale-fix episode"
+    )
     t0_unix_s: float = setting(
         1_700_000_000.0, unit="s", doc="UTC time (Unix seconds) of simulated time 0"
     )

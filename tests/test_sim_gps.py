@@ -121,3 +121,26 @@ def test_seeded_short_no_fix_periods_in_the_city():
     inside = (fixes.t_s >= o.t_s) & (fixes.t_s < o.t_s + o.duration_s)
     assert invalid[inside].all()
     assert World.from_scenario("city30").gps_no_fix == w.gps_no_fix
+
+
+def test_town_receiver_errors_in_the_city_and_not_on_the_paper_course(paper10):
+    w = World.from_scenario("city30")
+    g = w.scenario.gps
+    assert g.multipath_per_hour > 0 and g.stale_per_hour > 0
+    assert g.latency_jitter_s > 0 and g.low_speed_course_bias_deg > 0
+
+    def course_errors(world):
+        fixes = _series(world)
+        t_sol = fixes.t_s - world.scenario.gps.latency_s
+        heading = np.degrees(world.truth.column("heading_rad", t_sol))
+        fast = fixes.valid & (fixes.speed_mps > 8.0)
+        err = np.abs(_wrap(fixes.cog_deg - heading))[fast]
+        same = (np.diff(fixes.lat_deg) == 0) & (np.diff(fixes.cog_deg) == 0)
+        return err, int((same & fixes.valid[1:] & (fixes.speed_mps[1:] > 1.0)).sum())
+
+    err, repeated = course_errors(w)
+    # Multipath: the course off by > 10 deg at speed on several epochs; stale fixes repeated.
+    assert (err > 10.0).sum() >= 3
+    assert repeated >= 2
+    err0, repeated0 = course_errors(paper10)
+    assert (err0 > 10.0).sum() == 0 and repeated0 == 0
