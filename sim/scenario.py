@@ -289,8 +289,8 @@ class GpsSettings:
     low_speed_course_bias_deg: float = setting(
         0.0,
         unit="deg",
-        doc="course bias at 2 m/s and below, falling as 1/speed^2 above (the receiver's velocity filter); "
-        "seeded sign, one per drive",
+        doc="course bias at 2 m/s and below, falling as 1/speed^2 above (the receiver's "
+        "velocity filter); seeded sign, one per drive",
         min=0,
     )
     stale_per_hour: float = setting(
