@@ -605,7 +605,8 @@ class FusedEstimator:
         else:
             self.counts["cog_rejected"] += 1
             self._cog_rejects += 1
-            if self._cog_rejects >= prm.cog_reject_reset:
+            lasting = t_f - self._t_cog >= prm.cog_reject_reset_s
+            if self._cog_rejects >= prm.cog_reject_reset and lasting:
                 # Persistently contradicted by GPS: reopen the heading rather than stay stuck.
                 self._ph[_H_PSI, _H_PSI] += innov * innov
                 self._cog_rejects = 0

@@ -114,8 +114,13 @@ class FusedParams:
     cog_gate_sigma: float = 5.0
     # A course further than this from a well-known heading means reversing; not used, deg.
     cog_reverse_deg: float = 150.0
-    # After this many rejected courses in a row the heading uncertainty is reopened.
+    # After this many rejected courses in a row, spanning at least cog_reject_reset_s since the
+    # last course taken, the heading uncertainty is reopened. The time keeps a multipath burst
+    # in town (the course off by tens of degrees for a few seconds, then back) from reopening
+    # the heading and pulling it onto the reflected course: only a contradiction that lasts
+    # longer than such a burst does, s.
     cog_reject_reset: int = 5
+    cog_reject_reset_s: float = 15.0
     # A GPS fix older than this no longer counts as "GPS present" (speed, standstill), s.
     gps_timeout_s: float = 2.5
 

@@ -406,3 +406,18 @@ def test_hole_during_a_turn_sigma_covers_the_error(gps_dark: bool) -> None:
         run_method(whole, drive.imu, drive.gps)
         assert est.counts["cog_rejected"] <= whole.counts["cog_rejected"]
         assert np.abs(err[rel >= 109.0][:100]).max() < 5.0
+
+
+def test_multipath_burst_does_not_pull_the_heading_onto_the_reflected_course() -> None:
+    # 8 s of course 35 deg off (a reflection off the buildings, a smooth bump), no compass:
+    # the rejected courses must not reopen the heading and let the burst in.
+    drive = make_drive(duration_s=200.0, mag_loss=(0.0, 200.0))
+    rel = drive.gps.t_s - drive.imu.t_s[0]
+    burst = (rel >= 150.0) & (rel < 158.0)
+    drive.gps.cog_deg[burst] += 35.0 * np.sin(np.pi * (rel[burst] - 150.0) / 8.0) ** 2
+    drive.gps.cog_deg[:] %= 360.0
+    est, out = run(drive)
+    after = (drive.imu.t_s - drive.imu.t_s[0]) >= 140.0
+    err = err_deg(out.heading_deg, drive.heading_deg)[after]
+    assert np.abs(err).max() < 2.0
+    assert est.counts["cog_rejected"] >= 4
