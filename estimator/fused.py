@@ -273,7 +273,7 @@ class FusedEstimator:
 
     @property
     def heading_sigma_deg(self) -> float:
-        return math.sqrt(max(self._heading_var(), 0.0))
+        return self._reported_sigma()
 
     @property
     def gyro_bias_dps(self) -> list[float]:
@@ -300,6 +300,12 @@ class FusedEstimator:
         return self._mag.sigma_deg
 
     # ------------------------------------------------------------------ internals
+
+    def _reported_sigma(self) -> float:
+        """The heading's 1-sigma as reported: the filter's own, plus in quadrature what the
+        filter does not model (sigma_floor_deg)."""
+        var = max(self._heading_var(), 0.0) + self.params.sigma_floor_deg**2
+        return math.sqrt(var)
 
     def _heading_var(self) -> float:
         ph = self._ph
@@ -420,7 +426,7 @@ class FusedEstimator:
         spread_deg = min(prm.gap_yaw_rate_max_dps * gap_s, 180.0)
         var = max(spread_deg * spread_deg / 3.0, prm.gap_heading_sigma_deg**2)
         self._ph[_H_PSI, _H_PSI] += var
-        self._sigma_out = math.sqrt(max(self._heading_var(), 0.0))
+        self._sigma_out = self._reported_sigma()
 
     def _buffer(self) -> np.ndarray:
         if not self._buf:
@@ -533,7 +539,7 @@ class FusedEstimator:
         xh[_H_MAG] = wrap180(xh[_H_MAG])
         xh[_H_MOUNT] = wrap180(xh[_H_MOUNT])
         self._freeze_tilt()
-        self._sigma_out = math.sqrt(max(self._heading_var(), 0.0))
+        self._sigma_out = self._reported_sigma()
         self._t_step = self._t_prev
         self._yaw_int_step = self._yaw_int
         keep = int(np.searchsorted(self._hist[:, 0], self._t_prev - prm.history_s, side="left"))

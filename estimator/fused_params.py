@@ -49,6 +49,11 @@ class FusedParams:
     # the declination is known. With an unknown declination the mount is folded into the
     # magnetic offset (only the difference compass-minus-course is observable) and pinned at 0.
     mount_sigma0_deg: float = 3.0
+    # Added in quadrature to the reported heading sigma (never to the filter's own covariance):
+    # the errors it does not model, which do not average out over fixes (the course's bias at
+    # low speed, the side slip model, tilt errors through the compass), deg. Chosen on the
+    # tuning seeds so that the error stays within 2 sigma 95 % of the time.
+    sigma_floor_deg: float = 0.4
     # Random walk of the mounting yaw, deg/rts.
     mount_rw_deg_rts: float = 1e-4
     # Initial uncertainty of the compass offset (residual hard iron, declination error), deg,
