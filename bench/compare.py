@@ -198,6 +198,7 @@ def tasks_for(
     peers: list[str],
     calibrate_mag: bool = True,
     workdir=None,
+    skip: list[str] | None = None,
 ) -> list[Task]:
     """Simulated drives on every seed; the clean sanity drive on the first; the exact drive,
     the town drive and replay directories once."""
@@ -211,6 +212,7 @@ def tasks_for(
             run_seeds = [seeds[0] if seeds else None]
         else:
             run_seeds = list(seeds) or [None]
+        skipped = {p.split("@")[0] for p in skip or [] if p.split("@", 1)[1] == name}
         for seed in run_seeds:
             out.append(
                 Task(
@@ -218,7 +220,7 @@ def tasks_for(
                     seed,
                     tuple(protocols),
                     tuple(methods),
-                    tuple(peers),
+                    tuple(p for p in peers if p not in skipped),
                     calibrate_mag,
                     None if workdir is None else str(workdir),
                 )

@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--protocols", default="fed,masked", help="comma-separated: fed, masked (default both)"
     )
     heading.add_argument(
+        "--skip",
+        default="",
+        help="comma-separated PEER@DRIVE pairs not to run (listed under skip in the JSON), e.g. "
+        "pyins@long60 where its cost is too high for the run at hand",
+    )
+    heading.add_argument(
         "--jobs", type=int, default=1, help="drives run in this many processes (default 1)"
     )
     heading.add_argument(
@@ -134,7 +140,13 @@ def _heading(args: argparse.Namespace) -> int:
         "tuning_seeds": list(TUNING_SEEDS),
         "protocols": protocols,
     }
-    tasks = tasks_for(drive_names, seeds, protocols, methods, peers, not args.raw_mag, workdir)
+    skip = [p.strip() for p in args.skip.split(",") if p.strip()]
+    if any("@" not in p for p in skip):
+        raise UsageError(f"--skip wants PEER@DRIVE pairs: {args.skip!r}")
+    report["skip"] = skip
+    tasks = tasks_for(
+        drive_names, seeds, protocols, methods, peers, not args.raw_mag, workdir, skip
+    )
     drives, unavailable = run_tasks(tasks, args.jobs, progress, print)
     report["drives"] = drives
     report["summary"] = summarize(drives)
