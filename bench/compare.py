@@ -341,3 +341,73 @@ def summarize(drives: dict[str, dict[str, dict[str, dict]]]) -> dict[str, object
 
 def _mean(v: list[float]) -> float | None:
     return round(float(sum(v) / len(v)), 3) if v else None
+
+
+# Column order of the README tables: ours, then the peers, then recorded estimates.
+_TABLE_METHODS = ("raw", "static", "paper", "fused", "pyins", "vqf", "fusion", "madgwick", "vn100")
+
+
+def _cell(s: dict | None) -> str:
+    if not s or s.get("rms_mean_deg") is None:
+        return ""
+    return f"{s['rms_mean_deg']:.2f} ({s['rms_worst_deg']:.2f}) / {s['max_worst_deg']:.2f}"
+
+
+def markdown_tables(report: dict) -> str:
+    """The README's tables from a saved `gyrogate bench heading --out` report: per protocol,
+    one row a method (whether it gets GPS), one column a drive, each cell RMS mean over the
+    seeds (worst seed) / worst max, degrees; then the sigma coverage and start-up figures of
+    the methods that report a sigma, and the fused-to-pyins RMS ratio seed by seed."""
+    summary = report["summary"]
+    drives = list(summary)
+    gps_of: dict[str, bool] = {}
+    for per_protocol in report["drives"].values():
+        for per_seed in per_protocol.values():
+            for js in per_seed.values():
+                gps_of.update(js["gps_aided"])
+    out = []
+    for protocol in report["protocols"]:
+        cols = [d for d in drives if protocol in summary[d]]
+        seeds = {d: summary[d][protocol].get("fused", {}).get("seeds", "") for d in cols}
+        out.append(f"GPS {protocol}: RMS mean (worst seed) / worst max, deg")
+        out.append("")
+        out.append("| method | GPS | " + " | ".join(f"{d} ({seeds[d]})" for d in cols) + " |")
+        out.append("|---|---|" + "---|" * len(cols))
+        for m in _TABLE_METHODS:
+            cells = [_cell(summary[d][protocol].get(m)) for d in cols]
+            if any(cells):
+                gps = "yes" if gps_of.get(m) else "no"
+                out.append(f"| {m} | {gps} | " + " | ".join(cells) + " |")
+        out.append("")
+    out.append("Sigma and start-up: worst over the seeds of within 2 sigma / within 3 sigma (%),")
+    out.append("time to 1 deg from a cold start (s)")
+    out.append("")
+    out.append("| drive | protocol | method | <= 2 sigma | <= 3 sigma | time to 1 deg |")
+    out.append("|---|---|---|---|---|---|")
+    for d in drives:
+        for protocol, per_method in summary[d].items():
+            for m in ("fused", "pyins"):
+                s = per_method.get(m)
+                if not s or "within_2sigma_worst" not in s:
+                    continue
+                t1 = s.get("t_to_1deg_worst_s")
+                out.append(
+                    f"| {d} | {protocol} | {m} | {100 * s['within_2sigma_worst']:.1f} | "
+                    f"{100 * s['within_3sigma_worst']:.1f} | "
+                    f"{'never' if t1 is None else f'{t1:.1f}'} |"
+                )
+    out.append("")
+    out.append("fused RMS / pyins RMS, seed by seed (GPS masked)")
+    out.append("")
+    out.append("| drive | ratios | worst |")
+    out.append("|---|---|---|")
+    for d, per_protocol in report["drives"].items():
+        ratios = []
+        for js in per_protocol.get("masked", {}).values():
+            ms = js["methods"]
+            f, p = ms.get("fused", {}).get("rms_deg"), ms.get("pyins", {}).get("rms_deg")
+            if f is not None and p:
+                ratios.append(f / p)
+        if ratios:
+            out.append(f"| {d} | {', '.join(f'{r:.2f}' for r in ratios)} | {max(ratios):.2f} |")
+    return "\n".join(out) + "\n"

@@ -234,3 +234,8 @@ def test_command_names_seeds_and_protocols(tmp_path, capsys):
     summary = report["summary"]["exact"]["masked"]["fused"]
     assert summary["seeds"] == 1 and summary["rms_worst_deg"] is not None
     assert "within_2sigma_worst" in summary and "t_to_1deg_worst_s" in summary
+    # The README's tables come from the saved report, with a GPS column.
+    rc = main(["bench", "heading", "--tables", str(out)])
+    tables = capsys.readouterr().out
+    assert rc == 0 and "GPS masked" in tables and "| fused | yes |" in tables
+    assert "| raw | no |" in tables

@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--protocols", default="fed,masked", help="comma-separated: fed, masked (default both)"
     )
     heading.add_argument(
+        "--tables",
+        default=None,
+        metavar="FILE",
+        help="print the README's markdown tables from a saved --out report and run nothing",
+    )
+    heading.add_argument(
         "--skip",
         default="",
         help="comma-separated PEER@DRIVE pairs not to run (listed under skip in the JSON), e.g. "
@@ -117,6 +123,11 @@ def _heading(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
     from gyrogate.estimator.api import METHODS
 
+    if args.tables:
+        from gyrogate.bench.compare import markdown_tables
+
+        print(markdown_tables(json.loads(Path(args.tables).read_text())), end="")
+        return 0
     methods = _split(args.methods, list(METHODS), "method(s)")
     peers = _split(args.peers, list(PEERS), "peer(s)")
     protocols = _split(args.protocols, list(PROTOCOLS), "protocol(s)")
