@@ -271,9 +271,10 @@ def _run_task_quiet(task: Task):
     return run_task(task)
 
 
-def run_tasks(tasks: list[Task], jobs: int = 1, progress=None, emit=print):
+def run_tasks(tasks: list[Task], jobs: int = 1, progress=None, emit=print, done=None):
     """Run every task (in `jobs` processes when > 1); returns
-    ({drive: {protocol: {seed: drive_json}}}, {drive: why unavailable})."""
+    ({drive: {protocol: {seed: drive_json}}}, {drive: why unavailable}).
+    done: optional callable(drives, unavailable) told after each task (partial reports)."""
     drives: dict[str, dict[str, dict[str, object]]] = {}
     unavailable: dict[str, str] = {}
 
@@ -289,6 +290,8 @@ def run_tasks(tasks: list[Task], jobs: int = 1, progress=None, emit=print):
         name = "clean" if task.drive == "clean" else task.drive
         for protocol, js in per_protocol.items():
             drives.setdefault(name, {}).setdefault(protocol, {})[seed_key] = js
+        if done is not None:
+            done(drives, unavailable)
 
     if jobs <= 1:
         for task in tasks:

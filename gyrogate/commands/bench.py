@@ -158,15 +158,22 @@ def _heading(args: argparse.Namespace) -> int:
     tasks = tasks_for(
         drive_names, seeds, protocols, methods, peers, not args.raw_mag, workdir, skip
     )
-    drives, unavailable = run_tasks(tasks, args.jobs, progress, print)
-    report["drives"] = drives
-    report["summary"] = summarize(drives)
-    if unavailable:
-        report["unavailable_drives"] = unavailable
+
+    def save(drives: dict, unavailable: dict, complete: bool = False) -> None:
+        report["drives"] = drives
+        report["summary"] = summarize(drives)
+        report["complete"] = complete
+        if unavailable:
+            report["unavailable_drives"] = unavailable
+        if args.out:
+            # Written after every drive, so a long run that is cut short keeps what it measured
+            # ("complete": false until the end).
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+
+    drives, unavailable = run_tasks(tasks, args.jobs, progress, print, save)
+    save(drives, unavailable, complete=True)
     text = json.dumps(report, separators=(",", ":"))
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     if args.json:
         print(text)
     return 0
