@@ -20,8 +20,13 @@ class FusedParams:
     history_s: float = 3.0
     # A gap between samples longer than this is not integrated (a restart, a lost link), s.
     max_gap_s: float = 1.0
-    # Heading uncertainty added for such a gap (the car may have turned meanwhile), deg.
+    # Heading uncertainty added for such a gap, at the least, deg.
     gap_heading_sigma_deg: float = 20.0
+    # What the car could have turned in a gap: anything within +-(this rate x the gap), as a
+    # uniform spread (sigma = rate x gap / sqrt(3)), up to the whole circle (103.9 deg). A car
+    # holds 30 deg/s only in a tight junction turn or a roundabout (a 90 deg turn in 3 s);
+    # deg/s.
+    gap_yaw_rate_max_dps: float = 30.0
 
     # --- Gyro ----------------------------------------------------------------------------------
     # Angle random walk of the gyro, deg/rts.
@@ -44,6 +49,11 @@ class FusedParams:
     # the declination is known. With an unknown declination the mount is folded into the
     # magnetic offset (only the difference compass-minus-course is observable) and pinned at 0.
     mount_sigma0_deg: float = 3.0
+    # Added in quadrature to the reported heading sigma (never to the filter's own covariance):
+    # the errors it does not model, which do not average out over fixes (the course's bias at
+    # low speed, the side slip model, tilt errors through the compass), deg. Chosen on the
+    # tuning seeds so that the error stays within 2 sigma 95 % of the time.
+    sigma_floor_deg: float = 0.4
     # Random walk of the mounting yaw, deg/rts.
     mount_rw_deg_rts: float = 1e-4
     # Initial uncertainty of the compass offset (residual hard iron, declination error), deg,
@@ -109,8 +119,13 @@ class FusedParams:
     cog_gate_sigma: float = 5.0
     # A course further than this from a well-known heading means reversing; not used, deg.
     cog_reverse_deg: float = 150.0
-    # After this many rejected courses in a row the heading uncertainty is reopened.
+    # After this many rejected courses in a row, spanning at least cog_reject_reset_s since the
+    # last course taken, the heading uncertainty is reopened. The time keeps a multipath burst
+    # in town (the course off by tens of degrees for a few seconds, then back) from reopening
+    # the heading and pulling it onto the reflected course: only a contradiction that lasts
+    # longer than such a burst does, s.
     cog_reject_reset: int = 5
+    cog_reject_reset_s: float = 15.0
     # A GPS fix older than this no longer counts as "GPS present" (speed, standstill), s.
     gps_timeout_s: float = 2.5
 
