@@ -175,7 +175,8 @@ class MqttPublisher:
                     self._protocol = mqtt.MQTTv311 if protocol == mqtt.MQTTv5 else mqtt.MQTTv5
                 # a kick during the failed attempt (modem came online) skips the backoff
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._kick.wait(), random.uniform(delay / 2, delay))
+                    async with asyncio.timeout(random.uniform(delay / 2, delay)):
+                        await self._kick.wait()
                 if self._kick.is_set():
                     delay = self.reconnect_initial_s
                 else:

@@ -334,7 +334,10 @@ class GpsReceiver:
                 if remaining <= 0:
                     raise GpsTimeoutError(f"no GPS fix on {self.name} within {limit_s:g} s")
                 try:
-                    await asyncio.wait_for(ready.wait(), min(remaining, self.quiet_flush_s))
+                    # asyncio.timeout, not wait_for: Python 3.11's wait_for can swallow the
+                    # cancellation that stops this loop when the event is set at that moment.
+                    async with asyncio.timeout(min(remaining, self.quiet_flush_s)):
+                        await ready.wait()
                 except TimeoutError:
                     self._flush_if_quiet()
         finally:

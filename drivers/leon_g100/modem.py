@@ -144,7 +144,8 @@ class Modem:
 
     async def wait_online(self, timeout_s: float | None = None) -> bool:
         try:
-            await asyncio.wait_for(self.online.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await self.online.wait()
         except TimeoutError:
             return False
         return True
@@ -177,7 +178,8 @@ class Modem:
                     log.info("leon.backoff", delay_s=round(delay, 2), failures=self.failures)
                     self._coverage.clear()
                     with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._coverage.wait(), delay)
+                        async with asyncio.timeout(delay):
+                            await self._coverage.wait()
                     backoff = min(self.config.backoff_max_s, max(backoff * 2, 0.01))
         finally:
             self._go_offline("stopped")
@@ -275,7 +277,8 @@ class Modem:
         assert self._lost is not None
         while True:
             with contextlib.suppress(TimeoutError):
-                lost = await asyncio.wait_for(asyncio.shield(self._lost), self.config.poll_s)
+                async with asyncio.timeout(self.config.poll_s):
+                    lost = await asyncio.shield(self._lost)
                 raise lost
             await self._poll_signal()
             reg = at.parse_creg((await self.engine.command("AT+CREG?")).info("+CREG:"))
