@@ -1,4 +1,4 @@
-"""Method `fused`: our heading estimator (DESIGN.md "The estimator").
+"""Method `fused`: our heading estimator (docs/design.md "The estimators").
 
 Two small Kalman filters share one gyro integration:
 

@@ -10,7 +10,7 @@ from pydantic import BaseModel, Field
 
 
 class Heading(BaseModel):
-    """A heading record, version 1 (DESIGN.md): degrees, m/s, UTC."""
+    """A heading record, version 1 (docs/design.md): degrees, m/s, UTC."""
 
     v: int = Field(1, description="record version")
     vehicle: str = Field(description="vehicle id: letters, digits, . _ - (1-64)")

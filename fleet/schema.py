@@ -1,4 +1,4 @@
-"""Validation of incoming heading records (DESIGN.md "Heading record", version 1).
+"""Validation of incoming heading records (docs/design.md "Interfaces", version 1).
 
 Wire batch format (MQTT payload of `gyrogate/v1/<vehicle>/heading` and HTTP body of
 `POST /api/v1/records`): UTF-8 JSON, canonically an array of record objects,

@@ -1,4 +1,4 @@
-"""The replay CSV formats of DESIGN.md ("Interfaces the outside world relies on").
+"""The replay CSV formats of docs/design.md ("Interfaces the outside world relies on").
 
 imu.csv      t,gx,gy,gz,ax,ay,az,mx,my,mz     (empty mx,my,mz: magnetometer lost)
 gps.csv      t,lat,lon,speed_mps,cog_deg,valid

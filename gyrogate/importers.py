@@ -1,4 +1,4 @@
-"""Bring recordings from other systems into the replay format of DESIGN.md.
+"""Bring recordings from other systems into the replay format of docs/design.md.
 
 VectorNav VN-100 car drive (two CSV files on one clock, `stamp` in Unix seconds):
 
@@ -101,8 +101,8 @@ def _floats(row: dict[str, str], names: tuple[str, ...]) -> list[float] | None:
 
 
 def read_vn100_imu(path: str | Path) -> tuple[ImuSeries, PeerAttitude, int]:
-    """Read a VN-100 `*_imu.csv`: (IMU in DESIGN.md units, the VN-100's own attitude, rows
-    skipped). Rows with a missing or non-numeric field, or whose stamp does not increase, are
+    """Read a VN-100 `*_imu.csv`: (IMU in the units of docs/design.md, the VN-100's own
+    attitude, rows skipped). Rows with a missing or non-numeric field, or whose stamp does not increase, are
     skipped, counted and logged once."""
     path = Path(path)
     rows, _ = _read_rows(path, VN100_IMU_COLUMNS)

@@ -12,7 +12,7 @@ HEADING_RECORD_VERSION = 1
 
 @dataclass(frozen=True, slots=True)
 class GpsFix:
-    """One GPS navigation epoch, in the units of DESIGN.md.
+    """One GPS navigation epoch, in the units of docs/design.md "Interfaces".
 
     `t_unix_s` is the receiver's UTC time of the fix (Unix seconds); `valid` False means the
     receiver reported no fix (position fields may then be NaN).
@@ -129,7 +129,7 @@ def _nan_if_none(x: float | None) -> float:
 
 @dataclass(frozen=True, slots=True)
 class HeadingRecord:
-    """One heading record (DESIGN.md "Heading record", version 1).
+    """One heading record (docs/design.md "Interfaces", version 1).
 
     `t_unix_s` is UTC Unix seconds; on the wire it is ISO-8601 (`t`). `seq` is assigned by the
     store when the record is saved (None before); `(vehicle, seq)` is unique and survives
@@ -160,7 +160,7 @@ class HeadingRecord:
         return (self.vehicle, self.seq)
 
     def to_wire(self) -> dict:
-        """The JSON object of DESIGN.md (keys and units as specified there)."""
+        """The JSON object of docs/design.md "Interfaces" (keys and units as specified there)."""
         # Whole milliseconds, rounded (isoformat alone would truncate).
         ms = round(self.t_unix_s * 1000.0)
         t = datetime.fromtimestamp(ms // 1000, tz=UTC) + timedelta(milliseconds=ms % 1000)

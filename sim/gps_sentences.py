@@ -3,7 +3,7 @@
 Pure functions. Field formats follow the u-blox 6 output: time hhmmss.ss, latitude
 ddmm.mmmmm, longitude dddmm.mmmmm, speed in knots and km/h with 3 decimals, course with 2,
 altitude and geoid separation with 1, DOPs with 2, satellite count with 2 digits. Without a
-fix the receiver empties the position fields (REFERENCE.md: `$GPRMC,,V,,,,,,,,,,N*53`,
+fix the receiver empties the position fields (docs/devices.md: `$GPRMC,,V,,,,,,,,,,N*53`,
 `$GPGGA,,,,,,0,00,99.99,,,,,,*48` when it knows no time either).
 """
 

@@ -1,4 +1,4 @@
-"""ADIS16405 gyroscope and accelerometer error models (REFERENCE.md figures).
+"""ADIS16405 gyroscope and accelerometer error models (the datasheet figures in docs/devices.md).
 
 Gyro output (sensor axes, deg/s):
     truth + b0 + k_T (T(t) - T(0)) + w(t) + vibration + white noise

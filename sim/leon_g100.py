@@ -1,7 +1,7 @@
 """A u-blox LEON-G100 on a pseudo-terminal, its sockets bridged to real TCP connections.
 
 `LeonEmulator` owns the master side of a real pty; the driver opens `.port` with pyserial as
-it opens the modem's UART on the car. It answers the AT command set of REFERENCE.md (sync,
+it opens the modem's UART on the car. It answers the AT command set of docs/devices.md (sync,
 echo, CMEE, CPIN, CREG/CGREG, CSQ, CGATT, UPSD/UPSDA/UPSND, UDNSRN, USOCR/USOSO/USOCO/USOWR/
 USORD/USOCL/USOER, CFUN=16) and connects each AT socket to a real TCP socket on this machine.
 

@@ -1,4 +1,4 @@
-"""The database schema, current version (DESIGN.md "Storage"), as SQLAlchemy Core tables.
+"""The database schema, current version (docs/design.md "Storage"), as SQLAlchemy Core tables.
 
 One database holds one recording: raw IMU blocks, GPS fixes, heading records and the uplink
 outbox. The same tables run on SQLite (the car) and PostgreSQL (the fleet side).

@@ -13,7 +13,7 @@ from gyrogate.drivers.gps import ubx
 from gyrogate.drivers.gps.nmea import NmeaDecoder
 
 GGA = "$GPGGA,092725.00,4717.11399,N,00833.91590,E,1,08,1.01,499.6,M,48.0,M,,*5B"
-# REFERENCE.md: CFG-RATE for 5 Hz.
+# docs/devices.md: CFG-RATE for 5 Hz.
 CFG_RATE_5HZ = bytes.fromhex("B5 62 06 08 06 00 C8 00 01 00 01 00 DE 6A")
 
 

@@ -10,7 +10,7 @@ from gyrogate.sim.imu_model import quantize
 from gyrogate.sim.scenario import Scenario
 from gyrogate.sim.world import World
 
-ND_DPS = 0.05  # REFERENCE.md: gyro noise density, deg/s/sqrt(Hz)
+ND_DPS = 0.05  # datasheet: gyro noise density, deg/s/sqrt(Hz)
 ND_MG = 0.5
 
 

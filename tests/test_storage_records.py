@@ -1,4 +1,4 @@
-"""HeadingRecord: the JSON wire form of DESIGN.md, as stored and as sent."""
+"""HeadingRecord: the JSON wire form of docs/design.md, as stored and as sent."""
 
 import json
 import math

@@ -1,4 +1,4 @@
-"""ADIS16405 register map and output scale factors (REFERENCE.md; ADIS16405 datasheet Rev. B).
+"""ADIS16405 register map and output scale factors (ADIS16405 datasheet Rev. B; docs/devices.md).
 
 Shared by the driver and by the emulator in `gyrogate.sim` (which imports constants only).
 """

@@ -1,7 +1,7 @@
 """UBX binary protocol of the u-blox 6 (LEA-6S): frames, configuration commands, ACKs.
 
 Pure functions on bytes. Frames are `B5 62 class id len(LE16) payload CK_A CK_B` with an 8-bit
-Fletcher checksum over class..payload (REFERENCE.md). Commands are built with pyubx2; the
+Fletcher checksum over class..payload (docs/devices.md). Commands are built with pyubx2; the
 receiver's output mixes UBX frames (ACKs) with NMEA lines, which `MixedStreamFramer` separates.
 """
 
@@ -50,7 +50,7 @@ PROTO_UBX = 0x01
 PROTO_NMEA = 0x02
 STANDARD_BAUDS = (4800, 9600, 19200, 38400, 57600, 115200, 230400)
 
-MAX_NAV_RATE_HZ = 5.0  # u-blox 6 generation limit (REFERENCE.md)
+MAX_NAV_RATE_HZ = 5.0  # u-blox 6 generation limit (docs/devices.md)
 
 
 class UbxError(ValueError):

@@ -342,8 +342,8 @@ SOCKET_ERRORS = {
 
 # --- further builders and parsers used by the engine, the supervisor and the sockets ------
 
-# Command timeouts from REFERENCE.md, by command prefix (longest prefix wins); the engine
-# takes overrides from settings.
+# Command timeouts from the AT manual (docs/devices.md), by command prefix (longest prefix
+# wins); the engine takes overrides from settings.
 DEFAULT_TIMEOUTS_S = {
     "AT": 5.0,
     "AT+CGATT=1": 180.0,
