@@ -102,8 +102,8 @@ def _floats(row: dict[str, str], names: tuple[str, ...]) -> list[float] | None:
 
 def read_vn100_imu(path: str | Path) -> tuple[ImuSeries, PeerAttitude, int]:
     """Read a VN-100 `*_imu.csv`: (IMU in the units of docs/design.md, the VN-100's own
-    attitude, rows skipped). Rows with a missing or non-numeric field, or whose stamp does not increase, are
-    skipped, counted and logged once."""
+    attitude, rows skipped). Rows with a missing or non-numeric field, or whose stamp does not
+    increase, are skipped, counted and logged once."""
     path = Path(path)
     rows, _ = _read_rows(path, VN100_IMU_COLUMNS)
     data: list[list[float]] = []
