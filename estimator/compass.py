@@ -2,8 +2,8 @@
 
 Frames and angles (docs/design.md "Interfaces"): body FRD (x forward, y right, z down),
 navigation frame NED, ZYX Euler angles (yaw psi, then pitch theta, then roll phi), so that a
-body vector is m_b = R_x(phi)^T R_y(theta)^T R_z(psi)^T m_n. Undoing roll and pitch gives the field in the
-level frame (x forward and horizontal, z down):
+body vector is m_b = R_x(phi)^T R_y(theta)^T R_z(psi)^T m_n. Undoing roll and pitch gives the
+field in the level frame (x forward and horizontal, z down):
 
     X_H = mx cos(theta) + my sin(theta) sin(phi) + mz sin(theta) cos(phi)
     Y_H = my cos(phi) - mz sin(phi)
