@@ -275,7 +275,7 @@ class GatewayService:
         )
         self._last_seq = self.store.next_block_seq - 1
         if s.estimator.mag_cal_file:
-            from gyrogate.commands.replay import load_mag_calibration
+            from gyrogate.magcal_file import load_mag_calibration
 
             self._mag_cal = load_mag_calibration(s.estimator.mag_cal_file)
             log.info(

@@ -14,6 +14,7 @@ from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.drivers.gps.ubx import STANDARD_BAUDS
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.gpsd_settings import GpsdSettings
+from gyrogate.magcal_file import mag_calibration_problem
 from gyrogate.settings import checked_by, section, setting
 from gyrogate.uplink.settings import UplinkSettings
 from gyrogate.vehicle_id import vehicle_id_problem
@@ -86,7 +87,9 @@ class EstimatorSettings:
         max=180.0,
     )
     mag_cal_file: str | None = setting(
-        None, doc="hard/soft-iron calibration JSON from `gyrogate calibrate mag`; unset: none"
+        None,
+        doc="hard/soft-iron calibration JSON from `gyrogate calibrate mag`; unset: none",
+        check=checked_by(mag_calibration_problem),
     )
 
 

@@ -129,3 +129,14 @@ def test_run_refuses_nan_on_its_command_line(tmp_path, flag):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "'nan' is not a finite number" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_check_refuses_a_magnetometer_calibration_run_could_not_load(tmp_path, capsys):
+    bad_cal = tmp_path / "magcal.json"
+    bad_cal.write_text('{"hard_iron_gauss": [0.1, 0.2]}', encoding="utf-8")
+    for cal in (tmp_path / "missing.json", bad_cal):
+        conf = tmp_path / "gyrogate.toml"
+        conf.write_text(f'[estimator]\nmag_cal_file = "{cal}"\n', encoding="utf-8")
+        assert main(["config", "check", str(conf)]) == 2
+        out = capsys.readouterr().out
+        assert "estimator.mag_cal_file:" in out and str(cal) in out

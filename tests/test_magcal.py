@@ -114,7 +114,7 @@ def test_cli_writes_a_file_replay_can_read(tmp_path, capsys):
     assert main(["calibrate", "mag", "--imu", str(tmp_path / "imu.csv"), "--out", str(out)]) == 0
     assert "horizontal fit" in capsys.readouterr().out
     doc = json.loads(out.read_text())
-    from gyrogate.commands.replay import load_mag_calibration
+    from gyrogate.magcal_file import load_mag_calibration
 
     hard, soft = load_mag_calibration(out)
     assert hard == pytest.approx(doc["hard_iron_gauss"]) and len(soft) == 3

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.errors import UsageError
+from gyrogate.magcal_file import load_mag_calibration
 
 if TYPE_CHECKING:
     from gyrogate.estimator.api import EstimatorContext
@@ -110,40 +110,6 @@ def replay_context(declination: str | None, gps: GpsSeries) -> EstimatorContext:
     return EstimatorContext(
         declination_deg=f.declination_deg, mag_field_gauss=f.total_gauss, mag_dip_deg=f.dip_deg
     )
-
-
-def load_mag_calibration(path: str | Path) -> tuple[list[float], list[list[float]]]:
-    """(hard_iron_gauss (3,), soft_iron (3, 3)) from a calibration JSON file; UsageError with
-    the reason if the file is missing, not JSON, or has the wrong shapes. `soft_iron` defaults
-    to the identity, `hard_iron_gauss` to zero."""
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UsageError(f"{path}: not a JSON calibration file ({exc})") from None
-    if not isinstance(doc, dict):
-        raise UsageError(f"{path}: expected a JSON object with hard_iron_gauss and soft_iron")
-    if "hard_iron_gauss" not in doc and "soft_iron" not in doc:
-        raise UsageError(f"{path}: neither hard_iron_gauss nor soft_iron in it")
-    hard = doc.get("hard_iron_gauss", [0.0, 0.0, 0.0])
-    soft = doc.get("soft_iron", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-
-    def numbers(row: Any, n: int, what: str) -> list[float]:
-        if (
-            not isinstance(row, list)
-            or len(row) != n
-            or not all(isinstance(v, int | float) and math.isfinite(v) for v in row)
-        ):
-            raise UsageError(f"{path}: {what} must be {n} finite numbers, got {row!r}")
-        return [float(v) for v in row]
-
-    hard_iron = numbers(hard, 3, "hard_iron_gauss")
-    if not isinstance(soft, list) or len(soft) != 3:
-        raise UsageError(f"{path}: soft_iron must be a 3x3 list of lists, got {soft!r}")
-    soft_iron = [numbers(r, 3, "each soft_iron row") for r in soft]
-    return hard_iron, soft_iron
 
 
 def parse_params(items: list[str]) -> dict[str, Any]:

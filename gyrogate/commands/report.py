@@ -56,8 +56,8 @@ def _report(args: argparse.Namespace) -> int:
     if len(imu) < 2:
         raise UsageError(f"{args.imu}: fewer than 2 samples")
     if args.mag_cal:
-        from gyrogate.commands.replay import load_mag_calibration
         from gyrogate.estimator.compass import apply_mag_calibration
+        from gyrogate.magcal_file import load_mag_calibration
 
         hard, soft = load_mag_calibration(args.mag_cal)
         imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, hard, soft)

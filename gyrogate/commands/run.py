@@ -217,10 +217,6 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--speed, --imu-fault and --gps-fault go with --sim")
     settings = _settings(args)
     configure_logging(settings.log.level)
-    if settings.estimator.mag_cal_file:
-        from gyrogate.commands.replay import load_mag_calibration
-
-        load_mag_calibration(settings.estimator.mag_cal_file)  # UsageError: exit 2
     if args.sim:
         from gyrogate.sim.scenario import load_scenario
 
