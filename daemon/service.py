@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
 import gc
 import json
 import math
@@ -805,6 +806,15 @@ class GatewayService:
             store.outbox_parked(),
         )
 
+    def _gps_receiver_counts(self) -> dict[str, int] | None:
+        """The open receiver's input counters (bad checksums, unsolicited ACKs, ...) since it
+        was opened: what the UART delivered that the driver had to throw away."""
+        receiver = self._gps_receiver
+        if receiver is None:
+            return None
+        counts = dataclasses.asdict(receiver.stats)
+        return {k: v for k, v in counts.items() if isinstance(v, int)}
+
     def status(self) -> dict[str, Any]:
         """What `gyrogate status` shows (also written to status.json)."""
         now = time.monotonic()
@@ -872,7 +882,7 @@ class GatewayService:
             "acquisition": a,
             "estimate": e,
             "estimator_state": self.state_restore,
-            "gps": self.gps.as_dict(),
+            "gps": {**self.gps.as_dict(), "receiver": self._gps_receiver_counts()},
             "sensor": self.sensor.as_dict(),
             "storage": storage,
             "outbox": {

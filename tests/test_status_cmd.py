@@ -144,3 +144,23 @@ def test_writers_in_two_threads_never_show_a_reader_half_a_status(tmp_path: Path
             t.join(30)
     assert not bad, bad[:1]
     assert not list(tmp_path.glob(".*tmp"))
+
+
+@pytest.mark.slow
+def test_gps_input_the_driver_dropped_is_counted_in_status(tmp_path: Path) -> None:
+    """Bad checksums injected on the GPS's UART: the receiver drops those sentences and status
+    (status.json and the text) says how many."""
+    data = tmp_path / "data"
+    proc = start_daemon(data, "--speed", "10", "--gps-fault", "5:bad_checksum:3")
+    try:
+        st = wait_status(
+            proc,
+            data,
+            lambda s: ((s.get("gps") or {}).get("receiver") or {}).get("bad_checksums", 0) >= 3,
+            timeout_s=90.0,
+        )
+        text = _status_cmd("--data-dir", str(data)).stdout
+    finally:
+        assert stop(proc) == 0
+    assert st["gps"]["receiver"]["bad_checksums"] >= 3
+    assert "dropped:" in text and "bad checksums" in text

@@ -122,7 +122,7 @@ def format_status(
         f" (outages {sensor.get('outages', 0)}, re-probes {sensor.get('reprobes', 0)})",
         f"  gps {g.get('state')}, fixes {g.get('fixes', 0)} ({g.get('valid_fixes', 0)} valid),"
         f" last {_num(fix.get('lat_deg'), '.5f')} {_num(fix.get('lon_deg'), '.5f')}"
-        f" {_num(fix.get('speed_mps'), '.1f', ' m/s')}",
+        f" {_num(fix.get('speed_mps'), '.1f', ' m/s')}{_gps_input_text(g.get('receiver'))}",
         f"  storage {_num((st.get('used_bytes') or 0) / 1e6, '.1f', ' MB')} used,"
         f" last block {st.get('last_seq')}, backlog {st.get('backlog_blocks', 0)} blocks,"
         f" evicted {st.get('blocks_evicted', 0)}, full events {st.get('full_events', 0)}",
@@ -166,3 +166,24 @@ def _status(args: argparse.Namespace) -> int:
     else:
         print(format_status(s, running=running))
     return 0
+
+
+# The receiver's counters of input it threw away, as status names them.
+_GPS_BAD_INPUT = {
+    "bad_checksums": "bad checksums",
+    "truncated": "truncated",
+    "overlong": "overlong",
+    "nonsense": "nonsense",
+    "garbage_bytes": "garbage bytes",
+    "ubx_bad_checksums": "UBX bad checksums",
+    "unsolicited_acks": "unsolicited ACKs",
+    "nav_malformed": "malformed NAV",
+}
+
+
+def _gps_input_text(receiver: dict | None) -> str:
+    """ ", dropped: 3 bad checksums, ..." when the receiver threw input away, else ""."""
+    if not receiver:
+        return ""
+    parts = [f"{receiver[k]} {name}" for k, name in _GPS_BAD_INPUT.items() if receiver.get(k)]
+    return f", dropped: {', '.join(parts)}" if parts else ""
