@@ -34,6 +34,7 @@ import json
 import math
 import os
 import signal
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -61,6 +62,7 @@ log = get_logger("gyrogate.daemon")
 STATE_NAME = "estimator-state.json"
 STATE_VERSION = 1
 MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck storage thread
+MAX_UNSTORED_RECORDS = 3600  # heading records kept in memory while writes fail (1 h at 1 s)
 _STOP_STEP_TIMEOUT_S = 2.0
 # From a stop request to the exit, everything included: under systemd's TimeoutStopSec=10s
 # (systemd/gyrogate.service), with room for the interpreter's own exit.
@@ -75,6 +77,30 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, np.generic):
         return x.item()
     raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
+class _CallOnce:
+    """A call queued for the storage thread that can be called off until it starts: a
+    record whose write never started may be tried again without being stored twice."""
+
+    def __init__(self, fn: Callable, *args: Any) -> None:
+        self._fn, self._args = fn, args
+        self._lock = threading.Lock()
+        self._state = "queued"
+
+    def __call__(self) -> Any:
+        with self._lock:
+            if self._state == "called_off":
+                raise StorageError("called off before it started")
+            self._state = "running"
+        return self._fn(*self._args)
+
+    def call_off(self) -> bool:
+        """True when it had not started (and now never will); False when it ran or runs."""
+        with self._lock:
+            if self._state == "queued":
+                self._state = "called_off"
+            return self._state == "called_off"
 
 
 class GatewayService:
@@ -147,6 +173,9 @@ class GatewayService:
         self._last_seq: int | None = None
         self._records_written = 0
         self._records_failed = 0
+        self._records_lost = 0
+        # Records whose write failed, oldest first, tried again before the next one.
+        self._unstored: deque[HeadingRecord] = deque(maxlen=MAX_UNSTORED_RECORDS)
         self._last_block_mono = time.monotonic()
         self._blocks_seen = 0
         self._started_unix = time.time()
@@ -419,6 +448,16 @@ class GatewayService:
             if self.pipeline is not None:
                 for rec in self.pipeline.advance(final=True):
                     await self._write_record(rec)
+            if self._unstored and self.store is not None:
+                await self._write_record(None)
+            if self._unstored:
+                self._records_lost += len(self._unstored)
+                log.error(
+                    "storage.records_not_stored_at_stop",
+                    records=len(self._unstored),
+                    t_first_unix_s=self._unstored[0].t_unix_s,
+                    t_last_unix_s=self._unstored[-1].t_unix_s,
+                )
             if self.store is not None:
                 await self._wait_storage_backlog()
             with contextlib.suppress(TimeoutError):
@@ -635,22 +674,37 @@ class GatewayService:
                 return
             await self._write_record(rec)
 
-    async def _write_record(self, rec: HeadingRecord) -> None:
-        try:
-            stored = await self._in_storage(self.store.add_heading_record, rec)
+    async def _write_record(self, rec: HeadingRecord | None) -> None:
+        """Store `rec` (None: only retry), after the records still waiting from failed
+        writes, in order: a record not written (a full, busy or corrupt database, a storage
+        thread behind) waits in memory and is tried again with the next one."""
+        if rec is not None:
+            if len(self._unstored) == self._unstored.maxlen:
+                self._records_lost += 1
+                log.error("storage.record_lost", t_unix_s=self._unstored[0].t_unix_s)
+            self._unstored.append(rec)
+        while self._unstored:
+            job = _CallOnce(self.store.add_heading_record, self._unstored[0])
+            try:
+                stored = await self._in_storage(job)
+            except (StorageError, TimeoutError) as exc:
+                if isinstance(exc, TimeoutError) and not job.call_off():
+                    # Already being written: it lands in the outbox (and the uplink's pump
+                    # finds it there) even though it came too late for this wait.
+                    self._unstored.popleft()
+                self._records_failed += 1
+                if self._limiter.log("error", "storage.record_failed", error=repr(exc)):
+                    self._error(f"heading record not stored: {exc!r}")
+                return
+            self._unstored.popleft()
             self._records_written += 1
             self._outbox += 1
             if self._uplink_running:
                 self.uplink.offer(stored)
             if self.gpsd is not None:
                 self.gpsd.publish(heading=stored)
-        except (StorageError, TimeoutError) as exc:
-            self._records_failed += 1
-            if self._limiter.log("error", "storage.record_failed", error=repr(exc)):
-                self._error(f"heading record not stored: {exc!r}")
-            return
-        if self._records_failed:
-            self._limiter.resolve("storage.record_failed")
+            if self._records_failed:
+                self._limiter.resolve("storage.record_failed")
 
     # -- GPS --------------------------------------------------------------------------
 
@@ -872,6 +926,8 @@ class GatewayService:
                 "backlog": self._outbox,
                 "records_written": self._records_written,
                 "records_failed": self._records_failed,
+                "records_waiting": len(self._unstored),
+                "records_lost": self._records_lost,
             },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),

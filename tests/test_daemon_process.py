@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -267,32 +268,66 @@ def test_sighup_reloads_live_settings(tmp_path: Path) -> None:
     assert '"daemon.reloaded"' in log_text(data) and "imu" in log_text(data)
 
 
+def _hold_write_lock(db: Path) -> subprocess.Popen:
+    """A real second process that takes SQLite's write lock on `db` and keeps it."""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sqlite3, sys, time\n"
+            f"c = sqlite3.connect({str(db)!r}, isolation_level=None)\n"
+            "c.execute('BEGIN IMMEDIATE')\n"
+            "print('locked', flush=True)\n"
+            "time.sleep(600)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def test_records_wait_out_a_locked_database_and_none_is_lost(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    proc = start_daemon(data)
+    try:
+        wait_status(proc, data, lambda s: s["ready"] and s["outbox"]["records_written"] >= 2)
+        holder = _hold_write_lock(database_path(data))
+        try:
+            wait_status(proc, data, lambda s: s["outbox"]["records_waiting"] >= 2, timeout_s=120)
+        finally:
+            holder.kill()
+            holder.wait(5)
+        s = wait_status(
+            proc,
+            data,
+            lambda s: s["outbox"]["records_waiting"] == 0 and s["outbox"]["records_failed"] > 0,
+            timeout_s=120,
+        )
+        written = s["outbox"]["records_written"]
+        wait_status(proc, data, lambda s: s["outbox"]["records_written"] > written + 2)
+    finally:
+        assert stop(proc) == 0, log_text(data)
+    final = read_status(data)
+    assert final["outbox"]["records_lost"] == 0 and final["outbox"]["records_waiting"] == 0
+    with BlockStore.open(database_path(data), read_only=True) as store:
+        seqs = [e.record.seq for e in store.outbox_peek(100000)]
+    # Every record, in order, no seq missing or twice.
+    assert seqs == list(range(1, final["outbox"]["records_written"] + 1))
+
+
 def test_sigterm_while_another_process_holds_the_database_stops_in_time(tmp_path: Path) -> None:
     # A real second process takes SQLite's write lock and keeps it: every write of the
     # daemon's storage thread waits out its busy timeout, blocks queue up behind it. The stop
     # must still end within the unit's TimeoutStopSec=10s.
     import sqlite3
-    import subprocess
 
     data = tmp_path / "data"
     proc = start_daemon(data, "--rate-hz", "819.2")
     holder = None
     try:
         wait_status(proc, data, lambda s: s["ready"] and s["outbox"]["records_written"] >= 2)
-        holder = subprocess.Popen(
-            [
-                sys.executable,
-                "-c",
-                "import sqlite3, sys, time\n"
-                f"c = sqlite3.connect({str(database_path(data))!r}, isolation_level=None)\n"
-                "c.execute('BEGIN IMMEDIATE')\n"
-                "print('locked', flush=True)\n"
-                "time.sleep(600)\n",
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        assert holder.stdout.readline().strip() == "locked"
+        holder = _hold_write_lock(database_path(data))
         wait_status(proc, data, lambda s: s["storage"]["backlog_blocks"] > 40, timeout_s=60.0)
     finally:
         t_term = time.monotonic()
