@@ -12,6 +12,11 @@ Tables:
 - rejects: counts of rejected records by (reason, vehicle).
 - ingest_sessions: the MQTT client ids `serve` runs its workers under, per group, so a start
   with fewer workers or another prefix knows which persistent sessions to drain.
+- broker_accounts: the broker's users (vehicles and ingest workers) with their password hashes
+  in mosquitto's own format, from which `fleet broker-config` writes the broker's password
+  and ACL files (fleet/broker_auth.py).
+- operators, operator_tokens, operator_sessions: who may read the query API and the live
+  page: argon2 password hashes, SHA-256 of API tokens and of session ids (fleet/operators.py).
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken just before its commit.
@@ -124,6 +129,42 @@ ingest_sessions = Table(
     Column("grp", String(128), nullable=False),  # shared-subscription group
     Column("host", String(255), nullable=False),  # where the `serve` that claimed it ran
     Column("claimed_at", TS, nullable=False),
+)
+
+broker_accounts = Table(
+    "broker_accounts",
+    metadata,
+    Column("username", String(64), primary_key=True),
+    Column("role", String(16), nullable=False),  # "vehicle" or "worker"
+    Column("password_hash", String(255), nullable=False),  # mosquitto's $7$ PBKDF2-SHA512
+    Column("created_at", TS, nullable=False),
+)
+
+operators = Table(
+    "operators",
+    metadata,
+    Column("name", String(64), primary_key=True),
+    Column("role", String(16), nullable=False),  # "read-only" or "admin"
+    Column("password_hash", String(255), nullable=False),  # argon2id
+    Column("created_at", TS, nullable=False),
+)
+
+operator_tokens = Table(
+    "operator_tokens",
+    metadata,
+    Column("id", String(32), primary_key=True),
+    Column("operator", String(64), nullable=False),
+    Column("token_hash", String(64), nullable=False),  # SHA-256 of the 256-bit secret
+    Column("created_at", TS, nullable=False),
+)
+
+operator_sessions = Table(
+    "operator_sessions",
+    metadata,
+    Column("id_hash", String(64), primary_key=True),  # SHA-256 of the cookie's session id
+    Column("operator", String(64), nullable=False),
+    Column("csrf", String(64), nullable=False),
+    Column("expires_at", TS, nullable=False),
 )
 
 RECORD_KEYS = [c.name for c in headings.columns]

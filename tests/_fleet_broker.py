@@ -90,12 +90,16 @@ def running_broker() -> Iterator[Broker]:
             _wait_listening(port, process)
             yield Broker("127.0.0.1", port, kind, process)
         finally:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(5)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+            _stop(process)
+
+
+def _stop(process: subprocess.Popen) -> None:
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(5)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def _has_amqtt() -> bool:
@@ -104,3 +108,29 @@ def _has_amqtt() -> bool:
     except ImportError:
         return False
     return True
+
+
+@contextlib.contextmanager
+def configured_broker(
+    conf_dir: Path, port: int, *, tls_port: int | None = None
+) -> Iterator[Broker]:
+    """mosquitto with the configuration snippets of `conf_dir` (as `gyrogate fleet
+    broker-config` writes them, listeners included) under a minimal main configuration."""
+    with tempfile.TemporaryDirectory(prefix="gg_fleet_broker_") as tmp:
+        conf = Path(tmp) / "mosquitto.conf"
+        # mosquitto started as root drops to its own user, which cannot read our 0640 files.
+        user = "user root\n" if os.geteuid() == 0 else ""
+        conf.write_text(
+            "persistence false\nlog_dest stderr\nlog_type error\nlog_type warning\n"
+            f"{user}include_dir {conf_dir}\n"
+        )
+        process = subprocess.Popen(
+            [MOSQUITTO, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
+        try:
+            _wait_listening(port, process)
+            if tls_port is not None:
+                _wait_listening(tls_port, process)
+            yield Broker("127.0.0.1", port, "mosquitto", process)
+        finally:
+            _stop(process)

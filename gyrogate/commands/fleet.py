@@ -1,4 +1,4 @@
-"""`gyrogate fleet serve|worker|add-vehicle|retention`: the fleet server."""
+"""`gyrogate fleet serve|worker|add-vehicle|add-worker|broker-config|...`: the fleet server."""
 
 from __future__ import annotations
 
@@ -46,7 +46,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     drain.add_argument("client_ids", nargs="+", metavar="CLIENT_ID", help="client id to drain")
     drain.set_defaults(func=_drain_session)
 
-    add = cmds.add_parser("add-vehicle", help="register a vehicle and print its new HTTP token")
+    add = cmds.add_parser(
+        "add-vehicle",
+        help="register a vehicle and print its new token (HTTP bearer token and broker "
+        "password of the broker account named by the vehicle id)",
+    )
     _common(add)
     add.add_argument("vehicle", help="vehicle id (letters, digits, . _ -)")
     add.add_argument(
@@ -55,6 +59,41 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the vehicle is registered already: replace its token (the old one stops working)",
     )
     add.set_defaults(func=_add_vehicle)
+
+    worker_acct = cmds.add_parser(
+        "add-worker",
+        help="create a broker account for ingest workers (reads every vehicle's topics) and "
+        "print its password",
+    )
+    _common(worker_acct)
+    worker_acct.add_argument("name", help="broker user name (letters, digits, . _ -)")
+    worker_acct.add_argument("--rotate", action="store_true", help="replace its password")
+    worker_acct.add_argument(
+        "--secret-file",
+        default=None,
+        help="write the password to this file (mode 0600) instead of printing it; use it as "
+        "fleet.mqtt_password = 'file:PATH'",
+    )
+    worker_acct.set_defaults(func=_add_worker)
+
+    bconf = cmds.add_parser(
+        "broker-config",
+        help="write mosquitto's configuration snippet, password file and ACL file from the "
+        "database (then reload the broker: SIGHUP)",
+    )
+    _common(bconf)
+    bconf.add_argument("--out", required=True, help="directory for gyrogate.conf, passwd, acl")
+    bconf.add_argument(
+        "--listen",
+        default="127.0.0.1:1883",
+        help="plain MQTT listener HOST:PORT (default 127.0.0.1:1883; '' : none)",
+    )
+    bconf.add_argument(
+        "--tls-listen", default=":8883", help="TLS listener HOST:PORT (with --tls-cert)"
+    )
+    bconf.add_argument("--tls-cert", default="", help="certificate chain file of the broker")
+    bconf.add_argument("--tls-key", default="", help="private key file of the broker")
+    bconf.set_defaults(func=_broker_config)
 
     ret = cmds.add_parser("retention", help="delete records older than --days now")
     _common(ret)
@@ -134,16 +173,85 @@ def _drain_session(args: argparse.Namespace) -> int:
 
 def _add_vehicle(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
+    from gyrogate.fleet.broker_auth import add_vehicle
     from gyrogate.fleet.service import open_db
 
     db = open_db(_settings(args))
     try:
-        token = db.add_vehicle(args.vehicle, rotate=args.rotate)
+        token = add_vehicle(db, args.vehicle, rotate=args.rotate)
     except ValueError as exc:  # a bad id, or VehicleExists without --rotate
         raise UsageError(str(exc)) from None
     finally:
         db.close()
     print(token)
+    return 0
+
+
+def _add_worker(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.broker_auth import add_worker
+    from gyrogate.fleet.service import open_db
+
+    db = open_db(_settings(args))
+    try:
+        password = add_worker(db, args.name, rotate=args.rotate)
+    except ValueError as exc:  # a bad name, or AccountExists
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    if args.secret_file:
+        write_secret_file(args.secret_file, password)
+        print(f"password of {args.name} written to {args.secret_file}")
+    else:
+        print(password)
+    return 0
+
+
+def write_secret_file(path: str, secret: str) -> None:
+    """A new file of mode 0600 holding `secret` (an existing one is replaced)."""
+    import os
+
+    tmp = f"{path}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, secret.encode())
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+def _broker_config(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.broker_auth import Listener, write_broker_config
+    from gyrogate.fleet.mqtt_ingest import parse_hostport
+    from gyrogate.fleet.service import open_db
+
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise UsageError("--tls-cert and --tls-key go together")
+    listeners = []
+    try:
+        if args.listen:
+            listeners.append(Listener(*parse_hostport(args.listen, 1883)))
+        if args.tls_cert:
+            host, port = parse_hostport(args.tls_listen, 8883)
+            cert, key = str(Path(args.tls_cert).resolve()), str(Path(args.tls_key).resolve())
+            listeners.append(Listener(host, port, cert, key))
+    except ValueError:
+        raise UsageError("a listener is HOST:PORT") from None
+    settings = _settings(args)
+    db = open_db(settings)
+    try:
+        paths = write_broker_config(db, Path(args.out), settings.topic_prefix, listeners)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    for p in paths:
+        print(p)
+    print("include the directory from mosquitto.conf (include_dir), then reload: SIGHUP")
     return 0
 
 

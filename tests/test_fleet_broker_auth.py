@@ -1,0 +1,196 @@
+"""The broker decides who a vehicle is: a real mosquitto with the password and ACL files that
+`gyrogate fleet broker-config` writes from the fleet database."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import paho.mqtt.client as mqtt
+import pytest
+
+from gyrogate.cli import main
+from gyrogate.fleet import broker_auth
+from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
+from gyrogate.fleet.settings import FleetSettings
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fleet_broker import MOSQUITTO, configured_broker, free_port
+from _fleet_records import batch, wait_for, wire
+
+pytestmark = pytest.mark.skipif(not Path(MOSQUITTO).exists(), reason="needs mosquitto")
+NOW = float(int(time.time()))
+
+
+class Car:
+    """A paho client as the gateway's uplink makes it: its own account, its will on its
+    own retained status topic."""
+
+    def __init__(self, port: int, username: str | None, password: str | None, *, will=None):
+        self.client = mqtt.Client(
+            mqtt.CallbackAPIVersion.VERSION2, client_id=f"t-{username}", protocol=mqtt.MQTTv5
+        )
+        if username is not None:
+            self.client.username_pw_set(username, password)
+        if will is not None:
+            self.client.will_set(*will, qos=1, retain=True)
+        self.connack = threading.Event()
+        self.reason = None
+        self.pubacks: dict[int, object] = {}
+        self.client.on_connect = self._on_connect
+        self.client.on_publish = self._on_publish
+        self.client.connect("127.0.0.1", port)
+        self.client.loop_start()
+
+    def _on_connect(self, _c, _u, _flags, reason_code, _props) -> None:
+        self.reason = reason_code
+        self.connack.set()
+
+    def _on_publish(self, _c, _u, mid, reason_code, _props) -> None:
+        self.pubacks[mid] = reason_code
+
+    def accepted(self) -> bool:
+        assert self.connack.wait(20), "no CONNACK"
+        return not self.reason.is_failure
+
+    def publish(self, topic: str, payload: bytes, retain: bool = False):
+        info = self.client.publish(topic, payload, qos=1, retain=retain)
+        wait_for(lambda: info.mid in self.pubacks, 20)
+        return self.pubacks[info.mid]
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+def _records(vehicle: str, n: int) -> bytes:
+    return batch([wire(vehicle, seq, NOW) for seq in range(n)])
+
+
+def _status(vehicle: str, online: bool) -> bytes:
+    return json.dumps({"v": 1, "vehicle": vehicle, "online": online, "t_unix_s": NOW}).encode()
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    tokens = {v: broker_auth.add_vehicle(db, v) for v in ("car-a", "car-b")}
+    worker_pw = broker_auth.add_worker(db, "ingest")
+    port = free_port()
+    conf_dir = tmp_path / "broker"
+    broker_auth.write_broker_config(
+        db, conf_dir, "gyrogate/v1", [broker_auth.Listener("127.0.0.1", port)]
+    )
+    with configured_broker(conf_dir, port) as broker:
+        settings = replace(
+            FleetSettings(),
+            mqtt=broker.address,
+            group="g",
+            mqtt_username="ingest",
+            mqtt_password=worker_pw,
+        )
+        worker = MqttIngestWorker(db, settings, "g-worker")
+        worker.start()
+        assert worker.subscribed.wait(20), "the worker account may not subscribe"
+        try:
+            yield db, tokens, broker, conf_dir, port
+        finally:
+            worker.stop()
+            db.close()
+
+
+def test_a_car_publishes_only_as_itself_and_the_worker_ingests_it(fleet):
+    db, tokens, _broker, _dir, port = fleet
+    car_a = Car(port, "car-a", tokens["car-a"])
+    assert car_a.accepted()
+    try:
+        # car A writing B's records and marking B offline: refused by the broker.
+        forged = car_a.publish("gyrogate/v1/car-b/heading", _records("car-b", 5))
+        assert forged.is_failure and forged.getName() == "Not authorized"
+        assert car_a.publish("gyrogate/v1/car-b/status", _status("car-b", False), True).is_failure
+        # its own records and status are stored
+        ok = car_a.publish("gyrogate/v1/car-a/heading", _records("car-a", 3))
+        assert not ok.is_failure
+        assert not car_a.publish(
+            "gyrogate/v1/car-a/status", _status("car-a", True), True
+        ).is_failure
+        wait_for(lambda: db.count() == 3, 20)
+        wait_for(lambda: any(s["vehicle"] == "car-a" for s in db.statuses_since(None)), 20)
+        assert db.latest("car-b") is None
+        assert {s["vehicle"] for s in db.statuses_since(None)} == {"car-a"}
+    finally:
+        car_a.close()
+
+
+def test_the_gateway_will_is_within_its_acl(fleet):
+    db, tokens, _broker, _dir, port = fleet
+    car_b = Car(
+        port, "car-b", tokens["car-b"], will=("gyrogate/v1/car-b/status", _status("car-b", False))
+    )
+    assert car_b.accepted()
+    assert not car_b.publish("gyrogate/v1/car-b/status", _status("car-b", True), True).is_failure
+    wait_for(lambda: [s["online"] for s in db.statuses_since(None)] == [True], 20)
+    # a lost connection: the broker publishes the will, allowed by car B's ACL
+    car_b.client.loop_stop()
+    car_b.client.socket().close()
+    wait_for(lambda: [s["online"] for s in db.statuses_since(None)] == [False], 30)
+
+
+def test_anonymous_wrong_password_and_other_cars_token_are_refused(fleet):
+    _db, tokens, _broker, _dir, port = fleet
+    for username, password in [(None, None), ("car-a", "wrong"), ("car-a", tokens["car-b"])]:
+        c = Car(port, username, password)
+        try:
+            assert not c.accepted(), username
+        finally:
+            c.close()
+
+
+def test_a_vehicle_added_later_connects_after_config_and_sighup(fleet, tmp_path, capsys):
+    db, _tokens, broker, conf_dir, port = fleet
+    url = db.engine.url.database
+    assert main(["fleet", "add-vehicle", "car-c", "--db", url]) == 0
+    token = capsys.readouterr().out.strip()
+    assert not Car(port, "car-c", token).accepted()  # the broker does not know it yet
+    args = ["fleet", "broker-config", "--db", url, "--out", str(conf_dir)]
+    assert main([*args, "--listen", f"127.0.0.1:{port}"]) == 0
+    for name in ("passwd", "acl", "gyrogate.conf"):
+        mode = stat.S_IMODE(os.stat(conf_dir / name).st_mode)
+        assert mode & 0o007 == 0, f"{name} is world-readable: {oct(mode)}"
+    assert token not in (conf_dir / "passwd").read_text()
+    broker.process.send_signal(signal.SIGHUP)
+    deadline = time.monotonic() + 30
+    while True:
+        car_c = Car(port, "car-c", token)
+        try:
+            if car_c.accepted():
+                break
+        finally:
+            car_c.close()
+        assert time.monotonic() < deadline, "car-c still refused after SIGHUP"
+        time.sleep(0.2)
+
+
+def test_hash_format_is_mosquittos_and_names_are_checked(tmp_path):
+    h = broker_auth.mosquitto_hash("s3cret")
+    assert h.startswith("$7$") and broker_auth.mosquitto_verify("s3cret", h)
+    assert not broker_auth.mosquitto_verify("other", h)
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    try:
+        broker_auth.add_vehicle(db, "car-x")
+        with pytest.raises(broker_auth.AccountExists):
+            broker_auth.add_worker(db, "car-x")  # would get a worker's rights
+        with pytest.raises(ValueError):
+            broker_auth.add_worker(db, "bad name")
+        with pytest.raises(ValueError):
+            broker_auth.acl_text(broker_auth.accounts(db), "gyrogate/#")
+    finally:
+        db.close()
