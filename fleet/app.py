@@ -1,7 +1,8 @@
 """The fleet server's HTTP application: ingest, query API, live stream and live page.
 
 Every endpoint reads the database, never process memory, so any number of these servers (and
-of MQTT workers) can run behind a load balancer on one database.
+of MQTT workers) can run behind a load balancer on one database. Everything but `/healthz` and
+the vehicles' ingest needs an operator credential (fleet/web_auth.py).
 """
 
 from __future__ import annotations
@@ -13,22 +14,25 @@ import math
 import time
 from datetime import UTC, datetime
 
-from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate import __version__
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.http_ingest import make_router
-from gyrogate.fleet.live import LIVE_PAGE
+from gyrogate.fleet.live import live_page
 from gyrogate.fleet.models import Heading, State, Vehicle
+from gyrogate.fleet.operators import list_operators
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.fleet.web_auth import OperatorAuth
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.app")
 HEARTBEAT_S = 15.0
+STREAM_RECHECK_S = 30.0  # an open stream ends this soon after its session or token is gone
 LOOKBACK_S = 5.0
 T_PARAM_MAX_S = 253402300799.0  # 9999-12-31T23:59:59Z, the last second a datetime holds
 
@@ -87,21 +91,32 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         description="Ingest of heading records from gyrogate gateways, query API and live view.",
         docs_url=None,  # the Swagger UI loads from a CDN; /openapi.json is served
         redoc_url=None,
+        openapi_url=None,  # served below, behind the operator check
     )
     app.state.db = db
     app.state.rejects = counter
+    auth = OperatorAuth(db, settings)
+    api_operator, page_operator, admin_operator = auth.dependencies()
+    reader = [Depends(api_operator)]
     app.include_router(make_router(db, settings, limits, counter))
+    app.include_router(auth.router())
 
     def check_vehicle(vehicle: str) -> None:
         if not VEHICLE_RE.fullmatch(vehicle):
             raise HTTPException(422, "not a vehicle id")
 
-    @app.get("/api/v1/vehicles", response_model=list[Vehicle], summary="All vehicles")
+    @app.get(
+        "/api/v1/vehicles",
+        response_model=list[Vehicle],
+        summary="All vehicles",
+        dependencies=reader,
+    )
     async def get_vehicles():
         return JSONResponse(await run_in_threadpool(db.vehicles))
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",
+        dependencies=reader,
         response_model=State,
         summary="A vehicle's newest record",
         responses={404: {"description": "no record of this vehicle"}},
@@ -115,6 +130,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/track",
+        dependencies=reader,
         response_model=list[Heading],
         summary="A vehicle's records with start <= t < end, in time order",
     )
@@ -134,6 +150,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         summary="Server-sent events: 'snapshot' (all states and statuses), then 'state' per "
         "new latest record and 'status' per gateway online/offline change",
         response_class=StreamingResponse,
+        dependencies=reader,
     )
     async def stream(request: Request):
         async def events():
@@ -146,8 +163,12 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
             # stamp already seen: look back LOOKBACK_S and send only what changed.
             sent = {st["vehicle"]: (st["t"], st["seq"]) for st in states}
             sent_links = {ln["vehicle"]: ln["received_at"] for ln in links}
-            last_beat = time.monotonic()
+            last_beat = last_check = time.monotonic()
             while not await request.is_disconnected():
+                if time.monotonic() - last_check >= STREAM_RECHECK_S:
+                    if await auth.identify(request) is None:
+                        return  # logged out, session expired or token revoked
+                    last_check = time.monotonic()
                 await asyncio.sleep(settings.live_poll_s)
                 since = datetime.fromtimestamp(time.time() - LOOKBACK_S, tz=UTC)
                 try:
@@ -178,13 +199,34 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         "/api/v1/rejects",
         summary="Rejected records and messages by reason since the database was created "
         "(MQTT and HTTP; added every reject_flush_s)",
+        dependencies=reader,
     )
     async def get_rejects():
         return JSONResponse({"totals": await run_in_threadpool(db.reject_totals)})
 
-    @app.get("/live", response_class=HTMLResponse, summary="Live page of the fleet")
-    async def live():
-        return HTMLResponse(LIVE_PAGE)
+    @app.get(
+        "/api/v1/operators",
+        summary="Operator accounts and their number of API tokens (admin role)",
+        dependencies=[Depends(admin_operator)],
+    )
+    async def get_operators():
+        return JSONResponse(await run_in_threadpool(list_operators, db))
+
+    @app.get(
+        "/live",
+        response_class=HTMLResponse,
+        summary="Live page of the fleet (without a session: a redirect to /login)",
+    )
+    async def live(request: Request):
+        operator = await page_operator(request)
+        return HTMLResponse(
+            live_page(operator.name, operator.csrf),
+            headers={"Cache-Control": "no-store", "X-Frame-Options": "DENY"},
+        )
+
+    @app.get("/openapi.json", include_in_schema=False, dependencies=reader)
+    async def openapi():
+        return JSONResponse(app.openapi())
 
     @app.get("/healthz", summary="Liveness and the server clock")
     async def healthz():

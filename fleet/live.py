@@ -7,6 +7,18 @@ link (its retained MQTT status: online, or offline by its last will) and last se
 Updates arrive as server-sent events from /api/v1/stream.
 """
 
+import html
+
+LOGOUT_FORM = """<form method="post" action="/logout"><input type="hidden" name="csrf"
+value="{csrf}"><button id="logout" type="submit">sign out</button></form>"""
+
+
+def live_page(operator: str, csrf: str) -> str:
+    """The page for a signed-in operator; with a sign-out form when a session holds `csrf`."""
+    logout = LOGOUT_FORM.replace("{csrf}", html.escape(csrf)) if csrf else ""
+    return LIVE_PAGE.replace("{operator}", html.escape(operator)).replace("{logout}", logout)
+
+
 LIVE_PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
 <title>gyrogate fleet - live</title>
@@ -23,11 +35,12 @@ LIVE_PAGE = """<!doctype html>
  th,td{padding:4px 8px;border-bottom:1px solid #26313d;text-align:right;white-space:nowrap}
  th:first-child,td:first-child{text-align:left} th{background:#18202a;position:sticky;top:0}
  .stale td{color:#7d8894} text{fill:#dde3ea;font-size:11px}
- .grid{stroke:#1e2833;stroke-width:1}
+ .grid{stroke:#1e2833;stroke-width:1} header form{margin:0}
 </style></head>
 <body>
 <header><h1>gyrogate fleet</h1><span id="count">0 vehicles</span>
-<span id="conn" class="bad">connecting...</span></header>
+<span id="conn" class="bad">connecting...</span>
+<span id="operator" style="margin-left:auto">{operator}</span>{logout}</header>
 <main>
 <svg id="map" role="img" aria-label="vehicle positions and headings"></svg>
 <div id="side"><table><thead><tr><th>vehicle</th><th>heading</th><th>&sigma;</th>

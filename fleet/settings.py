@@ -97,6 +97,23 @@ class FleetSettings:
         min=0.1,
     )
     auth_failures_burst: int = setting(10, doc="refused tokens a client may send at once", min=1)
+    session_ttl_s: float = setting(
+        43200.0,
+        unit="s",
+        doc="an operator's login session of the live page lasts this long",
+        min=60.0,
+    )
+    login_failures_per_min: float = setting(
+        6.0,
+        doc="refused operator logins a client address (and, separately, an operator name) may "
+        "have a minute before logins get 429 without a check (burst login_failures_burst)",
+        min=0.1,
+    )
+    login_failures_burst: int = setting(5, doc="refused logins allowed at once", min=1)
+    http_tls_cert: str = setting(
+        "", doc="certificate chain file (PEM): serve HTTPS instead of HTTP when set"
+    )
+    http_tls_key: str = setting("", doc="private key file (PEM) of http_tls_cert")
     workers: int = setting(1, doc="MQTT ingest worker processes on this machine", min=0)
     retention_days: float = setting(
         90.0, unit="days", doc="records older than this are deleted (0: kept)", min=0.0

@@ -37,3 +37,11 @@ def running_server(db: FleetDB, settings: FleetSettings | None = None) -> Iterat
     finally:
         server.should_exit = True
         thread.join(10)
+
+
+def operator_headers(db: FleetDB, name: str = "ops", role: str = "read-only") -> dict[str, str]:
+    """Authorization headers of a new operator's API token (the query API needs one)."""
+    from gyrogate.fleet.operators import add_operator, add_token
+
+    add_operator(db, name, "correct horse battery staple", role)
+    return {"Authorization": f"Bearer {add_token(db, name)}"}

@@ -15,10 +15,12 @@ import paho.mqtt.client as mqtt
 import pytest
 
 from gyrogate.cli import main
+from gyrogate.fleet.db import FleetDB
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_broker import running_broker
 from _fleet_records import batch, wire
+from _fleet_server import operator_headers
 
 NOW = float(int(time.time()))
 
@@ -49,6 +51,9 @@ def test_serve_ingests_mqtt_and_http_and_stops_on_sigterm(tmp_path):
     db = str(tmp_path / "fleet.db")
     assert main(["fleet", "add-vehicle", "--db", db, "car-h"]) == 0
     assert main(["fleet", "add-vehicle", "--db", db, "car-m"]) == 0  # MQTT only: token unused
+    operator_db = FleetDB.open(db)
+    auth = operator_headers(operator_db)  # the query API needs an operator credential
+    operator_db.close()
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -78,7 +83,7 @@ def test_serve_ingests_mqtt_and_http_and_stops_on_sigterm(tmp_path):
                 pub.publish("gyrogate/v1/car-m/heading", batch(recs), qos=1).wait_for_publish(5)
             deadline = time.monotonic() + 20
             while True:
-                track = httpx.get(f"{base}/api/v1/vehicles/car-m/track").json()
+                track = httpx.get(f"{base}/api/v1/vehicles/car-m/track", headers=auth).json()
                 if len(track) == 30 or time.monotonic() > deadline:
                     break
                 time.sleep(0.2)
@@ -96,12 +101,14 @@ def test_serve_ingests_mqtt_and_http_and_stops_on_sigterm(tmp_path):
             pub.disconnect()
             deadline = time.monotonic() + 30
             while True:
-                track = httpx.get(f"{base}/api/v1/vehicles/car-m/track").json()
+                track = httpx.get(f"{base}/api/v1/vehicles/car-m/track", headers=auth).json()
                 if len(track) == 60 or time.monotonic() > deadline:
                     break
                 time.sleep(0.2)
             assert [r["seq"] for r in track] == list(range(60))
-            vehicles = {v["vehicle"] for v in httpx.get(f"{base}/api/v1/vehicles").json()}
+            vehicles = {
+                v["vehicle"] for v in httpx.get(f"{base}/api/v1/vehicles", headers=auth).json()
+            }
             assert vehicles == {"car-h", "car-m"}
         finally:
             proc.send_signal(signal.SIGTERM)

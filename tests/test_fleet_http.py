@@ -18,7 +18,7 @@ from gyrogate.fleet.settings import FleetSettings
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_records import batch, wire
-from _fleet_server import running_server
+from _fleet_server import operator_headers, running_server
 
 NOW = float(int(time.time()))
 
@@ -32,7 +32,8 @@ def db(tmp_path):
 
 @pytest.fixture
 def client(db):
-    return TestClient(create_app(db, replace(FleetSettings(), max_payload_bytes=64 * 1024)))
+    settings = replace(FleetSettings(), max_payload_bytes=64 * 1024)
+    return TestClient(create_app(db, settings), headers=operator_headers(db))
 
 
 def post(client, token, body, **headers):
@@ -141,7 +142,7 @@ def test_stream_sends_a_snapshot_then_new_states(db):
             content=batch([wire(seq=1, t_s=NOW - 5)]),
             headers={"Authorization": f"Bearer {token}"},
         ).raise_for_status()
-        with http.stream("GET", "/api/v1/stream") as response:
+        with http.stream("GET", "/api/v1/stream", headers=operator_headers(db)) as response:
             assert response.headers["content-type"].startswith("text/event-stream")
             lines = response.iter_lines()
             (snapshot,) = read_events_from(lines, 1)
@@ -204,7 +205,7 @@ def test_http_rejects_are_counted_in_the_rejects_table(db):
         while db.reject_totals() != {"bad_json": 1, "out_of_range": 1}:
             assert time.monotonic() < deadline, db.reject_totals()
             time.sleep(0.05)
-        totals = http.get("/api/v1/rejects").json()["totals"]
+        totals = http.get("/api/v1/rejects", headers=operator_headers(db)).json()["totals"]
         assert totals == {"bad_json": 1, "out_of_range": 1}
 
 
@@ -238,6 +239,7 @@ def test_a_flood_of_bad_tokens_costs_a_bounded_number_of_hashes(db, monkeypatch)
     token = db.add_vehicle("car-001")
     settings = FleetSettings()
     body = batch([wire(seq=1, t_s=NOW)])
+    operator = operator_headers(db)
 
     async def flood(base):
         limits = httpx.Limits(max_connections=400)
@@ -250,7 +252,7 @@ def test_a_flood_of_bad_tokens_costs_a_bounded_number_of_hashes(db, monkeypatch)
                           headers={"Authorization": f"Bearer car-001.wrong{i:04d}"})
                 for i in range(300)
             ]  # fmt: skip
-            answers = await asyncio.gather(*bad, http.get("/api/v1/vehicles"))
+            answers = await asyncio.gather(*bad, http.get("/api/v1/vehicles", headers=operator))
             again = await http.post("/api/v1/records", content=body,
                                     headers={"Authorization": f"Bearer {token}"})  # fmt: skip
             return answers, again
@@ -262,8 +264,10 @@ def test_a_flood_of_bad_tokens_costs_a_bounded_number_of_hashes(db, monkeypatch)
     assert set(statuses) <= {401, 429} and statuses.count(429) > 0
     assert answers[-1].status_code == 200  # the query API answered through the flood
     assert again.status_code == 200  # a verified token is still taken (from the cache)
-    # Hashing slots + queue + the burst of one address: a bound, not one hash per request.
+    # Hashing slots + queue + the burst of one address, and the good token's first check: a
+    # bound, not one hash per request.
     bound = settings.auth_hash_concurrency + settings.auth_queue_max + settings.auth_failures_burst
+    bound += 1
     assert len(hashes) <= bound, len(hashes)
 
 

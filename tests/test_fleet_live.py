@@ -1,4 +1,5 @@
-"""The live page in a real headless Chromium, driven through chromedriver (W3C WebDriver).
+"""The live page in a real headless Chromium, driven through chromedriver (W3C WebDriver),
+reached through the login page as an operator does.
 
 Chromium and chromedriver are the Debian packages `chromium` and `chromium-driver`; the test
 installs them with apt-get when missing and skips with the reason when that fails. The
@@ -20,6 +21,7 @@ import httpx
 import pytest
 
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.operators import add_operator
 from gyrogate.fleet.schema import validate_batch
 from gyrogate.fleet.settings import FleetSettings
 
@@ -132,6 +134,24 @@ ARROWS = """return [...document.querySelectorAll('g[data-vehicle]')].map(g => [g
   (g.querySelector('path') || {getAttribute: () => null}).getAttribute('transform')]);"""
 
 
+def element(webdriver, css):
+    http, sess = webdriver
+    r = http.post(f"{sess}/element", json={"using": "css selector", "value": css})
+    r.raise_for_status()
+    return f"{sess}/element/" + next(iter(r.json()["value"].values()))
+
+
+def sign_in(webdriver, base, name, password):
+    """Open the live page, get sent to the login page, type the credentials, submit."""
+    http, sess = webdriver
+    http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
+    wait_js(webdriver, "return location.pathname", lambda p: p == "/login")
+    http.post(f"{element(webdriver, '#name')}/value", json={"text": name}).raise_for_status()
+    pw = element(webdriver, "#password")
+    http.post(f"{pw}/value", json={"text": password}).raise_for_status()
+    http.post(f"{element(webdriver, '#signin')}/click", json={}).raise_for_status()
+
+
 def store(db, vid, seq, **fields):
     result = validate_batch(batch([wire(vid, seq=seq, t_s=NOW - 3, **fields)]), vid)
     assert result.rejects == []
@@ -147,8 +167,17 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     db.upsert_statuses([("car-001", True, NOW - 60), ("car-003", True, NOW - 60)])
     http, sess = webdriver
     settings = FleetSettings(live_poll_s=0.2)
+    add_operator(db, "alice", "correct horse battery staple")
     with running_server(db, settings) as base:
-        http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
+        sign_in(webdriver, base, "alice", "wrong password")
+        message = "return document.getElementById('message').textContent"
+        assert wait_js(webdriver, message, bool) == "wrong operator name or password"
+        sign_in(webdriver, base, "alice", "correct horse battery staple")
+        wait_js(webdriver, "return location.pathname", lambda p: p == "/live")
+        who = "return document.getElementById('operator').textContent"
+        assert run_js(webdriver, who) == "alice"
+        # the session cookie is not readable by the page's scripts
+        assert "gyrogate_session" not in run_js(webdriver, "return document.cookie")
         rows = wait_js(webdriver, ROWS, lambda v: len(v) == 3)
         by_id = {r[0]: r for r in rows}
         assert by_id["car-001"][1] == 1 and by_id["car-001"][3] == "45.0°"
@@ -176,6 +205,12 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert by_id["car-002"][3] == "270.0°" and by_id["car-002"][7] == "ok"
         assert dict(run_js(webdriver, ARROWS))["car-002"] == "rotate(270.0)"
         shot = http.get(f"{sess}/screenshot").json()["value"]
+
+        # Signing out ends the session: the page sends the browser back to the login page.
+        http.post(f"{element(webdriver, '#logout')}/click", json={}).raise_for_status()
+        wait_js(webdriver, "return location.pathname", lambda p: p == "/login")
+        http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
+        wait_js(webdriver, "return location.pathname", lambda p: p == "/login")
     png = base64.b64decode(shot)
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     out = Path(os.environ.get("GYROGATE_ARTIFACTS", tmp_path))

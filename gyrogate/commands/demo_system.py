@@ -25,6 +25,7 @@ import urllib.request
 from pathlib import Path
 
 VEHICLE = "demo-car"
+DEMO_OPERATOR = "demo"
 SCENARIO = "paper10"
 
 
@@ -45,13 +46,23 @@ def _wait_http(url: str, timeout_s: float, proc: subprocess.Popen) -> None:
     raise RuntimeError(f"the fleet server did not answer {url} within {timeout_s:.0f} s")
 
 
-def _register_vehicle(db_path: Path) -> None:
-    """The fleet server takes records of registered vehicles only (MQTT: no token needed)."""
+def _register_vehicle(db_path: Path, password_file: Path) -> str:
+    """The fleet server takes records of registered vehicles only (MQTT: no token needed);
+    its query API and live page need an operator: `demo`, with a random password written to
+    `password_file` (0600). Returns an API token of that operator."""
+    import secrets
+
+    from gyrogate.commands.fleet import write_secret_file
     from gyrogate.fleet.db import FleetDB
+    from gyrogate.fleet.operators import add_operator, add_token
 
     db = FleetDB.open(str(db_path))
     try:
         db.register_vehicles([VEHICLE])
+        password = secrets.token_urlsafe(12)
+        add_operator(db, DEMO_OPERATOR, password)
+        write_secret_file(str(password_file), password)
+        return add_token(db, DEMO_OPERATOR)
     finally:
         db.close()
 
@@ -134,7 +145,8 @@ def run_system_demo(args: argparse.Namespace) -> int:
         f"{args.speed:g}x, everything under {out}/"
     )
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    _register_vehicle(fleet_db)
+    password_file = out / "operator-password"
+    api_token = _register_vehicle(fleet_db, password_file)
     with run_broker() as broker, contextlib.ExitStack() as stack:
         print(f"  MQTT broker: {broker.kind} on {broker.host}:{broker.port}")
         http_port = free_port()
@@ -161,6 +173,7 @@ def run_system_demo(args: argparse.Namespace) -> int:
         base = f"http://127.0.0.1:{http_port}"
         _wait_http(f"{base}/healthz", 60.0, fleet)
         print(f"  fleet server: {base}/live (database {fleet_db})")
+        print(f"    sign in as {DEMO_OPERATOR}, the password is in {password_file}")
         modem = stack.enter_context(LeonEmulator())
         print(f"  LEON-G100 emulator on {modem.port} (GPRS: ~27 kbit/s up, 0.5-1 s round trip)")
         config = out / "gateway.toml"
@@ -211,7 +224,11 @@ def run_system_demo(args: argparse.Namespace) -> int:
         stored, distinct = _fleet_rows(fleet_db)
         latest = None
         url = f"{base}/api/v1/vehicles/{VEHICLE}/latest"
-        with contextlib.suppress(OSError, ValueError), urllib.request.urlopen(url, timeout=5) as r:
+        query = urllib.request.Request(url, headers={"Authorization": f"Bearer {api_token}"})
+        with (
+            contextlib.suppress(OSError, ValueError),
+            urllib.request.urlopen(query, timeout=5) as r,
+        ):
             latest = json.loads(r.read())
     if daemon.returncode != 0:
         print(f"the daemon failed: see {out / 'daemon.log'}", file=sys.stderr)
@@ -259,7 +276,7 @@ def run_system_demo(args: argparse.Namespace) -> int:
     print(f"  recording: {recording}  (gyrogate status --data-dir {recording})")
     print(f"  fleet:     {fleet_db}; to see its live page:")
     print(f"             gyrogate fleet serve --db {fleet_db} --mqtt '' --http 127.0.0.1:8080")
-    print("             then open http://127.0.0.1:8080/live")
+    print(f"             then open http://127.0.0.1:8080/live ({DEMO_OPERATOR}, {password_file})")
     return 0
 
 

@@ -76,6 +76,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     worker_acct.set_defaults(func=_add_worker)
 
+    op = cmds.add_parser(
+        "add-operator",
+        help="create an operator account for the query API and the live page; the password "
+        "is read from stdin (first line) or asked for on a terminal",
+    )
+    _common(op)
+    op.add_argument("name", help="operator name (letters, digits, . _ -)")
+    op.add_argument("--role", choices=["read-only", "admin"], default="read-only")
+    op.add_argument(
+        "--rotate", action="store_true", help="replace the password and role of an operator"
+    )
+    op.set_defaults(func=_add_operator)
+
+    op_token = cmds.add_parser(
+        "add-operator-token", help="print a new API bearer token of an operator (shown once)"
+    )
+    _common(op_token)
+    op_token.add_argument("name", help="operator name")
+    op_token.set_defaults(func=_add_operator_token)
+
     bconf = cmds.add_parser(
         "broker-config",
         help="write mosquitto's configuration snippet, password file and ACL file from the "
@@ -204,6 +224,53 @@ def _add_worker(args: argparse.Namespace) -> int:
         print(f"password of {args.name} written to {args.secret_file}")
     else:
         print(password)
+    return 0
+
+
+def _read_password() -> str:
+    import getpass
+    import sys
+
+    from gyrogate.errors import UsageError
+
+    if not sys.stdin.isatty():
+        return sys.stdin.readline().rstrip("\r\n")
+    password = getpass.getpass("password: ")
+    if getpass.getpass("again: ") != password:
+        raise UsageError("the passwords differ")
+    return password
+
+
+def _add_operator(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.operators import add_operator
+    from gyrogate.fleet.service import open_db
+
+    password = _read_password()
+    db = open_db(_settings(args))
+    try:
+        add_operator(db, args.name, password, args.role, rotate=args.rotate)
+    except ValueError as exc:  # a bad name or role, a short password, OperatorExists
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    print(f"operator {args.name} ({args.role})")
+    return 0
+
+
+def _add_operator_token(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.operators import add_token
+    from gyrogate.fleet.service import open_db
+
+    db = open_db(_settings(args))
+    try:
+        token = add_token(db, args.name)
+    except ValueError as exc:  # UnknownOperator
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    print(token)
     return 0
 
 
