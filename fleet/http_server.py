@@ -10,6 +10,7 @@ or of the previous response; the body has its own deadline in the ingest handler
 from __future__ import annotations
 
 import asyncio
+import ssl
 
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
@@ -61,8 +62,26 @@ def header_deadline_protocol(header_timeout_s: float) -> type[H11Protocol]:
     return HeaderDeadlineH11Protocol
 
 
+def check_tls_files(settings: FleetSettings) -> str | None:
+    """Why the HTTPS certificate and key cannot be used (None: they can, or no TLS)."""
+    cert, key = settings.http_tls_cert, settings.http_tls_key
+    if not cert and not key:
+        return None
+    if not (cert and key):
+        return "http_tls_cert and http_tls_key go together"
+    try:
+        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(cert, key)
+    except (OSError, ssl.SSLError) as exc:
+        return f"https certificate {cert} / key {key}: {exc}"
+    return None
+
+
 def server_config(app, settings: FleetSettings, **kwargs) -> uvicorn.Config:
-    """The uvicorn configuration of the fleet HTTP server (serve and the tests use it)."""
+    """The uvicorn configuration of the fleet HTTP server (serve and the tests use it):
+    HTTPS when settings.http_tls_cert is set. uvicorn reads the files once, at start; a
+    renewed certificate takes a restart of the server."""
+    if settings.http_tls_cert:
+        kwargs.update(ssl_certfile=settings.http_tls_cert, ssl_keyfile=settings.http_tls_key)
     return uvicorn.Config(
         app,
         http=header_deadline_protocol(settings.http_header_timeout_s),

@@ -254,6 +254,12 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
     """
     if settings.mqtt:
         parse_mqtt_address(settings.mqtt)
+    if settings.http:
+        from gyrogate.fleet.http_server import check_tls_files
+
+        problem = check_tls_files(settings)
+        if problem:
+            raise UsageError(problem)
     db = open_db(settings)
     try:
         sock = bind_http(settings.http) if settings.http else None
@@ -281,7 +287,8 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
 
             host, port = sock.getsockname()[:2]
             server = uvicorn.Server(server_config(create_app(db, settings), settings))
-            log.info("http listening", host=host, port=port)
+            scheme = "https" if settings.http_tls_cert else "http"
+            log.info("http listening", host=host, port=port, scheme=scheme)
             server.run(sockets=[sock])
         else:
             while not stop.wait(1.0):

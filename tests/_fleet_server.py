@@ -33,7 +33,7 @@ def running_server(db: FleetDB, settings: FleetSettings | None = None) -> Iterat
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
     try:
-        yield f"http://127.0.0.1:{port}"
+        yield f"{'https' if settings.http_tls_cert else 'http'}://127.0.0.1:{port}"
     finally:
         server.should_exit = True
         thread.join(10)

@@ -29,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _mqtt(serve)
     serve.add_argument("--http", default=None, help="HTTP HOST:PORT ('' : no HTTP server)")
     serve.add_argument("--workers", type=int, default=None, help="MQTT worker processes")
+    serve.add_argument("--tls-cert", default=None, help="serve HTTPS: certificate chain (PEM)")
+    serve.add_argument("--tls-key", default=None, help="private key (PEM) of --tls-cert")
     serve.set_defaults(func=_serve)
 
     worker = cmds.add_parser("worker", help="one MQTT ingest worker in the foreground")
@@ -146,6 +148,8 @@ def _settings(args: argparse.Namespace):
         client_id=getattr(args, "client_id", None),
         http=getattr(args, "http", None),
         workers=getattr(args, "workers", None),
+        http_tls_cert=getattr(args, "tls_cert", None) if args.fleet_command == "serve" else None,
+        http_tls_key=getattr(args, "tls_key", None) if args.fleet_command == "serve" else None,
     )
 
 
