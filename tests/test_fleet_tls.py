@@ -3,6 +3,8 @@ certificates of a throwaway CA; clients verify the server with the CA file."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import signal
 import ssl
 import subprocess
@@ -22,6 +24,8 @@ from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
 from gyrogate.fleet.operators import add_operator
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.uplink.mqtt import MqttPublisher
+from gyrogate.uplink.settings import MqttSettings
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_broker import MOSQUITTO, configured_broker, free_port
@@ -49,6 +53,23 @@ def gateway_client(port: int, ca_file: Path, username: str, password: str):
     client.connect("localhost", port)
     client.loop_start()
     return client, connack, result
+
+
+async def _gateway_session(settings: MqttSettings, first_seq: int) -> MqttPublisher:
+    """Connect as the gateway does, send one batch of 3 records, stop cleanly."""
+    publisher = MqttPublisher("car-a", settings, reconnect_initial_s=0.2, connect_timeout_s=20)
+    task = asyncio.create_task(publisher.run())
+    try:
+        async with asyncio.timeout(30):
+            while not publisher.ready():
+                await asyncio.sleep(0.05)
+        recs = [wire("car-a", seq=first_seq + i, t_s=NOW - 1) for i in range(3)]
+        await publisher.send([], batch(recs))
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    return publisher
 
 
 @pytest.mark.skipif(not Path(MOSQUITTO).exists(), reason="needs mosquitto")
@@ -84,6 +105,25 @@ def test_gateway_and_worker_connect_over_tls_with_passwords(tmp_path, capsys):
             recs = batch([wire("car-a", seq=i, t_s=NOW - 5 + i) for i in range(4)])
             client.publish("gyrogate/v1/car-a/heading", recs, qos=1).wait_for_publish(20)
             wait_for(lambda: db.count() == 4, 20)
+            client.loop_stop()
+            client.disconnect()
+            client = None
+
+            # The gateway's own uplink: its records, its online status and its goodbye
+            # (the retained offline status) are all within its ACL.
+            uplink = replace(
+                MqttSettings(),
+                host="localhost",
+                port=tls_port,
+                username="car-a",
+                password=token,
+                tls=True,
+                ca_file=str(pki.ca_file),
+            )
+            publisher = asyncio.run(_gateway_session(uplink, 10))
+            assert publisher.goodbye == "acknowledged" and publisher.acks >= 1
+            wait_for(lambda: db.count() == 7, 20)
+            wait_for(lambda: [s["online"] for s in db.statuses_since(None)] == [False], 20)
             # the right password but a server this CA did not sign: no connection
             other = make_pki(tmp_path / "other", "another CA")
             stranger = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
