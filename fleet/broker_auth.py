@@ -185,12 +185,12 @@ def config_text(out_dir: Path, listeners: list[Listener]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_private(path: Path, text: str) -> None:
-    """Replace `path` atomically with a file of mode FILE_MODE (never briefly wider)."""
+def write_private(path: Path, text: str, mode: int = FILE_MODE) -> None:
+    """Replace `path` atomically with a file of `mode` (never briefly wider)."""
     tmp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, FILE_MODE)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     try:
-        os.fchmod(fd, FILE_MODE)  # O_CREAT's mode is narrowed by the umask, never widened
+        os.fchmod(fd, mode)  # O_CREAT's mode is narrowed by the umask, never widened
         os.write(fd, text.encode())
     finally:
         os.close(fd)
@@ -211,7 +211,7 @@ def write_broker_config(
     }
     written = []
     for name, text in files.items():
-        _write_private(out_dir / name, text)
+        write_private(out_dir / name, text)
         written.append(out_dir / name)
     return written
 

@@ -8,6 +8,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -20,6 +21,7 @@ from gyrogate.fleet.web_auth import SESSION_COOKIE
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_records import batch, wire
+from _fleet_server import running_server
 
 PASSWORD = "correct horse battery staple"
 ORIGIN = {"Origin": "http://testserver"}
@@ -165,3 +167,21 @@ def test_cli_creates_operators_and_tokens(tmp_path, capsys, monkeypatch):
         assert token not in Path(url).read_bytes().decode("latin-1")
     finally:
         db.close()
+
+
+def test_a_new_password_ends_sessions_and_an_open_stream_ends_with_its_session(db, monkeypatch):
+    monkeypatch.setattr("gyrogate.fleet.app.STREAM_RECHECK_S", 0.2)
+    settings = replace(FleetSettings(), live_poll_s=0.05)
+    with running_server(db, settings) as base, httpx.Client(base_url=base, timeout=30) as http:
+        form = {"name": "alice", "password": PASSWORD}
+        assert http.post("/login", data=form, headers={"Origin": base}).status_code == 303
+        assert http.get("/api/v1/vehicles").status_code == 200
+        with http.stream("GET", "/api/v1/stream") as stream:
+            assert stream.status_code == 200
+            lines = stream.iter_lines()
+            assert next(lines).startswith("event: snapshot")
+            add_operator(db, "alice", PASSWORD + "2", rotate=True)
+            # the server ends the stream; iterating to the end must terminate
+            rest = list(lines)
+            assert not any(line.startswith("event: state") for line in rest)
+        assert http.get("/api/v1/vehicles").status_code == 401

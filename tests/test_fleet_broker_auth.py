@@ -194,3 +194,20 @@ def test_hash_format_is_mosquittos_and_names_are_checked(tmp_path):
             broker_auth.acl_text(broker_auth.accounts(db), "gyrogate/#")
     finally:
         db.close()
+
+
+def test_add_worker_writes_its_password_to_a_private_file(tmp_path, capsys):
+    url = str(tmp_path / "f.db")
+    secret = tmp_path / "worker.secret"
+    assert main(["fleet", "add-worker", "ingest", "--db", url, "--secret-file", str(secret)]) == 0
+    password = secret.read_text()
+    assert stat.S_IMODE(os.stat(secret).st_mode) == 0o600
+    assert password not in capsys.readouterr().out
+    assert main(["fleet", "add-worker", "ingest", "--db", url]) == 2  # exists: --rotate
+    db = FleetDB.open(url)
+    try:
+        (account,) = broker_auth.accounts(db)
+        assert account.role == "worker"
+        assert broker_auth.mosquitto_verify(password, account.password_hash)
+    finally:
+        db.close()

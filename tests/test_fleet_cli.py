@@ -74,7 +74,11 @@ def test_serve_ingests_mqtt_and_http_and_stops_on_sigterm(tmp_path):
                     pass
                 assert time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
                 time.sleep(0.2)
-            time.sleep(2.0)  # the worker processes connect and subscribe
+            # the worker processes connect and subscribe (each logs it)
+            deadline = time.monotonic() + 60
+            while (tmp_path / "serve.log").read_text().count('"event": "subscribed"') < 2:
+                assert time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
+                time.sleep(0.2)
             pub = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
             pub.connect(broker.host, broker.port)
             pub.loop_start()

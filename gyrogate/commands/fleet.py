@@ -280,16 +280,11 @@ def _add_operator_token(args: argparse.Namespace) -> int:
 
 def write_secret_file(path: str, secret: str) -> None:
     """A new file of mode 0600 holding `secret` (an existing one is replaced)."""
-    import os
+    from pathlib import Path
 
-    tmp = f"{path}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, secret.encode())
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
+    from gyrogate.fleet.broker_auth import write_private
+
+    write_private(Path(path), secret, 0o600)
 
 
 def _broker_config(args: argparse.Namespace) -> int:
