@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -259,15 +260,18 @@ def test_a_flood_of_bad_tokens_costs_a_bounded_number_of_hashes(db, monkeypatch)
 
     with running_server(db, settings) as base:
         hashes.clear()
+        started_s = time.monotonic()
         answers, again = asyncio.run(flood(base))
+        flood_s = time.monotonic() - started_s
     statuses = [r.status_code for r in answers[:-1]]
     assert set(statuses) <= {401, 429} and statuses.count(429) > 0
     assert answers[-1].status_code == 200  # the query API answered through the flood
     assert again.status_code == 200  # a verified token is still taken (from the cache)
-    # Hashing slots + queue + the burst of one address, and the good token's first check: a
-    # bound, not one hash per request.
+    # Hashing slots + queue + the burst of one address, what its bucket refilled while the
+    # flood lasted (more on a slow machine), and the good token's first check: a bound, not
+    # one hash per request.
     bound = settings.auth_hash_concurrency + settings.auth_queue_max + settings.auth_failures_burst
-    bound += 1
+    bound += math.ceil(flood_s * settings.auth_failures_per_min / 60.0) + 1
     assert len(hashes) <= bound, len(hashes)
 
 
