@@ -33,7 +33,15 @@ def running_server(db: FleetDB, settings: FleetSettings | None = None) -> Iterat
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
     try:
-        yield f"http://127.0.0.1:{port}"
+        yield f"{'https' if settings.http_tls_cert else 'http'}://127.0.0.1:{port}"
     finally:
         server.should_exit = True
         thread.join(10)
+
+
+def operator_headers(db: FleetDB, name: str = "ops", role: str = "read-only") -> dict[str, str]:
+    """Authorization headers of a new operator's API token (the query API needs one)."""
+    from gyrogate.fleet.operators import add_operator, add_token
+
+    add_operator(db, name, "correct horse battery staple", role)
+    return {"Authorization": f"Bearer {add_token(db, name)}"}

@@ -1,4 +1,4 @@
-"""`gyrogate fleet serve|worker|add-vehicle|retention`: the fleet server."""
+"""`gyrogate fleet serve|worker|add-vehicle|add-worker|broker-config|...`: the fleet server."""
 
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _mqtt(serve)
     serve.add_argument("--http", default=None, help="HTTP HOST:PORT ('' : no HTTP server)")
     serve.add_argument("--workers", type=int, default=None, help="MQTT worker processes")
+    serve.add_argument("--tls-cert", default=None, help="serve HTTPS: certificate chain (PEM)")
+    serve.add_argument("--tls-key", default=None, help="private key (PEM) of --tls-cert")
     serve.set_defaults(func=_serve)
 
     worker = cmds.add_parser("worker", help="one MQTT ingest worker in the foreground")
@@ -46,7 +48,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     drain.add_argument("client_ids", nargs="+", metavar="CLIENT_ID", help="client id to drain")
     drain.set_defaults(func=_drain_session)
 
-    add = cmds.add_parser("add-vehicle", help="register a vehicle and print its new HTTP token")
+    add = cmds.add_parser(
+        "add-vehicle",
+        help="register a vehicle and print its new token (HTTP bearer token and broker "
+        "password of the broker account named by the vehicle id)",
+    )
     _common(add)
     add.add_argument("vehicle", help="vehicle id (letters, digits, . _ -)")
     add.add_argument(
@@ -55,6 +61,61 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the vehicle is registered already: replace its token (the old one stops working)",
     )
     add.set_defaults(func=_add_vehicle)
+
+    worker_acct = cmds.add_parser(
+        "add-worker",
+        help="create a broker account for ingest workers (reads every vehicle's topics) and "
+        "print its password",
+    )
+    _common(worker_acct)
+    worker_acct.add_argument("name", help="broker user name (letters, digits, . _ -)")
+    worker_acct.add_argument("--rotate", action="store_true", help="replace its password")
+    worker_acct.add_argument(
+        "--secret-file",
+        default=None,
+        help="write the password to this file (mode 0600) instead of printing it; use it as "
+        "fleet.mqtt_password = 'file:PATH'",
+    )
+    worker_acct.set_defaults(func=_add_worker)
+
+    op = cmds.add_parser(
+        "add-operator",
+        help="create an operator account for the query API and the live page; the password "
+        "is read from stdin (first line) or asked for on a terminal",
+    )
+    _common(op)
+    op.add_argument("name", help="operator name (letters, digits, . _ -)")
+    op.add_argument("--role", choices=["read-only", "admin"], default="read-only")
+    op.add_argument(
+        "--rotate", action="store_true", help="replace the password and role of an operator"
+    )
+    op.set_defaults(func=_add_operator)
+
+    op_token = cmds.add_parser(
+        "add-operator-token", help="print a new API bearer token of an operator (shown once)"
+    )
+    _common(op_token)
+    op_token.add_argument("name", help="operator name")
+    op_token.set_defaults(func=_add_operator_token)
+
+    bconf = cmds.add_parser(
+        "broker-config",
+        help="write mosquitto's configuration snippet, password file and ACL file from the "
+        "database (then reload the broker: SIGHUP)",
+    )
+    _common(bconf)
+    bconf.add_argument("--out", required=True, help="directory for gyrogate.conf, passwd, acl")
+    bconf.add_argument(
+        "--listen",
+        default="127.0.0.1:1883",
+        help="plain MQTT listener HOST:PORT (default 127.0.0.1:1883; '' : none)",
+    )
+    bconf.add_argument(
+        "--tls-listen", default=":8883", help="TLS listener HOST:PORT (with --tls-cert)"
+    )
+    bconf.add_argument("--tls-cert", default="", help="certificate chain file of the broker")
+    bconf.add_argument("--tls-key", default="", help="private key file of the broker")
+    bconf.set_defaults(func=_broker_config)
 
     ret = cmds.add_parser("retention", help="delete records older than --days now")
     _common(ret)
@@ -87,6 +148,8 @@ def _settings(args: argparse.Namespace):
         client_id=getattr(args, "client_id", None),
         http=getattr(args, "http", None),
         workers=getattr(args, "workers", None),
+        http_tls_cert=getattr(args, "tls_cert", None) if args.fleet_command == "serve" else None,
+        http_tls_key=getattr(args, "tls_key", None) if args.fleet_command == "serve" else None,
     )
 
 
@@ -134,16 +197,127 @@ def _drain_session(args: argparse.Namespace) -> int:
 
 def _add_vehicle(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
+    from gyrogate.fleet.broker_auth import add_vehicle
     from gyrogate.fleet.service import open_db
 
     db = open_db(_settings(args))
     try:
-        token = db.add_vehicle(args.vehicle, rotate=args.rotate)
+        token = add_vehicle(db, args.vehicle, rotate=args.rotate)
     except ValueError as exc:  # a bad id, or VehicleExists without --rotate
         raise UsageError(str(exc)) from None
     finally:
         db.close()
     print(token)
+    return 0
+
+
+def _add_worker(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.broker_auth import add_worker
+    from gyrogate.fleet.service import open_db
+
+    db = open_db(_settings(args))
+    try:
+        password = add_worker(db, args.name, rotate=args.rotate)
+    except ValueError as exc:  # a bad name, or AccountExists
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    if args.secret_file:
+        write_secret_file(args.secret_file, password)
+        print(f"password of {args.name} written to {args.secret_file}")
+    else:
+        print(password)
+    return 0
+
+
+def _read_password() -> str:
+    import getpass
+    import sys
+
+    from gyrogate.errors import UsageError
+
+    if not sys.stdin.isatty():
+        return sys.stdin.readline().rstrip("\r\n")
+    password = getpass.getpass("password: ")
+    if getpass.getpass("again: ") != password:
+        raise UsageError("the passwords differ")
+    return password
+
+
+def _add_operator(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.operators import add_operator
+    from gyrogate.fleet.service import open_db
+
+    password = _read_password()
+    db = open_db(_settings(args))
+    try:
+        add_operator(db, args.name, password, args.role, rotate=args.rotate)
+    except ValueError as exc:  # a bad name or role, a short password, OperatorExists
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    print(f"operator {args.name} ({args.role})")
+    return 0
+
+
+def _add_operator_token(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.operators import add_token
+    from gyrogate.fleet.service import open_db
+
+    db = open_db(_settings(args))
+    try:
+        token = add_token(db, args.name)
+    except ValueError as exc:  # UnknownOperator
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    print(token)
+    return 0
+
+
+def write_secret_file(path: str, secret: str) -> None:
+    """A new file of mode 0600 holding `secret` (an existing one is replaced)."""
+    from pathlib import Path
+
+    from gyrogate.fleet.broker_auth import write_private
+
+    write_private(Path(path), secret, 0o600)
+
+
+def _broker_config(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.broker_auth import Listener, write_broker_config
+    from gyrogate.fleet.mqtt_ingest import parse_hostport
+    from gyrogate.fleet.service import open_db
+
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise UsageError("--tls-cert and --tls-key go together")
+    listeners = []
+    try:
+        if args.listen:
+            listeners.append(Listener(*parse_hostport(args.listen, 1883)))
+        if args.tls_cert:
+            host, port = parse_hostport(args.tls_listen, 8883)
+            cert, key = str(Path(args.tls_cert).resolve()), str(Path(args.tls_key).resolve())
+            listeners.append(Listener(host, port, cert, key))
+    except ValueError:
+        raise UsageError("a listener is HOST:PORT") from None
+    settings = _settings(args)
+    db = open_db(settings)
+    try:
+        paths = write_broker_config(db, Path(args.out), settings.topic_prefix, listeners)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    for p in paths:
+        print(p)
+    print("include the directory from mosquitto.conf (include_dir), then reload: SIGHUP")
     return 0
 
 
