@@ -76,6 +76,10 @@ def _pump_text(pump: dict[str, Any]) -> str:
 
 def _outbox_text(outbox: dict[str, Any]) -> str:
     text = f"  outbox backlog {outbox.get('backlog', 0)} records"
+    # Records the storage could not write yet (a full card, a locked database) wait in memory.
+    waiting, lost = outbox.get("records_waiting") or 0, outbox.get("records_lost") or 0
+    if waiting or lost:
+        text += f", {waiting} waiting to be stored, {lost} lost"
     parked = outbox.get("parked") or 0
     if parked:
         reasons = "; ".join(
@@ -145,6 +149,13 @@ def format_status(
         lines.append(f"  gpsd on {gpsd.get('host')}:{gpsd.get('port')}")
     if st.get("last_error"):
         lines.append(f"  storage error: {st['last_error']}")
+    for r in st.get("recoveries") or []:
+        lines.append(f"  database corrupt, set aside as {r.get('set_aside')}: {r.get('reason')}")
+    state = s.get("estimator_state") or {}
+    if state.get("error"):
+        lines.append(
+            f"  estimator state refused ({state['error']}), set aside as {state.get('set_aside')}"
+        )
     for err in s.get("errors", [])[-5:]:
         lines.append(f"  error: {err.get('error')}")
     return "\n".join(lines)
