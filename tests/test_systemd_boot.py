@@ -10,9 +10,9 @@ and the fleet unit ingesting the gateway's records. Also .ci/install-packages on
 root.
 
 Root, systemd-nspawn, debootstrap and nsenter are needed. The Debian root (a minute or two
-to make) and the dependency wheels are kept under build/, keyed on their package lists; the
-container runs on a tmpfs overlay of the root (--volatile=overlay), so the cached tree is
-never modified.
+to make) and the dependency wheels are kept under build/ (or $GYROGATE_TEST_CACHE), keyed on
+their package lists; the container runs on a tmpfs overlay of the root (--volatile=overlay),
+so the cached tree is never modified.
 """
 
 from __future__ import annotations
@@ -35,6 +35,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = ROOT / "build"
+# Where the Debian root and the dependency wheels are kept between runs: build/ of the tree,
+# or a folder that outlives the checkout (CI sets one, so a fresh clone boots in a minute).
+CACHE = Path(os.environ.get("GYROGATE_TEST_CACHE") or BUILD)
 SUITE = "bookworm"
 PACKAGES = ("systemd", "systemd-sysv", "dbus", "python3", "python3-venv")
 INSTALL_HINT = "apt-get install -y --no-install-recommends systemd-container debootstrap"
@@ -102,7 +105,7 @@ def apt_mirror() -> str | None:
 def debian_root() -> Path:
     """A minimal Debian root with systemd and Python, made once and kept under build/."""
     key = hashlib.sha256(f"{SUITE} minbase {','.join(PACKAGES)}".encode()).hexdigest()[:12]
-    root = BUILD / f"nspawn-root-{key}"
+    root = CACHE / f"nspawn-root-{key}"
     if (root / ".complete").exists():
         return root
     mirror = apt_mirror()
@@ -110,7 +113,7 @@ def debian_root() -> Path:
         pytest.skip(f"no Debian {SUITE} mirror in /etc/apt/sources.list*")
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    BUILD.mkdir(exist_ok=True)
+    CACHE.mkdir(parents=True, exist_ok=True)
     cmd = ["debootstrap", "--variant=minbase", f"--include={','.join(PACKAGES)}"]
     result = subprocess.run(
         [*cmd, SUITE, str(partial), mirror], capture_output=True, text=True, timeout=1200
@@ -136,7 +139,7 @@ def wheels(into: Path) -> Path:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     deps = project["dependencies"] + project["optional-dependencies"]["fleet"]
     key = hashlib.sha256("\n".join(deps).encode()).hexdigest()[:12]
-    cache = BUILD / f"nspawn-wheels-{key}"
+    cache = CACHE / f"nspawn-wheels-{key}"
     if not (cache / ".complete").exists():
         shutil.rmtree(cache, ignore_errors=True)
         _pip("wheel", "--quiet", "-w", str(cache), *deps)
