@@ -473,7 +473,10 @@ class FleetDB:
         with self.engine.connect() as conn:
             exists = conn.execute(select(vehicles.c.id).where(vehicles.c.id == vehicle)).first()
         if exists is not None and not rotate:
-            raise VehicleExists(f"vehicle {vehicle} is registered already and keeps its token; --rotate replaces it (the old one stops working)")
+            raise VehicleExists(
+                f"vehicle {vehicle} is registered already and keeps its token;"
+                " --rotate replaces it (the old one stops working)"
+            )
         secret = secrets.token_urlsafe(32)
         salt = secrets.token_hex(16)
         row = {
