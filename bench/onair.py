@@ -1,0 +1,310 @@
+"""`gyrogate bench onair`: records and payload per driven hour, and what the fleet can rebuild.
+
+For each simulated drive (scenario, seed): the fused estimator runs over the whole drive
+(gyrogate.estimator.api.run_method, 40-frame blocks, the scenario's declination and field),
+1 Hz candidate records are cut as the daemon's pipeline cuts them (the sample at or after each
+whole second of sensor time, with the newest fix at that time, current when valid and at most
+2 s old), and the record policy (gyrogate.daemon.record_policy) picks the ones to keep. The
+kept ones go through the CBOR batch codec (gyrogate.wire_cbor) in messages of
+`records_per_message`, and everything scored is rebuilt from the *decoded* batches, so the
+quantisation is part of the figure.
+
+Figures (per drive):
+- `records_per_driven_hour`: kept records over driving time (truth speed >= 1 m/s);
+- `json_1hz_bytes_per_driven_hour`: every candidate as the JSON of uplink.wire (a batch of
+  one record per message, payload only); `cbor_bytes_per_driven_hour`: the kept records as
+  CBOR batches of `records_per_message` (payload only: no MQTT, TCP or TLS framing);
+- `heading_rebuilt_within_5deg`, `_within_10deg`: the heading interpolated in time between
+  kept records (the shorter way round; held after the last) against the true heading, as
+  fractions of driving time (truth sampled at 10 Hz);
+- `track_rebuilt_max_m`, `_p99_m`: distance from each true position (10 Hz, while driving) to
+  the polyline through the kept records' positions (the segment bracketing that time and its
+  two neighbours, so a lap does not match another lap). The same figures for the 1 Hz records
+  (`*_1hz`) say what GPS noise and outages cost on their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from gyrogate.daemon.record_policy import Candidate, RecordPolicy, RecordPolicySettings
+from gyrogate.records import GpsSeries, HeadingRecord, HeadingSeries, ImuSeries
+from gyrogate.wire_cbor import decode_batch, encode_batch
+
+DRIVING_SPEED_MPS = 1.0
+FIX_VALID_S = 2.0
+SCORE_RATE_HZ = 10.0
+DEFAULT_DRIVES = ("paper10", "city30")
+# Tuned on the tuning seeds (each scenario's own: paper10 2011, city30 30); reported on the
+# scored seeds of bench.drives.
+TUNING_SEEDS = (2011, 30)
+SCORED_SEEDS = (101, 102, 103)
+RECORDS_PER_MESSAGE = 10
+
+
+@dataclasses.dataclass
+class PreparedDrive:
+    """What a policy is scored on: the candidates and the truth, computed once per drive."""
+
+    name: str
+    seed: int | None
+    records: list[HeadingRecord]
+    truth_t_s: np.ndarray
+    truth_heading_deg: np.ndarray
+    truth_lat_deg: np.ndarray
+    truth_lon_deg: np.ndarray
+    driving: np.ndarray  # bool per truth sample
+
+
+def cut_candidates(
+    heading: HeadingSeries, imu: ImuSeries, gps: GpsSeries, vehicle: str = "car-001"
+) -> list[HeadingRecord]:
+    """One record per whole second of sensor time, as daemon.pipeline.Pipeline cuts them."""
+    t = heading.t_s
+    out = []
+    fix_i = -1
+    for k, tk in enumerate(np.arange(math.ceil(t[0]), t[-1] + 1e-9, 1.0)):
+        i = int(np.searchsorted(t, tk, side="left"))
+        ti = float(t[i])
+        while fix_i + 1 < len(gps) and gps.t_s[fix_i + 1] <= ti:
+            fix_i += 1
+        current = fix_i >= 0 and bool(gps.valid[fix_i]) and ti - gps.t_s[fix_i] <= FIX_VALID_S
+        nan = math.nan
+        b = heading.bias_dps[i]
+        out.append(
+            HeadingRecord(
+                vehicle=vehicle,
+                t_unix_s=ti,
+                lat_deg=float(gps.lat_deg[fix_i]) if current else nan,
+                lon_deg=float(gps.lon_deg[fix_i]) if current else nan,
+                speed_mps=float(gps.speed_mps[fix_i]) if current else nan,
+                cog_deg=float(gps.cog_deg[fix_i]) % 360.0 if current else nan,
+                heading_deg=float(heading.heading_deg[i]),
+                heading_sigma_deg=float(heading.heading_sigma_deg[i]),
+                pitch_deg=float(heading.pitch_deg[i]),
+                roll_deg=float(heading.roll_deg[i]),
+                gyro_bias_dps=(float(b[0]), float(b[1]), float(b[2])),
+                mag_ok=bool(np.isfinite(imu.mag_gauss[i]).all()),
+                gps_ok=bool(current),
+                method="fused",
+                seq=k,
+            )
+        )
+    return out
+
+
+def prepare_drive(name: str, seed: int | None) -> PreparedDrive:
+    from gyrogate.bench.drives import sim_drive
+    from gyrogate.estimator.api import EstimatorContext, run_method
+    from gyrogate.sim.world import World
+
+    drive = sim_drive(name, seed)
+    context = EstimatorContext(
+        declination_deg=drive.declination_deg,
+        mag_field_gauss=drive.mag_field_gauss,
+        mag_dip_deg=drive.mag_dip_deg,
+    )
+    heading = run_method("fused", drive.imu, drive.gps_fed, context)
+    records = cut_candidates(heading, drive.imu, drive.gps_fed)
+    # The true position is not in bench.drives' Drive: the world gives it.
+    world = World.from_scenario(name, seed=seed)
+    tt = drive.truth_t_s
+    step = max(1, round((len(tt) - 1) / (tt[-1] - tt[0]) / SCORE_RATE_HZ))
+    sel = slice(None, None, step)
+    cols = world.truth.at(drive.truth_t_s[sel], ["lat_deg", "lon_deg", "speed_mps"])
+    return PreparedDrive(
+        name,
+        drive.seed,
+        records,
+        drive.truth_t_s[sel],
+        drive.truth_heading_deg[sel],
+        cols[:, 0],
+        cols[:, 1],
+        cols[:, 2] >= DRIVING_SPEED_MPS,
+    )
+
+
+def apply_policy(records: list[HeadingRecord], settings: RecordPolicySettings) -> list[int]:
+    """Indices of the records the policy keeps, in order."""
+    policy = RecordPolicy(settings)
+    kept: list[int] = []
+    for i, r in enumerate(records):
+        d = policy.offer(Candidate.from_record(r))
+        if d.save_previous and i > 0 and (not kept or kept[-1] != i - 1):
+            kept.append(i - 1)
+        if d.save:
+            kept.append(i)
+    return kept
+
+
+def _enu_m(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
+    r = 6_371_008.8
+    e = np.radians(lon - lon0) * r * math.cos(math.radians(lat0))
+    n = np.radians(lat - lat0) * r
+    return np.column_stack([e, n])
+
+
+def _point_segment_m(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    len2 = np.einsum("ij,ij->i", ab, ab)
+    u = np.where(len2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(len2 > 0, len2, 1), 0)
+    u = np.clip(u, 0.0, 1.0)
+    return np.linalg.norm(p - (a + u[:, None] * ab), axis=1)
+
+
+def rebuild_scores(prepared: PreparedDrive, decoded: list[dict]) -> dict[str, float]:
+    """Heading and track of the decoded records against the truth, over driving time."""
+    from gyrogate.record_rules import parse_time
+
+    t = np.array([parse_time(r["t"]) for r in decoded])
+    h = np.array([math.nan if r["heading_deg"] is None else r["heading_deg"] for r in decoded])
+    ok = np.isfinite(h)
+    hu = np.degrees(np.unwrap(np.radians(h[ok])))
+    tt = prepared.truth_t_s
+    scored = prepared.driving & (tt >= t[0])
+    rebuilt = np.interp(tt, t[ok], hu)
+    err = np.abs((rebuilt - prepared.truth_heading_deg + 180.0) % 360.0 - 180.0)[scored]
+    out = {
+        "heading_rebuilt_within_5deg": round(float(np.mean(err <= 5.0)), 4),
+        "heading_rebuilt_within_10deg": round(float(np.mean(err <= 10.0)), 4),
+        "heading_rebuilt_max_deg": round(float(err.max()), 2),
+    }
+    pos = [(ti, r["lat"], r["lon"]) for ti, r in zip(t, decoded, strict=True) if r["gps_ok"]]
+    pt = np.array([p[0] for p in pos])
+    lat0, lon0 = float(prepared.truth_lat_deg[0]), float(prepared.truth_lon_deg[0])
+    xy = _enu_m(np.array([p[1] for p in pos]), np.array([p[2] for p in pos]), lat0, lon0)
+    truth_xy = _enu_m(prepared.truth_lat_deg, prepared.truth_lon_deg, lat0, lon0)
+    sel = prepared.driving & (tt >= pt[0]) & (tt <= pt[-1])
+    p = truth_xy[sel]
+    k = np.clip(np.searchsorted(pt, tt[sel], side="right") - 1, 0, len(pt) - 2)
+    best = np.full(len(p), np.inf)
+    for off in (-1, 0, 1):
+        j = np.clip(k + off, 0, len(pt) - 2)
+        best = np.minimum(best, _point_segment_m(p, xy[j], xy[j + 1]))
+    out["track_rebuilt_max_m"] = round(float(best.max()), 1)
+    out["track_rebuilt_p99_m"] = round(float(np.percentile(best, 99)), 1)
+    return out
+
+
+def score_policy(
+    prepared: PreparedDrive,
+    settings: RecordPolicySettings,
+    records_per_message: int = RECORDS_PER_MESSAGE,
+) -> dict[str, Any]:
+    """The figures of one drive under one policy (see the module's docstring)."""
+    from gyrogate.uplink.wire import encode_record
+
+    records = prepared.records
+    driving_h = float(np.mean(prepared.driving)) * (
+        (prepared.truth_t_s[-1] - prepared.truth_t_s[0]) / 3600.0
+    )
+    kept = apply_policy(records, settings)
+    wires = [records[i].to_wire() for i in kept]
+    batches = [
+        encode_batch(wires[i : i + records_per_message])
+        for i in range(0, len(wires), records_per_message)
+    ]
+    decoded = [r for b in batches for r in decode_batch(b)]
+    all_wires = [r.to_wire() for r in records]
+    json_bytes = sum(len(encode_record(r)) for r in records)
+    cbor_bytes = sum(len(b) for b in batches)
+    out: dict[str, Any] = {
+        "driven_h": round(driving_h, 3),
+        "candidates": len(records),
+        "records": len(kept),
+        "records_per_driven_hour": round(len(kept) / driving_h, 1),
+        "records_per_message": records_per_message,
+        "json_1hz_bytes_per_driven_hour": round(json_bytes / driving_h),
+        "cbor_bytes_per_driven_hour": round(cbor_bytes / driving_h),
+        "cbor_bytes_per_record": round(cbor_bytes / len(kept), 1),
+        "cbor_1hz_bytes_per_driven_hour": round(
+            sum(
+                len(encode_batch(all_wires[i : i + records_per_message]))
+                for i in range(0, len(all_wires), records_per_message)
+            )
+            / driving_h
+        ),
+    }
+    out.update(rebuild_scores(prepared, decoded))
+    base = rebuild_scores(prepared, all_wires)
+    out.update({f"{k}_1hz": v for k, v in base.items()})
+    return out
+
+
+def run_onair_bench(
+    drives: tuple[str, ...] = DEFAULT_DRIVES,
+    seeds: tuple[int, ...] = TUNING_SEEDS + SCORED_SEEDS,
+    settings: RecordPolicySettings | None = None,
+    records_per_message: int = RECORDS_PER_MESSAGE,
+    progress=None,
+) -> dict[str, Any]:
+    """The report: per drive and seed, and a summary over the scored seeds."""
+    settings = settings or RecordPolicySettings()
+    runs = []
+    for name in drives:
+        for seed in seeds:
+            if progress:
+                progress(f"{name} seed {seed}")
+            prepared = prepare_drive(name, seed)
+            row = {"drive": name, "seed": seed, "tuning": seed in TUNING_SEEDS}
+            row.update(score_policy(prepared, settings, records_per_message))
+            runs.append(row)
+    return {
+        "bench": "onair",
+        "policy": dataclasses.asdict(settings),
+        "records_per_message": records_per_message,
+        "tuning_seeds": list(TUNING_SEEDS),
+        "runs": runs,
+        "summary": summarize(runs),
+    }
+
+
+def summarize(runs: list[dict]) -> dict[str, Any]:
+    """Over the scored (not tuning) runs: the worst heading and track figures, the mean rates."""
+    scored = [r for r in runs if not r["tuning"]] or runs
+    if not scored:
+        return {}
+    return {
+        "runs": len(scored),
+        "records_per_driven_hour_mean": round(
+            float(np.mean([r["records_per_driven_hour"] for r in scored])), 1
+        ),
+        "json_1hz_bytes_per_driven_hour_mean": round(
+            float(np.mean([r["json_1hz_bytes_per_driven_hour"] for r in scored]))
+        ),
+        "cbor_bytes_per_driven_hour_mean": round(
+            float(np.mean([r["cbor_bytes_per_driven_hour"] for r in scored]))
+        ),
+        "cbor_bytes_per_driven_hour_max": max(r["cbor_bytes_per_driven_hour"] for r in scored),
+        "heading_rebuilt_within_5deg_min": min(r["heading_rebuilt_within_5deg"] for r in scored),
+        "heading_rebuilt_within_10deg_min": min(r["heading_rebuilt_within_10deg"] for r in scored),
+        "track_rebuilt_max_m": max(r["track_rebuilt_max_m"] for r in scored),
+        "track_rebuilt_max_m_1hz": max(r["track_rebuilt_max_m_1hz"] for r in scored),
+    }
+
+
+def format_report(report: dict) -> str:
+    cols = (
+        ("drive", "drive"),
+        ("seed", "seed"),
+        ("records_per_driven_hour", "rec/h"),
+        ("json_1hz_bytes_per_driven_hour", "json1Hz B/h"),
+        ("cbor_bytes_per_driven_hour", "cbor B/h"),
+        ("heading_rebuilt_within_5deg", "<=5deg"),
+        ("heading_rebuilt_within_10deg", "<=10deg"),
+        ("heading_rebuilt_within_5deg_1hz", "<=5deg 1Hz"),
+        ("track_rebuilt_max_m", "track max m"),
+        ("track_rebuilt_max_m_1hz", "1Hz max m"),
+    )
+    lines = ["  ".join(h for _, h in cols)]
+    for r in report["runs"]:
+        lines.append(
+            "  ".join(str(r[k]) + ("*" if k == "seed" and r["tuning"] else "") for k, _ in cols)
+        )
+    lines.append("(* tuning seed)  summary over scored seeds: " + json.dumps(report["summary"]))
+    return "\n".join(lines)
