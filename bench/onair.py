@@ -40,9 +40,8 @@ DRIVING_SPEED_MPS = 1.0
 FIX_VALID_S = 2.0
 SCORE_RATE_HZ = 10.0
 DEFAULT_DRIVES = ("paper10", "city30")
-# Tuned on the tuning seeds (each scenario's own: paper10 2011, city30 30); reported on the
-# scored seeds of bench.drives.
-TUNING_SEEDS = (2011, 30)
+# The defaults were tuned on each scenario's own seed (paper10 2011, city30 30: seed None
+# here) and are reported on scored seeds never used for tuning (bench.drives.SCORED_SEEDS).
 SCORED_SEEDS = (101, 102, 103)
 RECORDS_PER_MESSAGE = 10
 
@@ -238,27 +237,27 @@ def score_policy(
 
 def run_onair_bench(
     drives: tuple[str, ...] = DEFAULT_DRIVES,
-    seeds: tuple[int, ...] = TUNING_SEEDS + SCORED_SEEDS,
+    seeds: tuple[int | None, ...] = (None, *SCORED_SEEDS),
     settings: RecordPolicySettings | None = None,
     records_per_message: int = RECORDS_PER_MESSAGE,
     progress=None,
 ) -> dict[str, Any]:
-    """The report: per drive and seed, and a summary over the scored seeds."""
+    """The report: per drive and seed (None: the scenario's own, the tuning seed), and a
+    summary over the scored seeds."""
     settings = settings or RecordPolicySettings()
     runs = []
     for name in drives:
         for seed in seeds:
             if progress:
-                progress(f"{name} seed {seed}")
+                progress(f"{name} seed {'(its own)' if seed is None else seed}")
             prepared = prepare_drive(name, seed)
-            row = {"drive": name, "seed": seed, "tuning": seed in TUNING_SEEDS}
+            row = {"drive": name, "seed": prepared.seed, "tuning": seed is None}
             row.update(score_policy(prepared, settings, records_per_message))
             runs.append(row)
     return {
         "bench": "onair",
         "policy": dataclasses.asdict(settings),
         "records_per_message": records_per_message,
-        "tuning_seeds": list(TUNING_SEEDS),
         "runs": runs,
         "summary": summarize(runs),
     }

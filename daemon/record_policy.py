@@ -59,7 +59,7 @@ class RecordPolicySettings:
     `gyrogate bench onair` on the tuning seeds; docs/wire.md has the trade-off table)."""
 
     min_angle_deg: float = setting(
-        8.0,
+        6.0,
         unit="deg",
         doc="save when the heading has turned by this much since the last saved record "
         "(while moving)",

@@ -22,7 +22,8 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--seeds",
         default=None,
-        help="comma-separated seeds (default: the tuning seeds 2011,30 and the scored 101-103)",
+        help="comma-separated seeds, 'own' for the scenario's own (the tuning seed); default: "
+        "own,101,102,103",
     )
     p.add_argument(
         "--records-per-message", type=int, default=None, help="records per CBOR batch (10)"
@@ -46,7 +47,6 @@ def _run(args: argparse.Namespace) -> int:
     from gyrogate.bench.onair import (
         RECORDS_PER_MESSAGE,
         SCORED_SEEDS,
-        TUNING_SEEDS,
         format_report,
         run_onair_bench,
     )
@@ -61,11 +61,13 @@ def _run(args: argparse.Namespace) -> int:
     settings = load_settings(RecordPolicySettings, table)
     if args.seeds:
         try:
-            seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
+            seeds = tuple(
+                None if x.strip() == "own" else int(x) for x in args.seeds.split(",") if x.strip()
+            )
         except ValueError:
             raise UsageError(f"--seeds: not a list of integers: {args.seeds!r}") from None
     else:
-        seeds = TUNING_SEEDS + SCORED_SEEDS
+        seeds = (None, *SCORED_SEEDS)
     drives = tuple(d.strip() for d in args.drives.split(",") if d.strip())
     per_message = args.records_per_message or RECORDS_PER_MESSAGE
     if not 1 <= per_message <= 1000:
