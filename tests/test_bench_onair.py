@@ -84,3 +84,12 @@ def test_a_policy_that_ignores_turns_is_scored_worse():
     better = score_policy(p, RecordPolicySettings())
     assert worse["heading_rebuilt_within_5deg"] < better["heading_rebuilt_within_5deg"]
     assert worse["track_rebuilt_max_m"] > better["track_rebuilt_max_m"]
+
+
+def test_the_command_refuses_a_bad_setting_before_running_anything(capsys):
+    from gyrogate.cli import main
+
+    assert main(["bench", "onair", "--set", "min_angle_deg=0"]) == 2
+    assert "min_angle_deg" in capsys.readouterr().err
+    assert main(["bench", "onair", "--set", "no_such_key=1"]) == 2
+    assert "unknown key" in capsys.readouterr().err
