@@ -20,7 +20,9 @@ Figures (per drive):
 - `track_rebuilt_max_m`, `_p99_m`: distance from each true position (10 Hz, while driving) to
   the polyline through the kept records' positions (the segment bracketing that time and its
   two neighbours, so a lap does not match another lap). The same figures for the 1 Hz records
-  (`*_1hz`) say what GPS noise and outages cost on their own.
+  (`*_1hz`) say what GPS noise and outages cost on their own; `track_sampling_max_m` draws
+  the kept records' track through the true positions at their times, so it is what the
+  choice of records costs without the GPS's errors.
 """
 
 from __future__ import annotations
@@ -175,8 +177,27 @@ def rebuild_scores(prepared: PreparedDrive, decoded: list[dict]) -> dict[str, fl
     }
     pos = [(ti, r["lat"], r["lon"]) for ti, r in zip(t, decoded, strict=True) if r["gps_ok"]]
     pt = np.array([p[0] for p in pos])
+    lat, lon = np.array([p[1] for p in pos]), np.array([p[2] for p in pos])
+    best = _track_error_m(prepared, pt, lat, lon)
+    out["track_rebuilt_max_m"] = round(float(best.max()), 1)
+    out["track_rebuilt_p99_m"] = round(float(np.percentile(best, 99)), 1)
+    # The same track through the true positions at the records' times: what the choice of
+    # records costs alone, without the GPS's own errors (multipath, latency).
+    lat = np.interp(pt, tt, prepared.truth_lat_deg)
+    lon = np.interp(pt, tt, prepared.truth_lon_deg)
+    out["track_sampling_max_m"] = round(float(_track_error_m(prepared, pt, lat, lon).max()), 1)
+    return out
+
+
+def _track_error_m(
+    prepared: PreparedDrive, pt: np.ndarray, lat: np.ndarray, lon: np.ndarray
+) -> np.ndarray:
+    """Distance of each true position (while driving, inside the records' span) to the
+    polyline through (lat, lon) at times pt: the segment bracketing its time and the two
+    next to it."""
+    tt = prepared.truth_t_s
     lat0, lon0 = float(prepared.truth_lat_deg[0]), float(prepared.truth_lon_deg[0])
-    xy = _enu_m(np.array([p[1] for p in pos]), np.array([p[2] for p in pos]), lat0, lon0)
+    xy = _enu_m(lat, lon, lat0, lon0)
     truth_xy = _enu_m(prepared.truth_lat_deg, prepared.truth_lon_deg, lat0, lon0)
     sel = prepared.driving & (tt >= pt[0]) & (tt <= pt[-1])
     p = truth_xy[sel]
@@ -185,9 +206,7 @@ def rebuild_scores(prepared: PreparedDrive, decoded: list[dict]) -> dict[str, fl
     for off in (-1, 0, 1):
         j = np.clip(k + off, 0, len(pt) - 2)
         best = np.minimum(best, _point_segment_m(p, xy[j], xy[j + 1]))
-    out["track_rebuilt_max_m"] = round(float(best.max()), 1)
-    out["track_rebuilt_p99_m"] = round(float(np.percentile(best, 99)), 1)
-    return out
+    return best
 
 
 def score_policy(
@@ -284,6 +303,7 @@ def summarize(runs: list[dict]) -> dict[str, Any]:
         "heading_rebuilt_within_10deg_min": min(r["heading_rebuilt_within_10deg"] for r in scored),
         "track_rebuilt_max_m": max(r["track_rebuilt_max_m"] for r in scored),
         "track_rebuilt_max_m_1hz": max(r["track_rebuilt_max_m_1hz"] for r in scored),
+        "track_sampling_max_m": max(r["track_sampling_max_m"] for r in scored),
     }
 
 
@@ -299,6 +319,7 @@ def format_report(report: dict) -> str:
         ("heading_rebuilt_within_5deg_1hz", "<=5deg 1Hz"),
         ("track_rebuilt_max_m", "track max m"),
         ("track_rebuilt_max_m_1hz", "1Hz max m"),
+        ("track_sampling_max_m", "sampling m"),
     )
     lines = ["  ".join(h for _, h in cols)]
     for r in report["runs"]:
