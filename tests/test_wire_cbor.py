@@ -196,7 +196,21 @@ def test_decode_refuses_malformed_batches(mutate, match):
         decode_batch(cbor2.dumps(mutate(GOOD)))
 
 
-@pytest.mark.parametrize("data", [b"", b"\xff", b"\x9f", b"\x5b" + b"\xff" * 8, b"\xa1\x01"])
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        b"\xff",
+        b"\x9f",
+        b"\xa1\x01",
+        b"\x5b" + b"\xff" * 8,  # a byte string of 2^64-1 bytes, announced
+        b"\x9b\x00\x00\x00\xff\xff\xff\xff\xff",  # an array of 2^40 items, announced
+        b"\x81" * 60_000 + b"\x00",  # nested arrays, deeper than any stack
+        b"\xc6" * 60_000 + b"\x00",  # nested tags
+        b"\xc4\x82\x1b\x7f\xff\xff\xff\xff\xff\xff\xff\x01",  # a decimal of exponent 2^63-1
+        b"\x00" * 70_000,  # too long
+    ],
+)
 def test_decode_refuses_what_is_not_a_batch(data):
     with pytest.raises(WireError):
         decode_batch(data)
