@@ -199,3 +199,41 @@ def test_every_reason_given_is_listed():
 
 def test_distance_m():
     assert distance_m(LAT0, LON0, LAT0 + 1000.0 / M_PER_DEG_LAT, LON0) == pytest.approx(1000, 0.01)
+
+
+def test_a_candidate_without_heading_is_judged_on_the_other_rules():
+    p = RecordPolicy(RecordPolicySettings(max_period_s=10.0, min_distance_m=1e6))
+    cs = [cand(0.0)] + [cand(float(t), heading=math.nan) for t in range(1, 12)]
+    assert [(t, r) for t, r, _ in run(p, cs)] == [(0.0, "first"), (10.0, "period")]
+    assert p.state.saved_heading_deg == 90.0  # a record without heading does not reset it
+
+
+def test_candidate_from_a_heading_record():
+    from gyrogate.records import HeadingRecord
+
+    r = HeadingRecord(
+        "car-001",
+        100.0,
+        LAT0,
+        LON0,
+        12.0,
+        80.0,
+        81.0,
+        0.2,
+        0.0,
+        0.0,
+        (0.0, 0.0, 0.0),
+        False,
+        True,
+        "fused",
+        seq=7,
+    )
+    c = Candidate.from_record(r, ("harsh_brake",))
+    assert (c.t_s, c.heading_deg, c.speed_mps, c.gps_ok, c.mag_ok, c.events) == (
+        100.0,
+        81.0,
+        12.0,
+        True,
+        False,
+        ("harsh_brake",),
+    )
