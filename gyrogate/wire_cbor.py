@@ -1,6 +1,6 @@
 """The compact binary batch of heading records: CBOR, quantised integers, deltas.
 
-One batch carries several records of one vehicle and one method, ~25 bytes each instead of
+One batch carries several records of one vehicle and one method, ~33 bytes each instead of
 ~400 bytes of JSON. docs/wire.md is the specification (fields, types, units) for a decoder
 written elsewhere; in short:
 
