@@ -7,15 +7,30 @@ the vehicles, one MQTT connection each. The workers are real `gyrogate fleet wor
 processes on one shared subscription. Each run has topics of its own (prefix
 bench-<run>/v1) so a finished run's lingering broker sessions never see the next run's load.
 
-Measured: records/s committed, latency from the publish of a record's batch to the commit of
-its row (`ingested_at`, stamped just before the commit), records lost (published, acknowledged
-by the broker, never stored) and stored twice (impossible by the primary key; counted anyway
-as rows minus distinct keys), plus how late the publishers ran against their schedule.
+Measured:
+- latency: from the publish of a record's batch to the moment the worker's commit of it had
+  returned (the earliest a PUBACK can go out). A row's `ingested_at` is stamped before its
+  transaction began, so it is not used as the commit time: each worker keeps a commit log
+  (settings.commit_log), one line per committed batch with the batch's `ingested_at` stamp
+  (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
+  at once (the same microsecond) takes the later commit, so a collision can only overstate.
+  Rows with no logged commit are counted (`latency_unmatched`), never guessed.
+- records/s: distinct records stored over the time from the first publish to the last commit.
+- lost: published, acknowledged by the broker, never stored.
+- duplicates_received: copies the workers received of records already stored and absorbed
+  (ON CONFLICT DO NOTHING); at-least-once delivery allows them. Summed from each worker's
+  final IngestStats (its "worker stopped" log line).
+- rows_stored_twice: the rows the workers' inserts reported as inserted (or, if more, the rows
+  in the table) minus the distinct (vehicle, seq) keys stored. Must be 0; it is not computed
+  from the table's own key, so an insert path that stores a record twice (a key that includes
+  another column, as a partitioned table's must) shows here.
+- publisher lateness: how late the publishers ran against their schedule.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing as mp
 import os
 import pickle
@@ -183,19 +198,20 @@ def _pg_schema(db_url: str, action: str, name: str) -> None:
 def _start_workers(
     n: int, address: str, db_url: str, schema: str | None, tmp: Path, run_id: str
 ) -> list[tuple[subprocess.Popen, Path]]:
-    conf = tmp / "fleet.toml"
-    conf.write_text(
-        "[fleet]\n"
-        f'db_url = "{db_url}"\n'
-        f'pg_schema = "{schema or ""}"\n'
-        f'mqtt = "{address}"\n'
-        f'group = "bench-{run_id}"\n'
-        f'topic_prefix = "bench-{run_id}/v1"\n'
-        "session_expiry_s = 60\n"
-    )
     procs = []
     for i in range(n):
         log = tmp / f"worker-{i}.log"
+        conf = tmp / f"fleet-{i}.toml"
+        conf.write_text(
+            "[fleet]\n"
+            f'db_url = "{db_url}"\n'
+            f'pg_schema = "{schema or ""}"\n'
+            f'mqtt = "{address}"\n'
+            f'group = "bench-{run_id}"\n'
+            f'topic_prefix = "bench-{run_id}/v1"\n'
+            f'commit_log = "{tmp / f"commits-{i}.log"}"\n'
+            "session_expiry_s = 60\n"
+        )
         cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", "--config", str(conf),
                "--client-id", f"bench-{run_id}-{i}"]  # fmt: skip
         procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log.open("wb")), log))
@@ -235,7 +251,8 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
                     except subprocess.TimeoutExpired:
                         p.kill()
                 db.close()
-            if result["lost"] or result["duplicates"]:
+            result.update(_tally_workers(procs, tmp, result.pop("_tally")))
+            if result["lost"] or result["rows_stored_twice"] or result["latency_unmatched"]:
                 # Keep the workers' logs of a bad run for a look.
                 keep = Path(tempfile.mkdtemp(prefix="gg_bench_ingest_logs_"))
                 for _, log in procs:
@@ -284,31 +301,76 @@ def _publish_and_measure(
     deadline = time.monotonic() + config.drain_timeout_s
     while db.count() < expected and time.monotonic() < deadline:
         time.sleep(0.2)
-    stored = db.stored_keys()
-    keys = {(v, s) for v, s, _ in stored}
-    latencies = np.array(
-        [ing.timestamp() - published_at[(v, s)] for v, s, ing in stored if (v, s) in published_at]
-    )
-    first_pub = min(published_at.values())
-    last_commit = max(ing.timestamp() for _, _, ing in stored) if stored else first_pub
-    lost = len(set(published_at) - keys)
     return {
         "vehicles": config.vehicles,
         "workers": workers,
         "batch_records": config.batch_records,
         "seconds": config.seconds,
         "records": expected,
-        "stored": len(keys),
-        "records_per_s": round(len(keys) / max(last_commit - first_pub, 1e-9), 1),
         "offered_records_per_s": config.vehicles,
         "messages_per_s": round(config.vehicles / config.batch_records, 1),
-        "lost": lost,
-        "duplicates": len(stored) - len(keys),
-        "unexpected": len(keys - set(published_at)),
-        "latency_p50_ms": _pct(latencies, 50),
-        "latency_p99_ms": _pct(latencies, 99),
-        "latency_max_ms": _pct(latencies, 100),
         "publisher_lateness_p99_ms": _pct(np.array(lateness), 99),
+        "_tally": {"published_at": published_at, "stored": db.stored_keys()},
+    }
+
+
+def _tally_workers(procs: list[tuple[subprocess.Popen, Path]], tmp: Path, tally: dict) -> dict:
+    """What the stopped workers logged (final stats, commit times), joined with the rows."""
+    worker_stats = []
+    for _, log in procs:
+        for line in log.read_text(errors="replace").splitlines():
+            with contextlib.suppress(ValueError):
+                event = json.loads(line)
+                if isinstance(event, dict) and event.get("event") == "worker stopped":
+                    worker_stats.append(event)
+    commits: dict[int, float] = {}
+    for path in tmp.glob("commits-*.log"):
+        for line in path.read_text().splitlines():
+            stamp, sep, committed = line.partition(" ")
+            if sep:
+                key = int(stamp)
+                commits[key] = max(commits.get(key, 0.0), float(committed))
+    return measure(tally["published_at"], tally["stored"], commits, worker_stats)
+
+
+def measure(
+    published_at: dict[tuple[str, int], float],
+    stored: list[tuple[str, int, datetime]],
+    commits: dict[int, float],
+    worker_stats: list[dict],
+) -> dict:
+    """The run's figures from what was published (key -> publish time), the rows stored
+    (vehicle, seq, ingested_at), the workers' commit logs (stamp_us -> commit-returned Unix
+    s) and their final stats ("worker stopped" events: records, duplicates)."""
+    from gyrogate.fleet.db import stamp_us
+
+    keys = {(v, s) for v, s, _ in stored}
+    latencies, commit_times, unmatched = [], [], 0
+    for v, s, ingested_at in stored:
+        committed_s = commits.get(stamp_us(ingested_at))
+        if committed_s is None:
+            unmatched += 1
+            continue
+        commit_times.append(committed_s)
+        if (v, s) in published_at:
+            latencies.append(committed_s - published_at[(v, s)])
+    first_pub = min(published_at.values()) if published_at else 0.0
+    last_commit = max(commit_times) if commit_times else first_pub
+    inserted_reported = sum(int(w.get("records", 0)) for w in worker_stats)
+    lat = np.array(latencies)
+    return {
+        "stored": len(keys),
+        "records_per_s": round(len(keys) / max(last_commit - first_pub, 1e-9), 1),
+        "lost": len(set(published_at) - keys),
+        "unexpected": len(keys - set(published_at)),
+        "duplicates_received": sum(int(w.get("duplicates", 0)) for w in worker_stats),
+        "inserted_reported": inserted_reported,
+        "rows_stored_twice": max(inserted_reported, len(stored)) - len(keys),
+        "workers_reported": len(worker_stats),
+        "latency_unmatched": unmatched,
+        "latency_p50_ms": _pct(lat, 50),
+        "latency_p99_ms": _pct(lat, 99),
+        "latency_max_ms": _pct(lat, 100),
     }
 
 
@@ -332,14 +394,16 @@ def run(config: IngestBenchConfig) -> dict:
 
 def format_table(report: dict) -> str:
     head = (
-        f"{'workers':>7} {'vehicles':>8} {'batch':>5} {'rec/s':>8} {'lost':>5} {'dup':>4} "
+        f"{'workers':>7} {'vehicles':>8} {'batch':>5} {'rec/s':>8} {'lost':>5} {'twice':>5} "
+        f"{'dup rcvd':>8} "
         f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'pub late p99':>12}"
     )
     lines = [head]
     for r in report["runs"]:
         lines.append(
             f"{r['workers']:>7} {r['vehicles']:>8} {r['batch_records']:>5} "
-            f"{r['records_per_s']:>8.0f} {r['lost']:>5} {r['duplicates']:>4} "
+            f"{r['records_per_s']:>8.0f} {r['lost']:>5} {r['rows_stored_twice']:>5} "
+            f"{r['duplicates_received']:>8} "
             f"{r['latency_p50_ms']!s:>7} {r['latency_p99_ms']!s:>7} {r['latency_max_ms']!s:>7} "
             f"{r['publisher_lateness_p99_ms']!s:>12}"
         )

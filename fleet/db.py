@@ -14,7 +14,11 @@ Tables:
   with fewer workers or another prefix knows which persistent sessions to drain.
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
-which the batch holding the record was written, taken just before its commit.
+which the batch holding the record was written, taken before its transaction began: it orders
+and identifies a worker's batches (the live page polls by it), it is not the commit time. A
+worker that keeps a commit log (settings.commit_log) writes, after each commit, the batch's
+`ingested_at` as `stamp_us` with the time its commit returned; that is what the ingest bench
+measures latency to.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from sqlalchemy import (
@@ -200,6 +204,16 @@ def _utc(ts: float) -> datetime:
     return datetime.fromtimestamp(ts, tz=UTC)
 
 
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+
+def stamp_us(t: datetime | float) -> int:
+    """`ingested_at` (a datetime as stored, or the Unix seconds it was made from) as integer
+    microseconds since the epoch: exact, so the stamp a worker logs joins the stored rows."""
+    dt = _utc(t) if isinstance(t, int | float) else _aware(t)
+    return (dt - _EPOCH) // timedelta(microseconds=1)
+
+
 def _aware(t: datetime) -> datetime:
     return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
 
@@ -294,17 +308,27 @@ class FleetDB:
         )
 
     def store(
-        self, rows: Sequence[dict[str, Any]], statuses: Sequence[tuple[str, bool, float]] = ()
+        self,
+        rows: Sequence[dict[str, Any]],
+        statuses: Sequence[tuple[str, bool, float]] = (),
+        *,
+        now_s: float | None = None,
     ) -> StoreResult:
         """insert_rows and upsert_statuses, isolating what the database refuses for good.
 
         A write refused for a permanent reason (is_permanent_error) is split in halves until
         the refused rows or statuses stand alone; those come back in `unstorable_*` with the
         error, everything else is committed. A transient error propagates (nothing of the
-        failing part is committed; resend or retry it).
+        failing part is committed; resend or retry it). now_s: the rows' `ingested_at`
+        (Unix s; None: now), the same for every part.
         """
         out = StoreResult()
-        self._store_part(list(rows), self.insert_rows, out.unstorable_rows, out)
+        now_s = time.time() if now_s is None else now_s
+
+        def write_rows(part: list[dict[str, Any]]) -> InsertResult:
+            return self.insert_rows(part, now_s=now_s)
+
+        self._store_part(list(rows), write_rows, out.unstorable_rows, out)
         self._store_part(list(statuses), self.upsert_statuses, out.unstorable_statuses, out)
         return out
 

@@ -29,7 +29,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
-from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.db import FleetDB, stamp_us
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_batch, validate_status
 from gyrogate.fleet.settings import FleetSettings
@@ -144,6 +144,7 @@ class MqttIngestWorker:
         self._last_message_at = time.monotonic()
         self._drain_unsubscribed = threading.Event()
         self._writer = threading.Thread(target=self._write_loop, name="fleet-writer", daemon=True)
+        self._commit_log = None
         self.client = self._make_client()
 
     @property
@@ -287,7 +288,9 @@ class MqttIngestWorker:
                 self._screen_vehicles(batch)
                 rows = [r for m in batch for r in m.rows]
                 statuses = [st for m in batch for st in m.statuses]
-                result = self.db.store(rows, statuses)
+                stamp_s = time.time()
+                result = self.db.store(rows, statuses, now_s=stamp_s)
+                committed_s = time.time()
                 break
             except (SQLAlchemyError, OSError) as exc:  # store() raised what a retry may cure
                 # Not acknowledged, so nothing is lost: retry until the database is back.
@@ -301,6 +304,8 @@ class MqttIngestWorker:
                 if self._stop.wait(delay_s):
                     return  # stopping: unacknowledged, so the broker delivers them again
                 delay_s = min(delay_s * 2, RETRY_MAX_S)
+        if self._commit_log is not None and rows:
+            self._commit_log.write(f"{stamp_us(stamp_s)} {committed_s:.6f}\n")
         self.stats.batches += 1
         self.stats.messages += len(batch)
         self.stats.records += result.inserted
@@ -373,6 +378,9 @@ class MqttIngestWorker:
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = self.settings.session_expiry_s
         props.ReceiveMaximum = min(self.settings.receive_maximum, 65535)
+        if self.settings.commit_log:
+            # Line-buffered: a worker killed mid-run loses at most the line being written.
+            self._commit_log = open(self.settings.commit_log, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
         self._writer.start()
         self.client.connect_async(
             host,
@@ -397,6 +405,8 @@ class MqttIngestWorker:
             props.SessionExpiryInterval = 0
         self.client.disconnect(properties=props)
         self.client.loop_stop()
+        if self._commit_log is not None and not self._writer.is_alive():
+            self._commit_log.close()
 
     def drain(self, idle_s: float, stop: threading.Event) -> bool:
         """Empty and close this client id's persistent session (one no worker uses now).

@@ -64,6 +64,12 @@ class FleetSettings:
     batch_max_wait_s: float = setting(
         0.01, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
     )
+    commit_log: str = setting(
+        "",
+        doc="file a worker appends one line per committed batch to: the batch's ingested_at "
+        "(integer microseconds since the epoch) and the Unix time at which its commit had "
+        "returned; what the ingest bench measures latency to. Empty: none",
+    )
     auto_register: bool = setting(
         False,
         doc="register an unknown (valid) vehicle id on its first MQTT message instead of "

@@ -1,15 +1,60 @@
-"""`gyrogate bench ingest` end to end on a small load (no timing asserted)."""
+"""`gyrogate bench ingest`: its figures, and end to end on a small load (no timing asserted)."""
 
 from __future__ import annotations
 
 import json
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
 
+from gyrogate.bench.ingest import measure
 from gyrogate.cli import main
+from gyrogate.fleet.db import stamp_us
 
-REQUIRED = ("vehicles", "workers", "records_per_s", "lost", "duplicates", "latency_p99_ms")
+REQUIRED = (
+    "vehicles",
+    "workers",
+    "records_per_s",
+    "lost",
+    "duplicates_received",
+    "rows_stored_twice",
+    "latency_p99_ms",
+)
+
+
+def _at(t_s: float) -> datetime:
+    return datetime.fromtimestamp(t_s, tz=UTC)
+
+
+def test_latency_is_measured_to_the_logged_commit_not_the_stamp():
+    published = {("car-a", 0): 100.0, ("car-a", 1): 100.0}
+    stamp_s = 100.010  # ingested_at, before the transaction
+    stored = [("car-a", 0, _at(stamp_s)), ("car-a", 1, _at(stamp_s))]
+    commits = {stamp_us(stamp_s): 100.250}
+    out = measure(published, stored, commits, [{"records": 2, "duplicates": 0}])
+    assert out["latency_p99_ms"] == pytest.approx(250.0)
+    assert out["latency_unmatched"] == 0 and out["rows_stored_twice"] == 0
+
+
+def test_rows_without_a_logged_commit_are_counted_not_guessed():
+    published = {("car-a", 0): 100.0}
+    out = measure(published, [("car-a", 0, _at(100.01))], {}, [{"records": 1}])
+    assert out["latency_unmatched"] == 1 and out["latency_p99_ms"] is None
+
+
+def test_rows_stored_twice_fails_when_inserts_store_a_key_twice():
+    # One record, two rows: what a key including another column (t) lets through.
+    published = {("car-a", 7): 100.0}
+    twice = [("car-a", 7, _at(100.01)), ("car-a", 7, _at(100.02))]
+    commits = {stamp_us(100.01): 100.1, stamp_us(100.02): 100.2}
+    assert measure(published, twice, commits, [{"records": 2}])["rows_stored_twice"] == 1
+    # The table holds one row, but the inserts reported two: stored twice and overwritten.
+    once = twice[:1]
+    assert measure(published, once, commits, [{"records": 2}])["rows_stored_twice"] == 1
+    # Two copies received, one stored: at-least-once, absorbed.
+    ok = measure(published, once, commits, [{"records": 1, "duplicates": 1}])
+    assert ok["rows_stored_twice"] == 0 and ok["duplicates_received"] == 1
 
 
 @pytest.mark.slow
@@ -25,6 +70,7 @@ def test_bench_ingest_small_run_on_sqlite(capsys):
     # Vehicle i publishes 2 records at 2*i/40 s and every 2 s after, while before 3 s.
     expected = sum(4 if 2 * i / 40 + 2 < 3 else 2 for i in range(40))
     assert report["records"] == expected
-    assert report["lost"] == 0 and report["duplicates"] == 0 and report["unexpected"] == 0
-    assert report["stored"] == report["records"]
-    assert report["latency_p99_ms"] > 0
+    assert report["lost"] == 0 and report["unexpected"] == 0
+    assert report["rows_stored_twice"] == 0 and report["workers_reported"] == 1
+    assert report["inserted_reported"] == report["stored"] == report["records"]
+    assert report["latency_unmatched"] == 0 and report["latency_p99_ms"] > 0
