@@ -53,7 +53,7 @@ from sqlalchemy import (
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
-from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, row_to_wire
+from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, json_dumps, row_to_wire
 from gyrogate.storage.engine import make_engine, writer
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -134,29 +134,34 @@ RECORD_KEYS = [c.name for c in headings.columns]
 _PG_TYPES = {
     "vehicle": "text",
     "seq": "bigint",
-    "t": "timestamptz",
-    "ingested_at": "timestamptz",
     "mag_ok": "boolean",
     "gps_ok": "boolean",
     "method": "text",
 }
-# PostgreSQL: one array parameter per column and INSERT ... SELECT FROM unnest(...): a single
-# statement of fixed text whatever the batch size (4x cheaper than a multi-row VALUES, which
-# SQLAlchemy compiles anew for each size, and no parameter-count limit).
-_UNNEST = "SELECT * FROM unnest({})".format(
-    ", ".join(f"%s::{_PG_TYPES.get(k, 'float8')}[]" for k in RECORD_KEYS)
+# PostgreSQL: the whole batch as one JSON array parameter, unpacked by json_to_recordset: one
+# statement of fixed text whatever the batch size, and both sides of the conversion in C
+# (orjson, the server's JSON parser). Array parameters (unnest) cost ~80 times as much in
+# psycopg's Python list dumper, which was most of a worker's time. `t` travels as Unix
+# seconds; `ingested_at` is one parameter for the batch.
+_WIRE_KEYS = [str(k) for k in RECORD_KEYS if k != "ingested_at"]
+_RECORDSET = "json_to_recordset(%s::json) AS r({})".format(
+    ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
+)
+_SELECT = "SELECT {}, %s::timestamptz FROM {}".format(
+    ", ".join("to_timestamp(r.t)" if k == "t" else f"r.{k}" for k in _WIRE_KEYS), _RECORDSET
 )
 _COLS = ", ".join(RECORD_KEYS)
-_PG_INSERT = f"INSERT INTO headings ({_COLS}) {_UNNEST} ON CONFLICT (vehicle, seq) DO NOTHING"
+_PG_INSERT = f"INSERT INTO headings ({_COLS}) {_SELECT} ON CONFLICT (vehicle, seq) DO NOTHING"
 _PG_LATEST = (
-    f"INSERT INTO latest ({_COLS}) {_UNNEST} ON CONFLICT (vehicle) DO UPDATE SET "
+    f"INSERT INTO latest ({_COLS}) {_SELECT} ON CONFLICT (vehicle) DO UPDATE SET "
     + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
     + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)"
 )
 
 
-def _columns(rows: list[dict[str, Any]]) -> tuple[list, ...]:
-    return tuple([r[k] for r in rows] for k in RECORD_KEYS)
+def _pg_params(rows: list[dict[str, Any]], ingested_at: datetime) -> tuple[datetime, str]:
+    # Validated rows hold exactly the wire keys (json_to_recordset would ignore others).
+    return ingested_at, json_dumps(rows)
 
 
 SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
@@ -266,26 +271,26 @@ class FleetDB:
         if not rows:
             return InsertResult(0, 0)
         ingested_at = _utc(time.time() if now_s is None else now_s)
-        db_rows = []
         newest: dict[str, dict[str, Any]] = {}
         for r in rows:
-            d = dict(r)
-            d["t"] = _utc(r["t"])
-            d["ingested_at"] = ingested_at
-            db_rows.append(d)
-            best = newest.get(d["vehicle"])
-            if best is None or (d["t"], d["seq"]) > (best["t"], best["seq"]):
-                newest[d["vehicle"]] = d
-        db_rows.sort(key=lambda d: (d["vehicle"], d["seq"]))
+            best = newest.get(r["vehicle"])
+            if best is None or (r["t"], r["seq"]) > (best["t"], best["seq"]):
+                newest[r["vehicle"]] = r
+        ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
         states = sorted(newest.values(), key=lambda d: d["vehicle"])
         with self._writer.begin() as conn:
             if self.dialect == "postgresql":
-                inserted = conn.exec_driver_sql(_PG_INSERT, _columns(db_rows)).rowcount
-                conn.exec_driver_sql(_PG_LATEST, _columns(states))
+                params = _pg_params(ordered, ingested_at)
+                inserted = conn.exec_driver_sql(_PG_INSERT, params).rowcount
+                conn.exec_driver_sql(_PG_LATEST, _pg_params(states, ingested_at))
             else:
+                db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
                 inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
-                conn.execute(self._sqlite_latest, states)
-        return InsertResult(inserted, len(db_rows) - inserted)
+                conn.execute(
+                    self._sqlite_latest,
+                    [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in states],
+                )
+        return InsertResult(inserted, len(rows) - inserted)
 
     @property
     def _sqlite_insert(self):

@@ -13,6 +13,7 @@ returns a BatchResult. Unknown keys are ignored (forward compatible within versi
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -23,6 +24,11 @@ from datetime import UTC, datetime
 from typing import Any
 
 from gyrogate.vehicle_id import VEHICLE_ID_RE, vehicle_id_problem
+
+try:
+    import orjson
+except ImportError:  # the `fleet` extra brings it; the standard library does the same, slower
+    orjson = None
 
 RECORD_VERSION = 1
 # Field -> (min, max, max_inclusive). None on the wire means "no value" (no fix, no estimate).
@@ -51,6 +57,8 @@ REQUIRED = (
 # Topic-safe (no MQTT wildcards or separators), bounded: the rule the gateway applies too.
 VEHICLE_RE = VEHICLE_ID_RE
 METHOD_RE = re.compile(r"[a-z0-9_]{1,32}")
+_REQUIRED_SET = frozenset(REQUIRED)
+_NUMBER_CHECKS = tuple((k, lo, hi, inclusive) for k, (lo, hi, inclusive) in NUMBER_RANGES.items())
 SEQ_MAX = 2**63 - 1
 T_MIN = datetime(2010, 1, 1, tzinfo=UTC).timestamp()
 
@@ -110,8 +118,39 @@ class _Invalid(ValueError):
         self.detail = detail
 
 
+@functools.lru_cache(maxsize=4096)
+def _vehicle_problem_of_str(vehicle: str) -> str | None:
+    return vehicle_id_problem(vehicle)
+
+
+def _vehicle_problem(vehicle: Any) -> str | None:
+    # Cached: each record of a batch names the same vehicle, checked once.
+    return _vehicle_problem_of_str(vehicle) if type(vehicle) is str else vehicle_id_problem(vehicle)
+
+
 def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not JSON")
+
+
+def _json_loads(payload: bytes | str) -> Any:
+    """Parse a batch: orjson when installed (3x faster), the standard library otherwise.
+
+    Input orjson refuses (NaN, integers beyond 64 bits, ...) is parsed again by `json`, so
+    what is accepted and every reject's reason are those of the standard library.
+    """
+    if orjson is not None:
+        try:
+            return orjson.loads(payload)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(payload, parse_constant=_reject_constant)
+
+
+def json_dumps(obj: Any) -> str:
+    """JSON text of validated rows (plain str, int, float, bool, None)."""
+    if orjson is not None:
+        return orjson.dumps(obj).decode()
+    return json.dumps(obj, separators=(",", ":"))
 
 
 def _number(obj: dict, key: str) -> float | None:
@@ -138,7 +177,7 @@ def parse_time(text: Any) -> float:
     if len(text) > 40:
         raise _Invalid("bad_time", "t is too long")
     try:
-        t = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text)
+        t = datetime.fromisoformat(text)  # Python >= 3.11 takes the Z designator
     except ValueError:
         raise _Invalid("bad_time", f"t={text!r} is not ISO-8601") from None
     if t.tzinfo is None or t.utcoffset().total_seconds() != 0:  # type: ignore[union-attr]
@@ -152,8 +191,8 @@ def validate_record(
     """One record as a database row (fleet.db column names); raises _Invalid."""
     if not isinstance(obj, dict):
         raise _Invalid("not_an_object", f"a record must be an object, got {type(obj).__name__}")
-    missing = [k for k in REQUIRED if k not in obj]
-    if missing:
+    if not obj.keys() >= _REQUIRED_SET:
+        missing = [k for k in REQUIRED if k not in obj]
         raise _Invalid("missing_field", "missing " + ", ".join(missing))
     v = obj["v"]
     if isinstance(v, bool) or not isinstance(v, int):
@@ -163,7 +202,7 @@ def validate_record(
     vehicle = obj["vehicle"]
     if not isinstance(vehicle, str):
         raise _Invalid("wrong_type", "vehicle must be a string")
-    problem = vehicle_id_problem(vehicle)
+    problem = _vehicle_problem(vehicle)
     if problem is not None:
         raise _Invalid("bad_vehicle", problem)
     if expected_vehicle is not None and vehicle != expected_vehicle:
@@ -177,17 +216,34 @@ def validate_record(
     if not T_MIN <= t_s <= now_s + limits.max_future_s:
         raise _Invalid("bad_time", f"t={obj['t']!r} outside [2010-01-01, now + max_future_s]")
     row: dict[str, Any] = {"vehicle": vehicle, "seq": seq, "t": t_s}
-    for key in NUMBER_RANGES:
-        row[key] = _number(obj, key)
+    for key, lo, hi, hi_inclusive in _NUMBER_CHECKS:
+        value = obj[key]
+        # The common case inline (a float well in range); anything else, and every reject,
+        # through _number.
+        if type(value) is float and (lo <= value < hi or (hi_inclusive and value == hi)):
+            row[key] = value
+        else:
+            row[key] = _number(obj, key)
     bias = obj["gyro_bias_dps"]
     if not isinstance(bias, list) or len(bias) != 3:
         raise _Invalid("wrong_type", "gyro_bias_dps must be a list of 3")
-    for axis, b in zip("xyz", bias, strict=True):
-        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
-            raise _Invalid("wrong_type", "gyro_bias_dps items must be numbers or null")
-        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
-            raise _Invalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
-        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
+    bx, by, bz = bias
+    if (
+        type(bx) is float
+        and type(by) is float
+        and type(bz) is float
+        and abs(bx) <= GYRO_BIAS_MAX_DPS
+        and abs(by) <= GYRO_BIAS_MAX_DPS
+        and abs(bz) <= GYRO_BIAS_MAX_DPS
+    ):
+        row["gyro_bias_x_dps"], row["gyro_bias_y_dps"], row["gyro_bias_z_dps"] = bx, by, bz
+    else:
+        for axis, b in zip("xyz", bias, strict=True):
+            if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
+                raise _Invalid("wrong_type", "gyro_bias_dps items must be numbers or null")
+            if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
+                raise _Invalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
+            row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
     for key in ("mag_ok", "gps_ok"):
         if not isinstance(obj[key], bool):
             raise _Invalid("wrong_type", f"{key} must be true or false")
@@ -223,7 +279,7 @@ def validate_batch(
             )
             return result
         try:
-            doc = json.loads(payload, parse_constant=_reject_constant)
+            doc = _json_loads(payload)
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             result.rejects.append(Reject("bad_json", str(exc)[:200]))
             return result
