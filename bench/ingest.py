@@ -16,7 +16,9 @@ Measured:
   at once (the same microsecond) takes the later commit, so a collision can only overstate.
   Rows with no logged commit are counted (`latency_unmatched`), never guessed.
 - records/s: distinct records stored over the time from the first publish to the last commit.
-- lost: published, acknowledged by the broker, never stored.
+- lost: published, acknowledged by the broker, never stored. Publishes the broker had not
+  acknowledged 120 s after the last (an overloaded broker or publisher) are counted apart, as
+  `broker_unacked` records, and are neither lost nor expected.
 - duplicates_received: copies the workers received of records already stored and absorbed
   (ON CONFLICT DO NOTHING); at-least-once delivery allows them. Summed from each worker's
   final IngestStats (its "worker stopped" log line).
@@ -105,16 +107,30 @@ def private_mosquitto() -> Iterator[str]:
             proc.wait(10)
 
 
+class _IsoClock:
+    """ISO-8601 UTC text of Unix seconds to the millisecond; strftime once per second (a
+    publisher at thousands of records a second spent most of its time formatting times)."""
+
+    def __init__(self) -> None:
+        self._seconds: dict[int, str] = {}
+
+    def __call__(self, t_s: float) -> str:
+        second, ms = divmod(round(t_s * 1000), 1000)
+        text = self._seconds.get(second)
+        if text is None:
+            text = datetime.fromtimestamp(second, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S")
+            self._seconds[second] = text
+        return f"{text}.{ms:03d}Z"
+
+
 def _iso(t_s: float) -> str:
-    ms = round(t_s * 1000)
-    return datetime.fromtimestamp(ms // 1000, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S") + (
-        f".{ms % 1000:03d}Z"
-    )
+    return _IsoClock()(t_s)
 
 
+# A vehicle's record: its name and latitude filled in once, then seq, t, lon, cog, heading.
 _TEMPLATE = (
-    '{{"v":1,"vehicle":"{v}","seq":{seq},"t":"{t}","lat":{lat:.6f},"lon":{lon:.6f},'
-    '"speed_mps":13.4,"cog_deg":{h:.1f},"heading_deg":{h:.2f},"heading_sigma_deg":0.9,'
+    '{{"v":1,"vehicle":"{v}","seq":%d,"t":"%s","lat":{lat:.6f},"lon":%.6f,'
+    '"speed_mps":13.4,"cog_deg":%.1f,"heading_deg":%.2f,"heading_sigma_deg":0.9,'
     '"pitch_deg":1.2,"roll_deg":-0.4,"gyro_bias_dps":[0.012,-0.004,0.021],"mag_ok":true,'
     '"gps_ok":true,"method":"fused"}}'
 )
@@ -133,7 +149,9 @@ def _publisher(
 
     host, port = address.rsplit(":", 1)
     client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
-    client.max_inflight_messages_set(65535)
+    # paho walks its whole outgoing queue on every PUBACK while below the in-flight limit:
+    # a limit of a few hundred keeps that short (65535 made a publisher quadratic).
+    client.max_inflight_messages_set(256)
     client.max_queued_messages_set(0)
     client.connect(host, int(port))
     client.loop_start()
@@ -147,7 +165,9 @@ def _publisher(
             k += 1
     schedule.sort()
     sent = np.zeros((len(schedule), 4))  # vehicle index, k, publish time, lateness
-    info = None
+    iso = _IsoClock()
+    templates = [_TEMPLATE.format(v=name, lat=48.1 + i * 1e-4) for i, name in enumerate(names)]
+    infos = []
     while time.time() < start_at:
         time.sleep(0.001)
     for row, (offset, i, k) in enumerate(schedule):
@@ -158,30 +178,25 @@ def _publisher(
         name = names[i]
         first = k * batch
         now = time.time()
-        payload = (
-            "["
-            + ",".join(
-                _TEMPLATE.format(
-                    v=name,
-                    seq=first + j,
-                    t=_iso(now - (batch - 1 - j)),
-                    lat=48.1 + i * 1e-4,
-                    lon=11.5 + j * 1e-5,
-                    h=(i * 7.0 + first + j) % 360.0,
-                )
-                for j in range(batch)
-            )
-            + "]"
-        )
+        record = templates[i]
+        parts = []
+        for j in range(batch):
+            h = (i * 7.0 + first + j) % 360.0
+            parts.append(record % (first + j, iso(now - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
+        payload = "[" + ",".join(parts) + "]"
         t_pub = time.time()
-        info = client.publish(f"{prefix}/{name}/heading", payload, qos=1)
+        infos.append(client.publish(f"{prefix}/{name}/heading", payload, qos=1))
         sent[row] = (i, k, t_pub, t_pub - due)
-    if info is not None:
-        info.wait_for_publish(60)
+    deadline = time.monotonic() + 120
+    for info in infos:
+        with contextlib.suppress(RuntimeError, ValueError):  # not sent: counted below
+            info.wait_for_publish(max(0.0, deadline - time.monotonic()))
+    # A publish the broker never acknowledged is not the ingest's to lose.
+    acked = np.array([info.is_published() for info in infos], dtype=bool)
     client.disconnect()
     client.loop_stop()
     with open(out, "wb") as f:
-        pickle.dump({"names": names, "sent": sent}, f)
+        pickle.dump({"names": names, "sent": sent, "acked": acked}, f)
 
 
 def _pg_schema(db_url: str, action: str, name: str) -> None:
@@ -289,14 +304,18 @@ def _publish_and_measure(
         proc.join(config.seconds + 120)
     published_at: dict[tuple[str, int], float] = {}
     lateness = []
+    broker_unacked = 0
     for out in outs:
         with open(out, "rb") as f:
             data = pickle.load(f)
-        for i, k, t_pub, late in data["sent"]:
+        for (i, k, t_pub, late), acked in zip(data["sent"], data["acked"], strict=True):
+            lateness.append(late)
+            if not acked:
+                broker_unacked += config.batch_records
+                continue
             name = data["names"][int(i)]
             for j in range(config.batch_records):
                 published_at[(name, int(k) * config.batch_records + j)] = t_pub
-            lateness.append(late)
     expected = len(published_at)
     deadline = time.monotonic() + config.drain_timeout_s
     while db.count() < expected and time.monotonic() < deadline:
@@ -310,6 +329,7 @@ def _publish_and_measure(
         "offered_records_per_s": config.vehicles,
         "messages_per_s": round(config.vehicles / config.batch_records, 1),
         "publisher_lateness_p99_ms": _pct(np.array(lateness), 99),
+        "broker_unacked": broker_unacked,
         "_tally": {"published_at": published_at, "stored": db.stored_keys()},
     }
 

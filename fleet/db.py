@@ -505,6 +505,13 @@ class FleetDB:
             q = select(vehicles.c.id).where(vehicles.c.id.in_(wanted))
             return {r.id for r in conn.execute(q)}
 
+    def registered_ids(self, max_ids: int) -> set[str] | None:
+        """Every registered vehicle id, or None when there are more than max_ids."""
+        with self.engine.connect() as conn:
+            q = select(vehicles.c.id).limit(max_ids + 1)
+            ids = {r.id for r in conn.execute(q)}
+        return None if len(ids) > max_ids else ids
+
     def cached_token(self, token: str) -> str | bool | None:
         """What is known of a token without hashing: its vehicle when verified recently,
         False when malformed or refused recently, None when only verify_token can tell."""

@@ -76,6 +76,13 @@ class VehicleRegistry:
         self._known: set[str] = set()
         self._unknown_until: dict[str, float] = {}
 
+    def preload(self, max_ids: int = 1_000_000) -> None:
+        """Learn the registered ids in one query, so a worker starting under full load does
+        not look up each vehicle of its first minute's messages batch by batch."""
+        ids = self.db.registered_ids(max_ids)
+        if ids is not None:
+            self._known |= ids
+
     def unknown(self, ids: set[str]) -> set[str]:
         now = time.monotonic()
         ask = {v for v in ids - self._known if self._unknown_until.get(v, 0.0) <= now}
@@ -356,6 +363,10 @@ class MqttIngestWorker:
             self.failed.set()
 
     def _write_loop_inner(self) -> None:
+        try:
+            self._vehicles.preload()
+        except SQLAlchemyError as exc:  # the batches look vehicles up as they come instead
+            log.warning("could not preload the registered vehicles", error=repr(exc)[:300])
         last_flush = time.monotonic()
         while True:
             stopping = self._stop.is_set()
