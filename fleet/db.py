@@ -82,7 +82,9 @@ headings = Table(
     *_record_columns(),
     PrimaryKeyConstraint("vehicle", "seq", name="headings_pk"),
     Index("headings_vehicle_t", "vehicle", "t"),
-    Index("headings_t", "t"),
+    # Retention's range on t: BRIN on PostgreSQL (rows arrive in about t order, and a BRIN
+    # index costs next to nothing per insert where a B-tree on t is a third of the index work).
+    Index("headings_t", "t", postgresql_using="brin"),
 )
 
 latest = Table(
@@ -144,24 +146,33 @@ _PG_TYPES = {
 # psycopg's Python list dumper, which was most of a worker's time. `t` travels as Unix
 # seconds; `ingested_at` is one parameter for the batch.
 _WIRE_KEYS = [str(k) for k in RECORD_KEYS if k != "ingested_at"]
-_RECORDSET = "json_to_recordset(%s::json) AS r({})".format(
-    ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
-)
-_SELECT = "SELECT {}, %s::timestamptz FROM {}".format(
-    ", ".join("to_timestamp(r.t)" if k == "t" else f"r.{k}" for k in _WIRE_KEYS), _RECORDSET
-)
+
+
+def _select(param: str) -> str:
+    recordset = "json_to_recordset(%({})s::json) AS r({})".format(
+        param, ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
+    )
+    return "SELECT {}, %(at)s::timestamptz FROM {}".format(
+        ", ".join("to_timestamp(r.t)" if k == "t" else f"r.{k}" for k in _WIRE_KEYS), recordset
+    )
+
+
 _COLS = ", ".join(RECORD_KEYS)
-_PG_INSERT = f"INSERT INTO headings ({_COLS}) {_SELECT} ON CONFLICT (vehicle, seq) DO NOTHING"
-_PG_LATEST = (
-    f"INSERT INTO latest ({_COLS}) {_SELECT} ON CONFLICT (vehicle) DO UPDATE SET "
+# Both tables in one statement run outside an explicit transaction: a statement is atomic on
+# its own, so this is one round trip to the server per batch instead of four (BEGIN, two
+# statements, COMMIT), which on a busy machine is most of a batch's time. The headings CTE is
+# driven by the outer query and the latest one runs to completion after it, so every worker
+# takes its locks in the same order: headings rows in (vehicle, seq) order, then latest rows
+# in vehicle order.
+_PG_INGEST = (
+    f"WITH ins AS (INSERT INTO headings ({_COLS}) {_select('rows')} "
+    "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING 1), "
+    f"lat AS (INSERT INTO latest ({_COLS}) {_select('states')} ON CONFLICT (vehicle) "
+    "DO UPDATE SET "
     + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
-    + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)"
+    + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)) "
+    "SELECT count(*) FROM ins"
 )
-
-
-def _pg_params(rows: list[dict[str, Any]], ingested_at: datetime) -> tuple[datetime, str]:
-    # Validated rows hold exactly the wire keys (json_to_recordset would ignore others).
-    return ingested_at, json_dumps(rows)
 
 
 SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
@@ -241,6 +252,7 @@ class FleetDB:
     def __init__(self, engine: Engine):
         self.engine = engine
         self._writer = writer(engine)
+        self._autocommit = engine.execution_options(isolation_level="AUTOCOMMIT")
         self.dialect = engine.dialect.name
         self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
         self._token_cache: dict[tuple[str, str], float] = {}
@@ -278,18 +290,19 @@ class FleetDB:
                 newest[r["vehicle"]] = r
         ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
         states = sorted(newest.values(), key=lambda d: d["vehicle"])
+        if self.dialect == "postgresql":
+            # Validated rows hold exactly the wire keys (json_to_recordset ignores others).
+            params = {"at": ingested_at, "rows": json_dumps(ordered), "states": json_dumps(states)}
+            with self._autocommit.connect() as conn:
+                inserted = int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+            return InsertResult(inserted, len(rows) - inserted)
         with self._writer.begin() as conn:
-            if self.dialect == "postgresql":
-                params = _pg_params(ordered, ingested_at)
-                inserted = conn.exec_driver_sql(_PG_INSERT, params).rowcount
-                conn.exec_driver_sql(_PG_LATEST, _pg_params(states, ingested_at))
-            else:
-                db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
-                inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
-                conn.execute(
-                    self._sqlite_latest,
-                    [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in states],
-                )
+            db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
+            inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
+            conn.execute(
+                self._sqlite_latest,
+                [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in states],
+            )
         return InsertResult(inserted, len(rows) - inserted)
 
     @property
