@@ -27,6 +27,10 @@ Measured:
   from the table's own key, so an insert path that stores a record twice (a key that includes
   another column, as a partitioned table's must) shows here.
 - publisher lateness: how late the publishers ran against their schedule.
+- cpu_ms_per_1k_records: CPU time used during the run by the workers, the broker (a private
+  one), the workers' PostgreSQL backends and the publishers, per 1,000 records stored. On a
+  shared machine this, not records/s, is the figure that carries over: records/s one core
+  holds is 1e6 / (the sum of the server roles).
 """
 
 from __future__ import annotations
@@ -79,6 +83,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+_BROKER_PIDS: dict[str, int] = {}  # address -> pid of a private broker (its CPU is measured)
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system) a process has used so far; 0 when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _pg_backend_pids(db_url: str, application_name: str) -> list[int]:
+    import psycopg
+
+    dsn = db_url.replace("postgresql+psycopg://", "postgresql://")
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        q = "SELECT pid FROM pg_stat_activity WHERE application_name = %s"
+        return [pid for (pid,) in conn.execute(q, (application_name,))]
+
+
 @contextlib.contextmanager
 def private_mosquitto() -> Iterator[str]:
     """mosquitto on a free port with no in-flight or queue limit (the defaults, 20 in flight
@@ -91,6 +116,7 @@ def private_mosquitto() -> Iterator[str]:
             "max_inflight_messages 0\nmax_queued_messages 0\nlog_dest stderr\nlog_type error\n"
         )
         proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stderr=subprocess.DEVNULL)
+        _BROKER_PIDS[f"127.0.0.1:{port}"] = proc.pid
         try:
             deadline = time.monotonic() + 10
             while True:
@@ -170,6 +196,7 @@ def _publisher(
     infos = []
     while time.time() < start_at:
         time.sleep(0.001)
+    cpu_start_s = time.process_time()
     for row, (offset, i, k) in enumerate(schedule):
         due = start_at + offset
         delay = due - time.time()
@@ -195,8 +222,9 @@ def _publisher(
     acked = np.array([info.is_published() for info in infos], dtype=bool)
     client.disconnect()
     client.loop_stop()
+    cpu_s = time.process_time() - cpu_start_s
     with open(out, "wb") as f:
-        pickle.dump({"names": names, "sent": sent, "acked": acked}, f)
+        pickle.dump({"names": names, "sent": sent, "acked": acked, "cpu_s": cpu_s}, f)
 
 
 def _pg_schema(db_url: str, action: str, name: str) -> None:
@@ -219,7 +247,7 @@ def _start_workers(
         conf = tmp / f"fleet-{i}.toml"
         conf.write_text(
             "[fleet]\n"
-            f'db_url = "{db_url}"\n'
+            f'db_url = "{_with_application_name(db_url, run_id)}"\n'
             f'pg_schema = "{schema or ""}"\n'
             f'mqtt = "{address}"\n'
             f'group = "bench-{run_id}"\n'
@@ -239,6 +267,13 @@ def _start_workers(
     return procs
 
 
+def _with_application_name(db_url: str, run_id: str) -> str:
+    # The workers' PostgreSQL backends are found by it, to measure their CPU.
+    if not db_url.startswith("postgresql"):
+        return db_url
+    return db_url + ("&" if "?" in db_url else "?") + f"application_name=gg-bench-{run_id}"
+
+
 def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
     from gyrogate.fleet.db import FleetDB
 
@@ -256,7 +291,9 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
             db.register_vehicles(_vehicle_names(config, run_id))
             procs = _start_workers(workers, address, db_url, schema, tmp, run_id)
             try:
-                result = _publish_and_measure(config, workers, address, db, tmp, run_id)
+                result = _publish_and_measure(
+                    config, workers, address, db, tmp, run_id, [p.pid for p, _ in procs]
+                )
             finally:
                 for p, _ in procs:
                     p.send_signal(signal.SIGTERM)
@@ -284,7 +321,13 @@ def _vehicle_names(config: IngestBenchConfig, run_id: str) -> list[str]:
 
 
 def _publish_and_measure(
-    config: IngestBenchConfig, workers: int, address: str, db, tmp: Path, run_id: str
+    config: IngestBenchConfig,
+    workers: int,
+    address: str,
+    db,
+    tmp: Path,
+    run_id: str,
+    worker_pids: list[int],
 ) -> dict:
     names = _vehicle_names(config, run_id)
     ctx = mp.get_context("spawn")
@@ -300,14 +343,30 @@ def _publish_and_measure(
         proc.start()
         outs.append(out)
         procs.append(proc)
+
+    def servers_cpu_s() -> dict[str, dict[int, float]]:
+        backends = []
+        if config.db_url.startswith("postgresql"):
+            backends = _pg_backend_pids(config.db_url, f"gg-bench-{run_id}")
+        broker = [_BROKER_PIDS[address]] if address in _BROKER_PIDS else []
+        return {
+            role: {pid: _cpu_s(pid) for pid in pids}
+            for role, pids in (("workers", worker_pids), ("broker", broker), ("db", backends))
+        }
+
+    while time.time() < start_at:
+        time.sleep(0.005)
+    cpu_before = servers_cpu_s()
     for proc in procs:
         proc.join(config.seconds + 120)
     published_at: dict[tuple[str, int], float] = {}
     lateness = []
     broker_unacked = 0
+    publishers_cpu_s = 0.0
     for out in outs:
         with open(out, "rb") as f:
             data = pickle.load(f)
+        publishers_cpu_s += data["cpu_s"]
         for (i, k, t_pub, late), acked in zip(data["sent"], data["acked"], strict=True):
             lateness.append(late)
             if not acked:
@@ -320,6 +379,18 @@ def _publish_and_measure(
     deadline = time.monotonic() + config.drain_timeout_s
     while db.count() < expected and time.monotonic() < deadline:
         time.sleep(0.2)
+    cpu_after = servers_cpu_s()
+    # CPU seconds per 1,000 records stored, by role: what the figures above cost, whatever
+    # else ran on the machine (a backend that appeared during the run counts from zero).
+    cpu_s = {
+        role: sum(t - cpu_before[role].get(pid, 0.0) for pid, t in after.items())
+        for role, after in cpu_after.items()
+    }
+    cpu_s["publishers"] = publishers_cpu_s
+    stored_n = db.count()
+    cpu_ms_per_1k = {
+        role: round(1e6 * t / max(stored_n, 1), 1) for role, t in sorted(cpu_s.items())
+    }
     return {
         "vehicles": config.vehicles,
         "workers": workers,
@@ -330,6 +401,7 @@ def _publish_and_measure(
         "messages_per_s": round(config.vehicles / config.batch_records, 1),
         "publisher_lateness_p99_ms": _pct(np.array(lateness), 99),
         "broker_unacked": broker_unacked,
+        "cpu_ms_per_1k_records": cpu_ms_per_1k,
         "_tally": {"published_at": published_at, "stored": db.stored_keys()},
     }
 
