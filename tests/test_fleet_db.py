@@ -234,3 +234,24 @@ def test_claimed_sessions_report_the_ones_a_new_start_no_longer_uses(db):
     db.forget_session("sd-0")
     assert db.claim_sessions("g", "host-b", ["new-0"]) == []
     assert db.claim_sessions("other", "host-a", []) == ["x-0"]
+
+
+def test_ingested_at_is_the_stamp_given_and_joins_by_stamp_us(db):
+    from gyrogate.fleet.db import stamp_us
+
+    stamp_s = NOW + 0.123456
+    db.store(rows([wire(seq=i, t_s=NOW - 10 + i) for i in range(3)]), now_s=stamp_s)
+    stamps = {stamp_us(at) for _, _, at in db.stored_keys()}
+    assert stamps == {stamp_us(stamp_s)}
+
+
+def test_registered_ids_are_all_of_them_or_none_past_the_bound(db):
+    from gyrogate.fleet.mqtt_ingest import VehicleRegistry
+
+    db.register_vehicles(["car-a", "car-b", "car-c"])
+    assert db.registered_ids(10) == {"car-a", "car-b", "car-c"}
+    assert db.registered_ids(2) is None
+    registry = VehicleRegistry(db)
+    registry.preload()
+    db.registered = None  # a lookup now would fail: preloaded ids need none
+    assert registry.unknown({"car-a", "car-c"}) == set()
