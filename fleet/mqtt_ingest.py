@@ -11,6 +11,10 @@ broker keeps what was in flight to a killed worker and hands it back when it rec
 (mosquitto); brokers that redispatch a dead member's messages to the rest of the group (EMQX)
 need no restart. Either way a record may come twice: the database ignores duplicates.
 
+With settings.commit_log set, the writer appends a line per committed batch (its
+`ingested_at` stamp in microseconds and the time the commit returned): the ingest bench's
+latency is measured to that, since the stamp is taken before the transaction.
+
 Acks of messages received on an earlier connection are not sent: after a reconnect the broker
 resends them (same packet id, DUP set) and those copies are acked once stored again.
 """

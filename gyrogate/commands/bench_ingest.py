@@ -1,4 +1,4 @@
-"""`gyrogate bench ingest`: fleet ingest throughput, latency, loss and duplicates."""
+"""`gyrogate bench ingest`: fleet ingest throughput, latency, loss, duplicates and CPU."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ def register(benches: argparse._SubParsersAction) -> None:
         "ingest",
         help="fleet ingest: simulated vehicles -> MQTT -> workers -> PostgreSQL",
         description="N simulated vehicles (1 record/s each, batched per publish) against a "
-        "private mosquitto and PostgreSQL, once per worker count: records/s, p99 latency "
-        "publish -> committed row, lost and duplicated records.",
+        "private mosquitto and PostgreSQL, once per worker count: records/s, latency "
+        "publish -> returned commit, lost records, records stored twice (must be 0), "
+        "duplicates received and absorbed, CPU per 1,000 records by role.",
     )
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
     p.add_argument("--vehicles", type=int, default=5000, help="simulated vehicles (5000)")
