@@ -159,11 +159,14 @@ def _select(param: str) -> str:
 
 _COLS = ", ".join(RECORD_KEYS)
 # Both tables in one statement run outside an explicit transaction: a statement is atomic on
-# its own, so this is one round trip to the server per batch instead of four (BEGIN, two
-# statements, COMMIT), which on a busy machine is most of a batch's time. The headings CTE is
-# driven by the outer query and the latest one runs to completion after it, so every worker
-# takes its locks in the same order: headings rows in (vehicle, seq) order, then latest rows
-# in vehicle order.
+# its own, so a batch is one round trip instead of four (BEGIN, two statements, COMMIT). On
+# an idle machine that is no faster; on a busy one each round trip waits for the server and
+# the worker to be scheduled again. Rows are in (vehicle, seq) order and states in vehicle
+# order, so workers take row locks within each table in the same order. PostgreSQL does not
+# promise an order between the two CTEs (in practice the unreferenced `lat` runs after the
+# outer query has drained `ins`); a deadlock across them needs two workers holding copies
+# of the same record at once, is detected by the server, and is retried like any transient
+# error (nothing is acknowledged before the statement returned).
 _PG_INGEST = (
     f"WITH ins AS (INSERT INTO headings ({_COLS}) {_select('rows')} "
     "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING 1), "
