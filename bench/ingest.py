@@ -7,15 +7,36 @@ the vehicles, one MQTT connection each. The workers are real `gyrogate fleet wor
 processes on one shared subscription. Each run has topics of its own (prefix
 bench-<run>/v1) so a finished run's lingering broker sessions never see the next run's load.
 
-Measured: records/s committed, latency from the publish of a record's batch to the commit of
-its row (`ingested_at`, stamped just before the commit), records lost (published, acknowledged
-by the broker, never stored) and stored twice (impossible by the primary key; counted anyway
-as rows minus distinct keys), plus how late the publishers ran against their schedule.
+Measured:
+- latency: from the publish of a record's batch to the moment the worker's commit of it had
+  returned (the earliest a PUBACK can go out). A row's `ingested_at` is stamped before its
+  transaction began, so it is not used as the commit time: each worker keeps a commit log
+  (settings.commit_log), one line per committed batch with the batch's `ingested_at` stamp
+  (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
+  at once (the same microsecond) takes the later commit, so a collision can only overstate.
+  Rows with no logged commit are counted (`latency_unmatched`), never guessed.
+- records/s: distinct records stored over the time from the first publish to the last commit.
+- lost: published, acknowledged by the broker, never stored. Publishes the broker had not
+  acknowledged 120 s after the last (an overloaded broker or publisher) are counted apart, as
+  `broker_unacked` records, and are neither lost nor expected.
+- duplicates_received: copies the workers received of records already stored and absorbed
+  (ON CONFLICT DO NOTHING); at-least-once delivery allows them. Summed from each worker's
+  final IngestStats (its "worker stopped" log line).
+- rows_stored_twice: the rows the workers' inserts reported as inserted (or, if more, the rows
+  in the table) minus the distinct (vehicle, seq) keys stored. Must be 0; it is not computed
+  from the table's own key, so an insert path that stores a record twice (a key that includes
+  another column, as a partitioned table's must) shows here.
+- publisher lateness: how late the publishers ran against their schedule.
+- cpu_ms_per_1k_records: CPU time used during the run by the workers, the broker (a private
+  one), the workers' PostgreSQL backends and the publishers, per 1,000 records stored. On a
+  shared machine this, not records/s, is the figure that carries over: records/s one core
+  holds is 1e6 / (the sum of the server roles).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing as mp
 import os
 import pickle
@@ -62,6 +83,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+_BROKER_PIDS: dict[str, int] = {}  # address -> pid of a private broker (its CPU is measured)
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system) a process has used so far; 0 when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _pg_backend_pids(db_url: str, application_name: str) -> list[int]:
+    import psycopg
+
+    dsn = db_url.replace("postgresql+psycopg://", "postgresql://")
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        q = "SELECT pid FROM pg_stat_activity WHERE application_name = %s"
+        return [pid for (pid,) in conn.execute(q, (application_name,))]
+
+
 @contextlib.contextmanager
 def private_mosquitto() -> Iterator[str]:
     """mosquitto on a free port with no in-flight or queue limit (the defaults, 20 in flight
@@ -74,6 +116,7 @@ def private_mosquitto() -> Iterator[str]:
             "max_inflight_messages 0\nmax_queued_messages 0\nlog_dest stderr\nlog_type error\n"
         )
         proc = subprocess.Popen([MOSQUITTO, "-c", str(conf)], stderr=subprocess.DEVNULL)
+        _BROKER_PIDS[f"127.0.0.1:{port}"] = proc.pid
         try:
             deadline = time.monotonic() + 10
             while True:
@@ -90,16 +133,30 @@ def private_mosquitto() -> Iterator[str]:
             proc.wait(10)
 
 
+class _IsoClock:
+    """ISO-8601 UTC text of Unix seconds to the millisecond; strftime once per second (a
+    publisher at thousands of records a second spent most of its time formatting times)."""
+
+    def __init__(self) -> None:
+        self._seconds: dict[int, str] = {}
+
+    def __call__(self, t_s: float) -> str:
+        second, ms = divmod(round(t_s * 1000), 1000)
+        text = self._seconds.get(second)
+        if text is None:
+            text = datetime.fromtimestamp(second, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S")
+            self._seconds[second] = text
+        return f"{text}.{ms:03d}Z"
+
+
 def _iso(t_s: float) -> str:
-    ms = round(t_s * 1000)
-    return datetime.fromtimestamp(ms // 1000, tz=UTC).strftime("%Y-%m-%dT%H:%M:%S") + (
-        f".{ms % 1000:03d}Z"
-    )
+    return _IsoClock()(t_s)
 
 
+# A vehicle's record: its name and latitude filled in once, then seq, t, lon, cog, heading.
 _TEMPLATE = (
-    '{{"v":1,"vehicle":"{v}","seq":{seq},"t":"{t}","lat":{lat:.6f},"lon":{lon:.6f},'
-    '"speed_mps":13.4,"cog_deg":{h:.1f},"heading_deg":{h:.2f},"heading_sigma_deg":0.9,'
+    '{{"v":1,"vehicle":"{v}","seq":%d,"t":"%s","lat":{lat:.6f},"lon":%.6f,'
+    '"speed_mps":13.4,"cog_deg":%.1f,"heading_deg":%.2f,"heading_sigma_deg":0.9,'
     '"pitch_deg":1.2,"roll_deg":-0.4,"gyro_bias_dps":[0.012,-0.004,0.021],"mag_ok":true,'
     '"gps_ok":true,"method":"fused"}}'
 )
@@ -118,7 +175,9 @@ def _publisher(
 
     host, port = address.rsplit(":", 1)
     client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
-    client.max_inflight_messages_set(65535)
+    # paho walks its whole outgoing queue on every PUBACK while below the in-flight limit:
+    # a limit of a few hundred keeps that short (65535 made a publisher quadratic).
+    client.max_inflight_messages_set(256)
     client.max_queued_messages_set(0)
     client.connect(host, int(port))
     client.loop_start()
@@ -132,9 +191,12 @@ def _publisher(
             k += 1
     schedule.sort()
     sent = np.zeros((len(schedule), 4))  # vehicle index, k, publish time, lateness
-    info = None
+    iso = _IsoClock()
+    templates = [_TEMPLATE.format(v=name, lat=48.1 + i * 1e-4) for i, name in enumerate(names)]
+    infos = []
     while time.time() < start_at:
         time.sleep(0.001)
+    cpu_start_s = time.process_time()
     for row, (offset, i, k) in enumerate(schedule):
         due = start_at + offset
         delay = due - time.time()
@@ -143,30 +205,26 @@ def _publisher(
         name = names[i]
         first = k * batch
         now = time.time()
-        payload = (
-            "["
-            + ",".join(
-                _TEMPLATE.format(
-                    v=name,
-                    seq=first + j,
-                    t=_iso(now - (batch - 1 - j)),
-                    lat=48.1 + i * 1e-4,
-                    lon=11.5 + j * 1e-5,
-                    h=(i * 7.0 + first + j) % 360.0,
-                )
-                for j in range(batch)
-            )
-            + "]"
-        )
+        record = templates[i]
+        parts = []
+        for j in range(batch):
+            h = (i * 7.0 + first + j) % 360.0
+            parts.append(record % (first + j, iso(now - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
+        payload = "[" + ",".join(parts) + "]"
         t_pub = time.time()
-        info = client.publish(f"{prefix}/{name}/heading", payload, qos=1)
+        infos.append(client.publish(f"{prefix}/{name}/heading", payload, qos=1))
         sent[row] = (i, k, t_pub, t_pub - due)
-    if info is not None:
-        info.wait_for_publish(60)
+    deadline = time.monotonic() + 120
+    for info in infos:
+        with contextlib.suppress(RuntimeError, ValueError):  # not sent: counted below
+            info.wait_for_publish(max(0.0, deadline - time.monotonic()))
+    # A publish the broker never acknowledged is not the ingest's to lose.
+    acked = np.array([info.is_published() for info in infos], dtype=bool)
     client.disconnect()
     client.loop_stop()
+    cpu_s = time.process_time() - cpu_start_s
     with open(out, "wb") as f:
-        pickle.dump({"names": names, "sent": sent}, f)
+        pickle.dump({"names": names, "sent": sent, "acked": acked, "cpu_s": cpu_s}, f)
 
 
 def _pg_schema(db_url: str, action: str, name: str) -> None:
@@ -183,19 +241,20 @@ def _pg_schema(db_url: str, action: str, name: str) -> None:
 def _start_workers(
     n: int, address: str, db_url: str, schema: str | None, tmp: Path, run_id: str
 ) -> list[tuple[subprocess.Popen, Path]]:
-    conf = tmp / "fleet.toml"
-    conf.write_text(
-        "[fleet]\n"
-        f'db_url = "{db_url}"\n'
-        f'pg_schema = "{schema or ""}"\n'
-        f'mqtt = "{address}"\n'
-        f'group = "bench-{run_id}"\n'
-        f'topic_prefix = "bench-{run_id}/v1"\n'
-        "session_expiry_s = 60\n"
-    )
     procs = []
     for i in range(n):
         log = tmp / f"worker-{i}.log"
+        conf = tmp / f"fleet-{i}.toml"
+        conf.write_text(
+            "[fleet]\n"
+            f'db_url = "{_with_application_name(db_url, run_id)}"\n'
+            f'pg_schema = "{schema or ""}"\n'
+            f'mqtt = "{address}"\n'
+            f'group = "bench-{run_id}"\n'
+            f'topic_prefix = "bench-{run_id}/v1"\n'
+            f'commit_log = "{tmp / f"commits-{i}.log"}"\n'
+            "session_expiry_s = 60\n"
+        )
         cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", "--config", str(conf),
                "--client-id", f"bench-{run_id}-{i}"]  # fmt: skip
         procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log.open("wb")), log))
@@ -206,6 +265,13 @@ def _start_workers(
         time.sleep(0.1)
     time.sleep(0.5)  # the SUBACK follows the CONNACK
     return procs
+
+
+def _with_application_name(db_url: str, run_id: str) -> str:
+    # The workers' PostgreSQL backends are found by it, to measure their CPU.
+    if not db_url.startswith("postgresql"):
+        return db_url
+    return db_url + ("&" if "?" in db_url else "?") + f"application_name=gg-bench-{run_id}"
 
 
 def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
@@ -225,7 +291,9 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
             db.register_vehicles(_vehicle_names(config, run_id))
             procs = _start_workers(workers, address, db_url, schema, tmp, run_id)
             try:
-                result = _publish_and_measure(config, workers, address, db, tmp, run_id)
+                result = _publish_and_measure(
+                    config, workers, address, db, tmp, run_id, [p.pid for p, _ in procs]
+                )
             finally:
                 for p, _ in procs:
                     p.send_signal(signal.SIGTERM)
@@ -235,7 +303,8 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
                     except subprocess.TimeoutExpired:
                         p.kill()
                 db.close()
-            if result["lost"] or result["duplicates"]:
+            result.update(_tally_workers(procs, tmp, result.pop("_tally")))
+            if result["lost"] or result["rows_stored_twice"] or result["latency_unmatched"]:
                 # Keep the workers' logs of a bad run for a look.
                 keep = Path(tempfile.mkdtemp(prefix="gg_bench_ingest_logs_"))
                 for _, log in procs:
@@ -252,7 +321,13 @@ def _vehicle_names(config: IngestBenchConfig, run_id: str) -> list[str]:
 
 
 def _publish_and_measure(
-    config: IngestBenchConfig, workers: int, address: str, db, tmp: Path, run_id: str
+    config: IngestBenchConfig,
+    workers: int,
+    address: str,
+    db,
+    tmp: Path,
+    run_id: str,
+    worker_pids: list[int],
 ) -> dict:
     names = _vehicle_names(config, run_id)
     ctx = mp.get_context("spawn")
@@ -268,47 +343,126 @@ def _publish_and_measure(
         proc.start()
         outs.append(out)
         procs.append(proc)
+
+    def servers_cpu_s() -> dict[str, dict[int, float]]:
+        backends = []
+        if config.db_url.startswith("postgresql"):
+            backends = _pg_backend_pids(config.db_url, f"gg-bench-{run_id}")
+        broker = [_BROKER_PIDS[address]] if address in _BROKER_PIDS else []
+        return {
+            role: {pid: _cpu_s(pid) for pid in pids}
+            for role, pids in (("workers", worker_pids), ("broker", broker), ("db", backends))
+        }
+
+    while time.time() < start_at:
+        time.sleep(0.005)
+    cpu_before = servers_cpu_s()
     for proc in procs:
         proc.join(config.seconds + 120)
     published_at: dict[tuple[str, int], float] = {}
     lateness = []
+    broker_unacked = 0
+    publishers_cpu_s = 0.0
     for out in outs:
         with open(out, "rb") as f:
             data = pickle.load(f)
-        for i, k, t_pub, late in data["sent"]:
+        publishers_cpu_s += data["cpu_s"]
+        for (i, k, t_pub, late), acked in zip(data["sent"], data["acked"], strict=True):
+            lateness.append(late)
+            if not acked:
+                broker_unacked += config.batch_records
+                continue
             name = data["names"][int(i)]
             for j in range(config.batch_records):
                 published_at[(name, int(k) * config.batch_records + j)] = t_pub
-            lateness.append(late)
     expected = len(published_at)
     deadline = time.monotonic() + config.drain_timeout_s
     while db.count() < expected and time.monotonic() < deadline:
         time.sleep(0.2)
-    stored = db.stored_keys()
-    keys = {(v, s) for v, s, _ in stored}
-    latencies = np.array(
-        [ing.timestamp() - published_at[(v, s)] for v, s, ing in stored if (v, s) in published_at]
-    )
-    first_pub = min(published_at.values())
-    last_commit = max(ing.timestamp() for _, _, ing in stored) if stored else first_pub
-    lost = len(set(published_at) - keys)
+    cpu_after = servers_cpu_s()
+    # CPU seconds per 1,000 records stored, by role: what the figures above cost, whatever
+    # else ran on the machine (a backend that appeared during the run counts from zero).
+    cpu_s = {
+        role: sum(t - cpu_before[role].get(pid, 0.0) for pid, t in after.items())
+        for role, after in cpu_after.items()
+    }
+    cpu_s["publishers"] = publishers_cpu_s
+    stored_n = db.count()
+    cpu_ms_per_1k = {
+        role: round(1e6 * t / max(stored_n, 1), 1) for role, t in sorted(cpu_s.items())
+    }
     return {
         "vehicles": config.vehicles,
         "workers": workers,
         "batch_records": config.batch_records,
         "seconds": config.seconds,
         "records": expected,
-        "stored": len(keys),
-        "records_per_s": round(len(keys) / max(last_commit - first_pub, 1e-9), 1),
         "offered_records_per_s": config.vehicles,
         "messages_per_s": round(config.vehicles / config.batch_records, 1),
-        "lost": lost,
-        "duplicates": len(stored) - len(keys),
-        "unexpected": len(keys - set(published_at)),
-        "latency_p50_ms": _pct(latencies, 50),
-        "latency_p99_ms": _pct(latencies, 99),
-        "latency_max_ms": _pct(latencies, 100),
         "publisher_lateness_p99_ms": _pct(np.array(lateness), 99),
+        "broker_unacked": broker_unacked,
+        "cpu_ms_per_1k_records": cpu_ms_per_1k,
+        "_tally": {"published_at": published_at, "stored": db.stored_keys()},
+    }
+
+
+def _tally_workers(procs: list[tuple[subprocess.Popen, Path]], tmp: Path, tally: dict) -> dict:
+    """What the stopped workers logged (final stats, commit times), joined with the rows."""
+    worker_stats = []
+    for _, log in procs:
+        for line in log.read_text(errors="replace").splitlines():
+            with contextlib.suppress(ValueError):
+                event = json.loads(line)
+                if isinstance(event, dict) and event.get("event") == "worker stopped":
+                    worker_stats.append(event)
+    commits: dict[int, float] = {}
+    for path in tmp.glob("commits-*.log"):
+        for line in path.read_text().splitlines():
+            stamp, sep, committed = line.partition(" ")
+            if sep:
+                key = int(stamp)
+                commits[key] = max(commits.get(key, 0.0), float(committed))
+    return measure(tally["published_at"], tally["stored"], commits, worker_stats)
+
+
+def measure(
+    published_at: dict[tuple[str, int], float],
+    stored: list[tuple[str, int, datetime]],
+    commits: dict[int, float],
+    worker_stats: list[dict],
+) -> dict:
+    """The run's figures from what was published (key -> publish time), the rows stored
+    (vehicle, seq, ingested_at), the workers' commit logs (stamp_us -> commit-returned Unix
+    s) and their final stats ("worker stopped" events: records, duplicates)."""
+    from gyrogate.fleet.db import stamp_us
+
+    keys = {(v, s) for v, s, _ in stored}
+    latencies, commit_times, unmatched = [], [], 0
+    for v, s, ingested_at in stored:
+        committed_s = commits.get(stamp_us(ingested_at))
+        if committed_s is None:
+            unmatched += 1
+            continue
+        commit_times.append(committed_s)
+        if (v, s) in published_at:
+            latencies.append(committed_s - published_at[(v, s)])
+    first_pub = min(published_at.values()) if published_at else 0.0
+    last_commit = max(commit_times) if commit_times else first_pub
+    inserted_reported = sum(int(w.get("records", 0)) for w in worker_stats)
+    lat = np.array(latencies)
+    return {
+        "stored": len(keys),
+        "records_per_s": round(len(keys) / max(last_commit - first_pub, 1e-9), 1),
+        "lost": len(set(published_at) - keys),
+        "unexpected": len(keys - set(published_at)),
+        "duplicates_received": sum(int(w.get("duplicates", 0)) for w in worker_stats),
+        "inserted_reported": inserted_reported,
+        "rows_stored_twice": max(inserted_reported, len(stored)) - len(keys),
+        "workers_reported": len(worker_stats),
+        "latency_unmatched": unmatched,
+        "latency_p50_ms": _pct(lat, 50),
+        "latency_p99_ms": _pct(lat, 99),
+        "latency_max_ms": _pct(lat, 100),
     }
 
 
@@ -332,14 +486,16 @@ def run(config: IngestBenchConfig) -> dict:
 
 def format_table(report: dict) -> str:
     head = (
-        f"{'workers':>7} {'vehicles':>8} {'batch':>5} {'rec/s':>8} {'lost':>5} {'dup':>4} "
+        f"{'workers':>7} {'vehicles':>8} {'batch':>5} {'rec/s':>8} {'lost':>5} {'twice':>5} "
+        f"{'dup rcvd':>8} "
         f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'pub late p99':>12}"
     )
     lines = [head]
     for r in report["runs"]:
         lines.append(
             f"{r['workers']:>7} {r['vehicles']:>8} {r['batch_records']:>5} "
-            f"{r['records_per_s']:>8.0f} {r['lost']:>5} {r['duplicates']:>4} "
+            f"{r['records_per_s']:>8.0f} {r['lost']:>5} {r['rows_stored_twice']:>5} "
+            f"{r['duplicates_received']:>8} "
             f"{r['latency_p50_ms']!s:>7} {r['latency_p99_ms']!s:>7} {r['latency_max_ms']!s:>7} "
             f"{r['publisher_lateness_p99_ms']!s:>12}"
         )

@@ -19,7 +19,11 @@ Tables:
   page: argon2 password hashes, SHA-256 of API tokens and of session ids (fleet/operators.py).
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
-which the batch holding the record was written, taken just before its commit.
+which the batch holding the record was written, taken before its transaction began: it orders
+and identifies a worker's batches (the live page polls by it), it is not the commit time. A
+worker that keeps a commit log (settings.commit_log) writes, after each commit, the batch's
+`ingested_at` as `stamp_us` with the time its commit returned; that is what the ingest bench
+measures latency to.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from sqlalchemy import (
@@ -54,7 +58,7 @@ from sqlalchemy import (
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
-from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, row_to_wire
+from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, json_dumps, row_to_wire
 from gyrogate.storage.engine import make_engine, writer
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -83,7 +87,9 @@ headings = Table(
     *_record_columns(),
     PrimaryKeyConstraint("vehicle", "seq", name="headings_pk"),
     Index("headings_vehicle_t", "vehicle", "t"),
-    Index("headings_t", "t"),
+    # Retention's range on t: BRIN on PostgreSQL (rows arrive in about t order, and a BRIN
+    # index costs next to nothing per insert where a B-tree on t is a third of the index work).
+    Index("headings_t", "t", postgresql_using="brin"),
 )
 
 latest = Table(
@@ -171,29 +177,46 @@ RECORD_KEYS = [c.name for c in headings.columns]
 _PG_TYPES = {
     "vehicle": "text",
     "seq": "bigint",
-    "t": "timestamptz",
-    "ingested_at": "timestamptz",
     "mag_ok": "boolean",
     "gps_ok": "boolean",
     "method": "text",
 }
-# PostgreSQL: one array parameter per column and INSERT ... SELECT FROM unnest(...): a single
-# statement of fixed text whatever the batch size (4x cheaper than a multi-row VALUES, which
-# SQLAlchemy compiles anew for each size, and no parameter-count limit).
-_UNNEST = "SELECT * FROM unnest({})".format(
-    ", ".join(f"%s::{_PG_TYPES.get(k, 'float8')}[]" for k in RECORD_KEYS)
-)
+# PostgreSQL: the whole batch as one JSON array parameter, unpacked by json_to_recordset: one
+# statement of fixed text whatever the batch size, and both sides of the conversion in C
+# (orjson, the server's JSON parser). Array parameters (unnest) cost ~80 times as much in
+# psycopg's Python list dumper, which was most of a worker's time. `t` travels as Unix
+# seconds; `ingested_at` is one parameter for the batch.
+_WIRE_KEYS = [str(k) for k in RECORD_KEYS if k != "ingested_at"]
+
+
+def _select(param: str) -> str:
+    recordset = "json_to_recordset(%({})s::json) AS r({})".format(
+        param, ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
+    )
+    return "SELECT {}, %(at)s::timestamptz FROM {}".format(
+        ", ".join("to_timestamp(r.t)" if k == "t" else f"r.{k}" for k in _WIRE_KEYS), recordset
+    )
+
+
 _COLS = ", ".join(RECORD_KEYS)
-_PG_INSERT = f"INSERT INTO headings ({_COLS}) {_UNNEST} ON CONFLICT (vehicle, seq) DO NOTHING"
-_PG_LATEST = (
-    f"INSERT INTO latest ({_COLS}) {_UNNEST} ON CONFLICT (vehicle) DO UPDATE SET "
+# Both tables in one statement run outside an explicit transaction: a statement is atomic on
+# its own, so a batch is one round trip instead of four (BEGIN, two statements, COMMIT). On
+# an idle machine that is no faster; on a busy one each round trip waits for the server and
+# the worker to be scheduled again. Rows are in (vehicle, seq) order and states in vehicle
+# order, so workers take row locks within each table in the same order. PostgreSQL does not
+# promise an order between the two CTEs (in practice the unreferenced `lat` runs after the
+# outer query has drained `ins`); a deadlock across them needs two workers holding copies
+# of the same record at once, is detected by the server, and is retried like any transient
+# error (nothing is acknowledged before the statement returned).
+_PG_INGEST = (
+    f"WITH ins AS (INSERT INTO headings ({_COLS}) {_select('rows')} "
+    "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING 1), "
+    f"lat AS (INSERT INTO latest ({_COLS}) {_select('states')} ON CONFLICT (vehicle) "
+    "DO UPDATE SET "
     + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
-    + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)"
+    + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)) "
+    "SELECT count(*) FROM ins"
 )
-
-
-def _columns(rows: list[dict[str, Any]]) -> tuple[list, ...]:
-    return tuple([r[k] for r in rows] for k in RECORD_KEYS)
 
 
 SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
@@ -241,6 +264,16 @@ def _utc(ts: float) -> datetime:
     return datetime.fromtimestamp(ts, tz=UTC)
 
 
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+
+def stamp_us(t: datetime | float) -> int:
+    """`ingested_at` (a datetime as stored, or the Unix seconds it was made from) as integer
+    microseconds since the epoch: exact, so the stamp a worker logs joins the stored rows."""
+    dt = _utc(t) if isinstance(t, int | float) else _aware(t)
+    return (dt - _EPOCH) // timedelta(microseconds=1)
+
+
 def _aware(t: datetime) -> datetime:
     return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
 
@@ -263,6 +296,7 @@ class FleetDB:
     def __init__(self, engine: Engine):
         self.engine = engine
         self._writer = writer(engine)
+        self._autocommit = engine.execution_options(isolation_level="AUTOCOMMIT")
         self.dialect = engine.dialect.name
         self._insert = postgresql.insert if self.dialect == "postgresql" else sqlite.insert
         self._token_cache: dict[tuple[str, str], float] = {}
@@ -293,26 +327,27 @@ class FleetDB:
         if not rows:
             return InsertResult(0, 0)
         ingested_at = _utc(time.time() if now_s is None else now_s)
-        db_rows = []
         newest: dict[str, dict[str, Any]] = {}
         for r in rows:
-            d = dict(r)
-            d["t"] = _utc(r["t"])
-            d["ingested_at"] = ingested_at
-            db_rows.append(d)
-            best = newest.get(d["vehicle"])
-            if best is None or (d["t"], d["seq"]) > (best["t"], best["seq"]):
-                newest[d["vehicle"]] = d
-        db_rows.sort(key=lambda d: (d["vehicle"], d["seq"]))
+            best = newest.get(r["vehicle"])
+            if best is None or (r["t"], r["seq"]) > (best["t"], best["seq"]):
+                newest[r["vehicle"]] = r
+        ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
         states = sorted(newest.values(), key=lambda d: d["vehicle"])
+        if self.dialect == "postgresql":
+            # Validated rows hold exactly the wire keys (json_to_recordset ignores others).
+            params = {"at": ingested_at, "rows": json_dumps(ordered), "states": json_dumps(states)}
+            with self._autocommit.connect() as conn:
+                inserted = int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+            return InsertResult(inserted, len(rows) - inserted)
         with self._writer.begin() as conn:
-            if self.dialect == "postgresql":
-                inserted = conn.exec_driver_sql(_PG_INSERT, _columns(db_rows)).rowcount
-                conn.exec_driver_sql(_PG_LATEST, _columns(states))
-            else:
-                inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
-                conn.execute(self._sqlite_latest, states)
-        return InsertResult(inserted, len(db_rows) - inserted)
+            db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
+            inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
+            conn.execute(
+                self._sqlite_latest,
+                [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in states],
+            )
+        return InsertResult(inserted, len(rows) - inserted)
 
     @property
     def _sqlite_insert(self):
@@ -335,17 +370,27 @@ class FleetDB:
         )
 
     def store(
-        self, rows: Sequence[dict[str, Any]], statuses: Sequence[tuple[str, bool, float]] = ()
+        self,
+        rows: Sequence[dict[str, Any]],
+        statuses: Sequence[tuple[str, bool, float]] = (),
+        *,
+        now_s: float | None = None,
     ) -> StoreResult:
         """insert_rows and upsert_statuses, isolating what the database refuses for good.
 
         A write refused for a permanent reason (is_permanent_error) is split in halves until
         the refused rows or statuses stand alone; those come back in `unstorable_*` with the
         error, everything else is committed. A transient error propagates (nothing of the
-        failing part is committed; resend or retry it).
+        failing part is committed; resend or retry it). now_s: the rows' `ingested_at`
+        (Unix s; None: now), the same for every part.
         """
         out = StoreResult()
-        self._store_part(list(rows), self.insert_rows, out.unstorable_rows, out)
+        now_s = time.time() if now_s is None else now_s
+
+        def write_rows(part: list[dict[str, Any]]) -> InsertResult:
+            return self.insert_rows(part, now_s=now_s)
+
+        self._store_part(list(rows), write_rows, out.unstorable_rows, out)
         self._store_part(list(statuses), self.upsert_statuses, out.unstorable_statuses, out)
         return out
 
@@ -519,6 +564,13 @@ class FleetDB:
         with self.engine.connect() as conn:
             q = select(vehicles.c.id).where(vehicles.c.id.in_(wanted))
             return {r.id for r in conn.execute(q)}
+
+    def registered_ids(self, max_ids: int) -> set[str] | None:
+        """Every registered vehicle id, or None when there are more than max_ids."""
+        with self.engine.connect() as conn:
+            q = select(vehicles.c.id).limit(max_ids + 1)
+            ids = {r.id for r in conn.execute(q)}
+        return None if len(ids) > max_ids else ids
 
     def cached_token(self, token: str) -> str | bool | None:
         """What is known of a token without hashing: its vehicle when verified recently,

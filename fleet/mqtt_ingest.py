@@ -11,6 +11,10 @@ broker keeps what was in flight to a killed worker and hands it back when it rec
 (mosquitto); brokers that redispatch a dead member's messages to the rest of the group (EMQX)
 need no restart. Either way a record may come twice: the database ignores duplicates.
 
+With settings.commit_log set, the writer appends a line per committed batch (its
+`ingested_at` stamp in microseconds and the time the commit returned): the ingest bench's
+latency is measured to that, since the stamp is taken before the transaction.
+
 Acks of messages received on an earlier connection are not sent: after a reconnect the broker
 resends them (same packet id, DUP set) and those copies are acked once stored again.
 """
@@ -29,7 +33,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
-from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.db import FleetDB, stamp_us
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_batch, validate_status
 from gyrogate.fleet.settings import FleetSettings
@@ -75,6 +79,13 @@ class VehicleRegistry:
         self.max_unknown = max_unknown
         self._known: set[str] = set()
         self._unknown_until: dict[str, float] = {}
+
+    def preload(self, max_ids: int = 1_000_000) -> None:
+        """Learn the registered ids in one query, so a worker starting under full load does
+        not look up each vehicle of its first minute's messages batch by batch."""
+        ids = self.db.registered_ids(max_ids)
+        if ids is not None:
+            self._known |= ids
 
     def unknown(self, ids: set[str]) -> set[str]:
         now = time.monotonic()
@@ -144,6 +155,7 @@ class MqttIngestWorker:
         self._last_message_at = time.monotonic()
         self._drain_unsubscribed = threading.Event()
         self._writer = threading.Thread(target=self._write_loop, name="fleet-writer", daemon=True)
+        self._commit_log = None
         self.client = self._make_client()
 
     @property
@@ -287,7 +299,9 @@ class MqttIngestWorker:
                 self._screen_vehicles(batch)
                 rows = [r for m in batch for r in m.rows]
                 statuses = [st for m in batch for st in m.statuses]
-                result = self.db.store(rows, statuses)
+                stamp_s = time.time()
+                result = self.db.store(rows, statuses, now_s=stamp_s)
+                committed_s = time.time()
                 break
             except (SQLAlchemyError, OSError) as exc:  # store() raised what a retry may cure
                 # Not acknowledged, so nothing is lost: retry until the database is back.
@@ -301,6 +315,8 @@ class MqttIngestWorker:
                 if self._stop.wait(delay_s):
                     return  # stopping: unacknowledged, so the broker delivers them again
                 delay_s = min(delay_s * 2, RETRY_MAX_S)
+        if self._commit_log is not None and rows:
+            self._commit_log.write(f"{stamp_us(stamp_s)} {committed_s:.6f}\n")
         self.stats.batches += 1
         self.stats.messages += len(batch)
         self.stats.records += result.inserted
@@ -351,6 +367,10 @@ class MqttIngestWorker:
             self.failed.set()
 
     def _write_loop_inner(self) -> None:
+        try:
+            self._vehicles.preload()
+        except SQLAlchemyError as exc:  # the batches look vehicles up as they come instead
+            log.warning("could not preload the registered vehicles", error=repr(exc)[:300])
         last_flush = time.monotonic()
         while True:
             stopping = self._stop.is_set()
@@ -373,6 +393,9 @@ class MqttIngestWorker:
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = self.settings.session_expiry_s
         props.ReceiveMaximum = min(self.settings.receive_maximum, 65535)
+        if self.settings.commit_log:
+            # Line-buffered: a worker killed mid-run loses at most the line being written.
+            self._commit_log = open(self.settings.commit_log, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
         self._writer.start()
         self.client.connect_async(
             host,
@@ -397,6 +420,8 @@ class MqttIngestWorker:
             props.SessionExpiryInterval = 0
         self.client.disconnect(properties=props)
         self.client.loop_stop()
+        if self._commit_log is not None and not self._writer.is_alive():
+            self._commit_log.close()
 
     def drain(self, idle_s: float, stop: threading.Event) -> bool:
         """Empty and close this client id's persistent session (one no worker uses now).

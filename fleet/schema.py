@@ -37,6 +37,11 @@ from gyrogate.record_rules import (
 from gyrogate.record_rules import RecordInvalid as _Invalid
 from gyrogate.vehicle_id import VEHICLE_ID_RE, vehicle_id_problem
 
+try:
+    import orjson
+except ImportError:  # the `fleet` extra brings it; the standard library does the same, slower
+    orjson = None
+
 __all__ = [
     "GYRO_BIAS_MAX_DPS",
     "METHOD_RE",
@@ -114,6 +119,27 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not JSON")
 
 
+def _json_loads(payload: bytes | str) -> Any:
+    """Parse a batch: orjson when installed (3x faster), the standard library otherwise.
+
+    Input orjson refuses (NaN, integers beyond 64 bits, ...) is parsed again by `json`, so
+    what is accepted and every reject's reason are those of the standard library.
+    """
+    if orjson is not None:
+        try:
+            return orjson.loads(payload)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(payload, parse_constant=_reject_constant)
+
+
+def json_dumps(obj: Any) -> str:
+    """JSON text of validated rows (plain str, int, float, bool, None)."""
+    if orjson is not None:
+        return orjson.dumps(obj).decode()
+    return json.dumps(obj, separators=(",", ":"))
+
+
 def validate_record(
     obj: Any, expected_vehicle: str | None, limits: Limits, now_s: float
 ) -> dict[str, Any]:
@@ -145,7 +171,7 @@ def validate_batch(
             )
             return result
         try:
-            doc = json.loads(payload, parse_constant=_reject_constant)
+            doc = _json_loads(payload)
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             result.rejects.append(Reject("bad_json", str(exc)[:200]))
             return result

@@ -13,6 +13,7 @@ accepts).
 
 from __future__ import annotations
 
+import functools
 import re
 from datetime import UTC, datetime
 from typing import Any
@@ -44,6 +45,8 @@ REQUIRED = (
     "method",
 )
 METHOD_RE = re.compile(r"[a-z0-9_]{1,32}")
+_REQUIRED_SET = frozenset(REQUIRED)
+_NUMBER_CHECKS = tuple((k, lo, hi, inclusive) for k, (lo, hi, inclusive) in NUMBER_RANGES.items())
 SEQ_MAX = 2**63 - 1
 T_MIN = datetime(2010, 1, 1, tzinfo=UTC).timestamp()
 
@@ -67,6 +70,16 @@ class RecordInvalid(ValueError):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+
+
+@functools.lru_cache(maxsize=4096)
+def _vehicle_problem_of_str(vehicle: str) -> str | None:
+    return vehicle_id_problem(vehicle)
+
+
+def _vehicle_problem(vehicle: str) -> str | None:
+    # Cached: each record of a batch names the same vehicle, checked once.
+    return _vehicle_problem_of_str(vehicle)
 
 
 def _number(obj: dict, key: str) -> float | None:
@@ -116,8 +129,8 @@ def check_record(
         raise RecordInvalid(
             "not_an_object", f"a record must be an object, got {type(obj).__name__}"
         )
-    missing = [k for k in REQUIRED if k not in obj]
-    if missing:
+    if not obj.keys() >= _REQUIRED_SET:
+        missing = [k for k in REQUIRED if k not in obj]
         raise RecordInvalid("missing_field", "missing " + ", ".join(missing))
     v = obj["v"]
     if isinstance(v, bool) or not isinstance(v, int):
@@ -127,7 +140,7 @@ def check_record(
     vehicle = obj["vehicle"]
     if not isinstance(vehicle, str):
         raise RecordInvalid("wrong_type", "vehicle must be a string")
-    problem = vehicle_id_problem(vehicle)
+    problem = _vehicle_problem(vehicle)
     if problem is not None:
         raise RecordInvalid("bad_vehicle", problem)
     if expected_vehicle is not None and vehicle != expected_vehicle:
@@ -141,17 +154,34 @@ def check_record(
     if t_s < T_MIN or (latest_t_s is not None and t_s > latest_t_s):
         raise RecordInvalid("bad_time", f"t={obj['t']!r} outside [2010-01-01, now + max_future_s]")
     row: dict[str, Any] = {"vehicle": vehicle, "seq": seq, "t": t_s}
-    for key in NUMBER_RANGES:
-        row[key] = _number(obj, key)
+    for key, lo, hi, hi_inclusive in _NUMBER_CHECKS:
+        value = obj[key]
+        # The common case inline (a float well in range: the fleet checks thousands a second);
+        # anything else, and every reject, through _number.
+        if type(value) is float and (lo <= value < hi or (hi_inclusive and value == hi)):
+            row[key] = value
+        else:
+            row[key] = _number(obj, key)
     bias = obj["gyro_bias_dps"]
     if not isinstance(bias, list) or len(bias) != 3:
         raise RecordInvalid("wrong_type", "gyro_bias_dps must be a list of 3")
-    for axis, b in zip("xyz", bias, strict=True):
-        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
-            raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
-        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
-            raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
-        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
+    bx, by, bz = bias
+    if (
+        type(bx) is float
+        and type(by) is float
+        and type(bz) is float
+        and abs(bx) <= GYRO_BIAS_MAX_DPS
+        and abs(by) <= GYRO_BIAS_MAX_DPS
+        and abs(bz) <= GYRO_BIAS_MAX_DPS
+    ):
+        row["gyro_bias_x_dps"], row["gyro_bias_y_dps"], row["gyro_bias_z_dps"] = bx, by, bz
+    else:
+        for axis, b in zip("xyz", bias, strict=True):
+            if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
+                raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
+            if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
+                raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
+            row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
     for key in ("mag_ok", "gps_ok"):
         if not isinstance(obj[key], bool):
             raise RecordInvalid("wrong_type", f"{key} must be true or false")
