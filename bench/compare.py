@@ -371,6 +371,8 @@ def markdown_tables(report: dict) -> str:
     out = []
     for protocol in report["protocols"]:
         cols = [d for d in drives if protocol in summary[d]]
+        if not cols:
+            continue
         seeds = {d: summary[d][protocol].get("fused", {}).get("seeds", "") for d in cols}
         out.append(f"GPS {protocol}: RMS mean (worst seed) / worst max, deg")
         out.append("")
