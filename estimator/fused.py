@@ -180,6 +180,7 @@ class FusedEstimator:
         self._pending: list[list[float]] = []
         self._t_fix = -math.inf
         self._v_fix = 0.0
+        self._cog_fix = math.nan  # the previous fix's course: a repeat of it is a stalled solution
         self._a_long = 0.0
         self._t_cog = -math.inf
         self._cog_rejects = 0
@@ -188,6 +189,7 @@ class FusedEstimator:
             "cog_used": 0,
             "cog_rejected": 0,
             "gps_stale": 0,
+            "gps_repeated": 0,
             "zupt": 0,
             "no_fix": 0,
             "gaps": 0,
@@ -643,10 +645,17 @@ class FusedEstimator:
         if valid < 0.5 or not math.isfinite(v) or not math.isfinite(t_f):
             self.counts["no_fix"] += 1
             return
+        # A moving receiver never reports the same speed and course to the last bit twice: a
+        # repeat is a stalled solution stamped anew (the course it carries is old, from before
+        # whatever turn the car made since), so it is neither a course nor a speed change.
+        if v >= prm.cog_min_speed_mps and v == self._v_fix and cog == self._cog_fix:
+            self.counts["gps_repeated"] += 1
+            return
         gap = t_f - self._t_fix
         self._a_long = max(-8.0, min(8.0, (v - self._v_fix) / gap)) if 0.0 < gap <= 2.0 else 0.0
         self._t_fix = t_f
         self._v_fix = v
+        self._cog_fix = cog
         if v < prm.cog_min_speed_mps or not math.isfinite(cog):
             return
         xh = self._xh

@@ -479,3 +479,19 @@ def test_multipath_burst_does_not_pull_the_heading_onto_the_reflected_course() -
     err = err_deg(out.heading_deg, drive.heading_deg)[after]
     assert np.abs(err).max() < 2.0
     assert est.counts["cog_rejected"] >= 4
+
+
+def test_a_stalled_fix_repeated_after_a_turn_is_not_taken_as_the_course() -> None:
+    # The receiver's solution stalls for 8 s from the start of a turn: every fix repeats the
+    # last one (speed and course to the bit), stamped anew, while the car turns 90 deg.
+    drive = make_drive(duration_s=160.0, gyro_noise_dps=0.02)
+    grel = drive.gps.t_s - drive.imu.t_s[0]
+    stalled = np.flatnonzero((grel >= 100.0) & (grel < 108.0))
+    first = stalled[0] - 1
+    drive.gps.cog_deg[stalled] = drive.gps.cog_deg[first]
+    drive.gps.speed_mps[stalled] = drive.gps.speed_mps[first]
+    est, out = run(drive)
+    assert est.counts["gps_repeated"] == len(stalled)
+    # 0.14 / 0.32 deg; taking the repeats as courses gives 0.25 / 0.66 (the gate catches some).
+    rms, mx = score(out, drive)
+    assert rms < 0.2 and mx < 0.45
