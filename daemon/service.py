@@ -463,9 +463,7 @@ class GatewayService:
             if self.store is not None:
                 await self._wait_storage_backlog()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(
-                    asyncio.to_thread(self._save_state), self._bounded_s(5.0, keep_s=2.0)
-                )
+                await asyncio.wait_for(self._save_state(), self._bounded_s(5.0, keep_s=2.0))
             await self._drain_outbox()
             self._limiter.flush()
             with contextlib.suppress(Exception):
@@ -956,12 +954,15 @@ class GatewayService:
 
     async def _state_task(self) -> None:
         while not await self._sleep(self.settings.daemon.state_save_interval_s):
-            await asyncio.to_thread(self._save_state)
+            await self._save_state()
 
     def _state_path(self) -> Path:
         return self.data_dir / STATE_NAME
 
-    def _save_state(self) -> None:
+    async def _save_state(self) -> None:
+        """Snapshot the estimator's state here, on the event loop that updates it (a snapshot
+        taken in another thread could be torn between two blocks), then write it in a thread
+        (the fsync may take a while on an SD card)."""
         if self.pipeline is None:
             return
         try:
@@ -974,8 +975,16 @@ class GatewayService:
                 "state": self.pipeline.estimator.get_state(),
             }
             text = json.dumps(doc, default=_jsonable)
+        except (TypeError, ValueError) as exc:
+            if self._limiter.log("warning", "state.save_failed", error=str(exc)):
+                self._error(f"estimator state not saved: {exc}")
+            return
+        await asyncio.to_thread(self._write_state, text)
+
+    def _write_state(self, text: str) -> None:
+        try:
             write_atomic(self._state_path(), text, fsync=True)
-        except (OSError, TypeError, ValueError) as exc:
+        except OSError as exc:
             if self._limiter.log("warning", "state.save_failed", error=str(exc)):
                 self._error(f"estimator state not saved: {exc}")
             return
