@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint venv clean
+.PHONY: demo test lint venv clean bench
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,3 +29,13 @@ test: lint
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache
+
+# Every benchmark's raw JSON under docs/bench/, where the READMEs' figures name it. The heading
+# benchmark with its GPS-aided peer on every seed takes hours on a 2-core machine.
+SHELL := /bin/bash
+bench: $(STAMP)
+	set -o pipefail; $(BIN)/gyrogate bench realtime --json | tail -n 1 > docs/bench/realtime.json
+	set -o pipefail; $(BIN)/gyrogate bench uplink --json | tail -n 1 > docs/bench/uplink.json
+	set -o pipefail; $(BIN)/gyrogate bench ingest --json | tail -n 1 > docs/bench/ingest.json
+	$(BIN)/gyrogate bench onair --out docs/bench/onair.json
+	$(BIN)/gyrogate bench heading --jobs 2 --out docs/bench/heading.json
