@@ -9,7 +9,7 @@ car's FRD axes); `write_drive` writes imu.csv, gps.csv and truth.csv in the repl
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ from gyrogate.drivers.adis16405 import registers as reg
 from gyrogate.records import GpsSeries, ImuSeries
 from gyrogate.sim.imu_model import noise_bandwidth_hz, quantize
 from gyrogate.sim.mag_model import in_windows
+from gyrogate.sim.motion import TruthEvent, pulse_specific_force_g
 from gyrogate.sim.world import World
 
 STATIC_BASELINE_S = 5.0  # the paper's static compensation: the first 1200 samples at 240 Hz
@@ -52,6 +53,7 @@ class Drive:
     imu: ImuSeries
     gps: GpsSeries
     truth: dict[str, np.ndarray]
+    events: list[TruthEvent] = field(default_factory=list)
 
 
 def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
@@ -72,6 +74,9 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
     walk = imu.random_walk(n, dt, rng)
     gyro = det[:, 0:3] + walk + vib_g + sig_g * rng.standard_normal((n, 3))
     accel = det[:, 3:6] + vib_a + sig_a * rng.standard_normal((n, 3))
+    if world.scenario.events:
+        # the pulses are tens of ms: made at the sample rate, not on the motion grid
+        accel += pulse_specific_force_g(world.scenario, t) @ imu.mounting.T
     accel += imu.random_walk(n, dt, rng, imu.accel_random_walk_g_per_rts)
     mag = det[:, 6:9] + sig_m * rng.standard_normal((n, 3))
     lost = mag_model.lost(t)
@@ -108,7 +113,14 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
         "mag_lost": lost.astype(float),
         "gps_outage": in_windows(t, world.gps_no_fix).astype(float),
     }
-    return Drive(world=world, rate_hz=rate_hz, imu=series, gps=gps, truth=truth)
+    return Drive(
+        world=world,
+        rate_hz=rate_hz,
+        imu=series,
+        gps=gps,
+        truth=truth,
+        events=list(world.trajectory.events),
+    )
 
 
 def write_drive(drive: Drive, out_dir: str | Path) -> dict[str, Path]:

@@ -15,7 +15,7 @@ acceleration, a damped second-order system).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -186,8 +186,23 @@ def _braking_envelope(limit: np.ndarray, brake_mps2: float) -> np.ndarray:
     return env
 
 
-def _speed_profile(sc: Scenario, route: Route) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The driver at the control rate: times, speed (m/s) and acceleration (m/s^2)."""
+@dataclass
+class TruthEvent:
+    """A driving event put into a drive: the detector's kind (braking, acceleration,
+    cornering, impact), what caused it, where the acceleration is (s), its peak (g)."""
+
+    kind: str
+    label: str
+    start_s: float
+    end_s: float
+    peak_g: float
+
+
+def _speed_profile(
+    sc: Scenario, route: Route
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[str, float, float]]]:
+    """The driver at the control rate: times, speed (m/s) and acceleration (m/s^2), and the
+    hard stops' phases (braking / acceleration, start s, end s)."""
     d = sc.driver
     dt = 1.0 / _CONTROL_HZ
     env = _braking_envelope(route.limit_mps, 0.7 * d.brake_mps2)
@@ -200,10 +215,42 @@ def _speed_profile(sc: Scenario, route: Route) -> tuple[np.ndarray, np.ndarray, 
     k_stop = 0
     b_stop = 0.6 * d.brake_mps2
     last = len(env) - 1
+    hard = sorted((e for e in sc.events if e.kind == "hard_stop"), key=lambda e: e.t_s)
+    k_hard = 0
+    phases: list[tuple[str, float, float]] = []
+    # an emergency overrides the planner: [event, phase, when the phase began]
+    emergency: list | None = None
     for i in range(n):
         t = i * dt
         v_out[i] = v
         a_out[i] = a
+        if emergency is None and k_hard < len(hard) and t >= hard[k_hard].t_s and v > 1.0:
+            emergency = [hard[k_hard], "brake", t]
+            k_hard += 1
+        if emergency is not None:
+            ev, phase, since = emergency
+            brake_mps2, go_mps2 = ev.peak_g * G0_MPS2, ev.restart_g * G0_MPS2
+            if phase == "brake":
+                a = max(-brake_mps2, a - brake_mps2 / ev.ramp_s * dt)
+                v_new = v + a * dt
+                if v_new <= 0.0:
+                    v_new, a = 0.0, 0.0
+                    phases.append(("braking", since, t + dt))
+                    emergency = [ev, "wait", t + dt]
+            elif phase == "wait":
+                v_new, a = 0.0, 0.0
+                if t >= since + ev.wait_s:
+                    emergency = [ev, "go", t]
+            else:
+                a = min(go_mps2, a + go_mps2 / ev.ramp_s * dt)
+                v_new = v + a * dt
+                cruise = float(env[min(last, int((s + v * 0.6) / _DS_M))])
+                if t - since >= ev.duration_s or v_new >= cruise:
+                    phases.append(("acceleration", since, t))
+                    emergency = None
+            s += 0.5 * (v + v_new) * dt
+            v = v_new
+            continue
         s_stop, wait = stops[k_stop] if k_stop < len(stops) else (math.inf, 0.0)
         if wait_until is not None:
             if t < wait_until:
@@ -229,7 +276,75 @@ def _speed_profile(sc: Scenario, route: Route) -> tuple[np.ndarray, np.ndarray, 
         s += 0.5 * (v + v_new) * dt
         v = v_new
     t_c = np.arange(n) * dt
-    return t_c, v_out, a_out
+    return t_c, v_out, a_out, phases
+
+
+def _swerve_accel_mps2(sc: Scenario, t: np.ndarray) -> np.ndarray:
+    """Lateral acceleration of the swerves (m/s^2, right positive): one sine period each."""
+    out = np.zeros_like(t)
+    for e in sc.events:
+        if e.kind != "swerve":
+            continue
+        u = (t - e.t_s) / e.duration_s
+        inside = (u >= 0.0) & (u <= 1.0)
+        sign = 1.0 if e.side == "right" else -1.0
+        out += np.where(inside, sign * e.peak_g * G0_MPS2 * np.sin(2 * math.pi * u), 0.0)
+    return out
+
+
+def _truth_events(
+    sc: Scenario,
+    phases: list[tuple[str, float, float]],
+    t: np.ndarray,
+    a_long: np.ndarray,
+    a_lat: np.ndarray,
+) -> list[TruthEvent]:
+    """What was put in, where its acceleration is above half its peak (swerves and pulses:
+    the whole of them)."""
+    out = []
+    for kind, t0, t1 in phases:
+        sign = -1.0 if kind == "braking" else 1.0
+        m = (t >= t0) & (t <= t1)
+        acc = sign * a_long[m] / G0_MPS2
+        peak = float(acc.max())
+        strong = t[m][acc >= 0.5 * peak]
+        # the planner takes over from a pull away still accelerating: follow it down
+        end = float(strong[-1])
+        if kind == "acceleration":
+            after = np.flatnonzero((t > t1) & (a_long / G0_MPS2 < 0.5 * peak))
+            end = float(t[after[0]]) if len(after) else float(t[-1])
+        label = "hard_stop" if kind == "braking" else "hard_stop pull away"
+        out.append(TruthEvent(kind, label, float(strong[0]), end, peak))
+    for e in sc.events:
+        if e.kind == "swerve":
+            m = (t >= e.t_s) & (t <= e.t_s + e.duration_s)
+            peak = float(np.abs(a_lat[m]).max()) / G0_MPS2 if m.any() else 0.0
+            out.append(TruthEvent("cornering", "swerve", e.t_s, e.t_s + e.duration_s, peak))
+        elif e.kind in ("kerb", "collision"):
+            out.append(TruthEvent("impact", e.kind, e.t_s, e.t_s + e.duration_s, e.peak_g))
+    return sorted(out, key=lambda x: x.start_s)
+
+
+def pulse_specific_force_g(sc: Scenario, t: np.ndarray) -> np.ndarray:
+    """The kerb strikes' and collisions' specific force (N, 3) in g, car FRD: half a sine.
+    A kerb pushes the wheel up and the car sideways away from it; a car hit at the front
+    is pushed backwards (with a little sideways)."""
+    out = np.zeros((len(t), 3))
+    for e in sc.events:
+        if e.kind not in ("kerb", "collision"):
+            continue
+        u = (t - e.t_s) / e.duration_s
+        shape = np.where((u >= 0.0) & (u <= 1.0), np.sin(math.pi * np.clip(u, 0.0, 1.0)), 0.0)
+        side = 1.0 if e.side == "right" else -1.0
+        if e.kind == "kerb":
+            # the kerb on the right pushes the car left
+            direction = np.array([-0.2, -side, 0.0])
+        else:
+            direction = np.array([-1.0, 0.25 * side, 0.0])
+        direction *= e.peak_g / np.hypot(direction[0], direction[1])
+        direction[2] = -e.vertical_g
+        out += shape[:, None] * direction
+    return out
 
 
 def _hermite(t: np.ndarray, tk: np.ndarray, y: np.ndarray, dy: np.ndarray) -> np.ndarray:
@@ -343,6 +458,7 @@ class Trajectory:
     route: Route
     v_ned_mps: np.ndarray  # (N, 3)
     turns: int = 0
+    events: list[TruthEvent] = field(default_factory=list)
 
     @property
     def rate_hz(self) -> float:
@@ -356,7 +472,7 @@ class Trajectory:
 def generate_trajectory(sc: Scenario, rng: np.random.Generator) -> Trajectory:
     """The whole drive of a scenario on the `GRID_HZ` grid."""
     route = build_route(sc, rng)
-    t_c, v_c, a_c = _speed_profile(sc, route)
+    t_c, v_c, a_c, phases = _speed_profile(sc, route)
     dt = 1.0 / GRID_HZ
     n = round(sc.duration_s * GRID_HZ) + 1
     t = np.arange(n) * dt
@@ -373,7 +489,7 @@ def generate_trajectory(sc: Scenario, rng: np.random.Generator) -> Trajectory:
     bank_g = np.clip(kappa * limit**2 / G0_MPS2, -0.5, 0.5)
     road_roll = np.radians(sc.road.camber_deg + sc.road.bank_deg_per_g * bank_g) * fade
 
-    yaw_rate = kappa * v
+    yaw_rate = kappa * v + _swerve_accel_mps2(sc, t) / np.maximum(v, 1.0)
     heading = math.radians(sc.place.start_heading_deg) + _cumtrapz(yaw_rate, dt)
     veh = sc.vehicle
     slip = kappa * (veh.slip_rear_m - veh.slip_us_s2pm * v**2)
@@ -403,6 +519,7 @@ def generate_trajectory(sc: Scenario, rng: np.random.Generator) -> Trajectory:
     f_body = np.einsum("nji,nj->ni", dcm, f_ned) / G0_MPS2
     rpm = veh.idle_rpm + np.minimum(veh.rpm_per_mps * v, 2500.0)
     turns = sum(1 for s_turn in route.turns_at_m if s_turn < s[-1])
+    events = _truth_events(sc, phases, t, a_long, a_lat)
     return Trajectory(
         t_s=t,
         distance_m=s,
@@ -423,6 +540,7 @@ def generate_trajectory(sc: Scenario, rng: np.random.Generator) -> Trajectory:
         route=route,
         v_ned_mps=v_ned,
         turns=turns,
+        events=events,
     )
 
 

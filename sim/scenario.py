@@ -324,6 +324,49 @@ class ImuSettings:
 
 
 @dataclass(frozen=True)
+class DrivingEventSettings:
+    """A driving event put into the drive, with its truth in `Drive.events`.
+
+    hard_stop: the driver brakes at `peak_g` (reached in `ramp_s`) to a standstill, waits
+    `wait_s`, and pulls away at `restart_g` for up to `duration_s`; the planner resumes from
+    where the car stands. swerve: an obstacle avoided, a lane change of one sine period of
+    lateral acceleration (`peak_g`, `duration_s`, first towards `side`); the driver keeps the
+    speed. kerb / collision: a pulse of specific force at the sensor (half a sine of
+    `duration_s`), a kerb strike mostly vertical (`vertical_g`) and towards `side`, a
+    collision mostly backwards (the car hit at the front); the pulse is in the IMU samples of
+    `generate_drive` only, the car's speed and path do not change.
+    """
+
+    kind: Literal["hard_stop", "swerve", "kerb", "collision"] = setting(
+        "hard_stop", doc="what happens"
+    )
+    t_s: float = setting(60.0, unit="s", doc="when it starts", min=0.0)
+    peak_g: float = setting(
+        0.6, unit="g", doc="peak horizontal acceleration (deceleration for a stop)", min=0.0
+    )
+    duration_s: float = setting(
+        2.0,
+        unit="s",
+        doc="swerve: its period; kerb / collision: pulse length; hard_stop: longest pull away",
+        min=0.001,
+        max=30.0,
+    )
+    ramp_s: float = setting(
+        0.3, unit="s", doc="hard_stop: time to reach the full braking", min=0.05, max=3.0
+    )
+    wait_s: float = setting(3.0, unit="s", doc="hard_stop: standstill before pulling away", min=0)
+    restart_g: float = setting(
+        0.15, unit="g", doc="hard_stop: acceleration pulling away", min=0.01, max=1.0
+    )
+    vertical_g: float = setting(
+        0.0, unit="g", doc="kerb / collision: peak vertical specific force (up)", min=0.0
+    )
+    side: Literal["left", "right"] = setting(
+        "right", doc="swerve: first direction; kerb: the side hit"
+    )
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = setting("custom", doc="scenario name")
     description: str = setting("", doc="what this drive is")
@@ -343,6 +386,9 @@ class Scenario:
     imu: ImuSettings = section(ImuSettings)
     mag: MagSettings = section(MagSettings)
     gps: GpsSettings = section(GpsSettings)
+    events: list[DrivingEventSettings] = setting(
+        [], doc="driving events put into the drive (harsh stops, swerves, impacts)"
+    )
 
     @property
     def declination_deg(self) -> float:
