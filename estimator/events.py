@@ -82,6 +82,14 @@ class EventSettings:
     impact_min_s: float = setting(
         0.01, unit="s", doc="impact: lasting at least this long (raw samples)", min=0.0, max=1.0
     )
+    impact_edge_g: float = setting(
+        1.0,
+        unit="g",
+        doc="an impact's start, end and delta-v span where the horizontal acceleration is "
+        "above this (about the most tyres give, so a braking is not counted in)",
+        min=0.1,
+        max=18.0,
+    )
     saturation_g: float = setting(
         18.0,
         unit="g",
@@ -148,7 +156,8 @@ class DrivingEvent:
 def _new_run() -> dict[str, Any]:
     # one spell above threshold (`open`), and the event it belongs to (`start_s` ...)
     return {"open": False, "start_s": None, "end_s": None, "peak_g": 0.0, "dv_mps": 0.0,
-            "dvy_mps": 0.0, "heading_deg": None, "saturated": False, "fix": None}  # fmt: skip
+            "dvy_mps": 0.0, "heading_deg": None, "saturated": False, "fix": None,
+            "strong_s": 0.0}  # fmt: skip
 
 
 @dataclass
@@ -288,7 +297,9 @@ class EventDetector:
         cfg = self.settings
         run = self.state.runs[kind]
         gap = cfg.merge_gap_s if kind != "impact" else 0.0
-        above = (value > threshold) & ok
+        # an impact is tracked from its edges; it counts if it is strong for long enough
+        edge = cfg.impact_edge_g if kind == "impact" else threshold
+        above = (value > min(edge, threshold)) & ok
         out: list[dict[str, Any]] = []
         edges = np.flatnonzero(np.diff(above.astype(np.int8))) + 1
         bounds = np.concatenate([[0], edges, [len(t)]])
@@ -313,6 +324,7 @@ class EventDetector:
                 run["open"] = True
             run["end_s"] = float(t[hi - 1]) + dt
             run["peak_g"] = max(run["peak_g"], float(value[lo:hi].max()))
+            run["strong_s"] += float((value[lo:hi] > threshold).sum()) * dt
             if kind == "impact":
                 run["dv_mps"] += float(raw[lo:hi, 0].sum()) * dt * G0_MPS2
                 run["dvy_mps"] += float(raw[lo:hi, 1].sum()) * dt * G0_MPS2
@@ -329,7 +341,8 @@ class EventDetector:
 
     def _close(self, kind: str, run: dict[str, Any], min_s: float) -> list[dict[str, Any]]:
         ev = None
-        if run["end_s"] - run["start_s"] >= min_s - 1e-9:
+        long_s = run["strong_s"] if kind == "impact" else run["end_s"] - run["start_s"]
+        if long_s >= min_s - 1e-9:
             dv = run["dv_mps"]
             if kind == "impact":
                 dv = math.hypot(run["dv_mps"], run["dvy_mps"])
