@@ -42,7 +42,7 @@ class EventSettings:
         0.35, unit="g", doc="harsh braking: deceleration beyond this", min=0.05, max=2.0
     )
     acceleration_g: float = setting(
-        0.3, unit="g", doc="harsh acceleration: acceleration beyond this", min=0.05, max=2.0
+        0.35, unit="g", doc="harsh acceleration: acceleration beyond this", min=0.05, max=2.0
     )
     cornering_g: float = setting(
         0.4, unit="g", doc="harsh cornering: lateral acceleration beyond this", min=0.05, max=2.0

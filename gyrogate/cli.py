@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "sim",
     "importer",
     "replay",
+    "events",
     "export",
     "report",
     "calibrate",

@@ -124,13 +124,21 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
 
 
 def write_drive(drive: Drive, out_dir: str | Path) -> dict[str, Path]:
-    """imu.csv, gps.csv and truth.csv into `out_dir` (created if missing)."""
+    """imu.csv, gps.csv and truth.csv into `out_dir` (created if missing), and
+    truth_events.csv (kind,label,start_s,end_s,peak_g) when the scenario put events in."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / f"{name}.csv" for name in ("imu", "gps", "truth")}
     csvio.write_imu_csv(paths["imu"], drive.imu)
     csvio.write_gps_csv(paths["gps"], drive.gps)
     csvio.write_columns(paths["truth"], drive.truth, TRUTH_FORMATS)
+    if drive.events:
+        paths["truth_events"] = out / "truth_events.csv"
+        lines = ["kind,label,start_s,end_s,peak_g"]
+        lines += [
+            f"{e.kind},{e.label},{e.start_s:.3f},{e.end_s:.3f},{e.peak_g:.3f}" for e in drive.events
+        ]
+        paths["truth_events"].write_text("\n".join(lines) + "\n", encoding="utf-8")
     return paths
 
 

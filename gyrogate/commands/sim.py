@@ -86,7 +86,5 @@ def _drive(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UsageError(f"--out {args.out}: {exc.strerror or exc}") from None
     print(format_summary(summarize(drive)))
-    print(
-        f"wrote {paths['imu']}, {paths['gps']}, {paths['truth']} in {time.monotonic() - t0:.1f} s"
-    )
+    print(f"wrote {', '.join(str(p) for p in paths.values())} in {time.monotonic() - t0:.1f} s")
     return 0
