@@ -106,6 +106,12 @@ class EventSettings:
         min=0.01,
         max=1.0,
     )
+    max_gap_s: float = setting(
+        1.0,
+        unit="s",
+        doc="samples further apart than this (a lost link) end the spell in progress",
+        min=0.01,
+    )
     gps_wait_s: float = setting(
         3.0,
         unit="s",
@@ -226,7 +232,16 @@ class EventDetector:
         fixes = self._fixes(gps_t_s, gps_speed_mps, gps_lat_deg, gps_lon_deg)
         if len(t) == 0:
             return self._release(fixes, st.t_last_s)
-        dt = max(1e-4, float(np.median(np.diff(t)))) if len(t) > 1 else 1.0 / 240.0
+        if len(t) > 1:
+            dt = max(1e-4, float(np.median(np.diff(t))))
+        elif st.t_last_s is not None:
+            dt = min(0.1, max(1e-4, float(t[0]) - st.t_last_s))
+        else:
+            dt = 1.0 / 240.0
+        if st.t_last_s is not None and float(t[0]) - st.t_last_s > cfg.max_gap_s:
+            # nothing is known of the gap: a spell does not run across it
+            for run in st.runs.values():
+                run["open"] = False
         dyn, raw_dyn = self._dynamic(a, dt)
         ok = np.isfinite(a).all(axis=1)
         heading = None if heading_deg is None else np.asarray(heading_deg, dtype=float)

@@ -226,3 +226,11 @@ def test_no_event_on_the_real_town_drive():
     imu, _, _ = read_vn100_imu(d / "town_imu.csv")
     gps, _ = read_vn100_gps(d / "town_gps.csv")
     assert _detect_drive(imu, gps) == []
+
+
+def test_a_gap_in_the_samples_ends_a_spell():
+    t, a = _still(10.0)
+    a[(t >= 4.8) & (t < 5.0), 0] -= 0.5
+    keep = (t < 5.0) | (t >= 8.0)  # the link lost for 3 s in the middle of a braking
+    a[(t >= 8.0) & (t < 8.2), 0] -= 0.5
+    assert detect_series(t[keep], a[keep], block_s=0.5)[0] == []
