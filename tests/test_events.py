@@ -234,3 +234,37 @@ def test_a_gap_in_the_samples_ends_a_spell():
     keep = (t < 5.0) | (t >= 8.0)  # the link lost for 3 s in the middle of a braking
     a[(t >= 8.0) & (t < 8.2), 0] -= 0.5
     assert detect_series(t[keep], a[keep], block_s=0.5)[0] == []
+
+
+def test_the_simulated_events_are_what_their_truth_says(events5):
+    truth = events5.truth
+    t, speed = truth["t"], truth["speed_mps"]
+    stops = [e for e in events5.events if e.label == "hard_stop"]
+    for e in stops:
+        assert np.interp(e.start_s, t, speed) > 10.0 and np.interp(e.end_s + 0.1, t, speed) < 0.1
+    swerve = next(e for e in events5.events if e.label == "swerve")
+    heading = np.unwrap(np.radians(truth["heading_deg"]))
+    before, after = np.interp([swerve.start_s - 0.1, swerve.end_s + 0.1], t, heading)
+    assert abs(math.degrees(after - before)) < 1.0  # a lane change: back on the same heading
+    kerb = next(e for e in events5.events if e.label == "kerb")
+    near = (events5.imu.t_s >= kerb.start_s) & (events5.imu.t_s <= kerb.end_s)
+    a = events5.imu.accel_g[near]
+    assert a[:, 2].min() < -6.0 and a[:, 1].min() < -3.0  # up, and pushed left off a right kerb
+
+
+def test_a_pulse_reaches_the_car_frame_through_any_mounting():
+    import dataclasses
+
+    from gyrogate.sim.drive import generate_drive
+    from gyrogate.sim.scenario import DrivingEventSettings, load_scenario
+    from gyrogate.sim.world import World
+
+    sc = load_scenario("clean10")
+    hit = DrivingEventSettings(kind="collision", t_s=20.0, peak_g=5.0, duration_s=0.08)
+    imu = dataclasses.replace(sc.imu, mounting=["-y", "+x", "+z"])
+    sc = dataclasses.replace(sc, duration_s=30.0, events=[hit], imu=imu)
+    drive = generate_drive(World.from_scenario(sc))
+    found, _ = detect_series(drive.imu.t_s, drive.imu.accel_g)
+    assert [(f.kind, round(f.start_s)) for f in found] == [("impact", 20)]
+    near = np.abs(drive.imu.t_s - 20.04) < 0.005
+    assert drive.imu.accel_g[near, 0].min() < -4.5  # backwards in the car, whatever the mounting
