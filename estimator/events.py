@@ -334,7 +334,8 @@ class EventDetector:
                 if not pending:
                     run.update(_new_run())
                     run["start_s"] = t0
-                    run["heading_deg"] = None if heading is None else float(heading[lo])
+                    h = math.nan if heading is None else float(heading[lo])
+                    run["heading_deg"] = h if math.isfinite(h) else None
                     run["fix"] = self._fix_before(t0, fixes)
                 run["open"] = True
             run["end_s"] = float(t[hi - 1]) + dt

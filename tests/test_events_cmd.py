@@ -8,8 +8,8 @@ import math
 import numpy as np
 
 from gyrogate.cli import main
-from gyrogate.csvio import write_gps_csv, write_imu_csv
-from gyrogate.records import GpsSeries, ImuSeries
+from gyrogate.csvio import write_gps_csv, write_heading_csv, write_imu_csv
+from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
 G0 = 9.80665
 
@@ -62,3 +62,22 @@ def test_events_settings_and_bad_input(tmp_path, capsys):
         assert main(["events", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and says in err[0] and err[0].startswith("gyrogate events: ")
+
+
+def test_events_take_the_heading_from_a_replay(tmp_path, capsys):
+    _recording(tmp_path)
+    t = np.arange(0.0, 20.0, 0.5)
+    # turning through north, and no heading yet for the first second
+    heading = (350.0 + t) % 360.0
+    heading[t < 1.0] = np.nan
+    n = len(t)
+    nan = np.full(n, np.nan)
+    write_heading_csv(
+        tmp_path / "heading.csv", HeadingSeries(t, heading, nan, nan, np.zeros((n, 3)), nan)
+    )
+    out = tmp_path / "events.csv"
+    argv = ["events", "--imu", str(tmp_path / "imu.csv")]
+    argv += ["--heading", str(tmp_path / "heading.csv")]
+    assert main([*argv, "--out", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert [round(float(r["heading_deg"])) for r in rows] == [355, 0]

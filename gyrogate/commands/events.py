@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "acceleration a speed gain, and each event gets the speed before and after and the "
         "position. The accelerometer columns must be in the car's frame (x forward, y right, "
         "z down, in g), as `gyrogate export` and `gyrogate sim drive` write them.",
-        epilog="Thresholds are the [events] defaults of docs/events.md; --set changes one, "
+        epilog="The thresholds and their defaults are in docs/events.md; --set changes one, "
         "e.g. --set braking_g=0.4.",
     )
     parser.add_argument("--imu", required=True, help="imu.csv: t,gx,gy,gz,ax,ay,az,mx,my,mz")
@@ -96,9 +96,12 @@ def _events(args: argparse.Namespace) -> int:
     heading = None
     if args.heading:
         h = read_heading_csv(args.heading)
+        known = np.isfinite(h.heading_deg)
+        if not known.any():
+            raise UsageError(f"{args.heading}: no heading in it")
         # unwrap before interpolating so 359 -> 1 does not pass through 180
-        unwrapped = np.degrees(np.unwrap(np.radians(h.heading_deg)))
-        heading = np.interp(imu.t_s, h.t_s, unwrapped) % 360.0
+        unwrapped = np.degrees(np.unwrap(np.radians(h.heading_deg[known])))
+        heading = np.interp(imu.t_s, h.t_s[known], unwrapped) % 360.0
     events, state = detect_series(
         imu.t_s, imu.accel_g, gps_t, speed, lat, lon, heading, settings=settings
     )
