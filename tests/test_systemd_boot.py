@@ -207,6 +207,7 @@ class Container:
 
     def __init__(self, root: Path, binds: dict[Path, str], log: Path) -> None:
         self.log = log
+        self.operator_token = ""  # an API token of the fleet's operator, once made
         cmd = ["systemd-nspawn", "--register=no", "--keep-unit", "--quiet", "-D", str(root)]
         cmd += ["--volatile=overlay", "--console=read-only", "--boot"]
         cmd[1:1] = [f"--bind-ro={host}:{inside}" for host, inside in binds.items()]
@@ -318,6 +319,9 @@ password = "credential:mqtt-password"
 topic_prefix = "{topics}"
 """
 
+FLEET_STATE = "/var/lib/gyrogate-fleet"  # the fleet unit's StateDirectory and working folder
+FLEET_DB = f"{FLEET_STATE}/fleet.db"
+
 FLEET_CONFIG = """\
 [fleet]
 db_url = "fleet.db"
@@ -388,6 +392,16 @@ def box(tmp_path_factory) -> Iterator[Container]:
             "0600",
         )
         container.run("systemd-tmpfiles", "--create")
+        # The fleet takes records of registered vehicles only, and its API answers operators
+        # only: register the run's two vehicle ids and an operator as the fleet's own user,
+        # so the database is the service's from the start.
+        container.run("install", "-d", "-o", "gyrogate-fleet", "-m", "0750", FLEET_STATE)
+        as_fleet = ["runuser", "-u", "gyrogate-fleet", "--", f"{VENV}/bin/gyrogate", "fleet"]
+        for vehicle in ("car-boot-1", "car-boot-2"):
+            container.run(*as_fleet, "add-vehicle", vehicle, "--db", FLEET_DB)
+        container.run(*as_fleet, "add-operator", "boot", "--db", FLEET_DB, input="boot-pw\n")
+        token = container.run(*as_fleet, "add-operator-token", "boot", "--db", FLEET_DB)
+        container.operator_token = token.stdout.strip().splitlines()[-1]
         container.run("systemctl", "daemon-reload")
         container.run("systemctl", "start", "--no-block", UNIT, FLEET_UNIT)
         yield container
@@ -655,7 +669,8 @@ def test_the_fleet_server_ingests_the_gateways_records(box):
     def vehicles():
         try:
             url = f"http://127.0.0.1:{port}/api/v1/vehicles"
-            with urllib.request.urlopen(url, timeout=10) as r:
+            auth = {"Authorization": f"Bearer {box.operator_token}"}
+            with urllib.request.urlopen(urllib.request.Request(url, headers=auth), timeout=10) as r:
                 found = {v["vehicle"]: v for v in json.load(r)}
         except OSError:
             return None
