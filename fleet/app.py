@@ -13,9 +13,11 @@ import json
 import math
 import time
 from datetime import UTC, datetime
+from pathlib import Path
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate import __version__
@@ -35,6 +37,7 @@ HEARTBEAT_S = 15.0
 STREAM_RECHECK_S = 30.0  # an open stream ends this soon after its session or token is gone
 LOOKBACK_S = 5.0
 T_PARAM_MAX_S = 253402300799.0  # 9999-12-31T23:59:59Z, the last second a datetime holds
+STATIC_DIR = Path(__file__).parent / "static"
 
 
 def _time_param(text: str | None, name: str) -> float | None:
@@ -219,10 +222,18 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     )
     async def live(request: Request):
         operator = await page_operator(request)
+        page, csp = live_page(operator.name, operator.csrf, settings)
         return HTMLResponse(
-            live_page(operator.name, operator.csrf),
-            headers={"Cache-Control": "no-store", "X-Frame-Options": "DENY"},
+            page,
+            headers={
+                "Cache-Control": "no-store",
+                "X-Frame-Options": "DENY",
+                "Content-Security-Policy": csp,
+            },
         )
+
+    # Leaflet (fleet/static/leaflet, BSD-2-Clause): public files, no fleet data in them.
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/openapi.json", include_in_schema=False, dependencies=reader)
     async def openapi():

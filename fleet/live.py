@@ -1,28 +1,65 @@
-"""The live page: one self-contained HTML document (inline SVG and JavaScript, no CDN, no tiles).
+"""The live page: a Leaflet map (served by the fleet server itself, no CDN) over tiles from
+the operator's tile server (`fleet.tile_url`), and the status board.
 
-Vehicles are drawn on an equirectangular plot fitted to their positions, each as an arrow
-pointing along its heading (course over ground when there is no heading), with its speed;
-the table beside it shows heading, sigma, speed, GPS and magnetometer state, the gateway's
-link (its retained MQTT status: online, or offline by its last will) and last seen.
-Updates arrive as server-sent events from /api/v1/stream.
+Each vehicle is an arrow rotated by its estimated heading, with a thin line along its GPS
+course, its track of the last `fleet.trail_s` (from the query API) and a label that is hidden
+while it would overprint another one; the table beside the map shows heading, sigma, speed,
+GPS and magnetometer state, the gateway's link (its retained MQTT status: online, or offline
+by its last will) and how long ago the server received the vehicle's newest record (not its
+record time, which a gateway's clock sets). Updates arrive as server-sent events from
+/api/v1/stream. The page carries a Content-Security-Policy: its one inline script runs by
+nonce, images come from the server and the tile server only, connections go to the server.
 """
 
 import html
+import json
+import secrets
+
+from gyrogate.fleet.settings import FleetSettings, tile_origin
 
 LOGOUT_FORM = """<form method="post" action="/logout"><input type="hidden" name="csrf"
 value="{csrf}"><button id="logout" type="submit">sign out</button></form>"""
 
 
-def live_page(operator: str, csrf: str) -> str:
-    """The page for a signed-in operator; with a sign-out form when a session holds `csrf`."""
+def content_security_policy(settings: FleetSettings, nonce: str) -> str:
+    tiles = tile_origin(settings.tile_url)
+    return (
+        "default-src 'none'; "
+        f"script-src 'self' 'nonce-{nonce}'; "
+        "style-src 'self' 'unsafe-inline'; "
+        f"img-src 'self' data: {tiles}; "
+        "connect-src 'self'; "
+        "form-action 'self'; frame-ancestors 'none'; base-uri 'none'"
+    )
+
+
+def live_page(operator: str, csrf: str, settings: FleetSettings | None = None) -> tuple[str, str]:
+    """(page, Content-Security-Policy) for a signed-in operator; with a sign-out form when a
+    session holds `csrf`."""
+    settings = settings or FleetSettings()
+    nonce = secrets.token_urlsafe(18)
     logout = LOGOUT_FORM.replace("{csrf}", html.escape(csrf)) if csrf else ""
-    return LIVE_PAGE.replace("{operator}", html.escape(operator)).replace("{logout}", logout)
+    config = json.dumps(
+        {
+            "tile_url": settings.tile_url,
+            "attribution": settings.tile_attribution,
+            "trail_s": settings.trail_s,
+        }
+    ).replace("<", "\\u003c")
+    page = (
+        LIVE_PAGE.replace("{operator}", html.escape(operator))
+        .replace("{logout}", logout)
+        .replace("{nonce}", nonce)
+        .replace("{config}", config)
+    )
+    return page, content_security_policy(settings, nonce)
 
 
 LIVE_PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
 <title>gyrogate fleet - live</title>
 <meta name="viewport" content="width=device-width, initial-scale=1">
+<link rel="stylesheet" href="/static/leaflet/leaflet.css">
 <style>
  body{margin:0;font:14px system-ui,sans-serif;background:#10151c;color:#dde3ea;display:flex;
       flex-direction:column;height:100vh}
@@ -30,86 +67,166 @@ LIVE_PAGE = """<!doctype html>
  header h1{font-size:16px;margin:0} #conn{font-size:12px} .ok{color:#5fd38d} .bad{color:#ff6b6b}
  main{flex:1;display:flex;min-height:0}
  #map{flex:1;min-width:0;background:#0b1016}
- #side{width:600px;overflow:auto;border-left:1px solid #26313d}
+ #side{width:560px;overflow:auto;border-left:1px solid #26313d}
  table{border-collapse:collapse;width:100%;font-variant-numeric:tabular-nums}
  th,td{padding:4px 8px;border-bottom:1px solid #26313d;text-align:right;white-space:nowrap}
  th:first-child,td:first-child{text-align:left} th{background:#18202a;position:sticky;top:0}
- .stale td{color:#7d8894} text{fill:#dde3ea;font-size:11px}
- .grid{stroke:#1e2833;stroke-width:1} header form{margin:0}
+ .stale td{color:#7d8894} header form{margin:0} #operator{margin-left:auto}
+ .vehicle{width:40px;height:40px} .vehicle svg{overflow:visible}
+ .leaflet-tooltip.label{padding:1px 5px;font:12px system-ui,sans-serif;line-height:1.3}
+ .leaflet-tooltip.label.hidden{visibility:hidden}
+ .leaflet-container .leaflet-control-attribution{font-size:11px}
 </style></head>
 <body>
 <header><h1>gyrogate fleet</h1><span id="count">0 vehicles</span>
-<span id="conn" class="bad">connecting...</span>
-<span id="operator" style="margin-left:auto">{operator}</span>{logout}</header>
+<span id="conn" class="bad">connecting...</span><button id="fit" type="button">fit all</button>
+<span id="operator">{operator}</span>{logout}</header>
 <main>
-<svg id="map" role="img" aria-label="vehicle positions and headings"></svg>
+<div id="map" role="img" aria-label="map of vehicle positions and headings"></div>
 <div id="side"><table><thead><tr><th>vehicle</th><th>heading</th><th>&sigma;</th>
 <th>speed km/h</th><th>GPS</th><th>mag</th><th>link</th><th>last seen</th></tr></thead>
 <tbody id="rows"></tbody></table></div>
 </main>
-<script>
+<script type="application/json" id="config">{config}</script>
+<script src="/static/leaflet/leaflet.js"></script>
+<script nonce="{nonce}">
 "use strict";
+const CONFIG = JSON.parse(document.getElementById("config").textContent);
+const STALE_S = 30;
 const states = new Map();
 const links = new Map();  // vehicle -> online (the gateway's retained status)
+const markers = new Map();  // vehicle -> {marker, heading, course, trail, points}
 let skew = 0;  // server clock - browser clock, s
-const svg = document.getElementById("map");
-const NS = "http://www.w3.org/2000/svg";
-function el(name, attrs, parent) {
-  const e = document.createElementNS(NS, name);
+let fitted = false;
+const SVG = "http://www.w3.org/2000/svg";
+const map = L.map("map", {zoomControl: true, worldCopyJump: true}).setView([20, 0], 2);
+L.tileLayer(CONFIG.tile_url, {maxZoom: 19, attribution: ""}).addTo(map);
+map.attributionControl.setPrefix(false);
+// Plain text: the attribution setting is no HTML.
+const attribution = document.createElement("span");
+attribution.textContent = CONFIG.attribution;
+map.attributionControl.addAttribution(attribution.outerHTML);
+function svgEl(name, attrs, parent) {
+  const e = document.createElementNS(SVG, name);
   for (const k in attrs) e.setAttribute(k, attrs[k]);
   if (parent) parent.appendChild(e);
   return e;
 }
 function fmt(x, d) { return x === null || x === undefined ? "-" : x.toFixed(d); }
+function now() { return Date.now() / 1000 + skew; }
+// Age from the server's receipt of the newest record (ingested_at), not its record time.
+function ageS(s) { return now() - Date.parse(s.ingested_at || s.t) / 1000; }
 function age(s) {
-  const a = Date.now() / 1000 + skew - Date.parse(s.t) / 1000;
+  const a = ageS(s);
   if (a < 60) return Math.max(0, a).toFixed(0) + " s";
   if (a < 3600) return (a / 60).toFixed(0) + " min";
   return (a / 3600).toFixed(1) + " h";
 }
-function draw() {
-  const w = svg.clientWidth || 800, h = svg.clientHeight || 600;
-  svg.setAttribute("viewBox", "0 0 " + w + " " + h);
-  while (svg.firstChild) svg.removeChild(svg.firstChild);
+function color(s) { return !s.gps_ok ? "#ff3b3b" : (!s.mag_ok ? "#f5a623" : "#1fbf60"); }
+function makeMarker(s) {
+  const box = document.createElement("div");
+  box.className = "vehicle"; box.dataset.vehicle = s.vehicle;
+  const svg = svgEl("svg", {width: 40, height: 40, viewBox: "-20 -20 40 40"}, box);
+  const course = svgEl("line", {x1: 0, y1: 0, x2: 0, y2: -22, stroke: "#1a5cff",
+    "stroke-width": 1.5, class: "course"}, svg);
+  const heading = svgEl("path", {d: "M0,-15 L9,10 L0,5 L-9,10 Z", stroke: "#0b1016",
+    "stroke-width": 1.5, class: "heading"}, svg);
+  const dot = svgEl("circle", {r: 6, stroke: "#0b1016", "stroke-width": 1.5, class: "dot"}, svg);
+  const icon = L.divIcon({html: box, className: "", iconSize: [40, 40], iconAnchor: [20, 20]});
+  const marker = L.marker([s.lat, s.lon], {icon: icon, keyboard: false}).addTo(map);
+  marker.bindTooltip(s.vehicle, {permanent: true, direction: "right", offset: [16, 0],
+    className: "label"});
+  const trail = L.polyline([], {color: "#1a5cff", weight: 3, opacity: 0.75,
+    interactive: false}).addTo(map);
+  return {marker, box, heading, course, dot, trail, points: [], fetched: 0};
+}
+function updateMarker(s) {
+  let m = markers.get(s.vehicle);
+  if (!m) { m = makeMarker(s); markers.set(s.vehicle, m); }
+  m.marker.setLatLng([s.lat, s.lon]);
+  const dir = s.heading_deg !== null ? s.heading_deg : s.cog_deg;
+  const c = color(s);
+  m.heading.style.display = dir === null ? "none" : "";
+  m.dot.style.display = dir === null ? "" : "none";
+  m.heading.setAttribute("fill", c); m.dot.setAttribute("fill", c);
+  if (dir !== null) m.heading.style.transform = "rotate(" + dir.toFixed(1) + "deg)";
+  m.course.style.display = s.cog_deg === null || !s.gps_ok ? "none" : "";
+  if (s.cog_deg !== null) m.course.style.transform = "rotate(" + s.cog_deg.toFixed(1) + "deg)";
+  m.box.style.opacity = ageS(s) > STALE_S ? "0.5" : "1";
+  const speed = s.speed_mps === null ? "" : " " + fmt(s.speed_mps * 3.6, 0) + " km/h";
+  m.marker.setTooltipContent(s.vehicle + speed);
+}
+function addPoint(m, s) {
+  const last = m.points[m.points.length - 1];
+  if (last && last.t >= Date.parse(s.t)) return;
+  m.points.push({t: Date.parse(s.t), ll: [s.lat, s.lon]});
+  trimTrail(m);
+}
+function trimTrail(m) {
+  const first = Date.parse(states.get(m.box.dataset.vehicle).t) - CONFIG.trail_s * 1000;
+  while (m.points.length && m.points[0].t < first) m.points.shift();
+  m.trail.setLatLngs(m.points.map(p => p.ll));
+}
+async function fetchTrail(vehicle) {
+  const m = markers.get(vehicle), s = states.get(vehicle);
+  if (!m || !s || CONFIG.trail_s <= 0) return;
+  m.fetched = now();
+  const start = Date.parse(s.t) / 1000 - CONFIG.trail_s;
+  const url = "/api/v1/vehicles/" + encodeURIComponent(vehicle) + "/track?start=" +
+    start.toFixed(3) + "&limit=5000";
+  try {
+    const r = await fetch(url, {credentials: "same-origin"});
+    if (!r.ok) return;
+    const rows = await r.json();
+    const pts = rows.filter(p => p.lat !== null && p.lon !== null)
+      .map(p => ({t: Date.parse(p.t), ll: [p.lat, p.lon]}));
+    const lastFetched = pts.length ? pts[pts.length - 1].t : -Infinity;
+    m.points = pts.concat(m.points.filter(p => p.t > lastFetched));
+    trimTrail(m);
+  } catch (e) { /* the next round tries again */ }
+}
+async function refreshTrails() {
+  for (const v of [...markers.keys()]) {
+    const m = markers.get(v);
+    if (now() - m.fetched >= 60) await fetchTrail(v);
+  }
+}
+// Labels: a label that would overprint one already shown is hidden (the table lists all).
+function declutter() {
+  const shown = [];
+  const sorted = [...markers.entries()].sort((a, b) => a[0] < b[0] ? -1 : 1);
+  for (const [, m] of sorted) {
+    const tip = m.marker.getTooltip() && m.marker.getTooltip().getElement();
+    if (!tip) continue;
+    tip.classList.remove("hidden");
+    const r = tip.getBoundingClientRect();
+    const hit = shown.some(o => r.left < o.right && o.left < r.right &&
+      r.top < o.bottom && o.top < r.bottom);
+    if (hit) tip.classList.add("hidden"); else shown.push(r);
+  }
+}
+function fitAll() {
   const placed = [...states.values()].filter(s => s.lat !== null && s.lon !== null);
-  let lat0 = 0, lat1 = 0, lon0 = 0, lon1 = 0;
-  if (placed.length) {
-    lat0 = Math.min(...placed.map(s => s.lat)); lat1 = Math.max(...placed.map(s => s.lat));
-    lon0 = Math.min(...placed.map(s => s.lon)); lon1 = Math.max(...placed.map(s => s.lon));
+  if (!placed.length) return false;
+  const b = L.latLngBounds(placed.map(s => [s.lat, s.lon]));
+  map.fitBounds(b.pad(0.3), {maxZoom: 16, animate: false});
+  return true;
+}
+document.getElementById("fit").addEventListener("click", fitAll);
+map.on("zoomend moveend", declutter);
+function draw() {
+  for (const s of states.values()) {
+    if (s.lat === null || s.lon === null) continue;
+    updateMarker(s);
   }
-  const k = Math.cos((lat0 + lat1) / 2 * Math.PI / 180);
-  const spanX = Math.max((lon1 - lon0) * k, 0.002), spanY = Math.max(lat1 - lat0, 0.002);
-  const scale = Math.min((w - 120) / spanX, (h - 120) / spanY);
-  const cx = (lon0 + lon1) / 2, cy = (lat0 + lat1) / 2;
-  const px = lon => w / 2 + (lon - cx) * k * scale, py = lat => h / 2 - (lat - cy) * scale;
-  for (let i = 1; i < 8; i++) {
-    el("line", {x1: i * w / 8, y1: 0, x2: i * w / 8, y2: h, class: "grid"}, svg);
-    el("line", {x1: 0, y1: i * h / 8, x2: w, y2: i * h / 8, class: "grid"}, svg);
-  }
-  el("text", {x: 10, y: h - 10}, svg).textContent = "N \\u2191  " +
-    (spanY * 111.2).toFixed(2) + " km tall";
-  for (const s of placed) {
-    const dir = s.heading_deg !== null ? s.heading_deg : s.cog_deg;
-    const g = el("g", {transform: "translate(" + px(s.lon).toFixed(1) + "," +
-      py(s.lat).toFixed(1) + ")", "data-vehicle": s.vehicle}, svg);
-    const color = !s.gps_ok ? "#ff6b6b" : (!s.mag_ok ? "#f5c04a" : "#5fd38d");
-    if (dir !== null) {
-      el("path", {d: "M0,-16 L9,10 L0,5 L-9,10 Z", fill: color, stroke: "#0b1016",
-        transform: "rotate(" + dir.toFixed(1) + ")"}, g);
-    } else {
-      el("circle", {r: 7, fill: color}, g);
-    }
-    el("text", {x: 14, y: -4}, g).textContent = s.vehicle;
-    el("text", {x: 14, y: 10}, g).textContent =
-      fmt(s.speed_mps === null ? null : s.speed_mps * 3.6, 0) + " km/h";
-  }
+  if (!fitted) fitted = fitAll();
+  declutter();
   const rows = document.getElementById("rows");
   const sorted = [...states.values()].sort((a, b) => a.vehicle < b.vehicle ? -1 : 1);
   rows.replaceChildren(...sorted.map(s => {
     const tr = document.createElement("tr");
     tr.dataset.vehicle = s.vehicle; tr.dataset.seq = s.seq;
-    const stale = Date.now() / 1000 + skew - Date.parse(s.t) / 1000 > 30;
-    if (stale) tr.className = "stale";
+    if (ageS(s) > STALE_S) tr.className = "stale";
     const cells = [s.vehicle, fmt(s.heading_deg, 1) + "\\u00b0", fmt(s.heading_sigma_deg, 1),
       fmt(s.speed_mps === null ? null : s.speed_mps * 3.6, 1),
       s.gps_ok ? "ok" : "no fix", s.mag_ok ? "ok" : "rejected",
@@ -127,7 +244,15 @@ function draw() {
 }
 function put(s) {
   const old = states.get(s.vehicle);
-  if (!old || Date.parse(s.t) >= Date.parse(old.t)) states.set(s.vehicle, s);
+  if (!old || Date.parse(s.t) >= Date.parse(old.t)) {
+    states.set(s.vehicle, s);
+    if (s.lat !== null && s.lon !== null) {
+      const known = markers.has(s.vehicle);
+      updateMarker(s);
+      addPoint(markers.get(s.vehicle), s);
+      if (!known) fetchTrail(s.vehicle);
+    }
+  }
 }
 const es = new EventSource("/api/v1/stream");
 const conn = document.getElementById("conn");
@@ -144,8 +269,8 @@ es.addEventListener("heartbeat", e => {
   skew = JSON.parse(e.data).server_time - Date.now() / 1000;
 });
 es.onerror = () => { conn.textContent = "reconnecting..."; conn.className = "bad"; };
-window.addEventListener("resize", draw);
 setInterval(draw, 1000);
+setInterval(refreshTrails, 5000);
 </script>
 </body></html>
 """

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 from gyrogate.secrets import check_secret_setting
 from gyrogate.settings import checked_by, setting
@@ -13,6 +14,25 @@ def _db_url_problem(value: str) -> str | None:
     from gyrogate.storage.engine import database_url_problem
 
     return database_url_problem(value)
+
+
+def tile_url_problem(value: str) -> str | None:
+    """Why `value` is no usable tile URL template (http(s), {z}, {x} and {y}), or None."""
+    parts = urlsplit(value)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        return f"an http:// or https:// URL, got {value!r}"
+    if "{" in parts.netloc or "}" in parts.netloc:
+        return "the host may hold no placeholder (the page's Content-Security-Policy names it)"
+    missing = [p for p in ("{z}", "{x}", "{y}") if p not in value]
+    if missing:
+        return f"needs {', '.join(missing)}"
+    return None
+
+
+def tile_origin(url: str) -> str:
+    """scheme://host[:port] of a tile URL template, for the Content-Security-Policy."""
+    parts = urlsplit(url)
+    return f"{parts.scheme}://{parts.netloc}"
 
 
 @dataclass(frozen=True)
@@ -142,4 +162,22 @@ class FleetSettings:
     )
     live_poll_s: float = setting(
         0.5, unit="s", doc="how often the live stream looks for new states", min=0.05
+    )
+    tile_url: str = setting(
+        "https://tile.openstreetmap.org/{z}/{x}/{y}.png",
+        doc="map tiles of the live page: an http(s) URL with {z}, {x} and {y}; the browser "
+        "loads them, the page's Content-Security-Policy allows this origin only. "
+        "OpenStreetMap's server is for light use (its tile usage policy): run your own for a fleet",
+        check=checked_by(tile_url_problem),
+    )
+    tile_attribution: str = setting(
+        "\u00a9 OpenStreetMap contributors",
+        doc="attribution shown on the map (plain text), as the tile provider requires",
+    )
+    trail_s: float = setting(
+        600.0,
+        unit="s",
+        doc="the live page draws each vehicle's track of this long",
+        min=0.0,
+        max=86400.0,
     )

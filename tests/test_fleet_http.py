@@ -126,11 +126,47 @@ def test_openapi_describes_the_api(client):
     assert "requestBody" in paths["/api/v1/records"]["post"]
 
 
-def test_live_page_is_self_contained(client):
-    html = client.get("/live").text
-    assert 'EventSource("/api/v1/stream")' in html and "<svg" in html
+def test_live_page_loads_only_its_own_files_and_the_tile_server(client):
+    response = client.get("/live")
+    html = response.text
+    assert 'EventSource("/api/v1/stream")' in html
+    assert '<script src="/static/leaflet/leaflet.js">' in html
+    assert '<link rel="stylesheet" href="/static/leaflet/leaflet.css">' in html
+    # The one external origin is the tile server (its template sits in the page's config).
+    assert html.count("https://") == 1
+    assert '"tile_url": "https://tile.openstreetmap.org/{z}/{x}/{y}.png"' in html
     assert "http://" not in html.replace("http://www.w3.org/2000/svg", "")
-    assert "https://" not in html
+    csp = response.headers["content-security-policy"]
+    directives = dict(d.strip().split(" ", 1) for d in csp.split(";"))
+    assert directives["default-src"] == "'none'"
+    assert directives["img-src"] == "'self' data: https://tile.openstreetmap.org"
+    assert directives["connect-src"] == "'self'"
+    nonce = directives["script-src"].split("'nonce-")[1].rstrip("'")
+    assert f'<script nonce="{nonce}">' in html
+    assert nonce not in client.get("/live").text  # a new one each time
+
+
+def test_leaflet_is_served_without_a_credential_and_the_page_is_not(db):
+    anonymous = TestClient(create_app(db, FleetSettings()), follow_redirects=False)
+    js = anonymous.get("/static/leaflet/leaflet.js")
+    assert js.status_code == 200 and js.text.lstrip().startswith("/* @preserve")
+    assert anonymous.get("/static/leaflet/images/layers.png").status_code == 200
+    assert anonymous.get("/static/leaflet/LICENSE").status_code == 200
+    assert anonymous.get("/static/leaflet/../app.py").status_code == 404
+    assert anonymous.get("/live").status_code == 303
+    assert anonymous.get("/api/v1/vehicles/car-001/track").status_code == 401
+
+
+def test_tile_url_setting_is_checked():
+    from gyrogate.fleet.live import content_security_policy
+    from gyrogate.fleet.settings import tile_url_problem
+
+    assert tile_url_problem("https://tiles.example.net/{z}/{x}/{y}.png") is None
+    assert "needs {y}" in tile_url_problem("https://tiles.example.net/{z}/{x}.png")
+    assert "http" in tile_url_problem("ftp://tiles.example.net/{z}/{x}/{y}.png")
+    assert "host" in tile_url_problem("https://{s}.tiles.example.net/{z}/{x}/{y}.png")
+    custom = FleetSettings(tile_url="http://127.0.0.1:8081/{z}/{x}/{y}.png")
+    assert "img-src 'self' data: http://127.0.0.1:8081;" in content_security_policy(custom, "n")
 
 
 def test_stream_sends_a_snapshot_then_new_states(db):

@@ -1,5 +1,6 @@
 """The live page in a real headless Chromium, driven through chromedriver (W3C WebDriver),
-reached through the login page as an operator does.
+reached through the login page as an operator does; its map's tiles come from a tile server
+the test runs on loopback (one generated PNG for every /z/x/y.png, requests counted).
 
 Chromium and chromedriver are the Debian packages `chromium` and `chromium-driver`; the test
 installs them with apt-get when missing and skips with the reason when that fails. The
@@ -9,12 +10,18 @@ screenshot is written to $GYROGATE_ARTIFACTS (default: the test's temporary dire
 from __future__ import annotations
 
 import base64
+import contextlib
+import http.server
 import os
+import re
 import shutil
 import socket
+import struct
 import subprocess
 import sys
+import threading
 import time
+import zlib
 from pathlib import Path
 
 import httpx
@@ -32,6 +39,64 @@ from _fleet_server import running_server
 CHROMIUM = "/usr/bin/chromium"
 CHROMEDRIVER = "/usr/bin/chromedriver"
 NOW = float(int(time.time()))
+
+
+def tile_png(size: int = 256) -> bytes:
+    """A light tile with a dark border: the map shows a grid where tiles were drawn."""
+    edge, fill = b"\x60\x60\x60", b"\xe8\xe4\xda"
+    border = b"\x00" + edge * size
+    inner = b"\x00" + edge + fill * (size - 2) + edge
+    raw = border + inner * (size - 2) + border
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body))
+
+    head = struct.pack(">IIBBBBB", size, size, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", head)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
+
+
+class TileServer:
+    """A tile server on loopback: the same PNG for any /z/x/y.png, each request counted."""
+
+    def __init__(self):
+        png = tile_png()
+        self.paths: list[str] = []
+        owner = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self):
+                if not re.fullmatch(r"/\d+/\d+/\d+\.png", self.path):
+                    self.send_error(404)
+                    return
+                owner.paths.append(self.path)
+                self.send_response(200)
+                self.send_header("Content-Type", "image/png")
+                self.send_header("Content-Length", str(len(png)))
+                self.end_headers()
+                # the map may have moved on before the tile arrived
+                with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                    self.wfile.write(png)
+
+            def log_message(self, *args):
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/{{z}}/{{x}}/{{y}}.png"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.server.shutdown()
+        self.server.server_close()
 
 
 def ensure_chromium() -> str | None:
@@ -130,8 +195,17 @@ def wait_js(webdriver, script, pred, timeout_s=15.0):
 
 ROWS = """return [...document.querySelectorAll('tr[data-vehicle]')].map(
   r => [r.dataset.vehicle, Number(r.dataset.seq), ...[...r.cells].map(c => c.textContent)]);"""
-ARROWS = """return [...document.querySelectorAll('g[data-vehicle]')].map(g => [g.dataset.vehicle,
-  (g.querySelector('path') || {getAttribute: () => null}).getAttribute('transform')]);"""
+ARROWS = """return [...document.querySelectorAll('.leaflet-marker-pane .vehicle[data-vehicle]')]
+  .map(m => [m.dataset.vehicle, m.querySelector('path.heading').style.transform]);"""
+COURSES = """return [...document.querySelectorAll('.leaflet-marker-pane .vehicle[data-vehicle]')]
+  .map(m => [m.dataset.vehicle, m.querySelector('line.course').style.transform]);"""
+TILES = """return [...document.querySelectorAll('.leaflet-tile-pane img.leaflet-tile-loaded')]
+  .filter(i => i.complete && i.naturalWidth === 256).length;"""
+TRAILS = """return [...document.querySelectorAll('.leaflet-overlay-pane svg path')]
+  .map(p => (p.getAttribute('d') || '').split('L').length - 1);"""
+LABELS = (
+    """return [...document.querySelectorAll('.leaflet-tooltip.label')].map(t => t.textContent);"""
+)
 
 
 def element(webdriver, css):
@@ -152,8 +226,8 @@ def sign_in(webdriver, base, name, password):
     http.post(f"{element(webdriver, '#signin')}/click", json={}).raise_for_status()
 
 
-def store(db, vid, seq, **fields):
-    result = validate_batch(batch([wire(vid, seq=seq, t_s=NOW - 3, **fields)]), vid)
+def store(db, vid, seq, t_s=NOW - 3, **fields):
+    result = validate_batch(batch([wire(vid, seq=seq, t_s=t_s, **fields)]), vid)
     assert result.rejects == []
     db.insert_rows(result.rows)
 
@@ -162,13 +236,23 @@ def store(db, vid, seq, **fields):
 def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     db = FleetDB.open(str(tmp_path / "fleet.db"))
     store(db, "car-001", 1, lat=48.1400, lon=11.5700, heading_deg=45.0, speed_mps=13.9)
+    for i in range(6):  # car-002's track of the last minutes: a zigzag from the west
+        lat, lon = 48.1350 + 0.0008 * (i % 2), 11.5740 + 0.001 * i
+        store(db, "car-002", 1 + i, t_s=NOW - 300 + 45 * i, lat=lat, lon=lon)
     store(db, "car-002", 7, lat=48.1350, lon=11.5800, heading_deg=180.0, mag_ok=False)
     store(db, "car-003", 3, lat=48.1380, lon=11.5620, heading_deg=300.0, gps_ok=False)
     db.upsert_statuses([("car-001", True, NOW - 60), ("car-003", True, NOW - 60)])
     http, sess = webdriver
-    settings = FleetSettings(live_poll_s=0.2)
     add_operator(db, "alice", "correct horse battery staple")
-    with running_server(db, settings) as base:
+    with (
+        TileServer() as tiles,
+        running_server(
+            db,
+            FleetSettings(
+                live_poll_s=0.2, tile_url=tiles.url, tile_attribution="test tiles <b>&</b>"
+            ),
+        ) as base,
+    ):
         sign_in(webdriver, base, "alice", "wrong password")
         message = "return document.getElementById('message').textContent"
         assert wait_js(webdriver, message, bool) == "wrong operator name or password"
@@ -185,8 +269,17 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert by_id["car-002"][7] == "rejected" and by_id["car-002"][6] == "ok"
         assert by_id["car-003"][6] == "no fix"
         assert [by_id[v][8] for v in ("car-001", "car-002", "car-003")] == ["online", "-", "online"]
-        arrows = dict(run_js(webdriver, ARROWS))
-        assert arrows["car-002"] == "rotate(180.0)" and arrows["car-003"] == "rotate(300.0)"
+        arrows = dict(wait_js(webdriver, ARROWS, lambda v: len(v) == 3))
+        assert arrows["car-002"] == "rotate(180deg)" and arrows["car-003"] == "rotate(300deg)"
+        assert dict(run_js(webdriver, COURSES))["car-001"] == "rotate(87deg)"
+        # Tiles come from the configured server (the page's CSP allows it) and are drawn.
+        assert wait_js(webdriver, TILES, lambda n: n >= 4) >= 4
+        assert len(tiles.paths) >= 4
+        # car-002's trail: a polyline of its stored track in the overlay pane's SVG.
+        assert max(wait_js(webdriver, TRAILS, lambda v: v and max(v) >= 5)) >= 5
+        assert sorted(wait_js(webdriver, LABELS, lambda v: len(v) == 3))[0] == "car-001 50 km/h"
+        credit = "return document.querySelector('.leaflet-control-attribution').textContent"
+        assert "test tiles <b>&</b>" in run_js(webdriver, credit)
 
         # A new record and a new vehicle reach the open page without a reload.
         store(db, "car-002", 8, lat=48.1352, lon=11.5801, heading_deg=270.0, mag_ok=True)
@@ -203,7 +296,8 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         )
         by_id = {r[0]: r for r in rows}
         assert by_id["car-002"][3] == "270.0°" and by_id["car-002"][7] == "ok"
-        assert dict(run_js(webdriver, ARROWS))["car-002"] == "rotate(270.0)"
+        arrows = wait_js(webdriver, ARROWS, lambda v: len(v) == 4)
+        assert dict(arrows)["car-002"] == "rotate(270deg)"
         shot = http.get(f"{sess}/screenshot").json()["value"]
 
         # Signing out ends the session: the page sends the browser back to the login page.

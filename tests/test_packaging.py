@@ -5,6 +5,7 @@ import subprocess
 import sys
 import tomllib
 import venv
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -44,6 +45,9 @@ def test_wheel_installs_into_a_fresh_venv_and_runs(tmp_path):
         capture_output=True,
     )
     (wheel,) = dist.glob("gyrogate-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for name in ("leaflet.js", "leaflet.css", "LICENSE", "images/marker-icon.png"):
+        assert f"gyrogate/fleet/static/leaflet/{name}" in names, name
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True)
     bin_dir = env_dir / "bin"
@@ -69,3 +73,11 @@ def test_wheel_installs_into_a_fresh_venv_and_runs(tmp_path):
         assert header.startswith("t,")
     imu_header = (out_dir / "imu.csv").read_text().splitlines()[0]
     assert imu_header == "t,gx,gy,gz,ax,ay,az,mx,my,mz"
+
+
+def test_leaflet_ships_as_package_data():
+    data = _pyproject()["tool"]["setuptools"]["package-data"]["gyrogate.fleet"]
+    base = ROOT / "fleet"
+    shipped = {p for glob in data for p in base.glob(glob)}
+    for name in ("leaflet.js", "leaflet.css", "LICENSE", "images/layers.png"):
+        assert base / "static" / "leaflet" / name in shipped, name
