@@ -29,6 +29,7 @@ from gyrogate.fleet.operators import list_operators
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.fleet.vehicle_page import vehicle_page
 from gyrogate.fleet.web_auth import OperatorAuth
 from gyrogate.log import get_logger
 
@@ -63,6 +64,11 @@ def _time_param(text: str | None, name: str) -> float | None:
 
 def _sse(event: str, data) -> bytes:
     return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+
+
+def _page(page: str, csp: str) -> HTMLResponse:
+    headers = {"Cache-Control": "no-store", "X-Frame-Options": "DENY"}
+    return HTMLResponse(page, headers={**headers, "Content-Security-Policy": csp})
 
 
 def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
@@ -223,14 +229,19 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     async def live(request: Request):
         operator = await page_operator(request)
         page, csp = live_page(operator.name, operator.csrf, settings)
-        return HTMLResponse(
-            page,
-            headers={
-                "Cache-Control": "no-store",
-                "X-Frame-Options": "DENY",
-                "Content-Security-Policy": csp,
-            },
-        )
+        return _page(page, csp)
+
+    @app.get(
+        "/vehicle/{vehicle}",
+        response_class=HTMLResponse,
+        summary="A vehicle's heading, GPS course, speed and states over the last minutes "
+        "(without a session: a redirect to /login)",
+    )
+    async def vehicle(vehicle: str, request: Request):
+        operator = await page_operator(request)
+        check_vehicle(vehicle)
+        page, csp = vehicle_page(vehicle, operator.name, settings)
+        return _page(page, csp)
 
     # Leaflet (fleet/static/leaflet, BSD-2-Clause): public files, no fleet data in them.
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

@@ -6,7 +6,8 @@ course, its track of the last `fleet.trail_s` (from the query API) and a label t
 while it would overprint another one; the table beside the map shows heading, sigma, speed,
 GPS and magnetometer state, the gateway's link (its retained MQTT status: online, or offline
 by its last will) and how long ago the server received the vehicle's newest record (not its
-record time, which a gateway's clock sets). Updates arrive as server-sent events from
+record time, which a gateway's clock sets). A vehicle's name (in the table, or a click on
+its arrow) opens its page (fleet/vehicle_page.py). Updates arrive as server-sent events from
 /api/v1/stream. The page carries a Content-Security-Policy: its one inline script runs by
 nonce, images come from the server and the tile server only, connections go to the server.
 """
@@ -71,7 +72,7 @@ LIVE_PAGE = """<!doctype html>
  table{border-collapse:collapse;width:100%;font-variant-numeric:tabular-nums}
  th,td{padding:4px 8px;border-bottom:1px solid #26313d;text-align:right;white-space:nowrap}
  th:first-child,td:first-child{text-align:left} th{background:#18202a;position:sticky;top:0}
- .stale td{color:#7d8894} header form{margin:0} #operator{margin-left:auto}
+ .stale td{color:#7d8894} td a{color:inherit} header form{margin:0} #operator{margin-left:auto}
  .vehicle{width:40px;height:40px} .vehicle svg{overflow:visible}
  .leaflet-tooltip.label{padding:1px 5px;font:12px system-ui,sans-serif;line-height:1.3}
  .leaflet-tooltip.label.hidden{visibility:hidden}
@@ -127,13 +128,14 @@ function makeMarker(s) {
   const box = document.createElement("div");
   box.className = "vehicle"; box.dataset.vehicle = s.vehicle;
   const svg = svgEl("svg", {width: 40, height: 40, viewBox: "-20 -20 40 40"}, box);
-  const course = svgEl("line", {x1: 0, y1: 0, x2: 0, y2: -22, stroke: "#1a5cff",
-    "stroke-width": 1.5, class: "course"}, svg);
+  const course = svgEl("line", {x1: 0, y1: 0, x2: 0, y2: -26, stroke: "#1a3fb0",
+    "stroke-width": 2, class: "course"}, svg);
   const heading = svgEl("path", {d: "M0,-15 L9,10 L0,5 L-9,10 Z", stroke: "#0b1016",
     "stroke-width": 1.5, class: "heading"}, svg);
   const dot = svgEl("circle", {r: 6, stroke: "#0b1016", "stroke-width": 1.5, class: "dot"}, svg);
   const icon = L.divIcon({html: box, className: "", iconSize: [40, 40], iconAnchor: [20, 20]});
   const marker = L.marker([s.lat, s.lon], {icon: icon, keyboard: false}).addTo(map);
+  marker.on("click", () => { location.href = "/vehicle/" + encodeURIComponent(s.vehicle); });
   marker.bindTooltip(s.vehicle, {permanent: true, direction: "right", offset: [16, 0],
     className: "label"});
   const trail = L.polyline([], {color: "#1a5cff", weight: 3, opacity: 0.75,
@@ -232,7 +234,11 @@ function draw() {
       s.gps_ok ? "ok" : "no fix", s.mag_ok ? "ok" : "rejected",
       !links.has(s.vehicle) ? "-" : (links.get(s.vehicle) ? "online" : "offline"), age(s)];
     cells.forEach((c, i) => {
-      const td = document.createElement("td"); td.textContent = c;
+      const td = document.createElement("td");
+      if (i === 0) {
+        const a = document.createElement("a"); a.textContent = c;
+        a.href = "/vehicle/" + encodeURIComponent(s.vehicle); td.appendChild(a);
+      } else td.textContent = c;
       if (i === 4) td.className = s.gps_ok ? "ok" : "bad";
       if (i === 5) td.className = s.mag_ok ? "ok" : "bad";
       if (i === 6 && links.has(s.vehicle)) td.className = links.get(s.vehicle) ? "ok" : "bad";

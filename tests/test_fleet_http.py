@@ -157,6 +157,17 @@ def test_leaflet_is_served_without_a_credential_and_the_page_is_not(db):
     assert anonymous.get("/api/v1/vehicles/car-001/track").status_code == 401
 
 
+def test_vehicle_page_needs_a_session_and_a_vehicle_id(client, db):
+    anonymous = TestClient(create_app(db, FleetSettings()), follow_redirects=False)
+    r = anonymous.get("/vehicle/car-001")
+    assert r.status_code == 303 and r.headers["location"] == "/login?next=/vehicle/car-001"
+    page = client.get("/vehicle/car-001")
+    assert page.status_code == 200 and "<h1>car-001</h1>" in page.text
+    assert "script-src 'self' 'nonce-" in page.headers["content-security-policy"]
+    assert '"vehicle": "car-001"' in page.text
+    assert client.get("/vehicle/no%20such%20car").status_code == 422
+
+
 def test_tile_url_setting_is_checked():
     from gyrogate.fleet.live import content_security_policy
     from gyrogate.fleet.settings import tile_url_problem

@@ -203,6 +203,11 @@ TILES = """return [...document.querySelectorAll('.leaflet-tile-pane img.leaflet-
   .filter(i => i.complete && i.naturalWidth === 256).length;"""
 TRAILS = """return [...document.querySelectorAll('.leaflet-overlay-pane svg path')]
   .map(p => (p.getAttribute('d') || '').split('L').length - 1);"""
+VEHICLE_CHART = """const q = s => document.querySelectorAll(s);
+return {heading: [...q('#angles path.heading')].map(p => p.getAttribute('d').split('L').length - 1),
+  band: q('#angles polygon.band').length, cog: q('#angles circle.cog').length,
+  gps_bad: q('#states rect.gps.state-bad').length, mag_bad: q('#states rect.mag.state-bad').length,
+  now: document.querySelector('#now [data-item=heading] b').textContent};"""
 LABELS = (
     """return [...document.querySelectorAll('.leaflet-tooltip.label')].map(t => t.textContent);"""
 )
@@ -300,6 +305,20 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert dict(arrows)["car-002"] == "rotate(270deg)"
         shot = http.get(f"{sess}/screenshot").json()["value"]
 
+        # The vehicle's name opens its page: heading with its sigma band, GPS course, speed
+        # and states, drawn from the query API.
+        # (the board is redrawn every second: a WebDriver element would go stale)
+        run_js(webdriver, "document.querySelector('tr[data-vehicle=\"car-002\"] a').click()")
+        wait_js(webdriver, "return location.pathname", lambda p: p == "/vehicle/car-002")
+        wait_js(webdriver, "return document.body.dataset.samples", lambda n: n == "8")
+        chart = run_js(webdriver, VEHICLE_CHART)
+        assert chart["heading"] == [7] and chart["band"] == 1 and chart["cog"] == 8
+        assert chart["gps_bad"] == 0 and chart["mag_bad"] == 1
+        assert chart["now"] == "270.0° ± 0.8"
+        vehicle_shot = http.get(f"{sess}/screenshot").json()["value"]
+        http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
+        wait_js(webdriver, ROWS, lambda v: len(v) == 4)
+
         # Signing out ends the session: the page sends the browser back to the login page.
         http.post(f"{element(webdriver, '#logout')}/click", json={}).raise_for_status()
         wait_js(webdriver, "return location.pathname", lambda p: p == "/login")
@@ -310,4 +329,5 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     out = Path(os.environ.get("GYROGATE_ARTIFACTS", tmp_path))
     out.mkdir(parents=True, exist_ok=True)
     (out / "fleet_live.png").write_bytes(png)
+    (out / "fleet_vehicle.png").write_bytes(base64.b64decode(vehicle_shot))
     db.close()

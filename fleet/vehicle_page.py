@@ -1,0 +1,193 @@
+"""A vehicle's page (/vehicle/<id>): its heading and GPS course over the last minutes, the
+heading's 1-sigma as a band around it, its speed and its GPS and magnetometer state, drawn as
+SVG by the page's own script from the query API (/api/v1/vehicles/<id>/track and /latest).
+
+Like the live page it is one document with one inline script (run by nonce under the same
+Content-Security-Policy) and needs an operator's session.
+"""
+
+import html
+import json
+import secrets
+import time
+
+from gyrogate.fleet.live import content_security_policy
+from gyrogate.fleet.settings import FleetSettings
+
+
+def vehicle_page(vehicle: str, operator: str, settings: FleetSettings) -> tuple[str, str]:
+    """(page, Content-Security-Policy) of `vehicle` (an id VEHICLE_RE accepts)."""
+    nonce = secrets.token_urlsafe(18)
+    config = json.dumps(
+        {"vehicle": vehicle, "window_s": settings.trail_s or 600.0, "server_time": time.time()}
+    ).replace("<", "\\u003c")
+    page = (
+        VEHICLE_PAGE.replace("{vehicle}", html.escape(vehicle))
+        .replace("{operator}", html.escape(operator))
+        .replace("{nonce}", nonce)
+        .replace("{config}", config)
+    )
+    return page, content_security_policy(settings, nonce)
+
+
+VEHICLE_PAGE = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<title>gyrogate fleet - {vehicle}</title>
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>
+ body{margin:0;font:14px system-ui,sans-serif;background:#10151c;color:#dde3ea}
+ header{padding:8px 14px;background:#18202a;display:flex;gap:18px;align-items:baseline}
+ header h1{font-size:16px;margin:0} a{color:#8cb4ff} #operator{margin-left:auto}
+ #now{display:flex;gap:22px;padding:8px 14px;font-variant-numeric:tabular-nums}
+ #now b{font-weight:600} .ok{color:#5fd38d} .bad{color:#ff6b6b}
+ svg{display:block;width:calc(100% - 28px);margin:4px 14px}
+ .axis line{stroke:#26313d} .axis text,.title{fill:#9aa6b2;font-size:11px}
+ .heading{fill:none;stroke:#5fd38d;stroke-width:2} .band{fill:#5fd38d;fill-opacity:.25}
+ .cog{fill:#8cb4ff} .speed{fill:none;stroke:#f5c04a;stroke-width:2}
+ .state-ok{fill:#2e8b57} .state-bad{fill:#c0392b}
+ .legend span{margin-right:14px} #empty{padding:8px 14px;color:#9aa6b2}
+</style></head>
+<body>
+<header><h1>{vehicle}</h1><a id="back" href="/live">live map</a>
+<span class="legend"><span class="ok">&#9644; heading &plusmn; &sigma;</span>
+<span style="color:#8cb4ff">&#8226; GPS course</span>
+<span style="color:#f5c04a">&#9644; speed</span></span>
+<span id="operator">{operator}</span></header>
+<div id="now"></div>
+<div id="empty"></div>
+<svg id="angles" height="260" role="img" aria-label="heading and GPS course"></svg>
+<svg id="speed" height="120" role="img" aria-label="speed"></svg>
+<svg id="states" height="60" role="img" aria-label="GPS fix and magnetometer state"></svg>
+<script type="application/json" id="config">{config}</script>
+<script nonce="{nonce}">
+"use strict";
+const CONFIG = JSON.parse(document.getElementById("config").textContent);
+const skew = CONFIG.server_time - Date.now() / 1000;
+const NS = "http://www.w3.org/2000/svg";
+const PAD = {l: 44, r: 10, t: 16, b: 20};
+function el(name, attrs, parent) {
+  const e = document.createElementNS(NS, name);
+  for (const k in attrs) e.setAttribute(k, attrs[k]);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+function fmt(x, d) { return x === null || x === undefined ? "-" : x.toFixed(d); }
+function frame(svg, y0, y1, ticks, title, t0, t1) {
+  while (svg.firstChild) svg.removeChild(svg.firstChild);
+  const w = svg.clientWidth || 900, h = Number(svg.getAttribute("height"));
+  svg.setAttribute("viewBox", "0 0 " + w + " " + h);
+  const X = t => PAD.l + (t - t0) / (t1 - t0) * (w - PAD.l - PAD.r);
+  const Y = v => h - PAD.b - (v - y0) / (y1 - y0) * (h - PAD.t - PAD.b);
+  const axis = el("g", {class: "axis"}, svg);
+  for (const v of ticks) {
+    el("line", {x1: PAD.l, x2: w - PAD.r, y1: Y(v), y2: Y(v)}, axis);
+    el("text", {x: PAD.l - 6, y: Y(v) + 4, "text-anchor": "end"}, axis).textContent = v;
+  }
+  const span = t1 - t0, step = span > 1800 ? 600 : (span > 600 ? 300 : 60);
+  for (let t = Math.ceil(t0 / step) * step; t <= t1; t += step) {
+    el("line", {x1: X(t), x2: X(t), y1: PAD.t, y2: h - PAD.b}, axis);
+    const ago = Math.round((t1 - t) / 60);
+    el("text", {x: X(t), y: h - 6, "text-anchor": "middle"}, axis).textContent =
+      ago ? "-" + ago + " min" : "now";
+  }
+  el("text", {x: PAD.l, y: 11, class: "title"}, svg).textContent = title;
+  const clip = el("clipPath", {id: svg.id + "-clip"}, el("defs", {}, svg));
+  el("rect", {x: PAD.l, y: PAD.t, width: w - PAD.l - PAD.r, height: h - PAD.t - PAD.b}, clip);
+  const g = el("g", {"clip-path": "url(#" + svg.id + "-clip)"}, svg);
+  return {X, Y, g};
+}
+// Runs of samples between which an angle does not wrap through north (0/360).
+function runs(rows, key) {
+  const out = [];
+  let run = [];
+  for (const r of rows) {
+    if (r[key] === null) { if (run.length) out.push(run); run = []; continue; }
+    const last = run[run.length - 1];
+    if (last && Math.abs(r[key] - last[key]) > 180) { out.push(run); run = []; }
+    run.push(r);
+  }
+  if (run.length) out.push(run);
+  return out;
+}
+function draw(rows, t0, t1) {
+  const a = frame(document.getElementById("angles"), 0, 360, [0, 90, 180, 270, 360],
+    "heading and GPS course, deg (true north)", t0, t1);
+  for (const run of runs(rows, "heading_deg")) {
+    const s = r => r.heading_sigma_deg || 0;
+    const upper = run.map(r => a.X(r.ts) + "," + a.Y(r.heading_deg + s(r)));
+    const lower = run.slice().reverse().map(r => a.X(r.ts) + "," + a.Y(r.heading_deg - s(r)));
+    el("polygon", {class: "band", points: upper.concat(lower).join(" ")}, a.g);
+    const d = run.map((r, i) => (i ? "L" : "M") + a.X(r.ts).toFixed(1) + " " +
+      a.Y(r.heading_deg).toFixed(1)).join(" ");
+    el("path", {class: "heading", d: d}, a.g);
+  }
+  for (const r of rows) {
+    if (r.cog_deg === null || !r.gps_ok) continue;
+    el("circle", {class: "cog", cx: a.X(r.ts), cy: a.Y(r.cog_deg), r: 2.5}, a.g);
+  }
+  const kmh = rows.map(r => r.speed_mps === null ? null : r.speed_mps * 3.6);
+  const top = Math.max(20, ...kmh.filter(v => v !== null)) * 1.1;
+  const step = top > 150 ? 50 : (top > 60 ? 20 : 10);
+  const ticks = [];
+  for (let v = 0; v <= top; v += step) ticks.push(v);
+  const sp = frame(document.getElementById("speed"), 0, top, ticks, "speed, km/h", t0, t1);
+  const pts = rows.map((r, i) => [r.ts, kmh[i]]).filter(p => p[1] !== null);
+  if (pts.length) {
+    el("path", {class: "speed", d: pts.map((p, i) => (i ? "L" : "M") + sp.X(p[0]).toFixed(1) +
+      " " + sp.Y(p[1]).toFixed(1)).join(" ")}, sp.g);
+  }
+  const st = frame(document.getElementById("states"), 0, 2, [], "GPS fix (upper), " +
+    "magnetometer trusted (lower)", t0, t1);
+  rows.forEach((r, i) => {
+    const next = i + 1 < rows.length ? rows[i + 1].ts : Math.min(t1, r.ts + 1);
+    const x = st.X(r.ts), w = Math.max(1, st.X(next) - x);
+    el("rect", {x: x, y: st.Y(2), width: w, height: st.Y(1) - st.Y(2) - 2,
+      class: r.gps_ok ? "state-ok gps" : "state-bad gps"}, st.g);
+    el("rect", {x: x, y: st.Y(1), width: w, height: st.Y(0) - st.Y(1),
+      class: r.mag_ok ? "state-ok mag" : "state-bad mag"}, st.g);
+  });
+}
+function showNow(s) {
+  const now = document.getElementById("now");
+  if (!s) { now.textContent = "no record of this vehicle"; return; }
+  const age = Date.now() / 1000 + skew - Date.parse(s.ingested_at) / 1000;
+  const items = [["heading", fmt(s.heading_deg, 1) + "\\u00b0 \\u00b1 " +
+    fmt(s.heading_sigma_deg, 1)], ["GPS course", fmt(s.cog_deg, 1) + "\\u00b0"],
+    ["speed", fmt(s.speed_mps === null ? null : s.speed_mps * 3.6, 1) + " km/h"],
+    ["GPS", s.gps_ok ? "fix" : "no fix", s.gps_ok], ["mag", s.mag_ok ? "ok" : "rejected",
+    s.mag_ok], ["method", s.method], ["received", Math.max(0, age).toFixed(0) + " s ago"]];
+  now.replaceChildren(...items.map(([k, v, ok]) => {
+    const span = document.createElement("span");
+    span.append(k + " ");
+    const b = document.createElement("b"); b.textContent = v;
+    if (ok !== undefined) b.className = ok ? "ok" : "bad";
+    span.append(b); span.dataset.item = k;
+    return span;
+  }));
+}
+const base = "/api/v1/vehicles/" + encodeURIComponent(CONFIG.vehicle);
+async function refresh() {
+  try {
+    const latest = await fetch(base + "/latest", {credentials: "same-origin"});
+    if (latest.status === 401) { location.href = "/login?next=" + location.pathname; return; }
+    const s = latest.ok ? await latest.json() : null;
+    showNow(s);
+    const t1 = s ? Math.max(Date.parse(s.t) / 1000, Date.now() / 1000 + skew)
+                 : Date.now() / 1000 + skew;
+    const t0 = t1 - CONFIG.window_s;
+    const r = await fetch(base + "/track?start=" + t0.toFixed(3) + "&limit=20000",
+      {credentials: "same-origin"});
+    const rows = r.ok ? await r.json() : [];
+    rows.forEach(row => { row.ts = Date.parse(row.t) / 1000; });
+    document.getElementById("empty").textContent = rows.length ? "" :
+      "no records in the last " + (CONFIG.window_s / 60).toFixed(0) + " min";
+    draw(rows, t0, t1);
+    document.body.dataset.samples = rows.length;
+  } catch (e) { /* the next round tries again */ }
+}
+refresh();
+setInterval(refresh, 5000);
+window.addEventListener("resize", refresh);
+</script>
+</body></html>
+"""
