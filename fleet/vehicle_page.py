@@ -1,6 +1,7 @@
-"""A vehicle's page (/vehicle/<id>): its heading and GPS course over the last minutes, the
-heading's 1-sigma as a band around it, its speed and its GPS and magnetometer state, drawn as
-SVG by the page's own script from the query API (/api/v1/vehicles/<id>/track and /latest).
+"""A vehicle's page (/vehicle/<id>): its heading and GPS course over the `fleet.trail_s` up to
+its newest record (by the records' own times), the heading's 1-sigma as a band around it, its
+speed and its GPS and magnetometer state, drawn as SVG by the page's own script from the query
+API (/api/v1/vehicles/<id>/track and /latest).
 
 Like the live page it is one document with one inline script (run by nonce under the same
 Content-Security-Policy) and needs an operator's session.
@@ -88,7 +89,7 @@ function frame(svg, y0, y1, ticks, title, t0, t1) {
     el("line", {x1: X(t), x2: X(t), y1: PAD.t, y2: h - PAD.b}, axis);
     const ago = Math.round((t1 - t) / 60);
     el("text", {x: X(t), y: h - 6, "text-anchor": "middle"}, axis).textContent =
-      ago ? "-" + ago + " min" : "now";
+      ago ? "-" + ago + " min" : "newest";
   }
   el("text", {x: PAD.l, y: 11, class: "title"}, svg).textContent = title;
   const clip = el("clipPath", {id: svg.id + "-clip"}, el("defs", {}, svg));
@@ -172,15 +173,15 @@ async function refresh() {
     if (latest.status === 401) { location.href = "/login?next=" + location.pathname; return; }
     const s = latest.ok ? await latest.json() : null;
     showNow(s);
-    const t1 = s ? Math.max(Date.parse(s.t) / 1000, Date.now() / 1000 + skew)
-                 : Date.now() / 1000 + skew;
+    // The window ends at the newest record (its time is the gateway's clock, which may be off).
+    const t1 = s ? Date.parse(s.t) / 1000 : Date.now() / 1000 + skew;
     const t0 = t1 - CONFIG.window_s;
     const r = await fetch(base + "/track?start=" + t0.toFixed(3) + "&limit=20000",
       {credentials: "same-origin"});
     const rows = r.ok ? await r.json() : [];
     rows.forEach(row => { row.ts = Date.parse(row.t) / 1000; });
     document.getElementById("empty").textContent = rows.length ? "" :
-      "no records in the last " + (CONFIG.window_s / 60).toFixed(0) + " min";
+      "no records in the " + (CONFIG.window_s / 60).toFixed(0) + " min before the newest";
     draw(rows, t0, t1);
     document.body.dataset.samples = rows.length;
   } catch (e) { /* the next round tries again */ }

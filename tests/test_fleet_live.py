@@ -208,6 +208,11 @@ return {heading: [...q('#angles path.heading')].map(p => p.getAttribute('d').spl
   band: q('#angles polygon.band').length, cog: q('#angles circle.cog').length,
   gps_bad: q('#states rect.gps.state-bad').length, mag_bad: q('#states rect.mag.state-bad').length,
   now: document.querySelector('#now [data-item=heading] b').textContent};"""
+SHOWN_LABELS = """return [...document.querySelectorAll('.leaflet-tooltip.label')]
+  .filter(t => getComputedStyle(t).visibility === 'visible').length;"""
+CSP_LOG = """window.cspViolations = [];
+document.addEventListener('securitypolicyviolation',
+  e => window.cspViolations.push(e.violatedDirective + ' ' + e.blockedURI));"""
 LABELS = (
     """return [...document.querySelectorAll('.leaflet-tooltip.label')].map(t => t.textContent);"""
 )
@@ -245,7 +250,9 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         lat, lon = 48.1350 + 0.0008 * (i % 2), 11.5740 + 0.001 * i
         store(db, "car-002", 1 + i, t_s=NOW - 300 + 45 * i, lat=lat, lon=lon)
     store(db, "car-002", 7, lat=48.1350, lon=11.5800, heading_deg=180.0, mag_ok=False)
-    store(db, "car-003", 3, lat=48.1380, lon=11.5620, heading_deg=300.0, gps_ok=False)
+    # car-003's clock is two hours behind: "last seen" counts from the server's receipt.
+    kw = dict(lat=48.1380, lon=11.5620, heading_deg=300.0, gps_ok=False)
+    store(db, "car-003", 3, t_s=NOW - 7200, **kw)
     db.upsert_statuses([("car-001", True, NOW - 60), ("car-003", True, NOW - 60)])
     http, sess = webdriver
     add_operator(db, "alice", "correct horse battery staple")
@@ -258,6 +265,11 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
             ),
         ) as base,
     ):
+        # Every Content-Security-Policy violation of a page is recorded for the checks below.
+        http.post(
+            f"{sess}/goog/cdp/execute",
+            json={"cmd": "Page.addScriptToEvaluateOnNewDocument", "params": {"source": CSP_LOG}},
+        ).raise_for_status()
         sign_in(webdriver, base, "alice", "wrong password")
         message = "return document.getElementById('message').textContent"
         assert wait_js(webdriver, message, bool) == "wrong operator name or password"
@@ -273,6 +285,7 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert by_id["car-001"][5] == "50.0"  # 13.9 m/s in km/h
         assert by_id["car-002"][7] == "rejected" and by_id["car-002"][6] == "ok"
         assert by_id["car-003"][6] == "no fix"
+        assert by_id["car-003"][9].endswith(" s")  # received seconds ago, its record 2 h old
         assert [by_id[v][8] for v in ("car-001", "car-002", "car-003")] == ["online", "-", "online"]
         arrows = dict(wait_js(webdriver, ARROWS, lambda v: len(v) == 3))
         assert arrows["car-002"] == "rotate(180deg)" and arrows["car-003"] == "rotate(300deg)"
@@ -285,6 +298,12 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert sorted(wait_js(webdriver, LABELS, lambda v: len(v) == 3))[0] == "car-001 50 km/h"
         credit = "return document.querySelector('.leaflet-control-attribution').textContent"
         assert "test tiles <b>&</b>" in run_js(webdriver, credit)
+        # Zoomed out, the labels would overprint each other: one is left; fitted, all three.
+        run_js(webdriver, "map.setZoom(4, {animate: false})")
+        assert wait_js(webdriver, SHOWN_LABELS, lambda n: n == 1) == 1
+        run_js(webdriver, "document.getElementById('fit').click()")
+        assert wait_js(webdriver, SHOWN_LABELS, lambda n: n == 3) == 3
+        assert run_js(webdriver, "return window.cspViolations") == []
 
         # A new record and a new vehicle reach the open page without a reload.
         store(db, "car-002", 8, lat=48.1352, lon=11.5801, heading_deg=270.0, mag_ok=True)
@@ -303,6 +322,7 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert by_id["car-002"][3] == "270.0°" and by_id["car-002"][7] == "ok"
         arrows = wait_js(webdriver, ARROWS, lambda v: len(v) == 4)
         assert dict(arrows)["car-002"] == "rotate(270deg)"
+        assert run_js(webdriver, "return window.cspViolations") == []
         shot = http.get(f"{sess}/screenshot").json()["value"]
 
         # The vehicle's name opens its page: heading with its sigma band, GPS course, speed
@@ -315,6 +335,7 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert chart["heading"] == [7] and chart["band"] == 1 and chart["cog"] == 8
         assert chart["gps_bad"] == 0 and chart["mag_bad"] == 1
         assert chart["now"] == "270.0° ± 0.8"
+        assert run_js(webdriver, "return window.cspViolations") == []
         vehicle_shot = http.get(f"{sess}/screenshot").json()["value"]
         http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
         wait_js(webdriver, ROWS, lambda v: len(v) == 4)
