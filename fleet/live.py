@@ -187,10 +187,13 @@ async function fetchTrail(vehicle) {
     trimTrail(m);
   } catch (e) { /* the next round tries again */ }
 }
+// Each trail is fetched again once a minute, only while its vehicle is on or near the view
+// (live records extend it in between): a large fleet costs what the operator looks at.
 async function refreshTrails() {
+  const near = map.getBounds().pad(0.5);
   for (const v of [...markers.keys()]) {
     const m = markers.get(v);
-    if (now() - m.fetched >= 60) await fetchTrail(v);
+    if (now() - m.fetched >= 60 && near.contains(m.marker.getLatLng())) await fetchTrail(v);
   }
 }
 // Labels: a label that would overprint one already shown is hidden (the table lists all).
