@@ -83,7 +83,7 @@ LIVE_PAGE = """<!doctype html>
 <span id="conn" class="bad">connecting...</span><button id="fit" type="button">fit all</button>
 <span id="operator">{operator}</span>{logout}</header>
 <main>
-<div id="map" role="img" aria-label="map of vehicle positions and headings"></div>
+<div id="map" role="region" aria-label="map of vehicle positions and headings"></div>
 <div id="side"><table><thead><tr><th>vehicle</th><th>heading</th><th>&sigma;</th>
 <th>speed km/h</th><th>GPS</th><th>mag</th><th>link</th><th>last seen</th></tr></thead>
 <tbody id="rows"></tbody></table></div>
