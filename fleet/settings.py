@@ -177,7 +177,8 @@ class FleetSettings:
     trail_s: float = setting(
         600.0,
         unit="s",
-        doc="the live page draws each vehicle's track of this long",
+        doc="how much of each vehicle's track the live page draws, up to its newest record "
+        "(also the span of a vehicle's page; 0: no trails)",
         min=0.0,
         max=86400.0,
     )
