@@ -136,11 +136,13 @@ function makeMarker(s) {
   const icon = L.divIcon({html: box, className: "", iconSize: [40, 40], iconAnchor: [20, 20]});
   const marker = L.marker([s.lat, s.lon], {icon: icon, keyboard: false}).addTo(map);
   marker.on("click", () => { location.href = "/vehicle/" + encodeURIComponent(s.vehicle); });
-  marker.bindTooltip(s.vehicle, {permanent: true, direction: "right", offset: [16, 0],
+  const label = document.createElement("span");  // text, never parsed as HTML
+  label.textContent = s.vehicle;
+  marker.bindTooltip(label, {permanent: true, direction: "right", offset: [16, 0],
     className: "label"});
   const trail = L.polyline([], {color: "#1a5cff", weight: 3, opacity: 0.75,
     interactive: false}).addTo(map);
-  return {marker, box, heading, course, dot, trail, points: [], fetched: 0};
+  return {marker, box, heading, course, dot, label, trail, points: [], fetched: 0};
 }
 function updateMarker(s) {
   let m = markers.get(s.vehicle);
@@ -156,7 +158,7 @@ function updateMarker(s) {
   if (s.cog_deg !== null) m.course.style.transform = "rotate(" + s.cog_deg.toFixed(1) + "deg)";
   m.box.style.opacity = ageS(s) > STALE_S ? "0.5" : "1";
   const speed = s.speed_mps === null ? "" : " " + fmt(s.speed_mps * 3.6, 0) + " km/h";
-  m.marker.setTooltipContent(s.vehicle + speed);
+  if (m.label.textContent !== s.vehicle + speed) m.label.textContent = s.vehicle + speed;
 }
 function addPoint(m, s) {
   const last = m.points[m.points.length - 1];
