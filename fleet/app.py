@@ -13,9 +13,11 @@ import json
 import math
 import time
 from datetime import UTC, datetime
+from pathlib import Path
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate import __version__
@@ -27,6 +29,7 @@ from gyrogate.fleet.operators import list_operators
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.fleet.vehicle_page import vehicle_page
 from gyrogate.fleet.web_auth import OperatorAuth
 from gyrogate.log import get_logger
 
@@ -35,6 +38,7 @@ HEARTBEAT_S = 15.0
 STREAM_RECHECK_S = 30.0  # an open stream ends this soon after its session or token is gone
 LOOKBACK_S = 5.0
 T_PARAM_MAX_S = 253402300799.0  # 9999-12-31T23:59:59Z, the last second a datetime holds
+STATIC_DIR = Path(__file__).parent / "static"
 
 
 def _time_param(text: str | None, name: str) -> float | None:
@@ -60,6 +64,11 @@ def _time_param(text: str | None, name: str) -> float | None:
 
 def _sse(event: str, data) -> bytes:
     return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+
+
+def _page(page: str, csp: str) -> HTMLResponse:
+    headers = {"Cache-Control": "no-store", "X-Frame-Options": "DENY"}
+    return HTMLResponse(page, headers={**headers, "Content-Security-Policy": csp})
 
 
 def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
@@ -219,10 +228,23 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     )
     async def live(request: Request):
         operator = await page_operator(request)
-        return HTMLResponse(
-            live_page(operator.name, operator.csrf),
-            headers={"Cache-Control": "no-store", "X-Frame-Options": "DENY"},
-        )
+        page, csp = live_page(operator.name, operator.csrf, settings)
+        return _page(page, csp)
+
+    @app.get(
+        "/vehicle/{vehicle}",
+        response_class=HTMLResponse,
+        summary="A vehicle's heading, GPS course, speed and states over the last minutes "
+        "(without a session: a redirect to /login)",
+    )
+    async def vehicle(vehicle: str, request: Request):
+        operator = await page_operator(request)
+        check_vehicle(vehicle)
+        page, csp = vehicle_page(vehicle, operator.name, settings)
+        return _page(page, csp)
+
+    # Leaflet (fleet/static/leaflet, BSD-2-Clause): public files, no fleet data in them.
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/openapi.json", include_in_schema=False, dependencies=reader)
     async def openapi():
