@@ -399,7 +399,9 @@ def box(tmp_path_factory) -> Iterator[Container]:
         as_fleet = ["runuser", "-u", "gyrogate-fleet", "--", f"{VENV}/bin/gyrogate", "fleet"]
         for vehicle in ("car-boot-1", "car-boot-2"):
             container.run(*as_fleet, "add-vehicle", vehicle, "--db", FLEET_DB)
-        container.run(*as_fleet, "add-operator", "boot", "--db", FLEET_DB, input="boot-pw\n")
+        container.run(
+            *as_fleet, "add-operator", "boot", "--db", FLEET_DB, input="boot-operator-pw\n"
+        )
         token = container.run(*as_fleet, "add-operator-token", "boot", "--db", FLEET_DB)
         container.operator_token = token.stdout.strip().splitlines()[-1]
         container.run("systemctl", "daemon-reload")
