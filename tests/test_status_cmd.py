@@ -87,21 +87,12 @@ def test_uplink_figures_are_words_not_cut_json() -> None:
     assert "1 parked (refused, kept: 1 x bad_vehicle: vehicle 'car 1' is not a valid id)" in text
 
 
-def test_storage_and_state_troubles_are_in_the_text() -> None:
+def test_records_waiting_to_be_stored_are_in_the_text() -> None:
+    # (A corrupt database set aside and a refused estimator state come as `errors` lines.)
     s = _minimal()
     s["outbox"] = {"backlog": 7, "records_waiting": 3, "records_lost": 0}
-    s["storage"] = {
-        "recoveries": [{"set_aside": "/d/gyrogate.db.corrupt-X", "reason": "quick_check failed"}]
-    }
-    s["estimator_state"] = {
-        "restored": False,
-        "error": "InvalidStateError: tilt_x holds NaN",
-        "set_aside": "/d/estimator-state.json.bad-X",
-    }
     text = format_status(s, now_unix_s=0.0)
     assert "outbox backlog 7 records, 3 waiting to be stored, 0 lost" in text
-    assert "database corrupt, set aside as /d/gyrogate.db.corrupt-X: quick_check failed" in text
-    assert "estimator state refused (InvalidStateError: tilt_x holds NaN)" in text
 
 
 def test_a_closed_pipe_is_no_traceback(tmp_path: Path) -> None:

@@ -149,13 +149,6 @@ def format_status(
         lines.append(f"  gpsd on {gpsd.get('host')}:{gpsd.get('port')}")
     if st.get("last_error"):
         lines.append(f"  storage error: {st['last_error']}")
-    for r in st.get("recoveries") or []:
-        lines.append(f"  database corrupt, set aside as {r.get('set_aside')}: {r.get('reason')}")
-    state = s.get("estimator_state") or {}
-    if state.get("error"):
-        lines.append(
-            f"  estimator state refused ({state['error']}), set aside as {state.get('set_aside')}"
-        )
     for err in s.get("errors", [])[-5:]:
         lines.append(f"  error: {err.get('error')}")
     return "\n".join(lines)
