@@ -98,6 +98,8 @@ def check_state(state: Any) -> None:
     r.number("t_fix", -_T_ABS_S, _T_ABS_S, optional=True)
     r.number("t_cog", -_T_ABS_S, _T_ABS_S, optional=True)
     r.number("v_fix", -1e4, 1e4)
+    if "cog_fix" in r.state:  # absent from states saved before it was kept
+        r.number("cog_fix", -1e4, 1e4, optional=True)
     r.number("a_long", -1e4, 1e4)
     r.count("cog_rejects")
     r.number("still_s", 0.0, _BIG)
@@ -279,6 +281,7 @@ class FusedEstimator:
             "pending": [list(f) for f in self._pending],
             "t_fix": self._t_fix if math.isfinite(self._t_fix) else None,
             "v_fix": self._v_fix,
+            "cog_fix": self._cog_fix if math.isfinite(self._cog_fix) else None,
             "a_long": self._a_long,
             "t_cog": self._t_cog if math.isfinite(self._t_cog) else None,
             "cog_rejects": self._cog_rejects,
@@ -324,6 +327,8 @@ class FusedEstimator:
         self._pending = [[float(v) for v in f] for f in state["pending"]]
         self._t_fix = -math.inf if state["t_fix"] is None else float(state["t_fix"])
         self._v_fix = float(state["v_fix"])
+        cog_fix = state.get("cog_fix")
+        self._cog_fix = math.nan if cog_fix is None else float(cog_fix)
         self._a_long = float(state["a_long"])
         self._t_cog = -math.inf if state["t_cog"] is None else float(state["t_cog"])
         self._cog_rejects = int(state["cog_rejects"])
