@@ -8,7 +8,7 @@
   small exact drive of gyrogate.bench.synthetic.
 - `exact`: that small exact drive by name, always (checks conventions where the simulator's
   clean drive also checks the car's own accelerations).
-- `town`: the real VN-100 car drive (shared/data/vn100-car), magnetometer calibrated with a
+- `town`: the real VN-100 car drive (`default_data_dir()`), magnetometer calibrated with a
   horizontal fit on the circle drive, no declination given (the mounting yaw and the
   declination are unknown), GPS fed under the masked protocol and scored inside the masks.
 - any directory holding imu.csv + gps.csv (+ truth.csv, + vn100.csv).
@@ -94,16 +94,14 @@ def under_protocol(
 
 
 def default_data_dir() -> Path:
-    """shared/data/vn100-car beside the checkout (GYROGATE_VN100_DIR overrides)."""
+    """Where the VN-100 town and circle recordings are (`town_imu.csv`, `town_gps.csv`,
+    `circle_imu.csv`, `circle_gps.csv`, as the public EECE5554 lab 5 data set has them):
+    $GYROGATE_VN100_DIR, else `data/vn100-car` in the checkout. The tests and the bench skip
+    the drive when it is not there."""
     env = os.environ.get("GYROGATE_VN100_DIR")
     if env:
         return Path(env)
-    here = Path(__file__).resolve()
-    for parent in here.parents:
-        cand = parent / "shared" / "data" / "vn100-car"
-        if cand.is_dir():
-            return cand
-    return Path("../shared/data/vn100-car")
+    return Path(__file__).resolve().parents[1] / "data" / "vn100-car"
 
 
 def _read_truth(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
