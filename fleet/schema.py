@@ -27,6 +27,7 @@ from gyrogate.record_rules import (
     GYRO_BIAS_MAX_DPS,
     METHOD_RE,
     NUMBER_RANGES,
+    RECORD_REASONS,
     RECORD_VERSION,
     REQUIRED,
     SEQ_MAX,
@@ -70,14 +71,7 @@ REASONS = (
     "bad_json",
     "bad_envelope",
     "too_many_records",
-    "not_an_object",
-    "missing_field",
-    "wrong_type",
-    "out_of_range",
-    "unknown_version",
-    "bad_vehicle",
-    "vehicle_mismatch",
-    "bad_time",
+    *RECORD_REASONS,  # one record's reasons, from the rules the gateway applies too
     "unknown_vehicle",
     "unstorable",
 )

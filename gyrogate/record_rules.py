@@ -72,14 +72,8 @@ class RecordInvalid(ValueError):
         self.detail = detail
 
 
-@functools.lru_cache(maxsize=4096)
-def _vehicle_problem_of_str(vehicle: str) -> str | None:
-    return vehicle_id_problem(vehicle)
-
-
-def _vehicle_problem(vehicle: str) -> str | None:
-    # Cached: each record of a batch names the same vehicle, checked once.
-    return _vehicle_problem_of_str(vehicle)
+# Cached: each record of a batch names the same vehicle, checked once.
+_vehicle_problem = functools.lru_cache(maxsize=4096)(vehicle_id_problem)
 
 
 def _number(obj: dict, key: str) -> float | None:
