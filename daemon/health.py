@@ -14,7 +14,6 @@ and an absent one costs a probe every few seconds.
 
 from __future__ import annotations
 
-import random
 import time
 from dataclasses import dataclass, field
 
@@ -26,32 +25,6 @@ from gyrogate.log import get_logger
 log = get_logger("gyrogate.daemon.health")
 
 _ALL_ONES = 0xFFFF
-
-
-class Backoff:
-    """Delays first_s, 2*first_s, ... capped at max_s, each scaled by a random factor in
-    [1 - jitter, 1 + jitter] so that many gateways (or retries) do not fall in step."""
-
-    def __init__(
-        self,
-        first_s: float = 0.1,
-        max_s: float = 5.0,
-        jitter: float = 0.2,
-        rng: random.Random | None = None,
-    ) -> None:
-        self.first_s = first_s
-        self.max_s = max_s
-        self.jitter = jitter
-        self._rng = rng or random.Random()
-        self.attempt = 0
-
-    def next_s(self) -> float:
-        base = min(self.max_s, self.first_s * (2.0**self.attempt))
-        self.attempt += 1
-        return base * (1.0 + self.jitter * (2.0 * self._rng.random() - 1.0))
-
-    def reset(self) -> None:
-        self.attempt = 0
 
 
 @dataclass(slots=True)

@@ -44,10 +44,11 @@ from typing import Any
 
 import numpy as np
 
+from gyrogate.backoff import Backoff
 from gyrogate.config import GatewaySettings
 from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.devices import Devices
-from gyrogate.daemon.health import Backoff, GpsHealth, SensorHealth, check_block
+from gyrogate.daemon.health import GpsHealth, SensorHealth, check_block
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
@@ -421,7 +422,7 @@ class GatewayService:
                     self._error(f"sensor probe failed: {exc}")
                     log.warning("sensor.probe_failed", error=str(exc), note="retrying")
                 self.notifier.status(f"waiting for the IMU: {exc}")
-            await self._sleep(backoff.next_s())
+            await self._sleep(backoff.next_delay_s())
 
     async def _stop_acquisition(self) -> None:
         task = self._startup_task
@@ -650,7 +651,7 @@ class GatewayService:
         backoff = Backoff(0.1, self.settings.daemon.reprobe_max_s)
         t_lost = time.monotonic()
         imu = self.devices.imu
-        while not await self._sleep(backoff.next_s()):
+        while not await self._sleep(backoff.next_delay_s()):
             self.sensor.reprobes += 1
             try:
                 changed = await asyncio.wait_for(asyncio.to_thread(imu.ensure_configured), 3.0)
@@ -737,7 +738,7 @@ class GatewayService:
                 except Exception as exc:
                     self.gps.last_error = str(exc)
                     self.gps.silent(f"cannot open {self.devices.gps_port}: {exc}")
-                    if await self._sleep(backoff.next_s()):
+                    if await self._sleep(backoff.next_delay_s()):
                         return
                     continue
             try:
@@ -757,7 +758,7 @@ class GatewayService:
                 with contextlib.suppress(Exception):
                     self._gps_receiver.close()
                 self._gps_receiver = None
-                if await self._sleep(backoff.next_s()):
+                if await self._sleep(backoff.next_delay_s()):
                     return
 
     def _gps_silence_wall_s(self) -> float:
@@ -1078,7 +1079,7 @@ class GatewayService:
                 log.warning("uplink.start_failed", error=self._uplink_error, note="retrying")
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(self.uplink.close(), _STOP_STEP_TIMEOUT_S)
-                if await self._sleep(backoff.next_s()):
+                if await self._sleep(backoff.next_delay_s()):
                     return
                 continue
             self._uplink_error = None

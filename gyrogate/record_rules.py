@@ -18,6 +18,7 @@ import re
 from datetime import UTC, datetime
 from typing import Any
 
+from gyrogate.errors import GyrogateError
 from gyrogate.vehicle_id import vehicle_id_problem
 
 RECORD_VERSION = 1
@@ -63,7 +64,7 @@ RECORD_REASONS = (
 )
 
 
-class RecordInvalid(ValueError):
+class RecordInvalid(GyrogateError, ValueError):
     """A record the fleet refuses: `reason` (one of RECORD_REASONS) and a `detail`."""
 
     def __init__(self, reason: str, detail: str):

@@ -26,6 +26,7 @@ from typing import Any
 
 import cbor2
 
+from gyrogate.errors import GyrogateError
 from gyrogate.records import HEADING_RECORD_VERSION
 
 BATCH_VERSION = 1
@@ -55,7 +56,7 @@ SIGMA_MAX_DEG = 360.0
 POSITION_SCALE = 10_000_000
 
 
-class WireError(ValueError):
+class WireError(GyrogateError, ValueError):
     """A batch that cannot be encoded or decoded, with the reason."""
 
 

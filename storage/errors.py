@@ -10,6 +10,8 @@ import sqlite3
 
 from sqlalchemy import exc as sa_exc
 
+from gyrogate.errors import GyrogateError
+
 SQLITE_BUSY = 5
 SQLITE_LOCKED = 6
 SQLITE_CORRUPT = 11
@@ -18,7 +20,7 @@ SQLITE_NOTADB = 26
 PG_DISK_FULL = "53100"
 
 
-class StorageError(Exception):
+class StorageError(GyrogateError):
     """Base of every error the storage layer raises on purpose."""
 
 

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gyrogate.daemon.health import Backoff, SensorHealth, check_block
+from gyrogate.backoff import Backoff
+from gyrogate.daemon.health import SensorHealth, check_block
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.status import read_status, status_line, write_status
 from gyrogate.drivers.adis16405 import registers as r
@@ -67,13 +68,13 @@ def test_sensor_health_lost_once_then_recovered() -> None:
 
 def test_backoff_doubles_to_the_cap_with_bounded_jitter() -> None:
     b = Backoff(0.1, 2.0, jitter=0.2, rng=random.Random(1))
-    delays = [b.next_s() for _ in range(10)]
+    delays = [b.next_delay_s() for _ in range(10)]
     bases = [min(2.0, 0.1 * 2**i) for i in range(10)]
     for d, base in zip(delays, bases, strict=True):
         assert 0.8 * base <= d <= 1.2 * base
     assert max(delays) <= 2.4
     b.reset()
-    assert b.next_s() <= 0.12
+    assert b.next_delay_s() <= 0.12
 
 
 class _Recorder:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import random
 import ssl
 import time
 from typing import Any
@@ -34,10 +33,11 @@ from paho.mqtt.enums import CallbackAPIVersion
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.reasoncodes import ReasonCode
 
+from gyrogate.backoff import Backoff
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
 from gyrogate.uplink.settings import MqttSettings
-from gyrogate.uplink.wire import PublishError, PublishRejected
+from gyrogate.uplink.wire import PublishError, PublishRejected, UplinkError
 
 log = get_logger(__name__)
 
@@ -161,13 +161,13 @@ class MqttPublisher:
     async def run(self) -> None:
         """Connect, stay connected, reconnect with backoff; until cancelled."""
         self._loop = asyncio.get_running_loop()
-        delay = self.reconnect_initial_s
+        backoff = Backoff(self.reconnect_initial_s, self.reconnect_max_s)
         try:
             while True:
                 protocol = self._protocol or mqtt.MQTTv5
                 reached = await self._session(protocol)
                 if reached:
-                    delay = self.reconnect_initial_s
+                    backoff.reset()
                     if not self._protocol_found:
                         self._protocol, self._protocol_found = protocol, True
                 elif not self._protocol_found:
@@ -175,12 +175,10 @@ class MqttPublisher:
                     self._protocol = mqtt.MQTTv311 if protocol == mqtt.MQTTv5 else mqtt.MQTTv5
                 # a kick during the failed attempt (modem came online) skips the backoff
                 with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(random.uniform(delay / 2, delay)):
+                    async with asyncio.timeout(backoff.next_delay_s()):
                         await self._kick.wait()
                 if self._kick.is_set():
-                    delay = self.reconnect_initial_s
-                else:
-                    delay = min(self.reconnect_max_s, delay * 2)
+                    backoff.reset()
         finally:
             await self._drop_client(goodbye=True)
 
@@ -264,7 +262,7 @@ class MqttPublisher:
             self.goodbye = f"no PUBACK within {self.goodbye_timeout_s:g} s"
             log.warning("mqtt.goodbye_unacknowledged", timeout_s=self.goodbye_timeout_s)
             return False
-        except (PublishError, PublishRejected) as exc:
+        except UplinkError as exc:
             self.goodbye = f"not acknowledged: {exc}"
             return False
         finally:

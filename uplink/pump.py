@@ -27,13 +27,13 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import random
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from gyrogate.backoff import Backoff
 from gyrogate.log import get_logger
 from gyrogate.record_rules import RecordInvalid, check_record
 from gyrogate.records import HeadingRecord
@@ -109,7 +109,7 @@ class Pump:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
         self._retry_at = 0.0
-        self._retry_delay = self.settings.retry_initial_s
+        self._retry_backoff = Backoff(self.settings.retry_initial_s, self.settings.retry_max_s)
         self.backlog_empty_since: float | None = None
         self.last_error: str | None = None
         # The MQTT topic's vehicle: the fleet refuses a record of another one under it.
@@ -176,7 +176,7 @@ class Pump:
                 if ready and not was_ready:
                     # A fresh connection: the failures behind the backoff are history.
                     self._retry_at = 0.0
-                    self._retry_delay = self.settings.retry_initial_s
+                    self._retry_backoff.reset()
                 was_ready = ready
                 if ready and self._loop.time() >= self._retry_at:
                     sent = await self._round()
@@ -361,8 +361,7 @@ class Pump:
             self.stats.batches_failed += 1
             self.last_error = str(exc)
             loop = asyncio.get_running_loop()
-            self._retry_at = loop.time() + random.uniform(self._retry_delay / 2, self._retry_delay)
-            self._retry_delay = min(self.settings.retry_max_s, max(self._retry_delay * 2, 0.01))
+            self._retry_at = loop.time() + self._retry_backoff.next_delay_s()
             await self._store(self.outbox.outbox_attempted, keys, str(exc)[:200])
         else:
             # Refused inside an accepted batch: parked with the server's reason, never
@@ -371,7 +370,7 @@ class Pump:
             accepted = [k for k in keys if k not in parked]
             self.stats.batches_acked += 1
             self.stats.records_acked += len(accepted)
-            self._retry_delay = self.settings.retry_initial_s
+            self._retry_backoff.reset()
             if parked:
                 await self._park(parked, source="server")
             await self._store(self.outbox.outbox_ack, accepted)

@@ -10,14 +10,19 @@ from __future__ import annotations
 import json
 from typing import Protocol
 
+from gyrogate.errors import GyrogateError
 from gyrogate.records import HeadingRecord
 
 
-class PublishError(Exception):
+class UplinkError(GyrogateError):
+    """Base of the errors a publisher raises about a batch."""
+
+
+class PublishError(UplinkError):
     """The batch may not have arrived: keep it and try again later."""
 
 
-class PublishRejected(Exception):
+class PublishRejected(UplinkError):
     """The server refused the batch for good (4xx, not authorised): park it.
 
     reasons: the server's reason per record (index in the batch -> text) where it gave one;

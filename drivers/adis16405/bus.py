@@ -6,11 +6,13 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from gyrogate.errors import GyrogateError
+
 SPI_MODE = 3  # CPOL=1, CPHA=1
 DEFAULT_SPEED_HZ = 1_000_000  # within both the normal (2 MHz) and burst (1 MHz) limits
 
 
-class SpiBusError(RuntimeError):
+class SpiBusError(GyrogateError, RuntimeError):
     """The SPI bus cannot be opened (no spidev module, no device node, no permission)."""
 
 

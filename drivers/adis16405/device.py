@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
 
 from . import bus as spibus
@@ -33,7 +34,7 @@ _NOP_TX = [0x00, 0x00]  # reads FLASH_CNT: harmless, clocks out the pending answ
 _log = get_logger(__name__)
 
 
-class Adis16405Error(RuntimeError):
+class Adis16405Error(GyrogateError, RuntimeError):
     """The device did not do what was asked (configuration not taken, self-test stuck...)."""
 
 

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import pynmea2
 
+from gyrogate.errors import GyrogateError
+
 KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1.0 / 3.6
 
@@ -214,7 +216,7 @@ NmeaDelta = Rmc | Gga | Vtg | Gsa | Gsv | Gll | Txt
 TIME_TAGGED = frozenset({"RMC", "GGA", "GLL"})
 
 
-class NmeaError(ValueError):
+class NmeaError(GyrogateError, ValueError):
     """A line that does not decode; the subclass says why."""
 
 

@@ -34,6 +34,7 @@ from gyrogate.drivers.gps.epoch import EpochAssembler
 from gyrogate.drivers.gps.nmea import DEFAULT_MAX_LINE_BYTES, NmeaDecoder, NmeaFramer
 from gyrogate.drivers.gps.sky import GpsSky, SkyTracker
 from gyrogate.drivers.gps.ubx_nav import CLASS_NAV, NavEpochAssembler
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 
@@ -49,7 +50,7 @@ _COMMAND_NAMES = {
 }
 
 
-class GpsConfigError(RuntimeError):
+class GpsConfigError(GyrogateError, RuntimeError):
     """A UBX configuration command was rejected (`nak` True: ACK-NAK) or not answered in time."""
 
     def __init__(self, message: str, *, nak: bool = False) -> None:
@@ -57,7 +58,7 @@ class GpsConfigError(RuntimeError):
         self.nak = nak
 
 
-class GpsTimeoutError(TimeoutError):
+class GpsTimeoutError(GyrogateError, TimeoutError):
     """No fix arrived within the timeout (the receiver is silent or sends only noise)."""
 
 

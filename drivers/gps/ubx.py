@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pyubx2 import SET, UBXMessage
 
 from gyrogate.drivers.gps.nmea import NmeaFramer
+from gyrogate.errors import GyrogateError
 
 SYNC = b"\xb5\x62"
 HEADER_BYTES = 6
@@ -53,7 +54,7 @@ STANDARD_BAUDS = (4800, 9600, 19200, 38400, 57600, 115200, 230400)
 MAX_NAV_RATE_HZ = 5.0  # u-blox 6 generation limit (docs/devices.md)
 
 
-class UbxError(ValueError):
+class UbxError(GyrogateError, ValueError):
     """A byte string that is not one well-formed UBX frame."""
 
 

@@ -12,6 +12,8 @@ import re
 from dataclasses import dataclass
 from enum import Enum
 
+from gyrogate.errors import GyrogateError
+
 FINAL_OK = "OK"
 FINAL_ERROR = "ERROR"
 CME_ERROR = "+CME ERROR:"
@@ -194,7 +196,7 @@ _HOSTNAME = re.compile(r"(?=.{1,253}\Z)([A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0
 _IPV4 = re.compile(r"(\d{1,3})\.(\d{1,3})\.(\d{1,3})\.(\d{1,3})\Z")
 
 
-class UnsafeParameter(ValueError):
+class UnsafeParameter(GyrogateError, ValueError):
     """A value that cannot be put inside an AT command line safely."""
 
 

@@ -30,6 +30,7 @@ from gyrogate.drivers.leon_g100.at import (
     ResponseFramer,
     timeout_for,
 )
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
 
 log = get_logger(__name__)
@@ -37,7 +38,7 @@ log = get_logger(__name__)
 UrcHandler = Callable[[str], None]
 
 
-class AtError(Exception):
+class AtError(GyrogateError):
     """A command that did not end in OK."""
 
     def __init__(self, command: str, reason: str) -> None:

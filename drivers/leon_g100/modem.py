@@ -15,16 +15,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
+from gyrogate.backoff import Backoff
 from gyrogate.drivers.leon_g100 import at
 from gyrogate.drivers.leon_g100.engine import AtEngine, AtError
 from gyrogate.drivers.leon_g100.sockets import ModemSockets
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
 
 log = get_logger(__name__)
@@ -44,7 +45,7 @@ class ModemState(Enum):
     RESETTING = "resetting"
 
 
-class LinkLost(Exception):
+class LinkLost(GyrogateError):
     """The modem lost registration or its PDP context while online."""
 
     def __init__(self, reason: str, pdp_only: bool = False) -> None:
@@ -110,7 +111,6 @@ class Modem:
         self._lost: asyncio.Future[LinkLost] | None = None
         self._coverage = asyncio.Event()  # a +CREG URC said registered: cut a backoff short
         self._on_online: list[Callable[[], None]] = []
-        self._rng = random.Random()
         engine.on_urc(self._on_urc)
 
     # --- status --------------------------------------------------------------------------
@@ -154,13 +154,13 @@ class Modem:
 
     async def run(self) -> None:
         """Bring the modem up and keep it up until cancelled."""
-        backoff = self.config.backoff_initial_s
+        backoff = Backoff(self.config.backoff_initial_s, self.config.backoff_max_s)
         try:
             while True:
                 try:
                     await self._bring_up()
                     self.failures = 0
-                    backoff = self.config.backoff_initial_s
+                    backoff.reset()
                     await self._supervise()
                 except LinkLost as lost:
                     self._go_offline(str(lost))
@@ -174,13 +174,12 @@ class Modem:
                         self.failures = 0
                         continue
                     self._set(ModemState.BACKOFF)
-                    delay = self._rng.uniform(backoff / 2, backoff)
+                    delay = backoff.next_delay_s()
                     log.info("leon.backoff", delay_s=round(delay, 2), failures=self.failures)
                     self._coverage.clear()
                     with contextlib.suppress(TimeoutError):
                         async with asyncio.timeout(delay):
                             await self._coverage.wait()
-                    backoff = min(self.config.backoff_max_s, max(backoff * 2, 0.01))
         finally:
             self._go_offline("stopped")
             self._set(ModemState.STOPPED)

@@ -17,12 +17,13 @@ from dataclasses import dataclass
 
 from gyrogate.drivers.leon_g100 import at
 from gyrogate.drivers.leon_g100.engine import AtEngine, AtError
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
 
 log = get_logger(__name__)
 
 
-class SocketError(OSError):
+class SocketError(GyrogateError, OSError):
     """A modem socket failed; `errno` from AT+USOER where the modem gave one."""
 
 
