@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from gyrogate.daemon.record_policy import Candidate, RecordPolicy, RecordPolicySettings
+from gyrogate.estimator.angles import angle_diff_deg
 from gyrogate.records import GpsSeries, HeadingRecord, HeadingSeries, ImuSeries
 from gyrogate.wire_cbor import decode_batch, encode_batch
 
@@ -169,7 +170,7 @@ def rebuild_scores(prepared: PreparedDrive, decoded: list[dict]) -> dict[str, fl
     tt = prepared.truth_t_s
     scored = prepared.driving & (tt >= t[0])
     rebuilt = np.interp(tt, t[ok], hu)
-    err = np.abs((rebuilt - prepared.truth_heading_deg + 180.0) % 360.0 - 180.0)[scored]
+    err = np.abs(angle_diff_deg(rebuilt, prepared.truth_heading_deg))[scored]
     out = {
         "heading_rebuilt_within_5deg": round(float(np.mean(err <= 5.0)), 4),
         "heading_rebuilt_within_10deg": round(float(np.mean(err <= 10.0)), 4),

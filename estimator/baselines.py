@@ -35,6 +35,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from gyrogate.estimator.angles import wrap180_scalar
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.integrate import DEFAULT_MAX_DT_S
 from gyrogate.estimator.tilt import TiltEkf, TiltSettings
@@ -177,7 +178,7 @@ class GyroHeadingEstimator:
             if compass == compass and (not self.aligned or gap):
                 old = self.heading_deg
                 # Keep the heading continuous modulo 360 so loops comparing it stay unwrapped.
-                new = old + ((compass - old + 180.0) % 360.0 - 180.0)
+                new = old + wrap180_scalar(compass - old)
                 self.heading_deg = new
                 self.aligned = True
                 self._on_realign(old, new)

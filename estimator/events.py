@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from gyrogate.floats import finite_or_none
 from gyrogate.settings import setting
 
 G0_MPS2 = 9.80665
@@ -335,7 +336,7 @@ class EventDetector:
                     run.update(_new_run())
                     run["start_s"] = t0
                     h = math.nan if heading is None else float(heading[lo])
-                    run["heading_deg"] = h if math.isfinite(h) else None
+                    run["heading_deg"] = finite_or_none(h)
                     run["fix"] = self._fix_before(t0, fixes)
                 run["open"] = True
             run["end_s"] = float(t[hi - 1]) + dt

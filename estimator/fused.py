@@ -36,12 +36,14 @@ from typing import Any
 
 import numpy as np
 
+from gyrogate.estimator.angles import wrap180_scalar as wrap180
 from gyrogate.estimator.api import EstimatorContext, InvalidStateError
-from gyrogate.estimator.fused_kalman import predict, scalar_update, wrap180
+from gyrogate.estimator.fused_kalman import predict, scalar_update
 from gyrogate.estimator.fused_magcal import MagCalibrator
 from gyrogate.estimator.fused_magcheck import MagMonitor, tilt_compensate
 from gyrogate.estimator.fused_params import FusedParams
 from gyrogate.estimator.state_check import StateReader
+from gyrogate.floats import finite_or_none
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
 G_MPS2 = 9.80665
@@ -124,7 +126,7 @@ def check_state(state: Any) -> None:
 
 
 def _nan_to_none(rows: np.ndarray) -> list[list[float | None]]:
-    return [[v if math.isfinite(v) else None for v in row] for row in rows.tolist()]
+    return [[finite_or_none(v) for v in row] for row in rows.tolist()]
 
 
 class FusedEstimator:
@@ -279,11 +281,11 @@ class FusedEstimator:
             "hist": self._hist.tolist(),
             "sigma_out": self._sigma_out,
             "pending": [list(f) for f in self._pending],
-            "t_fix": self._t_fix if math.isfinite(self._t_fix) else None,
+            "t_fix": finite_or_none(self._t_fix),
             "v_fix": self._v_fix,
-            "cog_fix": self._cog_fix if math.isfinite(self._cog_fix) else None,
+            "cog_fix": finite_or_none(self._cog_fix),
             "a_long": self._a_long,
-            "t_cog": self._t_cog if math.isfinite(self._t_cog) else None,
+            "t_cog": finite_or_none(self._t_cog),
             "cog_rejects": self._cog_rejects,
             "still_s": self._still_s,
             "gap": self._gap,

@@ -30,8 +30,3 @@ def scalar_update(
     p += p.T
     p *= 0.5
     return True, s
-
-
-def wrap180(a: float) -> float:
-    """Angle difference into [-180, 180)."""
-    return (a + 180.0) % 360.0 - 180.0

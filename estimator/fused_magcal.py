@@ -17,6 +17,7 @@ import numpy as np
 
 from gyrogate.estimator.fused_kalman import scalar_update
 from gyrogate.estimator.fused_params import FusedParams
+from gyrogate.floats import finite_or_none
 
 
 def body_from_ned(psi_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
@@ -113,7 +114,7 @@ class MagCalibrator:
         return {
             "x": self.x.tolist(),
             "P": self.P.tolist(),
-            "t_last": self.t_last if math.isfinite(self.t_last) else None,
+            "t_last": finite_or_none(self.t_last),
             "updates": self.updates,
             "rejected": self.rejected,
         }

@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from gyrogate.estimator.fused_params import FusedParams
+from gyrogate.floats import finite_or_none
 
 
 def tilt_compensate(
@@ -93,8 +94,8 @@ class MagMonitor:
 
     def get_state(self) -> dict[str, Any]:
         return {
-            "ref_norm": self.ref_norm if math.isfinite(self.ref_norm) else None,
-            "ref_dip": self.ref_dip if math.isfinite(self.ref_dip) else None,
+            "ref_norm": finite_or_none(self.ref_norm),
+            "ref_dip": finite_or_none(self.ref_dip),
             "ref_age_s": self.ref_age_s,
             "err_var_deg2": self.err_var_deg2,
             "disturbed": self.disturbed,

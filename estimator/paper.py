@@ -33,6 +33,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from gyrogate.estimator.angles import wrap180_scalar
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.baselines import StaticEstimator, StaticSettings
 from gyrogate.estimator.median import RunningMedian
@@ -90,7 +91,7 @@ class NullLoop:
     def push(self, t_s: float, error_deg: float) -> float:
         # Keep the error continuous: a heading error near +-180 must not flip sign.
         if self._last_error is not None:
-            error_deg = self._last_error + ((error_deg - self._last_error + 180.0) % 360.0 - 180.0)
+            error_deg = self._last_error + wrap180_scalar(error_deg - self._last_error)
         self._last_error = error_deg
         m = self.median.push(error_deg)
         hist = self._hist

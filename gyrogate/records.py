@@ -7,6 +7,8 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
+from gyrogate.floats import nan_if_none, none_if_nan
+
 HEADING_RECORD_VERSION = 1
 
 
@@ -119,14 +121,6 @@ class HeadingSeries:
         )
 
 
-def _none_if_nan(x: float) -> float | None:
-    return None if x != x else x
-
-
-def _nan_if_none(x: float | None) -> float:
-    return float("nan") if x is None else float(x)
-
-
 @dataclass(frozen=True, slots=True)
 class HeadingRecord:
     """One heading record (docs/design.md "Interfaces", version 1).
@@ -169,15 +163,15 @@ class HeadingRecord:
             "vehicle": self.vehicle,
             "seq": self.seq,
             "t": t.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
-            "lat": _none_if_nan(self.lat_deg),
-            "lon": _none_if_nan(self.lon_deg),
-            "speed_mps": _none_if_nan(self.speed_mps),
-            "cog_deg": _none_if_nan(self.cog_deg),
-            "heading_deg": _none_if_nan(self.heading_deg),
-            "heading_sigma_deg": _none_if_nan(self.heading_sigma_deg),
-            "pitch_deg": _none_if_nan(self.pitch_deg),
-            "roll_deg": _none_if_nan(self.roll_deg),
-            "gyro_bias_dps": [_none_if_nan(b) for b in self.gyro_bias_dps],
+            "lat": none_if_nan(self.lat_deg),
+            "lon": none_if_nan(self.lon_deg),
+            "speed_mps": none_if_nan(self.speed_mps),
+            "cog_deg": none_if_nan(self.cog_deg),
+            "heading_deg": none_if_nan(self.heading_deg),
+            "heading_sigma_deg": none_if_nan(self.heading_sigma_deg),
+            "pitch_deg": none_if_nan(self.pitch_deg),
+            "roll_deg": none_if_nan(self.roll_deg),
+            "gyro_bias_dps": [none_if_nan(b) for b in self.gyro_bias_dps],
             "mag_ok": self.mag_ok,
             "gps_ok": self.gps_ok,
             "method": self.method,
@@ -191,18 +185,18 @@ class HeadingRecord:
             vehicle=obj["vehicle"],
             seq=obj.get("seq"),
             t_unix_s=t.timestamp(),
-            lat_deg=_nan_if_none(obj["lat"]),
-            lon_deg=_nan_if_none(obj["lon"]),
-            speed_mps=_nan_if_none(obj["speed_mps"]),
-            cog_deg=_nan_if_none(obj["cog_deg"]),
-            heading_deg=_nan_if_none(obj["heading_deg"]),
-            heading_sigma_deg=_nan_if_none(obj["heading_sigma_deg"]),
-            pitch_deg=_nan_if_none(obj["pitch_deg"]),
-            roll_deg=_nan_if_none(obj["roll_deg"]),
+            lat_deg=nan_if_none(obj["lat"]),
+            lon_deg=nan_if_none(obj["lon"]),
+            speed_mps=nan_if_none(obj["speed_mps"]),
+            cog_deg=nan_if_none(obj["cog_deg"]),
+            heading_deg=nan_if_none(obj["heading_deg"]),
+            heading_sigma_deg=nan_if_none(obj["heading_sigma_deg"]),
+            pitch_deg=nan_if_none(obj["pitch_deg"]),
+            roll_deg=nan_if_none(obj["roll_deg"]),
             gyro_bias_dps=(
-                _nan_if_none(bias[0]),
-                _nan_if_none(bias[1]),
-                _nan_if_none(bias[2]),
+                nan_if_none(bias[0]),
+                nan_if_none(bias[1]),
+                nan_if_none(bias[2]),
             ),
             mag_ok=bool(obj["mag_ok"]),
             gps_ok=bool(obj["gps_ok"]),

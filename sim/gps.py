@@ -40,15 +40,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import contextlib
 import math
 import os
 import random
-import select
 import struct
 import termios
 import threading
-import tty
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -64,6 +61,7 @@ from gyrogate.sim.gps_sentences import (
     sky,
 )
 from gyrogate.sim.gps_ubx import NavInput, Ublox6Config, nav_frames
+from gyrogate.sim.pty_device import PtyDevice
 from gyrogate.sim.source import GpsSource, ParkedGps
 
 log = get_logger(__name__)
@@ -128,7 +126,7 @@ class _TxItem:
     is_nav: bool = False
 
 
-class GpsEmulator:
+class GpsEmulator(PtyDevice):
     """A u-blox LEA-6S on the master side of a pseudo-terminal.
 
     source: the world's GPS solution (default `ParkedGps()`: parked in Sofia with a fix).
@@ -186,43 +184,18 @@ class GpsEmulator:
         self._no_fix_until_s = -math.inf
         self._no_fix_keep_time = True
         self._period_changed = False
-        self._stop = threading.Event()
         self._wake = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
+        super().__init__()
         self._set_slave_speed(baud)
         os.set_blocking(self._master, False)
-        self.port: str = os.ttyname(self._slave)
 
     # --- life cycle ---
 
-    def __enter__(self) -> GpsEmulator:
-        self.start()
-        return self
+    def _thread_targets(self) -> Sequence[tuple[Callable[[], None], str]]:
+        return ((self._run_tx, "gps-emu-tx"), (self._run_rx, "gps-emu-rx"))
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def start(self) -> None:
-        if self._threads:
-            return
-        for target, name in ((self._run_tx, "gps-emu-tx"), (self._run_rx, "gps-emu-rx")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
-            thread.start()
-            self._threads.append(thread)
-
-    def close(self) -> None:
-        self._stop.set()
+    def _wake_threads(self) -> None:
         self._wake.set()
-        for thread in self._threads:
-            thread.join(timeout=2.0)
-        self._threads.clear()
-        for fd in (self._master, self._slave):
-            if fd >= 0:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        self._master = self._slave = -1
 
     # --- state ---
 
@@ -457,15 +430,9 @@ class GpsEmulator:
         if scramble:
             self.stats.bytes_scrambled += len(data)
             data = bytes(self._rng.randrange(256) for _ in range(len(data)))
-        view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self._master, view)
-            except BlockingIOError:
-                self.stats.bytes_lost_no_reader += len(view)
-                return
-            self.stats.bytes_written += n
-            view = view[n:]
+        written = self._write_master(data, wait=False)
+        self.stats.bytes_written += written
+        self.stats.bytes_lost_no_reader += len(data) - written
 
     def _wait_until(self, t_s: float) -> bool:
         """True once simulated time reaches `t_s`; False when woken for new work or stopping."""
@@ -491,18 +458,8 @@ class GpsEmulator:
 
     def _run_rx(self) -> None:
         buf = b""
-        while not self._stop.is_set():
-            try:
-                ready, _, _ = select.select([self._master], [], [], 0.05)
-                if not ready:
-                    continue
-                data = os.read(self._master, 4096)
-            except BlockingIOError:
-                continue
-            except OSError:
-                # EIO while no process has the slave open, or the fd closed on shutdown.
-                if self._stop.wait(0.05):
-                    return
+        while (data := self._read_master()) is not None:
+            if not data:
                 continue
             if not self._reader_speed_matches() or self.clock.now_s() < self._silence_until_s:
                 self.stats.input_bytes_ignored += len(data)

@@ -31,13 +31,10 @@ import argparse
 import contextlib
 import heapq
 import itertools
-import os
 import random
 import re
-import select
 import socket
 import threading
-import tty
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -45,6 +42,7 @@ from typing import Literal
 from gyrogate.drivers.leon_g100.at import MAX_READ_BYTES, MAX_WRITE_BYTES
 from gyrogate.log import get_logger
 from gyrogate.sim.clock import Clock, RealClock
+from gyrogate.sim.pty_device import PtyDevice
 
 log = get_logger(__name__)
 
@@ -106,7 +104,7 @@ class _Socket:
         self.reader: threading.Thread | None = None
 
 
-class LeonEmulator:
+class LeonEmulator(PtyDevice):
     """A LEON-G100 on the master side of a pseudo-terminal.
 
     clock: simulated time (default RealClock()); link delays and fault times follow it.
@@ -154,14 +152,9 @@ class LeonEmulator:
         self._events: list[tuple[float, int, Callable[[], None]]] = []
         self._event_seq = itertools.count()
         self._wake = threading.Condition(self._lock)
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+        super().__init__(raw_master=True)
         for f in faults:
             self._schedule(f.t_s, lambda f=f: self._fault(f.kind, f.duration_s, f.n_bytes))
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        tty.setraw(self._master)
-        self.port: str = os.ttyname(self._slave)
         self._power_on()
         # fault windows (simulated s)
         self._no_sim_until = -1.0
@@ -171,35 +164,15 @@ class LeonEmulator:
 
     # --- life cycle ---------------------------------------------------------------------
 
-    def __enter__(self) -> LeonEmulator:
-        self.start()
-        return self
+    def _thread_targets(self) -> Sequence[tuple[Callable[[], None], str]]:
+        return ((self._run_rx, "leon-emu-rx"), (self._run_events, "leon-emu-ev"))
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def start(self) -> None:
-        if self._threads:
-            return
-        for target, name in ((self._run_rx, "leon-emu-rx"), (self._run_events, "leon-emu-ev")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
-
-    def close(self) -> None:
-        self._stop.set()
+    def _wake_threads(self) -> None:
         with self._wake:
             self._wake.notify_all()
         with self._lock:
             for s in self._sockets.values():
                 self._drop_tcp(s)
-        for t in self._threads:
-            t.join(timeout=2.0)
-        self._threads.clear()
-        for fd in (self._master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._master = self._slave = -1
 
     # --- state --------------------------------------------------------------------------
 
@@ -326,17 +299,8 @@ class LeonEmulator:
     # --- output -------------------------------------------------------------------------
 
     def _out(self, data: bytes) -> None:
-        if self._master < 0:
-            return
-        view = memoryview(data)
-        while view and not self._stop.is_set():
-            try:
-                n = os.write(self._master, view)
-                view = view[n:]
-            except BlockingIOError:
-                select.select([], [self._master], [], 0.05)
-            except OSError:
-                return
+        if not self._stop.is_set():
+            self._write_master(data, wait=True)
 
     def _line(self, text: str) -> None:
         self._out(b"\r\n" + text.encode("latin-1") + b"\r\n")
@@ -360,14 +324,7 @@ class LeonEmulator:
         return data
 
     def _read_some(self) -> bytes | None:
-        while not self._stop.is_set():
-            r, _, _ = select.select([self._master], [], [], 0.05)
-            if not r:
-                continue
-            try:
-                chunk = os.read(self._master, 4096)
-            except OSError:
-                return None
+        while (chunk := self._read_master()) is not None:
             if chunk:
                 return chunk
         return None

@@ -45,6 +45,7 @@ from sqlalchemy import (
 )
 from sqlalchemy import exc as sa_exc
 
+from gyrogate.floats import none_if_nan
 from gyrogate.log import RepeatLimiter, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 from gyrogate.storage import recovery
@@ -97,10 +98,6 @@ def _bound_for_wal(target: str | os.PathLike, max_bytes: int | None) -> int | No
         return max_bytes
     fs_bytes = fs.f_blocks * fs.f_frsize
     return fs_bytes if max_bytes is None else min(max_bytes, fs_bytes)
-
-
-def _nan_to_none(x: float | None) -> float | None:
-    return None if x is None or x != x else float(x)
 
 
 def _none_to_nan(x: float | None) -> float:
@@ -631,13 +628,13 @@ class BlockStore:
         rows = [
             {
                 "t_s": float(f.t_unix_s),
-                "lat_deg": _nan_to_none(f.lat_deg),
-                "lon_deg": _nan_to_none(f.lon_deg),
-                "alt_m": _nan_to_none(f.alt_m),
-                "speed_mps": _nan_to_none(f.speed_mps),
-                "course_deg": _nan_to_none(f.course_deg),
+                "lat_deg": none_if_nan(f.lat_deg),
+                "lon_deg": none_if_nan(f.lon_deg),
+                "alt_m": none_if_nan(f.alt_m),
+                "speed_mps": none_if_nan(f.speed_mps),
+                "course_deg": none_if_nan(f.course_deg),
                 "valid": bool(f.valid),
-                "hdop": _nan_to_none(f.hdop),
+                "hdop": none_if_nan(f.hdop),
                 "sats": int(f.num_sats),
             }
             for f in items
@@ -698,17 +695,17 @@ class BlockStore:
                 "seq": seq,
                 "v": record.v,
                 "t_s": float(record.t_unix_s),
-                "lat_deg": _nan_to_none(record.lat_deg),
-                "lon_deg": _nan_to_none(record.lon_deg),
-                "speed_mps": _nan_to_none(record.speed_mps),
-                "cog_deg": _nan_to_none(record.cog_deg),
-                "heading_deg": _nan_to_none(record.heading_deg),
-                "heading_sigma_deg": _nan_to_none(record.heading_sigma_deg),
-                "pitch_deg": _nan_to_none(record.pitch_deg),
-                "roll_deg": _nan_to_none(record.roll_deg),
-                "bias_x_dps": _nan_to_none(bx),
-                "bias_y_dps": _nan_to_none(by),
-                "bias_z_dps": _nan_to_none(bz),
+                "lat_deg": none_if_nan(record.lat_deg),
+                "lon_deg": none_if_nan(record.lon_deg),
+                "speed_mps": none_if_nan(record.speed_mps),
+                "cog_deg": none_if_nan(record.cog_deg),
+                "heading_deg": none_if_nan(record.heading_deg),
+                "heading_sigma_deg": none_if_nan(record.heading_sigma_deg),
+                "pitch_deg": none_if_nan(record.pitch_deg),
+                "roll_deg": none_if_nan(record.roll_deg),
+                "bias_x_dps": none_if_nan(bx),
+                "bias_y_dps": none_if_nan(by),
+                "bias_z_dps": none_if_nan(bz),
                 "mag_ok": bool(record.mag_ok),
                 "gps_ok": bool(record.gps_ok),
                 "method": record.method,
