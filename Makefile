@@ -20,9 +20,24 @@ DEMO_ARGS ?=
 demo: $(STAMP)
 	$(BIN)/gyrogate demo $(DEMO_ARGS)
 
+# The folders are mapped into the `gyrogate` namespace by package-dir, which the import
+# graph of lint-imports cannot follow: it reads a copy laid out as the installed namespace.
+LAYERS := build/layers
+define LAYOUT
+import shutil, tomllib
+dirs = tomllib.load(open("pyproject.toml", "rb"))["tool"]["setuptools"]["package-dir"]
+shutil.rmtree("$(LAYERS)", ignore_errors=True)
+for package, folder in sorted(dirs.items()):
+    dest = "$(LAYERS)/" + package.replace(".", "/")
+    shutil.copytree(folder, dest, ignore=shutil.ignore_patterns("__pycache__"))
+endef
+export LAYOUT
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/python -c "$$LAYOUT"
+	cd $(LAYERS) && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports --no-cache $(CURDIR)/pyproject.toml
 
 test: lint
 	$(BIN)/python -m pytest -q

@@ -81,7 +81,7 @@ def bare_loop(rate_hz: float, seconds: float, realtime_priority: int | None = 20
 def emulator_loop(rate_hz: float, seconds: float, scenario: str = "paper10") -> dict:
     """The acquisition thread reading the emulated sensor through the driver, nothing else:
     what the emulator itself costs (on the car this is a 26-byte SPI transfer)."""
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.daemon.acquisition import AcquisitionThread
     from gyrogate.daemon.devices import open_sim_devices
 
@@ -110,7 +110,7 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
     """The whole service on the emulators at speed 1 for `seconds`."""
     from dataclasses import replace
 
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.daemon.devices import open_sim_devices
     from gyrogate.daemon.sdnotify import Notifier
     from gyrogate.daemon.service import GatewayService

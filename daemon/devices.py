@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from gyrogate.config import GatewaySettings
+from gyrogate.app.config import GatewaySettings
 from gyrogate.drivers.adis16405 import Adis16405
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.log import get_logger

@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 
+from gyrogate.app.config import GatewaySettings
 from gyrogate.backoff import Backoff
-from gyrogate.config import GatewaySettings
 from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.devices import Devices
 from gyrogate.daemon.health import GpsHealth, SensorHealth, check_block
@@ -320,7 +320,7 @@ class GatewayService:
         self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
         log.info("daemon.devices", devices=self.devices.description, data_dir=str(self.data_dir))
         if s.gpsd.enabled:
-            from gyrogate.gpsd_server import GpsdServer
+            from gyrogate.gpsd.server import GpsdServer
 
             self.gpsd = GpsdServer.from_settings(s.gpsd, self.devices.gps_port)
             await self.gpsd.start()

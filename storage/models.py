@@ -27,7 +27,7 @@ class ImuConfig:
 
     @classmethod
     def from_settings(cls, imu) -> ImuConfig:
-        """From gyrogate.config.ImuSettings."""
+        """From gyrogate.app.config.ImuSettings."""
         return cls(
             float(imu.rate_hz),
             float(imu.sample_rate_hz),

@@ -3,9 +3,9 @@ from pathlib import Path
 
 import pytest
 
+from gyrogate.app.config import GatewaySettings
 from gyrogate.cli import main
 from gyrogate.commands.config_cmd import example_toml
-from gyrogate.config import GatewaySettings
 from gyrogate.settings import describe, load_settings
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ import asyncio
 import threading
 from pathlib import Path
 
-from gyrogate.config import GatewaySettings
+from gyrogate.app.config import GatewaySettings
 from gyrogate.daemon.devices import open_sim_devices
 from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.service import GatewayService

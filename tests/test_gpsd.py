@@ -14,10 +14,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from gyrogate import gpsd_json as gj
 from gyrogate.drivers.gps.sky import GpsSky, SkySatellite
-from gyrogate.gpsd_server import GpsdServer, run_in_thread
-from gyrogate.gpsd_settings import GpsdSettings, parse_target
+from gyrogate.gpsd import protocol as gj
+from gyrogate.gpsd.server import GpsdServer, run_in_thread
+from gyrogate.gpsd.settings import GpsdSettings, parse_target
 from gyrogate.records import GpsFix, HeadingRecord
 from tests._gpsd_tools import lines_until, process, tool
 

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from gyrogate.app.report import Truth, _broken_at_wraps, compute_report, plot_report
 from gyrogate.bench.synthetic import clean_drive
 from gyrogate.cli import main
 from gyrogate.csvio import write_columns, write_gps_csv, write_imu_csv
 from gyrogate.progress import ProgressBar
-from gyrogate.report import Truth, _broken_at_wraps, compute_report, plot_report
 
 pytest.importorskip("matplotlib")
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from gyrogate.config import GatewaySettings
+from gyrogate.app.config import GatewaySettings
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.secrets import SecretError, resolve_spec
 from gyrogate.settings import ConfigError, load_settings

@@ -1,6 +1,6 @@
 import pytest
 
-from gyrogate.config import GatewaySettings
+from gyrogate.app.config import GatewaySettings
 from gyrogate.settings import ConfigError, describe, load_settings, load_settings_file
 
 

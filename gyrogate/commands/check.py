@@ -492,7 +492,7 @@ def _options(args: argparse.Namespace) -> CheckOptions:
 def _settings(path: str | None) -> Any:
     from pathlib import Path
 
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.settings import load_settings_file
 
     if path is None:
@@ -547,7 +547,7 @@ def sim_devices(faults: list[str]) -> Iterator[tuple[Any, tuple[Callable[[], Any
 
     import serial
 
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.drivers.adis16405 import Adis16405
     from gyrogate.drivers.gps import GpsReceiver
     from gyrogate.sim.adis16405 import FakeSpiDev

@@ -31,7 +31,7 @@ def _toml_value(value: Any) -> str:
 
 def example_toml() -> str:
     """Every key of GatewaySettings at its default, documented; unset ones commented out."""
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.settings import describe
 
     lines = [
@@ -55,7 +55,7 @@ def _example(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.settings import ConfigError, describe, load_settings_file
 
     try:

@@ -165,7 +165,7 @@ def devices_dropin(settings: Any, source: Path) -> str:
 def _configuration(root: Path) -> tuple[Any, Path]:
     """The settings install-service derives the drop-in from: the configuration in place,
     else the example it is about to install (the defaults)."""
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.settings import load_settings_file
 
     path = _under(root, CONFIG)

@@ -42,11 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _report(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from gyrogate.app.report import Truth, compute_report, plot_report
     from gyrogate.csvio import read_gps_csv, read_imu_csv, read_table
     from gyrogate.errors import UsageError
     from gyrogate.estimator.api import METHODS
     from gyrogate.records import GpsSeries
-    from gyrogate.report import Truth, compute_report, plot_report
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]

@@ -156,7 +156,7 @@ def parse_gps_fault(text: str):
 def _settings(args: argparse.Namespace):
     from dataclasses import replace
 
-    from gyrogate.config import GatewaySettings
+    from gyrogate.app.config import GatewaySettings
     from gyrogate.settings import load_settings_file
 
     path = args.config or args.sim_config

@@ -1,7 +1,7 @@
 """A gpsd-compatible TCP server, so that navigation software reads the gateway's heading.
 
 `GpsdServer` listens (default 127.0.0.1:2947, gpsd's port) and speaks the JSON protocol of
-gyrogate.gpsd_json: VERSION on connect; `?WATCH={"enable":true,"json":true}` answers DEVICES
+gyrogate.gpsd.protocol: VERSION on connect; `?WATCH={"enable":true,"json":true}` answers DEVICES
 and WATCH and starts the stream of TPV (each GPS fix), SKY (each view of the satellites) and
 ATT (each heading record); `?WATCH={"enable":false}` stops it; `?POLL;` answers the latest
 TPV, SKY and ATT; `?VERSION;` and `?DEVICES;` as gpsd. As with gpsd, `?WATCH={"nmea":true}`
@@ -25,8 +25,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-from gyrogate import gpsd_json as gj
-from gyrogate.gpsd_settings import GpsdSettings, parse_target
+from gyrogate.gpsd import protocol as gj
+from gyrogate.gpsd.settings import GpsdSettings, parse_target
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 

@@ -13,7 +13,7 @@ from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.drivers.gps.ubx import STANDARD_BAUDS
 from gyrogate.fleet.settings import FleetSettings
-from gyrogate.gpsd_settings import GpsdSettings
+from gyrogate.gpsd.settings import GpsdSettings
 from gyrogate.magcal_file import mag_calibration_problem
 from gyrogate.settings import checked_by, section, setting
 from gyrogate.uplink.settings import UplinkSettings

@@ -1,0 +1,1 @@
+"""The gpsd-compatible output: the JSON protocol (TPV, ATT), the TCP server, its settings."""
