@@ -21,7 +21,8 @@ demo: $(STAMP)
 	$(BIN)/gyrogate demo $(DEMO_ARGS)
 
 # The folders are mapped into the `gyrogate` namespace by package-dir, which the import
-# graph of lint-imports cannot follow: it reads a copy laid out as the installed namespace.
+# graph of lint-imports and mypy cannot follow: they read a copy laid out as the installed
+# namespace.
 LAYERS := build/layers
 define LAYOUT
 import shutil, tomllib
@@ -38,12 +39,13 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/python -c "$$LAYOUT"
 	cd $(LAYERS) && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports --no-cache $(CURDIR)/pyproject.toml
+	cd $(LAYERS) && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml --cache-dir $(CURDIR)/.mypy_cache -p gyrogate
 
 test: lint
 	$(BIN)/python -m pytest -q
 
 clean:
-	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache .mypy_cache
 
 # Every benchmark's raw JSON under docs/bench/, where the READMEs' figures name it. The heading
 # benchmark with its GPS-aided peer on every seed takes hours on a 2-core machine.

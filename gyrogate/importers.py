@@ -208,7 +208,10 @@ def read_vn100_gps(path: str | Path) -> tuple[GpsSeries, int]:
     """Read a VN-100 drive's `*_gps.csv` (GGA at 1 Hz): (derived fixes, rows skipped)."""
     path = Path(path)
     rows, _ = _read_rows(path, VN100_GPS_COLUMNS)
-    t, lat, lon, valid = [], [], [], []
+    t: list[float] = []
+    lat: list[float] = []
+    lon: list[float] = []
+    valid: list[bool] = []
     skipped = 0
     for row in rows:
         values = _floats(row, ("stamp",))

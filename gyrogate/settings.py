@@ -79,9 +79,11 @@ def checked_by(problem: Callable[[Any], str | None]) -> Callable[[str, Any], str
     return check
 
 
-def section(cls: type[T]) -> type[T]:
+def section(cls: type[T]) -> T:
     """A nested settings section: its default is the section with all defaults."""
-    return dataclasses.field(default_factory=cls)  # type: ignore[return-value]
+    # The field object stands in for the value, as dataclasses.field() itself does.
+    field: T = dataclasses.field(default_factory=cls)
+    return field
 
 
 def _type_name(tp: Any) -> str:
@@ -101,7 +103,7 @@ def _type_name(tp: Any) -> str:
 
 def _convert(value: Any, tp: Any, path: str, errors: list[str]) -> Any:
     origin = get_origin(tp)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             errors.append(f"{path}: expected a table, got {type(value).__name__}")
             return None

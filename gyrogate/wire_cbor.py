@@ -161,20 +161,25 @@ def encode_batch(records: list[dict]) -> bytes:
     return data
 
 
-def _int(value: Any, what: str, lo: int, hi: int, nullable: bool = False) -> int | None:
-    if value is None and nullable:
-        return None
+def _int(value: Any, what: str, lo: int, hi: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        kind = "an integer or null" if nullable else "an integer"
-        raise WireError(f"{what} must be {kind}, got {type(value).__name__}")
+        raise WireError(f"{what} must be an integer, got {type(value).__name__}")
     if not lo <= value <= hi:
         raise WireError(f"{what}={value} not in [{lo}, {hi}]")
     return value
 
 
+def _int_or_none(value: Any, what: str, lo: int, hi: int) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise WireError(f"{what} must be an integer or null, got {type(value).__name__}")
+    return _int(value, what, lo, hi)
+
+
 def _scaled(value: Any, key: str) -> float | None:
     scale, lo, hi = SCALED[key]
-    q = _int(value, key, round(lo * scale), round(hi * scale), nullable=True)
+    q = _int_or_none(value, key, round(lo * scale), round(hi * scale))
     return None if q is None else q / scale
 
 
@@ -209,7 +214,7 @@ def _decode_record(row: Any, i: int, prev: dict, head: tuple) -> dict:
     if cog == 360.0:
         raise WireError(f"record {i}: cog_cdeg=36000 (360 deg is written 0)")
     bias_lim = round(BIAS_MAX_DPS * BIAS_SCALE)
-    bias = [_int(b, "bias_mdps", -bias_lim, bias_lim, nullable=True) for b in row[10:13]]
+    bias = [_int_or_none(b, "bias_mdps", -bias_lim, bias_lim) for b in row[10:13]]
     prev["t_ms"], prev["seq"] = t_ms, seq
     return {
         "v": HEADING_RECORD_VERSION,

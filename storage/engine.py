@@ -16,11 +16,12 @@ SQLite settings, per connection:
 from __future__ import annotations
 
 import os
+import sqlite3
 from pathlib import Path
 from typing import Literal
 
-from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.engine import make_url
+from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy.engine import URL, make_url
 
 Synchronous = Literal["FULL", "NORMAL", "OFF", "EXTRA"]
 BEGIN_OPTION = "gyrogate_begin"
@@ -54,7 +55,7 @@ def database_url_problem(target: str) -> str | None:
 
 
 def make_engine(
-    target: str | os.PathLike,
+    target: str | os.PathLike[str],
     *,
     synchronous: Synchronous = "FULL",
     busy_timeout_s: float = 5.0,
@@ -101,7 +102,7 @@ def make_engine(
 
 
 def _sqlite_engine(
-    url,
+    url: URL,
     synchronous: Synchronous,
     busy_timeout_s: float,
     max_page_count: int | None,
@@ -116,7 +117,7 @@ def _sqlite_engine(
     )
 
     @event.listens_for(engine, "connect")
-    def _on_connect(dbapi_connection, _record) -> None:
+    def _on_connect(dbapi_connection: sqlite3.Connection, _record: object) -> None:
         dbapi_connection.isolation_level = None
         cur = dbapi_connection.cursor()
         try:
@@ -132,7 +133,7 @@ def _sqlite_engine(
             cur.close()
 
     @event.listens_for(engine, "begin")
-    def _on_begin(conn) -> None:
+    def _on_begin(conn: Connection) -> None:
         mode = conn.get_execution_options().get(BEGIN_OPTION, "")
         conn.exec_driver_sql(f"BEGIN {mode}".strip())
 

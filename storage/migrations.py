@@ -264,7 +264,7 @@ def schema_differences(conn: Connection) -> list[str]:
         f_idx = {
             i["name"]: list(i["column_names"])
             for i in insp.get_indexes(table.name)
-            if i["name"].startswith("ix_")
+            if (i["name"] or "").startswith("ix_")
         }
         w_idx = {i.name: [c.name for c in i.columns] for i in table.indexes}
         if f_idx != w_idx:

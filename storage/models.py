@@ -3,11 +3,28 @@
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
 from gyrogate.records import HeadingRecord
+
+
+class ImuSettingsLike(Protocol):
+    """What an ImuConfig is made from; the settings section lives above storage."""
+
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def sample_rate_hz(self) -> float: ...
+    @property
+    def gyro_range_dps(self) -> int: ...
+    @property
+    def filter_taps(self) -> int: ...
+    @property
+    def mounting(self) -> Sequence[str]: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,14 +43,14 @@ class ImuConfig:
     mounting: tuple[str, str, str]
 
     @classmethod
-    def from_settings(cls, imu) -> ImuConfig:
-        """From gyrogate.app.config.ImuSettings."""
+    def from_settings(cls, imu: ImuSettingsLike) -> ImuConfig:
+        """From the gateway's [imu] section (gyrogate.app.config.ImuSettings)."""
         return cls(
             float(imu.rate_hz),
             float(imu.sample_rate_hz),
             int(imu.gyro_range_dps),
             int(imu.filter_taps),
-            tuple(imu.mounting),
+            _three(tuple(imu.mounting)),
         )
 
     def digest(self) -> str:
@@ -42,6 +59,12 @@ class ImuConfig:
             f"{self.filter_taps}|{','.join(self.mounting)}"
         )
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _three(axes: tuple[str, ...]) -> tuple[str, str, str]:
+    if len(axes) != 3:
+        raise ValueError(f"mounting needs three axes, got {axes!r}")
+    return axes[0], axes[1], axes[2]
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,4 +135,4 @@ class StoreStats:
     unreadable: list[str] = field(default_factory=list)
     # Each time a corrupt database was set aside and a new one started: when, why, where
     # the old file went, what was carried over.
-    recoveries: list[dict] = field(default_factory=list)
+    recoveries: list[dict[str, Any]] = field(default_factory=list)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +27,7 @@ DEFAULT_RANGE_DPS = 300
 _IDENTITY = Mounting((0, 1, 2), (1, 1, 1))
 
 
-def database_path(data_dir: str | os.PathLike) -> Path:
+def database_path(data_dir: str | os.PathLike[str]) -> Path:
     """The SQLite database of a data directory."""
     return Path(data_dir) / DB_NAME
 
@@ -65,7 +65,7 @@ def gps_series(items: Sequence[GpsFix]) -> GpsSeries:
     )
 
 
-def _decoder(store: BlockStore):
+def _decoder(store: BlockStore) -> Callable[[Block], ImuSeries]:
     cache: dict[int | None, tuple[int, Mounting]] = {}
 
     def decode(block: Block) -> ImuSeries:
@@ -92,7 +92,7 @@ def iter_recording(store: BlockStore) -> Iterator[tuple[Block, ImuSeries]]:
             yield block, imu
 
 
-def open_recording(where: str | os.PathLike) -> BlockStore:
+def open_recording(where: str | os.PathLike[str]) -> BlockStore:
     """A data directory's database (or a database file), read-only (a running daemon may
     keep recording)."""
     path = Path(where)
@@ -104,7 +104,7 @@ def open_recording(where: str | os.PathLike) -> BlockStore:
 
 
 def load_recording(
-    where: str | os.PathLike, *, skipped: list[str] | None = None
+    where: str | os.PathLike[str], *, skipped: list[str] | None = None
 ) -> tuple[ImuSeries, GpsSeries]:
     """The whole recording of a data directory or database file: (IMU samples in the car's
     frame, UTC Unix s; GPS fixes). From a damaged file, every readable block and fix: what

@@ -17,13 +17,16 @@ import contextlib
 import shutil
 import sqlite3
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.storage")
+
+R = TypeVar("R")
 
 _SIDE_FILES = ("-wal", "-shm")
 # Rows probed one by one past an unreadable stretch whose end cannot be read either.
@@ -38,7 +41,7 @@ class Carry:
     next_block_seq: int = 1
     next_heading_seq: dict[str, int] = field(default_factory=dict)
     # (heading row, outbox row) pairs as column -> value mappings, oldest first.
-    outbox: list[tuple[dict, dict]] = field(default_factory=list)
+    outbox: list[tuple[dict[str, Any], dict[str, Any]]] = field(default_factory=list)
     unreadable: list[str] = field(default_factory=list)
     # Every heading seq (any vehicle) from now on is above this one.
     heading_seq_floor: int = 0
@@ -63,16 +66,16 @@ def set_aside(path: Path) -> Path:
 
 
 def scan_rows(
-    fetch_batch: Callable[[int, int], list],
-    fetch_one: Callable[[int], object | None],
-    key_of: Callable[[object], int],
+    fetch_batch: Callable[[int, int], Sequence[R]],
+    fetch_one: Callable[[int], R | None],
+    key_of: Callable[[R], int],
     top_key: Callable[[], int | None],
     on_unreadable: Callable[[int, int], None],
     *,
     start_after: int = 0,
     batch: int = 256,
     corrupt: type[BaseException] | tuple[type[BaseException], ...] = sqlite3.DatabaseError,
-) -> Iterator:
+) -> Iterator[R]:
     """Rows in key order (key > start_after), `batch` at a time; where a batch cannot be
     read, key by key up to the next readable row, telling on_unreadable(first, last) of each
     stretch of keys that could not be read. fetch_batch(after, n), fetch_one(key) (None:
@@ -92,7 +95,9 @@ def scan_rows(
                     top = None
                 top_known = True
             end = top if top is not None else last + _PROBE_PAST_UNKNOWN_END
-            row, bad_first, bad_last = None, None, None
+            row: R | None = None
+            bad_first: int | None = None
+            bad_last = last
             key = last
             while key < end and row is None:
                 key += 1
@@ -122,21 +127,23 @@ def _connect(path: Path) -> sqlite3.Connection:
 
 
 def _table_rows(conn: sqlite3.Connection, table: str, carry: Carry) -> Iterator[sqlite3.Row]:
-    def batch_rows(after: int, n: int) -> list:
+    def batch_rows(after: int, n: int) -> list[sqlite3.Row]:
         q = f"SELECT rowid AS _rowid, * FROM {table} WHERE rowid > ? ORDER BY rowid LIMIT ?"
         return conn.execute(q, (after, n)).fetchall()
 
-    def one(key: int):
+    def one(key: int) -> sqlite3.Row | None:
         q = f"SELECT rowid AS _rowid, * FROM {table} WHERE rowid = ?"
-        return conn.execute(q, (key,)).fetchone()
+        row: sqlite3.Row | None = conn.execute(q, (key,)).fetchone()
+        return row
 
     def top() -> int | None:
-        return conn.execute(f"SELECT max(rowid) FROM {table}").fetchone()[0]
+        top_rowid: int | None = conn.execute(f"SELECT max(rowid) FROM {table}").fetchone()[0]
+        return top_rowid
 
     def unreadable(first: int, last: int) -> None:
         carry.unreadable.append(f"{table} rows {first}-{last}")
 
-    yield from scan_rows(batch_rows, one, lambda r: r["_rowid"], top, unreadable)
+    yield from scan_rows(batch_rows, one, lambda r: int(r["_rowid"]), top, unreadable)
 
 
 def _best_effort(carry: Carry, what: str, fn: Callable[[], None]) -> None:

@@ -345,6 +345,6 @@ def decode_burst_block(
         temp_c=r.TEMP_C_AT_ZERO + temp * r.TEMP_C_PER_LSB,
         aux_v=(w[:, COL_AUX] & MASK12) * r.AUX_ADC_V_PER_LSB,
         new_data=(w[:, 1] & r.FLAG_ND) != 0,
-        alarm=(w & r.FLAG_EA).any(axis=1),
+        alarm=np.asarray((w & r.FLAG_EA).any(axis=1)),
         valid=valid,
     )

@@ -173,7 +173,7 @@ class Adis16405:
         else:
             speed, stall = self._speed_hz, self._stall_us
         rx = self.spi.xfer2(tx, speed, stall)
-        return (rx[0] << 8) | rx[1]
+        return int((rx[0] << 8) | rx[1])
 
     def read_registers(self, addrs: Sequence[int]) -> list[int]:
         """Read 16-bit registers, pipelined: each frame returns the previous frame's answer."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import pynmea2
@@ -101,7 +102,8 @@ class NmeaFramer:
                 stats.garbage_bytes += len(seg) - seg.count(b"\r") - seg.count(b"\n")
                 i = stop
                 continue
-            k = _LINE_BODY.match(buf, i + 1).end()
+            body = _LINE_BODY.match(buf, i + 1)
+            k = body.end() if body is not None else i + 1  # the pattern matches b"" too
             if k - i > self.max_line_bytes:
                 stats.overlong += 1
                 stats.garbage_bytes += 1
@@ -418,8 +420,15 @@ def _txt(talker: str, msg: pynmea2.NMEASentence) -> Txt:
     )
 
 
-_DECODERS = {"RMC": _rmc, "GGA": _gga, "VTG": _vtg, "GSA": _gsa, "GSV": _gsv, "GLL": _gll}
-_DECODERS["TXT"] = _txt
+_DECODERS: dict[str, Callable[[str, pynmea2.NMEASentence], NmeaDelta]] = {
+    "RMC": _rmc,
+    "GGA": _gga,
+    "VTG": _vtg,
+    "GSA": _gsa,
+    "GSV": _gsv,
+    "GLL": _gll,
+    "TXT": _txt,
+}
 
 
 def decode_sentence(line: str) -> NmeaDelta:

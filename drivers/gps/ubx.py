@@ -114,7 +114,7 @@ def cfg_rate(rate_hz: float, time_ref: int = 1) -> bytes:
 def cfg_rate_ms(meas_rate_ms: int, time_ref: int = 1) -> bytes:
     """CFG-RATE with the measurement period in ms, unchecked (the receiver judges it)."""
     msg = UBXMessage("CFG", "CFG-RATE", SET, measRate=meas_rate_ms, navRate=1, timeRef=time_ref)
-    return msg.serialize()
+    return bytes(msg.serialize())
 
 
 def cfg_prt_uart(baud: int, port_id: int = UART1_PORT_ID) -> bytes:
@@ -133,7 +133,7 @@ def cfg_prt_uart(baud: int, port_id: int = UART1_PORT_ID) -> bytes:
         outUBX=1,
         outNMEA=1,
     )
-    return msg.serialize()
+    return bytes(msg.serialize())
 
 
 def cfg_msg(sentence: str, rate: int) -> bytes:
@@ -145,7 +145,7 @@ def cfg_msg(sentence: str, rate: int) -> bytes:
     if not 0 <= rate <= 255:
         raise ValueError(f"rate must be 0..255 epochs, got {rate}")
     payload = bytes((CLASS_NMEA_STD, msg_id, rate))
-    return UBXMessage(b"\x06", b"\x01", SET, payload=payload).serialize()
+    return bytes(UBXMessage(b"\x06", b"\x01", SET, payload=payload).serialize())
 
 
 def cfg_cfg_save() -> bytes:
@@ -160,7 +160,7 @@ def cfg_cfg_save() -> bytes:
         devBBR=1,
         devFlash=1,
     )
-    return msg.serialize()
+    return bytes(msg.serialize())
 
 
 # --- acknowledgements ---

@@ -157,7 +157,7 @@ class NavEpochAssembler:
             )
             if flags & 0x04:
                 whole = calendar.timegm((year, month, day, hour, minute, sec, 0, 0, 0))
-                return whole + nano * 1e-9
+                return float(whole + nano * 1e-9)
         if week is None:
             return math.nan
         gps_s = week * _WEEK_S + epoch.itow_ms / 1000.0 + ftow_ns * 1e-9

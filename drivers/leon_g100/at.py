@@ -141,7 +141,7 @@ class ResponseFramer:
         buf = self._buf
         while True:
             # Skip blank line endings between responses.
-            while buf[:2] == b"\r\n" or buf[:1] in (b"\r", b"\n"):
+            while buf[:2] == b"\r\n" or buf[:1] == b"\r" or buf[:1] == b"\n":
                 del buf[: 2 if buf[:2] == b"\r\n" else 1]
             if not buf:
                 return None

@@ -198,8 +198,9 @@ class AtEngine:
                 self._prompt = loop.create_future()
                 self.framer.expect_prompt = True
                 await self._write(command.encode("ascii") + b"\r")
+                waiting: set[asyncio.Future[Any]] = {self._prompt, self._final}
                 done, _ = await asyncio.wait(
-                    {self._prompt, self._final},
+                    waiting,
                     timeout=min(timeout, self.prompt_timeout_s),
                     return_when=asyncio.FIRST_COMPLETED,
                 )

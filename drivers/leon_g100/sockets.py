@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Coroutine
 from dataclasses import dataclass
+from typing import Any
 
 from gyrogate.drivers.leon_g100 import at
 from gyrogate.drivers.leon_g100.engine import AtEngine, AtError
@@ -88,7 +90,7 @@ class ModemSockets:
         self.stats = SocketStats()
         self._sockets: dict[int, ModemSocket] = {}
         self._keepalive_supported: bool | None = None
-        self._tasks: set[asyncio.Task] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
         engine.on_urc(self._on_urc)
 
     # --- public ------------------------------------------------------------------------
@@ -253,7 +255,7 @@ class ModemSockets:
         finally:
             sock._reading = False
 
-    def _spawn(self, coro) -> None:
+    def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
         task = asyncio.get_running_loop().create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
