@@ -1202,14 +1202,13 @@ class GatewayService:
     # -- SIGHUP -----------------------------------------------------------------------
 
     def reload(self) -> None:
-        """Reread the configuration file. Live: log level, vehicle id, storage.max_bytes
-        and the [daemon] intervals (status, state, heading, GPS silence and hold, re-probe).
-        Everything about the devices (imu, gps), the estimator method and the data
-        directory needs a restart: those changes are logged and not applied."""
+        """Reread the configuration file and apply the settings declared live (`live=True`:
+        log level, vehicle id, storage.max_bytes, the [daemon] intervals); any other change
+        needs a restart: it is logged and not applied."""
         if self.config_path is None:
             log.info("daemon.reload", note="no configuration file to reload")
             return
-        from gyrogate.settings import ConfigError, load_settings_file
+        from gyrogate.settings import ConfigError, apply_live, load_settings_file
 
         self.notifier.notify("RELOADING=1", f"MONOTONIC_USEC={time.clock_gettime_ns(1) // 1000}")
         try:
@@ -1220,40 +1219,13 @@ class GatewayService:
             self.notifier.ready()
             return
         old = self.settings
-        restart = [
-            name
-            for name in ("imu", "gps", "uplink", "gpsd")
-            if getattr(old, name, None) != getattr(new, name, None)
-        ]
-        if old.estimator != new.estimator:
-            restart.append("estimator")
-        if old.storage.data_dir != new.storage.data_dir:
-            restart.append("storage.data_dir")
-        if old.daemon.realtime_priority != new.daemon.realtime_priority or (
-            old.daemon.data_ready_chip,
-            old.daemon.data_ready_line,
-        ) != (new.daemon.data_ready_chip, new.daemon.data_ready_line):
-            restart.append("daemon (realtime, data ready)")
-        configure_logging(new.log.level)
+        self.settings, restart = apply_live(old, new)
+        configure_logging(self.settings.log.level)
         if self.store is not None:
-            self.store.max_bytes = new.storage.max_bytes
+            self.store.max_bytes = self.settings.storage.max_bytes
         if self.pipeline is not None:
-            self.pipeline.vehicle = new.vehicle.id
-            self.pipeline.heading_interval_s = new.daemon.heading_interval_s
-            self.pipeline.gps_hold_s = new.daemon.gps_hold_s
-        from dataclasses import replace
-
-        self.settings = replace(
-            old,
-            vehicle=new.vehicle,
-            storage=replace(old.storage, max_bytes=new.storage.max_bytes),
-            log=new.log,
-            daemon=replace(
-                new.daemon,
-                realtime_priority=old.daemon.realtime_priority,
-                data_ready_chip=old.daemon.data_ready_chip,
-                data_ready_line=old.daemon.data_ready_line,
-            ),
-        )
+            self.pipeline.vehicle = self.settings.vehicle.id
+            self.pipeline.heading_interval_s = self.settings.daemon.heading_interval_s
+            self.pipeline.gps_hold_s = self.settings.daemon.gps_hold_s
         log.info("daemon.reloaded", needs_restart=restart or None)
         self.notifier.ready()

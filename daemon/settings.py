@@ -19,18 +19,25 @@ class DaemonSettings:
         doc="how often status.json and the systemd STATUS= line are refreshed",
         min=0.1,
         max=60.0,
+        live=True,
     )
     state_save_interval_s: float = setting(
-        60.0, unit="s", doc="how often the estimator's learned state is saved", min=1.0
+        60.0, unit="s", doc="how often the estimator's learned state is saved", min=1.0, live=True
     )
     heading_interval_s: float = setting(
-        1.0, unit="s", doc="one heading record per this much sensor time", min=0.1, max=60.0
+        1.0,
+        unit="s",
+        doc="one heading record per this much sensor time",
+        min=0.1,
+        max=60.0,
+        live=True,
     )
     gps_silence_s: float = setting(
         3.0,
         unit="s",
         doc="no fix for this long (sensor time) and the GPS counts as silent",
         min=0.5,
+        live=True,
     )
     gps_hold_s: float = setting(
         2.0,
@@ -39,9 +46,10 @@ class DaemonSettings:
         "before the estimator takes it",
         min=0.0,
         max=10.0,
+        live=True,
     )
     reprobe_max_s: float = setting(
-        5.0, unit="s", doc="longest wait between re-probes of a lost sensor", min=0.1
+        5.0, unit="s", doc="longest wait between re-probes of a lost sensor", min=0.1, live=True
     )
     realtime_priority: int = setting(
         20, doc="SCHED_FIFO priority of the acquisition thread (0: do not ask)", min=0, max=99

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-from gyrogate.secrets import check_secret_setting
 from gyrogate.settings import checked_by, setting
 
 
@@ -50,7 +49,7 @@ class FleetSettings:
     mqtt_password: str = setting(
         "",
         doc="broker password as a secret spec (file:/path or credential:NAME); empty: none",
-        check=check_secret_setting,
+        secret=True,
     )
     mqtt_ca_file: str = setting("", doc="CA file: connect with TLS when set")
     group: str = setting("gyrogate-fleet", doc="shared-subscription group of the workers")

@@ -203,15 +203,6 @@ def _registered(secret: Secret) -> Secret:
     return secret
 
 
-# Settings that hold a secret spec (documented in docs/install.md, checked at load).
-SECRET_SETTINGS = (
-    "uplink.mqtt.password",
-    "uplink.modem.password",
-    "uplink.http.token",
-    "fleet.mqtt_password",
-)
-
-
 def spec_error(key: str, spec: str) -> str | None:
     """Why `spec` (the value of setting `key`) is not a secret spec, or None when it is one
     (or empty). Only the form is checked here: the file itself is read at start."""

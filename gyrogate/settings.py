@@ -9,6 +9,12 @@ What a field accepts is declared beside it: its type, inclusive bounds (`min`, `
 of `choices`, and a `check` for a rule of its own (a vehicle id, a database URL, a secret
 spec). A float is never NaN (TOML writes `nan`) unless the field says `allow_nan=True`: a NaN
 passes every comparison with a bound and would only fail later, deep inside the daemon.
+
+What a field is, is declared beside it too: `secret=True` (the value is a secret spec,
+checked at load and resolved where the settings become runtime objects: `secret_paths`,
+`resolve_secrets`) and `live=True` (a reload applies it to the running process; any other
+change needs a restart: `apply_live`). Each subsystem declares its own section; nothing
+lists key paths elsewhere.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
 from gyrogate.errors import UsageError
+from gyrogate.secrets import check_secret_setting
 
 T = TypeVar("T")
 
@@ -45,6 +52,8 @@ def setting(
     choices: Collection[Any] | None = None,
     check: Callable[[str, Any], str | None] | None = None,
     allow_nan: bool = False,
+    secret: bool = False,
+    live: bool = False,
 ) -> Any:
     """Declare a settings field with its unit, meaning and what it accepts.
 
@@ -53,7 +62,12 @@ def setting(
     check: `check(key_path, value)` returns the error line (naming the key) or None; it runs
         at load only, so code and tests may still build a section with any value.
     allow_nan: a float may be NaN (refused otherwise).
+    secret: the value is a secret spec ("file:/path", "credential:NAME" or ""), never the
+        secret itself; refused at load when it is not one (gyrogate.secrets).
+    live: a reload of the running process applies a new value (otherwise: restart).
     """
+    if secret:
+        check = _secret_check(check)
     meta = {
         "unit": unit,
         "doc": doc,
@@ -62,10 +76,24 @@ def setting(
         "choices": None if choices is None else tuple(choices),
         "check": check,
         "allow_nan": allow_nan,
+        "secret": secret,
+        "live": live,
     }
     if isinstance(default, list | dict):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+def _secret_check(
+    also: Callable[[str, Any], str | None] | None,
+) -> Callable[[str, Any], str | None]:
+    if also is None:
+        return check_secret_setting
+
+    def check(path: str, value: Any) -> str | None:
+        return check_secret_setting(path, value) or also(path, value)
+
+    return check
 
 
 def checked_by(problem: Callable[[Any], str | None]) -> Callable[[str, Any], str | None]:
@@ -235,3 +263,61 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, str, str]]:
         else:
             rows.append((path, getattr(instance, f.name), f.metadata["unit"], f.metadata["doc"]))
     return rows
+
+
+def _leaves(obj: Any, prefix: str) -> list[tuple[str, dataclasses.Field[Any], Any]]:
+    """(key path, field, value) of every leaf setting of a settings instance."""
+    out: list[tuple[str, dataclasses.Field[Any], Any]] = []
+    for f in dataclasses.fields(obj):
+        path = f"{prefix}.{f.name}" if prefix else f.name
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            out.extend(_leaves(value, path))
+        else:
+            out.append((path, f, value))
+    return out
+
+
+def secret_paths(settings: Any, prefix: str = "") -> list[str]:
+    """The key paths of the fields declared `secret=True`, e.g. "uplink.mqtt.password"."""
+    return [path for path, f, _ in _leaves(settings, prefix) if f.metadata.get("secret")]
+
+
+def resolve_secrets(settings: T, resolve: Callable[[str, str], str], prefix: str = "") -> T:
+    """A copy of `settings` with every secret field's spec replaced by `resolve(key path,
+    spec)` (gyrogate.secrets.resolve_spec reads it); the other fields are the same objects."""
+    changes: dict[str, Any] = {}
+    for f in dataclasses.fields(settings):  # type: ignore[arg-type]
+        path = f"{prefix}.{f.name}" if prefix else f.name
+        value = getattr(settings, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            resolved = resolve_secrets(value, resolve, path)
+            if resolved is not value:
+                changes[f.name] = resolved
+        elif f.metadata.get("secret"):
+            changes[f.name] = resolve(path, value)
+    return dataclasses.replace(settings, **changes) if changes else settings  # type: ignore[type-var]
+
+
+def apply_live(old: T, new: T, prefix: str = "") -> tuple[T, list[str]]:
+    """What a reload does with `new` while running with `old`: the settings to run with (old,
+    with every field declared `live=True` taken from new) and the key paths of the other
+    fields that changed (they wait for a restart)."""
+    changes: dict[str, Any] = {}
+    restart: list[str] = []
+    for f in dataclasses.fields(old):  # type: ignore[arg-type]
+        path = f"{prefix}.{f.name}" if prefix else f.name
+        was, now = getattr(old, f.name), getattr(new, f.name)
+        if was == now:
+            continue
+        if dataclasses.is_dataclass(was) and not isinstance(was, type):
+            merged, waiting = apply_live(was, now, path)
+            restart.extend(waiting)
+            if merged != was:
+                changes[f.name] = merged
+        elif f.metadata.get("live"):
+            changes[f.name] = now
+        else:
+            restart.append(path)
+    merged_all = dataclasses.replace(old, **changes) if changes else old  # type: ignore[type-var]
+    return merged_all, restart

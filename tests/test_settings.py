@@ -1,7 +1,14 @@
 import pytest
 
 from gyrogate.app.config import GatewaySettings
-from gyrogate.settings import ConfigError, describe, load_settings, load_settings_file
+from gyrogate.settings import (
+    ConfigError,
+    apply_live,
+    describe,
+    load_settings,
+    load_settings_file,
+    secret_paths,
+)
 
 
 def test_defaults_are_documented_with_units_where_physical():
@@ -164,3 +171,30 @@ def test_a_section_after_a_bad_one_is_still_checked_whole():
         load_settings(GatewaySettings, {"gps": {"rate_hz": 99.0}, "imu": {"filter_taps": 3}})
     assert len(info.value.errors) == 2
     assert "filter_taps=3 is not a power of two" in str(info.value)
+
+
+def test_the_secret_fields_are_the_ones_their_sections_mark():
+    assert secret_paths(GatewaySettings()) == [
+        "uplink.modem.password",
+        "uplink.mqtt.password",
+        "uplink.http.token",
+        "fleet.mqtt_password",
+    ]
+
+
+def test_a_reload_takes_the_live_fields_and_lists_the_others():
+    old = GatewaySettings()
+    new = load_settings(
+        GatewaySettings,
+        {
+            "log": {"level": "debug"},
+            "daemon": {"heading_interval_s": 2.0, "realtime_priority": 5},
+            "imu": {"rate_hz": 100.0},
+        },
+    )
+    running, restart = apply_live(old, new)
+    assert running.log.level == "debug" and running.daemon.heading_interval_s == 2.0
+    assert running.daemon.realtime_priority == old.daemon.realtime_priority
+    assert running.imu == old.imu
+    assert restart == ["imu.rate_hz", "daemon.realtime_priority"]
+    assert apply_live(old, old) == (old, [])

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -24,6 +23,7 @@ from gyrogate.drivers.leon_g100.modem import Modem, ModemConfig
 from gyrogate.drivers.leon_g100.sockets import ModemSockets
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
+from gyrogate.settings import resolve_secrets as resolve_secrets_of
 from gyrogate.uplink.pump import Outbox, Pump
 from gyrogate.uplink.settings import ModemSettings, UplinkSettings
 from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, Socks5Server
@@ -66,18 +66,8 @@ def resolve_secrets(
     names the key and the reason. The result lives only inside the running service."""
     from gyrogate.secrets import resolve_spec
 
-    return dataclasses.replace(
-        s,
-        modem=dataclasses.replace(
-            s.modem,
-            password=resolve_spec("uplink.modem.password", s.modem.password, environ=environ),
-        ),
-        mqtt=dataclasses.replace(
-            s.mqtt, password=resolve_spec("uplink.mqtt.password", s.mqtt.password, environ=environ)
-        ),
-        http=dataclasses.replace(
-            s.http, token=resolve_spec("uplink.http.token", s.http.token, environ=environ)
-        ),
+    return resolve_secrets_of(
+        s, lambda key, spec: resolve_spec(key, spec, environ=environ), "uplink"
     )
 
 

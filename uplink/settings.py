@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gyrogate.secrets import check_secret_setting
 from gyrogate.settings import section, setting
 
 # AT+IPR rates of the LEON-G100's UART (bit/s).
@@ -21,7 +20,7 @@ class ModemSettings:
     password: str = setting(
         "",
         doc="PDP password as a secret spec (file:/path or credential:NAME); empty: none",
-        check=check_secret_setting,
+        secret=True,
     )
     command_timeout_s: float = setting(
         5.0, unit="s", doc="timeout of an ordinary AT command", min=0.05, max=600
@@ -67,7 +66,7 @@ class MqttSettings:
     password: str = setting(
         "",
         doc="per-vehicle password as a secret spec (file:/path or credential:NAME)",
-        check=check_secret_setting,
+        secret=True,
     )
     tls: bool = setting(False, doc="TLS to the broker (the modem has no TLS of its own)")
     ca_file: str = setting("", doc="CA certificates file for TLS; empty: the system's")
@@ -88,7 +87,7 @@ class HttpSettings:
         "",
         doc="fleet ingest token (`gyrogate fleet add-vehicle ID` prints it) as a secret spec "
         "(file:/path or credential:NAME), sent as Authorization: Bearer; empty: none",
-        check=check_secret_setting,
+        secret=True,
     )
     ca_file: str = setting("", doc="CA certificates file for https; empty: the system's")
     timeout_s: float = setting(60.0, unit="s", doc="timeout of one HTTP request", min=0.1)

@@ -27,6 +27,7 @@ class VehicleSettings:
         "car-001",
         doc="vehicle identifier used in records and MQTT topics",
         check=checked_by(vehicle_id_problem),
+        live=True,
     )
 
 
@@ -97,13 +98,19 @@ class EstimatorSettings:
 class StorageSettings:
     data_dir: str = setting("/var/lib/gyrogate", doc="where the database and state live")
     max_bytes: int = setting(
-        2_000_000_000, unit="bytes", doc="retention bound for the database", min=1_000_000
+        2_000_000_000,
+        unit="bytes",
+        doc="retention bound for the database",
+        min=1_000_000,
+        live=True,
     )
 
 
 @dataclass(frozen=True)
 class LogSettings:
-    level: Literal["debug", "info", "warning", "error"] = setting("info", doc="log level")
+    level: Literal["debug", "info", "warning", "error"] = setting(
+        "info", doc="log level", live=True
+    )
 
 
 @dataclass(frozen=True)
