@@ -17,9 +17,22 @@ import struct
 import sys
 import threading
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import structlog
+
+from gyrogate.settings import setting
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    """The [log] section."""
+
+    level: Literal["debug", "info", "warning", "error"] = setting(
+        "info", doc="log level", live=True
+    )
+
 
 _configured = False
 

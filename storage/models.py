@@ -3,28 +3,13 @@
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from gyrogate.drivers.adis16405.settings import ImuSettings
 from gyrogate.records import HeadingRecord
-
-
-class ImuSettingsLike(Protocol):
-    """What an ImuConfig is made from; the settings section lives above storage."""
-
-    @property
-    def rate_hz(self) -> float: ...
-    @property
-    def sample_rate_hz(self) -> float: ...
-    @property
-    def gyro_range_dps(self) -> int: ...
-    @property
-    def filter_taps(self) -> int: ...
-    @property
-    def mounting(self) -> Sequence[str]: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,8 +28,8 @@ class ImuConfig:
     mounting: tuple[str, str, str]
 
     @classmethod
-    def from_settings(cls, imu: ImuSettingsLike) -> ImuConfig:
-        """From the gateway's [imu] section (gyrogate.app.config.ImuSettings)."""
+    def from_settings(cls, imu: ImuSettings) -> ImuConfig:
+        """From the [imu] section."""
         return cls(
             float(imu.rate_hz),
             float(imu.sample_rate_hz),
