@@ -21,7 +21,7 @@ import errno
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from gyrogate.drivers.leon_g100.at import (
     DEFAULT_TIMEOUTS_S,
@@ -36,6 +36,12 @@ from gyrogate.log import get_logger
 log = get_logger(__name__)
 
 UrcHandler = Callable[[str], None]
+
+
+class FileLike(Protocol):
+    """What the engine needs of a port: its file descriptor (pyserial's Serial has one)."""
+
+    def fileno(self) -> int: ...
 
 
 class AtError(GyrogateError):
@@ -103,7 +109,7 @@ class AtEngine:
 
     def __init__(
         self,
-        port: Any,
+        port: FileLike,
         *,
         timeouts_s: dict[str, float] | None = None,
         quiet_after_timeout_s: float = 0.3,
