@@ -71,6 +71,12 @@ def accel_tilt_deg(accel_g: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     return roll, pitch
 
 
+def gravity_tilt_deg(fx: float, fy: float, fz: float) -> tuple[float, float]:
+    """(roll_deg, pitch_deg) of one specific-force vector taken as gravity alone (FRD, level
+    and at rest f = (0, 0, -1) g; any unit)."""
+    return math.degrees(math.atan2(-fy, -fz)), math.degrees(math.atan2(fx, math.hypot(fy, fz)))
+
+
 class TiltEkf:
     """Streaming roll/pitch EKF. Call `step` once per IMU sample, in time order.
 
