@@ -64,7 +64,8 @@ def make_estimator(method: str, context: EstimatorContext, **params: Any) -> Hea
         raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})") from None
     module_name, class_name = target.split(":")
     cls = getattr(importlib.import_module(module_name), class_name)
-    return cls(context, **params)
+    est: HeadingEstimator = cls(context, **params)
+    return est
 
 
 def run_method(

@@ -115,4 +115,5 @@ def apply_mag_calibration(
     m = np.asarray(mag_gauss, dtype=float)
     h = np.asarray(hard_iron_gauss, dtype=float).reshape(3)
     s = np.asarray(soft_iron, dtype=float).reshape(3, 3)
-    return (m - h) @ s.T
+    out: np.ndarray = (m - h) @ s.T
+    return out

@@ -269,7 +269,12 @@ class EventDetector:
     # --- pieces ---
 
     @staticmethod
-    def _fixes(t, v, lat, lon) -> list[list[float]]:
+    def _fixes(
+        t: np.ndarray | None,
+        v: np.ndarray | None,
+        lat: np.ndarray | None,
+        lon: np.ndarray | None,
+    ) -> list[list[float]]:
         if t is None or v is None:
             return []
         t = np.asarray(t, dtype=float)
@@ -307,7 +312,21 @@ class EventDetector:
         st.smooth_g = list(map(float, smooth[-1]))
         return smooth, raw
 
-    def _track(self, kind, t, dt, value, threshold, min_s, signed, raw, ok, heading, sat, fixes):
+    def _track(
+        self,
+        kind: str,
+        t: np.ndarray,
+        dt: float,
+        value: np.ndarray,
+        threshold: float,
+        min_s: float,
+        signed: np.ndarray,
+        raw: np.ndarray,
+        ok: np.ndarray,
+        heading: np.ndarray | None,
+        sat: np.ndarray,
+        fixes: list[list[float]],
+    ) -> list[dict[str, Any]]:
         """Spells of `value` above `threshold` merged into events; those that are over."""
         cfg = self.settings
         run = self.state.runs[kind]
@@ -455,11 +474,14 @@ def detect_series(
     for lo, hi, glo, ghi in zip(lo_i, hi_i, g_lo, g_hi, strict=True):
         if hi <= lo:
             continue
+        speed, lat, lon = (None if c is None else c[glo:ghi] for c in gcols)
         out += det.feed(
             t[lo:hi],
             a[lo:hi],
             gt[glo:ghi],
-            *(None if c is None else c[glo:ghi] for c in gcols),
+            speed,
+            lat,
+            lon,
             heading_deg=None if heading_deg is None else np.asarray(heading_deg)[lo:hi],
         )
     out += det.flush()

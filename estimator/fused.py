@@ -120,7 +120,8 @@ class FusedEstimator:
 
     @property
     def counts(self) -> dict[str, int]:
-        return self.state.counts
+        counts: dict[str, int] = self.state.counts
+        return counts
 
     # ------------------------------------------------------------------ public interface
 
@@ -201,7 +202,7 @@ class FusedEstimator:
 
     @property
     def heading_deg(self) -> float:
-        return self.heading.heading_deg
+        return float(self.heading.heading_deg)
 
     @property
     def heading_sigma_deg(self) -> float:
@@ -219,17 +220,17 @@ class FusedEstimator:
     @property
     def mag_ok(self) -> bool:
         """The compass passed the disturbance check and the gate at the last filter update."""
-        return self.state.mag_ok
+        return bool(self.state.mag_ok)
 
     @property
     def gps_ok(self) -> bool:
         """A GPS course was used within the GPS timeout."""
-        return self.state.t_prev - self.state.t_cog <= self.params.gps_timeout_s
+        return bool(self.state.t_prev - self.state.t_cog <= self.params.gps_timeout_s)
 
     @property
     def mag_sigma_deg(self) -> float:
         """The compass error as judged online against GPS."""
-        return self.state.mag.sigma_deg
+        return float(self.state.mag.sigma_deg)
 
     # ------------------------------------------------------------------ internals
 

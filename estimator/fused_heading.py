@@ -95,7 +95,7 @@ class HeadingFilter:
         prm = self.params
         x = self.ks.x
         h = np.array([1.0, lag_s, -turned_deg, 0.0, 1.0, -rate_dps, rate_dps / speed_mps])
-        ok, _ = scalar_update(x, self.ks.p, h, innov_deg, var_deg2, prm.cog_gate_sigma)
+        ok: bool = scalar_update(x, self.ks.p, h, innov_deg, var_deg2, prm.cog_gate_sigma)[0]
         x[H.LATENCY] = min(max(x[H.LATENCY], 0.0), prm.gps_latency_max_s)
         x[H.LEVER] = min(max(x[H.LEVER], -prm.slip_lever_max_m), prm.slip_lever_max_m)
         return ok

@@ -7,7 +7,7 @@ import numpy as np
 
 def predict(p: np.ndarray, phi: np.ndarray, q_diag: np.ndarray) -> np.ndarray:
     """Covariance through one step: Phi P Phi^T + diag(q)."""
-    out = phi @ p @ phi.T
+    out: np.ndarray = phi @ p @ phi.T
     out.flat[:: len(out) + 1] += q_diag
     return out
 

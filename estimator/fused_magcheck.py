@@ -80,7 +80,7 @@ class MagMonitor:
             ok = True
         if not ok:
             self.disturbed += 1
-        return ok
+        return bool(ok)
 
     def judge(self, innov_deg: float, heading_var_deg2: float, dt_s: float) -> None:
         """Learn the compass error from an innovation taken while the heading is well known."""

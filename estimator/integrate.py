@@ -68,7 +68,8 @@ def integrate_trapezoid(
     between samples (e.g. a constant angular acceleration).
     """
     inc = trapezoid_increments(rate, t_s, max_dt_s)
-    return np.asarray(initial, dtype=float) + np.cumsum(inc, axis=0)
+    out: np.ndarray = np.asarray(initial, dtype=float) + np.cumsum(inc, axis=0)
+    return out
 
 
 class TrapezoidIntegrator:

@@ -13,6 +13,7 @@ do not lie on an ellipse.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -43,20 +44,22 @@ class MagCalibration:
     spread_ratio: float  # smallest / largest principal spread of the raw samples
     notes: list[str] = field(default_factory=list)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
     def apply(self, mag_gauss: np.ndarray) -> np.ndarray:
-        return (np.asarray(mag_gauss) - np.asarray(self.hard_iron_gauss)) @ np.asarray(
+        out: np.ndarray = (np.asarray(mag_gauss) - np.asarray(self.hard_iron_gauss)) @ np.asarray(
             self.soft_iron
         ).T
+        return out
 
 
 def _finite(mag_gauss: np.ndarray) -> np.ndarray:
     m = np.asarray(mag_gauss, dtype=float)
     if m.ndim != 2 or m.shape[1] != 3:
         raise CalibrationRefused(f"expected (N, 3) magnetometer samples, got shape {m.shape}")
-    return m[np.isfinite(m).all(axis=1)]
+    finite: np.ndarray = m[np.isfinite(m).all(axis=1)]
+    return finite
 
 
 def _spread_ratio(m: np.ndarray) -> float:
@@ -74,7 +77,8 @@ def _sectors(xy: np.ndarray, centre: np.ndarray) -> int:
 
 def _sqrtm_spd(a: np.ndarray) -> np.ndarray:
     w, v = np.linalg.eigh(a)
-    return v @ np.diag(np.sqrt(w)) @ v.T
+    root: np.ndarray = v @ np.diag(np.sqrt(w)) @ v.T
+    return root
 
 
 def fit_ellipsoid(mag_gauss: np.ndarray) -> MagCalibration:

@@ -102,7 +102,7 @@ class NullLoop:
         span = t_s - t0
         if span < w or span <= 0.0:
             return 0.0
-        return (m - m0) / span
+        return float((m - m0) / span)
 
     def get_state(self) -> dict[str, Any]:
         return {
@@ -162,6 +162,7 @@ class PaperEstimator(StaticEstimator):
             self._reset_loops()
         elif self.gyro_roll_deg is not None and dt > 0.0:
             rp, pp = self._euler_prev
+            assert self.gyro_pitch_deg is not None  # set together with the roll
             self.gyro_roll_deg += 0.5 * (rp + roll_rate) * dt
             self.gyro_pitch_deg += 0.5 * (pp + pitch_rate) * dt
         self._euler_prev = (roll_rate, pitch_rate)
@@ -174,6 +175,7 @@ class PaperEstimator(StaticEstimator):
         lim = s.bias_limit_dps
         if s.xy_loops:
             k = s.loop_gain_xy_per_s * dt
+            assert self.gyro_pitch_deg is not None  # set together with the roll
             dx = self.loops[0].push(t, self.gyro_roll_deg - roll_deg)
             dy = self.loops[1].push(t, self.gyro_pitch_deg - pitch_deg)
             bias[0] = min(lim, max(-lim, bias[0] + k * dx))
@@ -188,7 +190,7 @@ class PaperEstimator(StaticEstimator):
             self.loops[2].reset()
 
     def get_state(self) -> dict[str, Any]:
-        state = super().get_state()
+        state: dict[str, Any] = super().get_state()
         state["loops"] = [loop.get_state() for loop in self.loops]
         state["gyro_roll_deg"] = self.gyro_roll_deg
         state["gyro_pitch_deg"] = self.gyro_pitch_deg
