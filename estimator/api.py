@@ -25,11 +25,15 @@ class EstimatorContext:
         None means not known yet (a method may then report magnetic heading or learn it).
     mag_field_gauss: expected local field magnitude, when known (disturbance detection).
     mag_dip_deg: expected inclination, positive down, when known.
+    mounting_rpy_deg: how the IMU sits in the car, when given: ZYX roll, pitch, yaw of the
+        sensor's axes in the car's FRD axes (the samples are in the sensor's). None: not
+        given; a method may then learn it (`fused` does) or take the samples as the car's.
     """
 
     declination_deg: float | None = 0.0
     mag_field_gauss: float | None = None
     mag_dip_deg: float | None = None
+    mounting_rpy_deg: tuple[float, float, float] | None = None
 
 
 class HeadingEstimator(Protocol):

@@ -41,10 +41,17 @@ import numpy as np
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.fused_heading import HeadingFilter
 from gyrogate.estimator.fused_kalman import wrap180
+from gyrogate.estimator.fused_magcal import body_from_ned
 from gyrogate.estimator.fused_magcheck import tilt_compensate
 from gyrogate.estimator.fused_params import FusedParams
 from gyrogate.estimator.fused_state import STATE_VERSION, B, FusedState, H, T, check_state
 from gyrogate.estimator.fused_tilt import TiltFilter
+from gyrogate.estimator.mounting import (
+    coarse_rotation,
+    rotation_angle_deg,
+    rotation_from_rpy,
+    rpy_from_rotation,
+)
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
 __all__ = ["STATE_VERSION", "FusedEstimator", "check_state"]
@@ -52,6 +59,18 @@ __all__ = ["STATE_VERSION", "FusedEstimator", "check_state"]
 G_MPS2 = 9.80665
 # Half-width of the window over which the yaw rate at a course's time is taken, s.
 _RATE_HALF_WINDOW_S = 0.25
+# A given mounting this far from the learned one is flagged, deg.
+MOUNTING_DISAGREE_DEG = 5.0
+# Forward from the acceleration fit is applied once its yaw sigma is below this, deg.
+_FORWARD_SIGMA_DEG = 5.0
+_IDENTITY = np.eye(3)
+
+
+def _yaw_frame(yaw_deg: float) -> np.ndarray:
+    """v_b = _yaw_frame(a) @ v_a for a frame b turned by yaw_deg (clockwise from above) from a."""
+    y = math.radians(yaw_deg)
+    c, s = math.cos(y), math.sin(y)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass
@@ -111,7 +130,12 @@ class FusedEstimator:
         self.params = FusedParams.from_mapping(params)
         self._decl_known = self.context.declination_deg is not None
         self._decl = float(self.context.declination_deg or 0.0) if self._decl_known else 0.0
+        given = self.context.mounting_rpy_deg
+        self._given = None if given is None else rotation_from_rpy(*given)
+        self._fixes_for_learner: list[tuple[float, float]] = []
         self._bind(FusedState.initial(self.params, self.context))
+        if self._given is not None:
+            self.state.mount_r = self._given.copy()
 
     def _bind(self, state: FusedState) -> None:
         self.state = state
@@ -135,10 +159,11 @@ class FusedEstimator:
         g = np.asarray(imu.gyro_dps, dtype=float)
         a = np.asarray(imu.accel_g, dtype=float)
         m = np.asarray(imu.mag_gauss, dtype=float)
-        if not np.isfinite(g).all():
-            g = np.where(np.isfinite(g), g, self._bias())
+        if not s.started and self._given is None and np.isfinite(a[0]).all() and np.any(a[0]):
+            s.mount_r = coarse_rotation(a[0])
         if not s.started:
-            self._start(t[0], g[0], a[0])
+            g0, a0, _ = self._car_axes(g[:1], a[:1], m[:1])
+            self._start(t[0], g0[0], a0[0])
         elif t[0] < s.t_prev - self.params.max_gap_s:
             self._rebase(float(t[0]))
 
@@ -170,9 +195,9 @@ class FusedEstimator:
                     self._queue_fix(gps, fi)
                     fi += 1
                 self._step()
-            self._propagate(
-                t[i0:i1], g[i0:i1], a[i0:i1], m[i0:i1], heading, roll, pitch, bias, sigma, i0
-            )
+            # The rotation may change at a filter update: each piece in the axes of its time.
+            gc, ac, mc = self._car_axes(g[i0:i1], a[i0:i1], m[i0:i1])
+            self._propagate(t[i0:i1], gc, ac, mc, heading, roll, pitch, bias, sigma, i0)
         while fi < nf:
             self._queue_fix(gps, fi)
             fi += 1
@@ -210,7 +235,8 @@ class FusedEstimator:
 
     @property
     def gyro_bias_dps(self) -> list[float]:
-        return [float(v) for v in self._bias()]
+        """The gyro biases in the axes of the samples (the sensor's)."""
+        return [float(v) for v in self.state.mount_r.T @ self._bias()]
 
     @property
     def declination_deg(self) -> float:
@@ -233,6 +259,20 @@ class FusedEstimator:
         return float(self.state.mag.sigma_deg)
 
     # ------------------------------------------------------------------ internals
+
+    def _car_axes(
+        self, g: np.ndarray, a: np.ndarray, m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Samples in the car's axes, as the filters take them (v_car = mount_r @ v); a gyro
+        sample that is not finite is taken as the bias alone."""
+        r = self.state.mount_r
+        identity = np.array_equal(r, _IDENTITY)
+        if not np.isfinite(g).all():
+            b = self._bias() if identity else r.T @ self._bias()
+            g = np.where(np.isfinite(g), g, b)
+        if identity:
+            return g, a, m
+        return g @ r.T, a @ r.T, m @ r.T
 
     def _bias(self) -> np.ndarray:
         xt, xh = self.state.tilt.x, self.state.heading.x
@@ -339,7 +379,10 @@ class FusedEstimator:
         roll[i0:i1] = cum[1:, 0]
         pitch[i0:i1] = cum[1:, 1]
         heading[i0:i1] = (cum[1:, 2] + xh[H.MOUNT]) % 360.0
-        bias[i0:i1] = (xt[T.BIAS_X], xt[T.BIAS_Y], xh[H.BIAS_Z])
+        b = (xt[T.BIAS_X], xt[T.BIAS_Y], xh[H.BIAS_Z])
+        if not np.array_equal(s.mount_r, _IDENTITY):
+            b = tuple(s.mount_r.T @ np.array(b))  # a property of the sensor: in its axes
+        bias[i0:i1] = b
         sigma[i0:i1] = s.sigma_out
         if first_after_gap > 0:
             sigma[i0 : i0 + first_after_gap] = sigma_before_gap
@@ -435,6 +478,9 @@ class FusedEstimator:
         if red.mm is not None:
             self._mag_update(red.mm, red.tm, dt, gps_recent)
 
+        if red.am is not None and red.gm is not None:
+            self._learn_mounting(red.am, red.gm, dt, still, gps_recent)
+        self._fixes_for_learner = []
         self.heading.wrap()
         s.coef = self.tilt.coefficients()
         s.sigma_out = self._reported_sigma()
@@ -463,6 +509,7 @@ class FusedEstimator:
         if v >= prm.cog_min_speed_mps and v == s.v_fix and cog == s.cog_fix:
             s.counts["gps_repeated"] += 1
             return
+        self._fixes_for_learner.append((t_f, v))
         gap = t_f - s.t_fix
         s.a_long = max(-8.0, min(8.0, (v - s.v_fix) / gap)) if 0.0 < gap <= 2.0 else 0.0
         s.t_fix = t_f
@@ -499,6 +546,107 @@ class FusedEstimator:
                 # Persistently contradicted by GPS: reopen the heading rather than stay stuck.
                 self.heading.open(innov * innov)
                 s.cog_rejects = 0
+
+    # ------------------------------------------------------------------ mounting
+
+    def _learn_mounting(
+        self, am: np.ndarray, gm: np.ndarray, dt: float, still: bool, gps_recent: bool
+    ) -> None:
+        """Feed the learner this update's means in sensor axes, then, unless the mounting was
+        given, let the samples' rotation follow what it learned."""
+        s = self.state
+        back = s.mount_r.T  # car axes -> sensor axes
+        a_long = s.a_long if gps_recent else None
+        changed = s.learner.observe(
+            s.t_prev, dt, back @ am, back @ (gm - self._bias()), still, a_long
+        )
+        latency = float(s.heading.x[H.LATENCY])
+        for t_f, v in self._fixes_for_learner:
+            changed = s.learner.fix(t_f, v, latency) or changed
+        if self._given is not None:
+            return
+        if changed:
+            s.counts["mount_changes"] += 1
+        learner = s.learner
+        fwd_ok = learner.sigmas_deg()[2] < _FORWARD_SIGMA_DEG
+        r_new = learner.rotation(previous=s.mount_r, use_forward=fwd_ok)
+        if r_new is None:
+            return
+        if changed or rotation_angle_deg(r_new, s.mount_r) > self.params.mount_reframe_deg:
+            self._reframe(r_new, changed)
+
+    def _reframe(self, r_new: np.ndarray, changed: bool) -> None:
+        """Rotate the samples by r_new from now on, and carry the filters into the new axes:
+        attitude and biases rotated, the output heading kept where it is."""
+        s = self.state
+        prm = self.params
+        d_r = r_new @ s.mount_r.T  # v_new = d_r @ v_old
+        xt, xh = s.tilt.x, s.heading.x
+        c_nb = body_from_ned(float(xh[H.PSI]), float(xt[T.PITCH]), float(xt[T.ROLL])).T
+        roll, pitch, psi = rpy_from_rotation(c_nb @ d_r.T)
+        delta = wrap180(psi - float(xh[H.PSI]))
+        xt[T.ROLL], xt[T.PITCH] = roll, pitch
+        xh[H.PSI] += delta
+        if self._decl_known:
+            xh[H.MOUNT] -= delta  # the car's heading, psi + mount, stays
+        else:
+            xh[H.PSI] -= delta  # psi is the car's (it follows the course): the compass moved
+            xh[H.MAG_OFFSET] += delta
+        b = d_r @ self._bias()
+        xt[T.BIAS_X], xt[T.BIAS_Y], xh[H.BIAS_Z] = b
+        if changed:
+            # Knocked loose: the tilt is only what the recent gravity says, the yaw unknown.
+            s.tilt.p[T.ROLL, T.ROLL] += prm.tilt_sigma0_deg**2
+            s.tilt.p[T.PITCH, T.PITCH] += prm.tilt_sigma0_deg**2
+            if self._decl_known:
+                s.heading.p[H.MOUNT, H.MOUNT] += prm.mount_unlearned_sigma0_deg**2
+        buf = s.buffer()
+        for col in (B.GYRO, B.ACCEL, B.MAG):
+            buf[:, col : col + 3] = buf[:, col : col + 3] @ d_r.T
+        s.g_prev = d_r @ s.g_prev
+        s.mount_r = r_new
+        s.counts["mount_reframes"] += 1
+
+    def mounting_status(self) -> dict[str, Any]:
+        """How the IMU sits in the car (ZYX roll, pitch, yaw of the sensor's axes in the car's,
+        deg), its 1-sigma (the largest of the three, and each), whether it is learned, how
+        often it was found changed; with a given mounting, the given angles and whether the
+        learned one disagrees with them by more than MOUNTING_DISAGREE_DEG."""
+        s = self.state
+        learner = s.learner
+        sig = list(learner.sigmas_deg())
+        if self._given is None:
+            learned_r = learner.rotation(
+                previous=s.mount_r, use_forward=sig[2] < _FORWARD_SIGMA_DEG
+            )
+            r = s.mount_r if learned_r is None else learned_r
+            mount_var = float(s.heading.p[H.MOUNT, H.MOUNT])
+            if self._decl_known and mount_var < sig[2] ** 2:
+                # The course has refined the yaw beyond the acceleration's fit.
+                r = _yaw_frame(float(s.heading.x[H.MOUNT])) @ r
+                sig[2] = math.sqrt(mount_var)
+        else:
+            learned_r = learner.rotation(previous=self._given, use_forward=True)
+            r = self._given if learned_r is None else learned_r
+        roll, pitch, yaw = rpy_from_rotation(r)
+        out: dict[str, Any] = {
+            "roll_deg": roll,
+            "pitch_deg": pitch,
+            "yaw_deg": yaw,
+            "sigma_deg": max(sig),
+            "sigma_rpy_deg": sig,
+            "learned": learner.learned,
+            "changes": learner.changes,
+            "given": self._given is not None,
+        }
+        if self._given is not None:
+            given = self.context.mounting_rpy_deg
+            assert given is not None
+            off = rotation_angle_deg(r, self._given) if learner.learned else None
+            out["given_rpy_deg"] = list(given)
+            out["disagree_deg"] = off
+            out["disagrees"] = off is not None and off > MOUNTING_DISAGREE_DEG
+        return out
 
     def _car_acceleration(self, gm: np.ndarray) -> tuple[tuple[float, float], float]:
         """The car's own horizontal acceleration in sensor x, y (g), from the GPS speed's

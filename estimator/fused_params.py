@@ -107,6 +107,19 @@ class FusedParams:
             "pinned at 0."
         ),
     )
+    mount_unlearned_sigma0_deg: float = setting(
+        180.0,
+        unit="deg",
+        doc=(
+            "The same when the mounting is not given but learned: its yaw is unknown at the "
+            "start (the box may sit any way round)."
+        ),
+    )
+    mount_reframe_deg: float = setting(
+        0.5,
+        unit="deg",
+        doc="The samples' rotation follows the learned mounting when they differ by this much.",
+    )
     sigma_floor_deg: float = setting(
         0.4,
         unit="deg",

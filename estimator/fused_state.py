@@ -23,6 +23,7 @@ from gyrogate.estimator.api import EstimatorContext, InvalidStateError
 from gyrogate.estimator.fused_magcal import MagCalibrator
 from gyrogate.estimator.fused_magcheck import MagMonitor
 from gyrogate.estimator.fused_params import FusedParams
+from gyrogate.estimator.mounting import MountingLearner
 from gyrogate.estimator.state_check import StateReader
 
 STATE_VERSION = 1
@@ -83,6 +84,8 @@ COUNT_NAMES = (
     "gaps",
     "cog_reverse",
     "clock_resets",
+    "mount_reframes",
+    "mount_changes",
 )
 
 
@@ -139,6 +142,13 @@ def check_state(state: Any) -> None:
     counts = r.sub("counts")
     for name in counts.state:
         counts.count(name)
+    # Absent from states saved before the mounting was learned (the samples were the car's).
+    if "mount_r" in r.state:
+        mount = r.array("mount_r", (3, 3), 1.0 + 1e-6)
+        if np.abs(mount @ mount.T - np.eye(3)).max() > 1e-6 or np.linalg.det(mount) < 0.0:
+            raise r.fail("mount_r", "not a rotation")
+    if "mounting" in r.state:
+        MountingLearner.check(r.state["mounting"])
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -199,6 +209,9 @@ class FusedState:
     gap: bool = False  # a gap in the samples since the last filter update
     mag_ok: bool = False  # the compass was used at the last filter update
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNT_NAMES, 0))
+    # The rotation applied to the samples (v_car = mount_r @ v_sensor) and its learning.
+    mount_r: np.ndarray = field(default_factory=lambda: np.eye(3))
+    learner: MountingLearner = field(default_factory=MountingLearner)
 
     def buffer(self) -> np.ndarray:
         """The buffered samples as one array (joined once, kept joined)."""
@@ -240,6 +253,8 @@ class FusedState:
             "mag": self.mag.get_state(),
             "magcal": self.magcal.get_state(),
             "counts": dict(self.counts),
+            "mount_r": self.mount_r.tolist(),
+            "mounting": self.learner.to_dict(),
         }
 
     @classmethod
@@ -280,6 +295,10 @@ class FusedState:
         s.mag.set_state(d["mag"])
         s.magcal.set_state(d["magcal"])
         s.counts.update({k: int(v) for k, v in d["counts"].items()})
+        if "mount_r" in d:
+            s.mount_r = np.array(d["mount_r"], dtype=float)
+        if "mounting" in d:
+            s.learner.set_state(d["mounting"])
         return s
 
     @classmethod
@@ -291,7 +310,11 @@ class FusedState:
             [p.tilt_sigma0_deg**2, p.tilt_sigma0_deg**2] + [p.gyro_bias_sigma0_dps**2] * 2
         )
         mag0 = p.mag_offset_sigma0_deg if decl_known else p.mag_offset_unknown_sigma0_deg
-        mount0 = p.mount_sigma0_deg if decl_known else 0.0
+        # The mount (course minus IMU heading) is the mounting's yaw left over: unknown until
+        # the mounting is learned, unless it was given.
+        given = context.mounting_rpy_deg is not None
+        mount_sigma0 = p.mount_sigma0_deg if given else p.mount_unlearned_sigma0_deg
+        mount0 = mount_sigma0 if decl_known else 0.0
         heading_x = np.zeros(H.N)
         heading_x[H.LATENCY] = p.gps_latency_s
         heading_p = np.diag(

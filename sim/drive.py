@@ -2,8 +2,9 @@
 
 `generate_drive(world, rate_hz)` samples the world's models vectorized at the reader's rate
 (what the gateway would have recorded: quantized to the LSB, saturated at 14 bits, in the
-car's FRD axes); `write_drive` writes imu.csv, gps.csv and truth.csv in the replay format;
-`summarize` says how far plain gyro integration drifts (the paper's Figures 5-6).
+car's FRD axes, or in the sensor's when the scenario sets `imu.mount_rpy_deg`);
+`write_drive` writes imu.csv, gps.csv and truth.csv in the replay format; `summarize` says
+how far plain gyro integration drifts (the paper's Figures 5-6).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ TRUTH_FORMATS = {
 
 @dataclass
 class Drive:
-    """A simulated recording: `imu` (car FRD, quantized), `gps`, and `truth` columns at the
+    """A simulated recording: `imu` (as decoded, quantized), `gps`, and `truth` columns at the
     IMU times (degrees, deg/s, m/s; heading in [0, 360); flags 0/1)."""
 
     world: World
@@ -85,8 +86,13 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
     gyro = quantize(gyro, imu.gyro_lsb_dps)
     accel = quantize(accel, imu.accel_lsb_g)
     mag = quantize(mag, reg.MAG_GAUSS_PER_LSB)
-    car = imu.mounting  # v_car = C^T v_sensor, i.e. rows @ C
-    series = ImuSeries(t_s=t, gyro_dps=gyro @ car, accel_g=accel @ car, mag_gauss=mag @ car)
+    # What the gateway records: the sensor's axes with the configured mounting undone (v = C^T
+    # v_sensor, i.e. rows @ C); any further rotation (`imu.mount_rpy_deg`) stays in them.
+    decoded = imu.configured
+    series = ImuSeries(
+        t_s=t, gyro_dps=gyro @ decoded, accel_g=accel @ decoded, mag_gauss=mag @ decoded
+    )
+    car = imu.mounting  # the truth in the car's axes
 
     gps_model = world.gps_source()
     gps = gps_model.series(gps_model.fix_times(world.duration_s))

@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from gyrogate.drivers.adis16405 import registers as reg
+from gyrogate.sim.motion import euler_to_dcm
 from gyrogate.sim.scenario import ImuSettings
 
 RANDOM_WALK_HORIZON_S = 300.0
@@ -59,7 +60,12 @@ class ImuModel:
     def __init__(self, settings: ImuSettings, rng: np.random.Generator) -> None:
         self.settings = settings
         g, a = settings.gyro, settings.accel
-        self.mounting = mounting_matrix(settings.mounting)
+        # configured: undone by the gateway's decoder; mounting: the whole way the sensor sits
+        # (v_sensor = mounting @ v_car), with the rotation the gateway is not told of.
+        self.configured = mounting_matrix(settings.mounting)
+        roll, pitch, yaw = np.radians(settings.mount_rpy_deg)
+        self.rotation = euler_to_dcm(yaw, pitch, roll)  # v_car = rotation @ v_sensor
+        self.mounting = self.configured @ self.rotation.T
         signs = rng.choice([-1.0, 1.0], size=3)
         self.gyro_bias0_dps = signs * rng.uniform(0.5, 1.0, 3) * g.bias_dps
         self.temp_coeff_dps_per_c = (

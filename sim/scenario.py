@@ -316,11 +316,21 @@ class ImuSettings:
     temperature: TemperatureSettings = section(TemperatureSettings)
     mounting: list[str] = setting(
         ["+x", "+y", "+z"],
-        doc="car FRD axes (forward, right, down) as signed sensor axes, e.g. ['-y','+x','+z']",
+        doc="car FRD axes (forward, right, down) as signed sensor axes, e.g. ['-y','+x','+z']: "
+        "the mounting the gateway is configured with, undone when the samples are decoded",
+    )
+    mount_rpy_deg: list[float] = setting(
+        [0.0, 0.0, 0.0],
+        unit="deg",
+        doc="how the sensor really sits in the car beyond `mounting`, unknown to the gateway: "
+        "roll, pitch, yaw (ZYX) of the sensor's axes in the car's, any angles (180 roll: "
+        "upside down; 90 pitch: on its side); the recorded samples are in these axes",
     )
 
     def __post_init__(self) -> None:
         Mounting.parse(self.mounting)  # ValueError says what is wrong
+        if len(self.mount_rpy_deg) != 3:
+            raise ValueError(f"mount_rpy_deg needs roll, pitch, yaw, got {self.mount_rpy_deg}")
 
 
 @dataclass(frozen=True)

@@ -85,8 +85,8 @@ def _assert_pins(out: dict[str, list[float]], ref: dict[str, list[float]]) -> No
 @pytest.mark.parametrize("context", ["known", "unknown"])
 def test_outputs_match_the_recorded_values(recorded, drive, context: str) -> None:
     imu, gps, contexts = drive
-    ctx = contexts[context]
-    out = run_method(FusedEstimator(ctx, **_given_mounting()), imu, gps, ctx)
+    ctx = _given_mounting(contexts[context])
+    out = run_method(FusedEstimator(ctx), imu, gps, ctx)
     _assert_pins(_pins(out), recorded["runs"][context]["pins"])
 
 
@@ -95,8 +95,8 @@ def test_a_state_saved_in_the_old_format_loads_and_goes_on_the_same(
     recorded, drive, context: str
 ) -> None:
     imu, gps, contexts = drive
-    ctx = contexts[context]
-    est = FusedEstimator(ctx, **_given_mounting())
+    ctx = _given_mounting(contexts[context])
+    est = FusedEstimator(ctx)
     est.set_state(recorded["runs"][context]["state"])
     rest = imu.slice(SPLIT, len(imu))
     parts = []
@@ -112,9 +112,10 @@ def test_a_state_saved_in_the_old_format_loads_and_goes_on_the_same(
     assert np.abs(_angle_diff(got, want)).max() <= 1e-6
 
 
-def _given_mounting() -> dict[str, Any]:
-    """Parameters that make the estimator take the samples as already in the car's axes."""
-    return {}
+def _given_mounting(ctx: EstimatorContext) -> EstimatorContext:
+    """The context with the mounting given as the car's own axes (the drive's samples are),
+    so that nothing is learned in its place: the estimator as it was recorded."""
+    return dataclasses.replace(ctx, mounting_rpy_deg=(0.0, 0.0, 0.0))
 
 
 if __name__ == "__main__":

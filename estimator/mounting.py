@@ -1,0 +1,407 @@
+"""How the IMU sits in the car, learned online: the rotation from the sensor's axes to the
+car's FRD axes (x forward, y right, z down), with no configuration.
+
+- Down (the mounting's roll and pitch): gravity is the mean specific force while the car
+  stands or drives straight at a steady speed. Road grade and camber tilt each sample; they
+  are averaged over the drive (stops and quiet stretches alike, per second of time), so one
+  stop on a slope does not decide the mounting.
+- Forward (the yaw): while the car speeds up or brakes in a straight line the specific force
+  moves along the car's x axis by the acceleration the GPS speed shows. Between consecutive
+  fixes, the mean specific force minus gravity, against that acceleration in g, is a least
+  squares fit of the x axis; its horizontal part (across the learned down) is forward. Body
+  pitch and grade changes while accelerating move the force along x as well, so they scale
+  the fit but do not turn it.
+- The fused estimator refines the yaw further with the GPS course (its mount state) when the
+  declination is known.
+
+A sudden change (the box knocked loose) shows as the turns' rotation axis leaving the learned
+down, gravity at a standstill leaving it, or the acceleration's direction leaving forward;
+when that evidence lasts `change_evidence_s` the learning starts over from the recent
+gravity, and `changes` counts it.
+
+Rotations: `R` with v_car = R @ v_sensor; its rows are the car's axes in sensor coordinates.
+Angles are ZYX roll, pitch, yaw of the sensor's axes in the car's, degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gyrogate.estimator.fused_magcal import body_from_ned
+from gyrogate.estimator.state_check import StateReader
+from gyrogate.settings import setting
+
+G_MPS2 = 9.80665
+UNKNOWN_SIGMA_DEG = 180.0
+
+
+def rotation_from_rpy(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """R (v_car = R @ v_sensor) for ZYX angles of the sensor's axes in the car's, degrees."""
+    return np.asarray(body_from_ned(yaw_deg, pitch_deg, roll_deg).T)
+
+
+def rpy_from_rotation(r: np.ndarray) -> tuple[float, float, float]:
+    """ZYX roll, pitch, yaw (deg) of R; yaw in [0, 360)."""
+    pitch = math.degrees(math.asin(max(-1.0, min(1.0, -float(r[2, 0])))))
+    roll = math.degrees(math.atan2(float(r[2, 1]), float(r[2, 2])))
+    yaw = math.degrees(math.atan2(float(r[1, 0]), float(r[0, 0]))) % 360.0
+    return roll, pitch, yaw
+
+
+def rotation_error_deg(r_est: np.ndarray, r_true: np.ndarray) -> np.ndarray:
+    """The small rotation from r_true to r_est as a vector about the car's x, y, z (deg):
+    per-axis errors that mean the same for any mounting, upside down and sideways too."""
+    e = r_est @ r_true.T
+    angle = math.acos(max(-1.0, min(1.0, (float(np.trace(e)) - 1.0) / 2.0)))
+    axis = np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return np.zeros(3)
+    return np.asarray(np.degrees(angle) * axis / s)
+
+
+def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
+    return float(np.linalg.norm(rotation_error_deg(r_a, r_b)))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return np.asarray(v / np.linalg.norm(v))
+
+
+def frame_from(down: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """R whose z row is `down` and whose x row is `forward` made perpendicular to it."""
+    z = _unit(down)
+    x = forward - float(forward @ z) * z
+    if float(np.linalg.norm(x)) < 1e-6:
+        # Forward along down: any horizontal axis (the sensor axis most across down).
+        x = np.eye(3)[int(np.argmin(np.abs(z)))]
+        x = x - float(x @ z) * z
+    x = _unit(x)
+    return np.vstack([x, np.cross(z, x), z])
+
+
+def coarse_rotation(f_g: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+    """A first guess from one specific force f (g) taken as gravity alone: down from it, and
+    forward the previous guess's (or the sensor's x) made horizontal."""
+    forward = np.array([1.0, 0.0, 0.0]) if previous is None else previous[0]
+    return frame_from(-np.asarray(f_g, dtype=float), forward)
+
+
+@dataclass(frozen=True)
+class MountingSettings:
+    """Settings of the online mounting alignment (fused estimator's `mounting_*` keys)."""
+
+    quiet_rate_dps: float = setting(
+        3.0, unit="deg/s", doc="largest rotation rate of a quiet or straight stretch"
+    )
+    quiet_accel_mps2: float = setting(
+        0.3, unit="m/s^2", doc="largest GPS acceleration of a quiet stretch (gravity alone)"
+    )
+    accel_min_mps2: float = setting(
+        0.5, unit="m/s^2", doc="GPS acceleration from which a stretch counts towards forward"
+    )
+    fix_gap_max_s: float = setting(
+        1.5, unit="s", doc="longest time between two fixes whose speeds give an acceleration"
+    )
+    road_camber_deg: float = setting(
+        1.0,
+        unit="deg",
+        doc="mean roll to the right of the car on the roads driven (the crown towards the kerb "
+        "in right-hand traffic, about 2 %); the learned down is corrected by it, as no average "
+        "of gravity can tell it from the mounting's roll",
+    )
+    down_floor_deg: float = setting(
+        0.5,
+        unit="deg",
+        doc="floor of the roll / pitch sigma: the mean camber and grade of the roads driven",
+    )
+    yaw_floor_deg: float = setting(0.3, unit="deg", doc="floor of the yaw sigma")
+    down_corr_s: float = setting(
+        10.0, unit="s", doc="how long road tilt stays correlated (gravity's averaging)"
+    )
+    min_quiet_s: float = setting(
+        20.0, unit="s", doc="gravity averaged over at least this long before it is learned"
+    )
+    min_accel_fits: int = setting(
+        5, unit="count", doc="stretches of acceleration above accel_min before it is learned"
+    )
+    learned_sigma_deg: float = setting(
+        1.5, unit="deg", doc="learned once every axis's sigma is below this"
+    )
+    change_turn_rate_dps: float = setting(
+        8.0, unit="deg/s", doc="turns from this rate check the rotation axis against down"
+    )
+    change_angle_deg: float = setting(
+        10.0, unit="deg", doc="a turn's axis or standstill gravity this far from down is evidence"
+    )
+    change_yaw_deg: float = setting(
+        25.0, unit="deg", doc="an acceleration this far from forward is evidence of a change"
+    )
+    change_evidence_s: float = setting(
+        2.0, unit="s", doc="evidence that lasts this long means the mounting changed"
+    )
+    recent_tau_s: float = setting(
+        3.0, unit="s", doc="time constant of the recent gravity a relearning starts from"
+    )
+
+
+class MountingLearner:
+    """Online mounting alignment. `observe` once per filter update with that update's means
+    in sensor axes; `fix` with each GPS speed; `rotation()` the current estimate."""
+
+    def __init__(self, settings: MountingSettings | None = None) -> None:
+        self.settings = settings or MountingSettings()
+        self.reset(None)
+        self.changes = 0
+
+    def reset(self, down: np.ndarray | None) -> None:
+        """Forget what was learned; `down` (sensor axes) from recent gravity if known."""
+        self.sum_f = np.zeros(3)  # quiet specific force, g s
+        self.quiet_s = 0.0
+        self.sum_ff = 0.0  # of |f_unit - mean|^2-ish scatter: sum of |f|^2 dt
+        self.saa = 0.0  # sum of a^2, g^2
+        self.sad = np.zeros(3)  # sum of a * df, g^2
+        self.sdd = 0.0  # sum of |df|^2, g^2
+        self.fits = 0  # stretches with |a| >= accel_min
+        self.pairs = 0  # all straight stretches fitted
+        self.evidence_s = 0.0
+        self.seed_down = None if down is None else _unit(np.asarray(down, dtype=float))
+        self.recent_f: np.ndarray | None = None
+        self.forward_hint: np.ndarray | None = None
+        self._steps: deque[tuple[float, float, np.ndarray, float]] = deque(maxlen=40)
+        self._fix: tuple[float, float] | None = None
+
+    # ------------------------------------------------------------------ estimate
+
+    def down(self) -> np.ndarray | None:
+        if self.quiet_s > 0.0:
+            return _unit(-self.sum_f)
+        return self.seed_down
+
+    def forward(self) -> np.ndarray | None:
+        if self.saa <= 0.0 or not self.fits:
+            return None
+        return np.asarray(self.sad / self.saa)
+
+    def rotation(
+        self, previous: np.ndarray | None = None, use_forward: bool = True
+    ) -> np.ndarray | None:
+        """The current estimate, or None before anything is known; without a forward fit yet
+        (or with use_forward False), forward is the previous estimate's (or the hint's) made
+        horizontal."""
+        down = self.down()
+        if down is None:
+            return None
+        fwd = self.forward() if use_forward else None
+        if fwd is None:
+            fwd = self.forward_hint if previous is None else previous[0]
+        if fwd is None:
+            fwd = np.array([1.0, 0.0, 0.0])
+        r = frame_from(down, fwd)
+        if self.quiet_s > 0.0 and self.settings.road_camber_deg:
+            # Gravity averaged over the roads comes out rolled right by the camber.
+            c = math.radians(self.settings.road_camber_deg)
+            cc, sc = math.cos(c), math.sin(c)
+            r = np.array([[1.0, 0.0, 0.0], [0.0, cc, sc], [0.0, -sc, cc]]) @ r
+        return r
+
+    def sigmas_deg(self) -> tuple[float, float, float]:
+        """1-sigma of roll, pitch, yaw (deg)."""
+        s = self.settings
+        if self.quiet_s > 0.0:
+            mean = self.sum_f / self.quiet_s
+            scatter = max(self.sum_ff / self.quiet_s - float(mean @ mean), 0.0)
+            n_eff = max(self.quiet_s / s.down_corr_s, 1.0)
+            tilt = math.degrees(math.sqrt(scatter / n_eff) / max(float(np.linalg.norm(mean)), 0.1))
+            tilt = math.hypot(tilt, s.down_floor_deg)
+        else:
+            tilt = UNKNOWN_SIGMA_DEG if self.seed_down is None else 5.0
+        fwd = self.forward()
+        if fwd is None:
+            return tilt, tilt, UNKNOWN_SIGMA_DEG
+        x_norm = float(np.linalg.norm(fwd))
+        resid = max(self.sdd - float(self.sad @ self.sad) / self.saa, 0.0)
+        noise2 = resid / (3.0 * max(self.pairs - 1, 1))
+        yaw = math.degrees(math.sqrt(noise2 / self.saa) / max(x_norm, 1e-3))
+        return tilt, tilt, min(math.hypot(yaw, s.yaw_floor_deg), UNKNOWN_SIGMA_DEG)
+
+    @property
+    def learned(self) -> bool:
+        s = self.settings
+        if self.quiet_s < s.min_quiet_s or self.fits < s.min_accel_fits:
+            return False
+        return max(self.sigmas_deg()) < s.learned_sigma_deg
+
+    # ------------------------------------------------------------------ evidence
+
+    def observe(
+        self,
+        t_s: float,
+        dt_s: float,
+        f_g: np.ndarray,
+        rate_dps: np.ndarray,
+        still: bool,
+        a_long_mps2: float | None,
+    ) -> bool:
+        """One filter update's means in sensor axes: specific force f_g (g), bias-free rate
+        (deg/s); still: the car stands; a_long: the GPS acceleration now (None: no GPS).
+        Returns True when the mounting was found to have changed (and learning restarted)."""
+        s = self.settings
+        f = np.asarray(f_g, dtype=float)
+        w = np.asarray(rate_dps, dtype=float)
+        rate = float(np.linalg.norm(w))
+        alpha = min(1.0, dt_s / s.recent_tau_s)
+        self.recent_f = (
+            f.copy() if self.recent_f is None else self.recent_f + alpha * (f - self.recent_f)
+        )
+        self._steps.append((t_s, dt_s, f.copy(), rate))
+        if self.seed_down is None and self.quiet_s == 0.0:
+            self.seed_down = _unit(-f)
+        quiet = rate < s.quiet_rate_dps and (
+            still or (a_long_mps2 is not None and abs(a_long_mps2) < s.quiet_accel_mps2)
+        )
+        down = self.down()
+        changed = False
+        if down is not None and (self.quiet_s >= s.min_quiet_s or self.fits):
+            evidence = None
+            if rate > s.change_turn_rate_dps:
+                evidence = _angle_deg(abs(float(w @ down)), rate) > s.change_angle_deg
+            elif still:
+                evidence = (
+                    _angle_deg(float(-f @ down), float(np.linalg.norm(f))) > s.change_angle_deg
+                )
+            if evidence is not None:
+                self.evidence_s = (
+                    self.evidence_s + dt_s if evidence else max(0.0, self.evidence_s - dt_s)
+                )
+            if self.evidence_s >= s.change_evidence_s:
+                changed = True
+        if changed:
+            self._changed()
+            return True
+        if quiet:
+            self.sum_f += f * dt_s
+            self.sum_ff += float(f @ f) * dt_s
+            self.quiet_s += dt_s
+        return False
+
+    def fix(self, t_s: float, speed_mps: float, latency_s: float) -> bool:
+        """One GPS speed (t_s: the fix's time, latency_s: how much older its solution is).
+        With the previous one it makes an acceleration, fitted against the IMU's mean specific
+        force over the same time when the car went straight. Returns True on a change."""
+        s = self.settings
+        prev, self._fix = self._fix, (t_s, speed_mps)
+        if prev is None or not 0.0 < t_s - prev[0] <= s.fix_gap_max_s:
+            return False
+        a = (speed_mps - prev[1]) / (t_s - prev[0])
+        lo, hi = prev[0] - latency_s, t_s - latency_s
+        rows = [(dt, f, r) for (t, dt, f, r) in self._steps if lo < t <= hi]
+        if len(rows) < 2 or max(r for _, _, r in rows) >= s.quiet_rate_dps:
+            return False
+        down = self.down()
+        if down is None or self.quiet_s <= 0.0:
+            return False
+        span = sum(dt for dt, _, _ in rows)
+        f_mean = sum((f * dt for dt, f, _ in rows), np.zeros(3)) / span
+        gravity = self.sum_f / self.quiet_s
+        df = f_mean - gravity
+        a_g = a / G_MPS2
+        if abs(a) >= s.accel_min_mps2:
+            fwd = self.forward()
+            if fwd is not None and self.fits >= s.min_accel_fits:
+                # The acceleration's horizontal direction against the learned forward.
+                h = df - float(df @ down) * down
+                across = float(np.linalg.norm(np.cross(_unit(fwd), h))) if np.any(h) else 0.0
+                along = float(np.sign(a_g) * (h @ _unit(fwd)))
+                off = math.degrees(math.atan2(across, along))
+                if abs(off) > s.change_yaw_deg:
+                    self.evidence_s += t_s - prev[0]
+                    if self.evidence_s >= s.change_evidence_s:
+                        self._changed()
+                        return True
+                    return False
+            self.fits += 1
+        self.saa += a_g * a_g
+        self.sad += a_g * df
+        self.sdd += float(df @ df)
+        self.pairs += 1
+        return False
+
+    def _changed(self) -> None:
+        recent = self.recent_f
+        previous = self.rotation()
+        hint = None if previous is None else previous[0]
+        changes = self.changes + 1
+        self.reset(None if recent is None else -recent)
+        self.forward_hint = hint
+        self.changes = changes
+
+    # ------------------------------------------------------------------ state
+
+    def to_dict(self) -> dict[str, Any]:
+        def vec(v: np.ndarray | None) -> list[float] | None:
+            return None if v is None else [float(x) for x in v]
+
+        return {
+            "sum_f": vec(self.sum_f),
+            "quiet_s": self.quiet_s,
+            "sum_ff": self.sum_ff,
+            "saa": self.saa,
+            "sad": vec(self.sad),
+            "sdd": self.sdd,
+            "fits": self.fits,
+            "pairs": self.pairs,
+            "evidence_s": self.evidence_s,
+            "seed_down": vec(self.seed_down),
+            "recent_f": vec(self.recent_f),
+            "forward_hint": vec(self.forward_hint),
+            "changes": self.changes,
+        }
+
+    @staticmethod
+    def check(state: Any) -> None:
+        r = StateReader(state, "mounting.")
+        r.array("sum_f", (3,), 1e12)
+        r.number("quiet_s", 0.0, 1e12)
+        r.number("sum_ff", 0.0, 1e14)
+        r.number("saa", 0.0, 1e12)
+        r.array("sad", (3,), 1e12)
+        r.number("sdd", 0.0, 1e14)
+        for name in ("fits", "pairs", "changes"):
+            r.count(name)
+        r.number("evidence_s", 0.0, 1e12)
+        for name in ("seed_down", "recent_f", "forward_hint"):
+            if r.state.get(name) is not None:
+                r.array(name, (3,), 1e3)
+
+    def set_state(self, d: Mapping[str, Any]) -> None:
+        def vec(v: Any) -> np.ndarray | None:
+            return None if v is None else np.array(v, dtype=float)
+
+        self.reset(None)
+        self.sum_f = np.array(d["sum_f"], dtype=float)
+        self.quiet_s = float(d["quiet_s"])
+        self.sum_ff = float(d["sum_ff"])
+        self.saa = float(d["saa"])
+        self.sad = np.array(d["sad"], dtype=float)
+        self.sdd = float(d["sdd"])
+        self.fits = int(d["fits"])
+        self.pairs = int(d["pairs"])
+        self.evidence_s = float(d["evidence_s"])
+        self.seed_down = vec(d["seed_down"])
+        self.recent_f = vec(d["recent_f"])
+        self.forward_hint = vec(d["forward_hint"])
+        self.changes = int(d["changes"])
+
+
+def _angle_deg(cos_part: float, norm: float) -> float:
+    """Angle whose cosine is cos_part / norm, degrees."""
+    if norm <= 0.0:
+        return 0.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos_part / norm))))
