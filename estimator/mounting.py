@@ -5,12 +5,12 @@ car's FRD axes (x forward, y right, z down), with no configuration.
   stands or drives straight at a steady speed. Road grade and camber tilt each sample; they
   are averaged over the drive (stops and quiet stretches alike, per second of time), so one
   stop on a slope does not decide the mounting.
-- Forward (the yaw): while the car speeds up or brakes in a straight line the specific force
-  moves along the car's x axis by the acceleration the GPS speed shows. Between consecutive
-  fixes, the mean specific force minus gravity, against that acceleration in g, is a least
-  squares fit of the x axis; its horizontal part (across the learned down) is forward. Body
-  pitch and grade changes while accelerating move the force along x as well, so they scale
-  the fit but do not turn it.
+- Forward (the yaw): while the car speeds up or brakes the specific force moves along the
+  car's x axis by the acceleration the GPS speed shows, and in a turn along its y axis by
+  speed x yaw rate. Between consecutive fixes, the horizontal part of the mean specific force
+  minus gravity is fitted against that acceleration (along, across) as one rotation about
+  down (a least-squares angle in the level plane), which is the yaw. Body pitch and roll and
+  grade changes move the force along the same axes, so they scale the fit but do not turn it.
 - The fused estimator refines the yaw further with the GPS course (its mount state) when the
   declination is known.
 
@@ -164,17 +164,24 @@ class MountingLearner:
         """Forget what was learned; `down` (sensor axes) from recent gravity if known."""
         self.sum_f = np.zeros(3)  # quiet specific force, g s
         self.quiet_s = 0.0
-        self.sum_ff = 0.0  # of |f_unit - mean|^2-ish scatter: sum of |f|^2 dt
-        self.saa = 0.0  # sum of a^2, g^2
-        self.sad = np.zeros(3)  # sum of a * df, g^2
-        self.sdd = 0.0  # sum of |df|^2, g^2
-        self.fits = 0  # stretches with |a| >= accel_min
-        self.pairs = 0  # all straight stretches fitted
+        self.sum_ff = 0.0  # sum of |f|^2 dt, g^2 s (the scatter of the quiet force)
+        # The horizontal fit, d = k e^(i yaw) c: specific force minus gravity d (sensor axes)
+        # against the car's acceleration c = (along, across) from GPS speed and speed x yaw
+        # rate, both in g: sum of d c^T (3 x 2), of |c|^2, and of d d^T (3 x 3).
+        self.s_dc = np.zeros((3, 2))
+        self.s_cc = 0.0
+        self.s_dd = np.zeros((3, 3))
+        # And the sums of d and c: the fit takes out a constant offset of d (what gravity's
+        # average misses of the roads the stretches were on).
+        self.s_d = np.zeros(3)
+        self.s_c = np.zeros(2)
+        self.fits = 0  # stretches with an acceleration of at least accel_min
+        self.pairs = 0  # all stretches fitted
         self.evidence_s = 0.0
         self.seed_down = None if down is None else _unit(np.asarray(down, dtype=float))
         self.recent_f: np.ndarray | None = None
         self.forward_hint: np.ndarray | None = None
-        self._steps: deque[tuple[float, float, np.ndarray, float]] = deque(maxlen=40)
+        self._steps: deque[tuple[float, float, np.ndarray, np.ndarray]] = deque(maxlen=40)
         self._fix: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ estimate
@@ -184,10 +191,41 @@ class MountingLearner:
             return _unit(-self.sum_f)
         return self.seed_down
 
-    def forward(self) -> np.ndarray | None:
-        if self.saa <= 0.0 or not self.fits:
+    def _basis(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Two horizontal axes e1, e2 = down x e1 (a right-handed level pair)."""
+        e1 = frame_from(down, np.eye(3)[int(np.argmin(np.abs(down)))])[0]
+        return e1, np.cross(down, e1)
+
+    def _fit(self) -> tuple[float, float, float] | None:
+        """(yaw of forward in the level basis, rad; gain k; sigma of the yaw, rad)."""
+        down = self.down()
+        if down is None or self.s_cc <= 0.0 or not self.fits:
             return None
-        return np.asarray(self.sad / self.saa)
+        e1, e2 = self._basis(down)
+        n = max(self.pairs, 1)
+        s_dc = self.s_dc - np.outer(self.s_d, self.s_c) / n
+        s_cc = self.s_cc - float(self.s_c @ self.s_c) / n
+        s_dd = self.s_dd - np.outer(self.s_d, self.s_d) / n
+        if s_cc <= 0.0:
+            return None
+        sa, sb = s_dc[:, 0], s_dc[:, 1]
+        re = float(sa @ e1 + sb @ e2)
+        im = float(sa @ e2 - sb @ e1)
+        k = math.hypot(re, im) / s_cc
+        if k <= 0.0:
+            return None
+        horiz = float(e1 @ s_dd @ e1 + e2 @ s_dd @ e2)
+        resid = max(horiz - k * k * s_cc, 0.0)
+        noise2 = resid / (2.0 * max(self.pairs - 2, 1))
+        return math.atan2(im, re), k, math.sqrt(noise2 / s_cc) / k
+
+    def forward(self) -> np.ndarray | None:
+        fit = self._fit()
+        down = self.down()
+        if fit is None or down is None:
+            return None
+        e1, e2 = self._basis(down)
+        return np.asarray(math.cos(fit[0]) * e1 + math.sin(fit[0]) * e2)
 
     def rotation(
         self, previous: np.ndarray | None = None, use_forward: bool = True
@@ -222,14 +260,11 @@ class MountingLearner:
             tilt = math.hypot(tilt, s.down_floor_deg)
         else:
             tilt = UNKNOWN_SIGMA_DEG if self.seed_down is None else 5.0
-        fwd = self.forward()
-        if fwd is None:
+        fit = self._fit()
+        if fit is None:
             return tilt, tilt, UNKNOWN_SIGMA_DEG
-        x_norm = float(np.linalg.norm(fwd))
-        resid = max(self.sdd - float(self.sad @ self.sad) / self.saa, 0.0)
-        noise2 = resid / (3.0 * max(self.pairs - 1, 1))
-        yaw = math.degrees(math.sqrt(noise2 / self.saa) / max(x_norm, 1e-3))
-        return tilt, tilt, min(math.hypot(yaw, s.yaw_floor_deg), UNKNOWN_SIGMA_DEG)
+        yaw = math.hypot(math.degrees(fit[2]), s.yaw_floor_deg)
+        return tilt, tilt, min(yaw, UNKNOWN_SIGMA_DEG)
 
     @property
     def learned(self) -> bool:
@@ -257,34 +292,28 @@ class MountingLearner:
         w = np.asarray(rate_dps, dtype=float)
         rate = float(np.linalg.norm(w))
         alpha = min(1.0, dt_s / s.recent_tau_s)
-        self.recent_f = (
-            f.copy() if self.recent_f is None else self.recent_f + alpha * (f - self.recent_f)
-        )
-        self._steps.append((t_s, dt_s, f.copy(), rate))
+        recent = self.recent_f
+        self.recent_f = f.copy() if recent is None else recent + alpha * (f - recent)
+        self._steps.append((t_s, dt_s, f.copy(), w.copy()))
         if self.seed_down is None and self.quiet_s == 0.0:
             self.seed_down = _unit(-f)
         quiet = rate < s.quiet_rate_dps and (
             still or (a_long_mps2 is not None and abs(a_long_mps2) < s.quiet_accel_mps2)
         )
         down = self.down()
-        changed = False
         if down is not None and (self.quiet_s >= s.min_quiet_s or self.fits):
             evidence = None
             if rate > s.change_turn_rate_dps:
                 evidence = _angle_deg(abs(float(w @ down)), rate) > s.change_angle_deg
             elif still:
-                evidence = (
-                    _angle_deg(float(-f @ down), float(np.linalg.norm(f))) > s.change_angle_deg
-                )
+                f_norm = float(np.linalg.norm(f))
+                evidence = _angle_deg(float(-f @ down), f_norm) > s.change_angle_deg
             if evidence is not None:
-                self.evidence_s = (
-                    self.evidence_s + dt_s if evidence else max(0.0, self.evidence_s - dt_s)
-                )
+                step = dt_s if evidence else -dt_s
+                self.evidence_s = max(0.0, self.evidence_s + step)
             if self.evidence_s >= s.change_evidence_s:
-                changed = True
-        if changed:
-            self._changed()
-            return True
+                self._changed()
+                return True
         if quiet:
             self.sum_f += f * dt_s
             self.sum_ff += float(f @ f) * dt_s
@@ -293,43 +322,52 @@ class MountingLearner:
 
     def fix(self, t_s: float, speed_mps: float, latency_s: float) -> bool:
         """One GPS speed (t_s: the fix's time, latency_s: how much older its solution is).
-        With the previous one it makes an acceleration, fitted against the IMU's mean specific
-        force over the same time when the car went straight. Returns True on a change."""
+        With the previous one it makes the car's acceleration (along: the speed's change;
+        across: mean speed x the yaw rate about down), fitted against the IMU's mean specific
+        force minus gravity over the same time. Returns True on a change."""
         s = self.settings
         prev, self._fix = self._fix, (t_s, speed_mps)
         if prev is None or not 0.0 < t_s - prev[0] <= s.fix_gap_max_s:
             return False
-        a = (speed_mps - prev[1]) / (t_s - prev[0])
-        lo, hi = prev[0] - latency_s, t_s - latency_s
-        rows = [(dt, f, r) for (t, dt, f, r) in self._steps if lo < t <= hi]
-        if len(rows) < 2 or max(r for _, _, r in rows) >= s.quiet_rate_dps:
-            return False
         down = self.down()
         if down is None or self.quiet_s <= 0.0:
             return False
+        lo, hi = prev[0] - latency_s, t_s - latency_s
+        rows = [(dt, f, w) for (t, dt, f, w) in self._steps if lo < t <= hi]
+        # Straight stretches only: in a turn the acceleration is across the path, which the
+        # car's side slip turns away from the car's y axis by degrees.
+        if len(rows) < 2 or max(float(np.linalg.norm(w)) for _, _, w in rows) >= s.quiet_rate_dps:
+            return False
         span = sum(dt for dt, _, _ in rows)
         f_mean = sum((f * dt for dt, f, _ in rows), np.zeros(3)) / span
-        gravity = self.sum_f / self.quiet_s
-        df = f_mean - gravity
-        a_g = a / G_MPS2
-        if abs(a) >= s.accel_min_mps2:
-            fwd = self.forward()
-            if fwd is not None and self.fits >= s.min_accel_fits:
-                # The acceleration's horizontal direction against the learned forward.
-                h = df - float(df @ down) * down
-                across = float(np.linalg.norm(np.cross(_unit(fwd), h))) if np.any(h) else 0.0
-                along = float(np.sign(a_g) * (h @ _unit(fwd)))
-                off = math.degrees(math.atan2(across, along))
-                if abs(off) > s.change_yaw_deg:
-                    self.evidence_s += t_s - prev[0]
-                    if self.evidence_s >= s.change_evidence_s:
-                        self._changed()
-                        return True
-                    return False
+        w_mean = sum((w * dt for dt, _, w in rows), np.zeros(3)) / span
+        along = (speed_mps - prev[1]) / (t_s - prev[0]) / G_MPS2
+        # What little turning a straight stretch has (a lane change, a bend) is across.
+        across = 0.5 * (speed_mps + prev[1]) * math.radians(float(w_mean @ down)) / G_MPS2
+        d = f_mean - self.sum_f / self.quiet_s
+        c = np.array([along, across])
+        c2 = float(c @ c)
+        strong = c2 >= (s.accel_min_mps2 / G_MPS2) ** 2
+        fit = self._fit()
+        if strong and fit is not None and self.fits >= s.min_accel_fits:
+            e1, e2 = self._basis(down)
+            # The acceleration's direction against the fit's: d c* should point along yaw.
+            re = float(d @ e1) * along + float(d @ e2) * across
+            im = float(d @ e2) * along - float(d @ e1) * across
+            off = math.degrees(wrap_pi(math.atan2(im, re) - fit[0]))
+            if abs(off) > s.change_yaw_deg:
+                self.evidence_s += t_s - prev[0]
+                if self.evidence_s >= s.change_evidence_s:
+                    self._changed()
+                    return True
+                return False
+        if strong:
             self.fits += 1
-        self.saa += a_g * a_g
-        self.sad += a_g * df
-        self.sdd += float(df @ df)
+        self.s_dc += np.outer(d, c)
+        self.s_cc += c2
+        self.s_dd += np.outer(d, d)
+        self.s_d += d
+        self.s_c += c
         self.pairs += 1
         return False
 
@@ -345,16 +383,18 @@ class MountingLearner:
     # ------------------------------------------------------------------ state
 
     def to_dict(self) -> dict[str, Any]:
-        def vec(v: np.ndarray | None) -> list[float] | None:
-            return None if v is None else [float(x) for x in v]
+        def vec(v: np.ndarray | None) -> list[Any] | None:
+            return None if v is None else np.asarray(v, dtype=float).tolist()
 
         return {
             "sum_f": vec(self.sum_f),
             "quiet_s": self.quiet_s,
             "sum_ff": self.sum_ff,
-            "saa": self.saa,
-            "sad": vec(self.sad),
-            "sdd": self.sdd,
+            "s_dc": vec(self.s_dc),
+            "s_cc": self.s_cc,
+            "s_dd": vec(self.s_dd),
+            "s_d": vec(self.s_d),
+            "s_c": vec(self.s_c),
             "fits": self.fits,
             "pairs": self.pairs,
             "evidence_s": self.evidence_s,
@@ -366,13 +406,16 @@ class MountingLearner:
 
     @staticmethod
     def check(state: Any) -> None:
+        """InvalidStateError unless `state` is what to_dict gives, finite and in range."""
         r = StateReader(state, "mounting.")
         r.array("sum_f", (3,), 1e12)
         r.number("quiet_s", 0.0, 1e12)
         r.number("sum_ff", 0.0, 1e14)
-        r.number("saa", 0.0, 1e12)
-        r.array("sad", (3,), 1e12)
-        r.number("sdd", 0.0, 1e14)
+        r.array("s_dc", (3, 2), 1e12)
+        r.number("s_cc", 0.0, 1e12)
+        r.array("s_dd", (3, 3), 1e14)
+        r.array("s_d", (3,), 1e12)
+        r.array("s_c", (2,), 1e12)
         for name in ("fits", "pairs", "changes"):
             r.count(name)
         r.number("evidence_s", 0.0, 1e12)
@@ -388,9 +431,11 @@ class MountingLearner:
         self.sum_f = np.array(d["sum_f"], dtype=float)
         self.quiet_s = float(d["quiet_s"])
         self.sum_ff = float(d["sum_ff"])
-        self.saa = float(d["saa"])
-        self.sad = np.array(d["sad"], dtype=float)
-        self.sdd = float(d["sdd"])
+        self.s_dc = np.array(d["s_dc"], dtype=float)
+        self.s_cc = float(d["s_cc"])
+        self.s_dd = np.array(d["s_dd"], dtype=float)
+        self.s_d = np.array(d["s_d"], dtype=float)
+        self.s_c = np.array(d["s_c"], dtype=float)
         self.fits = int(d["fits"])
         self.pairs = int(d["pairs"])
         self.evidence_s = float(d["evidence_s"])
@@ -398,6 +443,10 @@ class MountingLearner:
         self.recent_f = vec(d["recent_f"])
         self.forward_hint = vec(d["forward_hint"])
         self.changes = int(d["changes"])
+
+
+def wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _angle_deg(cos_part: float, norm: float) -> float:

@@ -9,6 +9,7 @@ how far plain gyro integration drifts (the paper's Figures 5-6).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +59,9 @@ class Drive:
 
 
 def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
+    imu_s = world.scenario.imu
+    if imu_s.remount_t_s > 0.0:
+        return _remounted(world, rate_hz)
     if not 1.0 <= rate_hz <= reg.MAX_SAMPLE_RATE_HZ:
         raise ValueError(f"rate_hz={rate_hz} outside 1..{reg.MAX_SAMPLE_RATE_HZ}")
     dt = 1.0 / rate_hz
@@ -127,6 +131,23 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
         truth=truth,
         events=list(world.trajectory.events),
     )
+
+
+def _remounted(world: World, rate_hz: float) -> Drive:
+    """The drive with the sensor knocked into another mounting at imu.remount_t_s: the same
+    world (route, sensor constants, noise) seen through each mounting, joined at that time."""
+    sc = world.scenario
+    before = dataclasses.replace(sc.imu, remount_t_s=0.0)
+    after = dataclasses.replace(before, mount_rpy_deg=list(sc.imu.remount_rpy_deg))
+    first = generate_drive(World(dataclasses.replace(sc, imu=before)), rate_hz)
+    second = generate_drive(World(dataclasses.replace(sc, imu=after)), rate_hz)
+    late = first.imu.t_s >= sc.imu.remount_t_s
+    for name in ("gyro_dps", "accel_g", "mag_gauss"):
+        getattr(first.imu, name)[late] = getattr(second.imu, name)[late]
+    for name in ("bias_x_dps", "bias_y_dps", "bias_z_dps"):
+        first.truth[name][late] = second.truth[name][late]
+    first.world = world
+    return first
 
 
 def write_drive(drive: Drive, out_dir: str | Path) -> dict[str, Path]:

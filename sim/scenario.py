@@ -327,10 +327,22 @@ class ImuSettings:
         "upside down; 90 pitch: on its side); the recorded samples are in these axes",
     )
 
+    remount_t_s: float = setting(
+        0.0,
+        unit="s",
+        doc="when the sensor is knocked loose into `remount_rpy_deg` (0: never); in "
+        "`gyrogate sim drive` and generate_drive only, not in the streaming emulators",
+        min=0.0,
+    )
+    remount_rpy_deg: list[float] = setting(
+        [0.0, 0.0, 0.0], unit="deg", doc="the mounting (as mount_rpy_deg) after remount_t_s"
+    )
+
     def __post_init__(self) -> None:
         Mounting.parse(self.mounting)  # ValueError says what is wrong
-        if len(self.mount_rpy_deg) != 3:
-            raise ValueError(f"mount_rpy_deg needs roll, pitch, yaw, got {self.mount_rpy_deg}")
+        for name in ("mount_rpy_deg", "remount_rpy_deg"):
+            if len(getattr(self, name)) != 3:
+                raise ValueError(f"{name} needs roll, pitch, yaw, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
