@@ -52,6 +52,7 @@ from gyrogate.estimator.mounting import (
     rotation_from_rpy,
     rpy_from_rotation,
 )
+from gyrogate.estimator.tilt import gravity_tilt_deg
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
 
 __all__ = ["STATE_VERSION", "FusedEstimator", "check_state"]
@@ -585,6 +586,11 @@ class FusedEstimator:
         c_nb = body_from_ned(float(xh[H.PSI]), float(xt[T.PITCH]), float(xt[T.ROLL])).T
         roll, pitch, psi = rpy_from_rotation(c_nb @ d_r.T)
         delta = wrap180(psi - float(xh[H.PSI]))
+        recent = s.learner.recent_f
+        if changed and recent is not None:
+            # Knocked loose: the old axes' attitude says nothing of the new ones; the recent
+            # gravity does (the tilt filter gated it out since the knock).
+            roll, pitch = gravity_tilt_deg(*(r_new @ recent))
         xt[T.ROLL], xt[T.PITCH] = roll, pitch
         xh[H.PSI] += delta
         if self._decl_known:
@@ -600,6 +606,8 @@ class FusedEstimator:
             s.tilt.p[T.PITCH, T.PITCH] += prm.tilt_sigma0_deg**2
             if self._decl_known:
                 s.heading.p[H.MOUNT, H.MOUNT] += prm.mount_unlearned_sigma0_deg**2
+        # The hard iron sits with the sensor: learned in the old axes, it turns with them.
+        s.magcal.x[3:] = d_r @ s.magcal.x[3:]
         buf = s.buffer()
         for col in (B.GYRO, B.ACCEL, B.MAG):
             buf[:, col : col + 3] = buf[:, col : col + 3] @ d_r.T

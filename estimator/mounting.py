@@ -377,6 +377,7 @@ class MountingLearner:
         hint = None if previous is None else previous[0]
         changes = self.changes + 1
         self.reset(None if recent is None else -recent)
+        self.recent_f = recent
         self.forward_hint = hint
         self.changes = changes
 
