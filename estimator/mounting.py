@@ -403,6 +403,9 @@ class MountingLearner:
             "recent_f": vec(self.recent_f),
             "forward_hint": vec(self.forward_hint),
             "changes": self.changes,
+            # The last filter updates' means (t, dt, f x3, rate x3) and the last GPS speed.
+            "steps": [[t, dt, *f.tolist(), *w.tolist()] for t, dt, f, w in self._steps],
+            "fix": None if self._fix is None else list(self._fix),
         }
 
     @staticmethod
@@ -423,6 +426,9 @@ class MountingLearner:
         for name in ("seed_down", "recent_f", "forward_hint"):
             if r.state.get(name) is not None:
                 r.array(name, (3,), 1e3)
+        r.array("steps", (-1, 8), np.array([1e11, 1e6] + [1e3] * 3 + [1e4] * 3))
+        if r.state.get("fix") is not None:
+            r.array("fix", (2,), np.array([1e11, 1e4]))
 
     def set_state(self, d: Mapping[str, Any]) -> None:
         def vec(v: Any) -> np.ndarray | None:
@@ -444,6 +450,11 @@ class MountingLearner:
         self.recent_f = vec(d["recent_f"])
         self.forward_hint = vec(d["forward_hint"])
         self.changes = int(d["changes"])
+        for row in d["steps"]:
+            v = [float(x) for x in row]
+            self._steps.append((v[0], v[1], np.array(v[2:5]), np.array(v[5:8])))
+        fix = d["fix"]
+        self._fix = None if fix is None else (float(fix[0]), float(fix[1]))
 
 
 def wrap_pi(a: float) -> float:
