@@ -184,3 +184,26 @@ def test_unknown_method_and_parameter_exit_2(tmp_path, capsys):
     assert "gain" in capsys.readouterr().err
     assert main([*base, "--method", "raw", "--param", "oops"]) == 2
     assert "NAME=VALUE" in capsys.readouterr().err
+
+
+def test_a_given_mounting_takes_the_samples_into_the_cars_axes(tmp_path, capsys):
+    # The same drive recorded by a sensor mounted upside down (its y and z flipped) and
+    # replayed with --mounting 180,0,0 gives the heading of the upright recording.
+    write_turning_imu(tmp_path / "imu.csv", seconds=12.0)
+    imu = read_imu_csv(tmp_path / "imu.csv")
+    flip = np.array([1.0, -1.0, -1.0])
+    write_imu_csv(
+        tmp_path / "flipped.csv",
+        ImuSeries(imu.t_s, imu.gyro_dps * flip, imu.accel_g * flip, imu.mag_gauss * flip),
+    )
+    common = ["replay", "--method", "fused", "--declination", "0"]
+    upright = tmp_path / "a.csv"
+    flipped = tmp_path / "b.csv"
+    imu_a = ["--imu", str(tmp_path / "imu.csv"), "--mounting", "0,0,0"]
+    imu_b = ["--imu", str(tmp_path / "flipped.csv"), "--mounting", "180,0,0"]
+    assert main([*common, *imu_a, "--out", str(upright)]) == 0
+    assert main([*common, *imu_b, "--out", str(flipped)]) == 0
+    a, b = read_heading_csv(upright), read_heading_csv(flipped)
+    np.testing.assert_allclose(b.heading_deg, a.heading_deg, atol=1e-6)
+    assert main([*common, *imu_a[:2], "--mounting", "1,2", "--out", str(upright)]) == 2
+    assert "--mounting" in capsys.readouterr().err

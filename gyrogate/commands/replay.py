@@ -49,6 +49,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "offset where they can",
     )
     parser.add_argument(
+        "--mounting",
+        metavar="ROLL,PITCH,YAW",
+        help="how the IMU sits in the car: ZYX roll, pitch, yaw of the sensor's axes in the "
+        "car's FRD axes, degrees (e.g. 180,0,30: upside down, turned 30 deg right). Default: "
+        "learned from the drive (fused); given, it is used and checked against what is learned",
+    )
+    parser.add_argument(
         "--mag-cal",
         metavar="FILE",
         help='magnetometer calibration JSON {"hard_iron_gauss": [3], "soft_iron": [[3x3]]}, '
@@ -112,6 +119,19 @@ def replay_context(declination: str | None, gps: GpsSeries) -> EstimatorContext:
     )
 
 
+def parse_mounting(text: str | None) -> tuple[float, float, float] | None:
+    """`--mounting ROLL,PITCH,YAW` (degrees) or None."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(abs(v) <= 360.0 for v in values):
+        raise UsageError(f"--mounting {text!r}: three angles ROLL,PITCH,YAW in degrees")
+    return (values[0], values[1], values[2])
+
+
 def parse_params(items: list[str]) -> dict[str, Any]:
     """NAME=VALUE strings into a dict; VALUE is JSON, or a plain string if it is not."""
     params: dict[str, Any] = {}
@@ -161,6 +181,11 @@ def _replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: directory {out.parent} does not exist")
 
     context = replay_context(args.declination, gps)
+    mounting = parse_mounting(args.mounting)
+    if mounting is not None:
+        import dataclasses
+
+        context = dataclasses.replace(context, mounting_rpy_deg=mounting)
     params = parse_params(args.param)
     try:
         est = make_estimator(args.method, context, **params)
@@ -182,6 +207,14 @@ def _replay(args: argparse.Namespace) -> int:
     bar.close()
     heading = HeadingSeries.concatenate(parts)
     write_heading_csv(out, heading)
+    status = getattr(est, "mounting_status", None)
+    if status is not None:
+        m = status()
+        fields = {k: round(v, 2) if isinstance(v, float) else v for k, v in m.items()}
+        if m.get("disagrees"):
+            log.warning("the given mounting disagrees with the learned one", **fields)
+        else:
+            log.info("mounting", **fields)
     log.info(
         "replay done",
         method=args.method,
