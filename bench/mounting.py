@@ -47,10 +47,15 @@ def mountings_for(seed: int) -> tuple[tuple[float, float, float], tuple[float, f
 
 
 def run_blocks(
-    est: FusedEstimator, imu: ImuSeries, gps: GpsSeries, at_s: tuple[float, ...] = ()
+    est: FusedEstimator,
+    imu: ImuSeries,
+    gps: GpsSeries,
+    at_s: tuple[float, ...] = (),
+    resume: bool = False,
 ) -> tuple[HeadingSeries, dict[float, dict[str, Any]]]:
     """The drive in 40-frame blocks as the daemon feeds it; mounting_status() at the first
-    block starting at or after each time in at_s (seconds from the start)."""
+    block ending at or after each time in at_s (seconds from the start). resume: the
+    estimator has seen the drive up to imu's first sample (no fix before it is fed again)."""
     parts = []
     status: dict[float, dict[str, Any]] = {}
     waiting = sorted(at_s)
@@ -59,7 +64,8 @@ def run_blocks(
     for start in range(0, n, 40):
         block = imu.slice(start, start + 40)
         stop = imu.t_s[start + 40] if start + 40 < n else math.inf
-        parts.append(est.update(block, gps.between(block.t_s[0] if start else -math.inf, stop)))
+        first = -math.inf if start == 0 and not resume else block.t_s[0]
+        parts.append(est.update(block, gps.between(first, stop)))
         while waiting and float(block.t_s[-1]) - t0 >= waiting[0]:
             status[waiting.pop(0)] = est.mounting_status()
     return HeadingSeries.concatenate(parts), status

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from gyrogate.bench.mounting import run_blocks
 from gyrogate.estimator.api import EstimatorContext, run_method
 from gyrogate.estimator.fused import FusedEstimator
 from gyrogate.records import GpsSeries, ImuSeries
@@ -98,13 +99,7 @@ def test_a_state_saved_in_the_old_format_loads_and_goes_on_the_same(
     ctx = _given_mounting(contexts[context])
     est = FusedEstimator(ctx)
     est.set_state(recorded["runs"][context]["state"])
-    rest = imu.slice(SPLIT, len(imu))
-    parts = []
-    for start in range(0, len(rest), 40):
-        block = rest.slice(start, start + 40)
-        stop = rest.t_s[start + 40] if start + 40 < len(rest) else np.inf
-        parts.append(est.update(block, gps.between(block.t_s[0], stop)))
-    heading = np.concatenate([p.heading_deg for p in parts])
+    heading = run_blocks(est, imu.slice(SPLIT, len(imu)), gps, resume=True)[0].heading_deg
     # The pins after the split: samples SPLIT.. of the whole run, one in EVERY.
     first = -(-SPLIT // EVERY) * EVERY
     want = np.array(recorded["runs"][context]["pins"]["heading_deg"][first // EVERY :])

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from typing import Any
 
 import numpy as np
 import pytest
 
+from gyrogate.bench.mounting import run_blocks
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.fused import FusedEstimator
 from gyrogate.estimator.mounting import (
@@ -37,8 +37,6 @@ def _drive(seed: int, duration_s: float, **imu: Any) -> tuple[Any, EstimatorCont
 
 
 def _run(est: FusedEstimator, drive: Any, at_s: tuple[float, ...] = ()) -> tuple[Any, dict]:
-    from gyrogate.bench.mounting import run_blocks
-
     return run_blocks(est, drive.imu, drive.gps, at_s)
 
 
@@ -130,14 +128,8 @@ def test_state_restored_mid_learning_goes_on_the_same() -> None:
     assert "mounting" in saved and "mount_r" in saved
     second = FusedEstimator(ctx)
     second.set_state(saved)
-    rest = imu.slice(split, len(imu))
-    parts = []
-    for start in range(0, len(rest), 40):
-        block = rest.slice(start, start + 40)
-        stop = rest.t_s[start + 40] if start + 40 < len(rest) else math.inf
-        parts.append(second.update(block, gps.between(block.t_s[0], stop)))
-    heading = np.concatenate([p.heading_deg for p in parts])
-    diff = (heading - ref.heading_deg[split:] + 180.0) % 360.0 - 180.0
+    out, _ = run_blocks(second, imu.slice(split, len(imu)), gps, resume=True)
+    diff = (out.heading_deg - ref.heading_deg[split:] + 180.0) % 360.0 - 180.0
     assert np.abs(diff).max() < 1e-6
 
 
