@@ -2,12 +2,14 @@
 
 `generate_drive(world, rate_hz)` samples the world's models vectorized at the reader's rate
 (what the gateway would have recorded: quantized to the LSB, saturated at 14 bits, in the
-car's FRD axes); `write_drive` writes imu.csv, gps.csv and truth.csv in the replay format;
-`summarize` says how far plain gyro integration drifts (the paper's Figures 5-6).
+car's FRD axes, or in the sensor's when the scenario sets `imu.mount_rpy_deg`);
+`write_drive` writes imu.csv, gps.csv and truth.csv in the replay format; `summarize` says
+how far plain gyro integration drifts (the paper's Figures 5-6).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +47,7 @@ TRUTH_FORMATS = {
 
 @dataclass
 class Drive:
-    """A simulated recording: `imu` (car FRD, quantized), `gps`, and `truth` columns at the
+    """A simulated recording: `imu` (as decoded, quantized), `gps`, and `truth` columns at the
     IMU times (degrees, deg/s, m/s; heading in [0, 360); flags 0/1)."""
 
     world: World
@@ -57,6 +59,9 @@ class Drive:
 
 
 def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
+    imu_s = world.scenario.imu
+    if imu_s.remount_t_s > 0.0:
+        return _remounted(world, rate_hz)
     if not 1.0 <= rate_hz <= reg.MAX_SAMPLE_RATE_HZ:
         raise ValueError(f"rate_hz={rate_hz} outside 1..{reg.MAX_SAMPLE_RATE_HZ}")
     dt = 1.0 / rate_hz
@@ -85,8 +90,13 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
     gyro = quantize(gyro, imu.gyro_lsb_dps)
     accel = quantize(accel, imu.accel_lsb_g)
     mag = quantize(mag, reg.MAG_GAUSS_PER_LSB)
-    car = imu.mounting  # v_car = C^T v_sensor, i.e. rows @ C
-    series = ImuSeries(t_s=t, gyro_dps=gyro @ car, accel_g=accel @ car, mag_gauss=mag @ car)
+    # What the gateway records: the sensor's axes with the configured mounting undone (v = C^T
+    # v_sensor, i.e. rows @ C); any further rotation (`imu.mount_rpy_deg`) stays in them.
+    decoded = imu.configured
+    series = ImuSeries(
+        t_s=t, gyro_dps=gyro @ decoded, accel_g=accel @ decoded, mag_gauss=mag @ decoded
+    )
+    car = imu.mounting  # the truth in the car's axes
 
     gps_model = world.gps_source()
     gps = gps_model.series(gps_model.fix_times(world.duration_s))
@@ -121,6 +131,23 @@ def generate_drive(world: World, rate_hz: float = 240.0) -> Drive:
         truth=truth,
         events=list(world.trajectory.events),
     )
+
+
+def _remounted(world: World, rate_hz: float) -> Drive:
+    """The drive with the sensor knocked into another mounting at imu.remount_t_s: the same
+    world (route, sensor constants, noise) seen through each mounting, joined at that time."""
+    sc = world.scenario
+    before = dataclasses.replace(sc.imu, remount_t_s=0.0)
+    after = dataclasses.replace(before, mount_rpy_deg=list(sc.imu.remount_rpy_deg))
+    first = generate_drive(World(dataclasses.replace(sc, imu=before)), rate_hz)
+    second = generate_drive(World(dataclasses.replace(sc, imu=after)), rate_hz)
+    late = first.imu.t_s >= sc.imu.remount_t_s
+    for name in ("gyro_dps", "accel_g", "mag_gauss"):
+        getattr(first.imu, name)[late] = getattr(second.imu, name)[late]
+    for name in ("bias_x_dps", "bias_y_dps", "bias_z_dps"):
+        first.truth[name][late] = second.truth[name][late]
+    first.world = world
+    return first
 
 
 def write_drive(drive: Drive, out_dir: str | Path) -> dict[str, Path]:
