@@ -38,9 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from gyrogate.estimator.angles import wrap180_scalar as wrap180
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.fused_heading import HeadingFilter
-from gyrogate.estimator.angles import wrap180_scalar as wrap180
 from gyrogate.estimator.fused_magcal import body_from_ned
 from gyrogate.estimator.fused_magcheck import tilt_compensate
 from gyrogate.estimator.fused_params import FusedParams
