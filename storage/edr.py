@@ -74,7 +74,8 @@ class EdrSettings:
     trigger_min_s: float = setting(
         0.005,
         unit="s",
-        doc="... for at least this long without a break (a single bad frame never triggers)",
+        doc="... for at least this long within one pulse (a single bad frame never "
+        "triggers); the window's time zero is where the pulse rose above the impact edge",
         min=0.0,
         max=0.5,
     )
