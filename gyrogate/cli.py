@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "importer",
     "replay",
     "events",
+    "edr",
     "export",
     "report",
     "calibrate",

@@ -1,0 +1,66 @@
+"""`gyrogate edr list|export`: a recorder file with two windows, one acknowledged."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _edr_blocks import resting_blocks
+
+from gyrogate.cli import main
+from gyrogate.csvio import IMU_COLUMNS
+from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore, edr_path
+
+
+@pytest.fixture
+def db(tmp_path):
+    db = tmp_path / "gyrogate.db"
+    store = EdrStore.open(edr_path(db))
+    rec = EdrRecorder(store, EdrSettings(pre_s=1.0, post_s=0.5), 300, ["+x", "+y", "+z"],
+                      lambda fn, *a: fn(*a))  # fmt: skip
+    blocks = resting_blocks(24)
+    for n, b in enumerate(blocks):
+        trigger = (float(b.t_unix_s[0]), 6.5) if n in (8, 18) else None
+        rec.add_block(b.words, b.t_unix_s, trigger)
+    store.acknowledge(1)
+    store.close()
+    return db
+
+
+def test_list_shows_each_window(db, capsys):
+    assert main(["edr", "--db", str(db), "list"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("2 windows in")
+    assert "acknowledged" in out[1]
+    first, second = out[2].split(), out[3].split()
+    assert first[0] == "1" and first[2] == "impact" and first[3] == "6.50" and first[-1] == "yes"
+    assert second[0] == "2" and second[-2] == "complete" and second[-1] == "no"
+
+
+def test_export_writes_csv_summary_and_plot(db, tmp_path, capsys):
+    out = tmp_path / "out"
+    # the EDR file itself works as --db too
+    assert main(["edr", "--db", f"{db}.edr.sqlite", "export", "2", "--out", str(out)]) == 0
+    with open(out / "imu.csv", newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert tuple(rows[0]) == IMU_COLUMNS  # the columns `gyrogate export` writes
+    assert len(rows) - 1 == 240 + 40 + 120  # 1 s before, the trigger block, 0.5 s after
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["format"] == "gyrogate-edr-summary" and summary["v"] == 1
+    assert summary["edr_id"] == 2 and summary["state"] == "complete"
+    assert summary["max_delta_v"]["resultant_mps"] < 0.05  # a car at rest
+    assert (out / "delta_v.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "wrote imu.csv, summary.json, delta_v.png" in capsys.readouterr().out
+
+
+def test_unknown_window_and_missing_file_are_usage_errors(db, tmp_path, capsys):
+    assert main(["edr", "--db", str(db), "export", "9", "--out", str(tmp_path / "o")]) == 2
+    assert "no window 9" in capsys.readouterr().err
+    assert main(["edr", "--db", str(tmp_path / "none.db"), "list"]) == 2
+    assert "no event data recorder file" in capsys.readouterr().err
