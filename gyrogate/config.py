@@ -12,10 +12,12 @@ from typing import Literal
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.drivers.gps.ubx import STANDARD_BAUDS
+from gyrogate.estimator.events import EventSettings
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.gpsd_settings import GpsdSettings
 from gyrogate.magcal_file import mag_calibration_problem
 from gyrogate.settings import checked_by, section, setting
+from gyrogate.storage.edr import EdrSettings
 from gyrogate.uplink.settings import UplinkSettings
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -118,3 +120,5 @@ class GatewaySettings:
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
     gpsd: GpsdSettings = section(GpsdSettings)
+    events: EventSettings = section(EventSettings)
+    edr: EdrSettings = section(EdrSettings)

@@ -74,7 +74,7 @@ class EdrSettings:
     trigger_min_s: float = setting(
         0.005,
         unit="s",
-        doc="... for at least this long within one pulse (a single bad frame never "
+        doc="a crash pulse is beyond trigger_g at least this long (a single bad frame never "
         "triggers); the window's time zero is where the pulse rose above the impact edge",
         min=0.0,
         max=0.5,
