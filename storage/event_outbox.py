@@ -4,10 +4,13 @@ A table `event_outbox` in the event data recorder's file (`<db>.edr.sqlite`, bes
 database: the main store's retention never reaches it). A row leaves only when the server
 accepted the event (`ack`); one the fleet's rules refuse is parked with the reason (`park`),
 kept and no longer offered. The uplink's pump reads it before the heading outbox on each
-round: `pending()` gives the messages oldest first (gyrogate.event_rules.event_message, seq =
-the row id, which AUTOINCREMENT never reuses, so `(vehicle, seq)` stays unique across
-restarts), it checks each with `check_event`, publishes them on `gyrogate/v1/<vehicle>/event`
-(QoS 1) and `ack`s the ids the server acknowledged, then goes on to the heading records.
+round: `next_batch()` gives the next messages oldest first as one JSON array, each checked
+with `check_event` (one the rules refuse is parked with the reason, not sent), the pump
+publishes it on `gyrogate/v1/<vehicle>/event` (QoS 1) and `ack`s the ids once the server
+acknowledged it (a failure leaves them for the next round), then goes on to the heading
+records. `pending()` is the same queue unchecked. The messages: gyrogate.event_rules
+.event_message, seq = the row id, which AUTOINCREMENT never reuses, so `(vehicle, seq)`
+stays unique across restarts.
 
 Like every SQLite statement of the daemon, its methods run on the storage thread.
 """
@@ -21,8 +24,9 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from gyrogate.event_rules import event_message
+from gyrogate.event_rules import check_event, event_message
 from gyrogate.log import get_logger
+from gyrogate.record_rules import RecordInvalid
 
 log = get_logger("gyrogate.events")
 
@@ -69,6 +73,29 @@ class EventOutbox:
             (limit,),
         ).fetchall()
         return [(i, event_message(v, i, json.loads(e), edr)) for i, v, e, edr in rows]
+
+    def next_batch(
+        self, expected_vehicle: str | None = None, max_bytes: int = 16384, limit: int = 100
+    ) -> tuple[list[int], bytes]:
+        """The next events to send, checked: (ids, a JSON array of their messages) within
+        max_bytes (at least one event when any is pending). A message the fleet's rules
+        refuse is parked here with the reason, so it never holds up the ones behind it."""
+        ids: list[int] = []
+        parts: list[bytes] = []
+        size = 2
+        for event_id, msg in self.pending(limit):
+            try:
+                check_event(msg, expected_vehicle=expected_vehicle)
+            except RecordInvalid as exc:
+                self.park(event_id, str(exc))
+                continue
+            enc = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+            if parts and size + len(enc) + 1 > max_bytes:
+                break
+            ids.append(event_id)
+            parts.append(enc)
+            size += len(enc) + 1
+        return ids, b"[" + b",".join(parts) + b"]"
 
     def ack(self, ids: Iterable[int]) -> int:
         """The server accepted these: they leave the outbox. How many did."""

@@ -194,6 +194,26 @@ def test_event_outbox_pending_ack_park_and_seq_survives(tmp_path):
     again.close()
 
 
+def test_next_batch_checks_parks_and_bounds(tmp_path):
+    import json
+
+    box = EventOutbox.open(tmp_path / "edr.sqlite")
+    good = [box.add("car-001", _event(start_s=1_700_000_000.0 + n)) for n in range(5)]
+    bad = box.add("car-001", _event(peak_g=1e6))
+    late = box.add("car-001", _event())
+    ids, payload = box.next_batch("car-001", max_bytes=100_000)
+    assert ids == [*good, late]
+    msgs = json.loads(payload)
+    assert [m["seq"] for m in msgs] == ids and all(check_event(m) for m in msgs)
+    assert box.count(include_parked=False) == 6  # the bad one parked, not offered
+    one = len(json.dumps(msgs[0], separators=(",", ":")))
+    ids, _ = box.next_batch("car-001", max_bytes=2 * one + 4)
+    assert ids == good[:2]
+    ids, payload = box.next_batch("car-002")  # under another vehicle's name: all refused
+    assert ids == [] and payload == b"[]" and bad not in ids
+    box.close()
+
+
 @pytest.mark.parametrize(
     ("change", "reason"),
     [
