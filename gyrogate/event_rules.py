@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from gyrogate.record_rules import SEQ_MAX, T_MIN, RecordInvalid, _vehicle_problem, parse_time
+from gyrogate.record_rules import SEQ_MAX, T_MIN, RecordInvalid, check_vehicle, parse_time
 
 EVENT_VERSION = 1
 EVENT_TYPE = "event"
@@ -110,14 +110,7 @@ def check_event(
         raise RecordInvalid("unknown_version", f"v={obj['v']} (this side speaks {EVENT_VERSION})")
     if obj["type"] != EVENT_TYPE:
         raise RecordInvalid("wrong_type", f"type must be {EVENT_TYPE!r}")
-    vehicle = obj["vehicle"]
-    if not isinstance(vehicle, str):
-        raise RecordInvalid("wrong_type", "vehicle must be a string")
-    problem = _vehicle_problem(vehicle)
-    if problem is not None:
-        raise RecordInvalid("bad_vehicle", problem)
-    if expected_vehicle is not None and vehicle != expected_vehicle:
-        raise RecordInvalid("vehicle_mismatch", f"event of {vehicle!r} under {expected_vehicle!r}")
+    vehicle = check_vehicle(obj, expected_vehicle, "event")
     row: dict[str, Any] = {"vehicle": vehicle, "seq": _integer(obj, "seq", 0, SEQ_MAX)}
     if obj["kind"] not in EVENT_KINDS:
         raise RecordInvalid("out_of_range", f"kind {str(obj['kind'])[:40]!r} is not an event kind")

@@ -95,6 +95,20 @@ def _number(obj: dict, key: str) -> float | None:
     return value
 
 
+def check_vehicle(obj: dict, expected_vehicle: str | None, what: str = "record") -> str:
+    """The `vehicle` of a record (or of an event message: `what`), checked against the
+    vehicle-id rule and the vehicle it came under (None: any)."""
+    vehicle = obj["vehicle"]
+    if not isinstance(vehicle, str):
+        raise RecordInvalid("wrong_type", "vehicle must be a string")
+    problem = _vehicle_problem(vehicle)
+    if problem is not None:
+        raise RecordInvalid("bad_vehicle", problem)
+    if expected_vehicle is not None and vehicle != expected_vehicle:
+        raise RecordInvalid("vehicle_mismatch", f"{what} of {vehicle!r} under {expected_vehicle!r}")
+    return vehicle
+
+
 def parse_time(text: Any) -> float:
     """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
     if not isinstance(text, str):
@@ -131,14 +145,7 @@ def check_record(
         raise RecordInvalid("wrong_type", "v must be an integer")
     if v != RECORD_VERSION:
         raise RecordInvalid("unknown_version", f"v={v} (this server speaks {RECORD_VERSION})")
-    vehicle = obj["vehicle"]
-    if not isinstance(vehicle, str):
-        raise RecordInvalid("wrong_type", "vehicle must be a string")
-    problem = _vehicle_problem(vehicle)
-    if problem is not None:
-        raise RecordInvalid("bad_vehicle", problem)
-    if expected_vehicle is not None and vehicle != expected_vehicle:
-        raise RecordInvalid("vehicle_mismatch", f"record of {vehicle!r} under {expected_vehicle!r}")
+    vehicle = check_vehicle(obj, expected_vehicle)
     seq = obj["seq"]
     if isinstance(seq, bool) or not isinstance(seq, int):
         raise RecordInvalid("wrong_type", "seq must be an integer")

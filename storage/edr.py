@@ -27,12 +27,13 @@ capture ends (back to the configured rate). The service does not supply it yet.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sqlite3
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -310,6 +311,21 @@ class EdrStore:
 
     # -- writing -----------------------------------------------------------------------
 
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction, committed (and so fsynced) at the end of the block unless
+        the block rolled it back itself; rolled back on any error."""
+        cur = self._conn
+        cur.execute("BEGIN IMMEDIATE")
+        try:
+            yield cur
+            if cur.in_transaction:
+                cur.execute("COMMIT")
+        except BaseException:
+            if cur.in_transaction:
+                cur.execute("ROLLBACK")
+            raise
+
     def _room_problem(self, incoming_bytes: int) -> str | None:
         """Why a new window cannot be kept; acknowledged windows, oldest first, are deleted
         to make room for it (never one the fleet does not have)."""
@@ -347,9 +363,7 @@ class EdrStore:
         times) in one committed transaction; the new window's id, or None when refused."""
         encoded = [encode_block(w, t) for w, t in blocks]
         nbytes = sum(len(e.words) + len(e.t_s) for e in encoded)
-        cur = self._conn
-        cur.execute("BEGIN IMMEDIATE")
-        try:
+        with self._transaction() as cur:
             problem = self._room_problem(nbytes)
             if problem is not None:
                 cur.execute("ROLLBACK")
@@ -383,11 +397,6 @@ class EdrStore:
             ).lastrowid
             for n, e in enumerate(encoded):
                 self._insert_block(edr_id, n, "pre", e)
-            cur.execute("COMMIT")
-        except BaseException:
-            if cur.in_transaction:
-                cur.execute("ROLLBACK")
-            raise
         self.stats.windows_made += 1
         self.stats.blocks_written += len(encoded)
         log.warning(
@@ -408,9 +417,7 @@ class EdrStore:
     def append_post(self, edr_id: int, words: np.ndarray, t_s: np.ndarray) -> None:
         """One post-trigger block, committed."""
         e = encode_block(words, t_s)
-        cur = self._conn
-        cur.execute("BEGIN IMMEDIATE")
-        try:
+        with self._transaction() as cur:
             n = cur.execute(
                 "SELECT COALESCE(MAX(n), -1) + 1 FROM edr_block WHERE window_id = ?", (edr_id,)
             ).fetchone()[0]
@@ -420,11 +427,6 @@ class EdrStore:
                 "WHERE id = ?",
                 (e.n_frames, len(e.words) + len(e.t_s), edr_id),
             )
-            cur.execute("COMMIT")
-        except BaseException:
-            if cur.in_transaction:
-                cur.execute("ROLLBACK")
-            raise
         self.stats.blocks_written += 1
 
     def finish_window(self, edr_id: int) -> dict[str, Any]:
