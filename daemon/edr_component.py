@@ -128,6 +128,8 @@ class EdrComponent:
             "events": dict(self.events),
             "events_refused_by_gps": self.detector.state.rejected,
             "triggers": self.triggers,
+            # unreadable frames (all-ones or all-zeros words), left out as the pipeline does
+            "dropped_frames": self.dropped_frames,
         }
         if self.recorder is not None:
             st = self.recorder.store.stats

@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from _edr_blocks import EmulatedCar
 
+from gyrogate.cli import main
 from gyrogate.daemon.edr_component import EdrComponent
 from gyrogate.event_rules import check_event
 from gyrogate.storage.edr import EdrSettings, EdrStore
@@ -98,7 +99,7 @@ def test_kerb_strike_is_an_impact_event_but_not_a_crash(tmp_path):
     assert comp.status()["triggers"] == 0
 
 
-def test_window_survives_sigkill_right_after_the_trigger(tmp_path):
+def test_window_survives_sigkill_right_after_the_trigger(tmp_path, capsys):
     path = tmp_path / "gyrogate.db.edr.sqlite"
     proc = subprocess.Popen(
         [sys.executable, str(HERE / "_edr_crash.py"), str(path)],
@@ -120,9 +121,13 @@ def test_window_survives_sigkill_right_after_the_trigger(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    # read-only, as the command opens it (the daemon could still be running): as it was left
+    assert main(["edr", "--db", str(path), "list"]) == 0
+    listed = capsys.readouterr().out.splitlines()[2].split()
+    assert listed[0] == str(edr_id) and listed[-2:] == ["capturing", "no"]
     store = EdrStore.open(path)
     win = store.window(edr_id)
-    assert win.state == "interrupted"
+    assert win.state == "interrupted"  # reopened by its writer: the capture did not end
     blocks = store.blocks(edr_id)  # every checksum good
     phases = [p for p, _, _ in blocks]
     assert phases.count("post") == 3 and win.post_frames == 120
