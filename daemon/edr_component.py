@@ -13,7 +13,8 @@ thread, where all SQLite statements run (docs/design.md, "Threads").
 The hooks the service needs (not wired yet): build it after the sensor is configured with the
 pipeline's gyro range and mounting, `run_in_storage=lambda fn, *a: loop.run_in_executor(pool,
 fn, *a)`; call `add_block(block)` in `_on_block` next to `pipeline.add_block`, `add_fix(fix)`
-next to `pipeline.add_fix`, `flush()` at the stop; give `status()` a place in status.json.
+next to `pipeline.add_fix`, `flush()` at the stop; give `status()` a place in status.json and
+save `get_state()` with the estimator's state (`set_state` at the start).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from gyrogate.drivers.adis16405.mounting import Mounting
-from gyrogate.estimator.events import DrivingEvent, EventDetector, EventSettings
+from gyrogate.estimator.events import DrivingEvent, EventDetector, EventSettings, EventState
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
@@ -122,6 +123,15 @@ class EdrComponent:
         events = self.detector.flush()
         self._emit(events)
         return events
+
+    def get_state(self) -> dict[str, Any]:
+        """The detector's state (plain JSON values), to be saved with the estimator's: a
+        restart then resumes in the middle of an event."""
+        return {"events": self.detector.state.to_dict()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what get_state gave; KeyError, TypeError or ValueError when it is not."""
+        self.detector.state = EventState.from_dict(state["events"])
 
     def status(self) -> dict[str, Any]:
         out: dict[str, Any] = {

@@ -5,6 +5,7 @@ power loss after a crash: a process killed with SIGKILL right after the trigger.
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import signal
 import subprocess
 import sys
@@ -97,6 +98,41 @@ def test_kerb_strike_is_an_impact_event_but_not_a_crash(tmp_path):
     assert windows == [] and committed == [] and rates == []
     assert [m["edr_id"] for _, m in pending] == [None]
     assert comp.status()["triggers"] == 0
+
+
+def test_a_restart_with_the_saved_state_finds_the_same_events():
+    """Stopped after the kerb strike's pulse, while its event waits for the fix after it,
+    and started again with the state saved then: the same impact as without the stop."""
+
+    def component(car):
+        return EdrComponent(
+            vehicle="car-001",
+            gyro_range_dps=car.gyro_range_dps,
+            mounting=car.imu.mounting,
+            run_in_storage=lambda fn, *a: fn(*a),
+        )
+
+    def run(comp, feed):
+        out = []
+        for block, fixes in feed:
+            for f in fixes:
+                comp.add_fix(f)
+            out += comp.add_block(block)
+        return out
+
+    whole_car, split_car = EmulatedCar("events5", 120.0), EmulatedCar("events5", 120.0)
+    expected = run(component(whole_car), whole_car.blocks(126.0))
+    feed = list(split_car.blocks(126.0))
+    cut = next(i for i, (b, _) in enumerate(feed) if b.t_unix_s[0] > split_car.t0_unix_s + 122.05)
+    first = component(split_car)
+    events = run(first, feed[:cut])
+    saved = json.loads(json.dumps(first.get_state()))
+    assert events == [] and saved["events"]["waiting"]  # the impact, waiting for its fix
+    second = component(split_car)
+    second.set_state(saved)
+    events += run(second, feed[cut:])
+    assert [e.kind for e in expected] == ["impact"]
+    assert [e.to_dict() for e in events] == [e.to_dict() for e in expected]
 
 
 def test_window_survives_sigkill_right_after_the_trigger(tmp_path, capsys):
