@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 DEFAULT_DRIVES = "clean,exact,paper10,city30,long60,town"
-OTHER_BENCHES = ["realtime", "uplink", "ingest", "storage", "onair"]
+OTHER_BENCHES = ["realtime", "uplink", "ingest", "storage", "onair", "edr"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:

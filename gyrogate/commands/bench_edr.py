@@ -1,0 +1,38 @@
+"""`gyrogate bench edr`: what the event data recorder costs per block and per trigger."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(benches: argparse._SubParsersAction) -> None:
+    p = benches.add_parser(
+        "edr",
+        help="event data recorder: cost per block on the event loop, freeze and commit times",
+        description="The EDR component over the ADIS16405 emulator's blocks at 240 Hz (cost "
+        "per block on the event loop), then frozen windows written to a recorder file (the "
+        "pre-trigger window's commit, one post-trigger block's commit). bench/edr.py documents "
+        "the figures; fsync is the filesystem's, so give --dir on the one that matters.",
+    )
+    p.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    p.add_argument("--dir", default=None, help="where the recorder file goes (default: tmp)")
+    p.add_argument("--blocks", type=int, default=600, help="blocks through the component")
+    p.add_argument("--windows", type=int, default=5, help="windows frozen")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import json
+
+    from gyrogate.bench.edr import format_report, run_edr_bench
+    from gyrogate.errors import UsageError
+    from gyrogate.log import configure_logging
+
+    if args.blocks < 50 or args.windows < 1:
+        raise UsageError("--blocks needs >= 50 (a pre-trigger window), --windows >= 1")
+    configure_logging("error")
+    report = run_edr_bench(args.dir, args.blocks, args.windows)
+    print(format_report(report), flush=True)
+    if args.json:
+        print(json.dumps(report, separators=(",", ":")))
+    return 0
