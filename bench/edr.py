@@ -5,7 +5,7 @@
 - `freeze_ms`: EdrStore.begin_window of a `pre_s` window (the ring and the trigger block, one
   transaction, fsynced): the time from the trigger to the pre-trigger window on the card.
 - `post_block_ms`: EdrStore.append_post, one committed block.
-- `window_bytes`: the raw window's size.
+- `window_bytes`: the raw window's size (`pre_blocks` + `post_blocks`).
 
 The blocks are the ADIS16405 emulator's, at rest, at 240 Hz. fsync is the filesystem's: run
 it with `--dir` on the filesystem that matters (the SD card on the car).
@@ -98,6 +98,7 @@ def run_edr_bench(directory: str | None = None, blocks: int = 600, windows: int 
                 store.append_post(edr_id, b.words, b.t_unix_s)
                 post.append(time.perf_counter() - t0)
         window_bytes = store.window(edr_id).bytes
+        post_blocks = len(data[pre_blocks : pre_blocks + 30])
         store.close()
     report: dict[str, Any] = {
         "bench": "edr",
@@ -111,7 +112,8 @@ def run_edr_bench(directory: str | None = None, blocks: int = 600, windows: int 
         "block_us": _quantiles(per_block[10:], 1e6),  # the first blocks warm the caches
         "freeze_ms": _quantiles(freeze, 1e3),
         "post_block_ms": _quantiles(post, 1e3),
-        "window_bytes_pre_plus_30_post": window_bytes,
+        "post_blocks": post_blocks,
+        "window_bytes": window_bytes,
     }
     return report
 

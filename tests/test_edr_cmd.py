@@ -64,3 +64,13 @@ def test_unknown_window_and_missing_file_are_usage_errors(db, tmp_path, capsys):
     assert "no window 9" in capsys.readouterr().err
     assert main(["edr", "--db", str(tmp_path / "none.db"), "list"]) == 2
     assert "no event data recorder file" in capsys.readouterr().err
+
+
+def test_bench_edr_reports_one_json_object(tmp_path, capsys):
+    assert main(["bench", "edr", "--blocks", "60", "--windows", "1", "--dir", str(tmp_path),
+                 "--json"]) == 0  # fmt: skip
+    report = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert report["bench"] == "edr" and report["pre_blocks"] == 31
+    assert set(report["block_us"]) == {"median", "p99", "max"}
+    assert report["post_blocks"] == 29 and report["window_bytes"] == (31 + 29) * 40 * 32
+    assert main(["bench", "edr", "--blocks", "10"]) == 2
