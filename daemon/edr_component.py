@@ -148,6 +148,8 @@ class EdrComponent:
                 "windows_made": st.windows_made,
                 "windows_refused": st.windows_refused,
                 "last_refusal": st.last_refusal,
+                "write_failures": st.write_failures,
+                "last_failure": st.last_failure,
             }
         return out
 

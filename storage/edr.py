@@ -55,6 +55,7 @@ SUMMARY_FORMAT = "gyrogate-edr-summary"
 SUMMARY_VERSION = 1
 FULL_RATE_HZ = 819.2
 G0_MPS2 = 9.80665
+SATURATION_G = 18.0  # the ADIS16405's accelerometer range
 # Samples this long before the trigger, at least, give the gravity estimate of the summary.
 _GRAVITY_LEAD_S = 0.05
 
@@ -121,13 +122,15 @@ def summarize_window(
     *,
     step_s: float = 0.01,
     max_delta_v_s: float = 0.3,
+    saturation_g: float = SATURATION_G,
     at_trigger: dict | None = None,
 ) -> dict[str, Any]:
     """The summary of a window of vehicle-frame samples (FRD, g; UTC Unix s) around a
     trigger at `trigger_t_s`. Gravity is the median of the samples before the trigger (the
     car's own acceleration averages out, a slope or a parked tilt does not), so the delta-v
     is that of the car; it is zero at the trigger, negative times integrate backwards. The
-    maximum delta-v is the largest within max_delta_v_s after the trigger.
+    maximum delta-v is the largest within max_delta_v_s after the trigger. `saturated`: an
+    axis reached saturation_g, so the peak and the delta-v are lower bounds.
     at_trigger: speed, heading, position known at the trigger (copied in)."""
     t = np.asarray(imu.t_s, dtype=float)
     a = np.asarray(imu.accel_g, dtype=float)
@@ -173,6 +176,7 @@ def summarize_window(
         "rate_hz": float((len(t) - 1) / (t[-1] - t[0])) if t[-1] > t[0] else None,
     }
     out["gravity_g"] = [float(x) for x in gravity]
+    out["saturated"] = bool((np.abs(a) >= saturation_g).any())
     out["peak_g"] = float(horiz.max())
     out["peak_t_s"] = float(rel[int(np.argmax(horiz))])
     if after.any():
@@ -267,6 +271,9 @@ class EdrStats:
     windows_refused: int = 0
     blocks_written: int = 0
     last_refusal: str | None = None
+    # writes that failed (a full or failing card): counted here, logged once per window
+    write_failures: int = 0
+    last_failure: str | None = None
 
 
 class EdrStore:
@@ -562,6 +569,7 @@ class _Capture:
     end_t_s: float
     edr_id: int | None = None  # set on the storage thread by begin_window (None: refused)
     blocks: int = 0
+    failed: bool = False
 
 
 @dataclass
@@ -643,25 +651,53 @@ class EdrRecorder:
 
     # -- on the storage thread --
 
+    def _failed(self, cap: _Capture, what: str, exc: sqlite3.Error) -> None:
+        """A write the card refused: counted, logged on the window's first failure. The job
+        ends here: an exception left in the storage thread's future would be seen by no
+        one. The blocks already committed stay readable."""
+        st = self.store.stats
+        st.write_failures += 1
+        st.last_failure = f"{what}: {exc}"
+        if not cap.failed:
+            cap.failed = True
+            log.error(
+                "edr.write_failed",
+                what=what,
+                error=str(exc),
+                edr_id=cap.edr_id,
+                trigger_t_unix_s=cap.trigger_t_s,
+                failures=st.write_failures,
+            )
+
     def _freeze(self, cap: _Capture, peak_g: float, blocks, at_trigger: dict) -> None:
-        cap.edr_id = self.store.begin_window(
-            cap.trigger_t_s,
-            peak_g,
-            blocks,
-            gyro_range_dps=self.gyro_range_dps,
-            mounting=self.mounting,
-            at_trigger=at_trigger,
-        )
+        try:
+            cap.edr_id = self.store.begin_window(
+                cap.trigger_t_s,
+                peak_g,
+                blocks,
+                gyro_range_dps=self.gyro_range_dps,
+                mounting=self.mounting,
+                at_trigger=at_trigger,
+            )
+        except sqlite3.Error as exc:
+            self._failed(cap, "pre-trigger window", exc)
+            return
         if cap.edr_id is not None and self.on_pre_committed is not None:
             self.on_pre_committed(cap.edr_id)
 
     def _append(self, cap: _Capture, words: np.ndarray, t_s: np.ndarray) -> None:
         if cap.edr_id is not None:
-            self.store.append_post(cap.edr_id, words, t_s)
+            try:
+                self.store.append_post(cap.edr_id, words, t_s)
+            except sqlite3.Error as exc:
+                self._failed(cap, "post-trigger block", exc)
 
     def _finish(self, cap: _Capture) -> None:
         if cap.edr_id is not None:
-            self.store.finish_window(cap.edr_id)
+            try:
+                self.store.finish_window(cap.edr_id)
+            except sqlite3.Error as exc:
+                self._failed(cap, "summary", exc)
 
     def attach_event(self, event: dict[str, Any]) -> _Capture | None:
         """Give a crash's driving event (an impact) to the window it falls in (a storage
@@ -674,4 +710,7 @@ class EdrRecorder:
 
     def _set_event(self, cap: _Capture, event: dict[str, Any]) -> None:
         if cap.edr_id is not None:
-            self.store.set_event(cap.edr_id, event)
+            try:
+                self.store.set_event(cap.edr_id, event)
+            except sqlite3.Error as exc:
+                self._failed(cap, "driving event", exc)

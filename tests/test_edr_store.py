@@ -58,6 +58,30 @@ def test_summary_delta_v_of_a_half_sine_pulse():
     assert s["format"] == "gyrogate-edr-summary" and s["v"] == 1
 
 
+def test_summary_of_a_saturated_pulse_says_so():
+    imu, t_trig = _series(peak_g=25.0)
+    imu.accel_g[:] = np.clip(imu.accel_g, -18.0, 18.0)
+    s = summarize_window(imu, t_trig)
+    assert s["saturated"] and s["peak_g"] == pytest.approx(18.02, abs=0.05)
+    assert not summarize_window(*_series())["saturated"]
+
+
+def test_a_full_card_is_counted_and_logged_not_lost_in_a_thread(tmp_path, blocks):
+    store = EdrStore.open(tmp_path / "edr.sqlite")
+    jobs = []
+    rec = EdrRecorder(store, EdrSettings(pre_s=1.0, post_s=0.5), 300, AXES,
+                      lambda fn, *a: jobs.append((fn, a)))  # fmt: skip
+    (pages,) = store._conn.execute("PRAGMA page_count").fetchone()
+    store._conn.execute(f"PRAGMA max_page_count={pages + 2}")  # SQLITE_FULL on the next write
+    for n, b in enumerate(blocks[:16]):
+        rec.add_block(b.words, b.t_unix_s, (float(b.t_unix_s[0]), 6.0) if n == 10 else None)
+    for fn, a in jobs:
+        fn(*a)  # none raises: the job ends with the failure counted
+    assert store.stats.write_failures == 1 and "full" in store.stats.last_failure
+    assert store.stats.windows_made == 0 and store.windows() == []
+    store.close()
+
+
 def test_the_settings_are_an_edr_section():
     s = load_settings(EdrSettings, {"trigger_g": 6.0, "pre_s": 3.0})
     assert (s.trigger_g, s.pre_s, s.post_s) == (6.0, 3.0, 5.0)
