@@ -20,6 +20,7 @@ save `get_state()` with the estimator's state (`set_state` at the start).
 from __future__ import annotations
 
 import math
+import sqlite3
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -35,6 +36,7 @@ from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import frames_to_imu
 
 log = get_logger("gyrogate.daemon.edr")
+MAX_UNQUEUED = 1000  # events kept in memory while the outbox cannot take them
 
 
 class EdrComponent:
@@ -88,6 +90,10 @@ class EdrComponent:
         self.events: dict[str, int] = {}
         self.triggers = 0
         self.dropped_frames = 0
+        # touched on the storage thread only (_queue)
+        self._unqueued: deque[tuple[dict[str, Any], int | None]] = deque(maxlen=MAX_UNQUEUED)
+        self.queue_failures = 0
+        self.events_lost = 0
 
     # -- input -------------------------------------------------------------------------
 
@@ -140,6 +146,9 @@ class EdrComponent:
             "triggers": self.triggers,
             # unreadable frames (all-ones or all-zeros words), left out as the pipeline does
             "dropped_frames": self.dropped_frames,
+            "events_waiting": len(self._unqueued),
+            "queue_failures": self.queue_failures,
+            "events_lost": self.events_lost,
         }
         if self.recorder is not None:
             st = self.recorder.store.stats
@@ -226,8 +235,23 @@ class EdrComponent:
                 self.on_event(ev)
 
     def _queue(self, event: dict[str, Any], cap: Any) -> None:
-        # on the storage thread: the window's id is known here (its job ran before this one)
-        self.outbox.add(self.vehicle, event, None if cap is None else cap.edr_id)
+        """On the storage thread (the window's id is known here: its job ran before this
+        one). An event the file refuses (a full card) waits in memory, oldest first, and
+        goes in with the next one; beyond MAX_UNQUEUED the oldest is lost, counted."""
+        if len(self._unqueued) == self._unqueued.maxlen:
+            self.events_lost += 1
+            log.error("events.event_lost", event=self._unqueued[0][0])
+        self._unqueued.append((event, None if cap is None else cap.edr_id))
+        while self._unqueued:
+            ev, edr_id = self._unqueued[0]
+            try:
+                self.outbox.add(self.vehicle, ev, edr_id)
+            except sqlite3.Error as exc:
+                self.queue_failures += 1
+                if self.queue_failures == 1 or self.queue_failures % 100 == 0:
+                    log.error("events.not_queued", error=str(exc), waiting=len(self._unqueued))
+                return
+            self._unqueued.popleft()
 
 
 _FIX_FIELDS = ("t_unix_s", "speed_mps", "lat_deg", "lon_deg")

@@ -100,6 +100,26 @@ def test_kerb_strike_is_an_impact_event_but_not_a_crash(tmp_path):
     assert comp.status()["triggers"] == 0
 
 
+def test_an_event_the_file_refuses_waits_and_goes_in_with_the_next(tmp_path):
+    from gyrogate.drivers.adis16405.mounting import Mounting
+    from gyrogate.estimator.events import DrivingEvent
+
+    box = EventOutbox.open(tmp_path / "edr.sqlite")
+    comp = EdrComponent(vehicle="car-001", gyro_range_dps=300,
+                        mounting=Mounting.parse(["+x", "+y", "+z"]),
+                        run_in_storage=lambda fn, *a: fn(*a), outbox=box)  # fmt: skip
+    ev = DrivingEvent("braking", 1_700_000_000.0, 1_700_000_002.0, 0.5, -9.0)
+    box._conn.execute("PRAGMA query_only=ON")  # every write refused, as by a failing card
+    comp._emit([ev])
+    assert comp.status()["events_waiting"] == 1 and comp.queue_failures == 1
+    assert box.count() == 0
+    box._conn.execute("PRAGMA query_only=OFF")
+    comp._emit([DrivingEvent("impact", 1_700_000_010.0, 1_700_000_010.05, 3.0, 0.6)])
+    assert [m["kind"] for _, m in box.pending()] == ["braking", "impact"]
+    assert comp.status()["events_waiting"] == 0 and comp.events_lost == 0
+    box.close()
+
+
 def test_a_restart_with_the_saved_state_finds_the_same_events():
     """Stopped after the kerb strike's pulse, while its event waits for the fix after it,
     and started again with the state saved then: the same impact as without the stop."""
