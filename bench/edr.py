@@ -36,7 +36,9 @@ class _Block:
         self.words, self.t_unix_s = words, t_unix_s
 
 
-def _blocks(n: int) -> list[_Block]:
+def resting_blocks(n: int, rate_hz: float = RATE_HZ) -> list[_Block]:
+    """n 40-frame blocks (words, t_unix_s) of the ADIS16405 emulator level and at rest,
+    read through the driver at rate_hz on a hand-stepped clock."""
     clock = ManualClock(0.0)
     spi = FakeSpiDev(0, 0, clock=clock)
     spi.mode, spi.max_speed_hz = 3, 1_000_000
@@ -46,7 +48,7 @@ def _blocks(n: int) -> list[_Block]:
         words = np.zeros((FRAMES, 12), dtype=np.uint16)
         t = np.zeros(FRAMES)
         for row in range(FRAMES):
-            clock.advance(1.0 / RATE_HZ)
+            clock.advance(1.0 / rate_hz)
             imu.read_burst_into(words, row)
             t[row] = 1_700_000_000.0 + clock.now_s()
         out.append(_Block(words, t))
@@ -64,7 +66,7 @@ def _quantiles(values_s: list[float], scale: float) -> dict[str, float]:
 
 def run_edr_bench(directory: str | None = None, blocks: int = 600, windows: int = 5) -> dict:
     settings = EdrSettings()
-    data = _blocks(blocks)
+    data = resting_blocks(blocks)
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         path = Path(tmp) / "gyrogate.db.edr.sqlite"
         store = EdrStore.open(path, settings)

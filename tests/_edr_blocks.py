@@ -62,21 +62,3 @@ class EmulatedCar:
                     self._next_fix_s += 1.0
             yield Block(self._index, words, t), fixes
             self._index += 1
-
-
-def resting_blocks(n: int, rate_hz: float = 240.0, t0_unix_s: float = 1_700_000_000.0):
-    """n blocks of a level sensor at rest (the emulator's default source)."""
-    clock = ManualClock(0.0)
-    spi = FakeSpiDev(0, 0, clock=clock)
-    spi.mode, spi.max_speed_hz = 3, 1_000_000
-    imu = Adis16405(spi)
-    out = []
-    for index in range(n):
-        words = np.zeros((FRAMES, 12), dtype=np.uint16)
-        t = np.zeros(FRAMES)
-        for row in range(FRAMES):
-            clock.advance(1.0 / rate_hz)
-            imu.read_burst_into(words, row)
-            t[row] = t0_unix_s + clock.now_s()
-        out.append(Block(index, words, t))
-    return out

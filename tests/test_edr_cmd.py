@@ -4,15 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from _edr_blocks import resting_blocks
-
+from gyrogate.bench.edr import resting_blocks
 from gyrogate.cli import main
 from gyrogate.csvio import IMU_COLUMNS
 from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore, edr_path

@@ -5,16 +5,12 @@ from __future__ import annotations
 
 import math
 import sqlite3
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from _edr_blocks import resting_blocks
-
+from gyrogate.bench.edr import resting_blocks
 from gyrogate.event_rules import check_event, event_message
 from gyrogate.record_rules import RecordInvalid
 from gyrogate.records import ImuSeries
