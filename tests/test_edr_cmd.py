@@ -29,7 +29,7 @@ def db(tmp_path):
 
 
 def test_list_shows_each_window(db, capsys):
-    assert main(["edr", "--db", str(db), "list"]) == 0
+    assert main(["edr", "list", "--db", str(db)]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("2 windows in")
     assert "acknowledged" in out[1]
@@ -41,7 +41,7 @@ def test_list_shows_each_window(db, capsys):
 def test_export_writes_csv_summary_and_plot(db, tmp_path, capsys):
     out = tmp_path / "out"
     # the EDR file itself works as --db too
-    assert main(["edr", "--db", f"{db}.edr.sqlite", "export", "2", "--out", str(out)]) == 0
+    assert main(["edr", "export", "2", "--out", str(out), "--db", f"{db}.edr.sqlite"]) == 0
     with open(out / "imu.csv", newline="") as fh:
         rows = list(csv.reader(fh))
     assert tuple(rows[0]) == IMU_COLUMNS  # the columns `gyrogate export` writes
@@ -55,9 +55,9 @@ def test_export_writes_csv_summary_and_plot(db, tmp_path, capsys):
 
 
 def test_unknown_window_and_missing_file_are_usage_errors(db, tmp_path, capsys):
-    assert main(["edr", "--db", str(db), "export", "9", "--out", str(tmp_path / "o")]) == 2
+    assert main(["edr", "export", "9", "--db", str(db), "--out", str(tmp_path / "o")]) == 2
     assert "no window 9" in capsys.readouterr().err
-    assert main(["edr", "--db", str(tmp_path / "none.db"), "list"]) == 2
+    assert main(["edr", "list", "--db", str(tmp_path / "none.db")]) == 2
     assert "no event data recorder file" in capsys.readouterr().err
 
 

@@ -178,7 +178,7 @@ def test_window_survives_sigkill_right_after_the_trigger(tmp_path, capsys):
             proc.kill()
             proc.wait()
     # read-only, as the command opens it (the daemon could still be running): as it was left
-    assert main(["edr", "--db", str(path), "list"]) == 0
+    assert main(["edr", "list", "--db", str(path)]) == 0
     listed = capsys.readouterr().out.splitlines()[2].split()
     assert listed[0] == str(edr_id) and listed[-2:] == ["capturing", "no"]
     store = EdrStore.open(path)

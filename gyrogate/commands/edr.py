@@ -20,16 +20,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         "fleet acknowledges them. Read-only: a running daemon may keep recording.",
         epilog="docs/edr.md has what is frozen, when, and the summary's fields.",
     )
-    parser.add_argument(
+    where = argparse.ArgumentParser(add_help=False)
+    where.add_argument(
         "--db",
         default=DEFAULT_DB,
         help="the daemon's database (its EDR file is <db>.edr.sqlite) or the EDR file "
         f"itself (default {DEFAULT_DB})",
     )
     what = parser.add_subparsers(dest="edr_command", metavar="list|export", required=True)
-    what.add_parser("list", help="id, trigger time, kind, peak g, max delta-v, state, ack")
+    what.add_parser(
+        "list", parents=[where], help="id, trigger time, kind, peak g, max delta-v, state, ack"
+    )
     export = what.add_parser(
         "export",
+        parents=[where],
         help="one window as imu.csv (the columns of `gyrogate export`), summary.json and "
         "delta_v.png",
     )
