@@ -14,11 +14,13 @@ from dataclasses import dataclass
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.settings import ImuSettings
 from gyrogate.drivers.gps.settings import GpsSettings
+from gyrogate.estimator.events import EventSettings
 from gyrogate.estimator.settings import EstimatorSettings
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.gpsd.settings import GpsdSettings
 from gyrogate.log import LogSettings
 from gyrogate.settings import checked_by, section, setting
+from gyrogate.storage.edr import EdrSettings
 from gyrogate.storage.settings import StorageSettings
 from gyrogate.uplink.settings import UplinkSettings
 from gyrogate.vehicle_id import vehicle_id_problem
@@ -47,3 +49,5 @@ class GatewaySettings:
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
     gpsd: GpsdSettings = section(GpsdSettings)
+    events: EventSettings = section(EventSettings)
+    edr: EdrSettings = section(EdrSettings)
