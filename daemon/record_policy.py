@@ -31,6 +31,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from gyrogate.floats import finite_or_none
 from gyrogate.settings import setting
 
 EARTH_RADIUS_M = 6_371_008.8
@@ -169,7 +170,7 @@ class PolicyState:
 
     def to_dict(self) -> dict:
         return {
-            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            k: (finite_or_none(v) if isinstance(v, float) else v)
             for k, v in dataclasses.asdict(self).items()
         }
 

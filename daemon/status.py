@@ -16,6 +16,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from gyrogate.floats import finite_or_none
+
 STATUS_NAME = "status.json"
 DEFAULT_RUN_DIR = "/run/gyrogate"
 
@@ -27,7 +29,7 @@ def default_run_dir() -> Path:
 def _clean(value: Any) -> Any:
     # JSON has no NaN: absent values travel as null.
     if isinstance(value, float):
-        return None if not math.isfinite(value) else value
+        return finite_or_none(value)
     if isinstance(value, dict):
         return {k: _clean(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
