@@ -53,7 +53,7 @@ from gyrogate.storage.errors import (
 )
 from gyrogate.storage.migrations import HEAD, current_version, migrate
 from gyrogate.storage.models import Block, ImuConfig
-from gyrogate.storage.outbox import RecordKey
+from gyrogate.storage.outbox import Outbox, RecordKey
 from gyrogate.storage.rows import AnyRow, config_from_row, config_row, fix_from_row, fix_row
 from gyrogate.storage.schema import blocks, config_snapshots, fixes, headings
 from gyrogate.storage.schema import outbox as outbox_t
@@ -91,7 +91,7 @@ def _bound_for_wal(target: str | os.PathLike[str], max_bytes: int | None) -> int
     return fs_bytes if max_bytes is None else min(max_bytes, fs_bytes)
 
 
-class BlockStore(SpaceManager):
+class BlockStore(SpaceManager, Outbox):
     """The store over an engine (engine.make_engine); use BlockStore.open for a path or URL.
 
     max_bytes: retention bound on StorageSize.used_bytes, bytes (None: unbounded).

@@ -20,20 +20,22 @@ from sqlalchemy import Connection, Engine, and_, delete, func, select, tuple_
 from gyrogate.log import get_logger
 from gyrogate.storage.dialect import SqliteDialect
 from gyrogate.storage.models import StorageSize
-from gyrogate.storage.outbox import Outbox
 from gyrogate.storage.rows import AnyRow
 from gyrogate.storage.schema import blocks, fixes, headings
 from gyrogate.storage.schema import outbox as outbox_t
-from gyrogate.storage.transactions import BLOCKS_EVICTED, HEADINGS_EVICTED
+from gyrogate.storage.transactions import BLOCKS_EVICTED, HEADINGS_EVICTED, Transactions
 
 log = get_logger("gyrogate.storage")
 
 _ROW_OVERHEAD_BYTES = 64  # record header, cell pointer and page slack per block row
 
 
-class SpaceManager(Outbox):
+class SpaceManager(Transactions):
     """max_bytes: retention bound on StorageSize.used_bytes, bytes (None: unbounded).
-    low_water: eviction goes down to this fraction of the bound."""
+    low_water: eviction goes down to this fraction of the bound.
+
+    It reads the outbox's rows (to keep them) but not its API: a store is a SpaceManager and
+    an Outbox side by side over the same transactions."""
 
     def __init__(
         self,
@@ -189,7 +191,11 @@ class SpaceManager(Outbox):
                         "storage.over_budget",
                         used_bytes=size.used_bytes,
                         budget_bytes=target_bytes,
-                        outbox=self.outbox_count(),
+                        outbox=self._read(
+                            lambda c: c.execute(
+                                select(func.count()).select_from(outbox_t)
+                            ).scalar_one()
+                        ),
                         note="only unsent records are left; they are kept",
                     )
                 break
