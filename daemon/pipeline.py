@@ -1,5 +1,7 @@
 """Blocks to headings: decode, pair with the GPS fixes inside each block, estimate, and cut
-one heading record per `heading_interval_s` of sensor time.
+one candidate heading record per `heading_interval_s` of sensor time; the record policy
+(daemon.record_policy.RecordSelector) says which candidates are saved and sent. The full-rate
+recording (raw blocks, fixes) is the daemon's and does not depend on it.
 
 Runs on the event loop, once per 40-frame block (never per sample). Fixes are paired with
 blocks by time, exactly as a replay of the recording pairs them (storage.recording
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gyrogate.daemon.record_policy import RecordSelector
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.estimator.api import HeadingEstimator
 from gyrogate.estimator.compass import apply_mag_calibration
@@ -44,7 +47,8 @@ class Pipeline:
     gps_hold_s: longest wait of a block for its fixes (sensor s). fix_valid_s: a fix older
     than this (sensor s) does not count as current for gps_ok. mag_cal: (hard_iron_gauss (3,),
     soft_iron (3, 3)) of `gyrogate calibrate mag`, applied as m_cal = S (m - h) to the
-    decoded car-frame magnetometer before the estimator; None: the field as measured."""
+    decoded car-frame magnetometer before the estimator; None: the field as measured.
+    selector: the record policy the candidates go through; None: every candidate is kept."""
 
     def __init__(
         self,
@@ -58,8 +62,10 @@ class Pipeline:
         gps_hold_s: float = 2.0,
         fix_valid_s: float = 2.0,
         mag_cal: tuple[list[float], list[list[float]]] | None = None,
+        selector: RecordSelector | None = None,
     ) -> None:
         self.estimator = estimator
+        self.selector = selector
         self.mag_cal = mag_cal
         self.gyro_range_dps = gyro_range_dps
         self.mounting = mounting
@@ -93,9 +99,14 @@ class Pipeline:
         self._newest_fix_t = max(self._newest_fix_t, fix.t_unix_s)
 
     def add_block(self, words: np.ndarray, t_unix_s: np.ndarray) -> list[HeadingRecord]:
-        """Decode one raw block; returns the heading records that became due."""
+        """Decode one raw block; returns the heading records that became due and that the
+        record policy keeps."""
         imu, dropped = frames_to_imu(words, t_unix_s, self.gyro_range_dps, self.mounting)
         self.dropped_frames += dropped
+        return self.add_imu(imu)
+
+    def add_imu(self, imu: ImuSeries) -> list[HeadingRecord]:
+        """One decoded block (car frame, as measured): what add_block does after decoding."""
         if self.mag_cal is not None:
             imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, *self.mag_cal)
         if len(imu):
@@ -128,7 +139,7 @@ class Pipeline:
                 break
             self._blocks.popleft()
             records.extend(self._estimate(head, boundary))
-        return records
+        return records if self.selector is None else self.selector.select(records)
 
     def _take_fixes(self, t_stop: float) -> list[GpsFix]:
         out = []

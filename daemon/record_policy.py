@@ -52,6 +52,8 @@ REASONS = (
     "stop_period",
 )
 
+POLICIES = ("tracker", "every_second")
+
 
 @dataclass(frozen=True)
 class RecordPolicySettings:
@@ -97,6 +99,12 @@ class RecordPolicySettings:
     )
     mark_turn_start: bool = setting(
         True, doc="with the angle rule, also save the candidate before, where the turn began"
+    )
+    policy: str = setting(
+        "tracker",
+        doc="tracker: save by the rules above; every_second: save every candidate (one per "
+        "daemon.heading_interval_s, 1 s by default), as before the policy existed",
+        choices=POLICIES,
     )
 
     def __post_init__(self) -> None:
@@ -296,3 +304,54 @@ class RecordPolicy:
             if c.gps_ok and math.isfinite(c.lat_deg) and math.isfinite(c.lon_deg):
                 st.saved_lat_deg, st.saved_lon_deg = c.lat_deg, c.lon_deg
         return decision
+
+
+class RecordSelector:
+    """The policy applied to the pipeline's candidate records, in order: `select(candidates)`
+    returns the ones to save (a turn's `save_previous` brings back the candidate held from
+    the call before, so it may span blocks). With `policy = "every_second"` every candidate is
+    saved. Counts what it saw and why it saved, for the daemon's status."""
+
+    def __init__(self, settings: RecordPolicySettings | None = None) -> None:
+        self.settings = settings or RecordPolicySettings()
+        self.policy = RecordPolicy(self.settings)
+        self.every = self.settings.policy == "every_second"
+        self._previous = None  # the last candidate, when it was not saved
+        self.candidates = 0
+        self.saved = 0
+        self.reasons: dict[str, int] = {}
+
+    def go_live(self, until_s: float) -> None:
+        self.policy.go_live(until_s)
+
+    def select(self, candidates: list) -> list:
+        out = []
+        for rec in candidates:
+            self.candidates += 1
+            if self.every:
+                out.append(rec)
+                continue
+            d = self.policy.offer(Candidate.from_record(rec))
+            if d.save_previous and self._previous is not None:
+                out.append(self._previous)
+                self._count("turn_start")
+            if d.save:
+                out.append(rec)
+                self._count(d.reason)
+            self._previous = None if d.save else rec
+        self.saved += len(out) if self.every else 0
+        return out
+
+    def _count(self, reason: str) -> None:
+        self.saved += 1
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+
+    def status(self) -> dict:
+        live = self.policy.state.live_until_s
+        return {
+            "policy": self.settings.policy,
+            "candidates": self.candidates,
+            "saved": self.saved,
+            "reasons": dict(sorted(self.reasons.items())),
+            "live_until_unix_s": live if math.isfinite(live) else None,
+        }

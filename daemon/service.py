@@ -49,6 +49,7 @@ from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.devices import Devices
 from gyrogate.daemon.health import Backoff, GpsHealth, SensorHealth, check_block
 from gyrogate.daemon.pipeline import Pipeline
+from gyrogate.daemon.record_policy import RecordSelector
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
 from gyrogate.estimator.api import InvalidStateError, make_estimator
@@ -354,6 +355,7 @@ class GatewayService:
             heading_interval_s=s.daemon.heading_interval_s,
             gps_hold_s=s.daemon.gps_hold_s,
             mag_cal=self._mag_cal,
+            selector=RecordSelector(s.records),
         )
         self._context = context
         loop = self._loop
@@ -946,6 +948,7 @@ class GatewayService:
                 "records_failed": self._records_failed,
                 "records_waiting": len(self._unstored),
                 "records_lost": self._records_lost,
+                "policy": self.pipeline.selector.status() if self.pipeline else None,
             },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),
@@ -1221,7 +1224,7 @@ class GatewayService:
         old = self.settings
         restart = [
             name
-            for name in ("imu", "gps", "uplink", "gpsd")
+            for name in ("imu", "gps", "uplink", "gpsd", "records")
             if getattr(old, name, None) != getattr(new, name, None)
         ]
         if old.estimator != new.estimator:

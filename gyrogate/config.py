@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from gyrogate.daemon.record_policy import RecordPolicySettings
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.drivers.gps.ubx import STANDARD_BAUDS
@@ -115,6 +116,7 @@ class GatewaySettings:
     storage: StorageSettings = section(StorageSettings)
     log: LogSettings = section(LogSettings)
     daemon: DaemonSettings = section(DaemonSettings)
+    records: RecordPolicySettings = section(RecordPolicySettings)
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
     gpsd: GpsdSettings = section(GpsdSettings)

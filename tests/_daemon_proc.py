@@ -17,10 +17,16 @@ status_interval_s = 0.2
 state_save_interval_s = 2.0
 """
 
+# These tests follow the record flow at its full rate: every 1 Hz candidate is saved.
+EVERY_RECORD = """
+[records]
+policy = "every_second"
+"""
+
 
 def write_config(directory: Path, extra: str = "", daemon_extra: str = "") -> Path:
     path = directory / "sim.toml"
-    path.write_text(FAST_CONFIG + daemon_extra + "\n" + extra, encoding="utf-8")
+    path.write_text(FAST_CONFIG + daemon_extra + EVERY_RECORD + extra, encoding="utf-8")
     return path
 
 

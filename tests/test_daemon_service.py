@@ -9,6 +9,7 @@ from pathlib import Path
 
 from gyrogate.config import GatewaySettings
 from gyrogate.daemon.devices import open_sim_devices
+from gyrogate.daemon.record_policy import RecordPolicySettings
 from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.service import GatewayService
 from gyrogate.storage import BlockStore
@@ -22,7 +23,8 @@ def _ours() -> list[str]:
 
 
 def _service(tmp_path: Path, **sim) -> GatewayService:
-    s = GatewaySettings()
+    # Every 1 Hz candidate saved: the test counts the records of a few sensor seconds.
+    s = GatewaySettings(records=RecordPolicySettings(policy="every_second"))
     return GatewayService(
         s,
         lambda: open_sim_devices(s, "paper10", speed=5.0, start_s=sim.pop("start_s", 30.0), **sim),

@@ -30,6 +30,10 @@ FAST = """
 [daemon]
 status_interval_s = 0.2
 state_save_interval_s = 2.0
+
+# These tests follow the record flow at its full rate: every 1 Hz candidate is saved.
+[records]
+policy = "every_second"
 """
 
 # Short modem timeouts and supervision (the emulator answers in milliseconds).

@@ -12,6 +12,7 @@ from gyrogate.daemon.record_policy import (
     PolicyState,
     RecordPolicy,
     RecordPolicySettings,
+    RecordSelector,
     distance_m,
 )
 from gyrogate.settings import ConfigError, load_settings
@@ -237,3 +238,67 @@ def test_candidate_from_a_heading_record():
         False,
         ("harsh_brake",),
     )
+
+
+def _rec(t, heading=90.0, north_m=0.0, speed=10.0):
+    from gyrogate.records import HeadingRecord
+
+    lat = LAT0 + north_m / M_PER_DEG_LAT
+    return HeadingRecord(
+        vehicle="car-001",
+        t_unix_s=t,
+        lat_deg=lat,
+        lon_deg=LON0,
+        speed_mps=speed,
+        cog_deg=heading,
+        heading_deg=heading,
+        heading_sigma_deg=0.5,
+        pitch_deg=0.0,
+        roll_deg=0.0,
+        gyro_bias_dps=(0.0, 0.0, 0.0),
+        mag_ok=True,
+        gps_ok=True,
+        method="fused",
+    )
+
+
+def test_selector_keeps_the_turn_start_across_calls_and_counts_reasons():
+    sel = RecordSelector(RecordPolicySettings())
+    straight = [_rec(t, north_m=10.0 * t) for t in range(1000, 1010)]
+    kept = sel.select(straight[:5]) + sel.select(straight[5:])
+    assert [r.t_unix_s for r in kept] == [1000]
+    # The turn starts in the next call: the candidate before it (t=1009) comes back too.
+    kept = sel.select([_rec(1010, heading=100.0, north_m=100.0)])
+    assert [r.t_unix_s for r in kept] == [1009, 1010]
+    st = sel.status()
+    assert st["candidates"] == 11 and st["saved"] == 3
+    assert st["reasons"] == {"first": 1, "turn_start": 1, "angle": 1}
+
+
+def test_every_second_keeps_every_candidate():
+    sel = RecordSelector(load_settings(RecordPolicySettings, {"policy": "every_second"}))
+    recs = [_rec(t, north_m=10.0 * t) for t in range(1000, 1100)]
+    assert sel.select(recs) == recs
+    assert sel.status()["saved"] == sel.status()["candidates"] == 100
+
+
+def test_records_section_refuses_nan_negatives_and_unknown_policies():
+    from gyrogate.config import GatewaySettings
+
+    bad = {
+        "records": {
+            "min_angle_deg": math.nan,
+            "min_distance_m": -1.0,
+            "max_period_s": -5,
+            "min_period_s": -0.5,
+            "policy": "sometimes",
+        }
+    }
+    with pytest.raises(ConfigError) as err:
+        load_settings(GatewaySettings, bad)
+    text = str(err.value)
+    assert "records.min_angle_deg: NaN is not allowed" in text
+    assert "records.min_distance_m: -1.0 m is below the minimum" in text
+    assert "records.max_period_s: -5.0 s is below the minimum" in text
+    assert "records.min_period_s: -0.5 s is below the minimum" in text
+    assert "records.policy: 'sometimes' is not one of tracker, every_second" in text
