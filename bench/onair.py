@@ -1,13 +1,12 @@
 """`gyrogate bench onair`: records and payload per driven hour, and what the fleet can rebuild.
 
-For each simulated drive (scenario, seed): the fused estimator runs over the whole drive
-(gyrogate.estimator.api.run_method, 40-frame blocks, the scenario's declination and field),
-1 Hz candidate records are cut as the daemon's pipeline cuts them (the sample at or after each
-whole second of sensor time, with the newest fix at that time, current when valid and at most
-2 s old), and the record policy (gyrogate.daemon.record_policy) picks the ones to keep. The
-kept ones go through the CBOR batch codec (gyrogate.wire_cbor) in messages of
-`records_per_message`, and everything scored is rebuilt from the *decoded* batches, so the
-quantisation is part of the figure.
+For each simulated drive (scenario, seed): the drive goes through the daemon's own pipeline
+(gyrogate.daemon.pipeline.Pipeline: the fused estimator in 40-frame blocks with the
+scenario's declination and field, one candidate record per second of sensor time) and record
+policy (gyrogate.daemon.record_policy.RecordSelector), which picks the ones to keep. The kept
+ones, numbered as the store numbers them, go through the CBOR batch codec (gyrogate.wire_cbor)
+in messages of `records_per_message`, and everything scored is rebuilt from the *decoded*
+batches, so the quantisation is part of the figure.
 
 Figures (per drive):
 - `records_per_driven_hour`: kept records over driving time (truth speed >= 1 m/s);
@@ -34,12 +33,11 @@ from typing import Any
 
 import numpy as np
 
-from gyrogate.daemon.record_policy import Candidate, RecordPolicy, RecordPolicySettings
-from gyrogate.records import GpsSeries, HeadingRecord, HeadingSeries, ImuSeries
+from gyrogate.daemon.record_policy import RecordPolicySettings, RecordSelector
+from gyrogate.records import GpsSeries, HeadingRecord, ImuSeries
 from gyrogate.wire_cbor import decode_batch, encode_batch
 
 DRIVING_SPEED_MPS = 1.0
-FIX_VALID_S = 2.0
 SCORE_RATE_HZ = 10.0
 DEFAULT_DRIVES = ("paper10", "city30")
 # The defaults were tuned on each scenario's own seed (paper10 2011, city30 30: seed None
@@ -62,46 +60,76 @@ class PreparedDrive:
     driving: np.ndarray  # bool per truth sample
 
 
-def cut_candidates(
-    heading: HeadingSeries, imu: ImuSeries, gps: GpsSeries, vehicle: str = "car-001"
-) -> list[HeadingRecord]:
-    """One record per whole second of sensor time, as daemon.pipeline.Pipeline cuts them."""
-    t = heading.t_s
-    out = []
-    fix_i = -1
-    for k, tk in enumerate(np.arange(math.ceil(t[0]), t[-1] + 1e-9, 1.0)):
-        i = int(np.searchsorted(t, tk, side="left"))
-        ti = float(t[i])
-        while fix_i + 1 < len(gps) and gps.t_s[fix_i + 1] <= ti:
-            fix_i += 1
-        current = fix_i >= 0 and bool(gps.valid[fix_i]) and ti - gps.t_s[fix_i] <= FIX_VALID_S
-        nan = math.nan
-        b = heading.bias_dps[i]
-        out.append(
-            HeadingRecord(
-                vehicle=vehicle,
-                t_unix_s=ti,
-                lat_deg=float(gps.lat_deg[fix_i]) if current else nan,
-                lon_deg=float(gps.lon_deg[fix_i]) if current else nan,
-                speed_mps=float(gps.speed_mps[fix_i]) if current else nan,
-                cog_deg=float(gps.cog_deg[fix_i]) % 360.0 if current else nan,
-                heading_deg=float(heading.heading_deg[i]),
-                heading_sigma_deg=float(heading.heading_sigma_deg[i]),
-                pitch_deg=float(heading.pitch_deg[i]),
-                roll_deg=float(heading.roll_deg[i]),
-                gyro_bias_dps=(float(b[0]), float(b[1]), float(b[2])),
-                mag_ok=bool(np.isfinite(imu.mag_gauss[i]).all()),
-                gps_ok=bool(current),
-                method="fused",
-                seq=k,
+class _CandidateLog(RecordSelector):
+    """The daemon's selector, also keeping every candidate it was offered (the 1 Hz baseline)."""
+
+    def __init__(self, settings: RecordPolicySettings) -> None:
+        super().__init__(settings)
+        self.offered: list[HeadingRecord] = []
+
+    def select(self, candidates: list) -> list:
+        self.offered.extend(candidates)
+        return super().select(candidates)
+
+
+def run_pipeline(
+    imu: ImuSeries,
+    gps: GpsSeries,
+    context,
+    settings: RecordPolicySettings | None = None,
+    vehicle: str = "car-001",
+    block_frames: int = 40,
+    estimator=None,
+) -> tuple[list[HeadingRecord], list[HeadingRecord]]:
+    """A drive through the daemon's daemon.pipeline.Pipeline (`estimator`, by default the
+    fused one with `context`; the daemon's defaults) in blocks of `block_frames`, each fix
+    handed in before the block that follows it: (every candidate, the records the policy
+    kept). Seq numbers as the store gives them: 1, 2, ... in saving order, each list on its
+    own."""
+    from gyrogate.daemon.pipeline import Pipeline
+    from gyrogate.drivers.adis16405.mounting import Mounting
+    from gyrogate.estimator.api import make_estimator
+    from gyrogate.records import GpsFix
+
+    log = _CandidateLog(settings or RecordPolicySettings())
+    pipe = Pipeline(
+        estimator or make_estimator("fused", context),
+        gyro_range_dps=300,
+        mounting=Mounting.parse(["+x", "+y", "+z"]),  # add_imu: never decoded
+        vehicle=vehicle,
+        method="fused",
+        selector=log,
+    )
+    kept: list[HeadingRecord] = []
+    fi = 0
+    for start in range(0, len(imu), block_frames):
+        block = imu.slice(start, start + block_frames)
+        t_end = float(block.t_s[-1])
+        while fi < len(gps) and gps.t_s[fi] <= t_end:
+            pipe.add_fix(
+                GpsFix(
+                    float(gps.t_s[fi]),
+                    float(gps.lat_deg[fi]),
+                    float(gps.lon_deg[fi]),
+                    math.nan,
+                    float(gps.speed_mps[fi]),
+                    float(gps.cog_deg[fi]),
+                    bool(gps.valid[fi]),
+                )
             )
-        )
-    return out
+            fi += 1
+        kept.extend(pipe.add_imu(block))
+    kept.extend(pipe.advance(final=True))
+
+    def numbered(records: list[HeadingRecord]) -> list[HeadingRecord]:
+        return [dataclasses.replace(r, seq=i) for i, r in enumerate(records, 1)]
+
+    return numbered(log.offered), numbered(kept)
 
 
 def prepare_drive(name: str, seed: int | None) -> PreparedDrive:
     from gyrogate.bench.drives import sim_drive
-    from gyrogate.estimator.api import EstimatorContext, run_method
+    from gyrogate.estimator.api import EstimatorContext
     from gyrogate.sim.world import World
 
     drive = sim_drive(name, seed)
@@ -110,8 +138,7 @@ def prepare_drive(name: str, seed: int | None) -> PreparedDrive:
         mag_field_gauss=drive.mag_field_gauss,
         mag_dip_deg=drive.mag_dip_deg,
     )
-    heading = run_method("fused", drive.imu, drive.gps_fed, context)
-    records = cut_candidates(heading, drive.imu, drive.gps_fed)
+    records, _ = run_pipeline(drive.imu, drive.gps_fed, context)
     # The true position is not in bench.drives' Drive: the world gives it.
     world = World.from_scenario(name, seed=seed)
     tt = drive.truth_t_s
@@ -131,16 +158,10 @@ def prepare_drive(name: str, seed: int | None) -> PreparedDrive:
 
 
 def apply_policy(records: list[HeadingRecord], settings: RecordPolicySettings) -> list[int]:
-    """Indices of the records the policy keeps, in order."""
-    policy = RecordPolicy(settings)
-    kept: list[int] = []
-    for i, r in enumerate(records):
-        d = policy.offer(Candidate.from_record(r))
-        if d.save_previous and i > 0 and (not kept or kept[-1] != i - 1):
-            kept.append(i - 1)
-        if d.save:
-            kept.append(i)
-    return kept
+    """Indices of the candidates the daemon's RecordSelector keeps under `settings`, in
+    order (the pipeline's candidates do not depend on the policy: one run scores many)."""
+    index = {id(r): i for i, r in enumerate(records)}
+    return [index[id(r)] for r in RecordSelector(settings).select(records)]
 
 
 def _enu_m(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
@@ -222,7 +243,8 @@ def score_policy(
         (prepared.truth_t_s[-1] - prepared.truth_t_s[0]) / 3600.0
     )
     kept = apply_policy(records, settings)
-    wires = [records[i].to_wire() for i in kept]
+    # The store numbers only what it saves: consecutive seqs, as the daemon sends them.
+    wires = [dataclasses.replace(records[i], seq=n).to_wire() for n, i in enumerate(kept, 1)]
     batches = [
         encode_batch(wires[i : i + records_per_message])
         for i in range(0, len(wires), records_per_message)

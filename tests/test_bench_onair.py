@@ -1,5 +1,6 @@
-"""bench/onair.py on a small synthetic drive (no simulator, no estimator): the candidates are
-cut as the daemon cuts them, and the scores say what the records rebuild."""
+"""bench/onair.py on a small synthetic drive (no simulator; an estimator that replays the
+drive's heading): the candidates come from the daemon's Pipeline, and the scores say what
+the records rebuild."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ import numpy as np
 from gyrogate.bench.onair import (
     PreparedDrive,
     apply_policy,
-    cut_candidates,
     rebuild_scores,
+    run_pipeline,
     score_policy,
 )
 from gyrogate.daemon.record_policy import RecordPolicySettings
@@ -35,6 +36,25 @@ def square_drive(duration_s=400.0, rate_hz=10.0, speed_mps=10.0, leg_s=100.0):
     return t, heading, lat, lon
 
 
+class Replay:
+    """The estimator seam: gives the drive's own heading for each block's samples."""
+
+    def __init__(self, series: HeadingSeries) -> None:
+        self.series = series
+
+    def update(self, imu: ImuSeries, gps: GpsSeries) -> HeadingSeries:
+        s = self.series
+        i = np.searchsorted(s.t_s, imu.t_s)
+        return HeadingSeries(
+            s.t_s[i],
+            s.heading_deg[i],
+            s.pitch_deg[i],
+            s.roll_deg[i],
+            s.bias_dps[i],
+            s.heading_sigma_deg[i],
+        )
+
+
 def prepared(t, heading, lat, lon, speed_mps=10.0):
     n = len(t)
     hs = HeadingSeries(t, heading, np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.full(n, 0.3))
@@ -48,14 +68,14 @@ def prepared(t, heading, lat, lon, speed_mps=10.0):
         heading[fix],
         np.ones(len(fix), bool),
     )
-    records = cut_candidates(hs, imu, gps)
+    records, _ = run_pipeline(imu, gps, None, estimator=Replay(hs))
     return PreparedDrive("square", None, records, t, heading, lat, lon, np.ones(n, bool))
 
 
 def test_candidates_are_cut_each_second_with_the_newest_fix():
     t, heading, lat, lon = square_drive(duration_s=20.0)
     p = prepared(t, heading, lat, lon)
-    assert [r.seq for r in p.records] == list(range(20))
+    assert [r.seq for r in p.records] == list(range(1, 21))  # as the store numbers them
     assert [round(r.t_unix_s, 6) for r in p.records] == [float(k) for k in range(20)]
     assert all(r.gps_ok and r.lat_deg == lat[10 * k] for k, r in enumerate(p.records))
 

@@ -11,8 +11,8 @@ def register(benches: argparse._SubParsersAction) -> None:
         "onair",
         help="records and payload per driven hour (1 Hz JSON vs policy + CBOR), rebuilt heading "
         "and track",
-        description="Simulated drives through the fused estimator, 1 Hz candidate records cut "
-        "as the daemon cuts them, the record policy ([records]) and the CBOR batch; the "
+        description="Simulated drives through the daemon's pipeline (the fused estimator, 1 Hz "
+        "candidate records) and record policy ([records]), then the CBOR batch; the "
         "heading and the track rebuilt from the decoded batches are scored against the truth "
         "over driving time. bench/onair.py documents the figures.",
     )
