@@ -5,7 +5,6 @@ records what reaches the broker (payload bytes, arrival time)."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import threading
 import time
@@ -21,6 +20,7 @@ from gyrogate.uplink.settings import (
     PumpSettings,
     UplinkSettings,
 )
+from gyrogate.uplink.wire import decode_batch
 
 
 def make_record(i: int, vehicle: str = "car-001", t_unix_s: float | None = None) -> HeadingRecord:
@@ -45,12 +45,18 @@ def make_record(i: int, vehicle: str = "car-001", t_unix_s: float | None = None)
 
 
 def rig_settings(
-    broker_host: str, broker_port: int, mqtt_settings: MqttSettings | None = None, **pump: float
+    broker_host: str,
+    broker_port: int,
+    mqtt_settings: MqttSettings | None = None,
+    encoding: str = "json",
+    **pump: float,
 ) -> UplinkSettings:
-    """Uplink settings for the emulator: short timeouts and supervision period."""
+    """Uplink settings for the emulator: short timeouts and supervision period; `encoding`
+    of the batches (JSON by default here: the figures' 1 Hz baseline)."""
     return UplinkSettings(
         transport="modem",
         protocol="mqtt",
+        encoding=encoding,
         modem=ModemSettings(
             command_timeout_s=2.0,
             connect_timeout_s=10.0,
@@ -109,8 +115,7 @@ class Subscriber:
             msgs = list(self.messages)
         out = []
         for t, _, payload in msgs:
-            obj = json.loads(payload)
-            for rec in obj if isinstance(obj, list) else [obj]:
+            for rec in decode_batch(payload):  # CBOR or JSON
                 out.append((t, rec))
         return out
 
@@ -236,7 +241,7 @@ async def drive(
         msgs = list(sub.messages)
     received: list[int] = []
     for t_arrival, _, payload in msgs:
-        for rec in json.loads(payload):
+        for rec in decode_batch(payload):
             received.append(rec["seq"])
             arrivals.setdefault(rec["seq"], t_arrival)
     return DriveResult(

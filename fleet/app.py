@@ -31,6 +31,7 @@ from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.vehicle_page import vehicle_page
 from gyrogate.fleet.web_auth import OperatorAuth
+from gyrogate.fleet.wire_decode import with_encodings
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.app")
@@ -121,7 +122,8 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         dependencies=reader,
     )
     async def get_vehicles():
-        return JSONResponse(await run_in_threadpool(db.vehicles))
+        # + each vehicle's uplink encoding (fleet.wire_decode)
+        return JSONResponse(await run_in_threadpool(lambda: with_encodings(db, db.vehicles())))
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",

@@ -30,8 +30,9 @@ from starlette.concurrency import run_in_threadpool
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.models import IngestResult
 from gyrogate.fleet.rejects import RejectCounter
-from gyrogate.fleet.schema import Limits, Reject, validate_batch
+from gyrogate.fleet.schema import Limits, Reject
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.fleet.wire_decode import EncodingLog, validate_payload
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.http")
@@ -123,6 +124,7 @@ def make_router(
 ) -> APIRouter:
     router = APIRouter()
     gate = TokenGate(db, settings)
+    encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
 
     @router.post(
         "/api/v1/records",
@@ -131,7 +133,10 @@ def make_router(
         openapi_extra={
             "requestBody": {
                 "required": True,
-                "content": {"application/json": {"schema": BODY_SCHEMA}},
+                "content": {
+                    "application/json": {"schema": BODY_SCHEMA},
+                    "application/cbor": {"description": "a CBOR record batch (docs/wire.md)"},
+                },
                 "description": "a JSON array of heading records (also {'records': [...]} or "
                 "one record); every record's vehicle must be the token's",
             },
@@ -184,7 +189,7 @@ def make_router(
                 status_code=408,
                 headers={"Connection": "close"},
             )
-        result = validate_batch(body, vehicle, limits)
+        encoding, result = validate_payload(body, vehicle, limits)
         if result.rejects:
             counter.add(result.rejects, vehicle, "http")
         whole = [r for r in result.rejects if r.index is None]
@@ -207,6 +212,8 @@ def make_router(
             counter.add(refused, vehicle, "http")
             result.rejects = sorted([*result.rejects, *refused], key=lambda r: r.index or 0)
         accepted = len(result.rows) - len(stored.unstorable_rows)
+        if accepted:
+            await run_in_threadpool(encodings.seen, vehicle, encoding)
         body_out = {
             "accepted": accepted,
             "inserted": stored.inserted,

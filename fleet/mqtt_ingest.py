@@ -35,8 +35,9 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from gyrogate.fleet.db import FleetDB, stamp_us
 from gyrogate.fleet.rejects import RejectCounter
-from gyrogate.fleet.schema import Limits, Reject, validate_batch, validate_status
+from gyrogate.fleet.schema import Limits, Reject, validate_status
 from gyrogate.fleet.settings import FleetSettings
+from gyrogate.fleet.wire_decode import EncodingLog, validate_payload
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.mqtt")
@@ -148,6 +149,7 @@ class MqttIngestWorker:
         self._generation = 0
         self._prefix = settings.topic_prefix.rstrip("/") + "/"
         self._vehicles = VehicleRegistry(db)
+        self.encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
         # Drain mode: messages received and not yet acked, when the last one came, and
         # whether the session's subscriptions are gone (or there was no session at all).
         self._unacked = 0
@@ -254,7 +256,9 @@ class MqttIngestWorker:
                 elif status is not None:
                     item.statuses.append((vehicle, *status))
             else:
-                result = validate_batch(msg.payload, vehicle, self.limits)
+                encoding, result = validate_payload(msg.payload, vehicle, self.limits)
+                if result.rows:
+                    self.encodings.seen(vehicle, encoding)
                 item = _Message(
                     msg.mid, msg.qos, self._generation, vehicle, result.rows, result.rejects
                 )

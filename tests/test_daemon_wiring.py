@@ -21,6 +21,7 @@ import pytest
 from gyrogate.bench.mqtt_broker import free_port, run_broker
 from gyrogate.storage import BlockStore
 from gyrogate.storage.recording import database_path
+from gyrogate.uplink.wire import decode_batch
 
 # The least a run must show to prove records flowed. Never a count derived from the run's
 # duration: under --speed the emulators follow the wall clock, so a loaded machine gets fewer.
@@ -131,8 +132,8 @@ class _Subscriber:
         with self._lock:
             out = []
             for p in self.payloads:
-                batch = json.loads(p)
-                assert isinstance(batch, list)  # JSON array batches
+                batch = decode_batch(p)  # CBOR (uplink.encoding's default) or JSON
+                assert isinstance(batch, list)
                 out += [r["seq"] for r in batch]
             return out
 
@@ -232,7 +233,9 @@ def test_http_direct_into_the_fleet_server_with_a_token_file(tmp_path: Path) -> 
                     break
             time.sleep(0.1)
         config = (
+            # JSON: the headings landed are compared with the stored ones exactly below.
             '[uplink]\nenabled = true\ntransport = "direct"\nprotocol = "http"\n'
+            'encoding = "json"\n'
             f'[uplink.http]\nurl = "http://127.0.0.1:{port}/api/v1/records"\n'
             f'token = "file:{token_file}"\ntimeout_s = 5.0\n' + PUMP
         )

@@ -1,4 +1,5 @@
-"""HTTP publishers: JSON batches to the fleet endpoint, and Traccar's OsmAnd protocol.
+"""HTTP publishers: record batches (CBOR or JSON) to the fleet endpoint, and Traccar's OsmAnd
+protocol.
 
 Both go through the local SOCKS5 bridge (host names resolved on the far side, so https keeps
 the real name for SNI and certificate checks) on one kept-alive connection, from a worker
@@ -32,7 +33,7 @@ import socks
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
 from gyrogate.uplink.settings import HttpSettings
-from gyrogate.uplink.wire import PublishError, PublishRejected
+from gyrogate.uplink.wire import CONTENT_TYPES, PublishError, PublishRejected, encode_payload
 
 log = get_logger(__name__)
 
@@ -139,11 +140,16 @@ def _check_status(status: int, body: bytes, what: str) -> dict[int, str]:
 
 
 class HttpPublisher:
-    """POSTs each batch (a JSON array) to settings.url; 2xx acknowledges it."""
+    """POSTs each batch (CBOR or a JSON array: `encoding`, uplink.wire.encode_payload) to
+    settings.url, with its Content-Type; 2xx acknowledges it."""
 
     max_records = 1000
 
-    def __init__(self, settings: HttpSettings, *, socks_port: int | None = None) -> None:
+    def __init__(
+        self, settings: HttpSettings, *, socks_port: int | None = None, encoding: str = "json"
+    ) -> None:
+        self.encoding = encoding
+        self.batches_by_encoding: dict[str, int] = {}
         if not settings.url:
             raise ValueError("uplink.http.url is empty")
         self._conn = _Connection(settings.url, socks_port, settings.timeout_s, settings.ca_file)
@@ -159,18 +165,27 @@ class HttpPublisher:
         return True
 
     def status(self) -> dict[str, Any]:
-        return {"requests": self.requests, "failures": self.failures, "last": self.last_status}
+        return {
+            "requests": self.requests,
+            "failures": self.failures,
+            "last": self.last_status,
+            "encoding": self.encoding,
+            "batches_by_encoding": dict(self.batches_by_encoding),
+        }
 
-    def _post(self, payload: bytes) -> dict[int, str]:
+    def _post(self, payload: bytes, encoding: str) -> dict[int, str]:
         path = self._conn.path + (f"?{self._conn.query}" if self._conn.query else "")
-        status, body = self._conn.request("POST", path, payload, dict(self._headers))
+        headers = {**self._headers, "Content-Type": CONTENT_TYPES[encoding]}
+        status, body = self._conn.request("POST", path, payload, headers)
         self.last_status = status
         return _check_status(status, body, "fleet endpoint")
 
     async def send(self, records: list[HeadingRecord], payload: bytes) -> dict[int, str]:
         self.requests += 1
+        payload, encoding = encode_payload(records, payload, self.encoding)
+        self.batches_by_encoding[encoding] = self.batches_by_encoding.get(encoding, 0) + 1
         try:
-            return await asyncio.to_thread(self._post, payload)
+            return await asyncio.to_thread(self._post, payload, encoding)
         except Exception:
             self.failures += 1
             raise

@@ -16,6 +16,11 @@ publishes it still held, and the pump sends those records again (a duplicate onl
 PUBACK was lost). paho's own reconnect would resend them as well, doubling every unacked
 publish. MQTT v5 is tried first with protocol "auto"; a broker that closes the connection or
 refuses the version gets 3.1.1 on the next attempt, and the version that worked is kept.
+
+Batches go in `encoding` (uplink.wire.encode_payload: CBOR by default, JSON when a batch
+cannot be). Over MQTT v5, when the broker's CONNACK grants topic aliases, the first publish of
+a connection carries the heading topic with alias 1 and the others the alias alone (an empty
+topic): ~25 bytes less per message. A new connection sets the alias again.
 """
 
 from __future__ import annotations
@@ -32,12 +37,13 @@ import paho.mqtt.client as mqtt
 import socks
 from paho.mqtt.enums import CallbackAPIVersion
 from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
 from gyrogate.uplink.settings import MqttSettings
-from gyrogate.uplink.wire import PublishError, PublishRejected
+from gyrogate.uplink.wire import PublishError, PublishRejected, encode_payload
 
 log = get_logger(__name__)
 
@@ -56,6 +62,7 @@ class MqttPublisher:
     reconnect_initial_s, reconnect_max_s: capped exponential retry delay with jitter (s).
     goodbye_timeout_s: on a clean stop, how long to wait for the PUBACK of the offline
         status (s); a stop takes at most about this much longer.
+    encoding: "cbor" or "json" (uplink.encoding).
     """
 
     max_records = 1000
@@ -71,8 +78,10 @@ class MqttPublisher:
         reconnect_initial_s: float = 1.0,
         reconnect_max_s: float = 60.0,
         goodbye_timeout_s: float = GOODBYE_TIMEOUT_S,
+        encoding: str = "json",
     ) -> None:
         self.vehicle = vehicle
+        self.encoding = encoding
         self.settings = settings
         self.socks_port = socks_port
         self.ack_timeout_s = ack_timeout_s
@@ -98,6 +107,10 @@ class MqttPublisher:
         self.last_error: str | None = None
         self.protocol_in_use: str | None = None
         self.goodbye: str | None = None  # how the last clean stop ended (acked / will / ...)
+        self._alias_max = 0  # topic aliases the broker grants on this connection (MQTT v5)
+        self._alias_set = False  # alias 1 names the heading topic on this connection
+        self.batches_by_encoding: dict[str, int] = {}
+        self.payload_bytes = 0
 
     def ready(self) -> bool:
         return self._connected.is_set()
@@ -117,6 +130,10 @@ class MqttPublisher:
             "in_flight": len(self._pending),
             "last_error": self.last_error,
             "goodbye": self.goodbye,
+            "encoding": self.encoding,
+            "batches_by_encoding": dict(self.batches_by_encoding),
+            "payload_bytes": self.payload_bytes,
+            "topic_alias": self._alias_max > 0,
         }
 
     # --- the connection ------------------------------------------------------------------
@@ -190,6 +207,7 @@ class MqttPublisher:
         self._dead = asyncio.Event()
         self._connected.clear()
         self._kick.clear()
+        self._alias_max, self._alias_set = 0, False
         client = self._make_client(protocol)
         self._client = client
         reached = False
@@ -298,6 +316,8 @@ class MqttPublisher:
             self.last_error = f"broker refused: {reason_code}"
             self._post(self._dead.set)
         else:
+            # Set before the loop learns of the connection, so every send sees it.
+            self._alias_max = int(getattr(properties, "TopicAliasMaximum", 0) or 0)
             self._post(self._connected.set)
 
     def _on_connect_fail(self, client, userdata) -> None:
@@ -324,13 +344,26 @@ class MqttPublisher:
 
     # --- publishing ---------------------------------------------------------------------
 
+    def _publish(self, client: mqtt.Client, payload: bytes) -> mqtt.MQTTMessageInfo:
+        if not self._alias_max:
+            return client.publish(self.topic, payload, qos=1)
+        props = Properties(PacketTypes.PUBLISH)
+        props.TopicAlias = 1
+        info = client.publish("" if self._alias_set else self.topic, payload, 1, False, props)
+        if info.rc == mqtt.MQTT_ERR_SUCCESS:
+            self._alias_set = True  # paho sends in order: the later ones follow this one
+        return info
+
     async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
         client = self._client
         if client is None or not self._connected.is_set():
             raise PublishError("not connected")
-        info = client.publish(self.topic, payload, qos=1)
+        payload, encoding = encode_payload(records, payload, self.encoding)
+        info = self._publish(client, payload)
         if info.rc != mqtt.MQTT_ERR_SUCCESS:
             raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
+        self.batches_by_encoding[encoding] = self.batches_by_encoding.get(encoding, 0) + 1
+        self.payload_bytes += len(payload)
         fut = asyncio.get_running_loop().create_future()
         self._pending[info.mid] = fut
         self.publishes += 1

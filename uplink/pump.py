@@ -50,6 +50,7 @@ log = get_logger(__name__)
 
 Key = tuple[str, int]
 REFUSAL_LOG_INTERVAL_S = 60.0  # one log line per refusal reason per this long, at most
+LIVE_RECORD_BYTES = 340  # about one record's JSON: how many live records fill a batch
 
 
 class Outbox(Protocol):
@@ -185,6 +186,7 @@ class Pump:
                     wait = self.settings.idle_s
                     if self._retry_at > self._loop.time():
                         wait = min(wait, self._retry_at - self._loop.time())
+                    wait = min(wait, self._live_wait_s())
                     # asyncio.timeout, not wait_for: Python 3.11's wait_for can swallow a
                     # cancellation that lands as the event is set, and the pump never ends.
                     with contextlib.suppress(TimeoutError):
@@ -206,7 +208,7 @@ class Pump:
             now - self._live[0][0] > s.live_s or self._already_sent(self._live[0][1].key)
         ):
             self._live.popleft()  # too old for live: the backlog pass will take it
-        if self._live and self._in_flight_bytes < s.window_bytes + budget:
+        if self._live and self._in_flight_bytes < s.window_bytes + budget and self._live_due(now):
             batch = self._take_live(budget)
             await self._park_invalid()
             if batch:
@@ -242,6 +244,23 @@ class Pump:
         self.backlog_empty_since = None
         self._start(batch, live=False)
         return True
+
+    # --- live batching by age (PumpSettings.max_batch_age_s) --------------------------
+
+    def _live_due(self, now: float) -> bool:
+        """The live records go now: the oldest has waited max_batch_age_s, or enough wait to
+        fill a batch (in JSON bytes, as the batch is budgeted)."""
+        s = self.settings
+        if s.max_batch_age_s <= 0 or now - self._live[0][0] >= s.max_batch_age_s:
+            return True
+        full = min(self.publisher.max_records, max(1, s.batch_max_bytes // LIVE_RECORD_BYTES))
+        return len(self._live) >= full
+
+    def _live_wait_s(self) -> float:
+        """How long until the oldest held live record is due (inf: none held)."""
+        if not self._live or self.settings.max_batch_age_s <= 0:
+            return float("inf")
+        return max(0.0, self._live[0][0] + self.settings.max_batch_age_s - self.now_s())
 
     def _done(self, keys: list[Key]) -> None:
         for k in keys:

@@ -167,12 +167,13 @@ class UplinkService:
                 socks_port=port,
                 ack_timeout_s=s.pump.ack_timeout_s,
                 goodbye_timeout_s=GOODBYE_TIMEOUT_S,
+                encoding=s.encoding,
             )
         from gyrogate.uplink.http import HttpPublisher, TraccarPublisher
 
         if s.protocol == "traccar":
             return TraccarPublisher(self.vehicle, s.http, socks_port=port)
-        return HttpPublisher(s.http, socks_port=port)
+        return HttpPublisher(s.http, socks_port=port, encoding=s.encoding)
 
     def _spawn(self, coro, name: str) -> None:
         task = asyncio.ensure_future(coro)

@@ -74,7 +74,16 @@ class MqttSettings:
     protocol: Literal["auto", "5", "3.1.1"] = setting(
         "auto", doc="MQTT version; auto tries 5 and falls back to 3.1.1"
     )
-    keepalive_s: int = setting(120, unit="s", doc="MQTT keep-alive", min=5, max=65535)
+    keepalive_s: int = setting(
+        300,
+        unit="s",
+        doc="MQTT keep-alive: a PINGREQ when nothing else went out for this long. Each costs "
+        "~220 billed bytes (two packets, their TLS records, TCP/IP headers and ACKs); while "
+        "driving the records keep the link busy, so this only bills the parked hours (12 an "
+        "hour) and bounds how late the broker notices a dead link (1.5 x) and says offline",
+        min=5,
+        max=65535,
+    )
     topic_prefix: str = setting("gyrogate/v1", doc="topics: <prefix>/<vehicle>/heading|status")
 
 
@@ -109,6 +118,15 @@ class PumpSettings:
     live_s: float = setting(
         10.0, unit="s", doc="records younger than this are live and jump the backlog", min=0.0
     )
+    max_batch_age_s: float = setting(
+        0.0,
+        unit="s",
+        doc="a live record may wait this long for others to share its message (every "
+        "message costs ~200 billed bytes of MQTT, TLS and TCP/IP framing and ACKs); the "
+        "live latency grows by up to this much. 0: each live record goes at once",
+        min=0.0,
+        max=300.0,
+    )
     ack_timeout_s: float = setting(
         60.0, unit="s", doc="no acknowledgement within this: the publish failed", min=0.1
     )
@@ -118,6 +136,14 @@ class PumpSettings:
     retry_initial_s: float = setting(1.0, unit="s", doc="first retry delay", min=0.0)
     retry_max_s: float = setting(60.0, unit="s", doc="cap of the retry delay", min=0.0)
 
+    def __post_init__(self) -> None:
+        if self.max_batch_age_s > 0 and self.max_batch_age_s >= self.live_s:
+            # Older than live_s a record leaves the live queue for the backlog, which goes
+            # at once: the age bound would never be reached.
+            raise ValueError(
+                f"max_batch_age_s={self.max_batch_age_s} must be below live_s={self.live_s}"
+            )
+
 
 @dataclass(frozen=True)
 class UplinkSettings:
@@ -126,6 +152,12 @@ class UplinkSettings:
         "modem", doc="modem: the LEON-G100's sockets; direct: the OS network"
     )
     protocol: Literal["mqtt", "http", "traccar"] = setting("mqtt", doc="publisher")
+    encoding: Literal["cbor", "json"] = setting(
+        "cbor",
+        doc="record batches over MQTT and HTTP: cbor, the compact batch of docs/wire.md "
+        "(~33 bytes a record), or json, the array of records (~340 bytes each); the fleet "
+        "takes both (traccar has its own)",
+    )
     socks_port: int = setting(
         0, doc="port of the local SOCKS5 bridge on 127.0.0.1 (0: any free)", min=0, max=65535
     )

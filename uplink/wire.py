@@ -1,8 +1,13 @@
 """What the publishers put on the wire, and the interface the pump drives them through.
 
-A batch is a JSON array of heading records (gyrogate.record_rules, version 1), compact
-separators, UTF-8: `[{"v":1,"vehicle":...,"seq":N,...},...]`. The fleet side takes either an
-array or a single object and deduplicates on (vehicle, seq).
+A batch is, with `uplink.encoding = "json"`, a JSON array of heading records
+(gyrogate.record_rules, version 1), compact separators, UTF-8:
+`[{"v":1,"vehicle":...,"seq":N,...},...]`; with "cbor" (the default), the compact batch of
+docs/wire.md (gyrogate.wire_cbor, ~33 bytes a record instead of ~340). The fleet tells them
+apart by the first byte (fleet.wire_decode), takes either, and deduplicates on (vehicle,
+seq). The pump budgets and validates in JSON; a publisher re-encodes each batch it is given
+(`encode_payload`), so the records, their order and their indexes in the fleet's answer are
+the same in both encodings.
 """
 
 from __future__ import annotations
@@ -10,7 +15,11 @@ from __future__ import annotations
 import json
 from typing import Protocol
 
+from gyrogate import wire_cbor
 from gyrogate.records import HeadingRecord
+
+ENCODINGS = ("cbor", "json")
+CONTENT_TYPES = {"cbor": "application/cbor", "json": "application/json"}
 
 
 class PublishError(Exception):
@@ -58,5 +67,22 @@ def encode_batch(encoded: list[bytes]) -> bytes:
 
 
 def decode_batch(payload: bytes) -> list[dict]:
+    """The records of a batch in either encoding (the fleet's rule: CBOR starts with 0x86)."""
+    if payload[:1] == b"\x86":
+        return wire_cbor.decode_batch(payload)
     obj = json.loads(payload)
     return obj if isinstance(obj, list) else [obj]
+
+
+def encode_payload(records: list[HeadingRecord], json_payload: bytes, encoding: str) -> tuple:
+    """(payload, encoding used) of one batch. CBOR needs one vehicle and one method per batch
+    and values inside its table (docs/wire.md); a batch that is not (a backlog across a
+    change of estimator, say) goes as the JSON the pump made, which the fleet takes as well."""
+    if encoding != "cbor" or not records:
+        return json_payload, "json"
+    if len({(r.vehicle, r.method) for r in records}) != 1:
+        return json_payload, "json"
+    try:
+        return wire_cbor.encode_batch([r.to_wire() for r in records]), "cbor"
+    except wire_cbor.WireError:
+        return json_payload, "json"
