@@ -179,11 +179,14 @@ def _point_segment_m(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p - (a + u[:, None] * ab), axis=1)
 
 
-def rebuild_scores(prepared: PreparedDrive, decoded: list[dict]) -> dict[str, float]:
-    """Heading and track of the decoded records against the truth, over driving time."""
+def rebuild_scores(
+    prepared: PreparedDrive, decoded: list[dict], t_offset_s: float = 0.0
+) -> dict[str, float]:
+    """Heading and track of the decoded records against the truth, over driving time.
+    t_offset_s: what was added to the drive's times before sending (Unix time on the air)."""
     from gyrogate.record_rules import parse_time
 
-    t = np.array([parse_time(r["t"]) for r in decoded])
+    t = np.array([parse_time(r["t"]) - t_offset_s for r in decoded])
     h = np.array([math.nan if r["heading_deg"] is None else r["heading_deg"] for r in decoded])
     ok = np.isfinite(h)
     hu = np.degrees(np.unwrap(np.radians(h[ok])))
@@ -230,6 +233,12 @@ def _track_error_m(
     return best
 
 
+def driven_hours(prepared: PreparedDrive) -> float:
+    """Hours of the drive with the car moving (truth speed >= DRIVING_SPEED_MPS)."""
+    span_s = prepared.truth_t_s[-1] - prepared.truth_t_s[0]
+    return float(np.mean(prepared.driving)) * span_s / 3600.0
+
+
 def score_policy(
     prepared: PreparedDrive,
     settings: RecordPolicySettings,
@@ -239,9 +248,7 @@ def score_policy(
     from gyrogate.uplink.wire import encode_record
 
     records = prepared.records
-    driving_h = float(np.mean(prepared.driving)) * (
-        (prepared.truth_t_s[-1] - prepared.truth_t_s[0]) / 3600.0
-    )
+    driving_h = driven_hours(prepared)
     kept = apply_policy(records, settings)
     # The store numbers only what it saves: consecutive seqs, as the daemon sends them.
     wires = [dataclasses.replace(records[i], seq=n).to_wire() for n, i in enumerate(kept, 1)]

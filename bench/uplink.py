@@ -198,3 +198,200 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+# --- the drives on the air: billed bytes of the policy + CBOR against 1 Hz JSON ----------
+
+# (name, records, encoding, pump.max_batch_age_s): today's 1 Hz JSON first, the baseline;
+# live tracking is every 1 Hz candidate in CBOR, each sent at once. A batch age at or above
+# the pump's live_s (10 s) needs live_s raised with it (PumpSettings' rule).
+DRIVE_CONFIGS = (
+    ("1hz_json", "every", "json", 0.0),
+    ("policy_cbor", "policy", "cbor", 0.0),
+    ("policy_cbor_age8s", "policy", "cbor", 8.0),
+    ("policy_cbor_age30s", "policy", "cbor", 30.0),
+    ("live_tracking_cbor", "every", "cbor", 0.0),
+)
+DRIVE_SPEED = 10.0
+T0_UNIX_S = 1_700_000_000.0  # the simulated drive's t = 0 on the air (the scenarios' GPS epoch)
+
+
+def run_drive_bench(
+    drives: tuple[str, ...] = ("paper10", "city30"),
+    seeds: tuple[int | None, ...] = (None,),
+    configs: tuple[str, ...] = tuple(c[0] for c in DRIVE_CONFIGS),
+    speed: float = DRIVE_SPEED,
+    outage_s: float = 120.0,
+    tls: bool = True,
+    progress=None,
+) -> dict[str, Any]:
+    """Each drive (bench.onair.prepare_drive: the daemon's Pipeline on the simulated drive)
+    sent over the emulated GPRS link to mosquitto (TLS with `tls`) under each configuration
+    of DRIVE_CONFIGS: its records stored and offered at their sensor times on a clock `speed`
+    times real time, an outage of `outage_s` (registration lost) in the middle of the drive.
+    Billed bytes are everything the emulator counts both ways (payload, MQTT, TLS, TCP/IP
+    headers, an ACK per segment, connection set-up and close, reconnections) over the hours
+    driven; the heading and track are rebuilt from what the subscriber decoded."""
+    from gyrogate.bench.onair import apply_policy, driven_hours, prepare_drive, rebuild_scores
+    from gyrogate.bench.pki import make_pki
+    from gyrogate.bench.uplink_rig import rig_settings
+    from gyrogate.daemon.record_policy import RecordPolicySettings
+
+    by_name = {c[0]: c for c in DRIVE_CONFIGS}
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="gyrogate-bench-") as tmp:
+        pki = make_pki(Path(tmp) / "pki") if tls else None
+        cert_key = (str(pki.cert_file), str(pki.key_file)) if pki else None
+        with run_broker(tls_cert_key=cert_key) as broker:
+            for name in drives:
+                for seed in seeds:
+                    if progress:
+                        progress(f"{name} seed {'(its own)' if seed is None else seed}: pipeline")
+                    prepared = prepare_drive(name, seed)
+                    kept = [
+                        prepared.records[i]
+                        for i in apply_policy(prepared.records, RecordPolicySettings())
+                    ]
+                    hours = driven_hours(prepared)
+                    for cname in configs:
+                        _, which, encoding, age_s = by_name[cname]
+                        chosen = prepared.records if which == "every" else kept
+                        if progress:
+                            progress(f"{name}: {cname} ({len(chosen)} records, x{speed:g})")
+                        mqtt = MqttSettings(
+                            host="localhost",
+                            port=broker.port,
+                            tls=tls,
+                            ca_file=str(pki.ca_file) if pki else "",
+                        )
+                        settings = rig_settings(
+                            "",
+                            0,
+                            mqtt,
+                            encoding=encoding,
+                            max_batch_age_s=age_s,
+                            live_s=max(10.0, 2.0 * age_s),
+                        )
+                        row = {"drive": name, "seed": prepared.seed, "config": cname}
+                        row.update(
+                            _drive_on_air(
+                                Path(tmp) / f"{name}-{seed}-{cname}.db",
+                                broker,
+                                settings,
+                                chosen,
+                                speed,
+                                outage_s,
+                            )
+                        )
+                        row["records_per_driven_hour"] = round(row["records"] / hours, 1)
+                        row["billed_bytes_per_driven_hour"] = round(row["billed_bytes"] / hours)
+                        decoded = [row_ for _, row_ in sorted(row.pop("decoded").items())]
+                        if decoded:
+                            row.update(rebuild_scores(prepared, decoded, T0_UNIX_S))
+                        row["driven_h"] = round(hours, 3)
+                        runs.append(row)
+    return {
+        "bench": "uplink_drives",
+        "broker": broker.kind,
+        "tls": tls,
+        "clock_speed": speed,
+        "outage_s": outage_s,
+        "configs": {
+            c[0]: dict(zip(("records", "encoding", "max_batch_age_s"), c[1:], strict=True))
+            for c in DRIVE_CONFIGS
+            if c[0] in configs
+        },
+        "runs": runs,
+    }
+
+
+def _drive_on_air(db_path: Path, broker, settings, records, speed: float, outage_s: float) -> dict:
+    import dataclasses
+
+    t_first = records[0].t_unix_s
+    # The simulated drives run from t = 0; on the air a record's time is Unix time.
+    schedule = [
+        (r.t_unix_s - t_first, dataclasses.replace(r, seq=None, t_unix_s=r.t_unix_s + T0_UNIX_S))
+        for r in records
+    ]
+    drive_s = schedule[-1][0]
+    clock = PhasedClock(speed)
+    outage_at = drive_s / 2
+    marks: dict[str, float] = {}
+
+    async def during(emu, service, t_s: float) -> None:
+        if "outage" not in marks and t_s >= outage_at:
+            marks["outage"] = clock.now_s()
+            emu.inject("registration_lost", outage_s)
+
+    with BlockStore.open(db_path) as store:
+        result = asyncio.run(
+            drive(
+                store,
+                broker.host,
+                broker.port,
+                drive_s=drive_s,
+                emulator_kwargs={"seed": 1, "up_bps": UP_BPS},
+                clock=clock,
+                settings=settings,
+                drain_timeout_s=120.0,
+                during=during,
+                schedule=schedule,
+            )
+        )
+    t_out = marks.get("outage", float("inf"))
+    arrivals = result.arrival_s
+    back = [arrivals[s] for s in arrivals if arrivals[s] >= t_out + outage_s]
+    reconnect_at = min(back) if back else float("inf")
+    first_arrival = min(arrivals.values()) if arrivals else float("nan")
+
+    def is_live(seq: int) -> bool:
+        created = result.created_s[seq]
+        if seq not in arrivals or created < first_arrival:
+            return False
+        return arrivals[seq] < t_out if created < t_out else created >= reconnect_at
+
+    live = [s for s in result.produced if is_live(s)]
+    p50, p95 = latency_percentiles(arrivals[s] - result.created_s[s] for s in live)
+    emu = result.emulator
+    return {
+        "records": len(result.produced),
+        "delivered": len(set(result.received) & set(result.produced)),
+        "lost": len(result.lost),
+        "duplicates_received": result.duplicates,
+        "billed_bytes": emu.up_wire_bytes + emu.down_wire_bytes,
+        "up_wire_bytes": emu.up_wire_bytes,
+        "down_wire_bytes": emu.down_wire_bytes,
+        "up_payload_bytes": emu.up_payload_bytes,
+        "connections": emu.sockets_opened,
+        "messages": result.status.get("publisher", {}).get("publishes"),
+        "topic_alias": result.status.get("publisher", {}).get("topic_alias"),
+        "live_records": len(live),
+        "live_latency_p50_s": round(p50, 3),
+        "live_latency_p95_s": round(p95, 3),
+        "outbox_left": result.outbox_left,
+        "decoded": result.decoded,
+    }
+
+
+def format_drive_report(report: dict[str, Any]) -> str:
+    cols = (
+        ("drive", "drive"),
+        ("config", "config"),
+        ("records_per_driven_hour", "rec/h"),
+        ("billed_bytes_per_driven_hour", "billed B/h"),
+        ("messages", "msgs"),
+        ("connections", "conns"),
+        ("live_latency_p95_s", "p95 s"),
+        ("heading_rebuilt_within_5deg", "<=5deg"),
+        ("heading_rebuilt_within_10deg", "<=10deg"),
+        ("track_rebuilt_max_m", "track m"),
+        ("lost", "lost"),
+        ("duplicates_received", "dups"),
+    )
+    lines = ["  ".join(h for _, h in cols)]
+    for r in report["runs"]:
+        lines.append("  ".join(str(r.get(k)) for k, _ in cols))
+    tls = "TLS" if report["tls"] else "no TLS"
+    lines.append(f"({tls}, clock x{report['clock_speed']:g}, outage {report['outage_s']:g} s)")
+    return "\n".join(lines)

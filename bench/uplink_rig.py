@@ -81,7 +81,12 @@ class Subscriber:
     """Subscribes directly to the broker; keeps every message with its arrival time."""
 
     def __init__(
-        self, host: str, port: int, topic: str = "gyrogate/v1/+/heading", now=time.time
+        self,
+        host: str,
+        port: int,
+        topic: str = "gyrogate/v1/+/heading",
+        now=time.time,
+        ca_file: str | None = None,
     ) -> None:
         self.now = now
         self.messages: list[tuple[float, str, bytes]] = []
@@ -95,6 +100,8 @@ class Subscriber:
             self._ready.set(),
         )
         self.client.on_message = self._on_message
+        if ca_file:  # a TLS broker
+            self.client.tls_set(ca_certs=ca_file)
         self.client.connect(host, port)
         self.client.loop_start()
         if not self._ready.wait(10):
@@ -157,6 +164,7 @@ class DriveResult:
     service_alive: bool
     status: dict
     emulator: object  # LeonStats
+    decoded: dict[int, dict] = dataclasses.field(default_factory=dict)  # seq -> first arrival
 
     @property
     def lost(self) -> list[int]:
@@ -180,11 +188,14 @@ async def drive(
     rate_hz: float = 1.0,
     drain_timeout_s: float = 60.0,
     during=None,
+    schedule: list[tuple[float, HeadingRecord]] | None = None,
 ) -> DriveResult:
     """A drive of `drive_s` clock seconds: records at rate_hz into `store` (and offered live)
     while the uplink runs over a LeonEmulator; then waits (real s) for the outbox to empty.
 
     during: optional coroutine function(emulator, service, t_s) called after each record.
+    schedule: instead of records at rate_hz, these records (as they are), each stored and
+        offered at its offset (clock s from the start), in order.
     """
     import asyncio
 
@@ -194,7 +205,8 @@ async def drive(
     from gyrogate.uplink.service import UplinkService
 
     settings = settings or rig_settings(broker_host, broker_port)
-    sub = Subscriber(broker_host, broker_port, now=clock.now_s)
+    tls_ca = settings.mqtt.ca_file if settings.mqtt.tls else None
+    sub = Subscriber(broker_host, broker_port, now=clock.now_s, ca_file=tls_ca)
     wall_offset = time.time() - clock.now_s()
     produced: list[int] = []
     created: dict[int, float] = {}
@@ -208,14 +220,20 @@ async def drive(
                     t0 = clock.now_s()
                     i = 0
                     while True:
-                        t_next = t0 + i / rate_hz
+                        if schedule is not None and i >= len(schedule):
+                            break
+                        t_next = t0 + (schedule[i][0] if schedule is not None else i / rate_hz)
                         if t_next > t0 + drive_s:
                             break
                         wait = t_next - clock.now_s()
                         while wait > 0:
                             await asyncio.sleep(min(wait / getattr(clock, "speed", 1.0), 0.05))
                             wait = t_next - clock.now_s()
-                        rec = make_record(i, vehicle, t_unix_s=clock.now_s() + wall_offset)
+                        rec = (
+                            schedule[i][1]
+                            if schedule is not None
+                            else make_record(i, vehicle, t_unix_s=clock.now_s() + wall_offset)
+                        )
                         stored = await asyncio.to_thread(store.add_heading_record, rec)
                         created[stored.seq] = clock.now_s()
                         produced.append(stored.seq)
@@ -240,10 +258,12 @@ async def drive(
     with sub._lock:
         msgs = list(sub.messages)
     received: list[int] = []
+    decoded: dict[int, dict] = {}
     for t_arrival, _, payload in msgs:
         for rec in decode_batch(payload):
             received.append(rec["seq"])
             arrivals.setdefault(rec["seq"], t_arrival)
+            decoded.setdefault(rec["seq"], rec)
     return DriveResult(
         produced,
         created,
@@ -253,4 +273,5 @@ async def drive(
         alive,
         status,
         emu_stats,
+        decoded,
     )

@@ -11,7 +11,8 @@ whole is taken in part, `+USOWR: <s>,<n>`), downlink at `down_bps`; each directi
 of a round-trip time drawn uniformly in [rtt_min_s, rtt_max_s], order kept. `stats` counts
 payload bytes and "wire" bytes (payload + 40 bytes of TCP/IP header per segment, a segment
 being one AT write up and one TCP read down, at most 1460 bytes) both ways, and a 40-byte
-ACK the other way for every segment (no delayed or piggybacked ACKs: an upper bound).
+ACK the other way for every segment (no delayed or piggybacked ACKs: an upper bound), and
+each connection's handshake and close (SYN, SYN-ACK, ACK, FIN/ACK both ways: 7 x 40 bytes).
 
 Faults, scripted by time (`faults=[LeonFault(t_s, kind, duration_s)]`) or injected while
 running (`inject(kind, duration_s)`):
@@ -553,6 +554,10 @@ class LeonEmulator:
             s.tcp = tcp
             s.last_up_s = s.last_down_s = self.clock.now_s()
             self.stats.sockets_opened += 1
+            # The connection's own segments, billed like any: SYN and its ACK up, SYN-ACK
+            # down; FIN, ACK both ways at its end (counted now: every socket ends).
+            self.stats.up_wire_bytes += 4 * TCP_IP_HEADER_BYTES
+            self.stats.down_wire_bytes += 3 * TCP_IP_HEADER_BYTES
             s.reader = threading.Thread(
                 target=self._tcp_reader, args=(s, tcp), name=f"leon-emu-s{sid}", daemon=True
             )

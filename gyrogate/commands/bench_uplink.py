@@ -24,6 +24,25 @@ def register(benches: argparse._SubParsersAction) -> None:
         "--outage-speed", type=float, default=20.0, help="clock speed during the outage (x20)"
     )
     p.add_argument("--seed", type=int, default=1, help="emulator seed (round-trip times)")
+    p.add_argument(
+        "--drives",
+        default=None,
+        help="instead of the 1 Hz outage drive: these simulated drives (comma-separated, "
+        "e.g. paper10,city30) through the daemon's pipeline, each under every --configs, "
+        "billed bytes per driven hour (bench/uplink.py run_drive_bench)",
+    )
+    p.add_argument(
+        "--configs",
+        default=None,
+        help="with --drives: comma-separated of 1hz_json, policy_cbor, policy_cbor_age8s, "
+        "policy_cbor_age30s, live_tracking_cbor (default: all; 1hz_json is the baseline)",
+    )
+    p.add_argument("--seeds", default="own", help="with --drives: seeds, 'own': the scenario's")
+    p.add_argument(
+        "--speed", type=float, default=10.0, help="with --drives: clock speed of the drive (x10)"
+    )
+    p.add_argument("--no-tls", action="store_true", help="with --drives: plain MQTT")
+    p.add_argument("--out", default=None, help="also write the JSON object to this file")
     p.set_defaults(func=_run)
 
 
@@ -35,13 +54,43 @@ def _run(args: argparse.Namespace) -> int:
 
     if min(args.warm_s, args.recovery_s) < 20 or args.outage_s < 0 or args.outage_speed <= 0:
         raise UsageError("--warm-s and --recovery-s need >= 20 s, the outage >= 0, speed > 0")
-    from gyrogate.bench.uplink import format_report, run_uplink_bench
+    from gyrogate.bench.uplink import (
+        DRIVE_CONFIGS,
+        format_drive_report,
+        format_report,
+        run_drive_bench,
+        run_uplink_bench,
+    )
     from gyrogate.log import configure_logging
 
     configure_logging("error")
 
     def progress(text: str) -> None:
         print(f"  {text} ...", file=sys.stderr, flush=True)
+
+    if args.drives:
+        known = [c[0] for c in DRIVE_CONFIGS]
+        configs = tuple(c for c in (args.configs or ",".join(known)).split(",") if c)
+        if not configs or set(configs) - set(known) or args.speed <= 0:
+            raise UsageError(f"--configs: some of {', '.join(known)}; --speed > 0")
+        try:
+            seeds = tuple(None if x == "own" else int(x) for x in args.seeds.split(",") if x)
+        except ValueError:
+            raise UsageError(f"--seeds: integers or 'own', got {args.seeds!r}") from None
+        drives = tuple(d for d in args.drives.split(",") if d)
+        report = run_drive_bench(
+            drives, seeds, configs, args.speed, tls=not args.no_tls, progress=progress
+        )
+        report["command"] = "gyrogate bench uplink " + " ".join(sys.argv[3:])
+        print(format_drive_report(report), flush=True)
+        if args.out:
+            from pathlib import Path
+
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+        if args.json:
+            print(json.dumps(report, separators=(",", ":")))
+        return 0
 
     report = run_uplink_bench(
         warm_s=args.warm_s,
