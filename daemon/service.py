@@ -317,6 +317,7 @@ class GatewayService:
 
             # The secret specs are read here, once: a bad one ends the start (exit 2).
             self.uplink = UplinkService(self.store, s.uplink, s.vehicle.id, secret_specs=True)
+            self.uplink.live_tracking = self._live_tracking  # the fleet's downlink command
         self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
         log.info("daemon.devices", devices=self.devices.description, data_dir=str(self.data_dir))
         if s.gpsd.enabled:
@@ -1182,6 +1183,15 @@ class GatewayService:
             mag_field_gauss=context.mag_field_gauss or f.total_gauss,
             mag_dip_deg=context.mag_dip_deg if context.mag_dip_deg is not None else f.dip_deg,
         )
+
+    def _live_tracking(self, until_unix_s: float) -> None:
+        """A live-tracking command (uplink.commands, already validated): every candidate
+        record is saved until then, and the record policy falls back by itself after."""
+        from gyrogate.uplink.commands import CommandRefused
+
+        if self.pipeline is None or self.pipeline.selector is None:
+            raise CommandRefused("unavailable", "no estimate running yet")
+        self.pipeline.selector.go_live(until_unix_s)
 
     def _declination_at_fix(self, fix: GpsFix) -> None:
         """The first valid fix of a run that started without a declination: a new estimator

@@ -21,6 +21,11 @@ Batches go in `encoding` (uplink.wire.encode_payload: CBOR by default, JSON when
 cannot be). Over MQTT v5, when the broker's CONNACK grants topic aliases, the first publish of
 a connection carries the heading topic with alias 1 and the others the alias alone (an empty
 topic): ~25 bytes less per message. A new connection sets the alias again.
+
+Downlink: each connection subscribes to the vehicle's command topics `<prefix>/<vehicle>/cmd/#`
+(QoS 1); a command (retained by the fleet, so one sent while the car was offline arrives on
+reconnection) goes to `commands` (uplink.commands.CommandDesk: validated, applied, counted)
+and its acknowledgement to `<prefix>/<vehicle>/ack`.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from paho.mqtt.reasoncodes import ReasonCode
 
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
+from gyrogate.uplink.commands import CommandDesk
 from gyrogate.uplink.settings import MqttSettings
 from gyrogate.uplink.wire import PublishError, PublishRejected, encode_payload
 
@@ -92,6 +98,9 @@ class MqttPublisher:
         prefix = settings.topic_prefix.rstrip("/")
         self.topic = f"{prefix}/{vehicle}/heading"
         self.status_topic = f"{prefix}/{vehicle}/status"
+        self.command_topic = f"{prefix}/{vehicle}/cmd/#"  # the ACL's only readable topics
+        self.ack_topic = f"{prefix}/{vehicle}/ack"
+        self.commands = CommandDesk(vehicle)
         self._protocol = {"5": mqtt.MQTTv5, "3.1.1": mqtt.MQTTv311}.get(settings.protocol)
         self._protocol_found = self._protocol is not None
         self._client: mqtt.Client | None = None
@@ -134,6 +143,7 @@ class MqttPublisher:
             "batches_by_encoding": dict(self.batches_by_encoding),
             "payload_bytes": self.payload_bytes,
             "topic_alias": self._alias_max > 0,
+            "commands": self.commands.status(),
         }
 
     # --- the connection ------------------------------------------------------------------
@@ -173,6 +183,7 @@ class MqttPublisher:
         client.on_disconnect = self._on_disconnect
         client.on_publish = self._on_publish
         client.on_connect_fail = self._on_connect_fail
+        client.on_message = self._on_message
         return client
 
     async def run(self) -> None:
@@ -318,6 +329,8 @@ class MqttPublisher:
         else:
             # Set before the loop learns of the connection, so every send sees it.
             self._alias_max = int(getattr(properties, "TopicAliasMaximum", 0) or 0)
+            # Every connection: a retained command waiting for this car comes now.
+            client.subscribe(self.command_topic, qos=1)
             self._post(self._connected.set)
 
     def _on_connect_fail(self, client, userdata) -> None:
@@ -328,6 +341,15 @@ class MqttPublisher:
         self.disconnects += 1
         self.last_error = f"disconnected: {reason_code}"
         self._post(self._dead.set)
+
+    def _on_message(self, client, userdata, msg) -> None:
+        if msg.payload:  # empty: a retained command deleted, nothing to do
+            self._post(self._command, client, msg.topic, bytes(msg.payload))
+
+    def _command(self, client: mqtt.Client, topic: str, payload: bytes) -> None:
+        ack = self.commands.handle(topic, payload)
+        if client is self._client:
+            client.publish(self.ack_topic, json.dumps(ack, separators=(",", ":")), qos=1)
 
     def _on_publish(self, client, userdata, mid, reason_code, properties) -> None:
         self._post(self._acked, mid, reason_code)

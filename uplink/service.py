@@ -114,6 +114,8 @@ class UplinkService:
         self.socks: Socks5Server | None = None
         self.publisher: Any = None
         self.pump: Pump | None = None
+        # What a live-tracking command does (uplink.commands): set by the daemon before start.
+        self.live_tracking: Callable[[float], None] | None = None
         self._tasks: list[asyncio.Task] = []
         # close(): the publisher's goodbye (MQTT: the offline status and its PUBACK) plus the
         # rest; the daemon gives close() this long.
@@ -147,6 +149,8 @@ class UplinkService:
         self.socks = Socks5Server(connector, "127.0.0.1", s.socks_port)
         await self.socks.start()
         self.publisher = self._make_publisher()
+        if hasattr(self.publisher, "commands"):
+            self.publisher.commands.on_live_tracking = self.live_tracking
         if hasattr(self.publisher, "run"):
             self._spawn(self.publisher.run(), "publisher")
         if self.modem is not None and hasattr(self.publisher, "kick"):

@@ -1,0 +1,136 @@
+"""The downlink: a live-tracking command on the car's own command topic, retained with an MQTT
+v5 message expiry, reaches a car that connects later (real mosquitto), is validated in one
+place, applied, acknowledged; unknown, malformed and expired ones are refused and counted."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+
+import paho.mqtt.client as mqtt
+import pytest
+from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+
+from gyrogate.bench.mqtt_broker import run_broker
+from gyrogate.daemon.record_policy import RecordSelector
+from gyrogate.uplink.commands import CommandDesk, CommandRefused, parse_command
+from gyrogate.uplink.mqtt import MqttPublisher
+from gyrogate.uplink.settings import MqttSettings
+
+NOW = 1_800_000_000.0
+
+
+def cmd(**kw) -> bytes:
+    obj = {"v": 1, "id": "c-1", "vehicle": "car-001", "kind": "live_tracking"}
+    obj["until_unix_s"] = NOW + 600
+    obj.update(kw)
+    return json.dumps(obj).encode()
+
+
+@pytest.mark.parametrize(
+    ("payload", "topic_kind", "reason"),
+    [
+        (b"{not json", "live-tracking", "malformed"),
+        (b"[1, 2]", "live-tracking", "malformed"),
+        (cmd(v=2), "live-tracking", "bad_version"),
+        (cmd(id=""), "live-tracking", "malformed"),
+        (cmd(vehicle="car-002"), "live-tracking", "wrong_vehicle"),
+        (cmd(kind="reboot"), "reboot", "unknown_kind"),
+        (cmd(), "reboot", "unknown_kind"),
+        (cmd(until_unix_s="soon"), "live-tracking", "malformed"),
+        (cmd(until_unix_s=float("nan")), "live-tracking", "malformed"),
+        (cmd(until_unix_s=NOW - 1), "live-tracking", "expired"),
+        (cmd(until_unix_s=NOW + 5 * 3600), "live-tracking", "too_long"),
+        (b"x" * 2000, "live-tracking", "oversize"),
+    ],
+)
+def test_a_bad_command_is_refused_with_its_reason(payload, topic_kind, reason):
+    with pytest.raises(CommandRefused) as err:
+        parse_command(payload, topic_kind, "car-001", NOW)
+    assert err.value.reason == reason
+
+
+def test_the_desk_applies_counts_and_acknowledges():
+    selector = RecordSelector()
+    desk = CommandDesk("car-001", clock=lambda: NOW)
+    refused = desk.handle("gyrogate/v1/car-001/cmd/live-tracking", cmd())
+    assert refused["accepted"] is False and refused["reason"] == "unavailable"
+    desk.on_live_tracking = selector.go_live
+    ack = desk.handle("gyrogate/v1/car-001/cmd/live-tracking", cmd())
+    assert ack == {
+        "v": 1,
+        "id": "c-1",
+        "vehicle": "car-001",
+        "accepted": True,
+        "reason": None,
+        "t_unix_s": NOW,
+    }
+    assert selector.status()["live_until_unix_s"] == NOW + 600
+    late = desk.handle("gyrogate/v1/car-001/cmd/live-tracking", cmd(id="c-2", until_unix_s=1.0))
+    assert (late["id"], late["accepted"], late["reason"]) == ("c-2", False, "expired")
+    st = desk.status()
+    assert st["accepted"] == 1 and st["refused"] == {"unavailable": 1, "expired": 1}
+    assert st["live_until_unix_s"] == NOW + 600 and "expired" in st["last_refused"]
+
+
+def _retain(port: int, topic: str, payload: bytes, expiry_s: int) -> None:
+    c = mqtt.Client(CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5, client_id="fleet-cmd")
+    c.connect("127.0.0.1", port)
+    c.loop_start()
+    props = Properties(PacketTypes.PUBLISH)
+    props.MessageExpiryInterval = expiry_s
+    c.publish(topic, payload, qos=1, retain=True, properties=props).wait_for_publish(5)
+    c.disconnect()
+    c.loop_stop()
+
+
+@pytest.mark.slow
+def test_a_car_offline_when_asked_gets_the_command_when_it_connects():
+    with run_broker() as broker:
+        if broker.kind != "mosquitto":
+            pytest.skip("needs mosquitto (MQTT v5 retained messages with expiry)")
+        now = time.time()
+        good = cmd(until_unix_s=now + 300)
+        _retain(broker.port, "gyrogate/v1/car-001/cmd/live-tracking", good, 300)
+        _retain(broker.port, "gyrogate/v1/car-001/cmd/reboot", cmd(id="c-9", kind="reboot"), 300)
+        acks: list[dict] = []
+        got_acks = threading.Event()
+        sub = mqtt.Client(CallbackAPIVersion.VERSION2, client_id="fleet-acks")
+
+        def on_message(_c, _u, msg):
+            acks.append(json.loads(msg.payload))
+            if len(acks) >= 2:
+                got_acks.set()
+
+        sub.on_message = on_message
+        sub.connect("127.0.0.1", broker.port)
+        sub.subscribe("gyrogate/v1/+/ack", qos=1)
+        sub.loop_start()
+        lives: list[float] = []
+
+        async def main() -> dict:
+            pub = MqttPublisher("car-001", MqttSettings(host="127.0.0.1", port=broker.port))
+            pub.commands.on_live_tracking = lives.append
+            task = asyncio.ensure_future(pub.run())
+            try:
+                deadline = time.monotonic() + 10
+                while not got_acks.is_set() and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                return pub.status()
+            finally:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+
+        status = asyncio.run(main())
+        sub.loop_stop()
+        sub.disconnect()
+    assert lives == [pytest.approx(now + 300)]
+    by_id = {a["id"]: a for a in acks}
+    assert by_id["c-1"]["accepted"] is True
+    assert (by_id["c-9"]["accepted"], by_id["c-9"]["reason"]) == (False, "unknown_kind")
+    assert status["commands"]["accepted"] == 1
+    assert status["commands"]["refused"] == {"unknown_kind": 1}
