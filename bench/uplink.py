@@ -28,6 +28,7 @@ uplink wire rate of the steady warm-up over the 27 kbit/s link.
 from __future__ import annotations
 
 import asyncio
+import json
 import tempfile
 import threading
 import time
@@ -290,6 +291,8 @@ def run_drive_bench(
                             row.update(rebuild_scores(prepared, decoded, T0_UNIX_S))
                         row["driven_h"] = round(hours, 3)
                         runs.append(row)
+                        if progress:  # each row as it comes: a long run cut short keeps them
+                            progress("result " + json.dumps(row, separators=(",", ":")))
     return {
         "bench": "uplink_drives",
         "broker": broker.kind,

@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate import __version__
+from gyrogate.fleet.commands import add_command_routes
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.http_ingest import make_router
 from gyrogate.fleet.live import live_page
@@ -108,6 +109,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     auth = OperatorAuth(db, settings)
     api_operator, page_operator, admin_operator = auth.dependencies()
     reader = [Depends(api_operator)]
+    add_command_routes(app, db, settings, admin_operator)  # the downlink (fleet.commands)
     app.include_router(make_router(db, settings, limits, counter))
     app.include_router(auth.router())
 

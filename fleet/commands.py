@@ -1,0 +1,257 @@
+"""Commands to one vehicle (the downlink): live tracking, asked by an operator, sent over MQTT.
+
+`CommandSender.live_tracking(vehicle, minutes, operator)` records the command in the table
+`vehicle_commands` and publishes it, retained, QoS 1, with an MQTT v5 message expiry of its
+own end, on `<prefix>/<vehicle>/cmd/live-tracking` (uplink/commands.py on the car documents
+the payload and validates it): a car offline now gets it when it reconnects, and a broker
+drops it once it has no use. The sender also listens on `<prefix>/+/ack`: an
+acknowledgement (accepted, or refused with the car's reason) is checked, written to the
+command's row, and the retained command is cleared so that a reconnection does not bring it
+again. `commands_of(db, vehicle)` lists a vehicle's commands with their acknowledgements.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import math
+import threading
+import time
+import uuid
+from typing import Any
+
+import paho.mqtt.client as mqtt
+from fastapi import Depends, HTTPException, Request
+from fastapi.responses import JSONResponse
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+from sqlalchemy import Boolean, Column, Double, String, Table, select, update
+from starlette.concurrency import run_in_threadpool
+
+from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
+from gyrogate.fleet.mqtt_ingest import parse_hostport
+from gyrogate.fleet.settings import FleetSettings
+from gyrogate.fleet.web_auth import same_origin
+from gyrogate.log import get_logger
+from gyrogate.vehicle_id import vehicle_id_problem
+
+log = get_logger("gyrogate.fleet.commands")
+
+MAX_MINUTES = 240  # the car refuses more than 4 h (uplink.commands.MAX_LIVE_S)
+COMMAND_TOPIC_KIND = "live-tracking"
+
+vehicle_commands = Table(
+    "vehicle_commands",
+    metadata,
+    Column("id", String(64), primary_key=True),
+    Column("vehicle", String(64), nullable=False, index=True),
+    Column("kind", String(32), nullable=False),
+    Column("until_unix_s", Double, nullable=False),
+    Column("issued_at", TS, nullable=False),
+    Column("operator", String(64), nullable=False),
+    Column("acked_at", TS, nullable=True),
+    Column("accepted", Boolean, nullable=True),
+    Column("reason", String(200), nullable=True),
+)
+
+
+def minutes_problem(minutes: Any) -> str | None:
+    if isinstance(minutes, bool) or not isinstance(minutes, int | float):
+        return f"minutes must be a number, got {minutes!r}"
+    if not math.isfinite(minutes) or not 1 <= minutes <= MAX_MINUTES:
+        return f"minutes must be 1..{MAX_MINUTES}, got {minutes!r}"
+    return None
+
+
+class CommandSender:
+    """One MQTT v5 client of the fleet server for commands and their acknowledgements."""
+
+    def __init__(self, db: FleetDB, settings: FleetSettings, clock=time.time) -> None:
+        self.db = db
+        self.settings = settings
+        self.clock = clock
+        self.prefix = settings.topic_prefix.rstrip("/")
+        vehicle_commands.create(db.engine, checkfirst=True)
+        self.connected = threading.Event()
+        self._latest: dict[str, str] = {}  # vehicle -> id of the command it has retained
+        self.acks = 0
+        self.bad_acks = 0
+        self.client = mqtt.Client(
+            mqtt.CallbackAPIVersion.VERSION2,
+            client_id=f"{settings.group}-commands-{uuid.uuid4().hex[:8]}",
+            protocol=mqtt.MQTTv5,
+        )
+        if settings.mqtt_username:
+            self.client.username_pw_set(settings.mqtt_username, settings.mqtt_password or None)
+        if settings.mqtt_ca_file:
+            self.client.tls_set(ca_certs=settings.mqtt_ca_file)
+        self.client.on_connect = self._on_connect
+        self.client.on_message = self._on_message
+
+    def start(self) -> None:
+        host, port = parse_hostport(self.settings.mqtt, 1883)
+        self.client.connect_async(host, port)
+        self.client.loop_start()
+
+    def stop(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+
+    def _on_connect(self, client, _userdata, _flags, reason_code, _properties) -> None:
+        if reason_code.is_failure:
+            log.error("commands: broker refused the connection", reason=str(reason_code))
+            return
+        client.subscribe(f"{self.prefix}/+/ack", qos=1)
+        self.connected.set()
+
+    def live_tracking(self, vehicle: str, minutes: float, operator: str) -> dict[str, Any]:
+        """Record and publish the command; returns it. ValueError: a bad vehicle or minutes;
+        ConnectionError: the broker is not reachable now (nothing recorded)."""
+        problem = vehicle_id_problem(vehicle) or minutes_problem(minutes)
+        if problem:
+            raise ValueError(problem)
+        if not self.connected.is_set():
+            raise ConnectionError("the broker is not connected")
+        now = self.clock()
+        until = now + 60.0 * float(minutes)
+        cmd = {
+            "v": 1,
+            "id": uuid.uuid4().hex,
+            "vehicle": vehicle,
+            "kind": "live_tracking",
+            "until_unix_s": round(until, 3),
+        }
+        with self.db.engine.begin() as conn:
+            conn.execute(
+                vehicle_commands.insert().values(
+                    id=cmd["id"],
+                    vehicle=vehicle,
+                    kind=cmd["kind"],
+                    until_unix_s=until,
+                    issued_at=_utc(now),
+                    operator=operator,
+                )
+            )
+        props = Properties(PacketTypes.PUBLISH)
+        props.MessageExpiryInterval = max(1, math.ceil(until - now))
+        info = self.client.publish(
+            self._topic(vehicle), json.dumps(cmd), qos=1, retain=True, properties=props
+        )
+        if info.rc != mqtt.MQTT_ERR_SUCCESS:
+            raise ConnectionError(f"publish failed: {mqtt.error_string(info.rc)}")
+        self._latest[vehicle] = cmd["id"]
+        log.info("command sent", vehicle=vehicle, id=cmd["id"], operator=operator, minutes=minutes)
+        return cmd
+
+    def _topic(self, vehicle: str) -> str:
+        return f"{self.prefix}/{vehicle}/cmd/{COMMAND_TOPIC_KIND}"
+
+    def _on_message(self, client, _userdata, msg) -> None:
+        vehicle = msg.topic[len(self.prefix) + 1 :].rpartition("/")[0]
+        try:
+            ack = json.loads(msg.payload)
+            ok = (
+                isinstance(ack, dict)
+                and ack.get("vehicle") == vehicle
+                and isinstance(ack.get("id"), str)
+                and isinstance(ack.get("accepted"), bool)
+            )
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            ok = False
+        if not ok:
+            self.bad_acks += 1
+            if self.bad_acks == 1:
+                log.warning("commands: an acknowledgement that is not one", topic=msg.topic)
+            return
+        reason = ack.get("reason")
+        with self.db.engine.begin() as conn:
+            done = conn.execute(
+                update(vehicle_commands)
+                .where(vehicle_commands.c.id == ack["id"], vehicle_commands.c.vehicle == vehicle)
+                .values(
+                    acked_at=_utc(self.clock()),
+                    accepted=ack["accepted"],
+                    reason=str(reason)[:200] if reason is not None else None,
+                )
+            ).rowcount
+        if done:
+            self.acks += 1
+        if done and self._latest.get(vehicle) == ack["id"]:
+            # Answered: a reconnection must not bring it again (a newer one stays).
+            client.publish(self._topic(vehicle), b"", qos=1, retain=True)
+
+
+def commands_of(db: FleetDB, vehicle: str, limit: int = 20) -> list[dict[str, Any]]:
+    """The vehicle's latest commands, newest first, with their acknowledgements."""
+    vehicle_commands.create(db.engine, checkfirst=True)
+    q = (
+        select(vehicle_commands)
+        .where(vehicle_commands.c.vehicle == vehicle)
+        .order_by(vehicle_commands.c.issued_at.desc())
+        .limit(limit)
+    )
+    with db.engine.connect() as conn:
+        rows = [r._mapping for r in conn.execute(q)]
+    return [
+        {
+            "id": r["id"],
+            "kind": r["kind"],
+            "until_unix_s": r["until_unix_s"],
+            "operator": r["operator"],
+            "acknowledged": r["acked_at"] is not None,
+            "accepted": r["accepted"],
+            "reason": r["reason"],
+        }
+        for r in rows
+    ]
+
+
+def add_command_routes(app, db: FleetDB, settings: FleetSettings, admin_operator) -> None:
+    """POST /api/v1/vehicles/{vehicle}/live-tracking {"minutes": N} (admin operators; a
+    browser session also needs same-origin and its CSRF token in X-CSRF-Token, like every
+    state-changing request of this server) and GET .../commands (the acknowledgements)."""
+    state: dict[str, CommandSender] = {}
+    admin = Depends(admin_operator)
+
+    def sender() -> CommandSender:
+        if "sender" not in state:
+            state["sender"] = CommandSender(db, settings)
+            state["sender"].start()
+        return state["sender"]
+
+    @app.post(
+        "/api/v1/vehicles/{vehicle}/live-tracking",
+        summary="Ask one vehicle for live tracking (every record, 1 a second) for N minutes",
+    )
+    async def post_live_tracking(vehicle: str, request: Request, operator=admin):
+        if operator.csrf:  # a browser session, not a bearer token
+            token = request.headers.get("x-csrf-token", "")
+            if not same_origin(request) or not hmac.compare_digest(token, operator.csrf):
+                raise HTTPException(403, "cross-origin request or CSRF token missing or wrong")
+        if not settings.mqtt:
+            raise HTTPException(503, "no broker configured (fleet.mqtt)")
+        try:
+            body = json.loads(await request.body())
+        except (ValueError, UnicodeDecodeError):
+            raise HTTPException(422, 'body: JSON {"minutes": N}') from None
+        minutes = body.get("minutes") if isinstance(body, dict) else None
+        problem = vehicle_id_problem(vehicle) or minutes_problem(minutes)
+        if problem:
+            raise HTTPException(422, problem)
+        s = sender()
+        if not await run_in_threadpool(s.connected.wait, 5.0):
+            raise HTTPException(503, "broker not reachable")
+        try:
+            cmd = await run_in_threadpool(s.live_tracking, vehicle, minutes, operator.name)
+        except ConnectionError as exc:
+            raise HTTPException(503, str(exc)) from None
+        return JSONResponse(cmd, status_code=202)
+
+    @app.get(
+        "/api/v1/vehicles/{vehicle}/commands",
+        summary="A vehicle's latest commands and their acknowledgements",
+    )
+    async def get_commands(vehicle: str, operator=admin):
+        if vehicle_id_problem(vehicle):
+            raise HTTPException(422, "not a vehicle id")
+        return JSONResponse(await run_in_threadpool(commands_of, db, vehicle))
