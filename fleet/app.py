@@ -244,7 +244,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     async def vehicle(vehicle: str, request: Request):
         operator = await page_operator(request)
         check_vehicle(vehicle)
-        page, csp = vehicle_page(vehicle, operator.name, settings)
+        page, csp = vehicle_page(vehicle, operator.name, settings, operator.csrf)
         return _page(page, csp)
 
     # Leaflet (fleet/static/leaflet, BSD-2-Clause): public files, no fleet data in them.

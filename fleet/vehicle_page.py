@@ -16,11 +16,19 @@ from gyrogate.fleet.live import content_security_policy
 from gyrogate.fleet.settings import FleetSettings
 
 
-def vehicle_page(vehicle: str, operator: str, settings: FleetSettings) -> tuple[str, str]:
-    """(page, Content-Security-Policy) of `vehicle` (an id VEHICLE_RE accepts)."""
+def vehicle_page(
+    vehicle: str, operator: str, settings: FleetSettings, csrf: str = ""
+) -> tuple[str, str]:
+    """(page, Content-Security-Policy) of `vehicle` (an id VEHICLE_RE accepts); csrf: the
+    session's token, for the live-tracking button (fleet.commands)."""
     nonce = secrets.token_urlsafe(18)
     config = json.dumps(
-        {"vehicle": vehicle, "window_s": settings.trail_s or 600.0, "server_time": time.time()}
+        {
+            "vehicle": vehicle,
+            "window_s": settings.trail_s or 600.0,
+            "server_time": time.time(),
+            "csrf": csrf,
+        }
     ).replace("<", "\\u003c")
     page = (
         VEHICLE_PAGE.replace("{vehicle}", html.escape(vehicle))
@@ -53,6 +61,8 @@ VEHICLE_PAGE = """<!doctype html>
 <span class="legend"><span class="ok">&#9644; heading &plusmn; &sigma;</span>
 <span style="color:#8cb4ff">&#8226; GPS course</span>
 <span style="color:#f5c04a">&#9644; speed</span></span>
+<button id="live" type="button" title="every record, 1 a second, for 15 minutes (admin)">
+live tracking 15 min</button><span id="live-state"></span>
 <span id="operator">{operator}</span></header>
 <div id="now"></div>
 <div id="empty"></div>
@@ -186,6 +196,14 @@ async function refresh() {
     document.body.dataset.samples = rows.length;
   } catch (e) { /* the next round tries again */ }
 }
+document.getElementById("live").addEventListener("click", async () => {
+  const state = document.getElementById("live-state");
+  const r = await fetch(base + "/live-tracking", {method: "POST", credentials: "same-origin",
+    headers: {"Content-Type": "application/json", "X-CSRF-Token": CONFIG.csrf},
+    body: JSON.stringify({minutes: 15})});
+  state.textContent = r.ok ? "asked (the car acknowledges when it gets it)" :
+    "refused: HTTP " + r.status;
+});
 refresh();
 setInterval(refresh, 5000);
 window.addEventListener("resize", refresh);
