@@ -241,24 +241,14 @@ def test_candidate_from_a_heading_record():
 
 
 def _rec(t, heading=90.0, north_m=0.0, speed=10.0):
-    from gyrogate.records import HeadingRecord
+    import dataclasses
+
+    from gyrogate.bench.uplink_rig import make_record
 
     lat = LAT0 + north_m / M_PER_DEG_LAT
-    return HeadingRecord(
-        vehicle="car-001",
-        t_unix_s=t,
-        lat_deg=lat,
-        lon_deg=LON0,
-        speed_mps=speed,
-        cog_deg=heading,
-        heading_deg=heading,
-        heading_sigma_deg=0.5,
-        pitch_deg=0.0,
-        roll_deg=0.0,
-        gyro_bias_dps=(0.0, 0.0, 0.0),
-        mag_ok=True,
-        gps_ok=True,
-        method="fused",
+    base = make_record(1, t_unix_s=t)
+    return dataclasses.replace(
+        base, lat_deg=lat, lon_deg=LON0, speed_mps=speed, heading_deg=heading, gps_ok=True
     )
 
 

@@ -39,10 +39,8 @@ def register(benches: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import json
     import sys
     import tomllib
-    from pathlib import Path
 
     from gyrogate.bench.onair import (
         RECORDS_PER_MESSAGE,
@@ -77,8 +75,17 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  running {text} ...", file=sys.stderr, flush=True)
 
     report = run_onair_bench(drives, seeds, settings, per_message, progress)
-    report["command"] = "gyrogate bench onair " + " ".join(sys.argv[3:])
-    print(format_report(report), flush=True)
+    return emit_report(report, format_report(report), "onair", args)
+
+
+def emit_report(report: dict, text: str, bench: str, args: argparse.Namespace) -> int:
+    """The table on stdout, the JSON in --out and (--json) as the last line; exit 0."""
+    import json
+    import sys
+    from pathlib import Path
+
+    report["command"] = f"gyrogate bench {bench} " + " ".join(sys.argv[3:])
+    print(text, flush=True)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=1) + "\n")

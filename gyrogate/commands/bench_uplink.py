@@ -81,16 +81,9 @@ def _run(args: argparse.Namespace) -> int:
         report = run_drive_bench(
             drives, seeds, configs, args.speed, tls=not args.no_tls, progress=progress
         )
-        report["command"] = "gyrogate bench uplink " + " ".join(sys.argv[3:])
-        print(format_drive_report(report), flush=True)
-        if args.out:
-            from pathlib import Path
+        from gyrogate.commands.bench_onair import emit_report
 
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
-        if args.json:
-            print(json.dumps(report, separators=(",", ":")))
-        return 0
+        return emit_report(report, format_drive_report(report), "uplink", args)
 
     report = run_uplink_bench(
         warm_s=args.warm_s,
