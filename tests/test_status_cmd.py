@@ -87,6 +87,29 @@ def test_uplink_figures_are_words_not_cut_json() -> None:
     assert "1 parked (refused, kept: 1 x bad_vehicle: vehicle 'car 1' is not a valid id)" in text
 
 
+def test_refused_commands_and_the_record_policy_are_in_the_text() -> None:
+    s = _minimal()
+    commands = {
+        "accepted": 1,
+        "refused": {"expired": 2, "unknown_kind": 1},
+        "last_refused": "expired: until_unix_s=5 is past (now 9)",
+        "live_until_unix_s": 3600.0,
+    }
+    s["uplink"] = {
+        "enabled": True,
+        "transport": "modem",
+        "protocol": "mqtt",
+        "publisher": {"commands": commands},
+    }
+    policy = {"policy": "tracker", "candidates": 600, "saved": 140, "reasons": {"angle": 90}}
+    s["outbox"] = {"backlog": 0, "policy": policy}
+    text = format_status(s, now_unix_s=0.0)
+    assert "commands 1 accepted, 3 refused (expired 2, unknown_kind 1)" in text
+    assert "last refused: expired: until_unix_s=5 is past" in text
+    assert "live tracking until 01:00:00 UTC" in text
+    assert "records policy tracker: 140 saved of 600 candidates (angle 90)" in text
+
+
 def test_records_waiting_to_be_stored_are_in_the_text() -> None:
     # (A corrupt database set aside and a refused estimator state come as `errors` lines.)
     s = _minimal()

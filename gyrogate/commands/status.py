@@ -144,6 +144,16 @@ def format_status(
             + (f", pump {_pump_text(pump)}" if pump else "")
             + (f", error {up['error']}" if up.get("error") else "")
         )
+        cmds = (up.get("publisher") or {}).get("commands")
+        if cmds:
+            lines.append(_commands_text(cmds))
+    policy = (s.get("outbox") or {}).get("policy")
+    if policy:
+        reasons = ", ".join(f"{k} {v}" for k, v in (policy.get("reasons") or {}).items())
+        lines.append(
+            f"  records policy {policy.get('policy')}: {policy.get('saved', 0)} saved of"
+            f" {policy.get('candidates', 0)} candidates" + (f" ({reasons})" if reasons else "")
+        )
     gpsd = s.get("gpsd") or {}
     if gpsd.get("enabled"):
         lines.append(f"  gpsd on {gpsd.get('host')}:{gpsd.get('port')}")
@@ -152,6 +162,25 @@ def format_status(
     for err in s.get("errors", [])[-5:]:
         lines.append(f"  error: {err.get('error')}")
     return "\n".join(lines)
+
+
+def _commands_text(c: dict) -> str:
+    """The fleet's commands to this car (uplink.commands): applied, refused by reason."""
+    refused = c.get("refused") or {}
+    text = f"  commands {c.get('accepted', 0)} accepted, {sum(refused.values())} refused"
+    if refused:
+        text += " (" + ", ".join(f"{k} {v}" for k, v in sorted(refused.items())) + ")"
+    if c.get("last_refused"):
+        text += f", last refused: {c['last_refused']}"
+    if c.get("live_until_unix_s"):
+        text += f", live tracking until {_utc_text(c['live_until_unix_s'])}"
+    return text
+
+
+def _utc_text(t_unix_s: float) -> str:
+    import datetime
+
+    return datetime.datetime.fromtimestamp(t_unix_s, datetime.UTC).strftime("%H:%M:%S UTC")
 
 
 def _status(args: argparse.Namespace) -> int:
