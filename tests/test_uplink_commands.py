@@ -134,3 +134,53 @@ def test_a_car_offline_when_asked_gets_the_command_when_it_connects():
     assert (by_id["c-9"]["accepted"], by_id["c-9"]["reason"]) == (False, "unknown_kind")
     assert status["commands"]["accepted"] == 1
     assert status["commands"]["refused"] == {"unknown_kind": 1}
+
+
+@pytest.mark.slow
+def test_live_tracking_sends_each_record_at_once_even_with_a_batch_age(tmp_path):
+    """With max_batch_age_s the records wait to share a message; a live-tracking command
+    turns that off until its end, so the 1 Hz records go one a message."""
+    from gyrogate.bench.uplink_rig import Subscriber, make_record
+    from gyrogate.storage import BlockStore
+    from gyrogate.uplink.service import UplinkService
+    from gyrogate.uplink.settings import PumpSettings, UplinkSettings
+    from gyrogate.uplink.wire import decode_batch
+
+    with run_broker() as broker:
+        if broker.kind != "mosquitto":
+            pytest.skip("needs mosquitto (MQTT v5 retained messages with expiry)")
+        sub = Subscriber(broker.host, broker.port)
+        settings = UplinkSettings(
+            transport="direct",
+            mqtt=MqttSettings(host=broker.host, port=broker.port),
+            pump=PumpSettings(idle_s=0.05, max_batch_age_s=5.0),
+        )
+        lives: list[float] = []
+
+        async def main(store) -> None:
+            async with UplinkService(store, settings, "car-001") as up:
+                up.live_tracking = lives.append  # what the daemon sets (the policy's go_live)
+                deadline = time.monotonic() + 10
+                while not up.publisher.ready() and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                _retain(
+                    broker.port,
+                    "gyrogate/v1/car-001/cmd/live-tracking",
+                    cmd(until_unix_s=time.time() + 60),
+                    60,
+                )
+                while not lives and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                for i in range(4):
+                    up.offer(store.add_heading_record(make_record(i)))
+                    await asyncio.sleep(0.3)
+                while store.outbox_count() and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+
+        with BlockStore.open(tmp_path / "gw.db") as store:
+            asyncio.run(main(store))
+            assert store.outbox_count() == 0
+        sub.close()
+    assert len(lives) == 1
+    sizes = [len(decode_batch(p)) for _, _, p in sub.messages]
+    assert sizes == [1, 1, 1, 1]  # one a message: nothing waited for the batch age

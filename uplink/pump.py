@@ -119,6 +119,7 @@ class Pump:
         self.parked_reasons: Counter[str] = Counter()  # reason code -> records, since start
         self.last_park_reason: str | None = None
         self._refusal_logged: dict[str, tuple[float, int]] = {}  # code -> (mono s, suppressed)
+        self.unbatched_until_unix_s = 0.0  # live tracking: no batch age until then (Unix s)
 
     # --- inputs -------------------------------------------------------------------------
 
@@ -253,6 +254,8 @@ class Pump:
         s = self.settings
         if s.max_batch_age_s <= 0 or now - self._live[0][0] >= s.max_batch_age_s:
             return True
+        if time.time() < self.unbatched_until_unix_s:
+            return True  # live tracking (uplink.commands): each record at once
         full = min(self.publisher.max_records, max(1, s.batch_max_bytes // LIVE_RECORD_BYTES))
         return len(self._live) >= full
 
@@ -260,6 +263,8 @@ class Pump:
         """How long until the oldest held live record is due (inf: none held)."""
         if not self._live or self.settings.max_batch_age_s <= 0:
             return float("inf")
+        if time.time() < self.unbatched_until_unix_s:
+            return float("inf")  # nothing is held: an offer wakes the loop
         return max(0.0, self._live[0][0] + self.settings.max_batch_age_s - self.now_s())
 
     def _done(self, keys: list[Key]) -> None:

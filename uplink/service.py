@@ -150,7 +150,7 @@ class UplinkService:
         await self.socks.start()
         self.publisher = self._make_publisher()
         if hasattr(self.publisher, "commands"):
-            self.publisher.commands.on_live_tracking = self.live_tracking
+            self.publisher.commands.on_live_tracking = self._live_tracking
         if hasattr(self.publisher, "run"):
             self._spawn(self.publisher.run(), "publisher")
         if self.modem is not None and hasattr(self.publisher, "kick"):
@@ -158,6 +158,17 @@ class UplinkService:
         self.pump = Pump(self.outbox, self.publisher, s.pump, now_s=self.now_s)
         self._spawn(self.pump.run(), "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)
+
+    def _live_tracking(self, until_unix_s: float) -> None:
+        """A validated live-tracking command: the daemon saves every record until then, and
+        the pump sends each at once meanwhile (no batch age: live means live)."""
+        from gyrogate.uplink.commands import CommandRefused
+
+        if self.live_tracking is None:
+            raise CommandRefused("unavailable", "no record policy to switch")
+        self.live_tracking(until_unix_s)
+        if self.pump is not None:
+            self.pump.unbatched_until_unix_s = until_unix_s
 
     def _make_publisher(self) -> Any:
         s = self.settings
