@@ -203,16 +203,19 @@ def format_report(r: dict[str, Any]) -> str:
 
 # --- the drives on the air: billed bytes of the policy + CBOR against 1 Hz JSON ----------
 
-# (name, records, encoding, pump.max_batch_age_s): today's 1 Hz JSON first, the baseline;
-# live tracking is every 1 Hz candidate in CBOR, each sent at once. A batch age at or above
-# the pump's live_s (10 s) needs live_s raised with it (PumpSettings' rule).
+# (name, records, encoding, pump.max_batch_age_s, pump.batch_max_bytes): today's 1 Hz JSON
+# first, the baseline; live tracking is every 1 Hz candidate in CBOR, each sent at once. A
+# batch age at or above the pump's live_s (10 s) needs live_s raised with it (PumpSettings'
+# rule). The pump budgets a batch in JSON bytes: 2048 is 6 records, whatever the encoding.
 DRIVE_CONFIGS = (
-    ("1hz_json", "every", "json", 0.0),
-    ("policy_cbor", "policy", "cbor", 0.0),
-    ("policy_cbor_age8s", "policy", "cbor", 8.0),
-    ("policy_cbor_age30s", "policy", "cbor", 30.0),
-    ("live_tracking_cbor", "every", "cbor", 0.0),
+    ("1hz_json", "every", "json", 0.0, 2048),
+    ("policy_cbor", "policy", "cbor", 0.0, 2048),
+    ("policy_cbor_age8s", "policy", "cbor", 8.0, 2048),
+    ("policy_cbor_age30s", "policy", "cbor", 30.0, 2048),
+    ("policy_cbor_age30s_16k", "policy", "cbor", 30.0, 16384),
+    ("live_tracking_cbor", "every", "cbor", 0.0, 2048),
 )
+CONFIG_FIELDS = ("records", "encoding", "max_batch_age_s", "batch_max_bytes")
 DRIVE_SPEED = 10.0
 T0_UNIX_S = 1_700_000_000.0  # the simulated drive's t = 0 on the air (the scenarios' GPS epoch)
 
@@ -255,7 +258,7 @@ def run_drive_bench(
                     ]
                     hours = driven_hours(prepared)
                     for cname in configs:
-                        _, which, encoding, age_s = by_name[cname]
+                        _, which, encoding, age_s, batch_bytes = by_name[cname]
                         chosen = prepared.records if which == "every" else kept
                         if progress:
                             progress(f"{name}: {cname} ({len(chosen)} records, x{speed:g})")
@@ -272,6 +275,7 @@ def run_drive_bench(
                             encoding=encoding,
                             max_batch_age_s=age_s,
                             live_s=max(10.0, 2.0 * age_s),
+                            batch_max_bytes=batch_bytes,
                         )
                         row = {"drive": name, "seed": prepared.seed, "config": cname}
                         row.update(
@@ -300,7 +304,7 @@ def run_drive_bench(
         "clock_speed": speed,
         "outage_s": outage_s,
         "configs": {
-            c[0]: dict(zip(("records", "encoding", "max_batch_age_s"), c[1:], strict=True))
+            c[0]: dict(zip(CONFIG_FIELDS, c[1:], strict=True))
             for c in DRIVE_CONFIGS
             if c[0] in configs
         },
