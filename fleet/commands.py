@@ -26,6 +26,7 @@ from fastapi.responses import JSONResponse
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from sqlalchemy import Boolean, Column, Double, String, Table, select, update
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
@@ -164,16 +165,24 @@ class CommandSender:
                 log.warning("commands: an acknowledgement that is not one", topic=msg.topic)
             return
         reason = ack.get("reason")
-        with self.db.engine.begin() as conn:
-            done = conn.execute(
-                update(vehicle_commands)
-                .where(vehicle_commands.c.id == ack["id"], vehicle_commands.c.vehicle == vehicle)
-                .values(
-                    acked_at=_utc(self.clock()),
-                    accepted=ack["accepted"],
-                    reason=str(reason)[:200] if reason is not None else None,
-                )
-            ).rowcount
+        try:
+            with self.db.engine.begin() as conn:
+                done = conn.execute(
+                    update(vehicle_commands)
+                    .where(
+                        vehicle_commands.c.id == ack["id"], vehicle_commands.c.vehicle == vehicle
+                    )
+                    .values(
+                        acked_at=_utc(self.clock()),
+                        accepted=ack["accepted"],
+                        reason=str(reason)[:200] if reason is not None else None,
+                    )
+                ).rowcount
+        except SQLAlchemyError as exc:
+            # paho's thread must live on; the car acknowledges again on its next connection
+            # (the retained command is still there).
+            log.error("commands: acknowledgement not recorded", error=str(exc)[:200])
+            return
         if done:
             self.acks += 1
         if done and self._latest.get(vehicle) == ack["id"]:
