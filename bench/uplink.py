@@ -213,6 +213,7 @@ DRIVE_CONFIGS = (
     ("policy_cbor_age8s", "policy", "cbor", 8.0, 2048),
     ("policy_cbor_age30s", "policy", "cbor", 30.0, 2048),
     ("policy_cbor_age30s_16k", "policy", "cbor", 30.0, 16384),
+    ("policy_cbor_age60s_16k", "policy", "cbor", 60.0, 16384),
     ("live_tracking_cbor", "every", "cbor", 0.0, 2048),
 )
 CONFIG_FIELDS = ("records", "encoding", "max_batch_age_s", "batch_max_bytes")

@@ -35,7 +35,8 @@ def register(benches: argparse._SubParsersAction) -> None:
         "--configs",
         default=None,
         help="with --drives: comma-separated of 1hz_json, policy_cbor, policy_cbor_age8s, "
-        "policy_cbor_age30s, policy_cbor_age30s_16k, live_tracking_cbor (default: all; "
+        "policy_cbor_age30s, policy_cbor_age30s_16k, policy_cbor_age60s_16k, "
+        "live_tracking_cbor (default: all; "
         "1hz_json is the baseline; bench/uplink.py DRIVE_CONFIGS)",
     )
     p.add_argument("--seeds", default="own", help="with --drives: seeds, 'own': the scenario's")
