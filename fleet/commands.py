@@ -33,6 +33,7 @@ from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
 from gyrogate.fleet.mqtt_ingest import parse_hostport
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.web_auth import same_origin
+from gyrogate.fleet.wire_decode import ensure_table
 from gyrogate.log import get_logger
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -72,7 +73,7 @@ class CommandSender:
         self.settings = settings
         self.clock = clock
         self.prefix = settings.topic_prefix.rstrip("/")
-        vehicle_commands.create(db.engine, checkfirst=True)
+        ensure_table(db, vehicle_commands)
         self.connected = threading.Event()
         self._latest: dict[str, str] = {}  # vehicle -> id of the command it has retained
         self.acks = 0
@@ -192,7 +193,7 @@ class CommandSender:
 
 def commands_of(db: FleetDB, vehicle: str, limit: int = 20) -> list[dict[str, Any]]:
     """The vehicle's latest commands, newest first, with their acknowledgements."""
-    vehicle_commands.create(db.engine, checkfirst=True)
+    ensure_table(db, vehicle_commands)
     q = (
         select(vehicle_commands)
         .where(vehicle_commands.c.vehicle == vehicle)

@@ -46,6 +46,17 @@ vehicle_encodings = Table(
 )
 
 
+_created: set[tuple[int, str]] = set()  # (engine, table) already created in this process
+
+
+def ensure_table(db, table: Table) -> None:
+    """Create a table of these modules once per database and process (checkfirst)."""
+    key = (id(db.engine), table.name)
+    if key not in _created:
+        table.create(db.engine, checkfirst=True)
+        _created.add(key)
+
+
 def encoding_of(payload: bytes | str) -> str:
     """ "cbor" or "json" (anything not CBOR is left to the JSON parser to refuse)."""
     if isinstance(payload, bytes | bytearray) and payload[:1] == bytes([CBOR_BATCH_START]):
@@ -91,13 +102,7 @@ class EncodingLog:
         self.db = db
         self._known: dict[str, str] = {}
         self._lock = threading.Lock()
-        self._created = False
         self.failures = 0
-
-    def _ensure_table(self) -> None:
-        if not self._created:
-            vehicle_encodings.create(self.db.engine, checkfirst=True)
-            self._created = True
 
     def seen(self, vehicle: str, encoding: str, now_s: float | None = None) -> None:
         with self._lock:
@@ -105,7 +110,7 @@ class EncodingLog:
                 return
             row = {"vehicle": vehicle, "encoding": encoding, "since": _utc(now_s or time.time())}
             try:
-                self._ensure_table()
+                ensure_table(self.db, vehicle_encodings)
                 stmt = self.db._insert(vehicle_encodings).values(**row)
                 stmt = stmt.on_conflict_do_update(
                     index_elements=["vehicle"],
@@ -126,7 +131,7 @@ class EncodingLog:
 def with_encodings(db, vehicles: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The API's vehicle list with each vehicle's `encoding` ("json", "cbor"; None: no batch
     heard yet) and since when."""
-    vehicle_encodings.create(db.engine, checkfirst=True)
+    ensure_table(db, vehicle_encodings)
     with db.engine.connect() as conn:
         rows = {r.vehicle: r for r in conn.execute(select(vehicle_encodings))}
     for v in vehicles:
