@@ -50,6 +50,7 @@ from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.devices import Devices
 from gyrogate.daemon.health import GpsHealth, SensorHealth, check_block
 from gyrogate.daemon.pipeline import Pipeline
+from gyrogate.daemon.record_policy import RecordSelector
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
 from gyrogate.estimator.api import InvalidStateError, make_estimator
@@ -317,6 +318,7 @@ class GatewayService:
 
             # The secret specs are read here, once: a bad one ends the start (exit 2).
             self.uplink = UplinkService(self.store, s.uplink, s.vehicle.id, secret_specs=True)
+            self.uplink.live_tracking = self._live_tracking  # the fleet's downlink command
         self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
         log.info("daemon.devices", devices=self.devices.description, data_dir=str(self.data_dir))
         if s.gpsd.enabled:
@@ -355,6 +357,7 @@ class GatewayService:
             heading_interval_s=s.daemon.heading_interval_s,
             gps_hold_s=s.daemon.gps_hold_s,
             mag_cal=self._mag_cal,
+            selector=RecordSelector(s.records),
         )
         self._context = context
         loop = self._loop
@@ -947,6 +950,7 @@ class GatewayService:
                 "records_failed": self._records_failed,
                 "records_waiting": len(self._unstored),
                 "records_lost": self._records_lost,
+                "policy": self.pipeline.selector.status() if self.pipeline else None,
             },
             "uplink": self._uplink_status(),
             "gpsd": self._gpsd_status(),
@@ -1180,6 +1184,15 @@ class GatewayService:
             mag_field_gauss=context.mag_field_gauss or f.total_gauss,
             mag_dip_deg=context.mag_dip_deg if context.mag_dip_deg is not None else f.dip_deg,
         )
+
+    def _live_tracking(self, until_unix_s: float) -> None:
+        """A live-tracking command (uplink.commands, already validated): every candidate
+        record is saved until then, and the record policy falls back by itself after."""
+        from gyrogate.uplink.commands import CommandRefused
+
+        if self.pipeline is None or self.pipeline.selector is None:
+            raise CommandRefused("unavailable", "no estimate running yet")
+        self.pipeline.selector.go_live(until_unix_s)
 
     def _declination_at_fix(self, fix: GpsFix) -> None:
         """The first valid fix of a run that started without a declination: a new estimator

@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate import __version__
+from gyrogate.fleet.commands import add_command_routes
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.http_ingest import make_router
 from gyrogate.fleet.live import live_page
@@ -31,6 +32,7 @@ from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.vehicle_page import vehicle_page
 from gyrogate.fleet.web_auth import OperatorAuth
+from gyrogate.fleet.wire_decode import with_encodings
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.app")
@@ -107,6 +109,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     auth = OperatorAuth(db, settings)
     api_operator, page_operator, admin_operator = auth.dependencies()
     reader = [Depends(api_operator)]
+    add_command_routes(app, db, settings, admin_operator)  # the downlink (fleet.commands)
     app.include_router(make_router(db, settings, limits, counter))
     app.include_router(auth.router())
 
@@ -121,7 +124,8 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         dependencies=reader,
     )
     async def get_vehicles():
-        return JSONResponse(await run_in_threadpool(db.vehicles))
+        # + each vehicle's uplink encoding (fleet.wire_decode)
+        return JSONResponse(await run_in_threadpool(lambda: with_encodings(db, db.vehicles())))
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",
@@ -240,7 +244,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     async def vehicle(vehicle: str, request: Request):
         operator = await page_operator(request)
         check_vehicle(vehicle)
-        page, csp = vehicle_page(vehicle, operator.name, settings)
+        page, csp = vehicle_page(vehicle, operator.name, settings, operator.csrf)
         return _page(page, csp)
 
     # Leaflet (fleet/static/leaflet, BSD-2-Clause): public files, no fleet data in them.

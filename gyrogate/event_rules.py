@@ -18,11 +18,11 @@ the event data recorder's window of a crash (null for any other event). None mea
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
+from gyrogate.floats import finite_or_none
 from gyrogate.record_rules import SEQ_MAX, T_MIN, RecordInvalid, check_vehicle, parse_time
 
 EVENT_VERSION = 1
@@ -53,10 +53,8 @@ def utc_text(t_unix_s: float) -> str:
 
 
 def _finite_or_none(x: Any) -> float | None:
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
+    # an event's fields may arrive as numbers or numeric strings
+    return finite_or_none(None if x is None else float(x))
 
 
 def event_message(

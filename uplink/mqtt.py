@@ -16,6 +16,16 @@ publishes it still held, and the pump sends those records again (a duplicate onl
 PUBACK was lost). paho's own reconnect would resend them as well, doubling every unacked
 publish. MQTT v5 is tried first with protocol "auto"; a broker that closes the connection or
 refuses the version gets 3.1.1 on the next attempt, and the version that worked is kept.
+
+Batches go in `encoding` (uplink.wire.encode_payload: CBOR by default, JSON when a batch
+cannot be). Over MQTT v5, when the broker's CONNACK grants topic aliases, the first publish of
+a connection carries the heading topic with alias 1 and the others the alias alone (an empty
+topic): ~25 bytes less per message. A new connection sets the alias again.
+
+Downlink: each connection subscribes to the vehicle's command topics `<prefix>/<vehicle>/cmd/#`
+(QoS 1); a command (retained by the fleet, so one sent while the car was offline arrives on
+reconnection) goes to `commands` (uplink.commands.CommandDesk: validated, applied, counted)
+and its acknowledgement to `<prefix>/<vehicle>/ack`.
 """
 
 from __future__ import annotations
@@ -31,13 +41,15 @@ import paho.mqtt.client as mqtt
 import socks
 from paho.mqtt.enums import CallbackAPIVersion
 from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 from paho.mqtt.reasoncodes import ReasonCode
 
 from gyrogate.backoff import Backoff
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
+from gyrogate.uplink.commands import CommandDesk
 from gyrogate.uplink.settings import MqttSettings
-from gyrogate.uplink.wire import PublishError, PublishRejected, UplinkError
+from gyrogate.uplink.wire import PublishError, PublishRejected, UplinkError, encode_payload
 
 log = get_logger(__name__)
 
@@ -56,6 +68,7 @@ class MqttPublisher:
     reconnect_initial_s, reconnect_max_s: capped exponential retry delay with jitter (s).
     goodbye_timeout_s: on a clean stop, how long to wait for the PUBACK of the offline
         status (s); a stop takes at most about this much longer.
+    encoding: "cbor" or "json" (uplink.encoding).
     """
 
     max_records = 1000
@@ -71,8 +84,10 @@ class MqttPublisher:
         reconnect_initial_s: float = 1.0,
         reconnect_max_s: float = 60.0,
         goodbye_timeout_s: float = GOODBYE_TIMEOUT_S,
+        encoding: str = "json",
     ) -> None:
         self.vehicle = vehicle
+        self.encoding = encoding
         self.settings = settings
         self.socks_port = socks_port
         self.ack_timeout_s = ack_timeout_s
@@ -83,6 +98,9 @@ class MqttPublisher:
         prefix = settings.topic_prefix.rstrip("/")
         self.topic = f"{prefix}/{vehicle}/heading"
         self.status_topic = f"{prefix}/{vehicle}/status"
+        self.command_topic = f"{prefix}/{vehicle}/cmd/#"  # the ACL's only readable topics
+        self.ack_topic = f"{prefix}/{vehicle}/ack"
+        self.commands = CommandDesk(vehicle)
         self._protocol = {"5": mqtt.MQTTv5, "3.1.1": mqtt.MQTTv311}.get(settings.protocol)
         self._protocol_found = self._protocol is not None
         self._client: mqtt.Client | None = None
@@ -98,6 +116,10 @@ class MqttPublisher:
         self.last_error: str | None = None
         self.protocol_in_use: str | None = None
         self.goodbye: str | None = None  # how the last clean stop ended (acked / will / ...)
+        self._alias_max = 0  # topic aliases the broker grants on this connection (MQTT v5)
+        self._alias_set = False  # alias 1 names the heading topic on this connection
+        self.batches_by_encoding: dict[str, int] = {}
+        self.payload_bytes = 0
 
     def ready(self) -> bool:
         return self._connected.is_set()
@@ -117,6 +139,11 @@ class MqttPublisher:
             "in_flight": len(self._pending),
             "last_error": self.last_error,
             "goodbye": self.goodbye,
+            "encoding": self.encoding,
+            "batches_by_encoding": dict(self.batches_by_encoding),
+            "payload_bytes": self.payload_bytes,
+            "topic_alias": self._alias_max > 0,
+            "commands": self.commands.status(),
         }
 
     # --- the connection ------------------------------------------------------------------
@@ -156,6 +183,7 @@ class MqttPublisher:
         client.on_disconnect = self._on_disconnect
         client.on_publish = self._on_publish
         client.on_connect_fail = self._on_connect_fail
+        client.on_message = self._on_message
         return client
 
     async def run(self) -> None:
@@ -188,6 +216,7 @@ class MqttPublisher:
         self._dead = asyncio.Event()
         self._connected.clear()
         self._kick.clear()
+        self._alias_max, self._alias_set = 0, False
         client = self._make_client(protocol)
         self._client = client
         reached = False
@@ -296,6 +325,10 @@ class MqttPublisher:
             self.last_error = f"broker refused: {reason_code}"
             self._post(self._dead.set)
         else:
+            # Set before the loop learns of the connection, so every send sees it.
+            self._alias_max = int(getattr(properties, "TopicAliasMaximum", 0) or 0)
+            # Every connection: a retained command waiting for this car comes now.
+            client.subscribe(self.command_topic, qos=1)
             self._post(self._connected.set)
 
     def _on_connect_fail(self, client, userdata) -> None:
@@ -306,6 +339,15 @@ class MqttPublisher:
         self.disconnects += 1
         self.last_error = f"disconnected: {reason_code}"
         self._post(self._dead.set)
+
+    def _on_message(self, client, userdata, msg) -> None:
+        if msg.payload:  # empty: a retained command deleted, nothing to do
+            self._post(self._command, client, msg.topic, bytes(msg.payload))
+
+    def _command(self, client: mqtt.Client, topic: str, payload: bytes) -> None:
+        ack = self.commands.handle(topic, payload)
+        if client is self._client:
+            client.publish(self.ack_topic, json.dumps(ack, separators=(",", ":")), qos=1)
 
     def _on_publish(self, client, userdata, mid, reason_code, properties) -> None:
         self._post(self._acked, mid, reason_code)
@@ -322,13 +364,26 @@ class MqttPublisher:
 
     # --- publishing ---------------------------------------------------------------------
 
+    def _publish(self, client: mqtt.Client, payload: bytes) -> mqtt.MQTTMessageInfo:
+        if not self._alias_max:
+            return client.publish(self.topic, payload, qos=1)
+        props = Properties(PacketTypes.PUBLISH)
+        props.TopicAlias = 1
+        info = client.publish("" if self._alias_set else self.topic, payload, 1, False, props)
+        if info.rc == mqtt.MQTT_ERR_SUCCESS:
+            self._alias_set = True  # paho sends in order: the later ones follow this one
+        return info
+
     async def send(self, records: list[HeadingRecord], payload: bytes) -> None:
         client = self._client
         if client is None or not self._connected.is_set():
             raise PublishError("not connected")
-        info = client.publish(self.topic, payload, qos=1)
+        payload, encoding = encode_payload(records, payload, self.encoding)
+        info = self._publish(client, payload)
         if info.rc != mqtt.MQTT_ERR_SUCCESS:
             raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
+        self.batches_by_encoding[encoding] = self.batches_by_encoding.get(encoding, 0) + 1
+        self.payload_bytes += len(payload)
         fut = asyncio.get_running_loop().create_future()
         self._pending[info.mid] = fut
         self.publishes += 1

@@ -104,6 +104,8 @@ class UplinkService:
         self.socks: Socks5Server | None = None
         self.publisher: Any = None
         self.pump: Pump | None = None
+        # What a live-tracking command does (uplink.commands): set by the daemon before start.
+        self.live_tracking: Callable[[float], None] | None = None
         self._tasks: list[asyncio.Task] = []
         # close(): the publisher's goodbye (MQTT: the offline status and its PUBACK) plus the
         # rest; the daemon gives close() this long.
@@ -137,6 +139,8 @@ class UplinkService:
         self.socks = Socks5Server(connector, "127.0.0.1", s.socks_port)
         await self.socks.start()
         self.publisher = self._make_publisher()
+        if hasattr(self.publisher, "commands"):
+            self.publisher.commands.on_live_tracking = self._live_tracking
         if hasattr(self.publisher, "run"):
             self._spawn(self.publisher.run(), "publisher")
         if self.modem is not None and hasattr(self.publisher, "kick"):
@@ -144,6 +148,17 @@ class UplinkService:
         self.pump = Pump(self.outbox, self.publisher, s.pump, now_s=self.now_s)
         self._spawn(self.pump.run(), "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)
+
+    def _live_tracking(self, until_unix_s: float) -> None:
+        """A validated live-tracking command: the daemon saves every record until then, and
+        the pump sends each at once meanwhile (no batch age: live means live)."""
+        from gyrogate.uplink.commands import CommandRefused
+
+        if self.live_tracking is None:
+            raise CommandRefused("unavailable", "no record policy to switch")
+        self.live_tracking(until_unix_s)
+        if self.pump is not None:
+            self.pump.unbatched_until_unix_s = until_unix_s
 
     def _make_publisher(self) -> Any:
         s = self.settings
@@ -157,12 +172,13 @@ class UplinkService:
                 socks_port=port,
                 ack_timeout_s=s.pump.ack_timeout_s,
                 goodbye_timeout_s=GOODBYE_TIMEOUT_S,
+                encoding=s.encoding,
             )
         from gyrogate.uplink.http import HttpPublisher, TraccarPublisher
 
         if s.protocol == "traccar":
             return TraccarPublisher(self.vehicle, s.http, socks_port=port)
-        return HttpPublisher(s.http, socks_port=port)
+        return HttpPublisher(s.http, socks_port=port, encoding=s.encoding)
 
     def _spawn(self, coro, name: str) -> None:
         task = asyncio.ensure_future(coro)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from gyrogate.daemon.record_policy import RecordPolicySettings
 from gyrogate.daemon.settings import DaemonSettings
 from gyrogate.drivers.adis16405.settings import ImuSettings
 from gyrogate.drivers.gps.settings import GpsSettings
@@ -46,6 +47,7 @@ class GatewaySettings:
     storage: StorageSettings = section(StorageSettings)
     log: LogSettings = section(LogSettings)
     daemon: DaemonSettings = section(DaemonSettings)
+    records: RecordPolicySettings = section(RecordPolicySettings)
     uplink: UplinkSettings = section(UplinkSettings)
     fleet: FleetSettings = section(FleetSettings)
     gpsd: GpsdSettings = section(GpsdSettings)

@@ -11,8 +11,8 @@ def register(benches: argparse._SubParsersAction) -> None:
         "onair",
         help="records and payload per driven hour (1 Hz JSON vs policy + CBOR), rebuilt heading "
         "and track",
-        description="Simulated drives through the fused estimator, 1 Hz candidate records cut "
-        "as the daemon cuts them, the record policy ([records]) and the CBOR batch; the "
+        description="Simulated drives through the daemon's pipeline (the fused estimator, 1 Hz "
+        "candidate records) and record policy ([records]), then the CBOR batch; the "
         "heading and the track rebuilt from the decoded batches are scored against the truth "
         "over driving time. bench/onair.py documents the figures.",
     )
@@ -39,10 +39,8 @@ def register(benches: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import json
     import sys
     import tomllib
-    from pathlib import Path
 
     from gyrogate.bench.onair import (
         RECORDS_PER_MESSAGE,
@@ -77,8 +75,17 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  running {text} ...", file=sys.stderr, flush=True)
 
     report = run_onair_bench(drives, seeds, settings, per_message, progress)
-    report["command"] = "gyrogate bench onair " + " ".join(sys.argv[3:])
-    print(format_report(report), flush=True)
+    return emit_report(report, format_report(report), "onair", args)
+
+
+def emit_report(report: dict, text: str, bench: str, args: argparse.Namespace) -> int:
+    """The table on stdout, the JSON in --out and (--json) as the last line; exit 0."""
+    import json
+    import sys
+    from pathlib import Path
+
+    report["command"] = f"gyrogate bench {bench} " + " ".join(sys.argv[3:])
+    print(text, flush=True)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
