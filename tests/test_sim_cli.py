@@ -116,3 +116,20 @@ def test_an_unusable_output_directory_exits_2_before_simulating(tmp_path, capsys
     rc = main(["sim", "drive", "--scenario", "long60", "--out", str(blocker / "sub")])
     assert rc == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_sim_drive_with_the_sensor_mounted_upside_down(tmp_path, capsys):
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT)
+    upright, flipped = tmp_path / "a", tmp_path / "b"
+    base = ["sim", "drive", "--scenario", str(scenario), "--clean", "--rate-hz", "50"]
+    assert main([*base, "--out", str(upright)]) == 0
+    assert main([*base, "--out", str(flipped), "--mount-rpy", "180,0,0"]) == 0
+    a = csvio.read_imu_csv(upright / "imu.csv")
+    b = csvio.read_imu_csv(flipped / "imu.csv")
+    # Upside down: the sensor's y and z are the car's, reversed; its x is the car's.
+    np.testing.assert_allclose(b.accel_g, a.accel_g * [1.0, -1.0, -1.0], atol=2e-3)
+    np.testing.assert_allclose(b.gyro_dps, a.gyro_dps * [1.0, -1.0, -1.0], atol=0.06)
+    assert b.accel_g[0, 2] == pytest.approx(1.0, abs=0.01)
+    assert main([*base, "--out", str(flipped), "--mount-rpy", "1,2"]) == 2
+    assert "--mount-rpy" in capsys.readouterr().err

@@ -119,8 +119,10 @@ def replay_context(declination: str | None, gps: GpsSeries) -> EstimatorContext:
     )
 
 
-def parse_mounting(text: str | None) -> tuple[float, float, float] | None:
-    """`--mounting ROLL,PITCH,YAW` (degrees) or None."""
+def parse_mounting(
+    text: str | None, option: str = "--mounting"
+) -> tuple[float, float, float] | None:
+    """`ROLL,PITCH,YAW` (degrees) given to `option`, or None."""
     if text is None:
         return None
     try:
@@ -128,7 +130,7 @@ def parse_mounting(text: str | None) -> tuple[float, float, float] | None:
     except ValueError:
         values = ()
     if len(values) != 3 or not all(abs(v) <= 360.0 for v in values):
-        raise UsageError(f"--mounting {text!r}: three angles ROLL,PITCH,YAW in degrees")
+        raise UsageError(f"{option} {text!r}: three angles ROLL,PITCH,YAW in degrees")
     return (values[0], values[1], values[2])
 
 

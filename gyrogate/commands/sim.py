@@ -30,6 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="perfect sensors: no bias, drift, noise, iron, disturbances, dropouts or outages",
     )
+    drive.add_argument(
+        "--mount-rpy",
+        metavar="ROLL,PITCH,YAW",
+        default=None,
+        help="the IMU's real mounting, overriding the scenario's imu.mount_rpy_deg: ZYX roll, "
+        "pitch, yaw of the sensor's axes in the car's, degrees; imu.csv is then in the sensor's",
+    )
     drive.set_defaults(func=_drive)
     listing = simsub.add_parser(
         "scenarios", help="list the shipped scenarios (--keys: every scenario setting)"
@@ -74,6 +81,15 @@ def _drive(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UsageError(f"--out {args.out}: {exc.strerror or exc}") from None
     world = World.from_scenario(args.scenario, seed=args.seed, clean=args.clean)
+    if args.mount_rpy is not None:
+        import dataclasses
+
+        from gyrogate.commands.replay import parse_mounting
+
+        rpy = parse_mounting(args.mount_rpy, "--mount-rpy")
+        sc = world.scenario
+        imu = dataclasses.replace(sc.imu, mount_rpy_deg=list(rpy or (0.0, 0.0, 0.0)))
+        world = World(dataclasses.replace(sc, imu=imu))
     samples = int(world.duration_s * args.rate_hz)
     verbose = samples > 200_000
     if verbose:
