@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -141,3 +142,15 @@ def test_a_state_that_is_not_a_rotation_is_refused() -> None:
     state["mount_r"] = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     with pytest.raises(InvalidStateError, match="mount_r"):
         FusedEstimator(EstimatorContext()).set_state(state)
+
+
+def test_a_bad_learner_state_is_refused_before_any_of_it_is_used() -> None:
+    from gyrogate.estimator.api import InvalidStateError
+
+    est = FusedEstimator(EstimatorContext())
+    state = json.loads(json.dumps(est.get_state()))
+    state["mounting"]["sum_f"] = [math.nan, 0.0, 0.0]
+    before = json.dumps(est.get_state())
+    with pytest.raises(InvalidStateError, match=r"mounting\.sum_f"):
+        est.set_state(state)
+    assert json.dumps(est.get_state()) == before
