@@ -65,6 +65,8 @@ MOUNTING_DISAGREE_DEG = 5.0
 # Forward from the acceleration fit is applied once its yaw sigma is below this, deg.
 _FORWARD_SIGMA_DEG = 5.0
 _IDENTITY = np.eye(3)
+# Cap of what relearning after a knock adds to the reported heading sigma, deg.
+_RELEARN_SIGMA_MAX_DEG = 10.0
 
 
 def _yaw_frame(yaw_deg: float) -> np.ndarray:
@@ -283,6 +285,12 @@ class FusedEstimator:
         """The heading's 1-sigma as reported: the filter's own, plus in quadrature what the
         filter does not model (sigma_floor_deg)."""
         var = max(self.heading.output_var(), 0.0) + self.params.sigma_floor_deg**2
+        learner = self.state.learner
+        if self._given is None and learner.changes and not learner.learned:
+            # Relearning after a knock: the axes the filters work in are still settling, by
+            # up to what the learner is unsure of (the filters' own covariance misses it).
+            unsure = min(max(learner.sigmas_deg()), _RELEARN_SIGMA_MAX_DEG)
+            var += unsure * unsure
         return math.sqrt(var)
 
     def _start(self, t0: float, g0: np.ndarray, a0: np.ndarray) -> None:
