@@ -101,10 +101,10 @@ class FusedParams:
         3.0,
         unit="deg",
         doc=(
-            "Initial uncertainty of the IMU-to-car mounting yaw (course minus IMU heading), deg, "
-            "when the declination is known. With an unknown declination the mount is folded into "
-            "the magnetic offset (only the difference compass-minus-course is observable) and "
-            "pinned at 0."
+            "Initial uncertainty of the mounting yaw left over (course minus IMU heading) when "
+            "the mounting is given and the declination known. With an unknown declination the "
+            "mount is folded into the magnetic offset (only the difference compass-minus-course "
+            "is observable) and pinned at 0."
         ),
     )
     mount_unlearned_sigma0_deg: float = setting(
