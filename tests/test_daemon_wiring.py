@@ -27,14 +27,15 @@ from gyrogate.uplink.wire import decode_batch
 # duration: under --speed the emulators follow the wall clock, so a loaded machine gets fewer.
 MIN_RECORDS = 5
 
+# [daemon] last: a test's own settings appended to FAST land in that table.
 FAST = """
-[daemon]
-status_interval_s = 0.2
-state_save_interval_s = 2.0
-
 # These tests follow the record flow at its full rate: every 1 Hz candidate is saved.
 [records]
 policy = "every_second"
+
+[daemon]
+status_interval_s = 0.2
+state_save_interval_s = 2.0
 """
 
 # Short modem timeouts and supervision (the emulator answers in milliseconds).
@@ -464,7 +465,7 @@ def test_mag_cal_file_is_applied_live_as_replay_applies_it(tmp_path: Path) -> No
     idx = np.searchsorted(calibrated.t_s, t)
     assert np.allclose(calibrated.heading_deg[idx], heading, atol=1e-9, rtol=0)
     # Without the calibration the same recording gives other headings: it was applied.
-    assert not np.allclose(uncalibrated.heading_deg[idx], heading, atol=1e-3)
+    assert not np.allclose(uncalibrated.heading_deg[idx], heading, atol=1e-3, rtol=0)
 
 
 @pytest.mark.slow
