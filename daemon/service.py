@@ -27,7 +27,6 @@ estimator's state and closes everything, within a few seconds.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import dataclasses
 import gc
@@ -51,6 +50,7 @@ from gyrogate.daemon.health import Backoff, GpsHealth, SensorHealth, check_block
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.sdnotify import Notifier, watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_atomic, write_status
+from gyrogate.daemon.threads import GuardedStore, IoExecutor, StorageExecutor
 from gyrogate.estimator.api import InvalidStateError, make_estimator
 from gyrogate.log import RepeatLimiter, configure_logging, get_logger
 from gyrogate.records import GpsFix, HeadingRecord
@@ -156,11 +156,13 @@ class GatewayService:
         self.sensor = SensorHealth()
         self.gps = GpsHealth()
         self.errors: deque[dict[str, Any]] = deque(maxlen=20)
-        self.store: BlockStore | None = None
+        self.store: BlockStore | GuardedStore | None = None
+        self.store_guard: GuardedStore | None = None
         self.devices: Devices | None = None
         self.pipeline: Pipeline | None = None
         self.acq: AcquisitionThread | None = None
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="storage")
+        self._storage = StorageExecutor(lambda: self._stop_deadline)
+        self._io = IoExecutor()
         self._stop = asyncio.Event()
         self._blocks: asyncio.Queue[RawBlock | None] = asyncio.Queue()
         self._records: asyncio.Queue[HeadingRecord | None] = asyncio.Queue()
@@ -196,6 +198,7 @@ class GatewayService:
         self._stop_deadline: float | None = None
         self._pending_blocks: set[asyncio.Future] = set()
         self._recoveries_seen = 0
+        self.estimator_errors = 0
         self.exit_code = 0
 
     # -- life cycle -------------------------------------------------------------------
@@ -275,34 +278,21 @@ class GatewayService:
     ) -> Any:
         """fn(*args) in the storage thread; once stopping, bounded by the stop deadline less
         keep_s (the state, the status and the closing come after)."""
-        assert self._loop is not None
-        fut = self._loop.run_in_executor(self._pool, fn, *args)
-        t_start_s = time.monotonic()
-        # Polled, not one wait_for: a wait begun before a stop request must end by the stop
-        # deadline too, not run out the timeout it began with.
-        try:
-            while True:
-                end_s = t_start_s + timeout_s
-                if self._stop_deadline is not None:
-                    end_s = min(end_s, max(self._stop_deadline - keep_s, t_start_s + 0.05))
-                left_s = end_s - time.monotonic()
-                if left_s <= 0:
-                    raise TimeoutError(f"storage thread: no answer within {timeout_s:g} s")
-                done, _ = await asyncio.wait({fut}, timeout=min(left_s, 0.25))
-                if done:
-                    return fut.result()
-        except BaseException:
-            fut.cancel()
-            raise
+        return await self._storage.call(fn, *args, timeout_s=timeout_s, keep_s=keep_s)
+
+    in_storage = _in_storage
 
     async def _open(self) -> None:
         s = self.settings
         # A corrupt card must not stop the recording (nor loop under Restart=): the file is
         # set aside and a new database started, at open and while running.
         opts = {"max_bytes": s.storage.max_bytes, "on_corrupt": "recover", **self.store_options}
-        self.store = await self._in_storage(
-            lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
+        self.store = GuardedStore(
+            await self._in_storage(
+                lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
+            )
         )
+        self.store_guard = self.store  # kept after the close: what the thread check counted
         self._last_seq = self.store.next_block_seq - 1
         if s.estimator.mag_cal_file:
             from gyrogate.magcal_file import load_mag_calibration
@@ -315,8 +305,15 @@ class GatewayService:
             from gyrogate.uplink.service import UplinkService
 
             # The secret specs are read here, once: a bad one ends the start (exit 2).
-            self.uplink = UplinkService(self.store, s.uplink, s.vehicle.id, secret_specs=True)
-        self.devices = await asyncio.wait_for(asyncio.to_thread(self._open_devices), 30.0)
+            self.uplink = UplinkService(
+                self.store,
+                s.uplink,
+                s.vehicle.id,
+                secret_specs=True,
+                in_storage=self._in_storage,
+                restart_backoff=lambda: Backoff(1.0, 30.0),
+            )
+        self.devices = await self._io.run(self._open_devices, timeout_s=30.0)
         log.info("daemon.devices", devices=self.devices.description, data_dir=str(self.data_dir))
         if s.gpsd.enabled:
             from gyrogate.gpsd_server import GpsdServer
@@ -400,16 +397,17 @@ class GatewayService:
         t_first = time.monotonic()
         while not self._stop.is_set():
             try:
-                await asyncio.wait_for(asyncio.to_thread(imu.probe, 1.0), 5.0)
-                test = await asyncio.wait_for(asyncio.to_thread(imu.self_test), 5.0)
+                await self._io.run(imu.probe, 1.0, timeout_s=5.0)
+                test = await self._io.run(imu.self_test, timeout_s=5.0)
                 if not test.passed:
                     self._error(f"sensor self-test failed: {test.diag}")
                     log.warning("sensor.self_test_failed", diag=str(test.diag))
-                await asyncio.wait_for(
-                    asyncio.to_thread(
-                        imu.configure, imu_s.sample_rate_hz, imu_s.filter_taps, imu_s.gyro_range_dps
-                    ),
-                    5.0,
+                await self._io.run(
+                    imu.configure,
+                    imu_s.sample_rate_hz,
+                    imu_s.filter_taps,
+                    imu_s.gyro_range_dps,
+                    timeout_s=5.0,
                 )
                 if self.sensor.state == "lost":
                     self.sensor.recovered(True, time.monotonic() - t_first)
@@ -431,9 +429,7 @@ class GatewayService:
                 await asyncio.wait_for(asyncio.shield(task), self._bounded_s(6.0, keep_s=5.0))
         if self.acq is not None:
             try:
-                await asyncio.wait_for(
-                    asyncio.to_thread(self.acq.stop, 2.0), self._bounded_s(3.0, keep_s=4.0)
-                )
+                await self._io.run(self.acq.stop, 2.0, timeout_s=self._bounded_s(3.0, keep_s=4.0))
             except TimeoutError:
                 log.warning("daemon.acquisition_stop_timeout", note="stopping without it")
         # Behind the partial block (call_soon_threadsafe keeps the order).
@@ -554,10 +550,12 @@ class GatewayService:
         if self.devices is not None:
             devices, self.devices = self.devices, None
             try:
-                await asyncio.wait_for(asyncio.to_thread(devices.close), self._bounded_s(2.0))
+                await self._io.run(devices.close, timeout_s=self._bounded_s(2.0))
             except TimeoutError:
                 log.warning("daemon.devices_close_timeout", note="exiting without it")
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        # Idle threads end at once; a stuck call gets what is left of the stop budget.
+        self._storage.shutdown(join_s=self._bounded_s(0.5))
+        self._io.shutdown(join_s=self._bounded_s(0.5))
 
     async def _sleep(self, seconds: float) -> bool:
         """Wait `seconds`, or less when stopping; True when stopping."""
@@ -611,9 +609,7 @@ class GatewayService:
                 log.error("storage.backlog_full", backlog=self._storage_backlog)
             return
         self._storage_backlog += 1
-        fut = self._loop.run_in_executor(
-            self._pool, self.store.append_block, block.words, block.t_unix_s
-        )
+        fut = self._storage.submit(self.store.append_block, block.words, block.t_unix_s)
         self._pending_blocks.add(fut)
         fut.add_done_callback(self._block_stored)
 
@@ -636,7 +632,7 @@ class GatewayService:
 
     async def _read_diag(self) -> None:
         try:
-            diag = await asyncio.wait_for(asyncio.to_thread(self.devices.imu.read_diag), 2.0)
+            diag = await self._io.run(self.devices.imu.read_diag, timeout_s=2.0)
         except (OSError, RuntimeError, TimeoutError) as exc:
             log.debug("sensor.diag_unreadable", error=str(exc))
             return
@@ -653,7 +649,7 @@ class GatewayService:
         while not await self._sleep(backoff.next_s()):
             self.sensor.reprobes += 1
             try:
-                changed = await asyncio.wait_for(asyncio.to_thread(imu.ensure_configured), 3.0)
+                changed = await self._io.run(imu.ensure_configured, timeout_s=3.0)
             except (OSError, RuntimeError, TimeoutError) as exc:
                 self.sensor.detail = f"re-probe {self.sensor.reprobes}: {exc}"
                 continue
@@ -713,52 +709,62 @@ class GatewayService:
         from gyrogate.drivers.gps.receiver import GpsConfigError
 
         dev = self.devices
-        gps = await asyncio.wait_for(
-            asyncio.to_thread(GpsReceiver.open, dev.gps_port, dev.gps_baud), 5.0
-        )
+        gps = await self._io.run(GpsReceiver.open, dev.gps_port, dev.gps_baud, timeout_s=5.0)
         rate = self.settings.gps.rate_hz
         if rate != 1.0:
             try:
-                await asyncio.wait_for(asyncio.to_thread(gps.configure_rate, rate), 5.0)
+                await self._io.run(gps.configure_rate, rate, timeout_s=5.0)
             except (GpsConfigError, TimeoutError) as exc:
                 log.warning("gps.rate_not_set", rate_hz=rate, error=str(exc))
         return gps
 
     async def _gps_loop(self) -> None:
-        from gyrogate.drivers.gps.receiver import GpsTimeoutError
+        from gyrogate.drivers.gps.receiver import GpsConfigError, GpsTimeoutError
 
         backoff = Backoff(0.2, 5.0)
-        silence_wall_s = self._gps_silence_wall_s()
         while not self._stop.is_set():
             if self._gps_receiver is None:
                 try:
                     self._gps_receiver = await self._open_gps()
                     backoff.reset()
-                except Exception as exc:
+                except (OSError, GpsConfigError, TimeoutError) as exc:
                     self.gps.last_error = str(exc)
                     self.gps.silent(f"cannot open {self.devices.gps_port}: {exc}")
                     if await self._sleep(backoff.next_s()):
                         return
                     continue
+            fixes = self._gps_receiver.fixes(timeout_s=self._gps_silence_wall_s())
             try:
-                async for fix in self._gps_receiver.fixes(timeout_s=silence_wall_s):
+                while True:
+                    # Only the port's read is under the port's error handling: what the
+                    # fix goes on to (storage, estimator, gpsd) reports its own errors.
+                    try:
+                        fix = await anext(fixes)
+                    except GpsTimeoutError:
+                        self.gps.silent(f"no fix for {self.settings.daemon.gps_silence_s:g} s")
+                        break
+                    except OSError as exc:  # the port failed (unplugged adapter): reopen it
+                        self._gps_port_failed(exc)
+                        if await self._sleep(backoff.next_s()):
+                            return
+                        break
                     self._on_fix(fix)
-                    silence_wall_s = self._gps_silence_wall_s()
                     if self._stop.is_set():
                         # Python 3.11's wait_for inside the receiver can swallow this task's
                         # cancellation; with fixes still coming the stop would wait forever.
                         return
-            except GpsTimeoutError:
-                self.gps.silent(f"no fix for {self.settings.daemon.gps_silence_s:g} s")
-            except Exception as exc:  # the port failed (unplugged adapter): reopen it
-                self.gps.reopens += 1
-                self.gps.silent(f"GPS port failed: {exc}")
-                self._error(f"gps: {exc}")
-                with contextlib.suppress(Exception):
-                    self._gps_receiver.close()
-                self._gps_receiver = None
-                if await self._sleep(backoff.next_s()):
-                    return
+            finally:
+                await fixes.aclose()
+
+    def _gps_port_failed(self, exc: BaseException) -> None:
+        self.gps.reopens += 1
+        self.gps.silent(f"GPS port failed: {exc}")
+        self._error(f"gps: {exc}")
+        receiver, self._gps_receiver = self._gps_receiver, None
+        try:
+            receiver.close()
+        except OSError as close_exc:  # pyserial's SerialException is an OSError
+            log.debug("gps.close_failed", error=str(close_exc))
 
     def _gps_silence_wall_s(self) -> float:
         # gps_silence_s is sensor time; at least 1 s of wall time, because at --speed 20
@@ -778,17 +784,31 @@ class GatewayService:
                 "hdop": fix.hdop,
             },
         )
-        if self.pipeline is not None:
-            late = self.pipeline.late_fixes
-            self.pipeline.add_fix(fix)
-            self.gps.late_fixes += self.pipeline.late_fixes - late
-        fut = self._loop.run_in_executor(self._pool, self.store.add_fixes, [fix])
+        fut = self._storage.submit(self.store.add_fixes, [fix])
         fut.add_done_callback(self._fix_stored)
         if self.gpsd is not None:
             # The receiver's sky completes the TPV (DOPs, geoid separation) and goes as SKY.
             self.gpsd.publish(fix=fix, sky=getattr(self._gps_receiver, "sky", None))
-        if self._wmm_pending and fix.valid and self.pipeline is not None:
-            self._declination_at_fix(fix)
+        if self.pipeline is not None:
+            self._estimate_fix(fix)
+
+    def _estimate_fix(self, fix: GpsFix) -> None:
+        """The fix into the estimator. An error here is the estimator's, not the GPS's:
+        reported as such (once per kind, counted), and the GPS goes on being read."""
+        pipe = self.pipeline
+        try:
+            late = pipe.late_fixes
+            pipe.add_fix(fix)
+            self.gps.late_fixes += pipe.late_fixes - late
+            if self._wmm_pending and fix.valid:
+                self._declination_at_fix(fix)
+        except Exception as exc:  # a bug in the estimator must not stop the GPS ingest
+            self.estimator_errors += 1
+            if self._limiter.log("error", "estimator.fix_failed", error=repr(exc)):
+                self._error(f"estimator: fix not taken: {exc!r}")
+                log.exception("estimator.fix_failed_trace")
+            return
+        self._limiter.resolve("estimator.fix_failed")
 
     def _fix_stored(self, fut: asyncio.Future) -> None:
         if not fut.cancelled() and fut.exception() is not None:
@@ -815,7 +835,7 @@ class GatewayService:
                 self._error(f"database corrupt, set aside as {r['set_aside']}: {r['reason']}")
                 self._recoveries_seen += 1
         st = redact_mapping(self.status())
-        path = await asyncio.to_thread(write_status, self.run_dir, st)
+        path = await self._io.run(write_status, self.run_dir, st)
         self._keep_room_for("status", path)
         self.notifier.status(status_line(st))
 
@@ -831,7 +851,12 @@ class GatewayService:
             nbytes = path.stat().st_size + _FILE_SLACK_BYTES if same_fs else 0
         except OSError:
             return
-        store.keep_free_for(name, nbytes)
+        # On the storage thread like every other store call; nothing waits for it.
+        self._storage.submit(store.keep_free_for, name, nbytes).add_done_callback(self._room_kept)
+
+    def _room_kept(self, fut: asyncio.Future) -> None:
+        if not fut.cancelled() and fut.exception() is not None:
+            log.warning("storage.keep_free_failed", error=str(fut.exception()))
 
     def _storage_snapshot(self) -> tuple[dict[str, Any], int, tuple[int, list]]:
         store = self.store
@@ -894,7 +919,11 @@ class GatewayService:
                 queue=self._blocks.qsize(),
             )
         p = self.pipeline
-        e: dict[str, Any] = {"method": self.settings.estimator.method, **self.declination}
+        e: dict[str, Any] = {
+            "method": self.settings.estimator.method,
+            **self.declination,
+            "errors": self.estimator_errors,
+        }
         if p is not None:
             x = p.latest
             e.update(
@@ -979,11 +1008,9 @@ class GatewayService:
             if self._limiter.log("warning", "state.save_failed", error=str(exc)):
                 self._error(f"estimator state not saved: {exc}")
             return
-        await asyncio.to_thread(self._write_state, text)
-
-    def _write_state(self, text: str) -> None:
         try:
-            write_atomic(self._state_path(), text, fsync=True)
+            path = self._state_path()
+            await self._io.run(lambda: write_atomic(path, text, fsync=True))
         except OSError as exc:
             if self._limiter.log("warning", "state.save_failed", error=str(exc)):
                 self._error(f"estimator state not saved: {exc}")

@@ -207,7 +207,10 @@ class GpsEmulator:
     def start(self) -> None:
         if self._threads:
             return
-        for target, name in ((self._run_tx, "gps-emu-tx"), (self._run_rx, "gps-emu-rx")):
+        for target, name in (
+            (self._run_tx, "gyrogate-gps-emu-tx"),
+            (self._run_rx, "gyrogate-gps-emu-rx"),
+        ):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)

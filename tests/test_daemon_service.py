@@ -14,7 +14,8 @@ from gyrogate.daemon.service import GatewayService
 from gyrogate.storage import BlockStore
 from gyrogate.storage.recording import database_path
 
-_OUR_THREADS = ("acquisition", "storage", "gps-emu")
+# "acquisition": the acquisition thread's name until it is gyrogate-acq everywhere.
+_OUR_THREADS = ("gyrogate-", "acquisition")
 
 
 def _ours() -> list[str]:
@@ -128,3 +129,61 @@ def test_watchdog_pings_stop_when_acquisition_stalls(tmp_path: Path, monkeypatch
         sock.close()
     assert flowing >= 5
     assert stalled == 0
+
+
+def test_daemon_threads_are_named_and_only_the_storage_thread_touches_the_store(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from gyrogate.daemon.threads import CHECK_ENV, STORE_THREAD
+
+    monkeypatch.setenv(CHECK_ENV, "1")
+    before = set(threading.enumerate())
+    svc = _service(tmp_path)
+
+    async def main() -> set[str]:
+        names: set[str] = set()
+        async with svc:
+            for _ in range(30):  # blocks, records, fixes, status: every kind of store call
+                await asyncio.sleep(0.1)
+                names |= {t.name for t in threading.enumerate() if t not in before}
+            assert svc.status()["ready"]
+            await svc.in_storage(lambda: None)
+        return names
+
+    names = asyncio.run(main())
+    assert names, "the daemon started no thread"
+    assert all(n.startswith(_OUR_THREADS) for n in names), sorted(names)
+    assert any(n.startswith(STORE_THREAD) for n in names)
+    assert svc.store is None  # closed; its guard kept count while it ran
+    guard = svc.store_guard
+    assert guard.calls > 20
+    assert guard.violations == []
+
+
+def test_an_estimator_error_on_a_fix_is_the_estimators_and_the_gps_goes_on(
+    tmp_path: Path,
+) -> None:
+    svc = _service(tmp_path)
+
+    async def main() -> tuple[int, int, dict]:
+        async with svc:
+            for _ in range(100):
+                if svc.pipeline is not None and svc.gps.fixes > 0:
+                    break
+                await asyncio.sleep(0.05)
+
+            def broken(fix) -> None:
+                raise RuntimeError("a bug in the estimator")
+
+            svc.pipeline.add_fix = broken
+            fixes_then = svc.gps.fixes
+            await asyncio.sleep(1.5)  # 7.5 s of the drive at 5x: 1 Hz fixes keep coming
+            return fixes_then, svc.gps.fixes, svc.status()
+
+    fixes_then, fixes_now, status = asyncio.run(main())
+    assert fixes_now >= fixes_then + 3
+    assert status["gps"]["reopens"] == 0 and status["gps"]["state"] == "ok"
+    assert status["estimate"]["errors"] >= 3
+    errors = [e["error"] for e in svc.errors]
+    assert any(e.startswith("estimator: ") for e in errors), errors
+    assert not any("gps" in e.lower() for e in errors), errors

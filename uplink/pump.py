@@ -30,7 +30,7 @@ import contextlib
 import random
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -82,6 +82,8 @@ class Pump:
 
     now_s: the clock that ages live records (s), default time.monotonic; a simulation passes
         its own clock so that an accelerated outage ages them as a real one would.
+    in_storage: runs an outbox call where the store lives (`await in_storage(fn, *args)`);
+        the daemon passes its storage thread's, the default is a worker thread.
     """
 
     def __init__(
@@ -91,9 +93,11 @@ class Pump:
         settings: PumpSettings | None = None,
         *,
         now_s: Callable[[], float] = time.monotonic,
+        in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
     ) -> None:
         self.now_s = now_s
         self.outbox = outbox
+        self._in_storage = in_storage
         self.publisher = publisher
         self.settings = settings or PumpSettings()
         self.stats = PumpStats()
@@ -106,6 +110,7 @@ class Pump:
         # (stored, then offered) must not go a second time either.
         self._recent_done: collections.OrderedDict[Key, None] = collections.OrderedDict()
         self._wake = asyncio.Event()
+        self._failure: BaseException | None = None  # a delivery ended by an unexpected error
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
         self._retry_at = 0.0
@@ -168,9 +173,12 @@ class Pump:
 
     async def run(self) -> None:
         self._loop = asyncio.get_running_loop()
+        self._failure = None
         try:
             was_ready = False
             while True:
+                if self._failure is not None:
+                    raise self._failure
                 sent = False
                 ready = self.publisher.ready()
                 if ready and not was_ready:
@@ -191,11 +199,15 @@ class Pump:
                         async with asyncio.timeout(max(wait, 0.001)):
                             await self._wake.wait()
         finally:
-            for t in list(self._tasks):
+            tasks = list(self._tasks)
+            for t in tasks:
                 t.cancel()
-            for t in list(self._tasks):
-                with contextlib.suppress(BaseException):
-                    await t
+            # their outcome is known (cancelled, or _failure): only their end is awaited
+            await asyncio.gather(*tasks, return_exceptions=True)
+            # A delivery cancelled before it began never ran its own bookkeeping: nothing is
+            # in flight any more, and a pump started again sends those records anew.
+            self._in_flight.clear()
+            self._in_flight_bytes = 0
 
     async def _round(self) -> bool:
         """Start at most one batch; True if one was started."""
@@ -216,7 +228,7 @@ class Pump:
             return False
         room = min(budget, s.window_bytes - self._in_flight_bytes)
         limit = len(self._in_flight) + len(self._live) + 64
-        entries = await asyncio.to_thread(self.outbox.outbox_peek, limit)
+        entries = await self._in_storage(self.outbox.outbox_peek, limit)
         live_keys = {r.key for _, r in self._live}
         batch: list[tuple[HeadingRecord, bytes]] = []
         size = 2
@@ -345,7 +357,15 @@ class Pump:
             self.stats.backlog_sent += len(batch)
         task = asyncio.ensure_future(self._deliver([r for r, _ in batch], payload))  # noqa: RUF006
         self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(self._delivered)
+
+    def _delivered(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None and self._failure is None:
+            # Not a failed send (those _deliver counts and retries): a bug. run() raises it
+            # so that whoever runs the pump sees it and starts it again.
+            self._failure = task.exception()
+            self._wake.set()
 
     async def _deliver(self, records: list[HeadingRecord], payload: bytes) -> None:
         keys = [r.key for r in records]
@@ -384,8 +404,9 @@ class Pump:
 
     async def _store(self, fn, *args) -> None:
         try:
-            await asyncio.to_thread(fn, *args)
+            await self._in_storage(fn, *args)
         except Exception as exc:
-            # The records stay in the outbox and go again: a duplicate at worst, never a loss.
+            # Whatever the store raised (its typed errors, a driver's untyped one), the
+            # records stay in the outbox and go again: a duplicate at worst, never a loss.
             self.last_error = f"outbox: {exc}"
             log.warning("uplink.outbox_failed", error=str(exc))

@@ -16,7 +16,7 @@ import asyncio
 import contextlib
 import dataclasses
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
 from gyrogate.drivers.leon_g100.engine import AtEngine
@@ -30,8 +30,20 @@ from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, S
 
 log = get_logger(__name__)
 
+RESTART_DELAY_S = 1.0  # before a task that ended with an error runs again (default)
+RESTART_RESET_S = 60.0  # a task that ran this long before failing starts its backoff over
 CLOSE_TIMEOUT_S = 2.0  # the pump, the bridge and the modem link
 GOODBYE_TIMEOUT_S = 2.0  # MQTT: the wait for the PUBACK of the offline status at a clean stop
+
+
+class _FixedDelay:
+    """The default restart delay: RESTART_DELAY_S every time."""
+
+    def next_s(self) -> float:
+        return RESTART_DELAY_S
+
+    def reset(self) -> None:
+        pass
 
 
 def modem_config(s: ModemSettings) -> ModemConfig:
@@ -91,6 +103,14 @@ class UplinkService:
     now_s: the clock that ages live records (s); a simulation passes its own.
     secret_specs: settings hold secret specs (the configuration file's): read them here,
         once. False: they hold the values themselves (tests, benches).
+    in_storage: where the pump's outbox calls run (`await in_storage(fn, *args)`): the
+        daemon's storage thread; default a worker thread.
+    restart_backoff: makes the delays (an object with next_s() and reset()) before a task
+        that ended with an error is started again; default RESTART_DELAY_S each time.
+
+    A task of the uplink (modem, publisher, pump) that ends with an error is logged, counted
+    (`restarts` in status) and started again: a dead pump would leave the records in the
+    outbox for good while everything else looks alive.
     """
 
     def __init__(
@@ -102,8 +122,13 @@ class UplinkService:
         serial_port: Any = None,
         now_s: Callable[[], float] = time.monotonic,
         secret_specs: bool = False,
+        in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
+        restart_backoff: Callable[[], Any] | None = None,
     ) -> None:
         self.now_s = now_s
+        self._in_storage = in_storage
+        self._restart_backoff = restart_backoff or _FixedDelay
+        self.restarts: dict[str, int] = {}
         self.outbox = outbox
         self.settings = resolve_secrets(settings) if secret_specs else settings
         self.vehicle = vehicle
@@ -140,7 +165,7 @@ class UplinkService:
             await self.engine.start()
             sockets = ModemSockets(self.engine, keepalive_s=s.modem.keepalive_s)
             self.modem = Modem(self.engine, sockets, modem_config(s.modem))
-            self._spawn(self.modem.run(), "modem")
+            self._spawn(self.modem.run, "modem")
             connector = ModemConnector(self.modem)
         else:
             connector = DirectConnector()
@@ -148,11 +173,13 @@ class UplinkService:
         await self.socks.start()
         self.publisher = self._make_publisher()
         if hasattr(self.publisher, "run"):
-            self._spawn(self.publisher.run(), "publisher")
+            self._spawn(self.publisher.run, "publisher")
         if self.modem is not None and hasattr(self.publisher, "kick"):
             self.modem.on_online(self.publisher.kick)
-        self.pump = Pump(self.outbox, self.publisher, s.pump, now_s=self.now_s)
-        self._spawn(self.pump.run(), "pump")
+        self.pump = Pump(
+            self.outbox, self.publisher, s.pump, now_s=self.now_s, in_storage=self._in_storage
+        )
+        self._spawn(self.pump.run, "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)
 
     def _make_publisher(self) -> Any:
@@ -174,22 +201,41 @@ class UplinkService:
             return TraccarPublisher(self.vehicle, s.http, socks_port=port)
         return HttpPublisher(s.http, socks_port=port)
 
-    def _spawn(self, coro, name: str) -> None:
-        task = asyncio.ensure_future(coro)
-        task.set_name(f"uplink-{name}")
-        task.add_done_callback(self._task_done)
+    def _spawn(self, run: Callable[[], Awaitable[None]], name: str) -> None:
+        task = asyncio.get_running_loop().create_task(
+            self._keep_running(run, name), name=f"uplink-{name}"
+        )
         self._tasks.append(task)
 
-    @staticmethod
-    def _task_done(task: asyncio.Task) -> None:
-        if not task.cancelled() and task.exception() is not None:
-            log.error("uplink.task_died", task=task.get_name(), error=repr(task.exception()))
+    async def _keep_running(self, run: Callable[[], Awaitable[None]], name: str) -> None:
+        """run() until close() cancels it; started again after an error, with backoff."""
+        backoff = self._restart_backoff()
+        while True:
+            t_start_s = time.monotonic()
+            try:
+                await run()
+                reason = "returned"
+            except Exception as exc:  # whatever a bug raises: logged, and the task restarted
+                reason = repr(exc)
+            if time.monotonic() - t_start_s > RESTART_RESET_S:
+                backoff.reset()
+            self.restarts[name] = self.restarts.get(name, 0) + 1
+            delay_s = backoff.next_s()
+            log.error(
+                "uplink.task_died",
+                task=f"uplink-{name}",
+                error=reason,
+                restarts=self.restarts[name],
+                restart_in_s=round(delay_s, 3),
+            )
+            await asyncio.sleep(delay_s)
 
     async def close(self) -> None:
         # The pump first (no new sends), the publisher (goodbye), then the link.
         for task in reversed(self._tasks):
             task.cancel()
-            with contextlib.suppress(BaseException):
+            # _keep_running lets only cancellation end it
+            with contextlib.suppress(asyncio.CancelledError):
                 await task
         self._tasks.clear()
         if self.socks is not None:
@@ -210,6 +256,7 @@ class UplinkService:
             "transport": self.settings.transport,
             "protocol": self.settings.protocol,
             "tasks": {t.get_name(): not t.done() for t in self._tasks},
+            "restarts": dict(self.restarts),
         }
         if self.modem is not None:
             out["modem"] = self.modem.status()
