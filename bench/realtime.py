@@ -83,7 +83,7 @@ def emulator_loop(rate_hz: float, seconds: float, scenario: str = "paper10") -> 
     what the emulator itself costs (on the car this is a 26-byte SPI transfer)."""
     from gyrogate.config import GatewaySettings
     from gyrogate.daemon.acquisition import AcquisitionThread
-    from gyrogate.daemon.devices import open_sim_devices
+    from gyrogate.sim.devices import open_sim_devices
 
     dev = open_sim_devices(GatewaySettings(), scenario, speed=1.0, start_s=30.0)
     try:
@@ -111,10 +111,10 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
     from dataclasses import replace
 
     from gyrogate.config import GatewaySettings
-    from gyrogate.daemon.devices import open_sim_devices
     from gyrogate.daemon.sdnotify import Notifier
     from gyrogate.daemon.service import GatewayService
     from gyrogate.log import configure_logging
+    from gyrogate.sim.devices import open_sim_devices
 
     configure_logging("warning")
     s = GatewaySettings()

@@ -1,23 +1,19 @@
-"""The daemon's devices: the car's (from GatewaySettings) or the emulators (`--sim`).
+"""The daemon's devices: what the service runs on, and the car's (from GatewaySettings).
 
-Both give the service the same things: an Adis16405 driver, the path of the GPS serial port,
-the estimator's context, and how sensor timestamps map to UTC. The service does not know
-which it has.
+The emulators' Devices come from the sim layer (sim/devices.py, `gyrogate run --sim`): the
+daemon never imports sim. Both give the service the same things: an Adis16405 driver, the
+path of the GPS serial port, the estimator's context, and how sensor timestamps map to UTC.
+The service does not know which it has.
 
-Time in simulation: the emulators follow a ScaledClock (`speed` times real time) and the
-driver stamps samples on that clock, mapped to the scenario's UTC (the GPS emulator's fixes
-use the same origin), so IMU and GPS agree and the estimator integrates true simulated dt.
-The acquisition loop is still paced in real time at rate_hz: the CPU and timing behaviour
-is the car's at any speed, and at speed X consecutive polls are X / rate_hz simulated
-seconds apart (the estimator sees a sensor sampled at rate_hz / X per simulated second).
-That is what makes `--speed 20` useful for reliability runs (a minute of GPS silence in three
-seconds) while heading accuracy is judged at speed 1 or in replay.
+Time in simulation: the emulators follow a ScaledClock (`speed` times real time); the
+acquisition loop is still paced in real time at rate_hz, so at speed X consecutive polls are
+X / rate_hz simulated seconds apart (daemon/README.md, `--speed X`).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
@@ -111,60 +107,3 @@ def open_data_ready(chip: str, line: int, dev: Devices) -> Callable[[float], boo
 
     log.info("data_ready.enabled", chip=chip, line=line)
     return wait
-
-
-def open_sim_devices(
-    settings: GatewaySettings,
-    scenario: str,
-    *,
-    speed: float = 1.0,
-    start_s: float = 0.0,
-    imu_faults: Sequence[Sequence[Any]] = (),
-    gps_faults: Sequence[Any] = (),
-    seed: int | None = None,
-) -> Devices:
-    """The emulators on the scenario's world: FakeSpiDev behind the driver, the GPS emulator
-    on a pty. speed: simulated seconds per wall second. start_s: where in the drive to
-    begin (s). imu_faults: FakeSpiDev script [(t_s, action, *args)]; gps_faults: GpsFault
-    list; both in the drive's simulated seconds."""
-    from gyrogate.sim.adis16405 import FakeSpiDev
-    from gyrogate.sim.clock import ScaledClock
-    from gyrogate.sim.gps import GpsEmulator
-    from gyrogate.sim.world import World
-
-    world = World.from_scenario(scenario, seed=seed)
-    clock = ScaledClock(speed=speed, start_s=start_s)
-    spi = FakeSpiDev(0, 0, source=world.imu_source(), clock=clock, faults=list(imu_faults))
-
-    def sleep(d: float) -> None:
-        time.sleep(d / speed)
-
-    imu = Adis16405(
-        spi,
-        bus_name="emulated spidev0.0",
-        speed_hz=settings.imu.spi_speed_hz,
-        mounting=world.scenario.imu.mounting,
-        monotonic=clock.now_s,
-        sleep=sleep,
-    )
-    emu = GpsEmulator(world.gps_source(), clock, rate_hz=1.0, baud=9600, faults=sorted(gps_faults))
-    emu.start()
-    decl = settings.estimator.declination_deg
-    context = EstimatorContext(
-        declination_deg=world.declination_deg if decl is None else decl,
-        mag_field_gauss=world.field_norm_gauss,
-        mag_dip_deg=world.dip_deg,
-    )
-    dev = Devices(
-        imu=imu,
-        gps_port=emu.port,
-        gps_baud=9600,
-        context=context,
-        description=f"emulators on scenario {world.scenario.name} at {speed:g}x",
-        time_origin=(0.0, world.scenario.gps.t0_unix_s),
-        time_scale=speed,
-        now_s=clock.now_s,
-        extra={"world": world, "clock": clock, "spi": spi, "gps_emulator": emu},
-    )
-    dev._closers.append(emu.close)
-    return dev

@@ -8,9 +8,9 @@ import threading
 from pathlib import Path
 
 from gyrogate.config import GatewaySettings
-from gyrogate.daemon.devices import open_sim_devices
 from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.service import GatewayService
+from gyrogate.sim.devices import open_sim_devices
 from gyrogate.storage import BlockStore
 from gyrogate.storage.recording import database_path
 

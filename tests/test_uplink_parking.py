@@ -32,6 +32,16 @@ def _http(base: str, token: str) -> UplinkSettings:
     )
 
 
+def mqtt_direct(broker) -> UplinkSettings:
+    """MQTT to `broker` over the OS network, with the fast pump."""
+    return UplinkSettings(
+        transport="direct",
+        protocol="mqtt",
+        mqtt=MqttSettings(host=broker.host, port=broker.port),
+        pump=PUMP,
+    )
+
+
 def _parked(store: BlockStore) -> dict[tuple[str, int], str]:
     return {
         e.record.key: e.last_error for e in store.outbox_peek(1000, include_parked=True) if e.parked
@@ -56,12 +66,7 @@ def test_mqtt_parks_what_the_fleet_would_refuse_and_sends_the_rest(
     mqtt_broker,  # noqa: F811
 ):
     sub = Subscriber(mqtt_broker.host, mqtt_broker.port)
-    settings = UplinkSettings(
-        transport="direct",
-        protocol="mqtt",
-        mqtt=MqttSettings(host=mqtt_broker.host, port=mqtt_broker.port),
-        pump=PUMP,
-    )
+    settings = mqtt_direct(mqtt_broker)
     with BlockStore.open(tmp_path / "gw.db") as store:
         records = _fill(store)
         good = {r.key for r in records["good"]}

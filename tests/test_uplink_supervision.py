@@ -9,11 +9,9 @@ import threading
 from gyrogate.bench.uplink_rig import Subscriber, make_record
 from gyrogate.storage import BlockStore
 from gyrogate.uplink.service import UplinkService
-from gyrogate.uplink.settings import MqttSettings, PumpSettings, UplinkSettings
 from tests._broker import mqtt_broker  # noqa: F401
 from tests.test_uplink_mqtt import until
-
-PUMP = PumpSettings(idle_s=0.05, retry_initial_s=0.05, retry_max_s=0.2, ack_timeout_s=10.0)
+from tests.test_uplink_parking import mqtt_direct
 
 
 class _Once:
@@ -26,12 +24,7 @@ def test_a_pump_killed_by_a_publisher_bug_is_restarted_and_records_arrive(
     mqtt_broker,  # noqa: F811
 ):
     sub = Subscriber(mqtt_broker.host, mqtt_broker.port)
-    settings = UplinkSettings(
-        transport="direct",
-        protocol="mqtt",
-        mqtt=MqttSettings(host=mqtt_broker.host, port=mqtt_broker.port),
-        pump=PUMP,
-    )
+    settings = mqtt_direct(mqtt_broker)
     outbox_threads: set[str] = set()
     once = _Once()
 

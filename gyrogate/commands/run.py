@@ -1,8 +1,8 @@
 """`gyrogate run`: the gateway daemon, on the car's devices or on the emulators.
 
 `gyrogate run --config FILE` is systemd's ExecStart (Type=notify). `gyrogate run --sim
-SCENARIO` runs the same service on FakeSpiDev and the GPS emulator (see daemon/devices.py
-for what --speed means), with the database and status.json under --data-dir.
+SCENARIO` runs the same service on FakeSpiDev and the GPS emulator (sim/devices.py; see
+daemon/README.md for what --speed means), with the database and status.json under --data-dir.
 """
 
 from __future__ import annotations
@@ -166,16 +166,13 @@ def _settings(args: argparse.Namespace):
         # when --sim-config has an [uplink] table (a LeonEmulator pty, or transport direct).
         settings = replace(settings, uplink=replace(settings.uplink, enabled=False))
     decl = getattr(args, "declination", None)
-    if decl is not None and decl.strip().lower() != "wmm":
-        try:
-            value = finite_float(decl)
-        except argparse.ArgumentTypeError:
-            raise UsageError(f"--declination {decl!r}: a number of degrees or wmm") from None
-        if not -180.0 <= value <= 180.0:
-            raise UsageError(f"--declination {value}: outside -180..180 degrees")
-        settings = replace(settings, estimator=replace(settings.estimator, declination_deg=value))
-    elif decl is not None:
-        settings = replace(settings, estimator=replace(settings.estimator, declination_deg=None))
+    if decl is not None:
+        from gyrogate.daemon.declination import WMM, parse_declination
+
+        value = parse_declination(decl)
+        # wmm: unset, so that it comes from the model
+        deg = None if value == WMM else value
+        settings = replace(settings, estimator=replace(settings.estimator, declination_deg=deg))
     if args.rate_hz is not None:
         if not 1.0 <= args.rate_hz <= 819.2:
             raise UsageError(f"--rate-hz {args.rate_hz} is outside 1..819.2 Hz")
@@ -202,7 +199,7 @@ def _has_table(path: str | None, name: str) -> bool:
 
 def _run(args: argparse.Namespace) -> int:
 
-    from gyrogate.daemon.devices import open_car_devices, open_sim_devices
+    from gyrogate.daemon.devices import open_car_devices
     from gyrogate.daemon.service import GatewayService
     from gyrogate.daemon.status import default_run_dir
     from gyrogate.log import configure_logging
@@ -218,6 +215,7 @@ def _run(args: argparse.Namespace) -> int:
     settings = _settings(args)
     configure_logging(settings.log.level)
     if args.sim:
+        from gyrogate.sim.devices import open_sim_devices
         from gyrogate.sim.scenario import load_scenario
 
         try:
@@ -274,7 +272,7 @@ def _run(args: argparse.Namespace) -> int:
     async def main() -> int:
         service.install_signal_handlers()
         async with service:
-            while not await service._sleep(0.5):
+            while not await service.sleep(0.5):
                 if live:
                     from gyrogate.daemon.status import status_line
 
@@ -302,7 +300,8 @@ def _run_loop(coro: Any) -> int:
     try:
         return loop.run_until_complete(coro)
     finally:
-        with contextlib.suppress(Exception):
+        # an async generator that will not close (RuntimeError) must not hide the exit code
+        with contextlib.suppress(RuntimeError):
             loop.run_until_complete(loop.shutdown_asyncgens())
         loop.close()  # shuts the executor down without waiting
 

@@ -1,0 +1,125 @@
+"""The daemon's outputs as components: the uplink (modem, publisher, pump) and gpsd.
+
+Both are optional (`uplink.enabled`, `gpsd.enabled`) and neither is essential: a modem that
+is absent or a port that is taken must not end the recording, the outbox keeps the records.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import TYPE_CHECKING, Any
+
+from gyrogate.daemon.health import Backoff
+from gyrogate.drivers.leon_g100.engine import AtError
+from gyrogate.log import get_logger
+from gyrogate.uplink.wire import PublishError
+
+if TYPE_CHECKING:
+    from gyrogate.daemon.service import GatewayService
+
+log = get_logger("gyrogate.daemon")
+
+UPLINK_START_TIMEOUT_S = 30.0
+UPLINK_CLOSE_TIMEOUT_S = 2.0
+
+
+class UplinkOutput:
+    """Starts the UplinkService, retrying with backoff (1 s .. 30 s); once it runs, its own
+    tasks restart themselves (uplink/service.py) until the service closes it, after the
+    last record is stored."""
+
+    name = "uplink"
+    essential = False
+
+    def __init__(self, host: GatewayService, uplink: Any) -> None:
+        self.host = host
+        self.uplink = uplink
+        self.running = False
+        self.error: str | None = None
+
+    async def run(self) -> None:
+        backoff = Backoff(1.0, 30.0)
+        h = self.host
+        while not self.running:
+            try:
+                await asyncio.wait_for(self.uplink.start(), UPLINK_START_TIMEOUT_S)
+            except (OSError, TimeoutError, AtError, PublishError, RuntimeError, ValueError) as exc:
+                # no modem port, a modem that does not answer, a bad address: retried
+                self.error = f"{type(exc).__name__}: {exc}"
+                h.error(f"uplink: {self.error}")
+                log.warning("uplink.start_failed", error=self.error, note="retrying")
+                await self._close_quietly()
+                if await h.sleep(backoff.next_s()):
+                    return
+                continue
+            self.error = None
+            self.running = True
+        await h.wait_stopped()
+
+    async def _close_quietly(self) -> None:
+        try:
+            await asyncio.wait_for(self.uplink.close(), UPLINK_CLOSE_TIMEOUT_S)
+        except (OSError, TimeoutError, AtError, RuntimeError) as exc:
+            log.debug("uplink.close_after_failed_start", error=repr(exc))
+
+    def offer(self, record: Any) -> None:
+        if self.running:
+            self.uplink.offer(record)
+
+    async def close(self, budget_s: float) -> None:
+        self.running = False
+        try:
+            await asyncio.wait_for(self.uplink.close(), budget_s)
+        except (OSError, TimeoutError, AtError, PublishError, RuntimeError) as exc:
+            log.warning("uplink.close_failed", error=repr(exc))
+
+    def status(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"enabled": True, "running": self.running}
+        if self.error:
+            out["error"] = self.error
+        out.update(self.uplink.status())
+        return out
+
+    def apply(self, settings: Any) -> bool:
+        return settings.uplink != self.host.settings.uplink
+
+
+class GpsdOutput:
+    """The gpsd-compatible server: TPV+SKY per fix, ATT per stored record. It runs in tasks
+    of its own from the start; the component holds its place for status and SIGHUP."""
+
+    name = "gpsd"
+    essential = False
+
+    def __init__(self, host: GatewayService, server: Any) -> None:
+        self.host = host
+        self.server = server
+
+    async def run(self) -> None:
+        await self.host.wait_stopped()
+
+    def publish(self, **what: Any) -> None:
+        if self.server is not None:
+            self.server.publish(**what)
+
+    async def close(self, budget_s: float) -> None:
+        server, self.server = self.server, None
+        if server is None:
+            return
+        try:
+            await asyncio.wait_for(server.stop(), budget_s)
+        except (OSError, TimeoutError) as exc:
+            log.warning("gpsd.stop_failed", error=repr(exc))
+
+    def status(self) -> dict[str, Any]:
+        g = self.server
+        if g is None:
+            return {"enabled": False}
+        out: dict[str, Any] = {"enabled": True, "host": g.host, "port": g.port}
+        stats = getattr(g, "stats", None)
+        if stats is not None:
+            out["stats"] = dict(vars(stats))
+        return out
+
+    def apply(self, settings: Any) -> bool:
+        return settings.gpsd != self.host.settings.gpsd

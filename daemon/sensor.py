@@ -1,0 +1,267 @@
+"""The sensor supervisor: the ADIS16405 from probe to blocks, and its health.
+
+run() probes, self-tests and configures the sensor (retried with backoff: an absent sensor
+delays READY=1, it never ends the daemon), builds the estimator, starts the acquisition
+thread and then takes each 40-frame block: health check, storage, estimator. A block with
+no readable frame marks the sensor lost and starts the re-probe (capped exponential
+backoff); an EA flag triggers a DIAG_STAT read, at most once a second.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gc
+import math
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any
+
+from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
+from gyrogate.daemon.health import Backoff, SensorHealth, check_block
+from gyrogate.daemon.supervisor import until_end
+from gyrogate.log import get_logger
+from gyrogate.storage import ImuConfig
+
+if TYPE_CHECKING:
+    from gyrogate.daemon.service import GatewayService
+
+log = get_logger("gyrogate.daemon")
+
+PROBE_TIMEOUT_S = 5.0
+REPROBE_TIMEOUT_S = 3.0
+DIAG_TIMEOUT_S = 2.0
+DIAG_INTERVAL_S = 1.0
+
+
+class SensorSupervisor:
+    name = "sensor"
+    essential = True
+
+    def __init__(self, host: GatewayService, lateness_window: int) -> None:
+        self.host = host
+        self.health = SensorHealth()
+        self.acq: AcquisitionThread | None = None
+        self.blocks: asyncio.Queue[RawBlock | None] = asyncio.Queue()
+        self.ready = False
+        self.sensor_t0 = math.nan
+        self.last_block_mono = time.monotonic()
+        self.blocks_seen = 0
+        self._lateness_window = lateness_window
+        self._last_diag_mono = -math.inf
+        self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
+        self._children: set[asyncio.Task] = set()
+        self._reprobe: asyncio.Task | None = None
+
+    # -- start ----------------------------------------------------------------------
+
+    async def run(self) -> None:
+        if self.acq is None:
+            await self._start()
+            if self.acq is None:  # stopped before the sensor answered
+                return
+        await self._take_blocks()
+
+    async def _start(self) -> None:
+        h = self.host
+        s = h.settings
+        dev = h.devices
+        await self._probe_until_ok()
+        if h.stopping:
+            return
+        imu = dev.imu
+        cfg = ImuConfig(
+            s.imu.rate_hz,
+            imu.config.sample_rate_hz,
+            imu.config.gyro_range_dps,
+            imu.config.filter_taps,
+            tuple(imu.mounting.axes()),
+        )
+        await h.in_storage(h.store.set_config, cfg)
+        await h.estimation.build(dev.context, imu)
+        loop = asyncio.get_running_loop()
+        blocks = self.blocks
+
+        def hand_on(block: RawBlock) -> None:
+            # Called in the acquisition thread: only hand the block to the loop.
+            with contextlib.suppress(RuntimeError):  # the loop is already closed
+                loop.call_soon_threadsafe(blocks.put_nowait, block)
+
+        acq = AcquisitionThread(
+            imu.read_burst_into,
+            hand_on,
+            rate_hz=s.imu.rate_hz,
+            realtime_priority=s.daemon.realtime_priority or None,
+            time_origin=dev.time_origin,
+            wait_for_sample=dev.wait_for_sample,
+            lateness_window=self._lateness_window,
+        )
+        # Everything built so far (modules, SQLAlchemy, the estimator) lives as long as the
+        # process: moved out of the collector's reach, a full collection no longer walks it
+        # while holding the GIL the acquisition thread is waiting for.
+        gc.collect()
+        gc.freeze()
+        self.sensor_t0 = dev.now_s()
+        acq.start()
+        self.acq = acq
+        self.ready = True
+        h.notifier.ready(f"recording at {s.imu.rate_hz:g} Hz")
+        log.info(
+            "daemon.ready",
+            rate_hz=s.imu.rate_hz,
+            method=s.estimator.method,
+            sample_rate_hz=round(imu.config.sample_rate_hz, 2),
+            gyro_range_dps=imu.config.gyro_range_dps,
+            next_block_seq=h.store.next_block_seq,
+        )
+
+    async def _probe_until_ok(self) -> None:
+        """PROD_ID, self-test and configuration; retried with backoff until they pass."""
+        h = self.host
+        imu_s = h.settings.imu
+        imu = h.devices.imu
+        backoff = Backoff(0.2, h.settings.daemon.reprobe_max_s)
+        t_first = time.monotonic()
+        while not h.stopping:
+            try:
+                await h.io.run(imu.probe, 1.0, timeout_s=PROBE_TIMEOUT_S)
+                test = await h.io.run(imu.self_test, timeout_s=PROBE_TIMEOUT_S)
+                if not test.passed:
+                    h.error(f"sensor self-test failed: {test.diag}")
+                    log.warning("sensor.self_test_failed", diag=str(test.diag))
+                await h.io.run(
+                    imu.configure,
+                    imu_s.sample_rate_hz,
+                    imu_s.filter_taps,
+                    imu_s.gyro_range_dps,
+                    timeout_s=PROBE_TIMEOUT_S,
+                )
+                if self.health.state == "lost":
+                    self.health.recovered(True, time.monotonic() - t_first)
+                return
+            except (OSError, RuntimeError, TimeoutError) as exc:
+                self.health.reprobes += 1
+                if self.health.state != "lost":
+                    self.health.state = "lost"
+                    h.error(f"sensor probe failed: {exc}")
+                    log.warning("sensor.probe_failed", error=str(exc), note="retrying")
+                h.notifier.status(f"waiting for the IMU: {exc}")
+            await h.sleep(backoff.next_s())
+
+    async def stop(self, budget_s: float) -> None:
+        """The acquisition stops (its partial block handed on), then the end of the blocks."""
+        h = self.host
+        if self.acq is not None:
+            try:
+                await h.io.run(self.acq.stop, 2.0, timeout_s=budget_s)
+            except TimeoutError:
+                log.warning("daemon.acquisition_stop_timeout", note="stopping without it")
+        # Behind the partial block (call_soon_threadsafe keeps the order).
+        asyncio.get_running_loop().call_soon(self.blocks.put_nowait, None)
+        for task in list(self._children):
+            task.cancel()
+
+    # -- blocks ---------------------------------------------------------------------
+
+    async def _take_blocks(self) -> None:
+        h = self.host
+        async for block in until_end(self.blocks, lambda: h.stopping and self.acq is None, 1.0):
+            try:
+                self._on_block(block)
+            except Exception as exc:  # one bad block must not end the recording
+                h.error(f"block {block.index}: {exc}")
+                log.exception("daemon.block_failed", block=block.index)
+        # behind the last block's records: the storage writer's end
+        h.writer.records.put_nowait(None)
+
+    def _on_block(self, block: RawBlock) -> None:
+        h = self.host
+        self.last_block_mono = time.monotonic()
+        self.blocks_seen += 1
+        check = check_block(block.words)
+        if self.health.observe(check, block.index) == "lost":
+            h.error(self.health.last_error or "sensor lost")
+            if self._reprobe is None or self._reprobe.done():
+                self._reprobe = self._child(self._reprobe_until_back(), "reprobe")
+        if check.alarm and time.monotonic() - self._last_diag_mono > DIAG_INTERVAL_S:
+            self._last_diag_mono = time.monotonic()
+            self._child(self._read_diag(), "diag")
+        if check.unreadable < check.frames:
+            h.writer.store_block(block)
+        for rec in h.estimation.on_block(block.words, block.t_unix_s):
+            h.writer.records.put_nowait(rec)
+
+    def _child(self, coro: Any, name: str) -> asyncio.Task:
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        self._children.add(task)
+        task.add_done_callback(self._children.discard)
+        return task
+
+    async def _read_diag(self) -> None:
+        try:
+            diag = await self.host.io.run(self.host.devices.imu.read_diag, timeout_s=DIAG_TIMEOUT_S)
+        except (OSError, RuntimeError, TimeoutError) as exc:
+            log.debug("sensor.diag_unreadable", error=str(exc))
+            return
+        self.health.diag(list(diag.flags))
+
+    async def _reprobe_until_back(self) -> None:
+        h = self.host
+        backoff = Backoff(0.1, h.settings.daemon.reprobe_max_s)
+        t_lost = time.monotonic()
+        imu = h.devices.imu
+        while not await h.sleep(backoff.next_s()):
+            self.health.reprobes += 1
+            try:
+                changed = await h.io.run(imu.ensure_configured, timeout_s=REPROBE_TIMEOUT_S)
+            except (OSError, RuntimeError, TimeoutError) as exc:
+                self.health.detail = f"re-probe {self.health.reprobes}: {exc}"
+                continue
+            self.health.recovered(changed, time.monotonic() - t_lost)
+            return
+
+    # -- status ---------------------------------------------------------------------
+
+    def sensor_time_s(self) -> float:
+        dev = self.host.devices
+        return dev.now_s() - self.sensor_t0 if dev is not None and self.ready else 0.0
+
+    def acquisition_status(self) -> dict[str, Any]:
+        a: dict[str, Any] = {"target_rate_hz": self.host.settings.imu.rate_hz}
+        acq = self.acq
+        if acq is None:
+            return a
+        now = time.monotonic()
+        st = acq.stats
+        self._rate_window.append((now, st.polls))
+        t_old, n_old = self._rate_window[0]
+        rate = (st.polls - n_old) / (now - t_old) if now > t_old else math.nan
+        p50, p99 = st.lateness.percentiles_ms(50, 99)
+        a.update(
+            rate_hz=rate,
+            polls=st.polls,
+            missed=st.missed,
+            missed_fraction=st.missed / max(1, st.polls + st.missed),
+            late=st.late,
+            repeated=st.repeated,
+            blocks=st.blocks,
+            jitter_p50_ms=p50,
+            jitter_p99_ms=p99,
+            realtime=st.realtime,
+            data_ready=acq._wait_for_sample is not None,
+            ready_timeouts=st.ready_timeouts,
+            queue=self.blocks.qsize(),
+        )
+        return a
+
+    def status(self) -> dict[str, Any]:
+        return self.health.as_dict()
+
+    def apply(self, settings: Any) -> bool:
+        old = self.host.settings
+        return (
+            settings.imu != old.imu
+            or settings.daemon.realtime_priority != old.daemon.realtime_priority
+            or (settings.daemon.data_ready_chip, settings.daemon.data_ready_line)
+            != (old.daemon.data_ready_chip, old.daemon.data_ready_line)
+        )
