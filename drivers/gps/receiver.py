@@ -416,12 +416,16 @@ class GpsReceiver:
                 raise
             log.warning("gps_baud_without_ack", port=self.name, baud=baud)
             return
+        self.listen_at(baud)
+
+    def listen_at(self, baud: int) -> None:
+        """Read the port at `baud` from now on (the receiver's own speed is not changed: see
+        set_baud); a sentence begun at the old speed is dropped, not mixed into the next."""
         self.port.baudrate = baud
         self._framer.nmea.interrupt()
 
     def _hears_nmea_at(self, baud: int) -> bool:
-        self.port.baudrate = baud
-        self._framer.nmea.interrupt()
+        self.listen_at(baud)
         before = self._decoder.stats.sentences
         deadline = time.monotonic() + self.ack_timeout_s
         while time.monotonic() < deadline:

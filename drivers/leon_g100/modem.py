@@ -107,6 +107,7 @@ class Modem:
         self.registrations_lost = 0
         self.bring_ups = 0
         self.last_error: str | None = None
+        self.activated_pdp = False  # the last bring-up activated the context
         self._lost: asyncio.Future[LinkLost] | None = None
         self._coverage = asyncio.Event()  # a +CREG URC said registered: cut a backoff short
         self._on_online: list[Callable[[], None]] = []
@@ -151,6 +152,15 @@ class Modem:
         return True
 
     # --- the supervisor ------------------------------------------------------------------
+
+    async def bring_up_once(self) -> bool:
+        """One bring-up as run() does it, without supervision nor retries (`gyrogate check`):
+        AtError at the step that failed, `state` naming it (SYNC: no answer, SIM,
+        REGISTERING with `registration`, ATTACHING .. ACTIVATING: the data context). True
+        when this call activated the PDP context (the caller may release it)."""
+        self.activated_pdp = False
+        await self._bring_up()
+        return self.activated_pdp
 
     async def run(self) -> None:
         """Bring the modem up and keep it up until cancelled."""
@@ -251,6 +261,7 @@ class Modem:
         self._set(ModemState.ACTIVATING)
         if not await self._pdp_active():
             await cmd(at.cmd_pdp_activate())
+            self.activated_pdp = True
         _, _, ip = at.parse_upsnd((await cmd(at.cmd_pdp_query(0))).info("+UPSND:"))
         self.ip = ip
         if self._lost.done():

@@ -165,13 +165,13 @@ def check_gps(receiver: Any, baud: int, options: CheckOptions) -> list[Row]:
         for other in ubx.STANDARD_BAUDS:
             if other == baud:
                 continue
-            receiver.port.baudrate = other
+            receiver.listen_at(other)
             before = receiver.stats.sentences
             receiver.poll(options.baud_probe_s)
             if receiver.stats.sentences > before:
                 found = other
                 break
-        receiver.port.baudrate = baud
+        receiver.listen_at(baud)
         if found is not None:
             rows.append(
                 Row(
@@ -229,81 +229,102 @@ def check_gps(receiver: Any, baud: int, options: CheckOptions) -> list[Row]:
 
 
 async def check_modem(engine: Any, modem_settings: Any, options: CheckOptions) -> list[Row]:
-    """AT, SIM, registration, signal and PDP through an AtEngine (started)."""
+    """AT, SIM, registration, signal and PDP: one bring-up of the modem driver (Modem, as
+    the service brings it up) through an AtEngine (started), each row from where it got."""
+    from gyrogate.drivers.leon_g100.engine import AtError
+    from gyrogate.drivers.leon_g100.modem import Modem, ModemState
+    from gyrogate.drivers.leon_g100.sockets import ModemSockets
+    from gyrogate.secrets import resolve_spec
+    from gyrogate.uplink.service import modem_config
+
+    ms = modem_settings
+    g = "modem"
+    try:
+        password = resolve_spec("uplink.modem.password", ms.password) if ms.password else ""
+        config = replace(
+            modem_config(replace(ms, password=password)),
+            registration_timeout_s=options.registration_timeout_s,
+            sync_attempts=3,
+            sync_timeout_s=1.0,
+        )
+    except ValueError as exc:  # an APN, user or password the modem could not be sent
+        reason = f"not run: [uplink.modem] apn/user/password cannot be sent: {exc}"
+        return [Row(g, c, "FAIL", "-", reason) for c in ("AT", "SIM", "network", "signal", "PDP")]
+    modem = Modem(engine, ModemSockets(engine), config)
+    failed: ModemState | None = None
+    error = ""
+    try:
+        await modem.bring_up_once()
+    except (AtError, ValueError, TimeoutError) as exc:
+        failed, error = modem.state, str(exc)
+    try:
+        return await _modem_rows_from(modem, failed, error, ms)
+    finally:
+        if modem.activated_pdp:  # leave the modem as the service expects to find it
+            from gyrogate.drivers.leon_g100 import at
+
+            with contextlib.suppress(AtError):
+                await engine.command(at.cmd_pdp_deactivate())
+
+
+_REGISTRATION = {
+    0: "not searching",
+    1: "home",
+    2: "searching",
+    3: "denied",
+    4: "unknown",
+    5: "roaming",
+}
+
+
+async def _modem_rows_from(modem: Any, failed: Any, error: str, ms: Any) -> list[Row]:
     from gyrogate.drivers.leon_g100 import at
     from gyrogate.drivers.leon_g100.engine import AtError
+    from gyrogate.drivers.leon_g100.modem import ModemState as S
 
     g = "modem"
-    rows: list[Row] = []
-    answered = False
-    for _ in range(3):
-        try:
-            await engine.command("AT", timeout_s=1.0)
-            answered = True
-            break
-        except AtError:
-            continue
-    if not answered:
-        rows.append(
-            Row(
-                g,
-                "AT",
-                "FAIL",
-                "no answer",
-                f"nothing answers AT on {modem_settings.port} at {modem_settings.baud} baud: "
-                "check the modem's power and PWR_ON, the wiring and [uplink.modem] baud",
-            )
+    if failed is S.SYNC:
+        hint = (
+            f"nothing answers AT on {ms.port} at {ms.baud} baud: check the modem's power and "
+            "PWR_ON, the wiring and [uplink.modem] baud"
         )
         reason = "not run: the modem does not answer"
+        rows = [Row(g, "AT", "FAIL", "no answer", hint)]
         return rows + [Row(g, c, "FAIL", "-", reason) for c in ("SIM", "network", "signal", "PDP")]
-    rows.append(Row(g, "AT", "OK", f"{modem_settings.port} at {modem_settings.baud}"))
-    for setup in ("ATE0", "AT+CMEE=2"):
-        with contextlib.suppress(AtError):
-            await engine.command(setup)
-    try:
-        cpin = (await engine.command("AT+CPIN?")).info("+CPIN:")
-        ok = "READY" in cpin
-        rows.append(
-            Row(
-                g,
-                "SIM",
-                "OK" if ok else "FAIL",
-                cpin.split(":", 1)[1].strip(),
-                "" if ok else "the SIM wants a PIN/PUK: unlock it in a phone or disable the PIN",
+    if failed is S.CONFIG:
+        rows = [Row(g, "AT", "FAIL", error, "the modem answers AT but refuses ATE0/AT+CMEE=2")]
+        reason = "not run: the modem refuses its configuration"
+        return rows + [Row(g, c, "FAIL", "-", reason) for c in ("SIM", "network", "signal", "PDP")]
+    rows = [Row(g, "AT", "OK", f"{ms.port} at {ms.baud}")]
+    if failed is S.SIM:
+        if "not ready" in error:
+            value, hint = (
+                "not ready",
+                "the SIM wants a PIN/PUK: unlock it in a phone or disable the PIN",
             )
-        )
-    except (AtError, ValueError) as exc:
-        rows.append(Row(g, "SIM", "FAIL", str(exc), "insert or reseat the SIM card"))
-        ok = False
-    if not ok:
+        else:
+            value, hint = error, "insert or reseat the SIM card"
         reason = "not run: no SIM"
+        rows.append(Row(g, "SIM", "FAIL", value, hint))
         return rows + [Row(g, c, "FAIL", "-", reason) for c in ("network", "signal", "PDP")]
-    names = {0: "not searching", 1: "home", 2: "searching", 3: "denied", 4: "unknown", 5: "roaming"}
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + options.registration_timeout_s
-    stat = 0
-    while True:
-        try:
-            stat = at.parse_creg((await engine.command("AT+CREG?")).info("+CREG:")).stat
-        except (AtError, ValueError):
-            stat = 4
-        if stat in (1, 5, 3) or loop.time() >= deadline:
-            break
-        await asyncio.sleep(0.5)
-    registered = stat in (1, 5)
+    rows.append(Row(g, "SIM", "OK", "READY"))
+    stat = modem.registration
+    registered = failed is not S.REGISTERING
     if registered:
-        rows.append(Row(g, "network", "OK", names[stat]))
+        rows.append(Row(g, "network", "OK", _REGISTRATION.get(stat, str(stat))))
     else:
         hint = (
             "the network refuses the SIM: check that it is activated and has data"
             if stat == 3
             else "no network: check the antenna and coverage; is the SIM's operator here?"
         )
-        rows.append(Row(g, "network", "FAIL", names.get(stat, str(stat)), hint))
-    try:
-        dbm, _ = at.parse_csq((await engine.command("AT+CSQ")).info("+CSQ:"))
-    except (AtError, ValueError):
-        dbm = None
+        rows.append(Row(g, "network", "FAIL", _REGISTRATION.get(stat, str(stat)), hint))
+    dbm = modem.rssi_dbm
+    if dbm is None:  # not measured by the bring-up (it stopped before): measured here
+        try:
+            dbm, _ = at.parse_csq((await modem.engine.command("AT+CSQ")).info("+CSQ:"))
+        except (AtError, ValueError):
+            dbm = None
     if dbm is None:
         rows.append(Row(g, "signal", "WARN", "unknown", "no signal measured: antenna connected?"))
     elif dbm >= SIGNAL_WEAK_DBM:
@@ -313,48 +334,15 @@ async def check_modem(engine: Any, modem_settings: Any, options: CheckOptions) -
         rows.append(Row(g, "signal", status, f"{dbm} dBm", "weak: move or replace the GSM antenna"))
     if not registered:
         rows.append(Row(g, "PDP", "FAIL", "-", "not run: not registered"))
-        return rows
-    rows.append(await _check_pdp(engine, modem_settings, options))
-    return rows
-
-
-async def _check_pdp(engine: Any, ms: Any, options: CheckOptions) -> Row:
-    from gyrogate.drivers.leon_g100 import at
-    from gyrogate.drivers.leon_g100.engine import AtError
-
-    cmd = engine.command
-    activated = False
-    try:
-        if (await cmd("AT+CGATT?")).info("+CGATT:").split(":")[1].strip() != "1":
-            await cmd("AT+CGATT=1", timeout_s=options.pdp_timeout_s)
-        _, _, state = at.parse_upsnd((await cmd(at.cmd_pdp_query(8))).info("+UPSND:"))
-        if state != "1":
-            await cmd(at.cmd_set_apn(ms.apn))
-            if ms.user:
-                await cmd(at.cmd_set_user(ms.user))
-            if ms.password:
-                from gyrogate.secrets import resolve_spec
-
-                await cmd(at.cmd_set_password(resolve_spec("uplink.modem.password", ms.password)))
-            await cmd(at.cmd_pdp_auth(3 if ms.user else 0))
-            await cmd(at.cmd_pdp_dynamic_ip())
-            await cmd(at.cmd_pdp_activate(), timeout_s=options.pdp_timeout_s)
-            activated = True
-        _, _, ip = at.parse_upsnd((await cmd(at.cmd_pdp_query(0))).info("+UPSND:"))
-    except (AtError, ValueError) as exc:
-        return Row(
-            "modem",
-            "PDP",
-            "FAIL",
-            str(exc),
+    elif failed is not None:
+        hint = (
             f"no data context with APN {ms.apn!r}: check [uplink.modem] apn/user/password "
-            "with the operator and that the SIM has data",
+            "with the operator and that the SIM has data"
         )
-    finally:
-        if activated:  # leave the modem as the service expects to find it
-            with contextlib.suppress(AtError):
-                await cmd(at.cmd_pdp_deactivate())
-    return Row("modem", "PDP", "OK", f"IP {ip} (APN {ms.apn!r})")
+        rows.append(Row(g, "PDP", "FAIL", error, hint))
+    else:
+        rows.append(Row(g, "PDP", "OK", f"IP {modem.ip} (APN {ms.apn!r})"))
+    return rows
 
 
 # --- running the checks -------------------------------------------------------------------
@@ -402,7 +390,12 @@ async def _modem_rows(port: Any, modem_settings: Any, options: CheckOptions) -> 
     from gyrogate.drivers.leon_g100.engine import AtEngine
     from gyrogate.uplink.service import engine_timeouts
 
-    engine = AtEngine(port, timeouts_s=engine_timeouts(modem_settings))
+    timeouts_s = {
+        **engine_timeouts(modem_settings),
+        "AT+CGATT=1": options.pdp_timeout_s,
+        "AT+UPSDA": options.pdp_timeout_s,
+    }
+    engine = AtEngine(port, timeouts_s=timeouts_s)
     await engine.start()
     try:
         return await check_modem(engine, modem_settings, options)

@@ -10,14 +10,16 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from gyrogate.daemon.declination import replay_context
 from gyrogate.errors import UsageError
 from gyrogate.magcal_file import load_mag_calibration
 
-if TYPE_CHECKING:
-    from gyrogate.estimator.api import EstimatorContext
-    from gyrogate.records import GpsSeries
+__all__ = ["parse_params", "register", "replay_context"]
+
+# Replay feeds this many blocks to run_method at a time, for the progress bar.
+_CHUNK_BLOCKS = 256
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,49 +71,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_replay)
 
 
-UNIX_2000_S = 946_684_800.0
-
-
-def replay_context(declination: str | None, gps: GpsSeries) -> EstimatorContext:
-    """The estimator context for `--declination DEG|wmm` (None: unknown)."""
-    import numpy as np
-
-    from gyrogate.estimator.api import EstimatorContext
-    from gyrogate.log import get_logger
-
-    if declination is None:
-        return EstimatorContext(declination_deg=None)
-    if declination.strip().lower() != "wmm":
-        try:
-            value = float(declination)
-        except ValueError:
-            raise UsageError(f"--declination {declination!r}: a number of degrees or wmm") from None
-        if not -180.0 <= value <= 180.0:
-            raise UsageError(f"--declination {value}: outside -180..180 degrees")
-        return EstimatorContext(declination_deg=value)
-    from gyrogate.estimator.declination import earth_field
-
-    valid = np.flatnonzero(gps.valid & np.isfinite(gps.lat_deg) & np.isfinite(gps.lon_deg))
-    if len(valid) == 0:
-        raise UsageError("--declination wmm needs a valid GPS fix in --gps")
-    i = int(valid[0])
-    if gps.t_s[i] < UNIX_2000_S:
-        raise UsageError(
-            "--declination wmm needs gps.csv times in UTC Unix seconds (these start at "
-            f"{gps.t_s[i]:.0f} s); give the declination in degrees instead"
-        )
-    f = earth_field(float(gps.lat_deg[i]), float(gps.lon_deg[i]), 0.0, float(gps.t_s[i]))
-    get_logger(__name__).info(
-        "declination from the World Magnetic Model",
-        model=f.model,
-        declination_deg=round(f.declination_deg, 3),
-        dip_deg=round(f.dip_deg, 2),
-    )
-    return EstimatorContext(
-        declination_deg=f.declination_deg, mag_field_gauss=f.total_gauss, mag_dip_deg=f.dip_deg
-    )
-
-
 def parse_params(items: list[str]) -> dict[str, Any]:
     """NAME=VALUE strings into a dict; VALUE is JSON, or a plain string if it is not."""
     params: dict[str, Any] = {}
@@ -130,7 +89,7 @@ def _replay(args: argparse.Namespace) -> int:
     import numpy as np
 
     from gyrogate.csvio import read_gps_csv, read_imu_csv, write_heading_csv
-    from gyrogate.estimator.api import make_estimator
+    from gyrogate.estimator.api import make_estimator, run_method
     from gyrogate.estimator.compass import apply_mag_calibration
     from gyrogate.log import get_logger
     from gyrogate.progress import ProgressBar
@@ -172,13 +131,16 @@ def _replay(args: argparse.Namespace) -> int:
     mag_lost = int(np.isnan(imu.mag_gauss).any(axis=1).sum())
     bar = ProgressBar(len(imu), label=f"replay {args.method}")
     parts = []
-    n, step = len(imu), args.block_frames
-    for start in range(0, n, step):
-        block = imu.slice(start, start + step)
-        t_stop = imu.t_s[start + step] if start + step < n else float("inf")
-        t_start = block.t_s[0] if start > 0 else float("-inf")
-        parts.append(est.update(block, gps.between(t_start, t_stop)))
-        bar.advance(len(block))
+    n, chunk = len(imu), args.block_frames * _CHUNK_BLOCKS
+    for start in range(0, n, chunk):
+        # Whole blocks per chunk, each chunk with the fixes of its own time span: the
+        # same blocks and the same fixes per block as one run_method over everything.
+        part = imu.slice(start, start + chunk)
+        t_start = part.t_s[0] if start > 0 else float("-inf")
+        t_stop = imu.t_s[start + chunk] if start + chunk < n else float("inf")
+        gps_part = gps.between(t_start, t_stop)
+        parts.append(run_method(est, part, gps_part, block_frames=args.block_frames))
+        bar.advance(len(part))
     bar.close()
     heading = HeadingSeries.concatenate(parts)
     write_heading_csv(out, heading)
