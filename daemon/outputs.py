@@ -7,6 +7,8 @@ is absent or a port that is taken must not end the recording, the outbox keeps t
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import time
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.daemon.health import Backoff
@@ -61,6 +63,28 @@ class UplinkOutput:
             await asyncio.wait_for(self.uplink.close(), UPLINK_CLOSE_TIMEOUT_S)
         except (OSError, TimeoutError, AtError, RuntimeError) as exc:
             log.debug("uplink.close_after_failed_start", error=repr(exc))
+
+    async def drain(self, drain_s: float, abort: asyncio.Event) -> None:
+        """Wait (at most drain_s, or until `abort`) until every record is acknowledged;
+        status goes on meanwhile."""
+        h = self.host
+        deadline = time.monotonic() + drain_s
+        left = -1
+        store = h.store
+        while time.monotonic() < deadline and not abort.is_set():
+            left = await h.in_storage(
+                lambda: store.outbox_count(include_parked=False), timeout_s=5.0
+            )
+            h.writer.outbox = left
+            if left == 0:
+                break
+            try:
+                await h.status_publisher.publish()
+            except (OSError, TimeoutError, TypeError, ValueError) as exc:
+                log.debug("status.not_published", error=repr(exc))
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(abort.wait(), 0.5)
+        log.info("daemon.drained", outbox=left, drain_s=drain_s)
 
     def offer(self, record: Any) -> None:
         if self.running:

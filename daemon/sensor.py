@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.health import Backoff, SensorHealth, check_block
+from gyrogate.daemon.settings import REALTIME, restart_needed
 from gyrogate.daemon.supervisor import until_end
 from gyrogate.log import get_logger
 from gyrogate.storage import ImuConfig
@@ -258,10 +259,5 @@ class SensorSupervisor:
         return self.health.as_dict()
 
     def apply(self, settings: Any) -> bool:
-        old = self.host.settings
-        return (
-            settings.imu != old.imu
-            or settings.daemon.realtime_priority != old.daemon.realtime_priority
-            or (settings.daemon.data_ready_chip, settings.daemon.data_ready_line)
-            != (old.daemon.data_ready_chip, old.daemon.data_ready_line)
-        )
+        changed = restart_needed(self.host.settings, settings)
+        return "imu" in changed or REALTIME in changed

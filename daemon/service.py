@@ -30,7 +30,6 @@ import signal
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +42,7 @@ from gyrogate.daemon.outputs import GpsdOutput, UplinkOutput
 from gyrogate.daemon.periodic import Deadline, StatusPublisher, Watchdog
 from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.sensor import SensorSupervisor
+from gyrogate.daemon.settings import live_part, restart_needed
 from gyrogate.daemon.storage_writer import STOP_STEP_TIMEOUT_S, StorageWriter
 from gyrogate.daemon.supervisor import Supervisor
 from gyrogate.daemon.threads import GuardedStore, IoExecutor, StorageExecutor
@@ -360,31 +360,14 @@ class GatewayService:
         )
 
     async def _drain_outbox(self) -> None:
-        """After the duration, with drain_s: wait (at most drain_s, a stop request ends it)
-        until the uplink has every record acknowledged."""
-        if not (self.drain_s > 0 and self._duration_reached() and self.uplink is not None):
+        """After the duration, with drain_s: the uplink's drain (a stop request ends it)."""
+        if not (self.drain_s > 0 and self._duration_reached() and self.uplink_output):
             return
         self._draining = True
-        deadline = time.monotonic() + self.drain_s
-        left = -1
-        store = self.store
         try:
-            while time.monotonic() < deadline and not self._drain_abort.is_set():
-                left = await self.in_storage(
-                    lambda: store.outbox_count(include_parked=False), timeout_s=5.0
-                )
-                self.writer.outbox = left
-                if left == 0:
-                    break
-                try:
-                    await self.status_publisher.publish()
-                except _STATUS_ERRORS as exc:
-                    log.debug("status.not_published", error=repr(exc))
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._drain_abort.wait(), 0.5)
+            await self.uplink_output.drain(self.drain_s, self._drain_abort)
         finally:
             self._draining = False
-        log.info("daemon.drained", outbox=left, drain_s=self.drain_s)
 
     async def _close_outputs(self) -> None:
         """The uplink (after the last record went to the outbox: what it has not sent stays
@@ -469,37 +452,8 @@ class GatewayService:
             self.notifier.ready()
             return
         configure_logging(new.log.level)
-        old = self.settings
-        restart = _sections_changed(old, new)
+        restart = restart_needed(self.settings, new)
         components = self.supervisor.apply(new) if self.supervisor is not None else []
-        self.settings = replace(
-            old,
-            vehicle=new.vehicle,
-            storage=replace(old.storage, max_bytes=new.storage.max_bytes),
-            log=new.log,
-            daemon=replace(
-                new.daemon,
-                realtime_priority=old.daemon.realtime_priority,
-                data_ready_chip=old.daemon.data_ready_chip,
-                data_ready_line=old.daemon.data_ready_line,
-            ),
-        )
+        self.settings = live_part(self.settings, new)
         log.info("daemon.reloaded", needs_restart=restart or None, components=components or None)
         self.notifier.ready()
-
-
-def _sections_changed(old: GatewaySettings, new: GatewaySettings) -> list[str]:
-    """The settings that changed and are not live: what a restart would apply."""
-    restart = [
-        name
-        for name in ("imu", "gps", "uplink", "gpsd", "estimator")
-        if getattr(old, name, None) != getattr(new, name, None)
-    ]
-    if old.storage.data_dir != new.storage.data_dir:
-        restart.append("storage.data_dir")
-    if old.daemon.realtime_priority != new.daemon.realtime_priority or (
-        old.daemon.data_ready_chip,
-        old.daemon.data_ready_line,
-    ) != (new.daemon.data_ready_chip, new.daemon.data_ready_line):
-        restart.append("daemon (realtime, data ready)")
-    return restart

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 from gyrogate.settings import setting
+
+REALTIME = "daemon (realtime, data ready)"
 
 
 @dataclass(frozen=True)
@@ -52,3 +55,39 @@ class DaemonSettings:
         "empty: poll at deadlines",
     )
     data_ready_line: int = setting(-1, doc="gpiod line offset of DIO1 (-1: not wired)", min=-1)
+
+
+def restart_needed(old: Any, new: Any) -> list[str]:
+    """What changed between two GatewaySettings that is not live on SIGHUP: the sections a
+    restart would apply (the devices, the estimator, the outputs, the data directory, the
+    acquisition thread's scheduling)."""
+    restart = [
+        name
+        for name in ("imu", "gps", "uplink", "gpsd", "estimator")
+        if getattr(old, name, None) != getattr(new, name, None)
+    ]
+    if old.storage.data_dir != new.storage.data_dir:
+        restart.append("storage.data_dir")
+    if old.daemon.realtime_priority != new.daemon.realtime_priority or (
+        old.daemon.data_ready_chip,
+        old.daemon.data_ready_line,
+    ) != (new.daemon.data_ready_chip, new.daemon.data_ready_line):
+        restart.append(REALTIME)
+    return restart
+
+
+def live_part(old: Any, new: Any) -> Any:
+    """`old` with what SIGHUP applies taken from `new`: log level, vehicle id,
+    storage.max_bytes and the [daemon] intervals (not its realtime and data-ready keys)."""
+    return replace(
+        old,
+        vehicle=new.vehicle,
+        storage=replace(old.storage, max_bytes=new.storage.max_bytes),
+        log=new.log,
+        daemon=replace(
+            new.daemon,
+            realtime_priority=old.daemon.realtime_priority,
+            data_ready_chip=old.daemon.data_ready_chip,
+            data_ready_line=old.daemon.data_ready_line,
+        ),
+    )
