@@ -1,7 +1,7 @@
 """The daemon's threads and the rule they follow, in one place.
 
 Every thread the daemon starts has a `gyrogate-` name, so that `top -H` and py-spy show
-who spends what:
+who spends what (name_os_thread passes it to the kernel, which keeps 15 characters):
 
 - `gyrogate-acq`: the SPI poll (daemon/acquisition.py);
 - `gyrogate-store`: the one thread that touches the BlockStore (StorageExecutor);
@@ -38,6 +38,17 @@ IO_WORKERS = 4  # probe, GPS port, status and state writes at once, never more
 
 class ThreadRuleError(AssertionError):
     """A BlockStore method called off the storage thread."""
+
+
+def name_os_thread() -> None:
+    """Give the calling thread its Python name in the kernel too (what `top -H` and `ps -L`
+    show; Python does not pass it on), cut to the 15 characters the kernel keeps."""
+    name = threading.current_thread().name[:15]
+    try:
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm", "w") as comm:
+            comm.write(name)
+    except OSError:  # no /proc (not Linux): py-spy still shows the Python name
+        log.debug("threads.os_name_not_set", thread=name)
 
 
 def checks_enabled() -> bool:
@@ -89,7 +100,9 @@ class StorageExecutor:
     while running; a wait begun before a stop request still ends by that deadline."""
 
     def __init__(self, deadline_s: Callable[[], float | None] = lambda: None) -> None:
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=STORE_THREAD)
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            1, thread_name_prefix=STORE_THREAD, initializer=name_os_thread
+        )
         self._deadline_s = deadline_s
 
     def submit(self, fn: Callable, *args: Any) -> asyncio.Future:

@@ -140,7 +140,10 @@ def test_daemon_threads_are_named_and_only_the_storage_thread_touches_the_store(
     before = set(threading.enumerate())
     svc = _service(tmp_path)
 
-    async def main() -> set[str]:
+    def kernel_name(t: threading.Thread) -> str:
+        return Path(f"/proc/self/task/{t.native_id}/comm").read_text().strip()
+
+    async def main() -> tuple[set[str], str]:
         names: set[str] = set()
         async with svc:
             for _ in range(30):  # blocks, records, fixes, status: every kind of store call
@@ -148,9 +151,12 @@ def test_daemon_threads_are_named_and_only_the_storage_thread_touches_the_store(
                 names |= {t.name for t in threading.enumerate() if t not in before}
             assert svc.status()["ready"]
             await svc.in_storage(lambda: None)
-        return names
+            store_thread = next(t for t in threading.enumerate() if t.name == STORE_THREAD + "_0")
+            seen_by_top = kernel_name(store_thread)
+        return names, seen_by_top
 
-    names = asyncio.run(main())
+    names, seen_by_top = asyncio.run(main())
+    assert seen_by_top == (STORE_THREAD + "_0")[:15]  # what top -H and ps -L show
     assert names, "the daemon started no thread"
     assert all(n.startswith(_OUR_THREADS) for n in names), sorted(names)
     assert any(n.startswith(STORE_THREAD) for n in names)
