@@ -135,18 +135,18 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
             async with svc:
                 # Live pages after a checkpoint: what the recording keeps, without the WAL's
                 # transient few MiB (it is truncated back at each checkpoint).
-                base = await svc._in_storage(_live_bytes, svc.store)
+                base = await svc.in_storage(_live_bytes, svc.store)
                 cpu0, t0 = _cpu_s(), time.monotonic()
-                await svc._sleep(seconds)
+                await svc.sleep(seconds)
                 wall = time.monotonic() - t0
                 cpu = _cpu_s() - cpu0
                 st = svc.acq.stats
                 out = _lateness(st, rate_hz, seconds, wall)
-                used = await svc._in_storage(_live_bytes, svc.store)
+                used = await svc.in_storage(_live_bytes, svc.store)
             out["cpu_percent"] = 100.0 * cpu / wall
             out["storage_bytes_per_hour"] = (used - base) / wall * 3600.0
             out["estimated_samples"] = svc.pipeline.samples if svc.pipeline else 0
-            out["records"] = svc._records_written
+            out["records"] = svc.records_written
             out["max_rss_kib"] = _max_rss_kib()
             return out
 

@@ -153,13 +153,9 @@ class GatewayService:
     def ready(self) -> bool:
         return self.sensor_supervisor.ready
 
-    _ready = ready
-
     @property
     def records_written(self) -> int:
         return self.writer.records_written
-
-    _records_written = records_written
 
     @property
     def stopping(self) -> bool:
@@ -251,8 +247,6 @@ class GatewayService:
             await asyncio.wait_for(self._stop.wait(), max(0.0, seconds))
         return self._stop.is_set()
 
-    _sleep = sleep
-
     def install_signal_handlers(self) -> None:
         loop = asyncio.get_running_loop()
         loop.add_signal_handler(signal.SIGTERM, self.request_stop)
@@ -265,8 +259,6 @@ class GatewayService:
         """fn(*args) in the storage thread; once stopping, bounded by the stop deadline less
         keep_s (the state, the status and the closing come after)."""
         return await self.storage.call(fn, *args, timeout_s=timeout_s, keep_s=keep_s)
-
-    _in_storage = in_storage
 
     def error(self, text: str) -> None:
         self.errors.append({"t_unix_s": time.time(), "error": text})

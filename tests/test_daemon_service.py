@@ -113,7 +113,7 @@ def test_watchdog_pings_stop_when_acquisition_stalls(tmp_path: Path, monkeypatch
 
     async def main() -> tuple[int, int]:
         async with svc:
-            while not svc._ready:
+            while not svc.ready:
                 await asyncio.sleep(0.05)
             await asyncio.sleep(1.0)
             flowing = pings()
