@@ -153,7 +153,9 @@ class IoExecutor:
     """Blocking calls that are not the store's, on `gyrogate-io` threads."""
 
     def __init__(self) -> None:
-        self._pool = concurrent.futures.ThreadPoolExecutor(IO_WORKERS, thread_name_prefix=IO_THREAD)
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            IO_WORKERS, thread_name_prefix=IO_THREAD, initializer=name_os_thread
+        )
 
     async def run(self, fn: Callable, *args: Any, timeout_s: float | None = None) -> Any:
         fut = asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)

@@ -134,7 +134,7 @@ def test_watchdog_pings_stop_when_acquisition_stalls(tmp_path: Path, monkeypatch
 def test_daemon_threads_are_named_and_only_the_storage_thread_touches_the_store(
     tmp_path: Path, monkeypatch
 ) -> None:
-    from gyrogate.daemon.threads import CHECK_ENV, STORE_THREAD
+    from gyrogate.daemon.threads import CHECK_ENV, IO_THREAD, STORE_THREAD
 
     monkeypatch.setenv(CHECK_ENV, "1")
     before = set(threading.enumerate())
@@ -151,12 +151,18 @@ def test_daemon_threads_are_named_and_only_the_storage_thread_touches_the_store(
                 names |= {t.name for t in threading.enumerate() if t not in before}
             assert svc.status()["ready"]
             await svc.in_storage(lambda: None)
-            store_thread = next(t for t in threading.enumerate() if t.name == STORE_THREAD + "_0")
-            seen_by_top = kernel_name(store_thread)
+            ours = [
+                t for t in threading.enumerate() if t.name.startswith((STORE_THREAD, IO_THREAD))
+            ]
+            seen_by_top = {t.name[:15]: kernel_name(t) for t in ours}
         return names, seen_by_top
 
     names, seen_by_top = asyncio.run(main())
-    assert seen_by_top == (STORE_THREAD + "_0")[:15]  # what top -H and ps -L show
+    # what top -H and ps -L show: the name, as much of it as the kernel keeps
+    assert (STORE_THREAD + "_0")[:15] in seen_by_top and any(
+        n.startswith(IO_THREAD) for n in seen_by_top
+    )
+    assert all(k == v for k, v in seen_by_top.items()), seen_by_top
     assert names, "the daemon started no thread"
     assert all(n.startswith(_OUR_THREADS) for n in names), sorted(names)
     assert any(n.startswith(STORE_THREAD) for n in names)
