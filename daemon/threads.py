@@ -7,7 +7,8 @@ who spends what (name_os_thread passes it to the kernel, which keeps 15 characte
 - `gyrogate-store`: the one thread that touches the BlockStore (StorageExecutor);
 - `gyrogate-io`: short blocking calls off the event loop (device probes, the GPS port,
   status and state files), never the store;
-- the emulators' threads (`gyrogate-gps-emu-*`, in sim/) when running on them.
+- the emulators' threads (`gyrogate-gps-emu-*`, in sim/) when running on them (in the
+  kernel they keep the name of the `gyrogate-io` thread that opened the devices).
 
 The rule: the storage thread is the only one that calls the BlockStore. `GuardedStore`
 checks it on every method call when `GYROGATE_CHECK_THREADS=1` (the tests set it); a call
