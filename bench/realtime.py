@@ -82,8 +82,8 @@ def emulator_loop(rate_hz: float, seconds: float, scenario: str = "paper10") -> 
     """The acquisition thread reading the emulated sensor through the driver, nothing else:
     what the emulator itself costs (on the car this is a 26-byte SPI transfer)."""
     from gyrogate.app.config import GatewaySettings
+    from gyrogate.app.sim_devices import open_sim_devices
     from gyrogate.daemon.acquisition import AcquisitionThread
-    from gyrogate.daemon.devices import open_sim_devices
 
     dev = open_sim_devices(GatewaySettings(), scenario, speed=1.0, start_s=30.0)
     try:
@@ -111,7 +111,7 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
     from dataclasses import replace
 
     from gyrogate.app.config import GatewaySettings
-    from gyrogate.daemon.devices import open_sim_devices
+    from gyrogate.app.sim_devices import open_sim_devices
     from gyrogate.daemon.sdnotify import Notifier
     from gyrogate.daemon.service import GatewayService
     from gyrogate.log import configure_logging
@@ -135,18 +135,18 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
             async with svc:
                 # Live pages after a checkpoint: what the recording keeps, without the WAL's
                 # transient few MiB (it is truncated back at each checkpoint).
-                base = await svc._in_storage(_live_bytes, svc.store)
+                base = await svc.in_storage(_live_bytes, svc.store)
                 cpu0, t0 = _cpu_s(), time.monotonic()
-                await svc._sleep(seconds)
+                await svc.sleep(seconds)
                 wall = time.monotonic() - t0
                 cpu = _cpu_s() - cpu0
                 st = svc.acq.stats
                 out = _lateness(st, rate_hz, seconds, wall)
-                used = await svc._in_storage(_live_bytes, svc.store)
+                used = await svc.in_storage(_live_bytes, svc.store)
             out["cpu_percent"] = 100.0 * cpu / wall
             out["storage_bytes_per_hour"] = (used - base) / wall * 3600.0
             out["estimated_samples"] = svc.pipeline.samples if svc.pipeline else 0
-            out["records"] = svc._records_written
+            out["records"] = svc.records_written
             out["max_rss_kib"] = _max_rss_kib()
             return out
 

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
-from gyrogate.settings import setting
+from gyrogate.settings import apply_live, setting
+
+REALTIME_KEYS = ("daemon.realtime_priority", "daemon.data_ready_chip", "daemon.data_ready_line")
 
 
 @dataclass(frozen=True)
@@ -60,3 +63,19 @@ class DaemonSettings:
         "empty: poll at deadlines",
     )
     data_ready_line: int = setting(-1, doc="gpiod line offset of DIO1 (-1: not wired)", min=-1)
+
+
+def restart_needed(old: Any, new: Any) -> list[str]:
+    """The key paths that changed between two GatewaySettings and are not declared live
+    (`live=True` in their field's metadata): a restart applies them."""
+    return apply_live(old, new)[1]
+
+
+def live_part(old: Any, new: Any) -> Any:
+    """`old` with every field declared live taken from `new` (what SIGHUP applies)."""
+    return apply_live(old, new)[0]
+
+
+def needs_realtime_restart(changed: list[str]) -> bool:
+    """Whether the acquisition thread's scheduling or data-ready wiring is among `changed`."""
+    return any(path in REALTIME_KEYS for path in changed)

@@ -192,7 +192,7 @@ class GpsEmulator(PtyDevice):
     # --- life cycle ---
 
     def _thread_targets(self) -> Sequence[tuple[Callable[[], None], str]]:
-        return ((self._run_tx, "gps-emu-tx"), (self._run_rx, "gps-emu-rx"))
+        return ((self._run_tx, "gyrogate-gps-emu-tx"), (self._run_rx, "gyrogate-gps-emu-rx"))
 
     def _wake_threads(self) -> None:
         self._wake.set()

@@ -166,7 +166,7 @@ class LeonEmulator(PtyDevice):
     # --- life cycle ---------------------------------------------------------------------
 
     def _thread_targets(self) -> Sequence[tuple[Callable[[], None], str]]:
-        return ((self._run_rx, "leon-emu-rx"), (self._run_events, "leon-emu-ev"))
+        return ((self._run_rx, "gyrogate-leon-emu-rx"), (self._run_events, "gyrogate-leon-emu-ev"))
 
     def _wake_threads(self) -> None:
         with self._wake:
@@ -516,7 +516,10 @@ class LeonEmulator(PtyDevice):
             self.stats.up_wire_bytes += 4 * TCP_IP_HEADER_BYTES
             self.stats.down_wire_bytes += 3 * TCP_IP_HEADER_BYTES
             s.reader = threading.Thread(
-                target=self._tcp_reader, args=(s, tcp), name=f"leon-emu-s{sid}", daemon=True
+                target=self._tcp_reader,
+                args=(s, tcp),
+                name=f"gyrogate-leon-emu-s{sid}",
+                daemon=True,
             )
             s.reader.start()
         self._ok()
