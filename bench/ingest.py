@@ -11,8 +11,8 @@ Measured:
 - latency: from the publish of a record's batch to the moment the worker's commit of it had
   returned (the earliest a PUBACK can go out). A row's `ingested_at` is stamped before its
   transaction began, so it is not used as the commit time: each worker keeps a commit log
-  (settings.commit_log), one line per committed batch with the batch's `ingested_at` stamp
-  (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
+  (`fleet worker --commit-log`), one line per committed batch with the batch's `ingested_at`
+  stamp (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
   at once (the same microsecond) takes the later commit, so a collision can only overstate.
   Rows with no logged commit are counted (`latency_unmatched`), never guessed.
 - records/s: distinct records stored over the time from the first publish to the last commit.
@@ -246,17 +246,16 @@ def _start_workers(
         log = tmp / f"worker-{i}.log"
         conf = tmp / f"fleet-{i}.toml"
         conf.write_text(
-            "[fleet]\n"
             f'db_url = "{_with_application_name(db_url, run_id)}"\n'
             f'pg_schema = "{schema or ""}"\n'
             f'mqtt = "{address}"\n'
             f'group = "bench-{run_id}"\n'
             f'topic_prefix = "bench-{run_id}/v1"\n'
-            f'commit_log = "{tmp / f"commits-{i}.log"}"\n'
             "session_expiry_s = 60\n"
         )
         cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", "--config", str(conf),
-               "--client-id", f"bench-{run_id}-{i}"]  # fmt: skip
+               "--client-id", f"bench-{run_id}-{i}",
+               "--commit-log", str(tmp / f"commits-{i}.log")]  # fmt: skip
         procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log.open("wb")), log))
     deadline = time.monotonic() + 30
     while not all('"connected"' in log.read_text() for _, log in procs):

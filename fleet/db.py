@@ -21,9 +21,9 @@ Tables:
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken before its transaction began: it orders
 and identifies a worker's batches (the live page polls by it), it is not the commit time. A
-worker that keeps a commit log (settings.commit_log) writes, after each commit, the batch's
-`ingested_at` as `stamp_us` with the time its commit returned; that is what the ingest bench
-measures latency to.
+worker that keeps a commit log (bench instrumentation: `fleet worker --commit-log`) writes,
+after each commit, the batch's `ingested_at` as `stamp_us` with the time its commit
+returned; that is what the ingest bench measures latency to.
 """
 
 from __future__ import annotations

@@ -11,9 +11,10 @@ broker keeps what was in flight to a killed worker and hands it back when it rec
 (mosquitto); brokers that redispatch a dead member's messages to the rest of the group (EMQX)
 need no restart. Either way a record may come twice: the database ignores duplicates.
 
-With settings.commit_log set, the writer appends a line per committed batch (its
-`ingested_at` stamp in microseconds and the time the commit returned): the ingest bench's
-latency is measured to that, since the stamp is taken before the transaction.
+With a commit log (bench instrumentation: `fleet worker --commit-log FILE`), the writer
+appends a line per committed batch (its `ingested_at` stamp in microseconds and the time the
+commit returned): the ingest bench's latency is measured to that, since the stamp is taken
+before the transaction.
 
 Acks of messages received on an earlier connection are not sent: after a reconnect the broker
 resends them (same packet id, DUP set) and those copies are acked once stored again.
@@ -121,6 +122,8 @@ class MqttIngestWorker:
     """One ingest worker: a paho client thread and a writer thread. start() / stop().
 
     client_id: stable id of this worker (its session lives on the broker under it).
+    commit_log: a file to append one line per committed batch to (its `ingested_at` stamp in
+    microseconds and the Unix time the commit returned): the ingest bench's instrumentation.
     """
 
     def __init__(
@@ -131,8 +134,10 @@ class MqttIngestWorker:
         rejects: RejectCounter | None = None,
         *,
         drain: bool = False,
+        commit_log: str | None = None,
     ):
         self.db = db
+        self.commit_log_path = commit_log
         self.drain_only = drain
         self.settings = settings
         self.client_id = client_id
@@ -393,9 +398,9 @@ class MqttIngestWorker:
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = self.settings.session_expiry_s
         props.ReceiveMaximum = min(self.settings.receive_maximum, 65535)
-        if self.settings.commit_log:
+        if self.commit_log_path:
             # Line-buffered: a worker killed mid-run loses at most the line being written.
-            self._commit_log = open(self.settings.commit_log, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
+            self._commit_log = open(self.commit_log_path, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
         self._writer.start()
         self.client.connect_async(
             host,

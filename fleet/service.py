@@ -111,10 +111,14 @@ def run_worker(
     client_id: str,
     stop: threading.Event | None = None,
     ready: Any = None,
+    *,
+    commit_log: str | None = None,
 ) -> int:
     """One MQTT ingest worker until SIGTERM/SIGINT (or `stop`); returns an exit code.
 
     ready: an Event (threading or multiprocessing) set once the worker is subscribed.
+    commit_log: a file the worker logs each commit to (bench instrumentation, see
+    MqttIngestWorker).
     """
     settings = with_broker_secret(settings)
     stop = stop or threading.Event()
@@ -122,7 +126,7 @@ def run_worker(
     db = open_db(settings)
     if threading.current_thread() is threading.main_thread():
         _stop_on_signals(stop)
-    worker = MqttIngestWorker(db, settings, client_id)
+    worker = MqttIngestWorker(db, settings, client_id, commit_log=commit_log)
     worker.start()
     try:
         while not stop.wait(0.2):

@@ -1,8 +1,17 @@
-"""Settings of the fleet server (`[fleet]` in a configuration file, or command-line flags)."""
+"""Settings of the fleet server: its own configuration file, or command-line flags.
+
+The fleet server's file (`/etc/gyrogate-fleet/fleet.toml`, `gyrogate fleet config example`)
+holds the keys of FleetSettings at its top level and nothing else: an unknown key is an error
+with its name. A file whose keys sit in a `[fleet]` table, as in the gateway's configuration
+format the server used to read, still loads, with a deprecation warning; its other tables
+(the car's) are ignored, as they always were.
+"""
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from urllib.parse import urlsplit
 
 from gyrogate.secrets import check_secret_setting
@@ -83,12 +92,6 @@ class FleetSettings:
     )
     batch_max_wait_s: float = setting(
         0.01, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
-    )
-    commit_log: str = setting(
-        "",
-        doc="file a worker appends one line per committed batch to: the batch's ingested_at "
-        "(integer microseconds since the epoch) and the Unix time at which its commit had "
-        "returned; what the ingest bench measures latency to. Empty: none",
     )
     auto_register: bool = setting(
         False,
@@ -182,3 +185,51 @@ class FleetSettings:
         min=0.0,
         max=86400.0,
     )
+
+
+def load_fleet_config(path: str | Path) -> tuple[FleetSettings, str | None]:
+    """The settings of a fleet configuration file and a deprecation warning (None: none).
+
+    Raises ConfigError naming the file and every bad key.
+    """
+    from gyrogate.settings import ConfigError, load_settings
+
+    path = Path(path)
+    try:
+        table = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such file"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{path}: {exc}"]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{path}: not valid TOML ({exc})"]) from None
+    warning = None
+    if isinstance(table.get("fleet"), dict):
+        warning = (
+            f"{path}: a [fleet] table (the gateway's configuration format) is deprecated;"
+            " put its keys at the top level of the fleet server's own file"
+            " (gyrogate fleet config example)"
+        )
+        table = table["fleet"]
+    try:
+        return load_settings(FleetSettings, table), warning
+    except ConfigError as exc:
+        raise ConfigError([f"{path}: {e}" for e in exc.errors]) from None
+
+
+def example_fleet_toml() -> str:
+    """Every key of the fleet server's configuration at its default, documented."""
+    import json
+
+    from gyrogate.settings import describe
+
+    lines = [
+        "# gyrogate fleet server configuration: every key with its default. Units are in the",
+        "# comments. Check a file with `gyrogate fleet config check FILE`.",
+        "",
+    ]
+    for key, default, unit, doc in describe(FleetSettings):
+        lines.append(f"# {doc}" + (f" [{unit}]" if unit else ""))
+        # JSON's strings, numbers and booleans are valid TOML for these values.
+        lines.append(f"{key} = {json.dumps(default, ensure_ascii=False)}")
+    return "\n".join(lines) + "\n"

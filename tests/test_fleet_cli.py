@@ -190,3 +190,47 @@ def test_every_fleet_command_names_a_bad_database_in_one_line(tmp_path, capsys):
         assert len(err) == 1 and "unavailable" in err[0] and "s3cret" not in err[0], err
     assert main(["fleet", "worker", "--mqtt", "host:notaport", "--db", "f.db"]) == 2
     assert "not HOST:PORT" in capsys.readouterr().err
+
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_the_shipped_fleet_configuration_is_the_documented_example():
+    from gyrogate.fleet.settings import example_fleet_toml
+
+    shipped = (ROOT / "systemd" / "fleet.example.toml").read_text()
+    assert shipped == example_fleet_toml(), "regenerate: gyrogate fleet config example > ..."
+
+
+def test_the_fleet_has_a_configuration_file_of_its_own(tmp_path, capsys):
+    db = tmp_path / "own.db"
+    conf = tmp_path / "fleet.toml"
+    conf.write_text(f'db_url = "{db}"\nworkers = 3\n')
+    assert main(["fleet", "config", "check", str(conf)]) == 0
+    out = capsys.readouterr().out
+    assert "workers = 3" in out and f"{conf}: ok" in out
+    assert main(["fleet", "add-vehicle", "--config", str(conf), "car-own"]) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err
+    fleet = FleetDB.open(str(db))
+    assert fleet.registered(["car-own"]) == {"car-own"}
+    fleet.close()
+
+
+def test_a_copy_of_the_gateways_configuration_is_refused(tmp_path, capsys):
+    from gyrogate.commands.config_cmd import example_toml
+
+    conf = tmp_path / "gateway.toml"
+    conf.write_text('db_url = "x.db"\nbatch_max_records = 0\n[vehicle]\nid = "car-1"\n')
+    assert main(["fleet", "config", "check", str(conf)]) == 2
+    out = capsys.readouterr().out
+    assert "batch_max_records" in out and "vehicle: unknown key" in out
+    # The old form, a [fleet] table in the gateway's format: loads, with a warning.
+    old = tmp_path / "old.toml"
+    old.write_text(example_toml().replace('db_url = "fleet.db"', f'db_url = "{tmp_path / "o.db"}"'))
+    assert main(["fleet", "add-vehicle", "--config", str(old), "car-old"]) == 0
+    captured = capsys.readouterr()
+    assert "[fleet] table" in captured.err and "deprecated" in captured.err
+    fleet = FleetDB.open(str(tmp_path / "o.db"))
+    assert fleet.registered(["car-old"]) == {"car-old"}
+    fleet.close()

@@ -6,7 +6,11 @@ import argparse
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="TOML file; its [fleet] table is used")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="the fleet server's configuration file (gyrogate fleet config example)",
+    )
     p.add_argument("--db", default=None, help="database URL or SQLite path (default fleet.db)")
     p.add_argument("--pg-schema", default=None, help="PostgreSQL schema")
 
@@ -36,7 +40,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     worker = cmds.add_parser("worker", help="one MQTT ingest worker in the foreground")
     _common(worker)
     _mqtt(worker)
+    # Instrumentation of `gyrogate bench ingest`, not a setting of a deployment.
+    worker.add_argument(
+        "--commit-log",
+        default=None,
+        metavar="FILE",
+        help="append a line per committed batch: its ingested_at (integer microseconds "
+        "since the epoch) and the Unix time its commit returned (what the ingest bench "
+        "measures latency to)",
+    )
     worker.set_defaults(func=_worker)
+
+    config = cmds.add_parser("config", help="the fleet server's configuration file")
+    config_cmds = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    example = config_cmds.add_parser(
+        "example", help="print a configuration with every key, its unit, meaning and default"
+    )
+    example.set_defaults(func=_config_example)
+    check = config_cmds.add_parser(
+        "check", help="validate a configuration file: every error with its key (exit 2)"
+    )
+    check.add_argument("file", help="the fleet server's TOML configuration file")
+    check.set_defaults(func=_config_check)
 
     drain = cmds.add_parser(
         "drain-session",
@@ -123,22 +148,48 @@ def register(sub: argparse._SubParsersAction) -> None:
     ret.set_defaults(func=_retention)
 
 
-def _settings(args: argparse.Namespace):
-    import tomllib
-    from pathlib import Path
+def _load(path: str):
+    import sys
 
-    from gyrogate.errors import UsageError
+    from gyrogate.fleet.settings import load_fleet_config
+
+    settings, warning = load_fleet_config(path)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    return settings
+
+
+def _config_example(_args: argparse.Namespace) -> int:
+    from gyrogate.fleet.settings import example_fleet_toml
+
+    print(example_fleet_toml(), end="")
+    return 0
+
+
+def _config_check(args: argparse.Namespace) -> int:
+    from gyrogate.fleet.settings import FleetSettings
+    from gyrogate.settings import ConfigError, describe
+
+    try:
+        settings = _load(args.file)
+    except ConfigError as exc:
+        for error in exc.errors:
+            print(error)
+        print(f"{args.file}: {len(exc.errors)} error(s)")
+        return 2
+    for key, default, _unit, _doc in describe(FleetSettings):
+        value = getattr(settings, key)
+        if value != default:
+            print(f"{key} = {value!r}" if "password" not in key else f"{key} = (set)")
+    print(f"{args.file}: ok")
+    return 0
+
+
+def _settings(args: argparse.Namespace):
     from gyrogate.fleet.service import with_overrides
     from gyrogate.fleet.settings import FleetSettings
-    from gyrogate.settings import load_settings
 
-    settings = FleetSettings()
-    if args.config:
-        try:
-            table = tomllib.loads(Path(args.config).read_text(encoding="utf-8"))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise UsageError(f"{args.config}: {exc}") from None
-        settings = load_settings(FleetSettings, table.get("fleet", {}))
+    settings = _load(args.config) if args.config else FleetSettings()
     return with_overrides(
         settings,
         db_url=args.db,
@@ -167,7 +218,7 @@ def _worker(args: argparse.Namespace) -> int:
     settings = _settings(args)
     if not settings.mqtt:
         raise UsageError("--mqtt is empty")
-    return run_worker(settings, default_client_id(settings))
+    return run_worker(settings, default_client_id(settings), commit_log=args.commit_log)
 
 
 def _drain_session(args: argparse.Namespace) -> int:

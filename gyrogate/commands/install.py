@@ -75,8 +75,9 @@ def layout(prefix: str = "/", fleet: bool = False) -> list[Placement]:
         out += [
             Placement(FLEET_UNIT, units / FLEET_UNIT),
             Placement("tmpfiles-fleet.conf", lib / "tmpfiles.d" / "gyrogate-fleet.conf"),
+            # The fleet server's own configuration format, not the car's.
             Placement(
-                "gyrogate.example.toml",
+                "fleet.example.toml",
                 Path("/etc/gyrogate-fleet/fleet.toml"),
                 0o640,
                 keep_existing=True,
