@@ -1,9 +1,11 @@
 """The fleet database through SQLAlchemy 2: PostgreSQL in production, SQLite embedded.
 
 Tables:
-- headings: every accepted record, primary key (vehicle, seq). Redelivered and resent records
-  are dropped by ON CONFLICT DO NOTHING (both dialects), so ingest is idempotent and any
-  number of workers may write at once.
+- headings: every accepted record, unique by (vehicle, seq). Redelivered and resent records
+  are dropped by ON CONFLICT DO NOTHING, so ingest is idempotent and any number of workers
+  may write at once. SQLite: one table, primary key (vehicle, seq). PostgreSQL: partitioned
+  by day, behind the key table heading_keys (vehicle, seq) that refuses duplicates across
+  partitions (fleet/partitions.py); retention drops whole days.
 - latest: one row per vehicle, replaced only by a record with a later `t` (ties: higher seq),
   so an old record arriving late (shared subscriptions do not keep order) never wins.
 - vehicles: the registered vehicles (ingest refuses any other) and their HTTP ingest tokens,
@@ -58,10 +60,13 @@ from sqlalchemy import (
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
+from gyrogate.fleet import partitions
 from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, json_dumps, row_to_wire
+from gyrogate.log import get_logger
 from gyrogate.storage.engine import make_engine, writer
 from gyrogate.vehicle_id import vehicle_id_problem
 
+log = get_logger("gyrogate.fleet.db")
 metadata = MetaData()
 TS = DateTime(timezone=True)
 
@@ -174,6 +179,12 @@ operator_sessions = Table(
 )
 
 RECORD_KEYS = [c.name for c in headings.columns]
+# The partitioned table's columns (no primary key: heading_keys stands in for it).
+_PG_HEADINGS_COLUMNS = ", ".join(
+    f"{c.name} {c.type.compile(dialect=postgresql.dialect())}" + ("" if c.nullable else " NOT NULL")
+    for c in headings.columns
+)
+PARTITION_DAYS_AHEAD = 2
 _PG_TYPES = {
     "vehicle": "text",
     "seq": "bigint",
@@ -193,8 +204,9 @@ def _select(param: str) -> str:
     recordset = "json_to_recordset(%({})s::json) AS r({})".format(
         param, ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
     )
-    return "SELECT {}, %(at)s::timestamptz FROM {}".format(
-        ", ".join("to_timestamp(r.t)" if k == "t" else f"r.{k}" for k in _WIRE_KEYS), recordset
+    return "SELECT {}, %(at)s::timestamptz AS ingested_at FROM {}".format(
+        ", ".join("to_timestamp(r.t) AS t" if k == "t" else f"r.{k}" for k in _WIRE_KEYS),
+        recordset,
     )
 
 
@@ -208,9 +220,14 @@ _COLS = ", ".join(RECORD_KEYS)
 # outer query has drained `ins`); a deadlock across them needs two workers holding copies
 # of the same record at once, is detected by the server, and is retried like any transient
 # error (nothing is acknowledged before the statement returned).
+# The key table decides what is new (its RETURNING feeds the row insert), so a record resent
+# with another `t`, which would fall into another day's partition, is still refused.
 _PG_INGEST = (
-    f"WITH ins AS (INSERT INTO headings ({_COLS}) {_select('rows')} "
-    "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING 1), "
+    f"WITH r AS MATERIALIZED ({_select('rows')}), "
+    "k AS (INSERT INTO heading_keys (vehicle, seq, t) SELECT vehicle, seq, t FROM r "
+    "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING vehicle, seq), "
+    f"ins AS (INSERT INTO headings ({_COLS}) SELECT r.* FROM r JOIN k USING (vehicle, seq) "
+    "RETURNING 1), "
     f"lat AS (INSERT INTO latest ({_COLS}) {_select('states')} ON CONFLICT (vehicle) "
     "DO UPDATE SET "
     + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
@@ -302,13 +319,29 @@ class FleetDB:
         self._token_cache: dict[tuple[str, str], float] = {}
         self._token_refused: dict[tuple[str, str], float] = {}
         self._token_lock = threading.Lock()
+        self._days: set[int] = set()  # PostgreSQL: days known to have their partition
+        self._days_lock = threading.Lock()
 
     @classmethod
     def open(cls, url: str, *, pg_schema: str | None = None) -> FleetDB:
         """Open (and create the tables of) a database URL or SQLite file path."""
         engine = make_engine(url, pg_schema=pg_schema, synchronous="NORMAL")
-        metadata.create_all(engine, checkfirst=True)
-        return cls(engine)
+        if engine.dialect.name != "postgresql":
+            metadata.create_all(engine, checkfirst=True)
+            return cls(engine)
+        metadata.create_all(
+            engine, tables=[t for t in metadata.sorted_tables if t is not headings], checkfirst=True
+        )
+        with engine.begin() as conn:
+            kind = partitions.relkind(conn, "headings")
+            if kind is None:
+                partitions.create_tables(conn, _PG_HEADINGS_COLUMNS)
+            elif kind == "r":
+                moved = partitions.migrate(conn, _PG_HEADINGS_COLUMNS, list(RECORD_KEYS))
+                log.info("headings migrated to day partitions", records=moved)
+        db = cls(engine)
+        db.create_partitions_ahead(PARTITION_DAYS_AHEAD)
+        return db
 
     def close(self) -> None:
         self.engine.dispose()
@@ -337,8 +370,19 @@ class FleetDB:
         if self.dialect == "postgresql":
             # Validated rows hold exactly the wire keys (json_to_recordset ignores others).
             params = {"at": ingested_at, "rows": json_dumps(ordered), "states": json_dumps(states)}
-            with self._autocommit.connect() as conn:
-                inserted = int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+            days = {partitions.day_of(r["t"]) for r in rows}
+            self.ensure_partitions(days)
+            try:
+                inserted = self._pg_ingest(params)
+            except sa_exc.IntegrityError as exc:
+                if not _no_partition(exc):
+                    raise
+                # A partition this process knew of is gone (retention elsewhere dropped it):
+                # not the data's fault, so look again and retry once.
+                with self._days_lock:
+                    self._days.clear()
+                self.ensure_partitions(days)
+                inserted = self._pg_ingest(params)
             return InsertResult(inserted, len(rows) - inserted)
         with self._writer.begin() as conn:
             db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
@@ -348,6 +392,29 @@ class FleetDB:
                 [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in states],
             )
         return InsertResult(inserted, len(rows) - inserted)
+
+    def _pg_ingest(self, params: dict[str, Any]) -> int:
+        with self._autocommit.connect() as conn:
+            return int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+
+    def ensure_partitions(self, days: Iterable[int]) -> None:
+        """PostgreSQL: create the day partitions (days since the epoch, UTC) not there yet."""
+        if self.dialect != "postgresql":
+            return
+        with self._days_lock:
+            missing = set(days) - self._days
+        if not missing:
+            return
+        with self._writer.begin() as conn:
+            have = partitions.ensure_days(conn, missing)
+        with self._days_lock:
+            self._days |= have
+
+    def create_partitions_ahead(self, days_ahead: int, *, now_s: float | None = None) -> None:
+        """PostgreSQL: the partitions of today and the next `days_ahead` days, so that the
+        day's first records do not wait for DDL (and a clock a little ahead finds one)."""
+        today = partitions.day_of(time.time() if now_s is None else now_s)
+        self.ensure_partitions(range(today, today + days_ahead + 1))
 
     @property
     def _sqlite_insert(self):
@@ -466,8 +533,20 @@ class FleetDB:
             return {r: int(n) for r, n in conn.execute(q)}
 
     def retention(self, max_age_s: float, *, now_s: float | None = None) -> int:
-        """Delete records whose `t` is older than max_age_s; the latest table is kept."""
-        cutoff = _utc((time.time() if now_s is None else now_s) - max_age_s)
+        """Remove records whose `t` is older than max_age_s; the latest table is kept.
+
+        SQLite deletes them. PostgreSQL drops the day partitions that lie entirely before the
+        cutoff (the day holding it is kept whole until the next day's pass): no row deletes,
+        no bloat. Returns the records removed.
+        """
+        cutoff_s = (time.time() if now_s is None else now_s) - max_age_s
+        cutoff = _utc(cutoff_s)
+        if self.dialect == "postgresql":
+            with self._writer.begin() as conn:
+                removed = partitions.drop_before(conn, cutoff_s)
+            with self._days_lock:
+                self._days = {d for d in self._days if d >= partitions.day_of(cutoff_s)}
+            return removed
         with self._writer.begin() as conn:
             return conn.execute(delete(headings).where(headings.c.t < cutoff)).rowcount
 
@@ -682,6 +761,12 @@ class FleetDB:
     def count(self) -> int:
         with self.engine.connect() as conn:
             return int(conn.execute(select(func.count()).select_from(headings)).scalar_one())
+
+
+def _no_partition(exc: BaseException) -> bool:
+    """PostgreSQL refused a row for want of a partition for its day (check_violation)."""
+    orig = getattr(exc, "orig", None)
+    return getattr(orig, "sqlstate", None) == "23514" and "no partition" in str(orig)
 
 
 def _short(exc: BaseException) -> str:

@@ -34,7 +34,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
-from gyrogate.fleet.db import FleetDB, stamp_us
+from gyrogate.fleet.db import PARTITION_DAYS_AHEAD, FleetDB, stamp_us
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_batch, validate_status
 from gyrogate.fleet.settings import FleetSettings
@@ -43,6 +43,8 @@ from gyrogate.log import get_logger
 log = get_logger("gyrogate.fleet.mqtt")
 RETRY_MIN_S = 0.2
 RETRY_MAX_S = 10.0
+# PostgreSQL: how often the writer makes sure the next days' partitions exist.
+PARTITIONS_CHECK_S = 3600.0
 
 
 def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
@@ -377,6 +379,7 @@ class MqttIngestWorker:
         except SQLAlchemyError as exc:  # the batches look vehicles up as they come instead
             log.warning("could not preload the registered vehicles", error=repr(exc)[:300])
         last_flush = time.monotonic()
+        last_ahead = last_flush  # FleetDB.open made the next days' partitions
         while True:
             stopping = self._stop.is_set()
             batch = self._take_batch()
@@ -389,6 +392,12 @@ class MqttIngestWorker:
             if time.monotonic() - last_flush >= self.settings.reject_flush_s:
                 self._flush_rejects()
                 last_flush = time.monotonic()
+            if time.monotonic() - last_ahead >= PARTITIONS_CHECK_S:
+                last_ahead = time.monotonic()
+                try:
+                    self.db.create_partitions_ahead(PARTITION_DAYS_AHEAD)
+                except SQLAlchemyError as exc:  # a batch of a new day creates its own
+                    log.warning("could not create partitions ahead", error=repr(exc)[:300])
         self._flush_rejects()
 
     # --- lifecycle -------------------------------------------------------------------------

@@ -114,8 +114,11 @@ def test_reject_counts_accumulate(db):
 
 
 def test_retention_deletes_by_age_and_keeps_latest(db):
-    db.insert_rows(rows([wire(seq=i, t_s=NOW - 86400 * (10 - i)) for i in range(10)]))
-    assert db.retention(5.5 * 86400, now_s=NOW) == 5
+    # Noon, and a cutoff at 06:00: PostgreSQL drops whole days, so the records lie a day
+    # apart at noon and the cutoff falls in the morning of the first day kept.
+    noon = NOW // 86400 * 86400 + 43200
+    db.insert_rows(rows([wire(seq=i, t_s=noon - 86400 * (10 - i)) for i in range(10)]))
+    assert db.retention(5.25 * 86400, now_s=noon) == 5
     assert sorted(s for _, s, _ in db.stored_keys()) == [5, 6, 7, 8, 9]
     assert db.latest("car-001")["seq"] == 9
 
