@@ -22,10 +22,11 @@ from starlette.concurrency import run_in_threadpool
 
 from gyrogate import __version__
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.groups import visible_vehicles
 from gyrogate.fleet.http_ingest import make_router
 from gyrogate.fleet.live import live_page
 from gyrogate.fleet.models import Heading, State, Vehicle
-from gyrogate.fleet.operators import list_operators
+from gyrogate.fleet.operators import Operator, list_operators
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import VEHICLE_RE, Limits, parse_time
 from gyrogate.fleet.settings import FleetSettings
@@ -114,24 +115,39 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         if not VEHICLE_RE.fullmatch(vehicle):
             raise HTTPException(422, "not a vehicle id")
 
+    async def seen_by(operator: Operator | Request) -> frozenset[str] | None:
+        """The vehicles an operator (or a request's, see web_auth) sees; None: all."""
+        if isinstance(operator, Request):
+            operator = operator.state.operator
+        return await run_in_threadpool(visible_vehicles, db, operator)
+
+    async def check_visible(operator: Operator | Request, vehicle: str) -> None:
+        check_vehicle(vehicle)
+        seen = await seen_by(operator)
+        if seen is not None and vehicle not in seen:
+            # As for a vehicle that does not exist: another group's ids are not told.
+            raise HTTPException(404, f"no vehicle {vehicle}")
+
     @app.get(
         "/api/v1/vehicles",
         response_model=list[Vehicle],
-        summary="All vehicles",
+        summary="The vehicles the operator sees (all, for an admin)",
         dependencies=reader,
     )
-    async def get_vehicles():
-        return JSONResponse(await run_in_threadpool(db.vehicles))
+    async def get_vehicles(request: Request):
+        seen = await seen_by(request)
+        listed = await run_in_threadpool(db.vehicles)
+        return JSONResponse([v for v in listed if seen is None or v["vehicle"] in seen])
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",
-        dependencies=reader,
         response_model=State,
         summary="A vehicle's newest record",
-        responses={404: {"description": "no record of this vehicle"}},
+        responses={404: {"description": "no record of this vehicle, or not the operator's"}},
+        dependencies=reader,
     )
-    async def get_latest(vehicle: str):
-        check_vehicle(vehicle)
+    async def get_latest(vehicle: str, request: Request):
+        await check_visible(request, vehicle)
         state = await run_in_threadpool(db.latest, vehicle)
         if state is None:
             raise HTTPException(404, f"no record of {vehicle}")
@@ -139,17 +155,19 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/track",
-        dependencies=reader,
         response_model=list[Heading],
         summary="A vehicle's records with start <= t < end, in time order",
+        responses={404: {"description": "not a vehicle the operator sees"}},
+        dependencies=reader,
     )
     async def get_track(
         vehicle: str,
+        request: Request,
         start: str | None = Query(None, description="ISO-8601 UTC or Unix s; default: open"),
         end: str | None = Query(None, description="ISO-8601 UTC or Unix s; default: open"),
         limit: int = Query(10_000, ge=1, le=100_000, description="most records returned"),
     ):
-        check_vehicle(vehicle)
+        await check_visible(request, vehicle)
         start_s, end_s = _time_param(start, "start"), _time_param(end, "end")
         rows = await run_in_threadpool(db.track, vehicle, start_s, end_s, limit)
         return JSONResponse(rows)
@@ -162,9 +180,16 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         dependencies=reader,
     )
     async def stream(request: Request):
+        operator = request.state.operator
+
+        def mine(items: list[dict], seen: frozenset[str] | None) -> list[dict]:
+            return items if seen is None else [x for x in items if x["vehicle"] in seen]
+
         async def events():
+            seen = await seen_by(operator)
             states, _ = await run_in_threadpool(db.latest_since, None)
             links = await run_in_threadpool(db.statuses_since, None)
+            states, links = mine(states, seen), mine(links, seen)
             yield _sse(
                 "snapshot", {"server_time": time.time(), "states": states, "statuses": links}
             )
@@ -177,12 +202,14 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
                 if time.monotonic() - last_check >= STREAM_RECHECK_S:
                     if await auth.identify(request) is None:
                         return  # logged out, session expired or token revoked
+                    seen = await seen_by(operator)  # group changes take effect here
                     last_check = time.monotonic()
                 await asyncio.sleep(settings.live_poll_s)
                 since = datetime.fromtimestamp(time.time() - LOOKBACK_S, tz=UTC)
                 try:
                     states, _ = await run_in_threadpool(db.latest_since, since)
                     links = await run_in_threadpool(db.statuses_since, since)
+                    states, links = mine(states, seen), mine(links, seen)
                 except Exception as exc:
                     log.error("live stream query failed", error=repr(exc))
                     continue
@@ -207,11 +234,13 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     @app.get(
         "/api/v1/rejects",
         summary="Rejected records and messages by reason since the database was created "
-        "(MQTT and HTTP; added every reject_flush_s)",
+        "(MQTT and HTTP; added every reject_flush_s); of the operator's vehicles only when "
+        "groups restrict what he sees",
         dependencies=reader,
     )
-    async def get_rejects():
-        return JSONResponse({"totals": await run_in_threadpool(db.reject_totals)})
+    async def get_rejects(request: Request):
+        seen = await seen_by(request)
+        return JSONResponse({"totals": await run_in_threadpool(db.reject_totals, seen)})
 
     @app.get(
         "/api/v1/operators",
@@ -239,7 +268,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     )
     async def vehicle(vehicle: str, request: Request):
         operator = await page_operator(request)
-        check_vehicle(vehicle)
+        await check_visible(operator, vehicle)
         page, csp = vehicle_page(vehicle, operator.name, settings)
         return _page(page, csp)
 

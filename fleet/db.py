@@ -19,6 +19,8 @@ Tables:
   and ACL files (fleet/broker_auth.py).
 - operators, operator_tokens, operator_sessions: who may read the query API and the live
   page: argon2 password hashes, SHA-256 of API tokens and of session ids (fleet/operators.py).
+- operator_groups, vehicle_groups: which groups operators and vehicles belong to, which
+  decides the vehicles an operator sees (fleet/groups.py).
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken before its transaction began: it orders
@@ -176,6 +178,24 @@ operator_sessions = Table(
     Column("operator", String(64), nullable=False),
     Column("csrf", String(64), nullable=False),
     Column("expires_at", TS, nullable=False),
+)
+
+# Who sees which vehicle (fleet/groups.py): operators and vehicles belong to groups.
+operator_groups = Table(
+    "operator_groups",
+    metadata,
+    Column("operator", String(64), nullable=False),
+    Column("grp", String(64), nullable=False),
+    PrimaryKeyConstraint("operator", "grp", name="operator_groups_pk"),
+)
+
+vehicle_groups = Table(
+    "vehicle_groups",
+    metadata,
+    Column("vehicle", String(64), nullable=False),
+    Column("grp", String(64), nullable=False),
+    PrimaryKeyConstraint("vehicle", "grp", name="vehicle_groups_pk"),
+    Index("vehicle_groups_grp", "grp"),
 )
 
 RECORD_KEYS = [c.name for c in headings.columns]
@@ -527,9 +547,12 @@ class FleetDB:
         with self.engine.connect() as conn:
             return [_status(r._mapping) for r in conn.execute(q)]
 
-    def reject_totals(self) -> dict[str, int]:
+    def reject_totals(self, vehicles_: Iterable[str] | None = None) -> dict[str, int]:
+        """Reject counts by reason, of every vehicle (None) or of those given."""
+        q = select(rejects.c.reason, func.sum(rejects.c.count)).group_by(rejects.c.reason)
+        if vehicles_ is not None:
+            q = q.where(rejects.c.vehicle.in_(sorted(vehicles_)))
         with self.engine.connect() as conn:
-            q = select(rejects.c.reason, func.sum(rejects.c.count)).group_by(rejects.c.reason)
             return {r: int(n) for r, n in conn.execute(q)}
 
     def retention(self, max_age_s: float, *, now_s: float | None = None) -> int:

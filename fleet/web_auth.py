@@ -140,6 +140,7 @@ class OperatorAuth:
                 raise HTTPException(
                     401, "operator credential required", headers={"WWW-Authenticate": "Bearer"}
                 )
+            request.state.operator = operator  # what a route of the query API shows depends on it
             return operator
 
         async def page_operator(request: Request) -> Operator:

@@ -85,6 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="the vehicle is registered already: replace its token (the old one stops working)",
     )
+    _groups(add, "the vehicle")
     add.set_defaults(func=_add_vehicle)
 
     worker_acct = cmds.add_parser(
@@ -114,7 +115,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     op.add_argument(
         "--rotate", action="store_true", help="replace the password and role of an operator"
     )
+    _groups(op, "the operator (who sees the vehicles of his groups; an admin sees all)")
     op.set_defaults(func=_add_operator)
+
+    grp = cmds.add_parser(
+        "group",
+        help="groups of operators and vehicles: an operator sees the vehicles of his groups",
+    )
+    grp_cmds = grp.add_subparsers(dest="group_command", metavar="ACTION", required=True)
+    for action, what in (("add", "put into"), ("remove", "take out of")):
+        g = grp_cmds.add_parser(action, help=f"{what} a group operators and vehicles")
+        _common(g)
+        g.add_argument("group", help="group name (letters, digits, . _ -)")
+        g.add_argument("--operator", action="append", default=[], metavar="NAME")
+        g.add_argument("--vehicle", action="append", default=[], metavar="ID")
+        g.set_defaults(func=_group_change, action=action)
+    g = grp_cmds.add_parser("list", help="every group with its operators and vehicles")
+    _common(g)
+    g.set_defaults(func=_group_list)
 
     op_token = cmds.add_parser(
         "add-operator-token", help="print a new API bearer token of an operator (shown once)"
@@ -185,6 +203,49 @@ def _config_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _groups(p: argparse.ArgumentParser, who: str) -> None:
+    p.add_argument(
+        "--group",
+        action="append",
+        default=[],
+        metavar="G",
+        help=f"put {who} into group G (repeatable; see `fleet group`)",
+    )
+
+
+def _group_change(args: argparse.Namespace) -> int:
+    from gyrogate.errors import UsageError
+    from gyrogate.fleet.groups import add_members, remove_members
+    from gyrogate.fleet.service import open_db
+
+    if not args.operator and not args.vehicle:
+        raise UsageError("name at least one --operator or --vehicle")
+    change = add_members if args.action == "add" else remove_members
+    db = open_db(_settings(args))
+    try:
+        change(db, args.group, operators_=args.operator, vehicles_=args.vehicle)
+    except ValueError as exc:  # a bad group name, an unknown operator or vehicle
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    return 0
+
+
+def _group_list(args: argparse.Namespace) -> int:
+    from gyrogate.fleet.groups import list_groups
+    from gyrogate.fleet.service import open_db
+
+    db = open_db(_settings(args))
+    try:
+        groups = list_groups(db)
+    finally:
+        db.close()
+    for name, members in groups.items():
+        print(f"{name}: operators {' '.join(members['operators']) or '-'}; "
+              f"vehicles {' '.join(members['vehicles']) or '-'}")  # fmt: skip
+    return 0
+
+
 def _settings(args: argparse.Namespace):
     from gyrogate.fleet.service import with_overrides
     from gyrogate.fleet.settings import FleetSettings
@@ -249,12 +310,17 @@ def _drain_session(args: argparse.Namespace) -> int:
 def _add_vehicle(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
     from gyrogate.fleet.broker_auth import add_vehicle
+    from gyrogate.fleet.groups import add_members, check_group_name
     from gyrogate.fleet.service import open_db
 
     db = open_db(_settings(args))
     try:
+        for group in args.group:
+            check_group_name(group)
         token = add_vehicle(db, args.vehicle, rotate=args.rotate)
-    except ValueError as exc:  # a bad id, or VehicleExists without --rotate
+        for group in args.group:
+            add_members(db, group, vehicles_=[args.vehicle])
+    except ValueError as exc:  # a bad id or group, or VehicleExists without --rotate
         raise UsageError(str(exc)) from None
     finally:
         db.close()
@@ -298,18 +364,24 @@ def _read_password() -> str:
 
 def _add_operator(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
+    from gyrogate.fleet.groups import add_members, check_group_name
     from gyrogate.fleet.operators import add_operator
     from gyrogate.fleet.service import open_db
 
     password = _read_password()
     db = open_db(_settings(args))
     try:
+        for group in args.group:
+            check_group_name(group)
         add_operator(db, args.name, password, args.role, rotate=args.rotate)
-    except ValueError as exc:  # a bad name or role, a short password, OperatorExists
+        for group in args.group:
+            add_members(db, group, operators_=[args.name])
+    except ValueError as exc:  # a bad name, group or role, a short password, OperatorExists
         raise UsageError(str(exc)) from None
     finally:
         db.close()
-    print(f"operator {args.name} ({args.role})")
+    groups = f", groups {' '.join(args.group)}" if args.group else ""
+    print(f"operator {args.name} ({args.role}{groups})")
     return 0
 
 
