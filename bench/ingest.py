@@ -193,6 +193,19 @@ def _publisher(
     sent = np.zeros((len(schedule), 4))  # vehicle index, k, publish time, lateness
     iso = _IsoClock()
     templates = [_TEMPLATE.format(v=name, lat=48.1 + i * 1e-4) for i, name in enumerate(names)]
+    # Every payload before the start (about 1.7 KB a publish), stamped with the time it is
+    # due: the publishers share the machine with what is measured, and formatting was most
+    # of their CPU.
+    payloads = []
+    for offset, i, k in schedule:
+        due = start_at + offset
+        first = k * batch
+        record = templates[i]
+        parts = []
+        for j in range(batch):
+            h = (i * 7.0 + first + j) % 360.0
+            parts.append(record % (first + j, iso(due - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
+        payloads.append((f"{prefix}/{names[i]}/heading", ("[" + ",".join(parts) + "]").encode()))
     infos = []
     while time.time() < start_at:
         time.sleep(0.001)
@@ -202,17 +215,9 @@ def _publisher(
         delay = due - time.time()
         if delay > 0:
             time.sleep(delay)
-        name = names[i]
-        first = k * batch
-        now = time.time()
-        record = templates[i]
-        parts = []
-        for j in range(batch):
-            h = (i * 7.0 + first + j) % 360.0
-            parts.append(record % (first + j, iso(now - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
-        payload = "[" + ",".join(parts) + "]"
+        topic, payload = payloads[row]
         t_pub = time.time()
-        infos.append(client.publish(f"{prefix}/{name}/heading", payload, qos=1))
+        infos.append(client.publish(topic, payload, qos=1))
         sent[row] = (i, k, t_pub, t_pub - due)
     deadline = time.monotonic() + 120
     for info in infos:
@@ -330,7 +335,13 @@ def _publish_and_measure(
 ) -> dict:
     names = _vehicle_names(config, run_id)
     ctx = mp.get_context("spawn")
-    start_at = time.time() + 2.0 + 0.3 * config.publishers  # after the publishers started
+    # After the publishers started and formatted their payloads (~10 us a record).
+    start_at = (
+        time.time()
+        + 2.0
+        + 0.3 * config.publishers
+        + 2e-5 * config.vehicles * config.seconds / config.publishers
+    )
     outs, procs = [], []
     for p in range(config.publishers):
         out = str(tmp / f"pub-{p}.pickle")

@@ -32,12 +32,13 @@ returned; that is what the ingest bench measures latency to.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import secrets
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -341,6 +342,7 @@ class FleetDB:
         self._token_lock = threading.Lock()
         self._days: set[int] = set()  # PostgreSQL: days known to have their partition
         self._days_lock = threading.Lock()
+        self._local = threading.local()  # pinned_ingest's connection of each thread
 
     @classmethod
     def open(cls, url: str, *, pg_schema: str | None = None) -> FleetDB:
@@ -414,8 +416,35 @@ class FleetDB:
         return InsertResult(inserted, len(rows) - inserted)
 
     def _pg_ingest(self, params: dict[str, Any]) -> int:
-        with self._autocommit.connect() as conn:
+        if not getattr(self._local, "pinned", False):
+            with self._autocommit.connect() as conn:
+                return int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._local.conn = self._autocommit.connect()
+        try:
             return int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+        except BaseException:
+            # Whatever failed, the next statement starts from a checked-out (pinged) one.
+            self._local.conn = None
+            conn.close()
+            raise
+
+    @contextlib.contextmanager
+    def pinned_ingest(self) -> Iterator[None]:
+        """Within the block, this thread's ingest statements reuse one connection: no pool
+        checkout and no liveness ping (a round trip to the server) per batch, which cost an
+        ingest worker as much as the insert itself. A failed statement drops it. For a
+        thread that does nothing but write batches (the MQTT writer); the HTTP threads take
+        from the pool per request."""
+        self._local.pinned = True
+        try:
+            yield
+        finally:
+            self._local.pinned = False
+            conn, self._local.conn = getattr(self._local, "conn", None), None
+            if conn is not None:
+                conn.close()
 
     def ensure_partitions(self, days: Iterable[int]) -> None:
         """PostgreSQL: create the day partitions (days since the epoch, UTC) not there yet."""

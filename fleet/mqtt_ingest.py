@@ -366,7 +366,8 @@ class MqttIngestWorker:
 
     def _write_loop(self) -> None:
         try:
-            self._write_loop_inner()
+            with self.db.pinned_ingest():
+                self._write_loop_inner()
         except Exception as exc:
             # A bug, not input (input never raises): stop acking and let the process be
             # restarted; the broker still holds every unacknowledged message.

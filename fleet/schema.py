@@ -34,6 +34,7 @@ from gyrogate.record_rules import (
     T_MIN,
     check_record,
     parse_time,
+    vehicle_problem,
 )
 from gyrogate.record_rules import RecordInvalid as _Invalid
 from gyrogate.vehicle_id import VEHICLE_ID_RE, vehicle_id_problem
@@ -155,9 +156,10 @@ def validate_batch(
     """
     result = BatchResult()
     try:
-        if expected_vehicle is not None and vehicle_id_problem(expected_vehicle) is not None:
+        problem = None if expected_vehicle is None else vehicle_problem(expected_vehicle)
+        if problem is not None:
             # The topic (or token) itself names no valid vehicle: nothing under it can be stored.
-            result.rejects.append(Reject("bad_vehicle", vehicle_id_problem(expected_vehicle)))
+            result.rejects.append(Reject("bad_vehicle", problem))
             return result
         if len(payload) > limits.max_payload_bytes:
             result.rejects.append(

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import functools
 import re
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from gyrogate.vehicle_id import vehicle_id_problem
@@ -76,6 +76,11 @@ class RecordInvalid(ValueError):
 _vehicle_problem = functools.lru_cache(maxsize=4096)(vehicle_id_problem)
 
 
+def vehicle_problem(vehicle: Any) -> str | None:
+    """vehicle_id_problem, cached for the ids a fleet sees again and again (a str only)."""
+    return _vehicle_problem(vehicle) if type(vehicle) is str else vehicle_id_problem(vehicle)
+
+
 def _number(obj: dict, key: str) -> float | None:
     value = obj[key]
     if value is None:
@@ -95,8 +100,36 @@ def _number(obj: dict, key: str) -> float | None:
     return value
 
 
+@functools.lru_cache(maxsize=4096)
+def _whole_second_s(head: str) -> int | None:
+    """Unix seconds of `YYYY-MM-DDTHH:MM:SS` read as UTC, or None where that is no time."""
+    try:
+        t = datetime.fromisoformat(head + "+00:00")
+    except ValueError:
+        return None
+    return (t - _EPOCH) // _SECOND
+
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+_SECOND = timedelta(seconds=1)
+
+
 def parse_time(text: Any) -> float:
     """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
+    # The gateway's own form, `2026-05-01T12:00:00.123Z`, by its second (cached: the records
+    # of a second share it) and milliseconds; the value is the one the general path gives,
+    # datetime.timestamp()'s integer microseconds / 1e6.
+    if (
+        type(text) is str
+        and len(text) == 24
+        and text[19] == "."
+        and text[23] == "Z"
+        and text[20:23].isdecimal()
+        and text[20:23].isascii()
+    ):
+        second_s = _whole_second_s(text[:19])
+        if second_s is not None:
+            return (second_s * 1_000_000 + int(text[20:23]) * 1000) / 1_000_000
     if not isinstance(text, str):
         raise RecordInvalid("wrong_type", f"t must be a string, got {type(text).__name__}")
     if len(text) > 40:
