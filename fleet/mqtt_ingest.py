@@ -58,6 +58,48 @@ def default_client_id(settings: FleetSettings) -> str:
     return settings.client_id or f"{settings.group}-{socket.gethostname()}"
 
 
+def _buffered_reads(client: mqtt.Client, chunk_bytes: int = 65536) -> None:
+    """Make paho read what the socket holds in one recv and parse every packet in it per
+    wakeup. paho 2 reads a packet with a recv per header byte, then the rest, and returns to
+    select() after each packet: five system calls a message, most of a worker's network
+    thread at thousands of messages a second. Its packet parser and all state stay paho's;
+    only `_sock_recv` (where it reads) and `loop_read` (how many packets a wakeup parses)
+    change. Data left from an earlier socket is dropped on a reconnect."""
+    state = {"sock": None, "data": b"", "pos": 0}
+    sock_recv = client._sock_recv
+    loop_read = client.loop_read
+
+    def buffered_recv(bufsize: int) -> bytes:
+        if state["sock"] is not client._sock:
+            state.update(sock=client._sock, data=b"", pos=0)
+        data, pos = state["data"], state["pos"]
+        if pos >= len(data):
+            data, pos = sock_recv(chunk_bytes), 0  # BlockingIOError when nothing is there
+            state["data"] = data
+            if not data:
+                state["pos"] = 0
+                return data  # the connection closed
+        end = min(pos + bufsize, len(data))
+        state["pos"] = end
+        return data[pos:end]
+
+    def drain_read(max_packets: int = 1) -> mqtt.MQTTErrorCode:
+        rc = loop_read(max_packets)
+        # Every whole packet already read is parsed before select() sleeps again: the
+        # socket would not wake it for data that is in the buffer.
+        while (
+            rc == mqtt.MQTTErrorCode.MQTT_ERR_SUCCESS
+            and client._sock is not None
+            and state["sock"] is client._sock
+            and state["pos"] < len(state["data"])
+        ):
+            rc = loop_read(max_packets)
+        return rc
+
+    client._sock_recv = buffered_recv  # type: ignore[method-assign]
+    client.loop_read = drain_read  # type: ignore[method-assign]
+
+
 @dataclass
 class _Message:
     mid: int
@@ -183,6 +225,7 @@ class MqttIngestWorker:
             protocol=mqtt.MQTTv5,
             manual_ack=True,
         )
+        _buffered_reads(client)
         if s.mqtt_username:
             client.username_pw_set(s.mqtt_username, s.mqtt_password or None)
         if s.mqtt_ca_file:
