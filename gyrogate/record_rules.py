@@ -114,14 +114,13 @@ _EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 _SECOND = timedelta(seconds=1)
 
 
-def parse_time(text: Any) -> float:
-    """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
-    # The gateway's own form, `2026-05-01T12:00:00.123Z`, by its second (cached: the records
-    # of a second share it) and milliseconds; the value is the one the general path gives,
-    # datetime.timestamp()'s integer microseconds / 1e6.
+def _usual_time_s(text: str) -> float | None:
+    """The gateway's own form, `2026-05-01T12:00:00.123Z`, by its second (cached: the
+    records of a second share it) and milliseconds; None for any other text. The value is
+    the one parse_time's general path gives, datetime.timestamp()'s integer microseconds
+    / 1e6."""
     if (
-        type(text) is str
-        and len(text) == 24
+        len(text) == 24
         and text[19] == "."
         and text[23] == "Z"
         and text[20:23].isdecimal()
@@ -130,6 +129,15 @@ def parse_time(text: Any) -> float:
         second_s = _whole_second_s(text[:19])
         if second_s is not None:
             return (second_s * 1_000_000 + int(text[20:23]) * 1000) / 1_000_000
+    return None
+
+
+def parse_time(text: Any) -> float:
+    """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
+    if type(text) is str:
+        t_s = _usual_time_s(text)
+        if t_s is not None:
+            return t_s
     if not isinstance(text, str):
         raise RecordInvalid("wrong_type", f"t must be a string, got {type(text).__name__}")
     if len(text) > 40:
@@ -143,6 +151,86 @@ def parse_time(text: Any) -> float:
     return t.timestamp()
 
 
+def _usual_row(obj: dict, expected_vehicle: str | None, latest_t_s: float | None) -> dict | None:
+    """The row of a record in the usual shape (every number a float well in range, the
+    gateway's time form), or None: check_record's field-by-field path decides the rest,
+    every reject included. The same checks, written out for the thousands a second a fleet
+    worker takes."""
+    try:
+        v, vehicle, seq, text = obj["v"], obj["vehicle"], obj["seq"], obj["t"]
+        lat, lon, speed, cog = obj["lat"], obj["lon"], obj["speed_mps"], obj["cog_deg"]
+        heading, sigma = obj["heading_deg"], obj["heading_sigma_deg"]
+        pitch, roll, bias = obj["pitch_deg"], obj["roll_deg"], obj["gyro_bias_dps"]
+        mag_ok, gps_ok, method = obj["mag_ok"], obj["gps_ok"], obj["method"]
+    except KeyError:
+        return None
+    if not (
+        type(v) is int
+        and v == RECORD_VERSION
+        and type(vehicle) is str
+        and (expected_vehicle is None or vehicle == expected_vehicle)
+        and type(seq) is int
+        and 0 <= seq <= SEQ_MAX
+        and type(text) is str
+        and type(lat) is float
+        and -90.0 <= lat <= 90.0
+        and type(lon) is float
+        and -180.0 <= lon <= 180.0
+        and type(speed) is float
+        and 0.0 <= speed <= 150.0
+        and type(cog) is float
+        and 0.0 <= cog < 360.0
+        and type(heading) is float
+        and 0.0 <= heading < 360.0
+        and type(sigma) is float
+        and 0.0 <= sigma <= 360.0
+        and type(pitch) is float
+        and -90.0 <= pitch <= 90.0
+        and type(roll) is float
+        and -180.0 <= roll <= 180.0
+        and type(bias) is list
+        and len(bias) == 3
+        and type(mag_ok) is bool
+        and type(gps_ok) is bool
+        and type(method) is str
+        and METHOD_RE.fullmatch(method)
+        and _vehicle_problem(vehicle) is None
+    ):
+        return None
+    bx, by, bz = bias
+    if not (
+        type(bx) is float
+        and type(by) is float
+        and type(bz) is float
+        and abs(bx) <= GYRO_BIAS_MAX_DPS
+        and abs(by) <= GYRO_BIAS_MAX_DPS
+        and abs(bz) <= GYRO_BIAS_MAX_DPS
+    ):
+        return None
+    t_s = _usual_time_s(text)
+    if t_s is None or t_s < T_MIN or (latest_t_s is not None and t_s > latest_t_s):
+        return None
+    return {
+        "vehicle": vehicle,
+        "seq": seq,
+        "t": t_s,
+        "lat": lat,
+        "lon": lon,
+        "speed_mps": speed,
+        "cog_deg": cog,
+        "heading_deg": heading,
+        "heading_sigma_deg": sigma,
+        "pitch_deg": pitch,
+        "roll_deg": roll,
+        "gyro_bias_x_dps": bx,
+        "gyro_bias_y_dps": by,
+        "gyro_bias_z_dps": bz,
+        "mag_ok": mag_ok,
+        "gps_ok": gps_ok,
+        "method": method,
+    }
+
+
 def check_record(
     obj: Any, *, expected_vehicle: str | None = None, latest_t_s: float | None = None
 ) -> dict[str, Any]:
@@ -152,6 +240,10 @@ def check_record(
     latest_t_s: the latest record time accepted (UTC Unix s; the fleet: its clock plus
         max_future_s). None: no upper bound, for a gateway whose own clock may be wrong.
     """
+    if type(obj) is dict:
+        row = _usual_row(obj, expected_vehicle, latest_t_s)
+        if row is not None:
+            return row
     if not isinstance(obj, dict):
         raise RecordInvalid(
             "not_an_object", f"a record must be an object, got {type(obj).__name__}"
