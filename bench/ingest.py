@@ -173,6 +173,9 @@ def _publisher(
 ) -> None:
     import paho.mqtt.client as mqtt
 
+    from gyrogate.fleet.mqtt_ingest import _fast_inbound_properties
+
+    _fast_inbound_properties()  # the publishers decode a PUBACK per publish: less of the CPU
     host, port = address.rsplit(":", 1)
     client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
     # paho walks its whole outgoing queue on every PUBACK while below the in-flight limit:

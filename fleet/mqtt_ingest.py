@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass, field
 
 import paho.mqtt.client as mqtt
+from paho.mqtt import _packet
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
@@ -56,6 +57,36 @@ def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
 
 def default_client_id(settings: FleetSettings) -> str:
     return settings.client_id or f"{settings.group}-{socket.gethostname()}"
+
+
+_PROPERTY_TABLES: dict[int, dict] = {}  # packet type -> the tables of its Properties
+
+
+class _InboundProperties(Properties):
+    """paho's Properties of a received packet, with its lookup tables built once per packet
+    type instead of once per message (paho builds two dicts of 27 entries, 27 list lookups
+    and, to clear, 27 string replacements for every PUBLISH: a fifth of a worker's CPU).
+    The tables are only read; properties a packet carries are set and checked by paho's own
+    code as before."""
+
+    _TABLES = ("packetType", "types", "names", "properties")
+
+    def __init__(self, packetType):
+        template = _PROPERTY_TABLES.get(packetType)
+        if template is None:
+            template = {k: Properties(packetType).__dict__[k] for k in self._TABLES}
+            _PROPERTY_TABLES[packetType] = template
+        self.__dict__.update(template)
+
+    def clear(self):
+        for key in [k for k in self.__dict__ if k not in self._TABLES]:
+            del self.__dict__[key]
+
+
+def _fast_inbound_properties() -> None:
+    """Decode received packets with _InboundProperties (paho's decoder looks the class up
+    in its module at every packet)."""
+    _packet.Properties = _InboundProperties
 
 
 def _buffered_reads(client: mqtt.Client, chunk_bytes: int = 65536) -> None:
@@ -226,6 +257,7 @@ class MqttIngestWorker:
             manual_ack=True,
         )
         _buffered_reads(client)
+        _fast_inbound_properties()
         if s.mqtt_username:
             client.username_pw_set(s.mqtt_username, s.mqtt_password or None)
         if s.mqtt_ca_file:
