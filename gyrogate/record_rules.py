@@ -284,23 +284,12 @@ def check_record(
     bias = obj["gyro_bias_dps"]
     if not isinstance(bias, list) or len(bias) != 3:
         raise RecordInvalid("wrong_type", "gyro_bias_dps must be a list of 3")
-    bx, by, bz = bias
-    if (
-        type(bx) is float
-        and type(by) is float
-        and type(bz) is float
-        and abs(bx) <= GYRO_BIAS_MAX_DPS
-        and abs(by) <= GYRO_BIAS_MAX_DPS
-        and abs(bz) <= GYRO_BIAS_MAX_DPS
-    ):
-        row["gyro_bias_x_dps"], row["gyro_bias_y_dps"], row["gyro_bias_z_dps"] = bx, by, bz
-    else:
-        for axis, b in zip("xyz", bias, strict=True):
-            if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
-                raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
-            if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
-                raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
-            row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
+    for axis, b in zip("xyz", bias, strict=True):
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
+            raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
+        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
+            raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
+        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
     for key in ("mag_ok", "gps_ok"):
         if not isinstance(obj[key], bool):
             raise RecordInvalid("wrong_type", f"{key} must be true or false")

@@ -82,3 +82,12 @@ def wait_for(pred, timeout_s: float = 15.0, what: str = "condition") -> None:
             return
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def valid_rows(records: list[dict], vehicle: str = "car-001") -> list[dict]:
+    """Wire records validated into database rows (every one must be valid)."""
+    from gyrogate.fleet.schema import Limits, validate_batch
+
+    result = validate_batch(batch(records), vehicle, Limits(10**8, 10**6))
+    assert result.rejects == []
+    return result.rows

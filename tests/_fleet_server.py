@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import socket
 import threading
 import time
@@ -45,3 +46,19 @@ def operator_headers(db: FleetDB, name: str = "ops", role: str = "read-only") ->
 
     add_operator(db, name, "correct horse battery staple", role)
     return {"Authorization": f"Bearer {add_token(db, name)}"}
+
+
+def read_events_from(lines, n):
+    """The next n server-sent events (event name and JSON data) of a stream's lines."""
+    events, event = [], {}
+    for line in lines:
+        if line.startswith("event: "):
+            event["event"] = line[7:]
+        elif line.startswith("data: "):
+            event["data"] = json.loads(line[6:])
+        elif line == "" and event:
+            events.append(event)
+            event = {}
+            if len(events) == n:
+                return events
+    raise AssertionError(f"stream ended after {events}")

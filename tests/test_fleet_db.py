@@ -10,10 +10,9 @@ from pathlib import Path
 import pytest
 
 from gyrogate.fleet.db import FleetDB, VehicleExists, hash_token, is_permanent_error, vehicles
-from gyrogate.fleet.schema import Limits, validate_batch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _fleet_records import batch, pg_schema, pg_unavailable, wire
+from _fleet_records import pg_schema, pg_unavailable, valid_rows, wire
 
 PG_WHY_NOT = pg_unavailable()
 NOW = float(int(time.time()))  # whole seconds: the wire keeps milliseconds
@@ -36,10 +35,7 @@ def db(request, tmp_path):
         fleet.close()
 
 
-def rows(records, vehicle="car-001"):
-    result = validate_batch(batch(records), vehicle, Limits(10**8, 10**6))
-    assert result.rejects == []
-    return result.rows
+rows = valid_rows
 
 
 def test_duplicates_are_ignored_and_counted(db):

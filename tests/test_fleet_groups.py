@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import json
 import sys
 import time
 from dataclasses import replace
@@ -19,7 +18,7 @@ from gyrogate.fleet.settings import FleetSettings
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_records import batch, wire
-from _fleet_server import running_server
+from _fleet_server import read_events_from, running_server
 
 NOW = float(int(time.time()))
 PASSWORD = "correct horse battery staple"
@@ -107,7 +106,7 @@ def test_the_stream_carries_only_the_operators_vehicles(fleet):
         db.upsert_statuses([("car-n", True, NOW - 5), ("car-s", True, NOW - 5)])
         with http.stream("GET", "/api/v1/stream", headers=bearer(db, "ann")) as response:
             lines = response.iter_lines()
-            snapshot = next_event(lines)
+            (snapshot,) = read_events_from(lines, 1)
             assert snapshot["event"] == "snapshot"
             assert [s["vehicle"] for s in snapshot["data"]["states"]] == ["car-n"]
             assert [s["vehicle"] for s in snapshot["data"]["statuses"]] == ["car-n"]
@@ -115,9 +114,9 @@ def test_the_stream_carries_only_the_operators_vehicles(fleet):
             post(http, tokens["car-s"], [wire("car-s", seq=2, t_s=NOW - 4)])
             time.sleep(0.5)  # several polls of the stream, not a timing assertion
             post(http, tokens["car-n"], [wire("car-n", seq=2, t_s=NOW - 4)])
-            event = next_event(lines)
+            (event,) = read_events_from(lines, 1)
             while event["event"] == "heartbeat":
-                event = next_event(lines)
+                (event,) = read_events_from(lines, 1)
             assert event["event"] == "state" and event["data"]["vehicle"] == "car-n"
             assert event["data"]["seq"] == 2
 
@@ -130,15 +129,3 @@ def test_rejects_count_only_the_operators_vehicles(fleet):
         root = http.get("/api/v1/rejects", headers=bearer(db, "root")).json()["totals"]
     assert ann == {"out_of_range": 2}
     assert root == {"out_of_range": 2, "bad_json": 5}
-
-
-def next_event(lines) -> dict:
-    event: dict = {}
-    for line in lines:
-        if line.startswith("event: "):
-            event["event"] = line[7:]
-        elif line.startswith("data: "):
-            event["data"] = json.loads(line[6:])
-        elif line == "" and event:
-            return event
-    raise AssertionError("the stream ended")

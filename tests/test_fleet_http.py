@@ -19,7 +19,7 @@ from gyrogate.fleet.settings import FleetSettings
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_records import batch, wire
-from _fleet_server import operator_headers, running_server
+from _fleet_server import operator_headers, read_events_from, running_server
 
 NOW = float(int(time.time()))
 
@@ -204,21 +204,6 @@ def test_stream_sends_a_snapshot_then_new_states(db):
             (state,) = read_events_from(lines, 1)
             assert state["event"] == "state"
             assert state["data"]["seq"] == 2 and state["data"]["heading_deg"] == 200.0
-
-
-def read_events_from(lines, n):
-    events, event = [], {}
-    for line in lines:
-        if line.startswith("event: "):
-            event["event"] = line[7:]
-        elif line.startswith("data: "):
-            event["data"] = json.loads(line[6:])
-        elif line == "" and event:
-            events.append(event)
-            event = {}
-            if len(events) == n:
-                return events
-    raise AssertionError(f"stream ended after {events}")
 
 
 def test_a_huge_integer_rejects_its_record_not_the_batch(client, db):

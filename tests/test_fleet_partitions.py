@@ -13,10 +13,10 @@ from sqlalchemy import Column, MetaData, PrimaryKeyConstraint, Table, create_eng
 
 from gyrogate.fleet import partitions
 from gyrogate.fleet.db import FleetDB, headings
-from gyrogate.fleet.schema import Limits, validate_batch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _fleet_records import PG_URL, batch, pg_schema, pg_unavailable, wire
+from _fleet_records import PG_URL, pg_schema, pg_unavailable, wire
+from _fleet_records import valid_rows as rows
 
 PG_WHY_NOT = pg_unavailable()
 pytestmark = pytest.mark.skipif(bool(PG_WHY_NOT), reason=PG_WHY_NOT or "")
@@ -36,12 +36,6 @@ def db(schema):
     fleet = FleetDB.open(PG_URL, pg_schema=schema)
     yield fleet
     fleet.close()
-
-
-def rows(records, vehicle="car-001"):
-    result = validate_batch(batch(records), vehicle, Limits(10**8, 10**6))
-    assert result.rejects == []
-    return result.rows
 
 
 def days(db) -> set[int]:
