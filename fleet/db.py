@@ -249,7 +249,9 @@ _PG_INGEST = (
     "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING vehicle, seq), "
     f"ins AS (INSERT INTO headings ({_COLS}) SELECT r.* FROM r JOIN k USING (vehicle, seq) "
     "RETURNING 1), "
-    f"lat AS (INSERT INTO latest ({_COLS}) {_select('states')} ON CONFLICT (vehicle) "
+    # Each vehicle's newest row of the batch, in vehicle order (the row locks' order).
+    f"lat AS (INSERT INTO latest ({_COLS}) SELECT DISTINCT ON (vehicle) r.* FROM r "
+    "ORDER BY vehicle, t DESC, seq DESC ON CONFLICT (vehicle) "
     "DO UPDATE SET "
     + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
     + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)) "
@@ -382,16 +384,10 @@ class FleetDB:
         if not rows:
             return InsertResult(0, 0)
         ingested_at = _utc(time.time() if now_s is None else now_s)
-        newest: dict[str, dict[str, Any]] = {}
-        for r in rows:
-            best = newest.get(r["vehicle"])
-            if best is None or (r["t"], r["seq"]) > (best["t"], best["seq"]):
-                newest[r["vehicle"]] = r
         ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
-        states = sorted(newest.values(), key=lambda d: d["vehicle"])
         if self.dialect == "postgresql":
             # Validated rows hold exactly the wire keys (json_to_recordset ignores others).
-            params = {"at": ingested_at, "rows": json_dumps(ordered), "states": json_dumps(states)}
+            params = {"at": ingested_at, "rows": json_dumps(ordered)}
             days = {partitions.day_of(r["t"]) for r in rows}
             self.ensure_partitions(days)
             try:
@@ -406,6 +402,12 @@ class FleetDB:
                 self.ensure_partitions(days)
                 inserted = self._pg_ingest(params)
             return InsertResult(inserted, len(rows) - inserted)
+        newest: dict[str, dict[str, Any]] = {}
+        for r in rows:
+            best = newest.get(r["vehicle"])
+            if best is None or (r["t"], r["seq"]) > (best["t"], best["seq"]):
+                newest[r["vehicle"]] = r
+        states = sorted(newest.values(), key=lambda d: d["vehicle"])
         with self._writer.begin() as conn:
             db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
             inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
