@@ -25,6 +25,7 @@ from __future__ import annotations
 import queue
 import socket
 import ssl
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -129,6 +130,18 @@ def _buffered_reads(client: mqtt.Client, chunk_bytes: int = 65536) -> None:
 
     client._sock_recv = buffered_recv  # type: ignore[method-assign]
     client.loop_read = drain_read  # type: ignore[method-assign]
+
+
+def _ack_qos1(client: mqtt.Client, mids: list[int]) -> None:
+    """PUBACKs of QoS 1 messages, as `client.ack` sends them (no reason code: success),
+    queued as one write: paho's `ack` wakes its network thread and makes a send() for each,
+    a quarter of a worker's CPU at a few hundred messages a commit."""
+    if mids:
+        packet = b"".join([_PUBACK.pack(mqtt.PUBACK, 2, mid) for mid in mids])
+        client._packet_queue(mqtt.PUBACK, packet, 0, 1)
+
+
+_PUBACK = struct.Struct("!BBH")
 
 
 @dataclass
@@ -408,13 +421,20 @@ class MqttIngestWorker:
         for st, why in result.unstorable_statuses:
             self._count([Reject("unstorable", "status: " + why)], st[0])
         generation = self._generation
+        pubacks = []
         for m in batch:
             if m.rejects:
                 self._count(m.rejects, m.vehicle)
-            if m.qos > 0 and m.generation == generation:
+            if m.qos == 1 and m.generation == generation:
+                pubacks.append(m.mid)
+            elif m.qos > 1 and m.generation == generation:
                 self.client.ack(m.mid, m.qos)
+        self._send_pubacks(pubacks)
         with self._unacked_lock:
             self._unacked -= len(batch)
+
+    def _send_pubacks(self, mids: list[int]) -> None:
+        _ack_qos1(self.client, mids)
 
     def _count(self, rejects: list[Reject], vehicle: str) -> None:
         self.stats.rejected += len(rejects)

@@ -67,14 +67,15 @@ def test_worker_stores_acks_after_commit_and_counts_rejects(broker, tmp_path):
     db = SpyDB(base.engine, events)
     worker = MqttIngestWorker(db, settings_for(broker, "t1"), "t1-worker")
     acked: list[int] = []
-    real_ack = worker.client.ack
+    real_acks = worker._send_pubacks
 
-    def spy_ack(mid, qos):
-        events.append(("ack", mid))
-        acked.append(mid)
-        return real_ack(mid, qos)
+    def spy_acks(mids):
+        for mid in mids:
+            events.append(("ack", mid))
+            acked.append(mid)
+        return real_acks(mids)
 
-    worker.client.ack = spy_ack
+    worker._send_pubacks = spy_acks
     worker.start()
     pub = publisher(broker)
     try:
@@ -200,13 +201,13 @@ def test_database_errors_are_retried_and_nothing_is_acked_before(broker, tmp_pat
     db = FlakyDB(base.engine, failures=3)
     worker = MqttIngestWorker(db, settings_for(broker, "t2"), "t2-worker")
     acked_at_count: list[int] = []
-    real_ack = worker.client.ack
+    real_acks = worker._send_pubacks
 
-    def spy_ack(mid, qos):
-        acked_at_count.append(base.count())
-        return real_ack(mid, qos)
+    def spy_acks(mids):
+        acked_at_count.extend(base.count() for _ in mids)
+        return real_acks(mids)
 
-    worker.client.ack = spy_ack
+    worker._send_pubacks = spy_acks
     worker.start()
     pub = publisher(broker)
     try:
@@ -330,8 +331,8 @@ def test_a_record_the_database_refuses_is_counted_acked_and_the_rest_stored(brok
         )
     worker = MqttIngestWorker(db, settings_for(broker, "refuse"), "refuse-worker")
     acked: list[int] = []
-    real_ack = worker.client.ack
-    worker.client.ack = lambda mid, qos: acked.append(mid) or real_ack(mid, qos)
+    real_acks = worker._send_pubacks
+    worker._send_pubacks = lambda mids: acked.extend(mids) or real_acks(mids)
     worker.start()
     pub = publisher(broker)
     try:
