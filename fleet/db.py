@@ -181,23 +181,22 @@ operator_sessions = Table(
     Column("expires_at", TS, nullable=False),
 )
 
-# Who sees which vehicle (fleet/groups.py): operators and vehicles belong to groups.
-operator_groups = Table(
-    "operator_groups",
-    metadata,
-    Column("operator", String(64), nullable=False),
-    Column("grp", String(64), nullable=False),
-    PrimaryKeyConstraint("operator", "grp", name="operator_groups_pk"),
-)
 
-vehicle_groups = Table(
-    "vehicle_groups",
-    metadata,
-    Column("vehicle", String(64), nullable=False),
-    Column("grp", String(64), nullable=False),
-    PrimaryKeyConstraint("vehicle", "grp", name="vehicle_groups_pk"),
-    Index("vehicle_groups_grp", "grp"),
-)
+def _membership(name: str, member: str) -> Table:
+    """(member, group) pairs: who or what belongs to which group."""
+    return Table(
+        name,
+        metadata,
+        Column(member, String(64), nullable=False),
+        Column("grp", String(64), nullable=False),
+        PrimaryKeyConstraint(member, "grp", name=f"{name}_pk"),
+        Index(f"{name}_grp", "grp"),
+    )
+
+
+# Who sees which vehicle (fleet/groups.py): operators and vehicles belong to groups.
+operator_groups = _membership("operator_groups", "operator")
+vehicle_groups = _membership("vehicle_groups", "vehicle")
 
 RECORD_KEYS = [c.name for c in headings.columns]
 # The partitioned table's columns (no primary key: heading_keys stands in for it).
