@@ -212,22 +212,29 @@ _PG_TYPES = {
     "gps_ok": "boolean",
     "method": "text",
 }
-# PostgreSQL: the whole batch as one JSON array parameter, unpacked by json_to_recordset: one
-# statement of fixed text whatever the batch size, and both sides of the conversion in C
-# (orjson, the server's JSON parser). Array parameters (unnest) cost ~80 times as much in
-# psycopg's Python list dumper, which was most of a worker's time. `t` travels as Unix
-# seconds; `ingested_at` is one parameter for the batch.
+# PostgreSQL: the batch as one array literal per column (text parameters cast to arrays)
+# unpacked by unnest: one statement of fixed text whatever the batch size. Each literal is
+# the JSON text of the column's values with braces for brackets (orjson: numbers in their
+# shortest exact form, `null` and `true`/`false` as PostgreSQL reads them; ids and methods
+# are validated to need no escaping). The server parses that in half the time of a
+# json_to_recordset of the same rows (11 -> 5 us a record, measured), which repeated every
+# key name; psycopg's own list dumper for array parameters would cost the worker far more.
+# `t` travels as Unix seconds; `ingested_at` is one parameter for the batch.
 _WIRE_KEYS = [str(k) for k in RECORD_KEYS if k != "ingested_at"]
 
 
-def _select(param: str) -> str:
-    recordset = "json_to_recordset(%({})s::json) AS r({})".format(
-        param, ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
-    )
-    return "SELECT {}, %(at)s::timestamptz AS ingested_at FROM {}".format(
+def _select() -> str:
+    arrays = ", ".join(f"%(c_{k})s::{_PG_TYPES.get(k, 'float8')}[]" for k in _WIRE_KEYS)
+    return "SELECT {}, %(at)s::timestamptz AS ingested_at FROM unnest({}) AS r({})".format(
         ", ".join("to_timestamp(r.t) AS t" if k == "t" else f"r.{k}" for k in _WIRE_KEYS),
-        recordset,
+        arrays,
+        ", ".join(_WIRE_KEYS),
     )
+
+
+def _column_literals(rows: Sequence[dict[str, Any]]) -> dict[str, str]:
+    """The `c_<key>` parameters of _select: each column of validated rows as an array literal."""
+    return {f"c_{k}": "{" + json_dumps([r[k] for r in rows])[1:-1] + "}" for k in _WIRE_KEYS}
 
 
 _COLS = ", ".join(RECORD_KEYS)
@@ -243,7 +250,7 @@ _COLS = ", ".join(RECORD_KEYS)
 # The key table decides what is new (its RETURNING feeds the row insert), so a record resent
 # with another `t`, which would fall into another day's partition, is still refused.
 _PG_INGEST = (
-    f"WITH r AS MATERIALIZED ({_select('rows')}), "
+    f"WITH r AS MATERIALIZED ({_select()}), "
     "k AS (INSERT INTO heading_keys (vehicle, seq, t) SELECT vehicle, seq, t FROM r "
     "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING vehicle, seq), "
     f"ins AS (INSERT INTO headings ({_COLS}) SELECT r.* FROM r JOIN k USING (vehicle, seq) "
@@ -385,8 +392,7 @@ class FleetDB:
         ingested_at = _utc(time.time() if now_s is None else now_s)
         ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
         if self.dialect == "postgresql":
-            # Validated rows hold exactly the wire keys (json_to_recordset ignores others).
-            params = {"at": ingested_at, "rows": json_dumps(ordered)}
+            params = {"at": ingested_at, **_column_literals(ordered)}
             days = {partitions.day_of(r["t"]) for r in rows}
             self.ensure_partitions(days)
             try:

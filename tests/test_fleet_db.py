@@ -254,3 +254,18 @@ def test_registered_ids_are_all_of_them_or_none_past_the_bound(db):
     registry.preload()
     db.registered = None  # a lookup now would fail: preloaded ids need none
     assert registry.unknown({"car-a", "car-c"}) == set()
+
+
+def test_nulls_edge_values_and_a_method_named_null_are_stored_exactly(db):
+    recs = [
+        wire(seq=1, t_s=NOW - 5, lat=None, lon=None, heading_deg=None, method="null",
+             gyro_bias_dps=[None, 1e-7, -499.99999999], mag_ok=False),
+        wire(seq=2, t_s=NOW - 4.25, speed_mps=0, cog_deg=359.99999999999994, pitch_deg=-90,
+             roll_deg=180.0),
+    ]  # fmt: skip
+    db.insert_rows(rows(recs))
+    stored = db.track("car-001", None, None)
+    for got, sent in zip(stored, recs, strict=True):
+        for key in ("lat", "lon", "heading_deg", "method", "gyro_bias_dps", "mag_ok", "t"):
+            assert got[key] == sent[key], key
+        assert got["cog_deg"] == sent["cog_deg"] and got["speed_mps"] == float(sent["speed_mps"])
