@@ -11,8 +11,8 @@ Measured:
 - latency: from the publish of a record's batch to the moment the worker's commit of it had
   returned (the earliest a PUBACK can go out). A row's `ingested_at` is stamped before its
   transaction began, so it is not used as the commit time: each worker keeps a commit log
-  (settings.commit_log), one line per committed batch with the batch's `ingested_at` stamp
-  (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
+  (`fleet worker --commit-log`), one line per committed batch with the batch's `ingested_at`
+  stamp (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
   at once (the same microsecond) takes the later commit, so a collision can only overstate.
   Rows with no logged commit are counted (`latency_unmatched`), never guessed.
 - records/s: distinct records stored over the time from the first publish to the last commit.
@@ -173,6 +173,9 @@ def _publisher(
 ) -> None:
     import paho.mqtt.client as mqtt
 
+    from gyrogate.fleet.mqtt_ingest import _fast_inbound_properties
+
+    _fast_inbound_properties()  # the publishers decode a PUBACK per publish: less of the CPU
     host, port = address.rsplit(":", 1)
     client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
     # paho walks its whole outgoing queue on every PUBACK while below the in-flight limit:
@@ -193,6 +196,19 @@ def _publisher(
     sent = np.zeros((len(schedule), 4))  # vehicle index, k, publish time, lateness
     iso = _IsoClock()
     templates = [_TEMPLATE.format(v=name, lat=48.1 + i * 1e-4) for i, name in enumerate(names)]
+    # Every payload before the start (about 1.7 KB a publish), stamped with the time it is
+    # due: the publishers share the machine with what is measured, and formatting was most
+    # of their CPU.
+    payloads = []
+    for offset, i, k in schedule:
+        due = start_at + offset
+        first = k * batch
+        record = templates[i]
+        parts = []
+        for j in range(batch):
+            h = (i * 7.0 + first + j) % 360.0
+            parts.append(record % (first + j, iso(due - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
+        payloads.append((f"{prefix}/{names[i]}/heading", ("[" + ",".join(parts) + "]").encode()))
     infos = []
     while time.time() < start_at:
         time.sleep(0.001)
@@ -202,17 +218,9 @@ def _publisher(
         delay = due - time.time()
         if delay > 0:
             time.sleep(delay)
-        name = names[i]
-        first = k * batch
-        now = time.time()
-        record = templates[i]
-        parts = []
-        for j in range(batch):
-            h = (i * 7.0 + first + j) % 360.0
-            parts.append(record % (first + j, iso(now - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
-        payload = "[" + ",".join(parts) + "]"
+        topic, payload = payloads[row]
         t_pub = time.time()
-        infos.append(client.publish(f"{prefix}/{name}/heading", payload, qos=1))
+        infos.append(client.publish(topic, payload, qos=1))
         sent[row] = (i, k, t_pub, t_pub - due)
     deadline = time.monotonic() + 120
     for info in infos:
@@ -246,17 +254,16 @@ def _start_workers(
         log = tmp / f"worker-{i}.log"
         conf = tmp / f"fleet-{i}.toml"
         conf.write_text(
-            "[fleet]\n"
             f'db_url = "{_with_application_name(db_url, run_id)}"\n'
             f'pg_schema = "{schema or ""}"\n'
             f'mqtt = "{address}"\n'
             f'group = "bench-{run_id}"\n'
             f'topic_prefix = "bench-{run_id}/v1"\n'
-            f'commit_log = "{tmp / f"commits-{i}.log"}"\n'
             "session_expiry_s = 60\n"
         )
         cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", "--config", str(conf),
-               "--client-id", f"bench-{run_id}-{i}"]  # fmt: skip
+               "--client-id", f"bench-{run_id}-{i}",
+               "--commit-log", str(tmp / f"commits-{i}.log")]  # fmt: skip
         procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log.open("wb")), log))
     deadline = time.monotonic() + 30
     while not all('"connected"' in log.read_text() for _, log in procs):
@@ -331,7 +338,13 @@ def _publish_and_measure(
 ) -> dict:
     names = _vehicle_names(config, run_id)
     ctx = mp.get_context("spawn")
-    start_at = time.time() + 2.0 + 0.3 * config.publishers  # after the publishers started
+    # After the publishers started and formatted their payloads (~10 us a record).
+    start_at = (
+        time.time()
+        + 2.0
+        + 0.3 * config.publishers
+        + 2e-5 * config.vehicles * config.seconds / config.publishers
+    )
     outs, procs = [], []
     for p in range(config.publishers):
         out = str(tmp / f"pub-{p}.pickle")

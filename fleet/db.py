@@ -1,9 +1,11 @@
 """The fleet database through SQLAlchemy 2: PostgreSQL in production, SQLite embedded.
 
 Tables:
-- headings: every accepted record, primary key (vehicle, seq). Redelivered and resent records
-  are dropped by ON CONFLICT DO NOTHING (both dialects), so ingest is idempotent and any
-  number of workers may write at once.
+- headings: every accepted record, unique by (vehicle, seq). Redelivered and resent records
+  are dropped by ON CONFLICT DO NOTHING, so ingest is idempotent and any number of workers
+  may write at once. SQLite: one table, primary key (vehicle, seq). PostgreSQL: partitioned
+  by day, behind the key table heading_keys (vehicle, seq) that refuses duplicates across
+  partitions (fleet/partitions.py); retention drops whole days.
 - latest: one row per vehicle, replaced only by a record with a later `t` (ties: higher seq),
   so an old record arriving late (shared subscriptions do not keep order) never wins.
 - vehicles: the registered vehicles (ingest refuses any other) and their HTTP ingest tokens,
@@ -17,23 +19,26 @@ Tables:
   and ACL files (fleet/broker_auth.py).
 - operators, operator_tokens, operator_sessions: who may read the query API and the live
   page: argon2 password hashes, SHA-256 of API tokens and of session ids (fleet/operators.py).
+- operator_groups, vehicle_groups: which groups operators and vehicles belong to, which
+  decides the vehicles an operator sees (fleet/groups.py).
 
 Times are timezone-aware UTC (timestamptz on PostgreSQL). `ingested_at` is the server time at
 which the batch holding the record was written, taken before its transaction began: it orders
 and identifies a worker's batches (the live page polls by it), it is not the commit time. A
-worker that keeps a commit log (settings.commit_log) writes, after each commit, the batch's
-`ingested_at` as `stamp_us` with the time its commit returned; that is what the ingest bench
-measures latency to.
+worker that keeps a commit log (bench instrumentation: `fleet worker --commit-log`) writes,
+after each commit, the batch's `ingested_at` as `stamp_us` with the time its commit
+returned; that is what the ingest bench measures latency to.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import secrets
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -58,10 +63,13 @@ from sqlalchemy import (
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
+from gyrogate.fleet import partitions
 from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, json_dumps, row_to_wire
+from gyrogate.log import get_logger
 from gyrogate.storage.engine import make_engine, writer
 from gyrogate.vehicle_id import vehicle_id_problem
 
+log = get_logger("gyrogate.fleet.db")
 metadata = MetaData()
 TS = DateTime(timezone=True)
 
@@ -173,7 +181,30 @@ operator_sessions = Table(
     Column("expires_at", TS, nullable=False),
 )
 
+
+def _membership(name: str, member: str) -> Table:
+    """(member, group) pairs: who or what belongs to which group."""
+    return Table(
+        name,
+        metadata,
+        Column(member, String(64), nullable=False),
+        Column("grp", String(64), nullable=False),
+        PrimaryKeyConstraint(member, "grp", name=f"{name}_pk"),
+        Index(f"{name}_grp", "grp"),
+    )
+
+
+# Who sees which vehicle (fleet/groups.py): operators and vehicles belong to groups.
+operator_groups = _membership("operator_groups", "operator")
+vehicle_groups = _membership("vehicle_groups", "vehicle")
+
 RECORD_KEYS = [c.name for c in headings.columns]
+# The partitioned table's columns (no primary key: heading_keys stands in for it).
+_PG_HEADINGS_COLUMNS = ", ".join(
+    f"{c.name} {c.type.compile(dialect=postgresql.dialect())}" + ("" if c.nullable else " NOT NULL")
+    for c in headings.columns
+)
+PARTITION_DAYS_AHEAD = 2
 _PG_TYPES = {
     "vehicle": "text",
     "seq": "bigint",
@@ -181,21 +212,29 @@ _PG_TYPES = {
     "gps_ok": "boolean",
     "method": "text",
 }
-# PostgreSQL: the whole batch as one JSON array parameter, unpacked by json_to_recordset: one
-# statement of fixed text whatever the batch size, and both sides of the conversion in C
-# (orjson, the server's JSON parser). Array parameters (unnest) cost ~80 times as much in
-# psycopg's Python list dumper, which was most of a worker's time. `t` travels as Unix
-# seconds; `ingested_at` is one parameter for the batch.
+# PostgreSQL: the batch as one array literal per column (text parameters cast to arrays)
+# unpacked by unnest: one statement of fixed text whatever the batch size. Each literal is
+# the JSON text of the column's values with braces for brackets (orjson: numbers in their
+# shortest exact form, `null` and `true`/`false` as PostgreSQL reads them; ids and methods
+# are validated to need no escaping). The server parses that in half the time of a
+# json_to_recordset of the same rows (11 -> 5 us a record, measured), which repeated every
+# key name; psycopg's own list dumper for array parameters would cost the worker far more.
+# `t` travels as Unix seconds; `ingested_at` is one parameter for the batch.
 _WIRE_KEYS = [str(k) for k in RECORD_KEYS if k != "ingested_at"]
 
 
-def _select(param: str) -> str:
-    recordset = "json_to_recordset(%({})s::json) AS r({})".format(
-        param, ", ".join(f"{k} {_PG_TYPES.get(k, 'float8')}" for k in _WIRE_KEYS)
+def _select() -> str:
+    arrays = ", ".join(f"%(c_{k})s::{_PG_TYPES.get(k, 'float8')}[]" for k in _WIRE_KEYS)
+    return "SELECT {}, %(at)s::timestamptz AS ingested_at FROM unnest({}) AS r({})".format(
+        ", ".join("to_timestamp(r.t) AS t" if k == "t" else f"r.{k}" for k in _WIRE_KEYS),
+        arrays,
+        ", ".join(_WIRE_KEYS),
     )
-    return "SELECT {}, %(at)s::timestamptz FROM {}".format(
-        ", ".join("to_timestamp(r.t)" if k == "t" else f"r.{k}" for k in _WIRE_KEYS), recordset
-    )
+
+
+def _column_literals(rows: Sequence[dict[str, Any]]) -> dict[str, str]:
+    """The `c_<key>` parameters of _select: each column of validated rows as an array literal."""
+    return {f"c_{k}": "{" + json_dumps([r[k] for r in rows])[1:-1] + "}" for k in _WIRE_KEYS}
 
 
 _COLS = ", ".join(RECORD_KEYS)
@@ -208,10 +247,17 @@ _COLS = ", ".join(RECORD_KEYS)
 # outer query has drained `ins`); a deadlock across them needs two workers holding copies
 # of the same record at once, is detected by the server, and is retried like any transient
 # error (nothing is acknowledged before the statement returned).
+# The key table decides what is new (its RETURNING feeds the row insert), so a record resent
+# with another `t`, which would fall into another day's partition, is still refused.
 _PG_INGEST = (
-    f"WITH ins AS (INSERT INTO headings ({_COLS}) {_select('rows')} "
-    "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING 1), "
-    f"lat AS (INSERT INTO latest ({_COLS}) {_select('states')} ON CONFLICT (vehicle) "
+    f"WITH r AS MATERIALIZED ({_select()}), "
+    "k AS (INSERT INTO heading_keys (vehicle, seq, t) SELECT vehicle, seq, t FROM r "
+    "ON CONFLICT (vehicle, seq) DO NOTHING RETURNING vehicle, seq), "
+    f"ins AS (INSERT INTO headings ({_COLS}) SELECT r.* FROM r JOIN k USING (vehicle, seq) "
+    "RETURNING 1), "
+    # Each vehicle's newest row of the batch, in vehicle order (the row locks' order).
+    f"lat AS (INSERT INTO latest ({_COLS}) SELECT DISTINCT ON (vehicle) r.* FROM r "
+    "ORDER BY vehicle, t DESC, seq DESC ON CONFLICT (vehicle) "
     "DO UPDATE SET "
     + ", ".join(f"{k} = EXCLUDED.{k}" for k in RECORD_KEYS if k != "vehicle")
     + " WHERE (EXCLUDED.t, EXCLUDED.seq) > (latest.t, latest.seq)) "
@@ -302,13 +348,30 @@ class FleetDB:
         self._token_cache: dict[tuple[str, str], float] = {}
         self._token_refused: dict[tuple[str, str], float] = {}
         self._token_lock = threading.Lock()
+        self._days: set[int] = set()  # PostgreSQL: days known to have their partition
+        self._days_lock = threading.Lock()
+        self._local = threading.local()  # pinned_ingest's connection of each thread
 
     @classmethod
     def open(cls, url: str, *, pg_schema: str | None = None) -> FleetDB:
         """Open (and create the tables of) a database URL or SQLite file path."""
         engine = make_engine(url, pg_schema=pg_schema, synchronous="NORMAL")
-        metadata.create_all(engine, checkfirst=True)
-        return cls(engine)
+        if engine.dialect.name != "postgresql":
+            metadata.create_all(engine, checkfirst=True)
+            return cls(engine)
+        metadata.create_all(
+            engine, tables=[t for t in metadata.sorted_tables if t is not headings], checkfirst=True
+        )
+        with engine.begin() as conn:
+            kind = partitions.relkind(conn, "headings")
+            if kind is None:
+                partitions.create_tables(conn, _PG_HEADINGS_COLUMNS)
+            elif kind == "r":
+                moved = partitions.migrate(conn, _PG_HEADINGS_COLUMNS, list(RECORD_KEYS))
+                log.info("headings migrated to day partitions", records=moved)
+        db = cls(engine)
+        db.create_partitions_ahead(PARTITION_DAYS_AHEAD)
+        return db
 
     def close(self) -> None:
         self.engine.dispose()
@@ -327,19 +390,29 @@ class FleetDB:
         if not rows:
             return InsertResult(0, 0)
         ingested_at = _utc(time.time() if now_s is None else now_s)
+        ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
+        if self.dialect == "postgresql":
+            params = {"at": ingested_at, **_column_literals(ordered)}
+            days = {partitions.day_of(r["t"]) for r in rows}
+            self.ensure_partitions(days)
+            try:
+                inserted = self._pg_ingest(params)
+            except sa_exc.IntegrityError as exc:
+                if not _no_partition(exc):
+                    raise
+                # A partition this process knew of is gone (retention elsewhere dropped it):
+                # not the data's fault, so look again and retry once.
+                with self._days_lock:
+                    self._days.clear()
+                self.ensure_partitions(days)
+                inserted = self._pg_ingest(params)
+            return InsertResult(inserted, len(rows) - inserted)
         newest: dict[str, dict[str, Any]] = {}
         for r in rows:
             best = newest.get(r["vehicle"])
             if best is None or (r["t"], r["seq"]) > (best["t"], best["seq"]):
                 newest[r["vehicle"]] = r
-        ordered = sorted(rows, key=lambda d: (d["vehicle"], d["seq"]))
         states = sorted(newest.values(), key=lambda d: d["vehicle"])
-        if self.dialect == "postgresql":
-            # Validated rows hold exactly the wire keys (json_to_recordset ignores others).
-            params = {"at": ingested_at, "rows": json_dumps(ordered), "states": json_dumps(states)}
-            with self._autocommit.connect() as conn:
-                inserted = int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
-            return InsertResult(inserted, len(rows) - inserted)
         with self._writer.begin() as conn:
             db_rows = [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in ordered]
             inserted = len(conn.execute(self._sqlite_insert, db_rows).all())
@@ -348,6 +421,56 @@ class FleetDB:
                 [dict(r, t=_utc(r["t"]), ingested_at=ingested_at) for r in states],
             )
         return InsertResult(inserted, len(rows) - inserted)
+
+    def _pg_ingest(self, params: dict[str, Any]) -> int:
+        if not getattr(self._local, "pinned", False):
+            with self._autocommit.connect() as conn:
+                return int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._local.conn = self._autocommit.connect()
+        try:
+            return int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
+        except BaseException:
+            # Whatever failed, the next statement starts from a checked-out (pinged) one.
+            self._local.conn = None
+            conn.close()
+            raise
+
+    @contextlib.contextmanager
+    def pinned_ingest(self) -> Iterator[None]:
+        """Within the block, this thread's ingest statements reuse one connection: no pool
+        checkout and no liveness ping (a round trip to the server) per batch, which cost an
+        ingest worker as much as the insert itself. A failed statement drops it. For a
+        thread that does nothing but write batches (the MQTT writer); the HTTP threads take
+        from the pool per request."""
+        self._local.pinned = True
+        try:
+            yield
+        finally:
+            self._local.pinned = False
+            conn, self._local.conn = getattr(self._local, "conn", None), None
+            if conn is not None:
+                conn.close()
+
+    def ensure_partitions(self, days: Iterable[int]) -> None:
+        """PostgreSQL: create the day partitions (days since the epoch, UTC) not there yet."""
+        if self.dialect != "postgresql":
+            return
+        with self._days_lock:
+            missing = set(days) - self._days
+        if not missing:
+            return
+        with self._writer.begin() as conn:
+            have = partitions.ensure_days(conn, missing)
+        with self._days_lock:
+            self._days |= have
+
+    def create_partitions_ahead(self, days_ahead: int, *, now_s: float | None = None) -> None:
+        """PostgreSQL: the partitions of today and the next `days_ahead` days, so that the
+        day's first records do not wait for DDL (and a clock a little ahead finds one)."""
+        today = partitions.day_of(time.time() if now_s is None else now_s)
+        self.ensure_partitions(range(today, today + days_ahead + 1))
 
     @property
     def _sqlite_insert(self):
@@ -460,14 +583,29 @@ class FleetDB:
         with self.engine.connect() as conn:
             return [_status(r._mapping) for r in conn.execute(q)]
 
-    def reject_totals(self) -> dict[str, int]:
+    def reject_totals(self, vehicles_: Iterable[str] | None = None) -> dict[str, int]:
+        """Reject counts by reason, of every vehicle (None) or of those given."""
+        q = select(rejects.c.reason, func.sum(rejects.c.count)).group_by(rejects.c.reason)
+        if vehicles_ is not None:
+            q = q.where(rejects.c.vehicle.in_(sorted(vehicles_)))
         with self.engine.connect() as conn:
-            q = select(rejects.c.reason, func.sum(rejects.c.count)).group_by(rejects.c.reason)
             return {r: int(n) for r, n in conn.execute(q)}
 
     def retention(self, max_age_s: float, *, now_s: float | None = None) -> int:
-        """Delete records whose `t` is older than max_age_s; the latest table is kept."""
-        cutoff = _utc((time.time() if now_s is None else now_s) - max_age_s)
+        """Remove records whose `t` is older than max_age_s; the latest table is kept.
+
+        SQLite deletes them. PostgreSQL drops the day partitions that lie entirely before the
+        cutoff (the day holding it is kept whole until the next day's pass): no row deletes,
+        no bloat. Returns the records removed.
+        """
+        cutoff_s = (time.time() if now_s is None else now_s) - max_age_s
+        cutoff = _utc(cutoff_s)
+        if self.dialect == "postgresql":
+            with self._writer.begin() as conn:
+                removed = partitions.drop_before(conn, cutoff_s)
+            with self._days_lock:
+                self._days = {d for d in self._days if d >= partitions.day_of(cutoff_s)}
+            return removed
         with self._writer.begin() as conn:
             return conn.execute(delete(headings).where(headings.c.t < cutoff)).rowcount
 
@@ -682,6 +820,12 @@ class FleetDB:
     def count(self) -> int:
         with self.engine.connect() as conn:
             return int(conn.execute(select(func.count()).select_from(headings)).scalar_one())
+
+
+def _no_partition(exc: BaseException) -> bool:
+    """PostgreSQL refused a row for want of a partition for its day (check_violation)."""
+    orig = getattr(exc, "orig", None)
+    return getattr(orig, "sqlstate", None) == "23514" and "no partition" in str(orig)
 
 
 def _short(exc: BaseException) -> str:

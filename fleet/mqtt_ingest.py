@@ -11,9 +11,10 @@ broker keeps what was in flight to a killed worker and hands it back when it rec
 (mosquitto); brokers that redispatch a dead member's messages to the rest of the group (EMQX)
 need no restart. Either way a record may come twice: the database ignores duplicates.
 
-With settings.commit_log set, the writer appends a line per committed batch (its
-`ingested_at` stamp in microseconds and the time the commit returned): the ingest bench's
-latency is measured to that, since the stamp is taken before the transaction.
+With a commit log (bench instrumentation: `fleet worker --commit-log FILE`), the writer
+appends a line per committed batch (its `ingested_at` stamp in microseconds and the time the
+commit returned): the ingest bench's latency is measured to that, since the stamp is taken
+before the transaction.
 
 Acks of messages received on an earlier connection are not sent: after a reconnect the broker
 resends them (same packet id, DUP set) and those copies are acked once stored again.
@@ -24,16 +25,18 @@ from __future__ import annotations
 import queue
 import socket
 import ssl
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
 
 import paho.mqtt.client as mqtt
+from paho.mqtt import _packet
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
-from gyrogate.fleet.db import FleetDB, stamp_us
+from gyrogate.fleet.db import PARTITION_DAYS_AHEAD, FleetDB, stamp_us
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_status
 from gyrogate.fleet.settings import FleetSettings
@@ -43,6 +46,8 @@ from gyrogate.log import get_logger
 log = get_logger("gyrogate.fleet.mqtt")
 RETRY_MIN_S = 0.2
 RETRY_MAX_S = 10.0
+# PostgreSQL: how often the writer makes sure the next days' partitions exist.
+PARTITIONS_CHECK_S = 3600.0
 
 
 def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
@@ -54,6 +59,90 @@ def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
 
 def default_client_id(settings: FleetSettings) -> str:
     return settings.client_id or f"{settings.group}-{socket.gethostname()}"
+
+
+_PROPERTY_TABLES: dict[int, dict] = {}  # packet type -> the tables of its Properties
+
+
+class _InboundProperties(Properties):
+    """paho's Properties of a received packet, with its lookup tables built once per packet
+    type instead of once per message (paho builds two dicts of 27 entries, 27 list lookups
+    and, to clear, 27 string replacements for every PUBLISH: a fifth of a worker's CPU).
+    The tables are only read; properties a packet carries are set and checked by paho's own
+    code as before."""
+
+    _TABLES = ("packetType", "types", "names", "properties")
+
+    def __init__(self, packetType):
+        template = _PROPERTY_TABLES.get(packetType)
+        if template is None:
+            template = {k: Properties(packetType).__dict__[k] for k in self._TABLES}
+            _PROPERTY_TABLES[packetType] = template
+        self.__dict__.update(template)
+
+    def clear(self):
+        for key in [k for k in self.__dict__ if k not in self._TABLES]:
+            del self.__dict__[key]
+
+
+def _fast_inbound_properties() -> None:
+    """Decode received packets with _InboundProperties (paho's decoder looks the class up
+    in its module at every packet)."""
+    _packet.Properties = _InboundProperties
+
+
+def _buffered_reads(client: mqtt.Client, chunk_bytes: int = 65536) -> None:
+    """Make paho read what the socket holds in one recv and parse every packet in it per
+    wakeup. paho 2 reads a packet with a recv per header byte, then the rest, and returns to
+    select() after each packet: five system calls a message, most of a worker's network
+    thread at thousands of messages a second. Its packet parser and all state stay paho's;
+    only `_sock_recv` (where it reads) and `loop_read` (how many packets a wakeup parses)
+    change. Data left from an earlier socket is dropped on a reconnect."""
+    state = {"sock": None, "data": b"", "pos": 0}
+    sock_recv = client._sock_recv
+    loop_read = client.loop_read
+
+    def buffered_recv(bufsize: int) -> bytes:
+        if state["sock"] is not client._sock:
+            state.update(sock=client._sock, data=b"", pos=0)
+        data, pos = state["data"], state["pos"]
+        if pos >= len(data):
+            data, pos = sock_recv(chunk_bytes), 0  # BlockingIOError when nothing is there
+            state["data"] = data
+            if not data:
+                state["pos"] = 0
+                return data  # the connection closed
+        end = min(pos + bufsize, len(data))
+        state["pos"] = end
+        return data[pos:end]
+
+    def drain_read(max_packets: int = 1) -> mqtt.MQTTErrorCode:
+        rc = loop_read(max_packets)
+        # Every whole packet already read is parsed before select() sleeps again: the
+        # socket would not wake it for data that is in the buffer.
+        while (
+            rc == mqtt.MQTTErrorCode.MQTT_ERR_SUCCESS
+            and client._sock is not None
+            and state["sock"] is client._sock
+            and state["pos"] < len(state["data"])
+        ):
+            rc = loop_read(max_packets)
+        return rc
+
+    client._sock_recv = buffered_recv  # type: ignore[method-assign]
+    client.loop_read = drain_read  # type: ignore[method-assign]
+
+
+def _ack_qos1(client: mqtt.Client, mids: list[int]) -> None:
+    """PUBACKs of QoS 1 messages, as `client.ack` sends them (no reason code: success),
+    queued as one write: paho's `ack` wakes its network thread and makes a send() for each,
+    a quarter of a worker's CPU at a few hundred messages a commit."""
+    if mids:
+        packet = b"".join([_PUBACK.pack(mqtt.PUBACK, 2, mid) for mid in mids])
+        client._packet_queue(mqtt.PUBACK, packet, 0, 1)
+
+
+_PUBACK = struct.Struct("!BBH")
 
 
 @dataclass
@@ -122,6 +211,8 @@ class MqttIngestWorker:
     """One ingest worker: a paho client thread and a writer thread. start() / stop().
 
     client_id: stable id of this worker (its session lives on the broker under it).
+    commit_log: a file to append one line per committed batch to (its `ingested_at` stamp in
+    microseconds and the Unix time the commit returned): the ingest bench's instrumentation.
     """
 
     def __init__(
@@ -132,8 +223,10 @@ class MqttIngestWorker:
         rejects: RejectCounter | None = None,
         *,
         drain: bool = False,
+        commit_log: str | None = None,
     ):
         self.db = db
+        self.commit_log_path = commit_log
         self.drain_only = drain
         self.settings = settings
         self.client_id = client_id
@@ -178,6 +271,8 @@ class MqttIngestWorker:
             protocol=mqtt.MQTTv5,
             manual_ack=True,
         )
+        _buffered_reads(client)
+        _fast_inbound_properties()
         if s.mqtt_username:
             client.username_pw_set(s.mqtt_username, s.mqtt_password or None)
         if s.mqtt_ca_file:
@@ -330,13 +425,20 @@ class MqttIngestWorker:
         for st, why in result.unstorable_statuses:
             self._count([Reject("unstorable", "status: " + why)], st[0])
         generation = self._generation
+        pubacks = []
         for m in batch:
             if m.rejects:
                 self._count(m.rejects, m.vehicle)
-            if m.qos > 0 and m.generation == generation:
+            if m.qos == 1 and m.generation == generation:
+                pubacks.append(m.mid)
+            elif m.qos > 1 and m.generation == generation:
                 self.client.ack(m.mid, m.qos)
+        self._send_pubacks(pubacks)
         with self._unacked_lock:
             self._unacked -= len(batch)
+
+    def _send_pubacks(self, mids: list[int]) -> None:
+        _ack_qos1(self.client, mids)
 
     def _count(self, rejects: list[Reject], vehicle: str) -> None:
         self.stats.rejected += len(rejects)
@@ -363,7 +465,8 @@ class MqttIngestWorker:
 
     def _write_loop(self) -> None:
         try:
-            self._write_loop_inner()
+            with self.db.pinned_ingest():
+                self._write_loop_inner()
         except Exception as exc:
             # A bug, not input (input never raises): stop acking and let the process be
             # restarted; the broker still holds every unacknowledged message.
@@ -376,6 +479,7 @@ class MqttIngestWorker:
         except SQLAlchemyError as exc:  # the batches look vehicles up as they come instead
             log.warning("could not preload the registered vehicles", error=repr(exc)[:300])
         last_flush = time.monotonic()
+        last_ahead = last_flush  # FleetDB.open made the next days' partitions
         while True:
             stopping = self._stop.is_set()
             batch = self._take_batch()
@@ -388,6 +492,12 @@ class MqttIngestWorker:
             if time.monotonic() - last_flush >= self.settings.reject_flush_s:
                 self._flush_rejects()
                 last_flush = time.monotonic()
+            if time.monotonic() - last_ahead >= PARTITIONS_CHECK_S:
+                last_ahead = time.monotonic()
+                try:
+                    self.db.create_partitions_ahead(PARTITION_DAYS_AHEAD)
+                except SQLAlchemyError as exc:  # a batch of a new day creates its own
+                    log.warning("could not create partitions ahead", error=repr(exc)[:300])
         self._flush_rejects()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -397,9 +507,9 @@ class MqttIngestWorker:
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = self.settings.session_expiry_s
         props.ReceiveMaximum = min(self.settings.receive_maximum, 65535)
-        if self.settings.commit_log:
+        if self.commit_log_path:
             # Line-buffered: a worker killed mid-run loses at most the line being written.
-            self._commit_log = open(self.settings.commit_log, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
+            self._commit_log = open(self.commit_log_path, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
         self._writer.start()
         self.client.connect_async(
             host,

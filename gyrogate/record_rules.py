@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import functools
 import re
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from gyrogate.errors import GyrogateError
@@ -77,6 +77,11 @@ class RecordInvalid(GyrogateError, ValueError):
 _vehicle_problem = functools.lru_cache(maxsize=4096)(vehicle_id_problem)
 
 
+def vehicle_problem(vehicle: Any) -> str | None:
+    """vehicle_id_problem, cached for the ids a fleet sees again and again (a str only)."""
+    return _vehicle_problem(vehicle) if type(vehicle) is str else vehicle_id_problem(vehicle)
+
+
 def _number(obj: dict, key: str) -> float | None:
     value = obj[key]
     if value is None:
@@ -110,8 +115,44 @@ def check_vehicle(obj: dict, expected_vehicle: str | None, what: str = "record")
     return vehicle
 
 
+@functools.lru_cache(maxsize=4096)
+def _whole_second_s(head: str) -> int | None:
+    """Unix seconds of `YYYY-MM-DDTHH:MM:SS` read as UTC, or None where that is no time."""
+    try:
+        t = datetime.fromisoformat(head + "+00:00")
+    except ValueError:
+        return None
+    return (t - _EPOCH) // _SECOND
+
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+_SECOND = timedelta(seconds=1)
+
+
+def _usual_time_s(text: str) -> float | None:
+    """The gateway's own form, `2026-05-01T12:00:00.123Z`, by its second (cached: the
+    records of a second share it) and milliseconds; None for any other text. The value is
+    the one parse_time's general path gives, datetime.timestamp()'s integer microseconds
+    / 1e6."""
+    if (
+        len(text) == 24
+        and text[19] == "."
+        and text[23] == "Z"
+        and text[20:23].isdecimal()
+        and text[20:23].isascii()
+    ):
+        second_s = _whole_second_s(text[:19])
+        if second_s is not None:
+            return (second_s * 1_000_000 + int(text[20:23]) * 1000) / 1_000_000
+    return None
+
+
 def parse_time(text: Any) -> float:
     """UTC Unix seconds of an ISO-8601 time with a UTC designator (Z or +00:00)."""
+    if type(text) is str:
+        t_s = _usual_time_s(text)
+        if t_s is not None:
+            return t_s
     if not isinstance(text, str):
         raise RecordInvalid("wrong_type", f"t must be a string, got {type(text).__name__}")
     if len(text) > 40:
@@ -125,6 +166,88 @@ def parse_time(text: Any) -> float:
     return t.timestamp()
 
 
+def _usual_row(
+    obj: dict[str, Any], expected_vehicle: str | None, latest_t_s: float | None
+) -> dict[str, Any] | None:
+    """The row of a record in the usual shape (every number a float well in range, the
+    gateway's time form), or None: check_record's field-by-field path decides the rest,
+    every reject included. The same checks, written out for the thousands a second a fleet
+    worker takes."""
+    try:
+        v, vehicle, seq, text = obj["v"], obj["vehicle"], obj["seq"], obj["t"]
+        lat, lon, speed, cog = obj["lat"], obj["lon"], obj["speed_mps"], obj["cog_deg"]
+        heading, sigma = obj["heading_deg"], obj["heading_sigma_deg"]
+        pitch, roll, bias = obj["pitch_deg"], obj["roll_deg"], obj["gyro_bias_dps"]
+        mag_ok, gps_ok, method = obj["mag_ok"], obj["gps_ok"], obj["method"]
+    except KeyError:
+        return None
+    if not (
+        type(v) is int
+        and v == RECORD_VERSION
+        and type(vehicle) is str
+        and (expected_vehicle is None or vehicle == expected_vehicle)
+        and type(seq) is int
+        and 0 <= seq <= SEQ_MAX
+        and type(text) is str
+        and type(lat) is float
+        and -90.0 <= lat <= 90.0
+        and type(lon) is float
+        and -180.0 <= lon <= 180.0
+        and type(speed) is float
+        and 0.0 <= speed <= 150.0
+        and type(cog) is float
+        and 0.0 <= cog < 360.0
+        and type(heading) is float
+        and 0.0 <= heading < 360.0
+        and type(sigma) is float
+        and 0.0 <= sigma <= 360.0
+        and type(pitch) is float
+        and -90.0 <= pitch <= 90.0
+        and type(roll) is float
+        and -180.0 <= roll <= 180.0
+        and type(bias) is list
+        and len(bias) == 3
+        and type(mag_ok) is bool
+        and type(gps_ok) is bool
+        and type(method) is str
+        and METHOD_RE.fullmatch(method)
+        and _vehicle_problem(vehicle) is None
+    ):
+        return None
+    bx, by, bz = bias
+    if not (
+        type(bx) is float
+        and type(by) is float
+        and type(bz) is float
+        and abs(bx) <= GYRO_BIAS_MAX_DPS
+        and abs(by) <= GYRO_BIAS_MAX_DPS
+        and abs(bz) <= GYRO_BIAS_MAX_DPS
+    ):
+        return None
+    t_s = _usual_time_s(text)
+    if t_s is None or t_s < T_MIN or (latest_t_s is not None and t_s > latest_t_s):
+        return None
+    return {
+        "vehicle": vehicle,
+        "seq": seq,
+        "t": t_s,
+        "lat": lat,
+        "lon": lon,
+        "speed_mps": speed,
+        "cog_deg": cog,
+        "heading_deg": heading,
+        "heading_sigma_deg": sigma,
+        "pitch_deg": pitch,
+        "roll_deg": roll,
+        "gyro_bias_x_dps": bx,
+        "gyro_bias_y_dps": by,
+        "gyro_bias_z_dps": bz,
+        "mag_ok": mag_ok,
+        "gps_ok": gps_ok,
+        "method": method,
+    }
+
+
 def check_record(
     obj: Any, *, expected_vehicle: str | None = None, latest_t_s: float | None = None
 ) -> dict[str, Any]:
@@ -134,6 +257,10 @@ def check_record(
     latest_t_s: the latest record time accepted (UTC Unix s; the fleet: its clock plus
         max_future_s). None: no upper bound, for a gateway whose own clock may be wrong.
     """
+    if type(obj) is dict:
+        usual = _usual_row(obj, expected_vehicle, latest_t_s)
+        if usual is not None:
+            return usual
     if not isinstance(obj, dict):
         raise RecordInvalid(
             "not_an_object", f"a record must be an object, got {type(obj).__name__}"
@@ -167,23 +294,12 @@ def check_record(
     bias = obj["gyro_bias_dps"]
     if not isinstance(bias, list) or len(bias) != 3:
         raise RecordInvalid("wrong_type", "gyro_bias_dps must be a list of 3")
-    bx, by, bz = bias
-    if (
-        type(bx) is float
-        and type(by) is float
-        and type(bz) is float
-        and abs(bx) <= GYRO_BIAS_MAX_DPS
-        and abs(by) <= GYRO_BIAS_MAX_DPS
-        and abs(bz) <= GYRO_BIAS_MAX_DPS
-    ):
-        row["gyro_bias_x_dps"], row["gyro_bias_y_dps"], row["gyro_bias_z_dps"] = bx, by, bz
-    else:
-        for axis, b in zip("xyz", bias, strict=True):
-            if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
-                raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
-            if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
-                raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
-            row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
+    for axis, b in zip("xyz", bias, strict=True):
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)):
+            raise RecordInvalid("wrong_type", "gyro_bias_dps items must be numbers or null")
+        if b is not None and not abs(b) <= GYRO_BIAS_MAX_DPS:
+            raise RecordInvalid("out_of_range", f"gyro_bias_dps {b} beyond {GYRO_BIAS_MAX_DPS}")
+        row[f"gyro_bias_{axis}_dps"] = None if b is None else float(b)
     for key in ("mag_ok", "gps_ok"):
         if not isinstance(obj[key], bool):
             raise RecordInvalid("wrong_type", f"{key} must be true or false")

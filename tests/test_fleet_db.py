@@ -10,10 +10,9 @@ from pathlib import Path
 import pytest
 
 from gyrogate.fleet.db import FleetDB, VehicleExists, hash_token, is_permanent_error, vehicles
-from gyrogate.fleet.schema import Limits, validate_batch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _fleet_records import batch, pg_schema, pg_unavailable, wire
+from _fleet_records import pg_schema, pg_unavailable, valid_rows, wire
 
 PG_WHY_NOT = pg_unavailable()
 NOW = float(int(time.time()))  # whole seconds: the wire keeps milliseconds
@@ -36,10 +35,7 @@ def db(request, tmp_path):
         fleet.close()
 
 
-def rows(records, vehicle="car-001"):
-    result = validate_batch(batch(records), vehicle, Limits(10**8, 10**6))
-    assert result.rejects == []
-    return result.rows
+rows = valid_rows
 
 
 def test_duplicates_are_ignored_and_counted(db):
@@ -114,8 +110,11 @@ def test_reject_counts_accumulate(db):
 
 
 def test_retention_deletes_by_age_and_keeps_latest(db):
-    db.insert_rows(rows([wire(seq=i, t_s=NOW - 86400 * (10 - i)) for i in range(10)]))
-    assert db.retention(5.5 * 86400, now_s=NOW) == 5
+    # Noon, and a cutoff at 06:00: PostgreSQL drops whole days, so the records lie a day
+    # apart at noon and the cutoff falls in the morning of the first day kept.
+    noon = NOW // 86400 * 86400 + 43200
+    db.insert_rows(rows([wire(seq=i, t_s=noon - 86400 * (10 - i)) for i in range(10)]))
+    assert db.retention(5.25 * 86400, now_s=noon) == 5
     assert sorted(s for _, s, _ in db.stored_keys()) == [5, 6, 7, 8, 9]
     assert db.latest("car-001")["seq"] == 9
 
@@ -255,3 +254,18 @@ def test_registered_ids_are_all_of_them_or_none_past_the_bound(db):
     registry.preload()
     db.registered = None  # a lookup now would fail: preloaded ids need none
     assert registry.unknown({"car-a", "car-c"}) == set()
+
+
+def test_nulls_edge_values_and_a_method_named_null_are_stored_exactly(db):
+    recs = [
+        wire(seq=1, t_s=NOW - 5, lat=None, lon=None, heading_deg=None, method="null",
+             gyro_bias_dps=[None, 1e-7, -499.99999999], mag_ok=False),
+        wire(seq=2, t_s=NOW - 4.25, speed_mps=0, cog_deg=359.99999999999994, pitch_deg=-90,
+             roll_deg=180.0),
+    ]  # fmt: skip
+    db.insert_rows(rows(recs))
+    stored = db.track("car-001", None, None)
+    for got, sent in zip(stored, recs, strict=True):
+        for key in ("lat", "lon", "heading_deg", "method", "gyro_bias_dps", "mag_ok", "t"):
+            assert got[key] == sent[key], key
+        assert got["cog_deg"] == sent["cog_deg"] and got["speed_mps"] == float(sent["speed_mps"])

@@ -6,7 +6,11 @@ import argparse
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="TOML file; its [fleet] table is used")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="the fleet server's configuration file (gyrogate fleet config example)",
+    )
     p.add_argument("--db", default=None, help="database URL or SQLite path (default fleet.db)")
     p.add_argument("--pg-schema", default=None, help="PostgreSQL schema")
 
@@ -36,7 +40,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     worker = cmds.add_parser("worker", help="one MQTT ingest worker in the foreground")
     _common(worker)
     _mqtt(worker)
+    # Instrumentation of `gyrogate bench ingest`, not a setting of a deployment.
+    worker.add_argument(
+        "--commit-log",
+        default=None,
+        metavar="FILE",
+        help="append a line per committed batch: its ingested_at (integer microseconds "
+        "since the epoch) and the Unix time its commit returned (what the ingest bench "
+        "measures latency to)",
+    )
     worker.set_defaults(func=_worker)
+
+    config = cmds.add_parser("config", help="the fleet server's configuration file")
+    config_cmds = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    example = config_cmds.add_parser(
+        "example", help="print a configuration with every key, its unit, meaning and default"
+    )
+    example.set_defaults(func=_config_example)
+    check = config_cmds.add_parser(
+        "check", help="validate a configuration file: every error with its key (exit 2)"
+    )
+    check.add_argument("file", help="the fleet server's TOML configuration file")
+    check.set_defaults(func=_config_check)
 
     drain = cmds.add_parser(
         "drain-session",
@@ -60,6 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="the vehicle is registered already: replace its token (the old one stops working)",
     )
+    _groups(add, "the vehicle")
     add.set_defaults(func=_add_vehicle)
 
     worker_acct = cmds.add_parser(
@@ -89,7 +115,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     op.add_argument(
         "--rotate", action="store_true", help="replace the password and role of an operator"
     )
+    _groups(op, "the operator (who sees the vehicles of his groups; an admin sees all)")
     op.set_defaults(func=_add_operator)
+
+    grp = cmds.add_parser(
+        "group",
+        help="groups of operators and vehicles: an operator sees the vehicles of his groups",
+    )
+    grp_cmds = grp.add_subparsers(dest="group_command", metavar="ACTION", required=True)
+    for action, what in (("add", "put into"), ("remove", "take out of")):
+        g = grp_cmds.add_parser(action, help=f"{what} a group operators and vehicles")
+        _common(g)
+        g.add_argument("group", help="group name (letters, digits, . _ -)")
+        g.add_argument("--operator", action="append", default=[], metavar="NAME")
+        g.add_argument("--vehicle", action="append", default=[], metavar="ID")
+        g.set_defaults(func=_group_change, action=action)
+    g = grp_cmds.add_parser("list", help="every group with its operators and vehicles")
+    _common(g)
+    g.set_defaults(func=_group_list)
 
     op_token = cmds.add_parser(
         "add-operator-token", help="print a new API bearer token of an operator (shown once)"
@@ -123,22 +166,91 @@ def register(sub: argparse._SubParsersAction) -> None:
     ret.set_defaults(func=_retention)
 
 
-def _settings(args: argparse.Namespace):
-    import tomllib
-    from pathlib import Path
+def _load(path: str):
+    import sys
 
+    from gyrogate.fleet.settings import load_fleet_config
+
+    settings, warning = load_fleet_config(path)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    return settings
+
+
+def _config_example(_args: argparse.Namespace) -> int:
+    from gyrogate.fleet.settings import example_fleet_toml
+
+    print(example_fleet_toml(), end="")
+    return 0
+
+
+def _config_check(args: argparse.Namespace) -> int:
+    from gyrogate.fleet.settings import FleetSettings
+    from gyrogate.settings import ConfigError, describe
+
+    try:
+        settings = _load(args.file)
+    except ConfigError as exc:
+        for error in exc.errors:
+            print(error)
+        print(f"{args.file}: {len(exc.errors)} error(s)")
+        return 2
+    for key, default, _unit, _doc in describe(FleetSettings):
+        value = getattr(settings, key)
+        if value != default:
+            print(f"{key} = {value!r}" if "password" not in key else f"{key} = (set)")
+    print(f"{args.file}: ok")
+    return 0
+
+
+def _groups(p: argparse.ArgumentParser, who: str) -> None:
+    p.add_argument(
+        "--group",
+        action="append",
+        default=[],
+        metavar="G",
+        help=f"put {who} into group G (repeatable; see `fleet group`)",
+    )
+
+
+def _group_change(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
+    from gyrogate.fleet.groups import add_members, remove_members
+    from gyrogate.fleet.service import open_db
+
+    if not args.operator and not args.vehicle:
+        raise UsageError("name at least one --operator or --vehicle")
+    change = add_members if args.action == "add" else remove_members
+    db = open_db(_settings(args))
+    try:
+        change(db, args.group, operators_=args.operator, vehicles_=args.vehicle)
+    except ValueError as exc:  # a bad group name, an unknown operator or vehicle
+        raise UsageError(str(exc)) from None
+    finally:
+        db.close()
+    return 0
+
+
+def _group_list(args: argparse.Namespace) -> int:
+    from gyrogate.fleet.groups import list_groups
+    from gyrogate.fleet.service import open_db
+
+    db = open_db(_settings(args))
+    try:
+        groups = list_groups(db)
+    finally:
+        db.close()
+    for name, members in groups.items():
+        print(f"{name}: operators {' '.join(members['operators']) or '-'}; "
+              f"vehicles {' '.join(members['vehicles']) or '-'}")  # fmt: skip
+    return 0
+
+
+def _settings(args: argparse.Namespace):
     from gyrogate.fleet.service import with_overrides
     from gyrogate.fleet.settings import FleetSettings
-    from gyrogate.settings import load_settings
 
-    settings = FleetSettings()
-    if args.config:
-        try:
-            table = tomllib.loads(Path(args.config).read_text(encoding="utf-8"))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise UsageError(f"{args.config}: {exc}") from None
-        settings = load_settings(FleetSettings, table.get("fleet", {}))
+    settings = _load(args.config) if args.config else FleetSettings()
     return with_overrides(
         settings,
         db_url=args.db,
@@ -167,7 +279,7 @@ def _worker(args: argparse.Namespace) -> int:
     settings = _settings(args)
     if not settings.mqtt:
         raise UsageError("--mqtt is empty")
-    return run_worker(settings, default_client_id(settings))
+    return run_worker(settings, default_client_id(settings), commit_log=args.commit_log)
 
 
 def _drain_session(args: argparse.Namespace) -> int:
@@ -198,12 +310,17 @@ def _drain_session(args: argparse.Namespace) -> int:
 def _add_vehicle(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
     from gyrogate.fleet.broker_auth import add_vehicle
+    from gyrogate.fleet.groups import add_members, check_group_name
     from gyrogate.fleet.service import open_db
 
     db = open_db(_settings(args))
     try:
+        for group in args.group:
+            check_group_name(group)
         token = add_vehicle(db, args.vehicle, rotate=args.rotate)
-    except ValueError as exc:  # a bad id, or VehicleExists without --rotate
+        for group in args.group:
+            add_members(db, group, vehicles_=[args.vehicle])
+    except ValueError as exc:  # a bad id or group, or VehicleExists without --rotate
         raise UsageError(str(exc)) from None
     finally:
         db.close()
@@ -247,18 +364,24 @@ def _read_password() -> str:
 
 def _add_operator(args: argparse.Namespace) -> int:
     from gyrogate.errors import UsageError
+    from gyrogate.fleet.groups import add_members, check_group_name
     from gyrogate.fleet.operators import add_operator
     from gyrogate.fleet.service import open_db
 
     password = _read_password()
     db = open_db(_settings(args))
     try:
+        for group in args.group:
+            check_group_name(group)
         add_operator(db, args.name, password, args.role, rotate=args.rotate)
-    except ValueError as exc:  # a bad name or role, a short password, OperatorExists
+        for group in args.group:
+            add_members(db, group, operators_=[args.name])
+    except ValueError as exc:  # a bad name, group or role, a short password, OperatorExists
         raise UsageError(str(exc)) from None
     finally:
         db.close()
-    print(f"operator {args.name} ({args.role})")
+    groups = f", groups {' '.join(args.group)}" if args.group else ""
+    print(f"operator {args.name} ({args.role}{groups})")
     return 0
 
 
