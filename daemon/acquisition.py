@@ -1,8 +1,11 @@
 """The acquisition thread: burst reads at absolute deadlines, handed on in 40-frame blocks.
 
 It runs outside the event loop because a 240-819.2 Hz deadline loop cannot share a thread
-with network and storage work. Per poll it does one burst transfer into a preallocated
-array and nothing else; decoding, storage and estimation happen per block, elsewhere.
+with network and storage work. Per poll it sleeps to the deadline, does one burst transfer,
+stores its bytes and time into preallocated buffers and counts the poll: nothing is
+decoded, logged, locked (beyond the driver's bus lock) or allocated per poll. The words,
+ND counts, lateness percentiles, read gaps and UTC times are worked out per block with
+numpy; decoding, storage and estimation happen per block, elsewhere.
 """
 
 from __future__ import annotations
@@ -17,11 +20,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gyrogate.daemon.pacing import DeadlineTicker, LatenessStats
+from gyrogate.drivers.adis16405 import codec
 from gyrogate.drivers.adis16405 import registers as r
 from gyrogate.log import get_logger
 
 _log = get_logger(__name__)
 SWITCH_INTERVAL_S = 0.00025
+THREAD_NAME = "gyrogate-acq"
 _GYRO_X_WORD = 1  # index of XGYRO_OUT in a burst: its ND flag stands for the whole burst
 
 
@@ -83,8 +88,11 @@ class AcquisitionStats:
 class AcquisitionThread:
     """Polls `read_burst_into(block, row) -> t_mono_s` at `rate_hz` in a thread of its own.
 
-    `on_block(RawBlock)` is called from the acquisition thread for every full block (and the
-    partial one at stop); it must only hand the block on (e.g. loop.call_soon_threadsafe).
+    When `read_burst_into` is the method of a driver that also offers `raw_burst_reader()`
+    (Adis16405 does), the loop uses that instead: each poll copies the transfer's bytes into
+    a preallocated buffer, and the words are cut out of it per block. `on_block(RawBlock)` is
+    called from the acquisition thread for every full block (and the partial one at stop); it
+    must only hand the block on (e.g. loop.call_soon_threadsafe).
     """
 
     def __init__(
@@ -107,6 +115,10 @@ class AcquisitionThread:
         # lateness_window: polls kept for the lateness percentiles (a benchmark keeps a run).
         self.stats = AcquisitionStats(lateness=LatenessStats(lateness_window))
         self._read = read_burst_into
+        make_raw = getattr(getattr(read_burst_into, "__self__", None), "raw_burst_reader", None)
+        self._raw_read: Callable[[bytearray, int], float] | None = (
+            make_raw() if make_raw is not None else None
+        )
         self._on_block = on_block
         self._monotonic = monotonic
         self._sleep = sleep
@@ -122,6 +134,11 @@ class AcquisitionThread:
         # (True) or the timeout (False) instead of sleeping to the next deadline.
         self._wait_for_sample = wait_for_sample
 
+    @property
+    def native_id(self) -> int | None:
+        """The thread's kernel id (for per-thread CPU in /proc), once started."""
+        return self._thread.native_id if self._thread is not None else None
+
     def start(self) -> None:
         # A thread waking at its deadline waits for the GIL up to the switch interval
         # (5 ms by default: more than a period at 240 Hz). 0.25 ms keeps that wait a fraction
@@ -129,7 +146,7 @@ class AcquisitionThread:
         # p95 lateness from ~1.5x to ~1.2x the bare loop's, for under 1 % more CPU.
         if sys.getswitchinterval() > SWITCH_INTERVAL_S:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
-        self._thread = threading.Thread(target=self._run, name="acquisition", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=THREAD_NAME, daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
@@ -157,48 +174,60 @@ class AcquisitionThread:
         _log.info("realtime_scheduling", policy="SCHED_FIFO", priority=self.realtime_priority)
 
     def _run(self) -> None:
+        """Per poll: sleep to the deadline, one transfer, two stores and a count. Everything
+        else (words, ND, lateness, gaps, UTC times) is done per block in `_hand_on`."""
         self._enter_realtime()
         n = self.block_frames
-        words = np.zeros((n, r.BURST_WORDS), dtype=np.uint16)
-        t_mono = np.zeros(n)
         ticker = DeadlineTicker(self.rate_hz, clock=self._monotonic, sleep=self._sleep)
-        st = self.stats
-        row = 0
-        missed_in_block = 0
-        index = 0
-        period_s = 1.0 / self.rate_hz
-        half_period_s = 0.5 * period_s
+        sleep_to_next = ticker.sleep_to_next
+        raw = self._raw_read is not None
+        read = self._raw_read if raw else self._read
+        stopped = self._stop.is_set
         ready = self._wait_for_sample
-        while not self._stop.is_set():
-            if ready is None:
-                tick = ticker.wait()
-                if tick.missed:
-                    st.missed += tick.missed
-                    missed_in_block += tick.missed
-                st.lateness.add(tick.lateness_s)
-                if tick.lateness_s > half_period_s:
-                    st.late += 1
-            elif not ready(2.0 * period_s):
-                # The sensor paces the loop (DIO1 at its sample rate); a missing edge is
-                # counted and the read goes ahead, so a dead line degrades to polling.
-                st.ready_timeouts += 1
-            t_mono[row] = self._read(words, row)
-            st.polls += 1
-            if not words[row, _GYRO_X_WORD] & r.FLAG_ND:
-                st.repeated += 1
-            row += 1
-            if row == n:
-                self._hand_on(index, words, t_mono, missed_in_block)
+        ready_timeout_s = 2.0 / self.rate_hz
+        st = self.stats
+        index = 0
+        while True:
+            buf: bytearray | np.ndarray = (
+                bytearray(n * codec.BURST_BYTES) if raw else np.zeros((n, r.BURST_WORDS), np.uint16)
+            )
+            t_mono = np.zeros(n)
+            lateness = np.zeros(n)
+            missed_before = ticker.missed_total
+            row = 0
+            while row < n and not stopped():
+                if ready is None:
+                    lateness[row] = sleep_to_next()
+                elif not ready(ready_timeout_s):
+                    # The sensor paces the loop (DIO1 at its sample rate); a missing edge is
+                    # counted and the read goes ahead, so a dead line degrades to polling.
+                    st.ready_timeouts += 1
+                t_mono[row] = read(buf, row)
+                st.polls += 1
+                row += 1
+            if row:
+                words = codec.burst_words_from_bytes(buf) if raw else buf
+                missed = ticker.missed_total - missed_before
+                self._hand_on(index, words[:row], t_mono[:row], lateness[:row], missed)
                 index += 1
-                words = np.zeros((n, r.BURST_WORDS), dtype=np.uint16)
-                t_mono = np.zeros(n)
-                row = 0
-                missed_in_block = 0
-        if row:
-            self._hand_on(index, words[:row], t_mono[:row], missed_in_block)
+            if row < n:
+                return
 
-    def _hand_on(self, index: int, words: np.ndarray, t_mono: np.ndarray, missed: int) -> None:
-        self.stats.blocks += 1
-        self.stats.add_read_times(t_mono)
+    def _hand_on(
+        self,
+        index: int,
+        words: np.ndarray,
+        t_mono: np.ndarray,
+        lateness_s: np.ndarray,
+        missed: int,
+    ) -> None:
+        st = self.stats
+        st.blocks += 1
+        st.missed += missed
+        st.repeated += int(np.count_nonzero((words[:, _GYRO_X_WORD] & r.FLAG_ND) == 0))
+        if self._wait_for_sample is None:
+            st.lateness.add_many(lateness_s)
+            st.late += int(np.count_nonzero(lateness_s > 0.5 / self.rate_hz))
+        st.add_read_times(t_mono)
         t_unix = self._unix0 + (t_mono - self._mono0)
         self._on_block(RawBlock(index, words, t_mono, t_unix, missed))

@@ -42,27 +42,40 @@ class DeadlineTicker:
         self.start_s = clock() if start_s is None else start_s
         self._next_index = 0
         self.missed_total = 0
+        self.index = -1  # of the deadline last waited for
+        self.deadline_s = self.start_s
+        self.missed = 0  # deadlines skipped just before it
 
     def wait(self) -> Tick:
+        lateness_s = self.sleep_to_next()
+        return Tick(self.index, self.deadline_s, lateness_s, self.missed)
+
+    def sleep_to_next(self) -> float:
+        """Sleep to the next deadline; returns the lateness (s). The deadline's number, time
+        and the deadlines skipped just before it are left in `index`, `deadline_s` and
+        `missed`: the acquisition loop calls this per poll and allocates nothing."""
         index = self._next_index
         deadline = self.start_s + index * self.period_s
         now = self._clock()
         if now < deadline:
             self._sleep(deadline - now)
             now = self._clock()
-        missed = 0
         # Lateness counts from the deadline this wake-up was for, not from the one skipped to:
         # a 55 ms stall is 55 ms late, whatever the period.
         lateness_s = now - deadline
         behind = int(lateness_s / self.period_s)
         if behind >= 1:
             # Skip to the latest deadline that has passed; the skipped ones are missed.
-            missed = behind
             index += behind
             deadline = self.start_s + index * self.period_s
-            self.missed_total += missed
+            self.missed_total += behind
+            self.missed = behind
+        else:
+            self.missed = 0
+        self.index = index
+        self.deadline_s = deadline
         self._next_index = index + 1
-        return Tick(index, deadline, lateness_s, missed)
+        return lateness_s
 
 
 class LatenessStats:
@@ -75,6 +88,22 @@ class LatenessStats:
     def add(self, lateness_s: float) -> None:
         self._ring[self._n % len(self._ring)] = lateness_s
         self._n += 1
+
+    def add_many(self, lateness_s: np.ndarray) -> None:
+        """Several ticks at once, oldest first (one block's, from the acquisition thread)."""
+        size = len(self._ring)
+        values = np.asarray(lateness_s, dtype=float)
+        kept = values[-size:]
+        start = (self._n + len(values) - len(kept)) % size
+        first = min(len(kept), size - start)
+        self._ring[start : start + first] = kept[:first]
+        self._ring[: len(kept) - first] = kept[first:]
+        self._n += len(values)
+
+    @property
+    def window(self) -> np.ndarray:
+        """The lateness values kept (s), in ring order (not time order)."""
+        return self._ring[: min(self._n, len(self._ring))]
 
     @property
     def count(self) -> int:

@@ -7,6 +7,7 @@ import pytest
 
 from gyrogate.daemon.acquisition import AcquisitionThread
 from gyrogate.drivers.adis16405 import Adis16405
+from gyrogate.drivers.adis16405 import registers as r
 from gyrogate.sim.adis16405 import FakeSpiDev
 from gyrogate.sim.clock import ManualClock
 
@@ -60,3 +61,108 @@ def test_a_sensor_slower_than_the_poll_shows_as_repeated_samples():
     new = int(imu.decode_block(words).new_data.sum())
     assert new == pytest.approx(1024, abs=2)  # one new sample per internal sample
     assert acq.stats.repeated == acq.stats.polls - new == len(words) - new
+
+
+class ScriptedBus:
+    """A bus answering each burst with the next of `bursts` ((N, 12) words), as spidev would:
+    the command frame's answer (zero), then the words big-endian. Each transfer takes 50 us
+    of `clock`, so a transfer's midpoint is a time of its own."""
+
+    mode = 3
+
+    def __init__(self, bursts: np.ndarray, clock: ManualClock) -> None:
+        self._rx = [
+            [0, 0] + [b for w in row for b in (w >> 8, w & 0xFF)] for row in bursts.tolist()
+        ]
+        self._clock = clock
+        self.transfers = 0
+
+    def xfer2(self, tx, speed_hz=0, delay_usec=0, bits_per_word=0):
+        assert len(tx) == 26 and tx[:2] == [0x3E, 0x00]
+        self._clock.advance(50e-6)
+        rx = self._rx[self.transfers]
+        self.transfers += 1
+        return list(rx)
+
+    def close(self):
+        pass
+
+
+def random_bursts(seed: int, n: int) -> np.ndarray:
+    """Random words with every flag combination, 14- and 12-bit extremes (saturation), and
+    whole frames of all ones (nothing on the bus) and all zeros (starting up)."""
+    rng = np.random.default_rng(seed)
+    words = rng.integers(0, 0x10000, size=(n, 12), dtype=np.int64)
+    extremes = np.array([0x1FFF, 0x2000, 0x3FFF, 0x0000, 0x07FF, 0x0800, 0x0FFF])
+    pick = rng.random((n, 12)) < 0.3
+    words[pick] = rng.choice(extremes, size=int(pick.sum()))
+    flags = rng.choice([0, r.FLAG_ND, r.FLAG_EA, r.FLAG_ND | r.FLAG_EA], size=(n, 12))
+    words[pick] |= flags[pick]
+    words[rng.random(n) < 0.05] = 0xFFFF
+    words[rng.random(n) < 0.05] = 0x0000
+    words[rng.random(n) < 0.05, 7:10] &= 0xC000  # magnetometer lost: zero data, flags kept
+    return words.astype(np.uint16)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("mounting", [("+x", "+y", "+z"), ("-y", "+z", "-x")])
+def test_block_path_equals_the_per_sample_decode(seed, mounting):
+    """The loop stores each burst's bytes and cuts the words out per block: the words, times,
+    ND counts and every decoded value equal the per-sample path's (read_burst_words, the
+    transfer's midpoint, decode_burst), exactly."""
+    n = 97  # two full blocks and a partial one
+    bursts = random_bursts(seed, n)
+    clock = ManualClock(5.0)
+    imu = Adis16405(ScriptedBus(bursts, clock), mounting=mounting, monotonic=clock.now_s)
+    blocks = []
+
+    def sleep(dt):
+        clock.advance(dt)
+        if acq.stats.polls == n - 1:
+            acq._stop.set()
+
+    acq = AcquisitionThread(
+        imu.read_burst_into,
+        blocks.append,
+        realtime_priority=None,
+        monotonic=clock.now_s,
+        sleep=sleep,
+        time_origin=(5.0, 1.7e9),
+    )
+    assert acq._raw_read is not None  # the driver's byte path, not read_burst_into
+    acq.start()
+    acq._thread.join(30)
+    assert acq._thread.name == "gyrogate-acq"
+    assert [len(b.words) for b in blocks] == [40, 40, 17]
+    words = np.concatenate([b.words for b in blocks])
+    t_mono = np.concatenate([b.t_mono_s for b in blocks])
+
+    # The per-sample path on the same answers at the same times.
+    ref_clock = ManualClock(5.0)
+    ref = Adis16405(ScriptedBus(bursts, ref_clock), mounting=mounting, monotonic=ref_clock.now_s)
+    frames = []
+    for t in t_mono:
+        ref_clock.set(t - 25e-6)
+        frames.append(ref.burst_read())
+    assert words.dtype == np.uint16 and words.tolist() == [list(f.words) for f in frames]
+    assert t_mono.tolist() == [f.t_s for f in frames]
+    assert acq.stats.repeated == sum(not f.new_data for f in frames)
+
+    block = imu.decode_block(words)
+    for i, f in enumerate(frames):
+        assert block.gyro_dps[i].tolist() == list(f.gyro_dps)
+        assert block.accel_g[i].tolist() == list(f.accel_g)
+        if f.mag_gauss is None:
+            assert np.isnan(block.mag_gauss[i]).all()
+        else:
+            assert block.mag_gauss[i].tolist() == list(f.mag_gauss)
+        assert (block.supply_v[i], block.temp_c[i], block.aux_v[i]) == (
+            f.supply_v,
+            f.temp_c,
+            f.aux_v,
+        )
+        assert (block.new_data[i], block.alarm[i], block.valid[i]) == (
+            f.new_data,
+            f.alarm,
+            f.valid,
+        )

@@ -62,6 +62,7 @@ def write_frames(addr: int, value: int) -> bytes:
 
 
 BURST_FRAME = bytes((r.BURST_CMD >> 8, r.BURST_CMD & 0xFF)) + bytes(2 * r.BURST_WORDS)
+BURST_BYTES = len(BURST_FRAME)  # 26: the command frame, then 12 words
 
 
 def burst_frame() -> bytes:
@@ -74,6 +75,16 @@ def words_from_bytes(data: Sequence[int]) -> list[int]:
     if len(data) % 2:
         raise ValueError(f"an even number of bytes is needed, got {len(data)}")
     return [(data[i] << 8) | data[i + 1] for i in range(0, len(data), 2)]
+
+
+def burst_words_from_bytes(raw: bytes | bytearray | np.ndarray) -> np.ndarray:
+    """(N, 12) uint16 burst words from N bursts' received bytes laid end to end (26 each:
+    the command frame's answer, dropped, then the 12 words big-endian): the block form of
+    `words_from_bytes(rx)[1:]`."""
+    data = np.frombuffer(raw, dtype=">u2")
+    if len(data) % (1 + r.BURST_WORDS):
+        raise ValueError(f"bursts are {BURST_BYTES} bytes each, got {2 * len(data)} bytes")
+    return data.reshape(-1, 1 + r.BURST_WORDS)[:, 1:].astype(np.uint16)
 
 
 def words_to_bytes(words: Iterable[int]) -> bytes:

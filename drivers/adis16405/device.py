@@ -287,13 +287,45 @@ class Adis16405:
         """The 12 raw burst words (SUPPLY, gyro xyz, accel xyz, mag xyz, TEMP, AUX_ADC) in
         sensor axes, flags included: the cheapest read, for an acquisition loop."""
         with self._lock:
-            rx = self.spi.xfer2(_BURST_TX, self._burst_speed(), 0)
+            rx = self.spi.xfer2(_BURST_TX, self._burst_hz, 0)
         return [(rx[i] << 8) | rx[i + 1] for i in range(2, 26, 2)]
 
-    def _burst_speed(self) -> int:
-        if self._low_power():
-            return min(self._burst_speed_hz, LOW_POWER_MAX_SPEED_HZ)
-        return self._burst_speed_hz
+    @property
+    def config(self) -> Config:
+        return self._config
+
+    @config.setter
+    def config(self, config: Config) -> None:
+        self._config = config
+        # The burst clock follows the sample rate (300 kHz in the low-power rates); kept
+        # with the configuration so that a burst does not work it out again.
+        if codec.smpl_prd_low_power(config.smpl_prd):
+            self._burst_hz = min(self._burst_speed_hz, LOW_POWER_MAX_SPEED_HZ)
+        else:
+            self._burst_hz = self._burst_speed_hz
+
+    def raw_burst_reader(self) -> Callable[[bytearray, int], float]:
+        """The acquisition loop's read: `read(raw, row)` does one burst transfer, copies its
+        26 received bytes (the command frame's answer, then the 12 words, big-endian) to
+        `raw[26 * row:][:26]` and returns the transfer's midpoint time on the driver's clock
+        (s), as `read_burst_into` does. The words are cut out per block by
+        `codec.burst_words_from_bytes`, so a poll costs one transfer and one copy."""
+        xfer = self.spi.xfer2
+        mono = self._monotonic
+        lock = self._lock
+        tx = _BURST_TX
+        size = codec.BURST_BYTES
+
+        def read(raw: bytearray, row: int) -> float:
+            t0 = mono()
+            with lock:
+                rx = xfer(tx, self._burst_hz, 0)
+            t1 = mono()
+            at = row * size
+            raw[at : at + size] = rx  # spidev answers as many bytes as it was given
+            return 0.5 * (t0 + t1)
+
+        return read
 
     def read_burst_into(self, block: np.ndarray, row: int) -> float:
         """Read one burst into `block[row, :12]` (a preallocated (N, 12) integer array) and
