@@ -25,6 +25,18 @@ reader sees at time t is the latest sample, floor((t - t0) / period). The source
 for the (at most 2^B) sample instants the filter needs, in increasing time, so a reader
 polling slower than the sensor costs one source call per tap, not one per internal sample.
 
+Precomputed mode (`precompute(duration_s)`): the source is asked for every internal sample of
+the next `duration_s` at once, and the filtered, quantized register words of those samples
+are kept in arrays (worked out with numpy, to the bit what the streaming model gives, but
+for a few samples after a change to more filter taps: the streaming filter refills from the
+samples it holds, the table's has them all); a
+burst is then served by the sample's index, so the emulator costs a reader almost nothing
+and a benchmark measures the reader. Everything else (register access, ND, EA and DIAG_STAT,
+the SPI limits, faults, a changed configuration) behaves as in streaming mode; rewriting
+SMPL_PRD with the period it already has keeps the sample clock's phase while a table is
+kept, so that configuring the part after `precompute` does not move its samples. Past the
+table's end the source streams again.
+
 Faults are methods (`unplug`, `replug`, `set_stuck`, `set_alarm`, `set_supply`,
 `fail_self_test`) or a script of `(t_s, action, *args)` events run when the clock passes
 `t_s`: `"unplug"` / `"no_device"` (all-ones words), `"replug"` (start-up ~220 ms reading zeros
@@ -41,6 +53,8 @@ import threading
 from collections import deque
 from collections.abc import Iterable, Sequence
 from typing import Any
+
+import numpy as np
 
 from gyrogate.drivers.adis16405 import registers as r
 
@@ -130,6 +144,10 @@ class FakeSpiDev:
         self._next_fault_t = float(self._script[0][0]) if self._script else math.inf
         self.transfers = 0
         self.frames = 0
+        self._table: _Table | None = None
+        self._gen = 0  # bumped by whatever changes how samples become words
+        self._lazy_row = -1  # table row served by the fast path, not yet in _fields/_avg
+        self._burst_k: int | None = -1  # k of the last burst while every ND was cleared by it
         # Fault state that survives a power cycle (it belongs to the world, not the part).
         self._present = True
         self._stuck = False
@@ -162,6 +180,11 @@ class FakeSpiDev:
         if self._open_bus is None:
             raise OSError(9, "Bad file descriptor (FakeSpiDev not opened)")
         with self._lock:
+            table = self._table
+            if table is not None and len(values) == _BURST_BYTES and values[0] == _BURST_HI:
+                rx = self._serve_burst(table, speed_hz or self.max_speed_hz, bits_per_word)
+                if rx is not None:
+                    return rx
             return self._transfer(values, speed_hz or self.max_speed_hz, bits_per_word)
 
     def xfer(
@@ -205,6 +228,7 @@ class FakeSpiDev:
 
     def set_stuck(self, stuck: bool = True) -> None:
         """Freeze the output values (ND keeps ticking, as when a sensing element hangs)."""
+        self._sync()
         self._stuck = stuck
 
     def set_alarm(self, bits: int) -> None:
@@ -214,7 +238,9 @@ class FakeSpiDev:
 
     def set_supply(self, volts: float | None) -> None:
         """Override the supply voltage (V); None returns to the source's."""
+        self._sync()
         self._supply_override = volts
+        self._gen += 1
         self._requantize(self.clock.now_s())
 
     def fail_self_test(self, bits: int | None = DEFAULT_SELF_TEST_FAILURE) -> None:
@@ -261,6 +287,9 @@ class FakeSpiDev:
         self._k0 = 0
         self._k_cached = -1
         self._last_read = [-1] * r.BURST_WORDS
+        self._burst_k = -1
+        self._lazy_row = -1
+        self._gen += 1
         self._window: deque[tuple[int, tuple[float, ...], bool]] = deque()
         self._avg: tuple[float, ...] = (0.0,) * 11
         self._mag_ok = True
@@ -270,11 +299,18 @@ class FakeSpiDev:
         return self._k0 + math.floor((now - self._t0) / self._period_s)
 
     def _restart_sample_clock(self, now: float) -> None:
-        k = self._sample_index(now)
-        self._t0, self._k0 = now, k
-        self._period_s = (
+        period_s = (
             r.SMPL_PRD_BASE_SLOW_S if self._regs[r.SMPL_PRD] & 0x80 else r.SMPL_PRD_BASE_FAST_S
         ) * ((self._regs[r.SMPL_PRD] & 0x7F) + 1)
+        k = self._sample_index(now)
+        if self._table is not None:
+            if period_s == self._period_s:
+                return  # precomputed: the same period keeps the table's samples (docstring)
+            # The filter's history holds the table's tail, ahead of the new clock's samples.
+            while self._window and self._window[-1][0] > k:
+                self._window.pop()
+        self._t0, self._k0 = now, k
+        self._period_s = period_s
 
     def _low_power(self) -> bool:
         prd = self._regs[r.SMPL_PRD]
@@ -288,36 +324,18 @@ class FakeSpiDev:
         if k == self._k_cached:
             return k
         self._k_cached = k
+        self._lazy_row = -1
         if self._stuck:
+            return k
+        table = self._table
+        if table is not None and table.serves(self, k):
+            self._load_row(table, k - table.j0, latch=True)
             return k
         taps = self._taps
         window = self._window
         first = max(k - taps + 1, self._k0, window[-1][0] + 1 if window else -(1 << 62))
         for j in range(first, k + 1):
-            reading = self.source.sample(self._t0 + (j - self._k0) * self._period_s)
-            mag = reading.mag_gauss
-            ok = mag is not None
-            mx, my, mz = mag if ok else (0.0, 0.0, 0.0)
-            g, a = reading.gyro_dps, reading.accel_g
-            window.append(
-                (
-                    j,
-                    (
-                        g[0],
-                        g[1],
-                        g[2],
-                        a[0],
-                        a[1],
-                        a[2],
-                        mx,
-                        my,
-                        mz,
-                        reading.temp_c,
-                        reading.supply_v,
-                    ),
-                    ok,
-                )
-            )
+            window.append((j, *self._reading(self._t0 + (j - self._k0) * self._period_s)))
         while window and window[0][0] <= k - taps:
             window.popleft()
         if not window:
@@ -330,6 +348,22 @@ class FakeSpiDev:
         self._mag_ok = window[-1][2]
         self._quantize()
         return k
+
+    def _reading(self, t_s: float) -> tuple[tuple[float, ...], bool]:
+        """The 11 values (gyro, accel, mag, temp, supply; mag zero when lost) and whether the
+        magnetometer gave something, of the sample at `t_s`: from the table when it covers
+        `t_s` (the source has already been asked for those times), else from the source."""
+        table = self._table
+        if table is not None and t_s <= table.t_end_s:
+            m = min(len(table.values) - 1, max(0, round((t_s - table.t_first_s) / table.period_s)))
+            return tuple(table.values[m].tolist()), bool(table.mag_ok[m])
+        reading = self.source.sample(t_s)
+        mag = reading.mag_gauss
+        ok = mag is not None
+        mx, my, mz = mag if ok else (0.0, 0.0, 0.0)
+        g, a = reading.gyro_dps, reading.accel_g
+        values = (g[0], g[1], g[2], a[0], a[1], a[2], mx, my, mz, reading.temp_c, reading.supply_v)
+        return values, ok
 
     def _quantize(self) -> None:
         v = self._avg
@@ -385,6 +419,7 @@ class FakeSpiDev:
         last = self._last_read
         words = [f | ea | (r.FLAG_ND if k > last[i] else 0) for i, f in enumerate(self._fields)]
         self._last_read = [k] * r.BURST_WORDS
+        self._burst_k = k
         return words
 
     def _read(self, addr: int, now: float) -> int:
@@ -395,6 +430,7 @@ class FakeSpiDev:
             if k > self._last_read[i]:
                 word |= r.FLAG_ND
                 self._last_read[i] = k
+                self._burst_k = None
             return word | (r.FLAG_EA if self._diag else 0)
         if addr == r.PROD_ID:
             return r.PRODUCT_ID
@@ -411,6 +447,7 @@ class FakeSpiDev:
         high = addr & 1
         if reg in _READ_ONLY:
             return
+        self._gen += 1
         if reg == r.GLOB_CMD:
             if not high:
                 self._command(byte, now)
@@ -434,6 +471,7 @@ class FakeSpiDev:
 
     def _requantize(self, now: float) -> None:
         """Re-encode the present sample after a scale or offset change."""
+        self._sync()
         if self._k_cached == self._sample_index(now) and not self._stuck:
             self._quantize()
         else:
@@ -459,6 +497,7 @@ class FakeSpiDev:
     # --- frames -------------------------------------------------------------------------------
 
     def _transfer(self, values: Sequence[int], speed_hz: int, bits_per_word: int) -> list[int]:
+        self._sync()
         now = self.clock.now_s()
         if now >= self._next_fault_t:
             self._run_faults(now)
@@ -528,6 +567,93 @@ class FakeSpiDev:
                 flips |= 1 << bit
         return word ^ (flips or 1 << self._rng.randrange(16))
 
+    # --- precomputed mode ---------------------------------------------------------------------
+
+    def precompute(self, duration_s: float) -> int:
+        """Ask the source now for every internal sample of the next `duration_s` (s of the
+        clock) and serve bursts from them (module docstring); returns the samples kept."""
+        with self._lock:
+            self._sync()
+            now = max(self.clock.now_s(), self._ready_t)
+            window = self._window
+            end = self._sample_index(now + duration_s)
+            if window:
+                first = window[0][0]
+            else:
+                first = max(self._k0, self._sample_index(now) - self._taps + 1)
+            rows = [(v, ok) for _, v, ok in window]
+            for j in range(first + len(rows), end + 1):
+                rows.append(self._reading(self._t0 + (j - self._k0) * self._period_s))
+            table = _Table(self, first, rows)
+            self._table = table
+            for nd in (True, False):  # made now rather than in the first reader's transfer
+                table.words(self).burst(nd, bool(self._diag))
+            # Streaming resumes after the table with the filter's history in place.
+            keep = rows[-128:]
+            self._window = deque((end - len(keep) + 1 + i, v, ok) for i, (v, ok) in enumerate(keep))
+            return len(rows)
+
+    def _encoding(self) -> tuple:
+        """What turns samples into words: taps, gyro LSB, gyro offsets, supply override."""
+        offsets = tuple(self._regs.get(a, 0) for a in (r.XGYRO_OFF, r.YGYRO_OFF, r.ZGYRO_OFF))
+        return (self._taps, self._gyro_lsb, offsets, self._supply_override, self._k0)
+
+    def _sync(self) -> None:
+        """Bring the streaming state up to what the fast path served."""
+        if self._lazy_row >= 0 and self._table is not None:
+            self._load_row(self._table, self._lazy_row, latch=False)
+        self._lazy_row = -1
+        if self._burst_k is not None:
+            self._last_read = [self._burst_k] * r.BURST_WORDS
+
+    def _load_row(self, table: _Table, i: int, latch: bool) -> None:
+        words = table.words(self)
+        self._fields = words.fields[i].tolist()
+        self._avg = tuple(words.avg[i].tolist())
+        self._mag_ok = bool(table.mag_ok[i])
+        if latch:
+            self._diag |= words.diag[i] | self._alarm_bits
+
+    def _serve_burst(self, table: _Table, speed_hz: int, bits_per_word: int) -> list[int] | None:
+        """A burst from the table, or None when anything but a plain burst of a tabled sample
+        is going on (then the streaming path answers, with every rule)."""
+        now = self.clock.now_s()
+        if (
+            now >= self._next_fault_t
+            or now >= self._self_test_end
+            or now < self._ready_t
+            or self._burst_k is None
+            or self._pending
+            or self._stuck
+            or not self._present
+            or self.cshigh
+            or self.mode != 3
+            or self.lsbfirst
+            or speed_hz > BURST_MAX_HZ
+            or (bits_per_word or self.bits_per_word) not in (8, 16)
+            or (speed_hz > LOW_POWER_MAX_HZ and self._low_power())
+        ):
+            return None
+        k = self._k0 + math.floor((now - self._t0) / self._period_s)
+        if not table.serves(self, k):
+            return None
+        words = table.derived
+        if words is None or words.gen != self._gen:
+            return None
+        i = k - table.j0
+        if k != self._k_cached:
+            self._k_cached = k
+            self._lazy_row = i
+            latched = words.diag[i] | self._alarm_bits
+            if latched:
+                self._diag |= latched
+        nd = k > self._burst_k
+        self._burst_k = k
+        self.transfers += 1
+        self.frames += 1 + r.BURST_WORDS
+        at = i * _BURST_BYTES
+        return list(words.burst(nd, bool(self._diag))[at : at + _BURST_BYTES])
+
     # --- inspection (tests, the demo) ---------------------------------------------------------
 
     @property
@@ -538,3 +664,101 @@ class FakeSpiDev:
     def register(self, addr: int) -> int:
         """A control register's value, without going through the bus."""
         return self._regs.get(addr & 0x7E, 0)
+
+
+_BURST_BYTES = 2 + 2 * r.BURST_WORDS
+_BURST_HI = r.BURST_CMD >> 8
+
+
+class _Words:
+    """The register words of a table's samples for one configuration (generation `gen`)."""
+
+    def __init__(
+        self, gen: int, key: tuple, fields: np.ndarray, avg: np.ndarray, diag: list[int]
+    ) -> None:
+        self.gen = gen
+        self.key = key  # the configuration they are for (FakeSpiDev._encoding)
+        self.fields = fields  # (M, 12) int64, no flags
+        self.avg = avg  # (M, 11) the filtered values
+        self.diag = diag  # DIAG_STAT bits each sample latches (supply, over range)
+        self._bursts: dict[tuple[bool, bool], bytes] = {}
+
+    def burst(self, nd: bool, ea: bool) -> bytes:
+        """Every sample's burst answer (26 bytes each) with ND and EA as given."""
+        out = self._bursts.get((nd, ea))
+        if out is None:
+            flags = (r.FLAG_ND if nd else 0) | (r.FLAG_EA if ea else 0)
+            rows = np.zeros((len(self.fields), 1 + r.BURST_WORDS), dtype=">u2")
+            rows[:, 1:] = self.fields | flags
+            out = self._bursts[(nd, ea)] = rows.tobytes()
+        return out
+
+
+class _Table:
+    """The source's samples j0.. on one sample clock (t0, k0, period), kept by precompute."""
+
+    def __init__(self, dev: FakeSpiDev, j0: int, rows: list[tuple[tuple[float, ...], bool]]):
+        self.j0 = j0
+        self.t0_s, self.k0, self.period_s = dev._t0, dev._k0, dev._period_s
+        self.values = np.array([v for v, _ in rows], dtype=np.float64).reshape(-1, 11)
+        self.mag_ok = np.array([ok for _, ok in rows], dtype=bool)
+        self.t_first_s = self.t0_s + (j0 - self.k0) * self.period_s
+        self.t_end_s = self.t_first_s + (len(rows) - 1) * self.period_s
+        self.derived: _Words | None = None
+
+    def serves(self, dev: FakeSpiDev, k: int) -> bool:
+        return (
+            self.j0 <= k < self.j0 + len(self.values)
+            and dev._period_s == self.period_s
+            and dev._t0 == self.t0_s
+            and dev._k0 == self.k0
+        )
+
+    def words(self, dev: FakeSpiDev) -> _Words:
+        derived = self.derived
+        if derived is None or derived.gen != dev._gen:
+            key = dev._encoding()
+            if derived is not None and derived.key == key:
+                derived.gen = dev._gen  # rewritten with the values it had (configure)
+            else:
+                self.derived = derived = self._encode(dev, key)
+        return derived
+
+    def _encode(self, dev: FakeSpiDev, key: tuple) -> _Words:
+        """What `_refresh` + `_quantize` give for every sample, in the same float operations
+        in the same order (so the words are those of the streaming model, to the bit)."""
+        v = self.values
+        m = len(v)
+        taps = dev._taps
+        # The filter averages the 2^B latest samples, fewer just after the clock started.
+        first = max(self.j0, dev._k0)
+        count = np.minimum(taps, np.arange(self.j0, self.j0 + m) - first + 1).clip(1, None)
+        total = np.zeros_like(v)
+        for d in range(taps - 1, -1, -1):  # oldest first, as sum() adds them
+            use = (count[d:] > d)[:, None]
+            total[d:] += np.where(use, v[: m - d], 0.0)
+        avg = np.where((count == 1)[:, None], v, total / count[:, None])
+        regs = dev._regs
+        supply = avg[:, 10] if dev._supply_override is None else np.full(m, dev._supply_override)
+        diag = np.where(supply < 4.75, _DIAG_SUPPLY_LOW, 0)
+        diag |= np.where(supply > 5.25, _DIAG_SUPPLY_HIGH, 0)
+        fields = np.zeros((m, r.BURST_WORDS), dtype=np.int64)
+        fields[:, 0] = np.clip(np.rint(supply / r.SUPPLY_V_PER_LSB), 0, 0x3FFF)
+        off = r.GYRO_OFF_DPS_PER_LSB
+        over = np.zeros(m, dtype=bool)
+        for i in range(9):
+            value = avg[:, i]
+            if i < 3:
+                reg = (r.XGYRO_OFF, r.YGYRO_OFF, r.ZGYRO_OFF)[i]
+                value = value + _sext(regs.get(reg, 0), r.GYRO_OFF_BITS) * off
+                scale = dev._gyro_lsb
+            else:
+                scale = r.ACCEL_G_PER_LSB if i < 6 else r.MAG_GAUSS_PER_LSB
+            q = np.rint(value / scale)
+            over |= (q > _SIGNED14_MAX) | (q < _SIGNED14_MIN)
+            fields[:, 1 + i] = np.clip(q, _SIGNED14_MIN, _SIGNED14_MAX).astype(np.int64) & 0x3FFF
+        fields[~self.mag_ok, 7:10] = 0
+        t = np.rint((avg[:, 9] - r.TEMP_C_AT_ZERO) / r.TEMP_C_PER_LSB)
+        fields[:, 10] = np.clip(t, _SIGNED12_MIN, _SIGNED12_MAX).astype(np.int64) & 0x0FFF
+        diag |= np.where(over, _DIAG_OVER_RANGE, 0)
+        return _Words(dev._gen, key, fields, avg, diag.tolist())

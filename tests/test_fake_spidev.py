@@ -359,3 +359,80 @@ def test_magnetometer_dropout_reads_zero():
 def test_bad_fault_scripts_are_refused():
     with pytest.raises(ValueError, match="unplug"):
         FakeSpiDev(faults=[(1.0, "explode")])
+
+
+# --- precomputed mode --------------------------------------------------------------------------
+
+
+class WavyImu:
+    """A pure function of time reaching every corner: saturating gyro and accelerometer, a
+    supply crossing both limits, magnetometer dropouts; it counts its calls."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def sample(self, t_s: float) -> ImuReading:
+        import math
+
+        self.calls += 1
+        w = math.sin(37.0 * t_s) + 0.3 * math.sin(911.0 * t_s)
+        mag = None if math.sin(5.0 * t_s) > 0.9 else (0.3 * w, -0.2, 0.45 + 0.1 * w)
+        return ImuReading(
+            (500.0 * w, -3.21 * w, 0.017 * t_s),
+            (12.0 * w, 0.5 * w, -1.0 + 0.001 * w),
+            mag,
+            25.0 + 40.0 * w,
+            5.0 + 0.4 * math.sin(3.0 * t_s),
+        )
+
+
+def _script(dev: FakeSpiDev, clock: ManualClock, seconds: float) -> list[list[int]]:
+    """Bursts at 240 Hz, with register reads, DIAG_STAT reads and config changes between."""
+    out = []
+    for i in range(round(seconds * 240)):
+        clock.set(1.0 + i / 240)
+        if i % 97 == 13:
+            out.append([read(dev, r.XGYRO_OUT), read(dev, r.DIAG_STAT)])
+        if i == 300:
+            write(dev, r.SENS_AVG, codec.sens_avg_word(150, 4))
+        if i == 500:
+            write(dev, r.ZGYRO_OFF, 0x0123)
+        if i == 700:
+            dev.set_supply(4.5)
+        out.append(burst(dev))
+    return out
+
+
+def test_precomputed_bursts_equal_the_streaming_model():
+    """Bit for bit, flags included, through range, fewer taps, offset and supply changes, and
+    past the table's end (streaming again); the source is not asked for anything while the
+    table serves."""
+    streamed_clock, streamed = fake(WavyImu(), t0=1.0)
+    clock, pre = fake(WavyImu(), t0=1.0)
+    for dev in (streamed, pre):
+        write(dev, r.SENS_AVG, codec.sens_avg_word(300, 16))
+    assert pre.precompute(3.0) == pytest.approx(3.0 / PERIOD_S, abs=2)
+    calls = pre.source.calls
+    assert _script(pre, clock, 2.9) == _script(streamed, streamed_clock, 2.9)
+    assert pre.source.calls == calls
+    clock2, pre2 = fake(WavyImu(), t0=1.0)
+    pre2.precompute(1.0)
+    streamed_clock2, streamed2 = fake(WavyImu(), t0=1.0)
+    assert _script(pre2, clock2, 3.0) == _script(streamed2, streamed_clock2, 3.0)
+
+
+def test_precomputed_mode_keeps_the_phase_through_configuration_and_obeys_the_spi_rules():
+    clock, dev = fake(WavyImu())
+    dev.precompute(2.0)
+    clock.set(0.0101)
+    write(dev, r.SMPL_PRD, 0x0001)  # the period it has: the table's samples stay
+    assert dev.sample_period_s == PERIOD_S
+    before = dev.source.calls
+    burst(dev)
+    assert dev.source.calls == before
+    dev.max_speed_hz = 2_000_000  # above the burst limit: corrupted words, SPI flag latched
+    burst(dev)
+    dev.max_speed_hz = 1_000_000
+    assert read(dev, r.DIAG_STAT) & 1 << 3
+    dev.unplug()
+    assert burst(dev) == [0xFFFF] * 12
