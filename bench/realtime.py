@@ -1,14 +1,19 @@
-"""Real-time benchmark: the daemon on the emulators in real time, beside the machine's floor.
+"""Real-time benchmark: the daemon's own CPU and timing, beside the machine's floor.
 
-Each measurement runs in a child process of its own (`python -m gyrogate.bench.realtime
-bare|daemon RATE SECONDS`), so CPU time (os.times of that process: every thread, the
-emulators' included) and scheduling are those of one daemon process:
-- bare: the acquisition thread with the same setup (switch interval, SCHED_FIFO when
-  permitted, absolute deadlines) reading nothing and handing blocks to nobody;
-- daemon: the whole GatewayService on FakeSpiDev + the GPS emulator at speed 1 (estimator,
-  storage thread with a transaction per block, status file, heading records).
-The bare loop runs right before and right after the daemon; its figures are the floor that
-host stalls impose (a register-only sensor cannot be read while the VM is stopped).
+For each rate the daemon runs in a child process of its own (`python -m
+gyrogate.bench.realtime daemon RATE SECONDS`): the whole GatewayService (estimator, storage
+thread with a transaction per block, status file, heading records) on the emulators at speed
+1. The ADIS16405 emulator is in its precomputed mode (the register words of the coming run are
+made before the service starts and served by sample index), so a burst costs it a few
+microseconds; what it and the GPS emulator's threads cost is measured and reported apart:
+- CPU per thread from /proc/self/task/<tid>/schedstat (nanoseconds on the CPU), threads
+  named; the emulator's share is its threads (`gps-emu-*`) plus the time inside the ADIS16405
+  emulator's transfers (time.thread_time around each, in the acquisition thread);
+- `cpu_pct_daemon` is every other thread's time: what the daemon itself costs.
+While the child measures, this process runs the bare loop (the acquisition thread's setup,
+SCHED_FIFO when permitted, reading nothing and handing blocks to nobody) on the same
+deadlines (the daemon's start and rate) over the same seconds: the host stalls the VM for
+tens to hundreds of ms, and such stalls land in both at once.
 """
 
 from __future__ import annotations
@@ -20,94 +25,141 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-
-def _lateness(stats, rate_hz: float, seconds: float, wall_s: float) -> dict[str, Any]:
-    lat = stats.lateness
-    n = min(lat.count, len(lat._ring))
-    ring = lat._ring[:n] * 1e3
-    p50, p95, p99 = (float(v) for v in np.percentile(ring, [50, 95, 99])) if n else [math.nan] * 3
-    polls, missed = stats.polls, stats.missed
-    return {
-        "rate_hz": rate_hz,
-        "seconds": round(wall_s, 3),
-        "samples": polls,
-        "missed": missed,
-        "missed_fraction": missed / max(1, polls + missed),
-        "late": stats.late,
-        "lateness_p50_ms": p50,
-        "lateness_p95_ms": p95,
-        "lateness_p99_ms": p99,
-        "lateness_max_ms": float(ring.max()) if n else math.nan,
-        "longest_gap_ms": stats.longest_gap_s * 1e3,
-        "gaps_over_10ms": stats.gaps_over_10ms,
-        "gaps_over_50ms": stats.gaps_over_50ms,
-        "gaps_over_100ms": stats.gaps_over_100ms,
-        "realtime": stats.realtime,
-    }
+SETTLE_S = 2.0  # after the service is up, before the measured window
+EMULATOR_THREADS = ("gps-emu",)  # name prefixes of the emulators' own threads
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def _cpu_s() -> float:
+def _task_cpu_s(tid: int) -> float:
+    """CPU seconds of one thread of this process (0.0 once it is gone)."""
+    try:
+        with open(f"/proc/self/task/{tid}/schedstat", encoding="ascii") as f:
+            return int(f.read().split()[0]) * 1e-9
+    except FileNotFoundError:
+        return 0.0
+    except (OSError, ValueError, IndexError):  # no schedstat in this kernel: ticks instead
+        try:
+            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except FileNotFoundError:
+            return 0.0
+        return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+
+def _threads_cpu_s() -> dict[str, float]:
+    """CPU seconds by thread name (threads of one name summed)."""
+    out: dict[str, float] = {}
+    for t in threading.enumerate():
+        if t.native_id is not None:
+            out[t.name] = out.get(t.name, 0.0) + _task_cpu_s(t.native_id)
+    return out
+
+
+def _process_cpu_s() -> float:
     t = os.times()
     return t.user + t.system
 
 
-def bare_loop(rate_hz: float, seconds: float, realtime_priority: int | None = 20) -> dict:
-    """The acquisition thread doing no work, for `seconds`."""
+class _TimedTransfers:
+    """Wraps the emulator's xfer2: the CPU time spent inside it, in the calling thread."""
+
+    def __init__(self, xfer2: Any) -> None:
+        self._xfer2 = xfer2
+        self.cpu_s = 0.0
+        self.calls = 0
+
+    def __call__(self, *args: Any) -> list[int]:
+        t0 = time.thread_time()
+        rx = self._xfer2(*args)
+        self.cpu_s += time.thread_time() - t0
+        self.calls += 1
+        return rx
+
+
+class _Window:
+    """Counters of an AcquisitionStats at the start of a measured window."""
+
+    def __init__(self, stats: Any) -> None:
+        self.stats = stats
+        self.polls, self.missed, self.late = stats.polls, stats.missed, stats.late
+        self.lateness_n = stats.lateness.count
+        self.gaps = {ms: getattr(stats, f"gaps_over_{ms}ms") for ms in (10, 50, 100)}
+        # The longest gap is a running maximum: measured from here on.
+        stats.longest_gap_s = 0.0
+
+    def result(self, rate_hz: float, wall_s: float) -> dict[str, Any]:
+        st = self.stats
+        lat = st.lateness
+        n = lat.count - self.lateness_n
+        if lat.count > len(lat.window):
+            raise RuntimeError("lateness window too small for the run")
+        ring = lat.window[self.lateness_n : lat.count] * 1e3
+        p50, p95, p99 = (
+            (float(v) for v in np.percentile(ring, [50, 95, 99])) if n else [math.nan] * 3
+        )
+        polls, missed = st.polls - self.polls, st.missed - self.missed
+        return {
+            "rate_hz": rate_hz,
+            "seconds": round(wall_s, 3),
+            "samples": polls,
+            "missed": missed,
+            "missed_fraction": missed / max(1, polls + missed),
+            "late": st.late - self.late,
+            "lateness_p50_ms": p50,
+            "lateness_p95_ms": p95,
+            "lateness_p99_ms": p99,
+            "lateness_max_ms": float(ring.max()) if n else math.nan,
+            "longest_gap_ms": st.longest_gap_s * 1e3,
+            **{
+                f"gaps_over_{ms}ms": getattr(st, f"gaps_over_{ms}ms") - self.gaps[ms]
+                for ms in (10, 50, 100)
+            },
+            "realtime": st.realtime,
+        }
+
+
+def bare_loop(
+    rate_hz: float, seconds: float, start_s: float | None = None, realtime_priority: int = 20
+) -> dict:
+    """The acquisition thread doing no work for `seconds`, on the deadlines start_s + k /
+    rate_hz (the first of them still ahead) when start_s is given."""
     from gyrogate.daemon.acquisition import AcquisitionThread
 
+    if start_s is not None:
+        ahead = time.monotonic() + 0.01
+        start_s += math.ceil((ahead - start_s) * rate_hz) / rate_hz
     acq = AcquisitionThread(
         lambda words, row: time.monotonic(),
         lambda block: None,
         rate_hz=rate_hz,
         realtime_priority=realtime_priority,
         lateness_window=int(rate_hz * seconds) + 1024,
+        start_s=start_s,
     )
-    cpu0, t0 = _cpu_s(), time.monotonic()
     acq.start()
+    tid = acq.native_id
+    assert tid is not None
+    window = _Window(acq.stats)
+    cpu0, t0 = _task_cpu_s(tid), time.monotonic()
     time.sleep(seconds)
-    acq.stop()
+    cpu = _task_cpu_s(tid) - cpu0
     wall = time.monotonic() - t0
-    out = _lateness(acq.stats, rate_hz, seconds, wall)
-    out["cpu_percent"] = 100.0 * (_cpu_s() - cpu0) / wall
-    return out
-
-
-def emulator_loop(rate_hz: float, seconds: float, scenario: str = "paper10") -> dict:
-    """The acquisition thread reading the emulated sensor through the driver, nothing else:
-    what the emulator itself costs (on the car this is a 26-byte SPI transfer)."""
-    from gyrogate.config import GatewaySettings
-    from gyrogate.daemon.acquisition import AcquisitionThread
-    from gyrogate.daemon.devices import open_sim_devices
-
-    dev = open_sim_devices(GatewaySettings(), scenario, speed=1.0, start_s=30.0)
-    try:
-        dev.imu.configure()
-        acq = AcquisitionThread(
-            dev.imu.read_burst_into,
-            lambda block: None,
-            rate_hz=rate_hz,
-            lateness_window=int(rate_hz * seconds) + 1024,
-        )
-        cpu0, t0 = _cpu_s(), time.monotonic()
-        acq.start()
-        time.sleep(seconds)
-        acq.stop()
-        wall = time.monotonic() - t0
-        out = _lateness(acq.stats, rate_hz, seconds, wall)
-        out["cpu_percent"] = 100.0 * (_cpu_s() - cpu0) / wall
-    finally:
-        dev.close()
+    acq.stop()
+    out = window.result(rate_hz, wall)
+    out["cpu_percent"] = 100.0 * cpu / wall
     return out
 
 
 def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dict:
-    """The whole service on the emulators at speed 1 for `seconds`."""
+    """The whole service on the emulators at speed 1 for `seconds`; prints the deadlines'
+    start ({"start_s": ...}) as the measured window begins."""
     from dataclasses import replace
 
     from gyrogate.config import GatewaySettings
@@ -119,31 +171,58 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
     configure_logging("warning")
     s = GatewaySettings()
     s = replace(s, imu=replace(s.imu, rate_hz=rate_hz))
+    dev = open_sim_devices(s, scenario, speed=1.0, start_s=30.0)
+    spi = dev.extra["spi"]
+    t0 = time.monotonic()
+    # Making the table takes a fraction of the time it covers (~15 % on this machine): it
+    # covers that and the run; emulator_table_lasted says whether it did.
+    table_s = 1.5 * (SETTLE_S + seconds) + 30.0
+    spi.precompute(table_s)
+    precompute_s = time.monotonic() - t0
+    timed = _TimedTransfers(spi.xfer2)
+    spi.xfer2 = timed  # the driver's reader takes the bus's xfer2 when the service starts
     with tempfile.TemporaryDirectory(prefix="gyrogate-bench-") as tmp:
         data = Path(tmp)
         svc = GatewayService(
             s,
-            lambda: open_sim_devices(s, scenario, speed=1.0, start_s=30.0),
+            lambda: dev,
             data_dir=data,
             run_dir=data,
             notifier=Notifier(""),
             mode="sim",
-            lateness_window=int(rate_hz * seconds) + 1024,
+            lateness_window=int(rate_hz * (seconds + SETTLE_S + 30.0)) + 1024,
         )
 
         async def main() -> dict:
             async with svc:
+                await svc._sleep(SETTLE_S)
                 # Live pages after a checkpoint: what the recording keeps, without the WAL's
                 # transient few MiB (it is truncated back at each checkpoint).
                 base = await svc._in_storage(_live_bytes, svc.store)
-                cpu0, t0 = _cpu_s(), time.monotonic()
+                assert svc.acq is not None
+                print(json.dumps({"start_s": svc.acq.start_s}), flush=True)
+                window = _Window(svc.acq.stats)
+                threads0, emu0, proc0 = _threads_cpu_s(), timed.cpu_s, _process_cpu_s()
+                calls0, t0 = timed.calls, time.monotonic()
                 await svc._sleep(seconds)
                 wall = time.monotonic() - t0
-                cpu = _cpu_s() - cpu0
-                st = svc.acq.stats
-                out = _lateness(st, rate_hz, seconds, wall)
+                threads1, emu1, proc1 = _threads_cpu_s(), timed.cpu_s, _process_cpu_s()
+                calls = timed.calls - calls0
+                out = window.result(rate_hz, wall)
                 used = await svc._in_storage(_live_bytes, svc.store)
-            out["cpu_percent"] = 100.0 * cpu / wall
+                lasted = (spi.precomputed_until_s or -math.inf) > spi.clock.now_s()
+            threads = {k: v - threads0.get(k, 0.0) for k, v in threads1.items()}
+            emu_threads = sum(v for k, v in threads.items() if k.startswith(EMULATOR_THREADS))
+            emu_adis = emu1 - emu0
+            own = sum(threads.values()) - emu_threads - emu_adis
+            out["cpu_pct_daemon"] = 100.0 * own / wall
+            out["cpu_pct_emulator"] = 100.0 * (emu_threads + emu_adis) / wall
+            out["cpu_percent"] = 100.0 * (proc1 - proc0) / wall
+            out["threads_cpu_pct"] = {k: round(100.0 * v / wall, 3) for k, v in threads.items()}
+            out["emulator_us_per_transfer"] = 1e6 * emu_adis / max(1, calls)
+            out["emulator_table_s"] = table_s
+            out["emulator_table_lasted"] = lasted
+            out["precompute_s"] = round(precompute_s, 3)
             out["storage_bytes_per_hour"] = (used - base) / wall * 3600.0
             out["estimated_samples"] = svc.pipeline.samples if svc.pipeline else 0
             out["records"] = svc._records_written
@@ -164,45 +243,43 @@ def _max_rss_kib() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
-def _child(kind: str, rate_hz: float, seconds: float) -> dict:
-    cmd = [sys.executable, "-m", "gyrogate.bench.realtime", kind, str(rate_hz), str(seconds)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 60, check=False)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"{kind} run failed ({proc.returncode}): {proc.stderr[-2000:]}")
-    return json.loads(lines[-1])
+def _loadavg() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def run_realtime(rate_hz: float, seconds: float, bare_seconds: float | None = None) -> dict:
-    """Bare loop, daemon, bare loop; the daemon's figures with the floor beside them."""
-    bare_s = min(seconds, 60.0) if bare_seconds is None else bare_seconds
-    before = _child("bare", rate_hz, bare_s)
-    daemon = _child("daemon", rate_hz, seconds)
-    after = _child("bare", rate_hz, bare_s)
-    n = before["samples"] + before["missed"] + after["samples"] + after["missed"]
-    bare_missed = (before["missed"] + after["missed"]) / max(1, n)
-    out = dict(daemon)
+    """The daemon in a child process and, at the same time, the bare loop here on the same
+    deadlines (`bare_seconds`, default the whole run); the daemon's figures with the bare
+    loop's beside them (`bare_*`)."""
+    cmd = [sys.executable, "-m", "gyrogate.bench.realtime", "daemon", str(rate_hz), str(seconds)]
+    load0 = _loadavg()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+        assert proc.stdout is not None
+        first = proc.stdout.readline()
+        if not first.startswith("{"):
+            proc.kill()
+            proc.wait()
+            err.seek(0)
+            raise RuntimeError(f"daemon run failed ({proc.returncode}): {err.read()[-2000:]}")
+        start_s = json.loads(first)["start_s"]
+        bare = bare_loop(rate_hz, min(seconds, bare_seconds or seconds), start_s)
+        rest, _ = proc.communicate(timeout=seconds + 120)
+        lines = [ln for ln in rest.splitlines() if ln.startswith("{")]
+        if proc.returncode != 0 or not lines:
+            err.seek(0)
+            raise RuntimeError(f"daemon run failed ({proc.returncode}): {err.read()[-2000:]}")
+    out = json.loads(lines[-1])
     out.update(
-        bare_missed_fraction=bare_missed,
-        bare_lateness_p50_ms=0.5 * (before["lateness_p50_ms"] + after["lateness_p50_ms"]),
-        bare_lateness_p95_ms=0.5 * (before["lateness_p95_ms"] + after["lateness_p95_ms"]),
-        bare_lateness_p99_ms=0.5 * (before["lateness_p99_ms"] + after["lateness_p99_ms"]),
-        bare_lateness_max_ms=max(before["lateness_max_ms"], after["lateness_max_ms"]),
-        bare_cpu_percent=0.5 * (before["cpu_percent"] + after["cpu_percent"]),
-        bare_longest_gap_ms=max(before["longest_gap_ms"], after["longest_gap_ms"]),
-        **{
-            f"bare_gaps_over_{ms}ms": before[f"gaps_over_{ms}ms"] + after[f"gaps_over_{ms}ms"]
-            for ms in (10, 50, 100)
-        },
-        bare_before=before,
-        bare_after=after,
+        {f"bare_{k}": v for k, v in bare.items() if k not in ("rate_hz", "realtime", "samples")}
     )
+    out["loadavg_before_after"] = [load0, _loadavg()]
     return out
 
 
 def main(argv: list[str]) -> int:
     kind, rate, seconds = argv[0], float(argv[1]), float(argv[2])
-    runs = {"bare": bare_loop, "emulator": emulator_loop, "daemon": daemon_run}
+    runs = {"bare": bare_loop, "daemon": daemon_run}
     result = runs[kind](rate, seconds)
     print(json.dumps(result))
     return 0

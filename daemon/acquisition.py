@@ -108,8 +108,13 @@ class AcquisitionThread:
         time_origin: tuple[float, float] | None = None,
         wait_for_sample: Callable[[float], bool] | None = None,
         lateness_window: int = 4096,
+        start_s: float | None = None,
     ) -> None:
         self.rate_hz = rate_hz
+        # Deadlines are start_s + k / rate_hz on `monotonic` (default: when the thread starts);
+        # two loops given the same start_s and rate sleep to the same instants (the benchmark's
+        # bare loop beside the daemon's).
+        self.start_s = start_s
         self.block_frames = block_frames
         self.realtime_priority = realtime_priority
         # lateness_window: polls kept for the lateness percentiles (a benchmark keeps a run).
@@ -178,7 +183,10 @@ class AcquisitionThread:
         else (words, ND, lateness, gaps, UTC times) is done per block in `_hand_on`."""
         self._enter_realtime()
         n = self.block_frames
-        ticker = DeadlineTicker(self.rate_hz, clock=self._monotonic, sleep=self._sleep)
+        ticker = DeadlineTicker(
+            self.rate_hz, clock=self._monotonic, sleep=self._sleep, start_s=self.start_s
+        )
+        self.start_s = ticker.start_s
         sleep_to_next = ticker.sleep_to_next
         raw = self._raw_read is not None
         read = self._raw_read if raw else self._read

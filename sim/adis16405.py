@@ -657,6 +657,11 @@ class FakeSpiDev:
     # --- inspection (tests, the demo) ---------------------------------------------------------
 
     @property
+    def precomputed_until_s(self) -> float | None:
+        """The clock time (s) of the last sample `precompute` made, None without a table."""
+        return None if self._table is None else self._table.t_end_s
+
+    @property
     def sample_period_s(self) -> float:
         """The internal sample period now set by SMPL_PRD (s)."""
         return self._period_s
