@@ -64,3 +64,27 @@ def test_read_gaps_are_counted_across_blocks():
     st.add_read_times(np.array([0.180, 0.184]))  # a 110 ms gap between two blocks
     assert st.longest_gap_s == pytest.approx(0.110)
     assert (st.gaps_over_10ms, st.gaps_over_50ms, st.gaps_over_100ms) == (2, 2, 1)
+
+
+def test_lateness_added_per_block_equals_per_tick():
+    import numpy as np
+
+    one, many = LatenessStats(window=100), LatenessStats(window=100)
+    values = np.arange(337) * 1e-4
+    for v in values:
+        one.add(float(v))
+    for block in (values[:40], values[40:77], values[77:80], values[80:337]):  # wraps, and
+        many.add_many(block)  # one block longer than the window
+    assert many.count == one.count == 337
+    assert many.window.tolist() == one.window.tolist()
+    assert many.percentiles_ms(50, 99) == one.percentiles_ms(50, 99)
+
+
+def test_sleep_to_next_leaves_the_tick_without_allocating_one():
+    ft = FakeTime()
+    ticker = DeadlineTicker(100.0, clock=ft.clock, sleep=ft.sleep)
+    ft.stalls[3] = 0.0255
+    late = [ticker.sleep_to_next() for _ in range(5)]
+    assert (ticker.index, ticker.missed_total) == (6, 2)
+    assert late[3] == pytest.approx(0.0255, abs=1e-9)
+    assert ticker.deadline_s == pytest.approx(100.0 + 6 * 0.01)
