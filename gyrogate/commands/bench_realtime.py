@@ -19,7 +19,7 @@ def register(benches: argparse._SubParsersAction) -> None:
         description="Run the whole daemon on the emulators at 240 Hz and 819.2 Hz in real "
         "time (the ADIS16405 emulator precomputed, so that it costs next to nothing), with the "
         "bare acquisition loop on the same deadlines at the same time; report missed "
-        "fraction, lateness p50/p95/p99/max, the longest gap between reads, the CPU %% of one "
+        "fraction, lateness p50/p95/p99/max, the longest gap between reads, the CPU % of one "
         "core of the daemon's threads and of the emulators' apart, and storage bytes per "
         "hour. --json: one object on the last line, keyed by rate ('240', '819.2').",
     )
