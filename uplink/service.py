@@ -39,7 +39,7 @@ GOODBYE_TIMEOUT_S = 2.0  # MQTT: the wait for the PUBACK of the offline status a
 class _FixedDelay:
     """The default restart delay: RESTART_DELAY_S every time."""
 
-    def next_s(self) -> float:
+    def next_delay_s(self) -> float:
         return RESTART_DELAY_S
 
     def reset(self) -> None:
