@@ -5,7 +5,10 @@ named by its id, whose password is its token (`gyrogate fleet add-vehicle`); the
 publish only under `<prefix>/<id>/` (records, its retained status and its last will) and read
 only its own command topics `<prefix>/<id>/cmd/#`. Ingest workers have accounts of their own
 (`gyrogate fleet add-worker`) that may read every vehicle's records and statuses, through
-the shared subscription, and publish nothing. Anonymous access is off.
+the shared subscription; the fleet server's command client (fleet/commands.py) logs in with
+the same account, so a worker may also publish every vehicle's commands `<prefix>/+/cmd/#`
+and read every vehicle's acknowledgements `<prefix>/+/ack`, and publish nothing else.
+Anonymous access is off.
 
 The database keeps only the hashes, in mosquitto's own `$7$` format (PBKDF2-SHA512, what
 `mosquitto_passwd` writes), so `write_broker_config` can regenerate the files at any time
@@ -130,7 +133,8 @@ def accounts(db: FleetDB) -> list[Account]:
 
 
 def acl_text(accts: list[Account], topic_prefix: str) -> str:
-    """The mosquitto ACL file: each vehicle its own topics, workers read all vehicles'."""
+    """The mosquitto ACL file: each vehicle its own topics; workers read all vehicles'
+    records, statuses and acknowledgements and write their commands."""
     if not _PREFIX_RE.fullmatch(topic_prefix):
         raise ValueError(f"topic prefix {topic_prefix!r}: levels of letters, digits, . _ -")
     lines = [
@@ -145,6 +149,9 @@ def acl_text(accts: list[Account], topic_prefix: str) -> str:
             # its topic filter without the $share/<group>/ part.
             lines.append(f"topic read {topic_prefix}/+/heading")
             lines.append(f"topic read {topic_prefix}/+/status")
+            # fleet/commands.py: commands out (retained, cleared once answered), answers in
+            lines.append(f"topic write {topic_prefix}/+/cmd/#")
+            lines.append(f"topic read {topic_prefix}/+/ack")
         else:
             lines.append(f"topic write {topic_prefix}/{a.username}/#")
             lines.append(f"topic read {topic_prefix}/{a.username}/cmd/#")

@@ -18,6 +18,7 @@ import pytest
 
 from gyrogate.cli import main
 from gyrogate.fleet import broker_auth
+from gyrogate.fleet.commands import CommandSender
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
 from gyrogate.fleet.settings import FleetSettings
@@ -61,6 +62,13 @@ class Car:
         assert self.connack.wait(20), "no CONNACK"
         return not self.reason.is_failure
 
+    def subscribe(self, topic: str) -> list:
+        """The messages that arrive on `topic` (the list fills as they come)."""
+        got: list = []
+        self.client.message_callback_add(topic, lambda _c, _u, msg: got.append(msg))
+        self.client.subscribe(topic, qos=1)
+        return got
+
     def publish(self, topic: str, payload: bytes, retain: bool = False):
         info = self.client.publish(topic, payload, qos=1, retain=retain)
         wait_for(lambda: info.mid in self.pubacks, 20)
@@ -100,6 +108,7 @@ def fleet(tmp_path):
         worker = MqttIngestWorker(db, settings, "g-worker")
         worker.start()
         assert worker.subscribed.wait(20), "the worker account may not subscribe"
+        tokens["ingest"] = worker_pw
         try:
             yield db, tokens, broker, conf_dir, port
         finally:
@@ -142,6 +151,44 @@ def test_the_gateway_will_is_within_its_acl(fleet):
     car_b.client.loop_stop()
     car_b.client.socket().close()
     wait_for(lambda: [s["online"] for s in db.statuses_since(None)] == [False], 30)
+
+
+def test_the_fleet_account_sends_commands_and_reads_acks_a_car_reads_only_its_own(fleet):
+    db, tokens, _broker, _dir, port = fleet
+    settings = replace(
+        FleetSettings(),
+        mqtt=f"127.0.0.1:{port}",
+        group="g",
+        mqtt_username="ingest",
+        mqtt_password=tokens["ingest"],
+    )
+    sender = CommandSender(db, settings)
+    sender.start()
+    car_a = Car(port, "car-a", tokens["car-a"])
+    car_b = Car(port, "car-b", tokens["car-b"])
+    try:
+        assert sender.connected.wait(20) and car_a.accepted() and car_b.accepted()
+        mine = car_a.subscribe("gyrogate/v1/car-a/cmd/#")
+        spied = car_b.subscribe("gyrogate/v1/car-a/cmd/#")
+        own_b = car_b.subscribe("gyrogate/v1/car-b/cmd/#")
+        cmd = sender.live_tracking("car-a", 5, "op")
+        wait_for(lambda: len(mine) == 1, 20, "car A's command")
+        assert json.loads(mine[0].payload)["id"] == cmd["id"]
+        # the acknowledgement on car A's own topic reaches the fleet account
+        ack = {"v": 1, "id": cmd["id"], "vehicle": "car-a", "accepted": True, "reason": None}
+        assert not car_a.publish("gyrogate/v1/car-a/ack", json.dumps(ack).encode()).is_failure
+        wait_for(lambda: sender.acks == 1, 20, "the acknowledgement recorded")
+        # a car may neither read another's commands nor send one
+        forged = {**cmd, "vehicle": "car-b", "id": "forged"}
+        sent = car_a.publish("gyrogate/v1/car-b/cmd/live-tracking", json.dumps(forged).encode())
+        assert sent.is_failure
+        cleared = car_a.subscribe("gyrogate/v1/car-a/cmd/#")  # the fleet cleared it once acked
+        time.sleep(1.0)  # messages that must not come: nothing to wait for but a moment
+        assert spied == [] and own_b == [] and all(m.payload == b"" for m in cleared)
+    finally:
+        sender.stop()
+        car_a.close()
+        car_b.close()
 
 
 def test_anonymous_wrong_password_and_other_cars_token_are_refused(fleet):
