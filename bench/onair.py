@@ -13,6 +13,10 @@ Figures (per drive):
 - `json_1hz_bytes_per_driven_hour`: every candidate as the JSON of uplink.wire (a batch of
   one record per message, payload only); `cbor_bytes_per_driven_hour`: the kept records as
   CBOR batches of `records_per_message` (payload only: no MQTT, TCP or TLS framing);
+- `messages_per_driven_hour_by_hold_s`: the messages the pump would make of the kept records
+  live, each allowed to wait that many seconds (uplink.pump.max_batch_age_s) for others,
+  at most LIVE_BATCH_RECORDS a message (held_messages); every message costs its framing on
+  the air (uplink/README.md "On the air");
 - `heading_rebuilt_within_5deg`, `_within_10deg`: the heading interpolated in time between
   kept records (the shorter way round; held after the last) against the true heading, as
   fractions of driving time (truth sampled at 10 Hz);
@@ -45,6 +49,10 @@ DEFAULT_DRIVES = ("paper10", "city30")
 # here) and are reported on scored seeds never used for tuning (bench.drives.SCORED_SEEDS).
 SCORED_SEEDS = (101, 102, 103)
 RECORDS_PER_MESSAGE = 10
+# Holds (uplink.pump.max_batch_age_s) at which messages per driven hour are counted, and the
+# most records the pump puts in one live batch (batch_max_bytes 2048 // LIVE_RECORD_BYTES).
+HOLDS_S = (0.0, 2.0, 3.0, 4.0, 8.0, 30.0)
+LIVE_BATCH_RECORDS = 6
 
 
 @dataclasses.dataclass
@@ -165,6 +173,20 @@ def apply_policy(records: list[HeadingRecord], settings: RecordPolicySettings) -
     return [index[id(r)] for r in RecordSelector(settings).select(records)]
 
 
+def held_messages(t_s: list[float], hold_s: float, max_records: int = LIVE_BATCH_RECORDS) -> int:
+    """How many messages the pump makes of live records saved at sensor times `t_s` when
+    each may wait `hold_s` for others: a message goes `hold_s` after its first record or
+    when it holds `max_records` (uplink.pump `_live_due`; the link's own delays aside)."""
+    n = i = 0
+    while i < len(t_s):
+        first, k = t_s[i], 0
+        while i < len(t_s) and t_s[i] - first <= hold_s and k < max_records:
+            i += 1
+            k += 1
+        n += 1
+    return n
+
+
 def _enu_m(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
     r = 6_371_008.8
     e = np.radians(lon - lon0) * r * math.cos(math.radians(lat0))
@@ -277,6 +299,10 @@ def score_policy(
             )
             / driving_h
         ),
+    }
+    kept_t_s = [records[i].t_unix_s for i in kept]
+    out["messages_per_driven_hour_by_hold_s"] = {
+        f"{h:g}": round(held_messages(kept_t_s, h) / driving_h, 1) for h in HOLDS_S
     }
     out.update(rebuild_scores(prepared, decoded))
     base = rebuild_scores(prepared, all_wires)

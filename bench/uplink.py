@@ -210,6 +210,8 @@ def format_report(r: dict[str, Any]) -> str:
 DRIVE_CONFIGS = (
     ("1hz_json", "every", "json", 0.0, 2048),
     ("policy_cbor", "policy", "cbor", 0.0, 2048),
+    ("policy_cbor_age2s", "policy", "cbor", 2.0, 2048),
+    ("policy_cbor_age3s", "policy", "cbor", 3.0, 2048),
     ("policy_cbor_age8s", "policy", "cbor", 8.0, 2048),
     ("policy_cbor_age30s", "policy", "cbor", 30.0, 2048),
     ("policy_cbor_age30s_16k", "policy", "cbor", 30.0, 16384),

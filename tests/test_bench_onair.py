@@ -11,6 +11,7 @@ import numpy as np
 from gyrogate.bench.onair import (
     PreparedDrive,
     apply_policy,
+    held_messages,
     rebuild_scores,
     run_pipeline,
     score_policy,
@@ -94,6 +95,17 @@ def test_every_record_rebuilds_the_drive_and_the_policy_keeps_few():
     assert report["heading_rebuilt_within_10deg"] >= 0.99
     assert report["track_rebuilt_max_m"] < 15.0
     assert report["cbor_bytes_per_driven_hour"] * 20 < report["json_1hz_bytes_per_driven_hour"]
+    by_hold = report["messages_per_driven_hour_by_hold_s"]
+    assert by_hold["0"] == report["records_per_driven_hour"]  # each record its own message
+    assert by_hold["0"] >= by_hold["2"] >= by_hold["8"] >= by_hold["30"]
+
+
+def test_a_hold_merges_records_within_it_and_a_full_batch_goes_at_once():
+    t_s = [0.0, 1.0, 2.0, 3.0, 10.0, 11.0, 30.0]
+    assert held_messages(t_s, 0.0) == 7
+    assert held_messages(t_s, 2.0) == 4  # {0 1 2} {3} {10 11} {30}
+    assert held_messages([float(i) for i in range(8)], 30.0, max_records=6) == 2
+    assert held_messages([], 3.0) == 0
 
 
 def test_a_policy_that_ignores_turns_is_scored_worse():

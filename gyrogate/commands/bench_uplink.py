@@ -34,7 +34,8 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--configs",
         default=None,
-        help="with --drives: comma-separated of 1hz_json, policy_cbor, policy_cbor_age8s, "
+        help="with --drives: comma-separated of 1hz_json, policy_cbor, policy_cbor_age2s, "
+        "policy_cbor_age3s, policy_cbor_age8s, "
         "policy_cbor_age30s, policy_cbor_age30s_16k, policy_cbor_age60s_16k, "
         "live_tracking_cbor (default: all; "
         "1hz_json is the baseline; bench/uplink.py DRIVE_CONFIGS)",
