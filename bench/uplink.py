@@ -279,6 +279,9 @@ def run_drive_bench(
                             max_batch_age_s=age_s,
                             live_s=max(10.0, 2.0 * age_s),
                             batch_max_bytes=batch_bytes,
+                            # The pump polls on the real clock and holds on the drive's:
+                            # 0.2 s of the drive between polls, not 0.2 s x speed.
+                            idle_s=max(0.01, 0.2 / speed),
                         )
                         row = {"drive": name, "seed": prepared.seed, "config": cname}
                         row.update(

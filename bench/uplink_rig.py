@@ -71,7 +71,15 @@ def rig_settings(
         ),
         mqtt=mqtt_settings or MqttSettings(host="localhost", port=broker_port, keepalive_s=30),
         pump=dataclasses.replace(
-            PumpSettings(ack_timeout_s=8.0, idle_s=0.2, retry_initial_s=0.2, retry_max_s=2.0),
+            # each live record at once unless a configuration says otherwise: the 1 Hz
+            # baseline of the figures
+            PumpSettings(
+                ack_timeout_s=8.0,
+                idle_s=0.2,
+                retry_initial_s=0.2,
+                retry_max_s=2.0,
+                max_batch_age_s=0.0,
+            ),
             **pump,
         ),
     )

@@ -11,8 +11,14 @@ from gyrogate.uplink.pump import Pump
 from gyrogate.uplink.settings import PumpSettings
 from gyrogate.uplink.wire import PublishError, PublishRejected, encode_record
 
+# each live record at once (the default holds 2 s: tests/test_uplink_commands.py has a hold)
 SETTINGS = PumpSettings(
-    batch_max_bytes=1024, window_bytes=2048, idle_s=0.02, retry_initial_s=0.01, retry_max_s=0.05
+    batch_max_bytes=1024,
+    window_bytes=2048,
+    idle_s=0.02,
+    retry_initial_s=0.01,
+    retry_max_s=0.05,
+    max_batch_age_s=0.0,
 )
 
 

@@ -118,11 +118,13 @@ class PumpSettings:
         10.0, unit="s", doc="records younger than this are live and jump the backlog", min=0.0
     )
     max_batch_age_s: float = setting(
-        0.0,
+        2.0,
         unit="s",
         doc="a live record may wait this long for others to share its message (every "
-        "message costs ~200 billed bytes of MQTT, TLS and TCP/IP framing and ACKs); the "
-        "live latency grows by up to this much. 0: each live record goes at once",
+        "message costs ~250 billed bytes of MQTT, TLS and TCP/IP framing and ACKs); the "
+        "live latency grows by up to this much. 0: each live record goes at once; 2 s "
+        "halves the messages of the record policy's turns for a live p95 under 5 s "
+        "(uplink/README.md, On the air)",
         min=0.0,
         max=300.0,
     )
