@@ -11,7 +11,7 @@ from gyrogate.uplink.pump import Pump
 from gyrogate.uplink.settings import PumpSettings
 from gyrogate.uplink.wire import PublishError, PublishRejected, encode_record
 
-# each live record at once (the default holds 2 s: tests/test_uplink_commands.py has a hold)
+# each live record at once (the default holds 3 s: tests/test_uplink_commands.py has a hold)
 SETTINGS = PumpSettings(
     batch_max_bytes=1024,
     window_bytes=2048,

@@ -118,12 +118,12 @@ class PumpSettings:
         10.0, unit="s", doc="records younger than this are live and jump the backlog", min=0.0
     )
     max_batch_age_s: float = setting(
-        2.0,
+        3.0,
         unit="s",
         doc="a live record may wait this long for others to share its message (every "
         "message costs ~250 billed bytes of MQTT, TLS and TCP/IP framing and ACKs); the "
-        "live latency grows by up to this much. 0: each live record goes at once; 2 s "
-        "halves the messages of the record policy's turns for a live p95 under 5 s "
+        "live latency grows by up to this much. 0: each live record goes at once; 3 s "
+        "merges the record policy's turns, 2.4 times fewer messages for a live p95 under 5 s "
         "(uplink/README.md, On the air)",
         min=0.0,
         max=300.0,
