@@ -210,6 +210,8 @@ def format_report(r: dict[str, Any]) -> str:
 DRIVE_CONFIGS = (
     ("1hz_json", "every", "json", 0.0, 2048),
     ("policy_cbor", "policy", "cbor", 0.0, 2048),
+    ("policy_cbor_age2s", "policy", "cbor", 2.0, 2048),
+    ("policy_cbor_age3s", "policy", "cbor", 3.0, 2048),
     ("policy_cbor_age8s", "policy", "cbor", 8.0, 2048),
     ("policy_cbor_age30s", "policy", "cbor", 30.0, 2048),
     ("policy_cbor_age30s_16k", "policy", "cbor", 30.0, 16384),
@@ -277,6 +279,9 @@ def run_drive_bench(
                             max_batch_age_s=age_s,
                             live_s=max(10.0, 2.0 * age_s),
                             batch_max_bytes=batch_bytes,
+                            # The pump polls on the real clock and holds on the drive's:
+                            # 0.2 s of the drive between polls, not 0.2 s x speed.
+                            idle_s=max(0.01, 0.2 / speed),
                         )
                         row = {"drive": name, "seed": prepared.seed, "config": cname}
                         row.update(
