@@ -28,6 +28,7 @@ from pathlib import Path
 
 from sqlalchemy import select
 
+from gyrogate.errors import GyrogateError
 from gyrogate.fleet.db import FleetDB, broker_accounts
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -41,7 +42,7 @@ _PREFIX_RE = re.compile(r"[A-Za-z0-9._-]+(/[A-Za-z0-9._-]+)*")
 FILE_MODE = 0o640  # the broker's group reads them; nobody else
 
 
-class AccountExists(ValueError):
+class AccountExists(GyrogateError, ValueError):
     """An account of another role holds the name, or a worker account exists already."""
 
 

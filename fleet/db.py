@@ -58,6 +58,7 @@ from sqlalchemy import (
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
+from gyrogate.errors import GyrogateError
 from gyrogate.fleet.schema import NUMBER_RANGES, VEHICLE_RE, json_dumps, row_to_wire
 from gyrogate.storage.engine import make_engine, writer
 from gyrogate.vehicle_id import vehicle_id_problem
@@ -241,7 +242,7 @@ class StoreResult:
     unstorable_statuses: list[tuple[tuple[str, bool, float], str]] = field(default_factory=list)
 
 
-class VehicleExists(ValueError):
+class VehicleExists(GyrogateError, ValueError):
     """add_vehicle of a registered id without rotate=True."""
 
 

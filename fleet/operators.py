@@ -23,6 +23,7 @@ from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import delete, func, select
 
+from gyrogate.errors import GyrogateError
 from gyrogate.fleet.db import FleetDB, operator_sessions, operator_tokens, operators
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -35,11 +36,11 @@ _hasher = PasswordHasher()
 _DUMMY_HASH = _hasher.hash(secrets.token_urlsafe(16))
 
 
-class OperatorExists(ValueError):
+class OperatorExists(GyrogateError, ValueError):
     """add_operator of an existing name without rotate=True."""
 
 
-class UnknownOperator(ValueError):
+class UnknownOperator(GyrogateError, ValueError):
     """A token for an operator that does not exist."""
 
 
