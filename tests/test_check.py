@@ -4,15 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from gyrogate.app.check import CheckOptions, Row, exit_code, run_checks, sim_devices
 from gyrogate.cli import main
-from gyrogate.commands.check import (
-    CheckOptions,
-    Row,
-    exit_code,
-    format_table,
-    run_checks,
-    sim_devices,
-)
+from gyrogate.commands.check import format_table
 
 FAST = CheckOptions(gps_timeout_s=2.5, baud_probe_s=1.2, registration_timeout_s=2.0)
 
