@@ -9,19 +9,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Final, Literal
 
 from gyrogate.errors import UsageError
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.log import get_logger
 
 if TYPE_CHECKING:
+    from gyrogate.estimator.declination import EarthField
     from gyrogate.records import GpsSeries
 
 log = get_logger("gyrogate.declination")
 
 UNIX_2000_S = 946_684_800.0
-WMM = "wmm"
+WMM: Final = "wmm"
 
 
 def parse_declination(text: str, option: str = "--declination") -> float | Literal["wmm"]:
@@ -41,7 +42,7 @@ def parse_declination(text: str, option: str = "--declination") -> float | Liter
 
 def wmm_context(
     context: EstimatorContext, lat_deg: float, lon_deg: float, alt_m: float, t_unix_s: float
-) -> tuple[EstimatorContext, Any]:
+) -> tuple[EstimatorContext, EarthField]:
     """`context` with the WMM's declination there and then, and the field norm and dip
     where the context has none; with the model's field (declination, dip, model name)."""
     from gyrogate.estimator.declination import earth_field
@@ -64,7 +65,7 @@ def replay_context(declination: str | None, gps: GpsSeries) -> EstimatorContext:
     if declination is None:
         return EstimatorContext(declination_deg=None)
     value = parse_declination(declination)
-    if value != WMM:
+    if not isinstance(value, str):  # a number of degrees, not WMM
         return EstimatorContext(declination_deg=value)
     valid = np.flatnonzero(gps.valid & np.isfinite(gps.lat_deg) & np.isfinite(gps.lon_deg))
     if len(valid) == 0:

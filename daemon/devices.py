@@ -53,7 +53,7 @@ class Devices:
         for close in reversed(self._closers):
             try:
                 close()
-            except Exception as exc:  # closing must not mask the shutdown
+            except OSError as exc:  # spidev, the GPIO line, a pty: must not mask the shutdown
                 log.warning("devices.close_failed", error=str(exc))
         self._closers.clear()
 

@@ -113,12 +113,17 @@ class EdrComponent:
             at = self._at_trigger(trigger[0]) if trigger else None
             self.recorder.add_block(block.words, block.t_unix_s, trigger, at)
         fixes, self._fixes = self._fixes, []
-        gps = [np.array([getattr(f, k) for f in fixes], dtype=float) for k in _FIX_FIELDS]
+        gps_t, gps_speed, gps_lat, gps_lon = (
+            np.array([getattr(f, k) for f in fixes], dtype=float) for k in _FIX_FIELDS
+        )
         heading = self._heading()
         events = self.detector.feed(
             imu.t_s,
             imu.accel_g,
-            *gps,
+            gps_t,
+            gps_speed,
+            gps_lat,
+            gps_lon,
             heading_deg=None if heading is None else np.full(len(imu), heading),
         )
         self._emit(events)
@@ -211,12 +216,12 @@ class EdrComponent:
         def val(x: float | None) -> float | None:
             return float(x) if x is not None and math.isfinite(x) else None
 
-        valid = fix is not None and fix.valid
+        valid = fix if fix is not None and fix.valid else None
         return {
-            "speed_mps": val(fix.speed_mps) if valid else None,
-            "course_deg": val(fix.course_deg) if valid else None,
-            "lat_deg": val(fix.lat_deg) if valid else None,
-            "lon_deg": val(fix.lon_deg) if valid else None,
+            "speed_mps": val(valid.speed_mps) if valid else None,
+            "course_deg": val(valid.course_deg) if valid else None,
+            "lat_deg": val(valid.lat_deg) if valid else None,
+            "lon_deg": val(valid.lon_deg) if valid else None,
             "fix_t_unix_s": fix.t_unix_s if fix is not None else None,
             "heading_deg": self._heading(),
         }
@@ -240,12 +245,14 @@ class EdrComponent:
         goes in with the next one; beyond MAX_UNQUEUED the oldest is lost, counted."""
         if len(self._unqueued) == self._unqueued.maxlen:
             self.events_lost += 1
-            log.error("events.event_lost", event=self._unqueued[0][0])
+            log.error("events.event_lost", lost_event=self._unqueued[0][0])
         self._unqueued.append((event, None if cap is None else cap.edr_id))
+        outbox = self.outbox
+        assert outbox is not None  # _emit queues only when there is one
         while self._unqueued:
             ev, edr_id = self._unqueued[0]
             try:
-                self.outbox.add(self.vehicle, ev, edr_id)
+                outbox.add(self.vehicle, ev, edr_id)
             except sqlite3.Error as exc:
                 self.queue_failures += 1
                 if self.queue_failures == 1 or self.queue_failures % 100 == 0:

@@ -26,12 +26,18 @@ from gyrogate.daemon.declination import wmm_context
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.record_policy import RecordSelector
 from gyrogate.daemon.status import write_atomic
-from gyrogate.estimator.api import InvalidStateError, make_estimator
+from gyrogate.estimator.api import (
+    EstimatorContext,
+    HeadingEstimator,
+    InvalidStateError,
+    make_estimator,
+)
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.drivers.adis16405 import Adis16405
 
 log = get_logger("gyrogate.daemon")
 
@@ -57,10 +63,10 @@ class EstimatorRunner:
         self.declination: dict[str, Any] = {"declination_deg": None, "source": None}
         self.state_restore: dict[str, Any] = {"restored": False}
         self.errors = 0
-        self._context: Any = None
+        self._context: EstimatorContext | None = None
         self._wmm_pending = False
 
-    async def build(self, context: Any, imu: Any) -> None:
+    async def build(self, context: EstimatorContext, imu: Adis16405) -> None:
         """The estimator (its state restored when the file holds a sound one of the same
         method) and the pipeline around it, for the configured IMU."""
         s = self.host.settings
@@ -146,13 +152,13 @@ class EstimatorRunner:
         self.host.limiter.resolve("state.save_failed")
         self.host.writer.keep_room_for("estimator state", self._state_path())
 
-    def _restore_state(self, est: Any, method: str) -> bool:
+    def _restore_state(self, est: HeadingEstimator, method: str) -> bool:
         """Restore the saved state into `est`. False when the file was refused (unreadable,
         or a state the estimator's check rejects): it is set aside, once, and the caller
         starts a fresh estimator; True otherwise (restored, absent, or of another method)."""
         path = self._state_path()
         try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
+            doc: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
             if not isinstance(doc, dict):
                 raise InvalidStateError("not a JSON object")
         except FileNotFoundError:
@@ -164,7 +170,10 @@ class EstimatorRunner:
             log.info("state.ignored", path=str(path), method=doc.get("method"), now=method)
             return True
         try:
-            est.set_state(doc.get("state"))
+            state = doc.get("state")
+            if not isinstance(state, dict):
+                raise InvalidStateError("no state object")
+            est.set_state(state)
         except (InvalidStateError, KeyError, TypeError, ValueError, AttributeError) as exc:
             self._refuse_state(path, f"{type(exc).__name__}: {exc}")
             return False
@@ -174,9 +183,10 @@ class EstimatorRunner:
 
     def _refuse_state(self, path: Path, why: str) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        aside = path.with_name(f"{path.name}.bad-{stamp}")
+        target = path.with_name(f"{path.name}.bad-{stamp}")
+        aside: Path | None = target
         try:
-            path.replace(aside)
+            path.replace(target)
         except OSError as exc:
             aside = None
             why += f" (not set aside: {exc})"
@@ -194,7 +204,7 @@ class EstimatorRunner:
             note="starting with a fresh estimator",
         )
 
-    async def _declination_context(self, context: Any) -> Any:
+    async def _declination_context(self, context: EstimatorContext) -> EstimatorContext:
         """The estimator's context with the declination: the configuration's; in --sim the
         scenario's (unless asked for the WMM); otherwise the World Magnetic Model's at the
         newest stored fix, else the one saved with the estimator state, else unknown until
@@ -218,7 +228,7 @@ class EstimatorRunner:
         return replace(context, declination_deg=None)
 
     def _newest_valid_fix(self) -> GpsFix | None:
-        for fix in reversed(self.host.store.fixes()):
+        for fix in reversed(self.host.opened_store.fixes()):
             if fix.valid and math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg):
                 return fix
         return None
@@ -236,7 +246,7 @@ class EstimatorRunner:
             pass
         return None
 
-    def _wmm_context(self, context: Any, fix: GpsFix, at: str) -> Any:
+    def _wmm_context(self, context: EstimatorContext, fix: GpsFix, at: str) -> EstimatorContext:
         alt = fix.alt_m if math.isfinite(getattr(fix, "alt_m", math.nan)) else 0.0
         out, f = wmm_context(context, fix.lat_deg, fix.lon_deg, alt, fix.t_unix_s)
         self.declination = {
@@ -261,6 +271,7 @@ class EstimatorRunner:
         biases and tilt continue where they were."""
         self._wmm_pending = False
         pipe = self.pipeline
+        assert pipe is not None and self._context is not None  # a fix reaches it once built
         try:
             context = self._wmm_context(self._context, fix, "first fix")
             new = make_estimator(pipe.method, context)
@@ -319,7 +330,7 @@ class EstimatorRunner:
             )
         return e
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         if self.pipeline is not None:
             self.pipeline.vehicle = settings.vehicle.id
             self.pipeline.heading_interval_s = settings.daemon.heading_interval_s

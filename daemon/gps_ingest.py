@@ -20,7 +20,7 @@ from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -38,7 +38,7 @@ class GpsIngest:
 
     async def _open(self) -> GpsReceiver:
         h = self.host
-        dev = h.devices
+        dev = h.opened_devices
         gps = await h.io.run(
             GpsReceiver.open, dev.gps_port, dev.gps_baud, timeout_s=GPS_OPEN_TIMEOUT_S
         )
@@ -60,7 +60,7 @@ class GpsIngest:
                     backoff.reset()
                 except (OSError, GpsConfigError, TimeoutError) as exc:
                     self.health.last_error = str(exc)
-                    self.health.silent(f"cannot open {h.devices.gps_port}: {exc}")
+                    self.health.silent(f"cannot open {h.opened_devices.gps_port}: {exc}")
                     if await h.sleep(backoff.next_delay_s()):
                         return
                     continue
@@ -104,7 +104,7 @@ class GpsIngest:
         # gps_silence_s is sensor time; at least 1 s of wall time, because at --speed 20
         # 3 s of sensor time is 0.15 s, less than a loaded host can hold a thread up.
         h = self.host
-        return max(1.0, h.settings.daemon.gps_silence_s / h.devices.time_scale)
+        return max(1.0, h.settings.daemon.gps_silence_s / h.opened_devices.time_scale)
 
     def on_fix(self, fix: GpsFix) -> None:
         h = self.host
@@ -137,5 +137,5 @@ class GpsIngest:
     def status(self) -> dict[str, Any]:
         return {**self.health.as_dict(), "receiver": self._receiver_counts()}
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return settings.gps != self.host.settings.gps

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -137,7 +138,7 @@ class SensorHealth:
             reconfigured=reconfigured,
         )
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {
             "state": self.state,
             "since_s": self.since_s,
@@ -165,7 +166,7 @@ class GpsHealth:
     silences: int = 0
     reopens: int = 0
     late_fixes: int = 0
-    last_fix: dict | None = None
+    last_fix: dict[str, Any] | None = None
     last_error: str | None = None
 
     def _set(self, state: str) -> None:
@@ -173,7 +174,7 @@ class GpsHealth:
             self.since_s = time.time()
             self.state = state
 
-    def fix(self, valid: bool, summary: dict) -> None:
+    def fix(self, valid: bool, summary: dict[str, Any]) -> None:
         self.fixes += 1
         self.valid_fixes += valid
         self.last_fix = summary
@@ -189,7 +190,7 @@ class GpsHealth:
             log.warning("gps.silent", reason=reason, note="logged once per silence")
         self._set("silent")
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {
             "state": self.state,
             "since_s": self.since_s,

@@ -17,7 +17,7 @@ from gyrogate.log import get_logger
 from gyrogate.uplink.wire import PublishError
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -70,7 +70,7 @@ class UplinkOutput:
         h = self.host
         deadline = time.monotonic() + drain_s
         left = -1
-        store = h.store
+        store = h.opened_store
         while time.monotonic() < deadline and not abort.is_set():
             left = await h.in_storage(
                 lambda: store.outbox_count(include_parked=False), timeout_s=5.0
@@ -104,7 +104,7 @@ class UplinkOutput:
         out.update(self.uplink.status())
         return out
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return settings.uplink != self.host.settings.uplink
 
 
@@ -145,5 +145,5 @@ class GpsdOutput:
             out["stats"] = dict(vars(stats))
         return out
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return settings.gpsd != self.host.settings.gpsd

@@ -11,7 +11,7 @@ from gyrogate.log import get_logger
 from gyrogate.secrets import redact_mapping
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -50,7 +50,7 @@ class StatusPublisher:
     def status(self) -> dict[str, Any]:
         return {"published": self.published}
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return False  # the interval is read at each wait
 
 
@@ -85,7 +85,7 @@ class Watchdog:
     def status(self) -> dict[str, Any]:
         return {"pings": self.pings}
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return False
 
 
@@ -112,5 +112,5 @@ class Deadline:
     def status(self) -> dict[str, Any]:
         return {"duration_s": self.duration_s, "reached": self.reached}
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return False

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from gyrogate.estimator.api import HeadingEstimator
 from gyrogate.estimator.compass import apply_mag_calibration
 from gyrogate.records import GpsFix, HeadingRecord, HeadingSeries, ImuSeries
 from gyrogate.storage.recording import frames_to_imu, gps_series
+
+if TYPE_CHECKING:
+    from gyrogate.storage import BlockStore
 
 
 @dataclass(slots=True)
@@ -204,27 +208,31 @@ class Pipeline:
 
     def _record(self, e: Estimate, fix: GpsFix | None) -> HeadingRecord:
         nan = math.nan
-        current = fix is not None and fix.valid and e.t_s - fix.t_unix_s <= self.fix_valid_s
+        current = (
+            fix
+            if fix is not None and fix.valid and e.t_s - fix.t_unix_s <= self.fix_valid_s
+            else None
+        )
         return HeadingRecord(
             vehicle=self.vehicle,
             t_unix_s=e.t_s,
-            lat_deg=fix.lat_deg if current else nan,
-            lon_deg=fix.lon_deg if current else nan,
-            speed_mps=fix.speed_mps if current else nan,
-            cog_deg=fix.course_deg if current else nan,
+            lat_deg=current.lat_deg if current else nan,
+            lon_deg=current.lon_deg if current else nan,
+            speed_mps=current.speed_mps if current else nan,
+            cog_deg=current.course_deg if current else nan,
             heading_deg=e.heading_deg,
             heading_sigma_deg=e.heading_sigma_deg,
             pitch_deg=e.pitch_deg,
             roll_deg=e.roll_deg,
             gyro_bias_dps=e.bias_dps,
             mag_ok=e.mag_ok,
-            gps_ok=bool(current),
+            gps_ok=current is not None,
             method=self.method,
         )
 
 
 def replay_recording(
-    store,
+    store: BlockStore,
     estimator: HeadingEstimator,
     mag_cal: tuple[list[float], list[list[float]]] | None = None,
 ) -> HeadingSeries:

@@ -30,9 +30,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 from gyrogate.floats import finite_or_none
 from gyrogate.settings import setting
+
+if TYPE_CHECKING:
+    from gyrogate.records import HeadingRecord
 
 EARTH_RADIUS_M = 6_371_008.8
 
@@ -134,7 +138,7 @@ class Candidate:
     events: tuple[str, ...] = ()
 
     @classmethod
-    def from_record(cls, record, events: tuple[str, ...] = ()) -> Candidate:
+    def from_record(cls, record: HeadingRecord, events: tuple[str, ...] = ()) -> Candidate:
         """From a gyrogate.records.HeadingRecord."""
         return cls(
             record.t_unix_s,
@@ -176,14 +180,14 @@ class PolicyState:
     held_reason: str = ""  # a save held back by min_period_s
     live_until_s: float = -math.inf
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {
             k: (finite_or_none(v) if isinstance(v, float) else v)
             for k, v in dataclasses.asdict(self).items()
         }
 
     @classmethod
-    def from_dict(cls, obj: dict) -> PolicyState:
+    def from_dict(cls, obj: dict[str, Any]) -> PolicyState:
         """Restore to_dict's output; unknown keys are ignored, missing ones take defaults."""
         defaults = cls()
         kwargs = {}
@@ -317,7 +321,7 @@ class RecordSelector:
         self.settings = settings or RecordPolicySettings()
         self.policy = RecordPolicy(self.settings)
         self.every = self.settings.policy == "every_second"
-        self._previous = None  # the last candidate, when it was not saved
+        self._previous: HeadingRecord | None = None  # the last candidate, when not saved
         self.candidates = 0
         self.saved = 0
         self.reasons: dict[str, int] = {}
@@ -325,7 +329,7 @@ class RecordSelector:
     def go_live(self, until_s: float) -> None:
         self.policy.go_live(until_s)
 
-    def select(self, candidates: list) -> list:
+    def select(self, candidates: list[HeadingRecord]) -> list[HeadingRecord]:
         out = []
         for rec in candidates:
             self.candidates += 1
@@ -347,7 +351,7 @@ class RecordSelector:
         self.saved += 1
         self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         live = self.policy.state.live_until_s
         return {
             "policy": self.settings.policy,

@@ -15,6 +15,7 @@ import gc
 import math
 import time
 from collections import deque
+from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.backoff import Backoff
@@ -26,7 +27,7 @@ from gyrogate.log import get_logger
 from gyrogate.storage import ImuConfig
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -52,8 +53,8 @@ class SensorSupervisor:
         self._lateness_window = lateness_window
         self._last_diag_mono = -math.inf
         self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
-        self._children: set[asyncio.Task] = set()
-        self._reprobe: asyncio.Task | None = None
+        self._children: set[asyncio.Task[None]] = set()
+        self._reprobe: asyncio.Task[None] | None = None
 
     # -- start ----------------------------------------------------------------------
 
@@ -67,7 +68,7 @@ class SensorSupervisor:
     async def _start(self) -> None:
         h = self.host
         s = h.settings
-        dev = h.devices
+        dev = h.opened_devices
         await self._probe_until_ok()
         if h.stopping:
             return
@@ -77,9 +78,9 @@ class SensorSupervisor:
             imu.config.sample_rate_hz,
             imu.config.gyro_range_dps,
             imu.config.filter_taps,
-            tuple(imu.mounting.axes()),
+            _three(imu.mounting.axes()),
         )
-        await h.in_storage(h.store.set_config, cfg)
+        await h.in_storage(h.opened_store.set_config, cfg)
         await h.estimation.build(dev.context, imu)
         loop = asyncio.get_running_loop()
         blocks = self.blocks
@@ -114,14 +115,14 @@ class SensorSupervisor:
             method=s.estimator.method,
             sample_rate_hz=round(imu.config.sample_rate_hz, 2),
             gyro_range_dps=imu.config.gyro_range_dps,
-            next_block_seq=h.store.next_block_seq,
+            next_block_seq=h.opened_store.next_block_seq,
         )
 
     async def _probe_until_ok(self) -> None:
         """PROD_ID, self-test and configuration; retried with backoff until they pass."""
         h = self.host
         imu_s = h.settings.imu
-        imu = h.devices.imu
+        imu = h.opened_devices.imu
         backoff = Backoff(0.2, h.settings.daemon.reprobe_max_s)
         t_first = time.monotonic()
         while not h.stopping:
@@ -193,7 +194,7 @@ class SensorSupervisor:
         for rec in h.estimation.on_block(block.words, block.t_unix_s):
             h.writer.records.put_nowait(rec)
 
-    def _child(self, coro: Any, name: str) -> asyncio.Task:
+    def _child(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
         task = asyncio.get_running_loop().create_task(coro, name=name)
         self._children.add(task)
         task.add_done_callback(self._children.discard)
@@ -201,7 +202,9 @@ class SensorSupervisor:
 
     async def _read_diag(self) -> None:
         try:
-            diag = await self.host.io.run(self.host.devices.imu.read_diag, timeout_s=DIAG_TIMEOUT_S)
+            diag = await self.host.io.run(
+                self.host.opened_devices.imu.read_diag, timeout_s=DIAG_TIMEOUT_S
+            )
         except (OSError, RuntimeError, TimeoutError) as exc:
             log.debug("sensor.diag_unreadable", error=str(exc))
             return
@@ -211,7 +214,7 @@ class SensorSupervisor:
         h = self.host
         backoff = Backoff(0.1, h.settings.daemon.reprobe_max_s)
         t_lost = time.monotonic()
-        imu = h.devices.imu
+        imu = h.opened_devices.imu
         while not await h.sleep(backoff.next_delay_s()):
             self.health.reprobes += 1
             try:
@@ -259,6 +262,11 @@ class SensorSupervisor:
     def status(self) -> dict[str, Any]:
         return self.health.as_dict()
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         changed = restart_needed(self.host.settings, settings)
         return any(p.startswith("imu.") for p in changed) or needs_realtime_restart(changed)
+
+
+def _three(axes: list[str]) -> tuple[str, str, str]:
+    x, y, z = axes
+    return x, y, z

@@ -31,7 +31,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, TypeVarTuple
 
 from gyrogate.app.config import GatewaySettings
 from gyrogate.backoff import Backoff
@@ -52,7 +52,12 @@ from gyrogate.storage.recording import database_path
 
 log = get_logger("gyrogate.daemon")
 
-__all__ = ["STATE_NAME", "STATE_VERSION", "STOP_BUDGET_S", "GatewayService"]
+_T = TypeVar("_T")
+_Ts = TypeVarTuple("_Ts")
+
+# GatewaySettings: what the components' apply() takes, the one place the daemon names the
+# composed configuration (the exception listed in pyproject.toml's [tool.importlinter]).
+__all__ = ["STATE_NAME", "STATE_VERSION", "STOP_BUDGET_S", "GatewayService", "GatewaySettings"]
 
 # From a stop request to the exit, everything included: under systemd's TimeoutStopSec=10s
 # (systemd/gyrogate.service), with room for the interpreter's own exit.
@@ -72,9 +77,9 @@ class GatewayService:
         settings: GatewaySettings,
         open_devices: Callable[[], Devices],
         *,
-        data_dir: str | os.PathLike,
-        run_dir: str | os.PathLike,
-        config_path: str | os.PathLike | None = None,
+        data_dir: str | os.PathLike[str],
+        run_dir: str | os.PathLike[str],
+        config_path: str | os.PathLike[str] | None = None,
         duration_s: float | None = None,
         store_options: dict[str, Any] | None = None,
         notifier: Notifier | None = None,
@@ -101,7 +106,7 @@ class GatewayService:
         )
         self.mag_cal: tuple[list[float], list[list[float]]] | None = None
         self.errors: deque[dict[str, Any]] = deque(maxlen=20)
-        self.store: BlockStore | GuardedStore | None = None
+        self.store: BlockStore | None = None
         self.store_guard: GuardedStore | None = None
         self.devices: Devices | None = None
         self.limiter = RepeatLimiter(log)
@@ -148,6 +153,18 @@ class GatewayService:
     @property
     def uplink(self) -> Any:
         return self.uplink_output.uplink if self.uplink_output is not None else None
+
+    @property
+    def opened_store(self) -> BlockStore:
+        """The store, for the components: it is open before they start and closed after."""
+        assert self.store is not None, "the store is not open"
+        return self.store
+
+    @property
+    def opened_devices(self) -> Devices:
+        """The devices, for the components: open before they start, closed after."""
+        assert self.devices is not None, "the devices are not open"
+        return self.devices
 
     @property
     def ready(self) -> bool:
@@ -254,8 +271,12 @@ class GatewayService:
         loop.add_signal_handler(signal.SIGHUP, self.reload)
 
     async def in_storage(
-        self, fn: Callable, *args: Any, timeout_s: float = 10.0, keep_s: float = 2.5
-    ) -> Any:
+        self,
+        fn: Callable[[*_Ts], _T],
+        *args: *_Ts,
+        timeout_s: float = 10.0,
+        keep_s: float = 2.5,
+    ) -> _T:
         """fn(*args) in the storage thread; once stopping, bounded by the stop deadline less
         keep_s (the state, the status and the closing come after)."""
         return await self.storage.call(fn, *args, timeout_s=timeout_s, keep_s=keep_s)
@@ -268,12 +289,12 @@ class GatewayService:
         # A corrupt card must not stop the recording (nor loop under Restart=): the file is
         # set aside and a new database started, at open and while running.
         opts = {"max_bytes": s.storage.max_bytes, "on_corrupt": "recover", **self.store_options}
-        self.store = GuardedStore(
+        self.store_guard = GuardedStore(
             await self.in_storage(
                 lambda: BlockStore.open(database_path(self.data_dir), **opts), timeout_s=30.0
             )
-        )
-        self.store_guard = self.store  # kept after the close: what the thread check counted
+        )  # kept after the close: what the thread check counted
+        self.store = self.store_guard.as_store()
         self.writer.last_seq = self.store.next_block_seq - 1
         if s.estimator.mag_cal_file:
             from gyrogate.magcal_file import load_mag_calibration

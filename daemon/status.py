@@ -72,7 +72,8 @@ def write_status(run_dir: Path, status: dict[str, Any]) -> Path:
 
 def read_status(run_dir: Path) -> dict[str, Any]:
     """The last published status; FileNotFoundError when no daemon published here."""
-    return json.loads((Path(run_dir) / STATUS_NAME).read_text(encoding="utf-8"))
+    status: dict[str, Any] = json.loads((Path(run_dir) / STATUS_NAME).read_text(encoding="utf-8"))
+    return status
 
 
 def heading_text(heading_deg: float | None, digits: int = 1) -> str:

@@ -14,7 +14,7 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 from gyrogate.daemon.supervisor import until_end
 from gyrogate.log import get_logger
@@ -23,9 +23,11 @@ from gyrogate.storage import StorageError
 
 if TYPE_CHECKING:
     from gyrogate.daemon.acquisition import RawBlock
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
 
 log = get_logger("gyrogate.daemon")
+
+_T = TypeVar("_T")
 
 MAX_STORAGE_BACKLOG = 4096  # blocks (~11 min at 240 Hz) queued for a stuck storage thread
 MAX_UNSTORED_RECORDS = 3600  # heading records kept in memory while writes fail (1 h at 1 s)
@@ -34,16 +36,16 @@ STOP_STEP_TIMEOUT_S = 2.0
 FILE_SLACK_BYTES = 8192
 
 
-class CallOnce:
+class CallOnce(Generic[_T]):
     """A call queued for the storage thread that can be called off until it starts: a
     record whose write never started may be tried again without being stored twice."""
 
-    def __init__(self, fn: Callable, *args: Any) -> None:
+    def __init__(self, fn: Callable[..., _T], *args: object) -> None:
         self._fn, self._args = fn, args
         self._lock = threading.Lock()
         self._state = "queued"
 
-    def __call__(self) -> Any:
+    def __call__(self) -> _T:
         with self._lock:
             if self._state == "called_off":
                 raise StorageError("called off before it started")
@@ -68,7 +70,7 @@ class StorageWriter:
         self.last_seq = last_seq
         self.backlog = 0
         self.dropped = 0
-        self.pending_blocks: set[asyncio.Future] = set()
+        self.pending_blocks: set[asyncio.Future[int]] = set()
         self.records_written = 0
         self.records_failed = 0
         self.records_lost = 0
@@ -90,11 +92,11 @@ class StorageWriter:
                 log.error("storage.backlog_full", backlog=self.backlog)
             return
         self.backlog += 1
-        fut = h.storage.submit(h.store.append_block, block.words, block.t_unix_s)
+        fut = h.storage.submit(h.opened_store.append_block, block.words, block.t_unix_s)
         self.pending_blocks.add(fut)
         fut.add_done_callback(self._block_stored)
 
-    def _block_stored(self, fut: asyncio.Future) -> None:
+    def _block_stored(self, fut: asyncio.Future[int]) -> None:
         self.backlog -= 1
         self.pending_blocks.discard(fut)
         if fut.cancelled():
@@ -112,9 +114,9 @@ class StorageWriter:
 
     def store_fix(self, fix: GpsFix) -> None:
         h = self.host
-        h.storage.submit(h.store.add_fixes, [fix]).add_done_callback(self._fix_stored)
+        h.storage.submit(h.opened_store.add_fixes, [fix]).add_done_callback(self._fix_stored)
 
-    def _fix_stored(self, fut: asyncio.Future) -> None:
+    def _fix_stored(self, fut: asyncio.Future[int]) -> None:
         if not fut.cancelled() and fut.exception() is not None:
             self.host.error(f"fix not stored: {fut.exception()}")
 
@@ -136,7 +138,7 @@ class StorageWriter:
                 log.error("storage.record_lost", t_unix_s=self.unstored[0].t_unix_s)
             self.unstored.append(rec)
         while self.unstored:
-            job = CallOnce(h.store.add_heading_record, self.unstored[0])
+            job = CallOnce(h.opened_store.add_heading_record, self.unstored[0])
             try:
                 stored = await h.in_storage(job)
             except (StorageError, TimeoutError) as exc:
@@ -211,7 +213,7 @@ class StorageWriter:
         # On the storage thread like every other store call; nothing waits for it.
         h.storage.submit(store.keep_free_for, name, nbytes).add_done_callback(self._room_kept)
 
-    def _room_kept(self, fut: asyncio.Future) -> None:
+    def _room_kept(self, fut: asyncio.Future[None]) -> None:
         if not fut.cancelled() and fut.exception() is not None:
             log.warning("storage.keep_free_failed", error=str(fut.exception()))
 
@@ -228,8 +230,8 @@ class StorageWriter:
             h.error(f"database corrupt, set aside as {r['set_aside']}: {r['reason']}")
             self._recoveries_seen += 1
 
-    def _snapshot(self) -> tuple[dict[str, Any], int, tuple[int, list]]:
-        store = self.host.store
+    def _snapshot(self) -> tuple[dict[str, Any], int, tuple[int, list[tuple[str, int]]]]:
+        store = self.host.opened_store
         size = store.size()
         budget, reason = store.budget_bytes(size)
         ss = store.stats
@@ -276,7 +278,7 @@ class StorageWriter:
             "records_lost": self.records_lost,
         }
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         if self.host.store is not None:
             self.host.store.max_bytes = settings.storage.max_bytes
         return settings.storage.data_dir != self.host.settings.storage.data_dir

@@ -23,12 +23,17 @@ import asyncio
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 from gyrogate.backoff import Backoff
 from gyrogate.log import get_logger
 
+if TYPE_CHECKING:
+    from gyrogate.daemon.service import GatewaySettings
+
 log = get_logger("gyrogate.daemon.supervisor")
+
+_T = TypeVar("_T")
 
 RESTART_FIRST_S = 0.5
 RESTART_MAX_S = 30.0
@@ -37,8 +42,8 @@ ESSENTIAL_FAILURES = 5  # in a row, each run shorter than HEALTHY_RUN_S: the dae
 
 
 async def until_end(
-    queue: asyncio.Queue, over: Callable[[], bool], poll_s: float
-) -> AsyncIterator[Any]:
+    queue: asyncio.Queue[_T | None], over: Callable[[], bool], poll_s: float
+) -> AsyncIterator[_T]:
     """The items of `queue` up to its None (the end a producer puts behind its last item),
     or until `over()` is true while the queue is idle (no producer is left to put the end):
     a component's input loop that never outlives the stop."""
@@ -60,7 +65,7 @@ class Component(Protocol):
 
     async def run(self) -> None: ...
     def status(self) -> dict[str, Any]: ...
-    def apply(self, settings: Any) -> bool: ...
+    def apply(self, settings: GatewaySettings) -> bool: ...
 
 
 @dataclass
@@ -70,7 +75,7 @@ class _Record:
     failures_in_row: int = 0
     last_error: str | None = None
     last_error_unix_s: float | None = None
-    backoff: Backoff = field(default_factory=Backoff)
+    backoff: Backoff = field(default_factory=lambda: Backoff(RESTART_FIRST_S, RESTART_MAX_S))
 
 
 class Supervisor:
@@ -102,9 +107,9 @@ class Supervisor:
         self._on_fatal = on_fatal
         self.components: dict[str, Component] = {}
         self._records: dict[str, _Record] = {}
-        self.tasks: dict[str, asyncio.Task] = {}
+        self.tasks: dict[str, asyncio.Task[None]] = {}
 
-    def start(self, component: Component) -> asyncio.Task:
+    def start(self, component: Component) -> asyncio.Task[None]:
         self.components[component.name] = component
         self._records[component.name] = _Record(backoff=Backoff(self._first_s, self._max_s))
         task = self._tg.create_task(self._keep(component), name=component.name)
@@ -161,6 +166,6 @@ class Supervisor:
             for name, r in self._records.items()
         }
 
-    def apply(self, settings: Any) -> list[str]:
+    def apply(self, settings: GatewaySettings) -> list[str]:
         """Each component takes the new settings; the names of those that need a restart."""
         return [name for name, c in self.components.items() if c.apply(settings)]

@@ -23,9 +23,15 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar, TypeVarTuple, cast
 
 from gyrogate.log import get_logger
+
+if TYPE_CHECKING:
+    from gyrogate.storage import BlockStore
+
+_T = TypeVar("_T")
+_Ts = TypeVarTuple("_Ts")
 
 log = get_logger("gyrogate.daemon.threads")
 
@@ -64,15 +70,20 @@ class GuardedStore:
     """The BlockStore as the daemon holds it: attribute reads and writes go through; a
     method call off the storage thread breaks the rule (checked when enabled)."""
 
-    def __init__(self, store: Any, *, check: bool | None = None) -> None:
+    def __init__(self, store: BlockStore, *, check: bool | None = None) -> None:
         object.__setattr__(self, "_store", store)
         object.__setattr__(self, "_check", checks_enabled() if check is None else check)
         object.__setattr__(self, "violations", [])
         object.__setattr__(self, "calls", 0)
 
     @property
-    def wrapped(self) -> Any:
-        return self._store
+    def wrapped(self) -> BlockStore:
+        return cast("BlockStore", self._store)
+
+    def as_store(self) -> BlockStore:
+        """This guard where a BlockStore is expected: every attribute of the store reads
+        through it, so the daemon's code is checked against BlockStore's types."""
+        return cast("BlockStore", self)
 
     def __getattr__(self, name: str) -> Any:
         value = getattr(self._store, name)
@@ -106,13 +117,17 @@ class StorageExecutor:
         )
         self._deadline_s = deadline_s
 
-    def submit(self, fn: Callable, *args: Any) -> asyncio.Future:
+    def submit(self, fn: Callable[[*_Ts], _T], *args: *_Ts) -> asyncio.Future[_T]:
         """fn(*args) queued for the storage thread, as an asyncio future (for callbacks)."""
         return asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
     async def call(
-        self, fn: Callable, *args: Any, timeout_s: float = 10.0, keep_s: float = 2.5
-    ) -> Any:
+        self,
+        fn: Callable[[*_Ts], _T],
+        *args: *_Ts,
+        timeout_s: float = 10.0,
+        keep_s: float = 2.5,
+    ) -> _T:
         """fn(*args) in the storage thread; once stopping, bounded by the stop deadline less
         keep_s (the state, the status and the closing come after)."""
         fut = self.submit(fn, *args)
@@ -158,7 +173,9 @@ class IoExecutor:
             IO_WORKERS, thread_name_prefix=IO_THREAD, initializer=name_os_thread
         )
 
-    async def run(self, fn: Callable, *args: Any, timeout_s: float | None = None) -> Any:
+    async def run(
+        self, fn: Callable[[*_Ts], _T], *args: *_Ts, timeout_s: float | None = None
+    ) -> _T:
         fut = asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
         if timeout_s is None:
             return await fut

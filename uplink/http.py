@@ -82,7 +82,9 @@ class _Connection:
             conn.sock = raw
         return conn
 
-    def request(self, method: str, path: str, body: bytes | None, headers: dict) -> tuple:
+    def request(
+        self, method: str, path: str, body: bytes | None, headers: dict[str, str]
+    ) -> tuple[int, bytes]:
         with self._lock:
             for attempt in (0, 1):
                 try:

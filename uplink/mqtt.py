@@ -35,6 +35,7 @@ import contextlib
 import json
 import ssl
 import time
+from collections.abc import Callable
 from typing import Any
 
 import paho.mqtt.client as mqtt
@@ -154,7 +155,7 @@ class MqttPublisher:
             separators=(",", ":"),
         ).encode()
 
-    def _make_client(self, protocol: int) -> mqtt.Client:
+    def _make_client(self, protocol: mqtt.MQTTProtocolVersion) -> mqtt.Client:
         s = self.settings
         client = mqtt.Client(
             CallbackAPIVersion.VERSION2,
@@ -210,7 +211,7 @@ class MqttPublisher:
         finally:
             await self._drop_client(goodbye=True)
 
-    async def _session(self, protocol: int) -> bool:
+    async def _session(self, protocol: mqtt.MQTTProtocolVersion) -> bool:
         """One connection; returns whether the broker accepted it (CONNACK success)."""
         s = self.settings
         self._dead = asyncio.Event()
@@ -314,13 +315,20 @@ class MqttPublisher:
 
     # --- paho callbacks (paho's thread) -------------------------------------------------
 
-    def _post(self, fn, *args) -> None:
+    def _post(self, fn: Callable[..., None], *args: object) -> None:
         loop = self._loop
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(fn, *args)
 
-    def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:
+    def _on_connect(
+        self,
+        client: mqtt.Client,
+        userdata: object,
+        flags: mqtt.ConnectFlags,
+        reason_code: ReasonCode,
+        properties: Properties | None,
+    ) -> None:
         if reason_code.is_failure:
             self.last_error = f"broker refused: {reason_code}"
             self._post(self._dead.set)
@@ -331,16 +339,23 @@ class MqttPublisher:
             client.subscribe(self.command_topic, qos=1)
             self._post(self._connected.set)
 
-    def _on_connect_fail(self, client, userdata) -> None:
+    def _on_connect_fail(self, client: mqtt.Client, userdata: object) -> None:
         self.last_error = "connect failed"
         self._post(self._dead.set)
 
-    def _on_disconnect(self, client, userdata, flags, reason_code, properties) -> None:
+    def _on_disconnect(
+        self,
+        client: mqtt.Client,
+        userdata: object,
+        flags: mqtt.DisconnectFlags,
+        reason_code: ReasonCode,
+        properties: Properties | None,
+    ) -> None:
         self.disconnects += 1
         self.last_error = f"disconnected: {reason_code}"
         self._post(self._dead.set)
 
-    def _on_message(self, client, userdata, msg) -> None:
+    def _on_message(self, client: mqtt.Client, userdata: object, msg: mqtt.MQTTMessage) -> None:
         if msg.payload:  # empty: a retained command deleted, nothing to do
             self._post(self._command, client, msg.topic, bytes(msg.payload))
 
@@ -349,10 +364,17 @@ class MqttPublisher:
         if client is self._client:
             client.publish(self.ack_topic, json.dumps(ack, separators=(",", ":")), qos=1)
 
-    def _on_publish(self, client, userdata, mid, reason_code, properties) -> None:
+    def _on_publish(
+        self,
+        client: mqtt.Client,
+        userdata: object,
+        mid: int,
+        reason_code: ReasonCode,
+        properties: Properties,
+    ) -> None:
         self._post(self._acked, mid, reason_code)
 
-    def _acked(self, mid: int, reason_code) -> None:
+    def _acked(self, mid: int, reason_code: ReasonCode | None) -> None:
         fut = self._pending.pop(mid, None)
         if fut is None or fut.done():
             return

@@ -29,7 +29,7 @@ import collections
 import contextlib
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -53,13 +53,22 @@ REFUSAL_LOG_INTERVAL_S = 60.0  # one log line per refusal reason per this long, 
 LIVE_RECORD_BYTES = 340  # about one record's JSON: how many live records fill a batch
 
 
+class OutboxItem(Protocol):
+    """What the pump reads of an outbox entry (storage.models.OutboxEntry)."""
+
+    @property
+    def record(self) -> HeadingRecord: ...
+
+
 class Outbox(Protocol):
     """What the pump needs of storage.BlockStore."""
 
-    def outbox_peek(self, limit: int = 100, *, include_parked: bool = False) -> list: ...
-    def outbox_ack(self, keys: Iterable) -> int: ...
-    def outbox_attempted(self, keys: Iterable, error: str | None = None) -> int: ...
-    def outbox_park(self, keys: Iterable, reason: str) -> int: ...
+    def outbox_peek(
+        self, limit: int = 100, *, include_parked: bool = False
+    ) -> Sequence[OutboxItem]: ...
+    def outbox_ack(self, keys: Iterable[Key]) -> int: ...
+    def outbox_attempted(self, keys: Iterable[Key], error: str | None = None) -> int: ...
+    def outbox_park(self, keys: Iterable[Key], reason: str) -> int: ...
 
 
 @dataclass(slots=True)
@@ -113,7 +122,7 @@ class Pump:
         self._wake = asyncio.Event()
         self._failure: BaseException | None = None  # a delivery ended by an unexpected error
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._tasks: set[asyncio.Task] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
         self._retry_at = 0.0
         self._retry_backoff = Backoff(self.settings.retry_initial_s, self.settings.retry_max_s)
         self.backlog_empty_since: float | None = None
@@ -231,9 +240,9 @@ class Pump:
             return False
         room = min(budget, s.window_bytes - self._in_flight_bytes)
         limit = len(self._in_flight) + len(self._live) + 64
-        entries = await self._in_storage(self.outbox.outbox_peek, limit)
+        entries: Sequence[OutboxItem] = await self._in_storage(self.outbox.outbox_peek, limit)
         live_keys = {r.key for _, r in self._live}
-        batch: list[tuple[HeadingRecord, bytes]] = []
+        batch = []
         size = 2
         for entry in entries:
             rec = entry.record
@@ -383,7 +392,7 @@ class Pump:
         self._tasks.add(task)
         task.add_done_callback(self._delivered)
 
-    def _delivered(self, task: asyncio.Task) -> None:
+    def _delivered(self, task: asyncio.Task[None]) -> None:
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None and self._failure is None:
             # Not a failed send (those _deliver counts and retries): a bug. run() raises it
@@ -425,7 +434,7 @@ class Pump:
                 self._in_flight_bytes -= self._in_flight.pop(k, 0)
             self._wake.set()
 
-    async def _store(self, fn, *args) -> None:
+    async def _store(self, fn: Callable[..., int], *args: object) -> None:
         try:
             await self._in_storage(fn, *args)
         except Exception as exc:

@@ -16,7 +16,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import Awaitable, Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from gyrogate.drivers.leon_g100.engine import AtEngine
 from gyrogate.drivers.leon_g100.modem import Modem, ModemConfig
@@ -27,6 +27,10 @@ from gyrogate.settings import resolve_secrets as resolve_secrets_of
 from gyrogate.uplink.pump import Outbox, Pump
 from gyrogate.uplink.settings import ModemSettings, UplinkSettings
 from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, Socks5Server
+from gyrogate.uplink.wire import Publisher
+
+if TYPE_CHECKING:
+    import serial
 
 log = get_logger(__name__)
 
@@ -36,10 +40,17 @@ CLOSE_TIMEOUT_S = 2.0  # the pump, the bridge and the modem link
 GOODBYE_TIMEOUT_S = 2.0  # MQTT: the wait for the PUBACK of the offline status at a clean stop
 
 
+class RestartDelays(Protocol):
+    """The delays before a task that ended is started again (gyrogate.backoff.Backoff)."""
+
+    def next_delay_s(self) -> float: ...
+    def reset(self) -> None: ...
+
+
 class _FixedDelay:
     """The default restart delay: RESTART_DELAY_S every time."""
 
-    def next_s(self) -> float:
+    def next_delay_s(self) -> float:
         return RESTART_DELAY_S
 
     def reset(self) -> None:
@@ -109,11 +120,11 @@ class UplinkService:
         settings: UplinkSettings,
         vehicle: str,
         *,
-        serial_port: Any = None,
+        serial_port: serial.Serial | None = None,
         now_s: Callable[[], float] = time.monotonic,
         secret_specs: bool = False,
         in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
-        restart_backoff: Callable[[], Any] | None = None,
+        restart_backoff: Callable[[], RestartDelays] | None = None,
     ) -> None:
         self.now_s = now_s
         self._in_storage = in_storage
@@ -127,11 +138,11 @@ class UplinkService:
         self.engine: AtEngine | None = None
         self.modem: Modem | None = None
         self.socks: Socks5Server | None = None
-        self.publisher: Any = None
+        self.publisher: Publisher | None = None
         self.pump: Pump | None = None
         # What a live-tracking command does (uplink.commands): set by the daemon before start.
         self.live_tracking: Callable[[float], None] | None = None
-        self._tasks: list[asyncio.Task] = []
+        self._tasks: list[asyncio.Task[None]] = []
         # close(): the publisher's goodbye (MQTT: the offline status and its PUBACK) plus the
         # rest; the daemon gives close() this long.
         self.close_timeout_s = CLOSE_TIMEOUT_S + (
@@ -187,7 +198,7 @@ class UplinkService:
         if self.pump is not None:
             self.pump.unbatched_until_unix_s = until_unix_s
 
-    def _make_publisher(self) -> Any:
+    def _make_publisher(self) -> Publisher:
         s = self.settings
         port = self.socks.port if self.socks else None
         if s.protocol == "mqtt":

@@ -15,9 +15,13 @@ import ipaddress
 import socket
 import struct
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
+
+if TYPE_CHECKING:
+    from gyrogate.drivers.leon_g100.modem import Modem
 
 log = get_logger(__name__)
 
@@ -47,7 +51,7 @@ class DirectStream:
 
     async def close(self) -> None:
         self._w.close()
-        with contextlib.suppress(Exception):
+        with contextlib.suppress(OSError):  # the peer reset it: closed all the same
             await self._w.wait_closed()
 
 
@@ -67,7 +71,7 @@ class ModemConnector:
     the modem to come online, so that an attempt made during a reconnection goes through
     as soon as the link is back."""
 
-    def __init__(self, modem, online_timeout_s: float = 30.0) -> None:  # modem.Modem
+    def __init__(self, modem: Modem, online_timeout_s: float = 30.0) -> None:
         self.modem = modem
         self.online_timeout_s = online_timeout_s
 
@@ -77,7 +81,7 @@ class ModemConnector:
         return await self.modem.sockets.open(host, port)
 
 
-def is_loopback(peer: tuple | None) -> bool:
+def is_loopback(peer: tuple[str | int, ...] | None) -> bool:
     """True for a 127.0.0.0/8 or ::1 peer (IPv4-mapped IPv6 included)."""
     if not peer:
         return False
@@ -127,7 +131,7 @@ class Socks5Server:
         self.handshake_timeout_s = handshake_timeout_s
         self.stats = Socks5Stats()
         self._server: asyncio.base_events.Server | None = None
-        self._tasks: set[asyncio.Future] = set()  # relay halves
+        self._tasks: set[asyncio.Future[None]] = set()  # relay halves
         self._writers: set[asyncio.StreamWriter] = set()
 
     async def __aenter__(self) -> Socks5Server:
@@ -154,8 +158,7 @@ class Socks5Server:
                 if not self._writers:
                     break
                 await asyncio.sleep(0.02)
-            with contextlib.suppress(Exception):
-                await self._server.wait_closed()
+            await self._server.wait_closed()
             self._server = None
 
     def status(self) -> dict[str, int]:
@@ -171,7 +174,7 @@ class Socks5Server:
             "bytes_down": s.bytes_down,
         }
 
-    def accept_peer(self, peer: tuple | None) -> bool:
+    def accept_peer(self, peer: tuple[str | int, ...] | None) -> bool:
         """The peer check of the accept path: loopback clients only."""
         if is_loopback(peer):
             return True
@@ -195,12 +198,14 @@ class Socks5Server:
                 return
             try:
                 remote = await self.connector.open(host, port)
-            except Exception as exc:
+            except (OSError, TimeoutError, ValueError, GyrogateError) as exc:
+                # The OS's refusals and timeouts; the modem's: not online, DNS, a socket
+                # error, a host name it cannot be sent. Counted and answered to the client.
                 self.stats.connect_failures += 1
                 log.info("socks.connect_failed", host=host, port=port, error=str(exc))
                 code = REP_REFUSED if "refused" in str(exc) else REP_HOST_UNREACHABLE
                 writer.write(_reply(code))
-                with contextlib.suppress(Exception):
+                with contextlib.suppress(OSError):  # the client left before the answer
                     await writer.drain()
                 return
             writer.write(_reply(REP_OK))
@@ -210,7 +215,7 @@ class Socks5Server:
                 await self._relay(reader, writer, remote)
             finally:
                 self.stats.active -= 1
-                with contextlib.suppress(Exception):
+                with contextlib.suppress(OSError):  # the far side reset it first
                     await remote.close()
         except (ConnectionError, OSError):
             pass
@@ -220,7 +225,7 @@ class Socks5Server:
             pass
         finally:
             writer.close()
-            with contextlib.suppress(Exception):
+            with contextlib.suppress(OSError):  # the client reset it first
                 await writer.wait_closed()
             self._writers.discard(writer)
 
@@ -278,7 +283,9 @@ class Socks5Server:
             for t in tasks:
                 t.cancel()
             for t in tasks:
-                with contextlib.suppress(BaseException):
+                # Each half ends cancelled (just above) or with its connection reset by
+                # either side: the relay is over both ways, and the handler closes the rest.
+                with contextlib.suppress(asyncio.CancelledError, OSError):
                     await t
             self._tasks.difference_update(tasks)
 

@@ -13,7 +13,7 @@ the same in both encodings.
 from __future__ import annotations
 
 import json
-from typing import Protocol
+from typing import Any, Protocol
 
 from gyrogate import wire_cbor
 from gyrogate.errors import GyrogateError
@@ -55,10 +55,10 @@ class Publisher(Protocol):
         it took all). The refused ones are parked, the others deleted from the outbox."""
         ...
 
-    def status(self) -> dict: ...
+    def status(self) -> dict[str, Any]: ...
 
 
-def encode_wire(obj: dict) -> bytes:
+def encode_wire(obj: dict[str, Any]) -> bytes:
     """One record's wire object (HeadingRecord.to_wire) as compact JSON."""
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
@@ -71,7 +71,7 @@ def encode_batch(encoded: list[bytes]) -> bytes:
     return b"[" + b",".join(encoded) + b"]"
 
 
-def decode_batch(payload: bytes) -> list[dict]:
+def decode_batch(payload: bytes) -> list[dict[str, Any]]:
     """The records of a batch in either encoding (the fleet's rule: CBOR starts with 0x86)."""
     if payload[:1] == b"\x86":
         return wire_cbor.decode_batch(payload)
@@ -79,7 +79,9 @@ def decode_batch(payload: bytes) -> list[dict]:
     return obj if isinstance(obj, list) else [obj]
 
 
-def encode_payload(records: list[HeadingRecord], json_payload: bytes, encoding: str) -> tuple:
+def encode_payload(
+    records: list[HeadingRecord], json_payload: bytes, encoding: str
+) -> tuple[bytes, str]:
     """(payload, encoding used) of one batch. CBOR needs one vehicle and one method per batch
     and values inside its table (docs/wire.md); a batch that is not (a backlog across a
     change of estimator, say) goes as the JSON the pump made, which the fleet takes as well."""

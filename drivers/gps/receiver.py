@@ -23,7 +23,7 @@ import asyncio
 import collections
 import math
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncGenerator, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -301,7 +301,7 @@ class GpsReceiver:
 
     # --- asyncio ---
 
-    async def fixes(self, timeout_s: float | None = None) -> AsyncIterator[GpsFix]:
+    async def fixes(self, timeout_s: float | None = None) -> AsyncGenerator[GpsFix, None]:
         """Async iterator of fixes for a daemon task; raises GpsTimeoutError when no fix comes
         within `timeout_s` (default `fix_timeout_s`). Reads happen in a `loop.add_reader`
         callback on the port's file descriptor, so nothing blocks the loop."""
