@@ -135,7 +135,7 @@ class SqliteDialect:
             cur.execute(f"PRAGMA wal_checkpoint({mode})")
             cur.fetchall()
             cur.close()
-        except Exception as e:  # a checkpoint that cannot run now runs at the next commit
+        except sqlite3.Error as e:  # busy, locked: a checkpoint not run now runs at the next commit
             log.debug("storage.checkpoint_skipped", mode=mode, error=str(e))
         finally:
             raw.close()

@@ -143,7 +143,7 @@ class AtEngine:
 
     async def close(self) -> None:
         if self._loop is not None and not self._closed:
-            with contextlib.suppress(Exception):
+            with contextlib.suppress(ValueError, OSError):  # the port's fd already closed
                 self._loop.remove_reader(self._fd)
         self._closed = True
         self._fail_pending(AtClosed("(engine)", "closed"))
@@ -307,6 +307,8 @@ class AtEngine:
                 try:
                     handler(line.text)
                 except Exception:
+                    # Broad on purpose: a handler is the caller's code, and its bug must not
+                    # stop the reader that serves every command; logged with its traceback.
                     log.exception("leon.urc_handler_failed", urc=line.text)
             return
         if kind is LineKind.PROMPT:

@@ -271,6 +271,8 @@ class Modem:
             try:
                 callback()
             except Exception:
+                # Broad on purpose: a callback is the caller's code (the publisher's kick);
+                # its bug must not take the link down. Logged with its traceback.
                 log.exception("leon.on_online_failed")
         log.info("leon.online", ip=ip, rssi_dbm=self.rssi_dbm, registration=self.registration)
 

@@ -117,7 +117,8 @@ class ModemSockets:
                 raise await self._socket_error(sock, f"connect to {host}:{port}", exc) from exc
         except BaseException:
             self._sockets.pop(sock.id, None)
-            with contextlib.suppress(Exception):
+            # Best effort on the way out: the error being raised is the one that counts.
+            with contextlib.suppress(AtError):
                 await self.engine.command(at.cmd_socket_close(sock.id))
             raise
         self.stats.opened += 1
