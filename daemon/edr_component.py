@@ -23,7 +23,7 @@ import math
 import sqlite3
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,6 +34,9 @@ from gyrogate.records import GpsFix
 from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
 from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import frames_to_imu
+
+if TYPE_CHECKING:
+    from gyrogate.daemon.acquisition import RawBlock
 
 log = get_logger("gyrogate.daemon.edr")
 MAX_UNQUEUED = 1000  # events kept in memory while the outbox cannot take them
@@ -102,7 +105,7 @@ class EdrComponent:
         if fix.valid and math.isfinite(fix.speed_mps):
             self._fixes.append(fix)
 
-    def add_block(self, block: Any) -> list[DrivingEvent]:
+    def add_block(self, block: RawBlock) -> list[DrivingEvent]:
         """One RawBlock (words, t_unix_s); the driving events it completed."""
         imu, dropped = frames_to_imu(
             block.words, block.t_unix_s, self.gyro_range_dps, self.mounting

@@ -18,6 +18,10 @@ from gyrogate.uplink.wire import PublishError
 
 if TYPE_CHECKING:
     from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.gpsd.protocol import SkyView
+    from gyrogate.gpsd.server import GpsdServer
+    from gyrogate.records import GpsFix, HeadingRecord
+    from gyrogate.uplink.service import UplinkService
 
 log = get_logger("gyrogate.daemon")
 
@@ -33,7 +37,7 @@ class UplinkOutput:
     name = "uplink"
     essential = False
 
-    def __init__(self, host: GatewayService, uplink: Any) -> None:
+    def __init__(self, host: GatewayService, uplink: UplinkService) -> None:
         self.host = host
         self.uplink = uplink
         self.running = False
@@ -86,7 +90,7 @@ class UplinkOutput:
                 await asyncio.wait_for(abort.wait(), 0.5)
         log.info("daemon.drained", outbox=left, drain_s=drain_s)
 
-    def offer(self, record: Any) -> None:
+    def offer(self, record: HeadingRecord) -> None:
         if self.running:
             self.uplink.offer(record)
 
@@ -115,16 +119,21 @@ class GpsdOutput:
     name = "gpsd"
     essential = False
 
-    def __init__(self, host: GatewayService, server: Any) -> None:
+    def __init__(self, host: GatewayService, server: GpsdServer | None) -> None:
         self.host = host
         self.server = server
 
     async def run(self) -> None:
         await self.host.wait_stopped()
 
-    def publish(self, **what: Any) -> None:
+    def publish(
+        self,
+        fix: GpsFix | None = None,
+        heading: HeadingRecord | None = None,
+        sky: SkyView | None = None,
+    ) -> None:
         if self.server is not None:
-            self.server.publish(**what)
+            self.server.publish(fix=fix, heading=heading, sky=sky)
 
     async def close(self, budget_s: float) -> None:
         server, self.server = self.server, None

@@ -31,7 +31,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar, TypeVarTuple
+from typing import TYPE_CHECKING, Any, TypeVar, TypeVarTuple
 
 from gyrogate.app.config import GatewaySettings
 from gyrogate.backoff import Backoff
@@ -44,11 +44,17 @@ from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.sensor import SensorSupervisor
 from gyrogate.daemon.settings import live_part, restart_needed
 from gyrogate.daemon.storage_writer import STOP_STEP_TIMEOUT_S, StorageWriter
-from gyrogate.daemon.supervisor import Supervisor
+from gyrogate.daemon.supervisor import Component, Supervisor
 from gyrogate.daemon.threads import GuardedStore, IoExecutor, StorageExecutor
 from gyrogate.log import RepeatLimiter, configure_logging, get_logger
 from gyrogate.storage import BlockStore, StorageError
 from gyrogate.storage.recording import database_path
+
+if TYPE_CHECKING:
+    from gyrogate.daemon.acquisition import AcquisitionThread
+    from gyrogate.daemon.health import GpsHealth, SensorHealth
+    from gyrogate.daemon.pipeline import Pipeline
+    from gyrogate.uplink.service import UplinkService
 
 log = get_logger("gyrogate.daemon")
 
@@ -135,23 +141,23 @@ class GatewayService:
     # -- what tests, benches and the command line look at ------------------------------
 
     @property
-    def acq(self) -> Any:
+    def acq(self) -> AcquisitionThread | None:
         return self.sensor_supervisor.acq
 
     @property
-    def sensor(self) -> Any:
+    def sensor(self) -> SensorHealth:
         return self.sensor_supervisor.health
 
     @property
-    def gps(self) -> Any:
+    def gps(self) -> GpsHealth:
         return self.gps_ingest.health
 
     @property
-    def pipeline(self) -> Any:
+    def pipeline(self) -> Pipeline | None:
         return self.estimation.pipeline
 
     @property
-    def uplink(self) -> Any:
+    def uplink(self) -> UplinkService | None:
         return self.uplink_output.uplink if self.uplink_output is not None else None
 
     @property
@@ -199,7 +205,7 @@ class GatewayService:
         )
         # The sensor starts in a component of its own: an absent IMU delays READY=1 while
         # status, the GPS and the uplink run.
-        components: list[Any] = [
+        components: list[Component | None] = [
             self.sensor_supervisor,
             self.writer,
             self.status_publisher,

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TypeVar
 
 from gyrogate.settings import apply_live, setting
+
+_S = TypeVar("_S")  # a settings dataclass (GatewaySettings)
 
 REALTIME_KEYS = ("daemon.realtime_priority", "daemon.data_ready_chip", "daemon.data_ready_line")
 
@@ -65,13 +67,13 @@ class DaemonSettings:
     data_ready_line: int = setting(-1, doc="gpiod line offset of DIO1 (-1: not wired)", min=-1)
 
 
-def restart_needed(old: Any, new: Any) -> list[str]:
+def restart_needed(old: _S, new: _S) -> list[str]:
     """The key paths that changed between two GatewaySettings and are not declared live
     (`live=True` in their field's metadata): a restart applies them."""
     return apply_live(old, new)[1]
 
 
-def live_part(old: Any, new: Any) -> Any:
+def live_part(old: _S, new: _S) -> _S:
     """`old` with every field declared live taken from `new` (what SIGHUP applies)."""
     return apply_live(old, new)[0]
 
