@@ -31,7 +31,7 @@ import time
 from collections import Counter
 from collections.abc import Awaitable, Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar, TypeVarTuple
 
 from gyrogate.backoff import Backoff
 from gyrogate.log import get_logger
@@ -51,6 +51,17 @@ log = get_logger(__name__)
 Key = tuple[str, int]
 REFUSAL_LOG_INTERVAL_S = 60.0  # one log line per refusal reason per this long, at most
 LIVE_RECORD_BYTES = 340  # about one record's JSON: how many live records fill a batch
+
+
+_T = TypeVar("_T")
+_Ts = TypeVarTuple("_Ts")
+
+
+class InStorage(Protocol):
+    """Runs an outbox call where the store lives (asyncio.to_thread, the daemon's storage
+    thread) and returns its result."""
+
+    def __call__(self, fn: Callable[[*_Ts], _T], /, *args: *_Ts) -> Awaitable[_T]: ...
 
 
 class OutboxItem(Protocol):
@@ -103,7 +114,7 @@ class Pump:
         settings: PumpSettings | None = None,
         *,
         now_s: Callable[[], float] = time.monotonic,
-        in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
+        in_storage: InStorage = asyncio.to_thread,
     ) -> None:
         self.now_s = now_s
         self.outbox = outbox

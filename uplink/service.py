@@ -24,7 +24,7 @@ from gyrogate.drivers.leon_g100.sockets import ModemSockets
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
 from gyrogate.settings import resolve_secrets as resolve_secrets_of
-from gyrogate.uplink.pump import Outbox, Pump
+from gyrogate.uplink.pump import InStorage, Outbox, Pump
 from gyrogate.uplink.settings import ModemSettings, UplinkSettings
 from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, Socks5Server
 from gyrogate.uplink.wire import Publisher
@@ -123,7 +123,7 @@ class UplinkService:
         serial_port: serial.Serial | None = None,
         now_s: Callable[[], float] = time.monotonic,
         secret_specs: bool = False,
-        in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
+        in_storage: InStorage = asyncio.to_thread,
         restart_backoff: Callable[[], RestartDelays] | None = None,
     ) -> None:
         self.now_s = now_s
