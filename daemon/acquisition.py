@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -189,14 +190,17 @@ class AcquisitionThread:
         self.start_s = ticker.start_s
         sleep_to_next = ticker.sleep_to_next
         raw = self._raw_read is not None
-        read = self._raw_read if raw else self._read
+        # bytes into a bytearray (raw) or words into an array: one call either way
+        read: Callable[[Any, int], float] = (
+            self._raw_read if self._raw_read is not None else self._read
+        )
         stopped = self._stop.is_set
         ready = self._wait_for_sample
         ready_timeout_s = 2.0 / self.rate_hz
         st = self.stats
         index = 0
         while True:
-            buf: bytearray | np.ndarray = (
+            buf: Any = (
                 bytearray(n * codec.BURST_BYTES) if raw else np.zeros((n, r.BURST_WORDS), np.uint16)
             )
             t_mono = np.zeros(n)
@@ -214,7 +218,7 @@ class AcquisitionThread:
                 st.polls += 1
                 row += 1
             if row:
-                words = codec.burst_words_from_bytes(buf) if raw else buf
+                words: np.ndarray = codec.burst_words_from_bytes(buf) if raw else buf
                 missed = ticker.missed_total - missed_before
                 self._hand_on(index, words[:row], t_mono[:row], lateness[:row], missed)
                 index += 1

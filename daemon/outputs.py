@@ -17,7 +17,11 @@ from gyrogate.log import get_logger
 from gyrogate.uplink.wire import PublishError
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.gpsd.protocol import SkyView
+    from gyrogate.gpsd.server import GpsdServer
+    from gyrogate.records import GpsFix, HeadingRecord
+    from gyrogate.uplink.service import UplinkService
 
 log = get_logger("gyrogate.daemon")
 
@@ -33,7 +37,7 @@ class UplinkOutput:
     name = "uplink"
     essential = False
 
-    def __init__(self, host: GatewayService, uplink: Any) -> None:
+    def __init__(self, host: GatewayService, uplink: UplinkService) -> None:
         self.host = host
         self.uplink = uplink
         self.running = False
@@ -70,7 +74,7 @@ class UplinkOutput:
         h = self.host
         deadline = time.monotonic() + drain_s
         left = -1
-        store = h.store
+        store = h.opened_store
         while time.monotonic() < deadline and not abort.is_set():
             left = await h.in_storage(
                 lambda: store.outbox_count(include_parked=False), timeout_s=5.0
@@ -86,7 +90,7 @@ class UplinkOutput:
                 await asyncio.wait_for(abort.wait(), 0.5)
         log.info("daemon.drained", outbox=left, drain_s=drain_s)
 
-    def offer(self, record: Any) -> None:
+    def offer(self, record: HeadingRecord) -> None:
         if self.running:
             self.uplink.offer(record)
 
@@ -104,7 +108,7 @@ class UplinkOutput:
         out.update(self.uplink.status())
         return out
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return settings.uplink != self.host.settings.uplink
 
 
@@ -115,16 +119,21 @@ class GpsdOutput:
     name = "gpsd"
     essential = False
 
-    def __init__(self, host: GatewayService, server: Any) -> None:
+    def __init__(self, host: GatewayService, server: GpsdServer | None) -> None:
         self.host = host
         self.server = server
 
     async def run(self) -> None:
         await self.host.wait_stopped()
 
-    def publish(self, **what: Any) -> None:
+    def publish(
+        self,
+        fix: GpsFix | None = None,
+        heading: HeadingRecord | None = None,
+        sky: SkyView | None = None,
+    ) -> None:
         if self.server is not None:
-            self.server.publish(**what)
+            self.server.publish(fix=fix, heading=heading, sky=sky)
 
     async def close(self, budget_s: float) -> None:
         server, self.server = self.server, None
@@ -145,5 +154,5 @@ class GpsdOutput:
             out["stats"] = dict(vars(stats))
         return out
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: GatewaySettings) -> bool:
         return settings.gpsd != self.host.settings.gpsd
