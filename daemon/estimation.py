@@ -25,7 +25,7 @@ import numpy as np
 from gyrogate.daemon.declination import wmm_context
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.record_policy import RecordSelector
-from gyrogate.daemon.status import write_atomic
+from gyrogate.daemon.status import set_aside, write_atomic
 from gyrogate.estimator.api import InvalidStateError, make_estimator
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
@@ -173,13 +173,7 @@ class EstimatorRunner:
         return True
 
     def _refuse_state(self, path: Path, why: str) -> None:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        aside = path.with_name(f"{path.name}.bad-{stamp}")
-        try:
-            path.replace(aside)
-        except OSError as exc:
-            aside = None
-            why += f" (not set aside: {exc})"
+        aside, why = set_aside(path, why)
         self.state_restore = {
             "restored": False,
             "error": why,

@@ -125,6 +125,7 @@ class GpsIngest:
             # The receiver's sky completes the TPV (DOPs, geoid separation) and goes as SKY.
             h.gpsd.publish(fix=fix, sky=getattr(self.receiver, "sky", None))
         self.health.late_fixes += h.estimation.on_fix(fix)
+        h.events.on_fix(fix)
 
     def _receiver_counts(self) -> dict[str, int] | None:
         """The open receiver's input counters (bad checksums, unsolicited ACKs, ...) since it

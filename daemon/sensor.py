@@ -81,6 +81,7 @@ class SensorSupervisor:
         )
         await h.in_storage(h.store.set_config, cfg)
         await h.estimation.build(dev.context, imu)
+        h.events.build(imu)
         loop = asyncio.get_running_loop()
         blocks = self.blocks
 
@@ -192,6 +193,7 @@ class SensorSupervisor:
             h.writer.store_block(block)
         for rec in h.estimation.on_block(block.words, block.t_unix_s):
             h.writer.records.put_nowait(rec)
+        h.events.on_block(block)
 
     def _child(self, coro: Any, name: str) -> asyncio.Task:
         task = asyncio.get_running_loop().create_task(coro, name=name)

@@ -11,6 +11,8 @@ and starts the components in one TaskGroup under the Supervisor's restart rule
 - estimator (EstimatorRunner, daemon/estimation.py): pipeline, declination, learned-state
   file;
 - gps (GpsIngest, daemon/gps_ingest.py): fixes from the receiver;
+- events (DrivingEventsRunner, daemon/driving_events.py): the driving events and the event
+  data recorder, fed every block and fix; its detector-state file;
 - uplink, gpsd (daemon/outputs.py), when configured;
 - status, watchdog, deadline (daemon/periodic.py).
 
@@ -36,6 +38,7 @@ from typing import Any
 from gyrogate.app.config import GatewaySettings
 from gyrogate.backoff import Backoff
 from gyrogate.daemon.devices import Devices
+from gyrogate.daemon.driving_events import DrivingEventsRunner
 from gyrogate.daemon.estimation import STATE_NAME, STATE_VERSION, EstimatorRunner
 from gyrogate.daemon.gps_ingest import GpsIngest
 from gyrogate.daemon.outputs import GpsdOutput, UplinkOutput
@@ -113,6 +116,7 @@ class GatewayService:
         self.writer = StorageWriter(self, None)
         self.estimation = EstimatorRunner(self)
         self.gps_ingest = GpsIngest(self)
+        self.events = DrivingEventsRunner(self)
         self.status_publisher = StatusPublisher(self)
         self.watchdog = Watchdog(self)
         self.deadline = Deadline(self, duration_s) if duration_s is not None else None
@@ -192,6 +196,7 @@ class GatewayService:
             self.uplink_output,
             self.gpsd,
             self.gps_ingest,
+            self.events,
         ]
         for c in components:
             if c is not None:
@@ -275,6 +280,7 @@ class GatewayService:
         )
         self.store_guard = self.store  # kept after the close: what the thread check counted
         self.writer.last_seq = self.store.next_block_seq - 1
+        await self.events.open()
         if s.estimator.mag_cal_file:
             from gyrogate.magcal_file import load_mag_calibration
 
@@ -324,10 +330,12 @@ class GatewayService:
         try:
             for rec in self.estimation.finish():
                 await self.writer.write_record(rec)
+            self.events.finish()
             await self.writer.finish()
             try:
                 await asyncio.wait_for(
-                    self.estimation.save_state(), self._bounded_s(5.0, keep_s=2.0)
+                    asyncio.gather(self.estimation.save_state(), self.events.save_state()),
+                    self._bounded_s(5.0, keep_s=2.0),
                 )
             except TimeoutError:
                 log.warning("state.not_saved_at_stop", note="the stop deadline came first")
@@ -376,6 +384,7 @@ class GatewayService:
     async def _close_resources(self) -> None:
         await self._close_outputs()
         self.gps_ingest.close()
+        await self.events.close()
         if self.store is not None:
             store, self.store = self.store, None
             try:
@@ -414,6 +423,7 @@ class GatewayService:
             "estimate": self.estimation.status(),
             "estimator_state": self.estimation.state_restore,
             "gps": self.gps_ingest.status(),
+            "events": self.events.status(),
             "sensor": sensor.status(),
             "storage": self.writer.status(),
             "outbox": {**self.writer.outbox_status(), "policy": self.estimation.policy_status()},

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,18 @@ def write_atomic(path: Path, text: str, *, fsync: bool = False) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def set_aside(path: Path, why: str) -> tuple[Path | None, str]:
+    """Rename a refused state file out of the way (`<name>.bad-<UTC stamp>`), so that it is
+    refused once and kept for a look; (where it went or None, why, with the rename's error)."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    aside = path.with_name(f"{path.name}.bad-{stamp}")
+    try:
+        path.replace(aside)
+    except OSError as exc:
+        return None, f"{why} (not set aside: {exc})"
+    return aside, why
 
 
 def write_status(run_dir: Path, status: dict[str, Any]) -> Path:

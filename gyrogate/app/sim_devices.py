@@ -20,6 +20,7 @@ from gyrogate.estimator.api import EstimatorContext
 from gyrogate.sim.adis16405 import FakeSpiDev
 from gyrogate.sim.clock import ScaledClock
 from gyrogate.sim.gps import GpsEmulator
+from gyrogate.sim.pulsed import PulsedImu
 from gyrogate.sim.world import World
 
 __all__ = ["open_sim_devices"]
@@ -41,7 +42,8 @@ def open_sim_devices(
     list; both in the drive's simulated seconds."""
     world = World.from_scenario(scenario, seed=seed)
     clock = ScaledClock(speed=speed, start_s=start_s)
-    spi = FakeSpiDev(0, 0, source=world.imu_source(), clock=clock, faults=list(imu_faults))
+    # the scenario's kerb strikes and collisions at each sample, as a crash gives them on the car
+    spi = FakeSpiDev(0, 0, source=PulsedImu(world), clock=clock, faults=list(imu_faults))
 
     def sleep(d: float) -> None:
         time.sleep(d / speed)

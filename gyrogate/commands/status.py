@@ -154,6 +154,9 @@ def format_status(
             f"  records policy {policy.get('policy')}: {policy.get('saved', 0)} saved of"
             f" {policy.get('candidates', 0)} candidates" + (f" ({reasons})" if reasons else "")
         )
+    ev = s.get("events") or {}
+    if ev.get("enabled"):
+        lines.append(_events_text(ev))
     gpsd = s.get("gpsd") or {}
     if gpsd.get("enabled"):
         lines.append(f"  gpsd on {gpsd.get('host')}:{gpsd.get('port')}")
@@ -162,6 +165,21 @@ def format_status(
     for err in s.get("errors", [])[-5:]:
         lines.append(f"  error: {err.get('error')}")
     return "\n".join(lines)
+
+
+def _events_text(ev: dict[str, Any]) -> str:
+    """Driving events by kind and the event data recorder's windows."""
+    kinds = ", ".join(f"{k} {n}" for k, n in sorted((ev.get("events") or {}).items()))
+    edr = ev.get("edr") or {}
+    text = f"  events {kinds or 'none'}, refused by gps {ev.get('events_refused_by_gps', 0)}"
+    if edr:
+        text += (
+            f"; edr windows {edr.get('windows_made', 0)}"
+            f" (refused {edr.get('windows_refused', 0)}, write failures"
+            f" {edr.get('write_failures', 0)}){', capturing' if edr.get('capturing') else ''}"
+        )
+    lost = ev.get("events_lost", 0) + ev.get("queue_failures", 0)
+    return text + (f", not queued {lost}" if lost else "")
 
 
 def _commands_text(c: dict) -> str:

@@ -1,0 +1,88 @@
+"""The daemon runs the driving events and the event data recorder: GatewayService in-process on
+the emulators of events5 (the ADIS16405 emulator with the scenario's pulses), real storage
+thread and SQLite files; the minor collision gives an impact event and one frozen window,
+in status, in the event outbox and in `gyrogate edr list`, and the detector's state file."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+from gyrogate.app.config import GatewaySettings
+from gyrogate.app.sim_devices import open_sim_devices
+from gyrogate.cli import main
+from gyrogate.daemon.driving_events import EVENTS_STATE_NAME
+from gyrogate.daemon.sdnotify import Notifier
+from gyrogate.daemon.service import GatewayService
+from gyrogate.daemon.status import read_status
+from gyrogate.storage.edr import EdrSettings, edr_path
+from gyrogate.storage.event_outbox import EventOutbox
+from gyrogate.storage.recording import database_path
+
+# events5: the minor collision (5 g for 80 ms) at 192 s of the drive
+COLLISION_T_S = 192.0
+
+
+def _run(tmp_path: Path, start_s: float, duration_s: float, **kw: object) -> GatewayService:
+    s = GatewaySettings(edr=EdrSettings(pre_s=2.0, post_s=2.0), **kw)  # type: ignore[arg-type]
+    svc = GatewayService(
+        s,
+        lambda: open_sim_devices(s, "events5", speed=1.0, start_s=start_s),
+        data_dir=tmp_path,
+        run_dir=tmp_path,
+        duration_s=duration_s,
+        notifier=Notifier(""),
+        mode="sim",
+    )
+
+    async def main() -> None:
+        async with svc:
+            await svc.wait_stopped()
+
+    asyncio.run(main())
+    return svc
+
+
+def test_minor_collision_gives_an_event_and_a_window_in_status_and_edr_list(
+    tmp_path: Path, capsys
+) -> None:
+    # sensor time, not wall time, ends the run: 4 s before the collision to 6 s after it
+    svc = _run(tmp_path, COLLISION_T_S - 4.0, 10.0)
+    assert svc.exit_code == 0
+    ev = read_status(tmp_path)["events"]
+    assert ev["enabled"] and ev["events"].get("impact") == 1
+    assert ev["triggers"] == 1 and ev["edr"]["windows_made"] == 1
+    assert ev["edr"]["windows_refused"] == 0 and ev["edr"]["write_failures"] == 0
+    assert ev["queue_failures"] == 0 and ev["storage_job_failures"] == 0
+
+    outbox = EventOutbox.open(edr_path(database_path(tmp_path)))
+    try:
+        (impact,) = [m for _, m in outbox.pending() if m["kind"] == "impact"]
+    finally:
+        outbox.close()
+    assert impact["edr_id"] == 1 and impact["vehicle"] == svc.settings.vehicle.id
+    assert 4.0 < impact["peak_g"] < 6.0
+
+    assert main(["edr", "list", "--db", str(database_path(tmp_path))]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("1 windows in")
+    first = out[2].split()
+    assert first[0] == "1" and first[2] == "impact" and first[-2] == "complete"
+
+    state = json.loads((tmp_path / EVENTS_STATE_NAME).read_text())
+    assert state["version"] == 1 and "events" in state["state"]
+    assert main(["status", "--run-dir", str(tmp_path)]) in (0, 1)
+    assert "events impact 1" in capsys.readouterr().out
+
+
+def test_a_bad_events_state_is_set_aside_and_the_detector_starts_fresh(tmp_path: Path) -> None:
+    (tmp_path / EVENTS_STATE_NAME).write_text('{"version": 1, "state": {"events": 3}}')
+    svc = _run(tmp_path, 30.0, 2.0)
+    assert svc.exit_code == 0
+    restore = read_status(tmp_path)["events"]["state"]
+    assert restore["restored"] is False and restore["set_aside"]
+    assert Path(restore["set_aside"]).exists()
+    # the fresh detector's state was saved at the stop, and is taken at the next start
+    _run(tmp_path, 40.0, 2.0)
+    assert read_status(tmp_path)["events"]["state"]["restored"] is True
