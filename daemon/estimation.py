@@ -59,6 +59,7 @@ class EstimatorRunner:
         self.errors = 0
         self._context: Any = None
         self._wmm_pending = False
+        self._mounting_warned = False
 
     async def build(self, context: Any, imu: Any) -> None:
         """The estimator (its state restored when the file holds a sound one of the same
@@ -66,6 +67,11 @@ class EstimatorRunner:
         s = self.host.settings
         method = s.estimator.method
         context = await self._declination_context(context)
+        if not imu.mounting.identity and context.mounting_rpy_deg is None:
+            # The configured axes are undone when the words are decoded: the estimator is
+            # told the rest is no rotation, so it checks the configuration rather than
+            # learning a second rotation on top of it (estimator/README.md).
+            context = replace(context, mounting_rpy_deg=(0.0, 0.0, 0.0))
         est = make_estimator(method, context)
         if not self._restore_state(est, method):
             est = make_estimator(method, context)
@@ -289,6 +295,28 @@ class EstimatorRunner:
         self.host.limiter.resolve("estimator.fix_failed")
         return n_late
 
+    def mounting_status(self) -> dict[str, Any] | None:
+        """The estimator's learned mounting (None: the method has none); a warning logged
+        once when it disagrees with the configured one."""
+        pipe = self.pipeline
+        get = getattr(pipe.estimator, "mounting_status", None) if pipe is not None else None
+        if get is None:
+            return None
+        m: dict[str, Any] = get()
+        if m.get("disagrees") and not self._mounting_warned:
+            self._mounting_warned = True
+            self.host.error(
+                f"the learned mounting is {m.get('disagree_deg'):.1f} deg off the configured one"
+            )
+            log.warning(
+                "estimator.mounting_disagrees",
+                disagree_deg=round(m["disagree_deg"], 1),
+                learned_rpy_deg=[round(m[k], 1) for k in ("roll_deg", "pitch_deg", "yaw_deg")],
+                configured=list(self.pipeline.mounting.axes()) if self.pipeline else None,
+                note="check imu.mounting",
+            )
+        return m
+
     def status(self) -> dict[str, Any]:
         e: dict[str, Any] = {
             "method": self.host.settings.estimator.method,
@@ -310,6 +338,7 @@ class EstimatorRunner:
                 pending_blocks=p.pending_blocks(),
                 dropped_frames=p.dropped_frames,
                 gaps_s=p.gaps_s,
+                mounting=self.mounting_status(),
             )
         return e
 

@@ -154,6 +154,9 @@ def format_status(
             f"  records policy {policy.get('policy')}: {policy.get('saved', 0)} saved of"
             f" {policy.get('candidates', 0)} candidates" + (f" ({reasons})" if reasons else "")
         )
+    mount = e.get("mounting") or {}
+    if mount:
+        lines.append(_mounting_text(mount))
     ev = s.get("events") or {}
     if ev.get("enabled"):
         lines.append(_events_text(ev))
@@ -165,6 +168,20 @@ def format_status(
     for err in s.get("errors", [])[-5:]:
         lines.append(f"  error: {err.get('error')}")
     return "\n".join(lines)
+
+
+def _mounting_text(m: dict[str, Any]) -> str:
+    """The estimator's learned mounting: angles, sigma, learned, changes, a disagreement."""
+    text = (
+        f"  mounting roll {_num(m.get('roll_deg'))} pitch {_num(m.get('pitch_deg'))}"
+        f" yaw {_num(m.get('yaw_deg'))} deg +- {_num(m.get('sigma_deg'), '.1f', ' deg')},"
+        f" {'learned' if m.get('learned') else 'learning'}, changes {m.get('changes', 0)}"
+    )
+    if m.get("given"):
+        text += ", checking the configured one"
+        if m.get("disagrees"):
+            text += f": {_num(m.get('disagree_deg'))} deg off"
+    return text
 
 
 def _events_text(ev: dict[str, Any]) -> str:
