@@ -100,6 +100,7 @@ class MqttPublisher:
         self.status_topic = f"{prefix}/{vehicle}/status"
         self.command_topic = f"{prefix}/{vehicle}/cmd/#"  # the ACL's only readable topics
         self.ack_topic = f"{prefix}/{vehicle}/ack"
+        self.event_topic = f"{prefix}/{vehicle}/event"  # driving events, QoS 1
         self.commands = CommandDesk(vehicle)
         self._protocol = {"5": mqtt.MQTTv5, "3.1.1": mqtt.MQTTv311}.get(settings.protocol)
         self._protocol_found = self._protocol is not None
@@ -384,6 +385,21 @@ class MqttPublisher:
             raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
         self.batches_by_encoding[encoding] = self.batches_by_encoding.get(encoding, 0) + 1
         self.payload_bytes += len(payload)
+        await self._wait_puback(info)
+
+    async def send_events(self, payload: bytes) -> None:
+        """A JSON array of event messages (storage.event_outbox) on the event topic, QoS 1;
+        returns once the broker acknowledged it."""
+        client = self._client
+        if client is None or not self._connected.is_set():
+            raise PublishError("not connected")
+        info = client.publish(self.event_topic, payload, qos=1)
+        if info.rc != mqtt.MQTT_ERR_SUCCESS:
+            raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
+        self.payload_bytes += len(payload)
+        await self._wait_puback(info)
+
+    async def _wait_puback(self, info: mqtt.MQTTMessageInfo) -> None:
         fut = asyncio.get_running_loop().create_future()
         self._pending[info.mid] = fut
         self.publishes += 1

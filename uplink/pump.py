@@ -20,6 +20,12 @@ not yet acknowledged), so a live record never queues behind more than a window o
 the slow link; live batches may go over the window by one batch. A record is never in flight
 twice: it is sent again only after its batch failed (no acknowledgement), which is the one case
 where the server can see it twice (the fleet side deduplicates on (vehicle, seq)).
+
+Driving events (storage.event_outbox, `events`) go before both: each round first starts the
+next event batch (`next_batch`, checked there with the fleet's event rules) when none is in
+flight and the publisher sends events (`send_events`); the ids leave the event outbox only
+once it is acknowledged, a batch the server refuses is parked with its reason, a failure
+leaves them for the next round after the retry backoff.
 """
 
 from __future__ import annotations
@@ -53,6 +59,16 @@ REFUSAL_LOG_INTERVAL_S = 60.0  # one log line per refusal reason per this long, 
 LIVE_RECORD_BYTES = 340  # about one record's JSON: how many live records fill a batch
 
 
+class EventQueue(Protocol):
+    """What the pump needs of storage.event_outbox.EventOutbox."""
+
+    def next_batch(
+        self, expected_vehicle: str | None = None, max_bytes: int = 16384, limit: int = 100
+    ) -> tuple[list[int], bytes]: ...
+    def ack(self, ids: Iterable[int]) -> int: ...
+    def park(self, event_id: int, reason: str) -> None: ...
+
+
 class Outbox(Protocol):
     """What the pump needs of storage.BlockStore."""
 
@@ -76,6 +92,10 @@ class PumpStats:
     live_sent: int = 0
     backlog_sent: int = 0
     payload_bytes_sent: int = 0
+    events_sent: int = 0
+    events_acked: int = 0
+    events_parked: int = 0  # refused by the server (the event outbox parks the invalid ones)
+    event_batches_failed: int = 0
 
 
 class Pump:
@@ -95,9 +115,12 @@ class Pump:
         *,
         now_s: Callable[[], float] = time.monotonic,
         in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
+        events: EventQueue | None = None,
     ) -> None:
         self.now_s = now_s
         self.outbox = outbox
+        self.events = events if hasattr(publisher, "send_events") else None
+        self._event_in_flight = False
         self._in_storage = in_storage
         self.publisher = publisher
         self.settings = settings or PumpSettings()
@@ -168,6 +191,10 @@ class Pump:
             "last_park_reason": self.last_park_reason,
             "live_sent": s.live_sent,
             "backlog_sent": s.backlog_sent,
+            "events_sent": s.events_sent,
+            "events_acked": s.events_acked,
+            "events_parked": s.events_parked,
+            "event_batches_failed": s.event_batches_failed,
             "last_error": self.last_error,
         }
 
@@ -214,6 +241,15 @@ class Pump:
 
     async def _round(self) -> bool:
         """Start at most one batch; True if one was started."""
+        if self.events is not None and not self._event_in_flight:
+            ids, payload = await self._in_storage(
+                self.events.next_batch, self.expected_vehicle, self.settings.batch_max_bytes
+            )
+            if ids:
+                self._event_in_flight = True
+                self.stats.events_sent += len(ids)
+                self._spawn(self._deliver_events(ids, payload))
+                return True
         s = self.settings
         budget = s.batch_max_bytes
         now = self.now_s()
@@ -379,7 +415,10 @@ class Pump:
             self.stats.live_sent += len(batch)
         else:
             self.stats.backlog_sent += len(batch)
-        task = asyncio.ensure_future(self._deliver([r for r, _ in batch], payload))  # noqa: RUF006
+        self._spawn(self._deliver([r for r, _ in batch], payload))
+
+    def _spawn(self, delivery: Awaitable[None]) -> None:
+        task = asyncio.ensure_future(delivery)
         self._tasks.add(task)
         task.add_done_callback(self._delivered)
 
@@ -424,6 +463,31 @@ class Pump:
             for k in keys:
                 self._in_flight_bytes -= self._in_flight.pop(k, 0)
             self._wake.set()
+
+    async def _deliver_events(self, ids: list[int], payload: bytes) -> None:
+        assert self.events is not None
+        events = self.events
+        try:
+            refused = await self.publisher.send_events(payload)  # type: ignore[attr-defined]
+        except PublishRejected as exc:
+            refused = {i: exc.reasons.get(i) or str(exc) for i in range(len(ids))}
+            self.last_error = str(exc)
+        except (PublishError, OSError, TimeoutError) as exc:
+            self.stats.event_batches_failed += 1
+            self.last_error = str(exc)
+            loop = asyncio.get_running_loop()
+            self._retry_at = loop.time() + self._retry_backoff.next_delay_s()
+            return
+        finally:
+            self._event_in_flight = False
+            self._wake.set()
+        parked = {ids[i]: r for i, r in (refused or {}).items() if 0 <= i < len(ids)}
+        for event_id, reason in parked.items():
+            await self._store(events.park, event_id, f"server: {reason}")
+        self.stats.events_parked += len(parked)
+        accepted = [i for i in ids if i not in parked]
+        await self._store(events.ack, accepted)
+        self.stats.events_acked += len(accepted)
 
     async def _store(self, fn, *args) -> None:
         try:

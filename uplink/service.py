@@ -24,7 +24,7 @@ from gyrogate.drivers.leon_g100.sockets import ModemSockets
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
 from gyrogate.settings import resolve_secrets as resolve_secrets_of
-from gyrogate.uplink.pump import Outbox, Pump
+from gyrogate.uplink.pump import EventQueue, Outbox, Pump
 from gyrogate.uplink.settings import ModemSettings, UplinkSettings
 from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, Socks5Server
 
@@ -95,6 +95,8 @@ class UplinkService:
         once. False: they hold the values themselves (tests, benches).
     in_storage: where the pump's outbox calls run (`await in_storage(fn, *args)`): the
         daemon's storage thread; default a worker thread.
+    events: the driving events' outbox (storage.event_outbox.EventOutbox), sent before the
+        heading records by a publisher that sends events (MQTT); None: none.
     restart_backoff: makes the delays (an object with next_delay_s() and reset()) before a task
         that ended with an error is started again; default RESTART_DELAY_S each time.
 
@@ -114,8 +116,10 @@ class UplinkService:
         secret_specs: bool = False,
         in_storage: Callable[..., Awaitable[Any]] = asyncio.to_thread,
         restart_backoff: Callable[[], Any] | None = None,
+        events: EventQueue | None = None,
     ) -> None:
         self.now_s = now_s
+        self.events = events
         self._in_storage = in_storage
         self._restart_backoff = restart_backoff or _FixedDelay
         self.restarts: dict[str, int] = {}
@@ -171,7 +175,12 @@ class UplinkService:
         if self.modem is not None and hasattr(self.publisher, "kick"):
             self.modem.on_online(self.publisher.kick)
         self.pump = Pump(
-            self.outbox, self.publisher, s.pump, now_s=self.now_s, in_storage=self._in_storage
+            self.outbox,
+            self.publisher,
+            s.pump,
+            now_s=self.now_s,
+            in_storage=self._in_storage,
+            events=self.events,
         )
         self._spawn(self.pump.run, "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)

@@ -1,0 +1,84 @@
+"""Driving events as priority records: the uplink's pump sends the event outbox before the
+routine heading records, over a real mosquitto, on `gyrogate/v1/<vehicle>/event` (QoS 1); a
+sent event leaves the outbox once acknowledged, one the fleet's rules refuse is parked and
+never sent."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import time
+
+from gyrogate.bench.uplink_rig import Subscriber, make_record, rig_settings
+from gyrogate.storage import BlockStore
+from gyrogate.storage.event_outbox import EventOutbox
+from gyrogate.uplink.service import UplinkService
+from tests._broker import mqtt_broker  # noqa: F401
+
+ROUTINE_RECORDS = 500
+
+
+def _event(kind: str, peak_g: float, t_unix_s: float) -> dict:
+    return {
+        "kind": kind,
+        "start_s": t_unix_s,
+        "end_s": t_unix_s + 0.08,
+        "peak_g": peak_g,
+        "delta_v_mps": 2.5,
+        "speed_before_mps": 16.7,
+        "speed_after_mps": 15.9,
+        "heading_deg": 271.5,
+        "lat_deg": 42.6974,
+        "lon_deg": 23.3249,
+        "saturated": False,
+        "gps_checked": True,
+    }
+
+
+async def _until(pred, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        await asyncio.sleep(0.05)
+    return pred()
+
+
+def test_an_event_behind_500_records_arrives_first_and_a_refused_one_is_parked(
+    tmp_path,
+    mqtt_broker,  # noqa: F811
+) -> None:
+    store = BlockStore.open(tmp_path / "gyrogate.db")
+    t0 = time.time() - 600.0
+    for i in range(ROUTINE_RECORDS):
+        store.add_heading_record(make_record(i, t_unix_s=t0 + i))
+    events = EventOutbox.open(tmp_path / "gyrogate.db.edr.sqlite")
+    events.add("car-001", _event("braking", 500.0, t0 + 10.0))  # beyond any car: refused
+    impact = events.add("car-001", _event("impact", 5.0, t0 + 20.0), edr_id=1)
+    settings = dataclasses.replace(
+        rig_settings(mqtt_broker.host, mqtt_broker.port), transport="direct"
+    )
+    sub = Subscriber(mqtt_broker.host, mqtt_broker.port, topic="gyrogate/v1/car-001/+")
+
+    async def main() -> dict:
+        async with UplinkService(store, settings, "car-001", events=events) as up:
+            assert await _until(lambda: store.outbox_count() == 0, 60.0)
+            return up.pump.status()
+
+    try:
+        pump = asyncio.run(main())
+    finally:
+        sub.client.loop_stop()
+        sub.client.disconnect()
+    topics = [topic for _, topic, _ in sub.messages]
+    assert topics[0] == "gyrogate/v1/car-001/event"
+    assert topics.count("gyrogate/v1/car-001/event") == 1
+    (msg,) = json.loads(sub.messages[0][2])
+    assert msg["kind"] == "impact" and msg["seq"] == impact and msg["edr_id"] == 1
+    assert pump["events_sent"] == 1 and pump["events_acked"] == 1
+    # the refused event: parked with its reason, still in the file, no longer offered
+    assert events.count() == 1 and events.count(include_parked=False) == 0
+    assert events.next_batch("car-001") == ([], b"[]")
+    events.close()
+    store.close()
