@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from gyrogate import __version__
 from gyrogate.fleet.commands import add_command_routes
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.events import EventStore, add_event_routes
 from gyrogate.fleet.http_ingest import make_router
 from gyrogate.fleet.live import live_page
 from gyrogate.fleet.models import Heading, State, Vehicle
@@ -126,6 +127,8 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     async def get_vehicles():
         # + each vehicle's uplink encoding (fleet.wire_decode)
         return JSONResponse(await run_in_threadpool(lambda: with_encodings(db, db.vehicles())))
+
+    add_event_routes(app, EventStore(db.engine), reader, check_vehicle)  # fleet.events
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",

@@ -34,6 +34,7 @@ from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
 from gyrogate.fleet.db import FleetDB, stamp_us
+from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_status
 from gyrogate.fleet.settings import FleetSettings
@@ -65,6 +66,7 @@ class _Message:
     rows: list
     rejects: list[Reject]
     statuses: list = field(default_factory=list)  # (vehicle, online, t_unix_s)
+    events: list = field(default_factory=list)  # driving events' rows (fleet.events)
 
 
 class VehicleRegistry:
@@ -150,6 +152,8 @@ class MqttIngestWorker:
         self._prefix = settings.topic_prefix.rstrip("/") + "/"
         self._vehicles = VehicleRegistry(db)
         self.encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
+        self.event_store = EventStore(db.engine)
+        self.events_stored = 0
         # Drain mode: messages received and not yet acked, when the last one came, and
         # whether the session's subscriptions are gone (or there was no session at all).
         self._unacked = 0
@@ -163,6 +167,10 @@ class MqttIngestWorker:
     @property
     def topic_filter(self) -> str:
         return f"$share/{self.settings.group}/{self._prefix}+/heading"
+
+    @property
+    def event_filter(self) -> str:
+        return f"$share/{self.settings.group}/{self._prefix}+/event"
 
     @property
     def status_filter(self) -> str:
@@ -205,11 +213,13 @@ class MqttIngestWorker:
             filter=self.topic_filter,
         )
         if not self.drain_only:
-            client.subscribe([(self.topic_filter, 1), (self.status_filter, 1)])
+            client.subscribe(
+                [(self.topic_filter, 1), (self.status_filter, 1), (self.event_filter, 1)]
+            )
         elif flags.session_present:
             # Leave the group first so the broker queues nothing new here; what it queued
             # already stays in the session and keeps coming until it is all acked.
-            client.unsubscribe([self.topic_filter, self.status_filter])
+            client.unsubscribe([self.topic_filter, self.status_filter, self.event_filter])
         else:
             self._drain_unsubscribed.set()  # no session on the broker: nothing to drain
 
@@ -240,9 +250,12 @@ class MqttIngestWorker:
             topic = msg.topic
             vehicle = "?"
             kind = topic.rpartition("/")[2]
-            if topic.startswith(self._prefix) and kind in ("heading", "status"):
+            if topic.startswith(self._prefix) and kind in ("heading", "status", "event"):
                 vehicle = topic[len(self._prefix) : -len(kind) - 1] or "?"
-            if kind == "status":
+            if kind == "event":
+                item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
+                item.events, item.rejects = parse_events(msg.payload, vehicle)
+            elif kind == "status":
                 item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
                 # An empty payload deletes a retained message (MQTT's way): nothing to store,
                 # nothing wrong. Acked like any other.
@@ -305,6 +318,7 @@ class MqttIngestWorker:
                 statuses = [st for m in batch for st in m.statuses]
                 stamp_s = time.time()
                 result = self.db.store(rows, statuses, now_s=stamp_s)
+                self.events_stored += self.event_store.store([e for m in batch for e in m.events])
                 committed_s = time.time()
                 break
             except (SQLAlchemyError, OSError) as exc:  # store() raised what a retry may cure
@@ -345,7 +359,7 @@ class MqttIngestWorker:
     def _screen_vehicles(self, batch: list[_Message]) -> None:
         """Turn the rows and statuses of unregistered vehicles into unknown_vehicle rejects
         (or register them, with auto_register). Raises on a database error (retried)."""
-        wanted = {m.vehicle for m in batch if m.rows or m.statuses}
+        wanted = {m.vehicle for m in batch if m.rows or m.statuses or m.events}
         unknown = self._vehicles.unknown(wanted)
         if unknown and self.settings.auto_register:
             self.db.register_vehicles(unknown)
@@ -353,10 +367,10 @@ class MqttIngestWorker:
             self._vehicles.learn(unknown)
             unknown = set()
         for m in batch:
-            if m.vehicle in unknown and (m.rows or m.statuses):
-                what = f"{len(m.rows)} records" if m.rows else "a status"
+            if m.vehicle in unknown and (m.rows or m.statuses or m.events):
+                what = f"{len(m.rows)} records" if m.rows else "events" if m.events else "a status"
                 m.rejects.append(Reject("unknown_vehicle", f"{what} of unregistered {m.vehicle}"))
-                m.rows, m.statuses = [], []
+                m.rows, m.statuses, m.events = [], [], []
 
     def _flush_rejects(self) -> None:
         self.rejects.flush_to(self.db)
