@@ -69,6 +69,7 @@ live tracking 15 min</button><span id="live-state"></span>
 <svg id="angles" height="260" role="img" aria-label="heading and GPS course"></svg>
 <svg id="speed" height="120" role="img" aria-label="speed"></svg>
 <svg id="states" height="60" role="img" aria-label="GPS fix and magnetometer state"></svg>
+<ol id="events" aria-label="driving events, newest first"></ol>
 <script type="application/json" id="config">{config}</script>
 <script nonce="{nonce}">
 "use strict";
@@ -177,6 +178,18 @@ function showNow(s) {
   }));
 }
 const base = "/api/v1/vehicles/" + encodeURIComponent(CONFIG.vehicle);
+// The newest driving events (fleet/events.py), as text: kind, time, peak, delta-v, window.
+async function showEvents(r) {
+  const events = r.ok ? await r.json() : [];
+  document.getElementById("events").replaceChildren(...events.map(e => {
+    const li = document.createElement("li");
+    const num = (x, d, u) => x === null ? "-" : x.toFixed(d) + u;
+    li.textContent = e.kind + " " + new Date(e.t_unix_s * 1000).toISOString() +
+      ", peak " + num(e.peak_g, 2, " g") + ", delta-v " + num(e.delta_v_mps, 1, " m/s") +
+      (e.edr_id === null ? "" : ", EDR window " + e.edr_id);
+    return li;
+  }));
+}
 async function refresh() {
   try {
     const latest = await fetch(base + "/latest", {credentials: "same-origin"});
@@ -194,6 +207,7 @@ async function refresh() {
       "no records in the " + (CONFIG.window_s / 60).toFixed(0) + " min before the newest";
     draw(rows, t0, t1);
     document.body.dataset.samples = rows.length;
+    showEvents(await fetch(base + "/events?limit=20", {credentials: "same-origin"}));
   } catch (e) { /* the next round tries again */ }
 }
 document.getElementById("live").addEventListener("click", async () => {
