@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.daemon.edr_component import EdrComponent
-from gyrogate.daemon.status import set_aside, write_atomic
+from gyrogate.daemon.status import set_aside
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 from gyrogate.storage.edr import EdrStore, edr_path
@@ -170,14 +170,9 @@ class DrivingEventsRunner:
             if self.host.limiter.log("warning", "events.state_save_failed", error=str(exc)):
                 self.host.error(f"driving events state not saved: {exc}")
             return
-        path = self._state_path()
-        try:
-            await self.host.io.run(lambda: write_atomic(path, text, fsync=True))
-        except OSError as exc:
-            if self.host.limiter.log("warning", "events.state_save_failed", error=str(exc)):
-                self.host.error(f"driving events state not saved: {exc}")
-            return
-        self.host.limiter.resolve("events.state_save_failed")
+        await self.host.estimation.write_state(
+            self._state_path(), text, "events.state_save_failed", "driving events"
+        )
 
     def _restore_state(self) -> None:
         comp = self.component
@@ -198,14 +193,15 @@ class DrivingEventsRunner:
         log.info("events.state_restored", path=str(path), saved_unix_s=doc.get("saved_unix_s"))
 
     def _refuse_state(self, path: Path, why: str) -> None:
-        aside, why = set_aside(path, why)
-        self.state_restore = {
-            "restored": False,
-            "error": why,
-            "set_aside": str(aside) if aside else None,
-        }
+        self.state_restore = set_aside(path, why)
+        why = self.state_restore["error"]
         self.host.error(f"driving events state not restored, starting fresh: {why}")
-        log.error("events.state_refused", path=str(path), error=why, set_aside=str(aside))
+        log.error(
+            "events.state_refused",
+            path=str(path),
+            error=why,
+            set_aside=self.state_restore["set_aside"],
+        )
 
     # -- status -----------------------------------------------------------------------
 

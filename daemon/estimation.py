@@ -142,15 +142,20 @@ class EstimatorRunner:
             if self.host.limiter.log("warning", "state.save_failed", error=str(exc)):
                 self.host.error(f"estimator state not saved: {exc}")
             return
+        if await self.write_state(self._state_path(), text, "state.save_failed", "estimator"):
+            self.host.writer.keep_room_for("estimator state", self._state_path())
+
+    async def write_state(self, path: Path, text: str, event: str, what: str) -> bool:
+        """A state file written on a gyrogate-io thread (the fsync may take a while on an SD
+        card); a failure logged once as `event` until a write succeeds again."""
         try:
-            path = self._state_path()
             await self.host.io.run(lambda: write_atomic(path, text, fsync=True))
         except OSError as exc:
-            if self.host.limiter.log("warning", "state.save_failed", error=str(exc)):
-                self.host.error(f"estimator state not saved: {exc}")
-            return
-        self.host.limiter.resolve("state.save_failed")
-        self.host.writer.keep_room_for("estimator state", self._state_path())
+            if self.host.limiter.log("warning", event, error=str(exc)):
+                self.host.error(f"{what} state not saved: {exc}")
+            return False
+        self.host.limiter.resolve(event)
+        return True
 
     def _restore_state(self, est: Any, method: str) -> bool:
         """Restore the saved state into `est`. False when the file was refused (unreadable,
@@ -179,18 +184,14 @@ class EstimatorRunner:
         return True
 
     def _refuse_state(self, path: Path, why: str) -> None:
-        aside, why = set_aside(path, why)
-        self.state_restore = {
-            "restored": False,
-            "error": why,
-            "set_aside": str(aside) if aside else None,
-        }
+        self.state_restore = set_aside(path, why)
+        why = self.state_restore["error"]
         self.host.error(f"estimator state not restored, starting fresh: {why}")
         log.error(
             "state.refused",
             path=str(path),
             error=why,
-            set_aside=str(aside) if aside else None,
+            set_aside=self.state_restore["set_aside"],
             note="starting with a fresh estimator",
         )
 

@@ -65,16 +65,17 @@ def write_atomic(path: Path, text: str, *, fsync: bool = False) -> None:
             os.close(fd)
 
 
-def set_aside(path: Path, why: str) -> tuple[Path | None, str]:
+def set_aside(path: Path, why: str) -> dict[str, Any]:
     """Rename a refused state file out of the way (`<name>.bad-<UTC stamp>`), so that it is
-    refused once and kept for a look; (where it went or None, why, with the rename's error)."""
+    refused once and kept for a look; the restore's status: restored false, the error (with
+    the rename's, if it failed), where it went."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     aside = path.with_name(f"{path.name}.bad-{stamp}")
     try:
         path.replace(aside)
     except OSError as exc:
-        return None, f"{why} (not set aside: {exc})"
-    return aside, why
+        return {"restored": False, "error": f"{why} (not set aside: {exc})", "set_aside": None}
+    return {"restored": False, "error": why, "set_aside": str(aside)}
 
 
 def write_status(run_dir: Path, status: dict[str, Any]) -> Path:

@@ -5,43 +5,30 @@ in status, in the event outbox and in `gyrogate edr list`, and the detector's st
 
 from __future__ import annotations
 
-import asyncio
 import json
+import sys
 from pathlib import Path
 
 from gyrogate.app.config import GatewaySettings
-from gyrogate.app.sim_devices import open_sim_devices
 from gyrogate.cli import main
 from gyrogate.daemon.driving_events import EVENTS_STATE_NAME
-from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.service import GatewayService
 from gyrogate.daemon.status import read_status
 from gyrogate.storage.edr import EdrSettings, edr_path
 from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import database_path
 
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _sim_service import run_sim_service
+
 # events5: the minor collision (5 g for 80 ms) at 192 s of the drive
 COLLISION_T_S = 192.0
 
 
-def _run(tmp_path: Path, start_s: float, duration_s: float, **kw: object) -> GatewayService:
-    s = GatewaySettings(edr=EdrSettings(pre_s=2.0, post_s=2.0), **kw)  # type: ignore[arg-type]
-    svc = GatewayService(
-        s,
-        lambda: open_sim_devices(s, "events5", speed=1.0, start_s=start_s),
-        data_dir=tmp_path,
-        run_dir=tmp_path,
-        duration_s=duration_s,
-        notifier=Notifier(""),
-        mode="sim",
-    )
-
-    async def main() -> None:
-        async with svc:
-            await svc.wait_stopped()
-
-    asyncio.run(main())
-    return svc
+def _run(tmp_path: Path, start_s: float, duration_s: float) -> GatewayService:
+    s = GatewaySettings(edr=EdrSettings(pre_s=2.0, post_s=2.0))
+    return run_sim_service(tmp_path, s, "events5", start_s=start_s, duration_s=duration_s)
 
 
 def test_minor_collision_gives_an_event_and_a_window_in_status_and_edr_list(

@@ -5,38 +5,26 @@ scenario's `imu.mounting`) the estimator is told it and checks it instead of lea
 
 from __future__ import annotations
 
-import asyncio
+import sys
 from importlib import resources
 from pathlib import Path
 
 from gyrogate.app.config import GatewaySettings
-from gyrogate.app.sim_devices import open_sim_devices
 from gyrogate.cli import main
-from gyrogate.daemon.sdnotify import Notifier
-from gyrogate.daemon.service import GatewayService
 from gyrogate.daemon.status import read_status
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _sim_service import run_sim_service
 
 # sensor time, not wall time, ends each run
 DURATION_S = 30.0
 
 
 def _run(tmp_path: Path, scenario: str | Path) -> dict:
-    s = GatewaySettings()
-    svc = GatewayService(
-        s,
-        lambda: open_sim_devices(s, str(scenario), speed=3.0, start_s=0.0),
-        data_dir=tmp_path,
-        run_dir=tmp_path,
-        duration_s=DURATION_S,
-        notifier=Notifier(""),
-        mode="sim",
+    svc = run_sim_service(
+        tmp_path, GatewaySettings(), scenario, start_s=0.0, duration_s=DURATION_S, speed=3.0
     )
-
-    async def run() -> None:
-        async with svc:
-            await svc.wait_stopped()
-
-    asyncio.run(run())
     assert svc.exit_code == 0
     return read_status(tmp_path)["estimate"]["mounting"]
 
