@@ -23,6 +23,7 @@ from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
 from tests._fleet_server import operator_headers
+from tests.test_uplink_mqtt import until
 
 ROUTINE_RECORDS = 500
 
@@ -42,15 +43,6 @@ def _event(kind: str, peak_g: float, t_unix_s: float) -> dict:
         "saturated": False,
         "gps_checked": True,
     }
-
-
-async def _until(pred, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        await asyncio.sleep(0.05)
-    return pred()
 
 
 def test_an_event_behind_500_records_arrives_first_and_a_refused_one_is_parked(
@@ -79,7 +71,7 @@ def test_an_event_behind_500_records_arrives_first_and_a_refused_one_is_parked(
 
     async def main() -> dict:
         async with UplinkService(store, settings, "car-001", events=events) as up:
-            assert await _until(lambda: store.outbox_count() == 0, 60.0)
+            assert await until(lambda: store.outbox_count() == 0, 60.0)
             return up.pump.status()
 
     try:
