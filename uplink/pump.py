@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import sqlite3
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable, Iterable
@@ -242,9 +243,16 @@ class Pump:
     async def _round(self) -> bool:
         """Start at most one batch; True if one was started."""
         if self.events is not None and not self._event_in_flight:
-            ids, payload = await self._in_storage(
-                self.events.next_batch, self.expected_vehicle, self.settings.batch_max_bytes
-            )
+            try:
+                ids, payload = await self._in_storage(
+                    self.events.next_batch, self.expected_vehicle, self.settings.batch_max_bytes
+                )
+            except (sqlite3.Error, TimeoutError) as exc:
+                # the recorder's file failing must not hold up the heading records
+                ids, payload = [], b""
+                if self.last_error != f"event outbox: {exc}":  # once per distinct error
+                    log.warning("uplink.event_outbox_failed", error=str(exc))
+                self.last_error = f"event outbox: {exc}"
             if ids:
                 self._event_in_flight = True
                 self.stats.events_sent += len(ids)
@@ -465,6 +473,15 @@ class Pump:
             self._wake.set()
 
     async def _deliver_events(self, ids: list[int], payload: bytes) -> None:
+        # In flight until acked or parked in the file: the next round's next_batch must not
+        # take the same ids again.
+        try:
+            await self._send_events(ids, payload)
+        finally:
+            self._event_in_flight = False
+            self._wake.set()
+
+    async def _send_events(self, ids: list[int], payload: bytes) -> None:
         assert self.events is not None
         events = self.events
         try:
@@ -478,9 +495,6 @@ class Pump:
             loop = asyncio.get_running_loop()
             self._retry_at = loop.time() + self._retry_backoff.next_delay_s()
             return
-        finally:
-            self._event_in_flight = False
-            self._wake.set()
         parked = {ids[i]: r for i, r in (refused or {}).items() if 0 <= i < len(ids)}
         for event_id, reason in parked.items():
             await self._store(events.park, event_id, f"server: {reason}")
