@@ -10,11 +10,10 @@ as a priority record (storage.event_outbox); an impact inside a frozen window is
 to that window. Every write is a job for `run_in_storage(fn, *args)`: the daemon's storage
 thread, where all SQLite statements run (docs/design.md, "Threads").
 
-The hooks the service needs (not wired yet): build it after the sensor is configured with the
-pipeline's gyro range and mounting, `run_in_storage=lambda fn, *a: loop.run_in_executor(pool,
-fn, *a)`; call `add_block(block)` in `_on_block` next to `pipeline.add_block`, `add_fix(fix)`
-next to `pipeline.add_fix`, `flush()` at the stop; give `status()` a place in status.json and
-save `get_state()` with the estimator's state (`set_state` at the start).
+The service runs it through daemon/driving_events.py (`DrivingEventsRunner`): built after
+the sensor is configured with the pipeline's gyro range and mounting, `run_in_storage` the
+storage thread's submit, `add_block` after the estimator, `add_fix` beside it, `flush()` at
+the stop, `status()` under `events` in status.json, `get_state()` in `events-state.json`.
 """
 
 from __future__ import annotations
