@@ -25,7 +25,7 @@ import numpy as np
 from gyrogate.daemon.declination import wmm_context
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.record_policy import RecordSelector
-from gyrogate.daemon.status import write_atomic
+from gyrogate.daemon.status import set_aside, write_atomic
 from gyrogate.estimator.api import (
     EstimatorContext,
     HeadingEstimator,
@@ -65,6 +65,7 @@ class EstimatorRunner:
         self.errors = 0
         self._context: EstimatorContext | None = None
         self._wmm_pending = False
+        self._mounting_warned = False
 
     async def build(self, context: EstimatorContext, imu: Adis16405) -> None:
         """The estimator (its state restored when the file holds a sound one of the same
@@ -72,6 +73,11 @@ class EstimatorRunner:
         s = self.host.settings
         method = s.estimator.method
         context = await self._declination_context(context)
+        if not imu.mounting.identity and context.mounting_rpy_deg is None:
+            # The configured axes are undone when the words are decoded: the estimator is
+            # told the rest is no rotation, so it checks the configuration rather than
+            # learning a second rotation on top of it (estimator/README.md).
+            context = replace(context, mounting_rpy_deg=(0.0, 0.0, 0.0))
         est = make_estimator(method, context)
         if not self._restore_state(est, method):
             est = make_estimator(method, context)
@@ -142,15 +148,20 @@ class EstimatorRunner:
             if self.host.limiter.log("warning", "state.save_failed", error=str(exc)):
                 self.host.error(f"estimator state not saved: {exc}")
             return
+        if await self.write_state(self._state_path(), text, "state.save_failed", "estimator"):
+            self.host.writer.keep_room_for("estimator state", self._state_path())
+
+    async def write_state(self, path: Path, text: str, event: str, what: str) -> bool:
+        """A state file written on a gyrogate-io thread (the fsync may take a while on an SD
+        card); a failure logged once as `event` until a write succeeds again."""
         try:
-            path = self._state_path()
             await self.host.io.run(lambda: write_atomic(path, text, fsync=True))
         except OSError as exc:
-            if self.host.limiter.log("warning", "state.save_failed", error=str(exc)):
-                self.host.error(f"estimator state not saved: {exc}")
-            return
-        self.host.limiter.resolve("state.save_failed")
-        self.host.writer.keep_room_for("estimator state", self._state_path())
+            if self.host.limiter.log("warning", event, error=str(exc)):
+                self.host.error(f"{what} state not saved: {exc}")
+            return False
+        self.host.limiter.resolve(event)
+        return True
 
     def _restore_state(self, est: HeadingEstimator, method: str) -> bool:
         """Restore the saved state into `est`. False when the file was refused (unreadable,
@@ -182,25 +193,14 @@ class EstimatorRunner:
         return True
 
     def _refuse_state(self, path: Path, why: str) -> None:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        target = path.with_name(f"{path.name}.bad-{stamp}")
-        aside: Path | None = target
-        try:
-            path.replace(target)
-        except OSError as exc:
-            aside = None
-            why += f" (not set aside: {exc})"
-        self.state_restore = {
-            "restored": False,
-            "error": why,
-            "set_aside": str(aside) if aside else None,
-        }
+        self.state_restore = set_aside(path, why)
+        why = self.state_restore["error"]
         self.host.error(f"estimator state not restored, starting fresh: {why}")
         log.error(
             "state.refused",
             path=str(path),
             error=why,
-            set_aside=str(aside) if aside else None,
+            set_aside=self.state_restore["set_aside"],
             note="starting with a fresh estimator",
         )
 
@@ -306,6 +306,28 @@ class EstimatorRunner:
         self.host.limiter.resolve("estimator.fix_failed")
         return n_late
 
+    def mounting_status(self) -> dict[str, Any] | None:
+        """The estimator's learned mounting (None: the method has none); a warning logged
+        once when it disagrees with the configured one."""
+        pipe = self.pipeline
+        get = getattr(pipe.estimator, "mounting_status", None) if pipe is not None else None
+        if get is None:
+            return None
+        m: dict[str, Any] = get()
+        if m.get("disagrees") and not self._mounting_warned:
+            self._mounting_warned = True
+            self.host.error(
+                f"the learned mounting is {m.get('disagree_deg'):.1f} deg off the configured one"
+            )
+            log.warning(
+                "estimator.mounting_disagrees",
+                disagree_deg=round(m["disagree_deg"], 1),
+                learned_rpy_deg=[round(m[k], 1) for k in ("roll_deg", "pitch_deg", "yaw_deg")],
+                configured=list(self.pipeline.mounting.axes()) if self.pipeline else None,
+                note="check imu.mounting",
+            )
+        return m
+
     def status(self) -> dict[str, Any]:
         e: dict[str, Any] = {
             "method": self.host.settings.estimator.method,
@@ -327,6 +349,7 @@ class EstimatorRunner:
                 pending_blocks=p.pending_blocks(),
                 dropped_frames=p.dropped_frames,
                 gaps_s=p.gaps_s,
+                mounting=self.mounting_status(),
             )
         return e
 

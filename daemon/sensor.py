@@ -82,6 +82,7 @@ class SensorSupervisor:
         )
         await h.in_storage(h.opened_store.set_config, cfg)
         await h.estimation.build(dev.context, imu)
+        h.events.build(imu)
         loop = asyncio.get_running_loop()
         blocks = self.blocks
 
@@ -193,6 +194,7 @@ class SensorSupervisor:
             h.writer.store_block(block)
         for rec in h.estimation.on_block(block.words, block.t_unix_s):
             h.writer.records.put_nowait(rec)
+        h.events.on_block(block)
 
     def _child(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
         task = asyncio.get_running_loop().create_task(coro, name=name)

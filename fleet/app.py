@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from gyrogate import __version__
 from gyrogate.fleet.commands import add_command_routes
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.events import EventStore, add_event_routes
 from gyrogate.fleet.groups import visible_vehicles
 from gyrogate.fleet.http_ingest import make_router
 from gyrogate.fleet.live import live_page
@@ -143,6 +144,8 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         visible = [v for v in listed if seen is None or v["vehicle"] in seen]
         # + each vehicle's uplink encoding (fleet.wire_decode)
         return JSONResponse(await run_in_threadpool(lambda: with_encodings(db, visible)))
+
+    add_event_routes(app, EventStore(db.engine), reader, check_vehicle)  # fleet.events
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",

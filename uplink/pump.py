@@ -20,6 +20,12 @@ not yet acknowledged), so a live record never queues behind more than a window o
 the slow link; live batches may go over the window by one batch. A record is never in flight
 twice: it is sent again only after its batch failed (no acknowledgement), which is the one case
 where the server can see it twice (the fleet side deduplicates on (vehicle, seq)).
+
+Driving events (storage.event_outbox, `events`) go before both: each round first starts the
+next event batch (`next_batch`, checked there with the fleet's event rules) when none is in
+flight and the publisher sends events (`send_events`); the ids leave the event outbox only
+once it is acknowledged, a batch the server refuses is parked with its reason, a failure
+leaves them for the next round after the retry backoff.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import sqlite3
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable, Iterable, Sequence
@@ -71,6 +78,16 @@ class OutboxItem(Protocol):
     def record(self) -> HeadingRecord: ...
 
 
+class EventQueue(Protocol):
+    """What the pump needs of storage.event_outbox.EventOutbox."""
+
+    def next_batch(
+        self, expected_vehicle: str | None = None, max_bytes: int = 16384, limit: int = 100
+    ) -> tuple[list[int], bytes]: ...
+    def ack(self, ids: Iterable[int]) -> int: ...
+    def park(self, event_id: int, reason: str) -> None: ...
+
+
 class Outbox(Protocol):
     """What the pump needs of storage.BlockStore."""
 
@@ -96,6 +113,10 @@ class PumpStats:
     live_sent: int = 0
     backlog_sent: int = 0
     payload_bytes_sent: int = 0
+    events_sent: int = 0
+    events_acked: int = 0
+    events_parked: int = 0  # refused by the server (the event outbox parks the invalid ones)
+    event_batches_failed: int = 0
 
 
 class Pump:
@@ -115,9 +136,12 @@ class Pump:
         *,
         now_s: Callable[[], float] = time.monotonic,
         in_storage: InStorage = asyncio.to_thread,
+        events: EventQueue | None = None,
     ) -> None:
         self.now_s = now_s
         self.outbox = outbox
+        self.events = events if hasattr(publisher, "send_events") else None
+        self._event_in_flight = False
         self._in_storage = in_storage
         self.publisher = publisher
         self.settings = settings or PumpSettings()
@@ -188,6 +212,10 @@ class Pump:
             "last_park_reason": self.last_park_reason,
             "live_sent": s.live_sent,
             "backlog_sent": s.backlog_sent,
+            "events_sent": s.events_sent,
+            "events_acked": s.events_acked,
+            "events_parked": s.events_parked,
+            "event_batches_failed": s.event_batches_failed,
             "last_error": self.last_error,
         }
 
@@ -234,6 +262,22 @@ class Pump:
 
     async def _round(self) -> bool:
         """Start at most one batch; True if one was started."""
+        if self.events is not None and not self._event_in_flight:
+            try:
+                ids, payload = await self._in_storage(
+                    self.events.next_batch, self.expected_vehicle, self.settings.batch_max_bytes
+                )
+            except (sqlite3.Error, TimeoutError) as exc:
+                # the recorder's file failing must not hold up the heading records
+                ids, payload = [], b""
+                if self.last_error != f"event outbox: {exc}":  # once per distinct error
+                    log.warning("uplink.event_outbox_failed", error=str(exc))
+                self.last_error = f"event outbox: {exc}"
+            if ids:
+                self._event_in_flight = True
+                self.stats.events_sent += len(ids)
+                self._spawn(self._deliver_events(ids, payload))
+                return True
         s = self.settings
         budget = s.batch_max_bytes
         now = self.now_s()
@@ -399,7 +443,10 @@ class Pump:
             self.stats.live_sent += len(batch)
         else:
             self.stats.backlog_sent += len(batch)
-        task = asyncio.ensure_future(self._deliver([r for r, _ in batch], payload))  # noqa: RUF006
+        self._spawn(self._deliver([r for r, _ in batch], payload))
+
+    def _spawn(self, delivery: Awaitable[None]) -> None:
+        task = asyncio.ensure_future(delivery)
         self._tasks.add(task)
         task.add_done_callback(self._delivered)
 
@@ -445,7 +492,38 @@ class Pump:
                 self._in_flight_bytes -= self._in_flight.pop(k, 0)
             self._wake.set()
 
-    async def _store(self, fn: Callable[..., int], *args: object) -> None:
+    async def _deliver_events(self, ids: list[int], payload: bytes) -> None:
+        # In flight until acked or parked in the file: the next round's next_batch must not
+        # take the same ids again.
+        try:
+            await self._send_events(ids, payload)
+        finally:
+            self._event_in_flight = False
+            self._wake.set()
+
+    async def _send_events(self, ids: list[int], payload: bytes) -> None:
+        assert self.events is not None
+        events = self.events
+        try:
+            refused = await self.publisher.send_events(payload)  # type: ignore[attr-defined]
+        except PublishRejected as exc:
+            refused = {i: exc.reasons.get(i) or str(exc) for i in range(len(ids))}
+            self.last_error = str(exc)
+        except (PublishError, OSError, TimeoutError) as exc:
+            self.stats.event_batches_failed += 1
+            self.last_error = str(exc)
+            loop = asyncio.get_running_loop()
+            self._retry_at = loop.time() + self._retry_backoff.next_delay_s()
+            return
+        parked = {ids[i]: r for i, r in (refused or {}).items() if 0 <= i < len(ids)}
+        for event_id, reason in parked.items():
+            await self._store(events.park, event_id, f"server: {reason}")
+        self.stats.events_parked += len(parked)
+        accepted = [i for i in ids if i not in parked]
+        await self._store(events.ack, accepted)
+        self.stats.events_acked += len(accepted)
+
+    async def _store(self, fn: Callable[..., int | None], *args: object) -> None:
         try:
             await self._in_storage(fn, *args)
         except Exception as exc:
