@@ -41,7 +41,11 @@ def test_service_runs_and_leaves_nothing_running(tmp_path: Path) -> None:
 
     async def main() -> set:
         async with svc:
-            await asyncio.sleep(1.5)
+            # Until five records are stored, however slowly a loaded machine gets there.
+            for _ in range(600):
+                if svc.writer.records_written >= 5:
+                    break
+                await asyncio.sleep(0.1)
         return {t for t in asyncio.all_tasks() if t is not asyncio.current_task()}
 
     left = asyncio.run(main())
@@ -51,7 +55,7 @@ def test_service_runs_and_leaves_nothing_running(tmp_path: Path) -> None:
     with BlockStore.open(database_path(tmp_path), read_only=True) as store:
         frames = sum(len(b) for b in store.iter_blocks())
         assert frames == svc.acq.stats.polls
-        assert store.outbox_count() >= 5  # 1.5 s at 5x: 7 s of sensor time
+        assert store.outbox_count() >= 5
 
 
 def test_absent_sensor_delays_ready_and_stops_cleanly(tmp_path: Path) -> None:
