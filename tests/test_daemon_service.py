@@ -15,8 +15,7 @@ from gyrogate.daemon.service import GatewayService
 from gyrogate.storage import BlockStore
 from gyrogate.storage.recording import database_path
 
-# "acquisition": the acquisition thread's name until it is gyrogate-acq everywhere.
-_OUR_THREADS = ("gyrogate-", "acquisition")
+_OUR_THREADS = ("gyrogate-",)
 
 
 def _ours() -> list[str]:
