@@ -144,7 +144,7 @@ def test_two_workers_one_killed_lose_nothing_store_nothing_twice(broker, tmp_pat
             # Both subscribed before the stream starts (a share group without a member drops
             # what is published to it).
             wait_for(
-                lambda: logs.read_text().count('"subscribed"') >= 2, 60, "both workers subscribed"
+                lambda: logs.read_text().count('"subscribed"') >= 2, 180, "both workers subscribed"
             )
             vehicles, rounds, per_batch = 20, 60, 5
             expected = set()

@@ -32,4 +32,6 @@ def test_make_demo_on_a_fresh_clone(tmp_path):
     assert (clone / "build" / "demo" / "report.png").stat().st_size > 10_000
     assert (clone / "build" / "demo" / "recording" / "status.json").exists()
     stored = int(out.split("fleet: ", 1)[1].split(" records stored", 1)[0])
-    assert stored >= 50  # a minute of driving at 1 record/s, through modem, broker, fleet
+    # a minute of driving under the record policy (a record per turn, per 30 s or 300 m moving),
+    # through modem, broker and fleet
+    assert stored >= 5
