@@ -45,7 +45,6 @@ from gyrogate.daemon.outputs import GpsdOutput, UplinkOutput
 from gyrogate.daemon.periodic import Deadline, StatusPublisher, Watchdog
 from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.sensor import SensorSupervisor
-from gyrogate.daemon.settings import live_part, restart_needed
 from gyrogate.daemon.storage_writer import STOP_STEP_TIMEOUT_S, StorageWriter
 from gyrogate.daemon.supervisor import Component, Supervisor
 from gyrogate.daemon.threads import GuardedStore, IoExecutor, StorageExecutor
@@ -472,7 +471,7 @@ class GatewayService:
         if self.config_path is None:
             log.info("daemon.reload", note="no configuration file to reload")
             return
-        from gyrogate.settings import ConfigError, load_settings_file
+        from gyrogate.settings import ConfigError, apply_live, load_settings_file
 
         self.notifier.notify("RELOADING=1", f"MONOTONIC_USEC={time.clock_gettime_ns(1) // 1000}")
         try:
@@ -483,8 +482,10 @@ class GatewayService:
             self.notifier.ready()
             return
         configure_logging(new.log.level)
-        restart = restart_needed(self.settings, new)
+        # One comparison: the live fields to run with and the key paths waiting for a restart;
+        # the components compare against the settings still in force before they change.
+        merged, restart = apply_live(self.settings, new)
         components = self.supervisor.apply(new) if self.supervisor is not None else []
-        self.settings = live_part(self.settings, new)
+        self.settings = merged
         log.info("daemon.reloaded", needs_restart=restart or None, components=components or None)
         self.notifier.ready()

@@ -73,11 +73,6 @@ def restart_needed(old: _S, new: _S) -> list[str]:
     return apply_live(old, new)[1]
 
 
-def live_part(old: _S, new: _S) -> _S:
-    """`old` with every field declared live taken from `new` (what SIGHUP applies)."""
-    return apply_live(old, new)[0]
-
-
 def needs_realtime_restart(changed: list[str]) -> bool:
     """Whether the acquisition thread's scheduling or data-ready wiring is among `changed`."""
     return any(path in REALTIME_KEYS for path in changed)
