@@ -143,9 +143,13 @@ def test_two_workers_one_killed_lose_nothing_store_nothing_twice(broker, tmp_pat
         try:
             # Both subscribed before the stream starts (a share group without a member drops
             # what is published to it).
-            wait_for(
-                lambda: logs.read_text().count('"subscribed"') >= 2, 180, "both workers subscribed"
-            )
+            try:
+                wait_for(lambda: logs.read_text().count('"subscribed"') >= 2, 180, "subscribed")
+            except AssertionError:
+                codes = [a.poll(), b.poll()]
+                raise AssertionError(
+                    f"both workers subscribed: exit codes {codes}, log:\n{logs.read_text()[-4000:]}"
+                ) from None
             vehicles, rounds, per_batch = 20, 60, 5
             expected = set()
             killed = restarted = None
