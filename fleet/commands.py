@@ -1,13 +1,17 @@
-"""Commands to one vehicle (the downlink): live tracking, asked by an operator, sent over MQTT.
+"""Commands to one vehicle (the downlink): live tracking, asked by an operator, delivered over
+MQTT or in the HTTP ingest's answers.
 
-`CommandSender.live_tracking(vehicle, minutes, operator)` records the command in the table
-`vehicle_commands` and publishes it, retained, QoS 1, with an MQTT v5 message expiry of its
-own end, on `<prefix>/<vehicle>/cmd/live-tracking` (uplink/commands.py on the car documents
-the payload and validates it): a car offline now gets it when it reconnects, and a broker
-drops it once it has no use. The sender also listens on `<prefix>/+/ack`: an
-acknowledgement (accepted, or refused with the car's reason) is checked, written to the
-command's row, and the retained command is cleared so that a reconnection does not bring it
-again. `commands_of(db, vehicle)` lists a vehicle's commands with their acknowledgements.
+`record_command` writes the command to the table `vehicle_commands`, the one store both
+deliveries read. `CommandSender.live_tracking(vehicle, minutes, operator)` records it and
+publishes it, retained, QoS 1, with an MQTT v5 message expiry of its own end, on
+`<prefix>/<vehicle>/cmd/live-tracking` (uplink/commands.py on the car documents the payload
+and validates it): a car offline now gets it when it reconnects, and a broker drops it once it
+has no use. A car on HTTP gets the same JSON object in the `commands` list of its next ingest
+answer (fleet/http_ingest.py, `pending_commands`: unacknowledged and not expired). The
+acknowledgement comes back on `<prefix>/+/ack` or `POST /api/v1/command-acks`; both go
+through `record_ack` (checked, written to the command's row), after which neither path
+delivers that command again (the MQTT sender also clears the retained copy).
+`commands_of(db, vehicle)` lists a vehicle's commands with their acknowledgements.
 """
 
 from __future__ import annotations
@@ -25,11 +29,18 @@ from fastapi import Depends, HTTPException, Request
 from fastapi.responses import JSONResponse
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
-from sqlalchemy import Boolean, Column, Double, String, Table, select, update
+from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
-from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
+from gyrogate.fleet.command_store import (
+    AckInvalid,
+    minutes_problem,
+    record_ack,
+    record_command,
+    vehicle_commands,
+)
+from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.mqtt_ingest import parse_hostport
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.web_auth import same_origin
@@ -39,30 +50,7 @@ from gyrogate.vehicle_id import vehicle_id_problem
 
 log = get_logger("gyrogate.fleet.commands")
 
-MAX_MINUTES = 240  # the car refuses more than 4 h (uplink.commands.MAX_LIVE_S)
 COMMAND_TOPIC_KIND = "live-tracking"
-
-vehicle_commands = Table(
-    "vehicle_commands",
-    metadata,
-    Column("id", String(64), primary_key=True),
-    Column("vehicle", String(64), nullable=False, index=True),
-    Column("kind", String(32), nullable=False),
-    Column("until_unix_s", Double, nullable=False),
-    Column("issued_at", TS, nullable=False),
-    Column("operator", String(64), nullable=False),
-    Column("acked_at", TS, nullable=True),
-    Column("accepted", Boolean, nullable=True),
-    Column("reason", String(200), nullable=True),
-)
-
-
-def minutes_problem(minutes: Any) -> str | None:
-    if isinstance(minutes, bool) or not isinstance(minutes, int | float):
-        return f"minutes must be a number, got {minutes!r}"
-    if not math.isfinite(minutes) or not 1 <= minutes <= MAX_MINUTES:
-        return f"minutes must be 1..{MAX_MINUTES}, got {minutes!r}"
-    return None
 
 
 class CommandSender:
@@ -115,25 +103,8 @@ class CommandSender:
         if not self.connected.is_set():
             raise ConnectionError("the broker is not connected")
         now = self.clock()
-        until = now + 60.0 * float(minutes)
-        cmd = {
-            "v": 1,
-            "id": uuid.uuid4().hex,
-            "vehicle": vehicle,
-            "kind": "live_tracking",
-            "until_unix_s": round(until, 3),
-        }
-        with self.db.engine.begin() as conn:
-            conn.execute(
-                vehicle_commands.insert().values(
-                    id=cmd["id"],
-                    vehicle=vehicle,
-                    kind=cmd["kind"],
-                    until_unix_s=until,
-                    issued_at=_utc(now),
-                    operator=operator,
-                )
-            )
+        cmd = record_command(self.db, vehicle, minutes, operator, now)
+        until = cmd["until_unix_s"]
         props = Properties(PacketTypes.PUBLISH)
         props.MessageExpiryInterval = max(1, math.ceil(until - now))
         info = self.client.publish(
@@ -151,42 +122,21 @@ class CommandSender:
     def _on_message(self, client, _userdata, msg) -> None:
         vehicle = msg.topic[len(self.prefix) + 1 :].rpartition("/")[0]
         try:
-            ack = json.loads(msg.payload)
-            ok = (
-                isinstance(ack, dict)
-                and ack.get("vehicle") == vehicle
-                and isinstance(ack.get("id"), str)
-                and isinstance(ack.get("accepted"), bool)
-            )
-        except (ValueError, UnicodeDecodeError, RecursionError):
-            ok = False
-        if not ok:
+            acked_id = record_ack(self.db, vehicle, msg.payload, self.clock())
+        except AckInvalid:
             self.bad_acks += 1
             if self.bad_acks == 1:
                 log.warning("commands: an acknowledgement that is not one", topic=msg.topic)
             return
-        reason = ack.get("reason")
-        try:
-            with self.db.engine.begin() as conn:
-                done = conn.execute(
-                    update(vehicle_commands)
-                    .where(
-                        vehicle_commands.c.id == ack["id"], vehicle_commands.c.vehicle == vehicle
-                    )
-                    .values(
-                        acked_at=_utc(self.clock()),
-                        accepted=ack["accepted"],
-                        reason=str(reason)[:200] if reason is not None else None,
-                    )
-                ).rowcount
         except SQLAlchemyError as exc:
             # paho's thread must live on; the car acknowledges again on its next connection
             # (the retained command is still there).
             log.error("commands: acknowledgement not recorded", error=str(exc)[:200])
             return
-        if done:
-            self.acks += 1
-        if done and self._latest.get(vehicle) == ack["id"]:
+        if acked_id is None:
+            return
+        self.acks += 1
+        if self._latest.get(vehicle) == acked_id:
             # Answered: a reconnection must not bring it again (a newer one stays).
             client.publish(self._topic(vehicle), b"", qos=1, retain=True)
 
@@ -238,8 +188,6 @@ def add_command_routes(app, db: FleetDB, settings: FleetSettings, admin_operator
             token = request.headers.get("x-csrf-token", "")
             if not same_origin(request) or not hmac.compare_digest(token, operator.csrf):
                 raise HTTPException(403, "cross-origin request or CSRF token missing or wrong")
-        if not settings.mqtt:
-            raise HTTPException(503, "no broker configured (fleet.mqtt)")
         try:
             body = json.loads(await request.body())
         except (ValueError, UnicodeDecodeError):
@@ -248,6 +196,13 @@ def add_command_routes(app, db: FleetDB, settings: FleetSettings, admin_operator
         problem = vehicle_id_problem(vehicle) or minutes_problem(minutes)
         if problem:
             raise HTTPException(422, problem)
+        if not settings.mqtt:
+            # No broker: stored only, the car gets it in its next HTTP ingest answer.
+            cmd = await run_in_threadpool(
+                record_command, db, vehicle, minutes, operator.name, time.time()
+            )
+            log.info("command recorded", vehicle=vehicle, id=cmd["id"], operator=operator.name)
+            return JSONResponse(cmd, status_code=202)
         s = sender()
         if not await run_in_threadpool(s.connected.wait, 5.0):
             raise HTTPException(503, "broker not reachable")

@@ -1,8 +1,10 @@
 """The driving events the cars send: validated on receipt, stored once per (vehicle, seq).
 
 A car sends its events (harsh braking, acceleration, cornering, impacts) as a JSON array of
-version-1 event messages on `<prefix>/<vehicle>/event` (gyrogate.event_rules). Each one is
-checked with `check_event` against the topic's vehicle; one that fails is a Reject with the
+version-1 event messages on `<prefix>/<vehicle>/event` (gyrogate.event_rules), or as the body
+of `POST /api/v1/events` with its bearer token (fleet/http_ingest.py); both go through
+`parse_events` and `EventStore.store`. Each one is checked with `check_event` against the
+topic's (or the token's) vehicle; one that fails is a Reject with the
 rule's reason, counted like a refused heading record. The table `vehicle_event` has its own
 MetaData, created by `EventStore` beside the fleet's tables; a message seen twice (a
 redelivery after a lost PUBACK) is stored once.
@@ -65,7 +67,9 @@ MAX_EVENTS_PER_MESSAGE = 1000
 
 
 def parse_events(payload: bytes, vehicle: str) -> tuple[list[dict[str, Any]], list[Reject]]:
-    """The rows of one event message (a JSON array) published under `vehicle`'s topic."""
+    """The rows of one event message (a JSON array) sent as `vehicle` (its MQTT topic, or its
+    HTTP token): the valid events' rows, and a Reject per refused event (`index` in the
+    array) or one for the whole payload (index None)."""
     try:
         items = json.loads(payload)
     except (UnicodeDecodeError, ValueError) as exc:
@@ -74,11 +78,11 @@ def parse_events(payload: bytes, vehicle: str) -> tuple[list[dict[str, Any]], li
         return [], [Reject("bad_envelope", "event payload must be an array of events")]
     rows: list[dict[str, Any]] = []
     rejects: list[Reject] = []
-    for item in items:
+    for index, item in enumerate(items):
         try:
             row = check_event(item, expected_vehicle=vehicle)
         except RecordInvalid as exc:
-            rejects.append(Reject(exc.reason, f"event: {exc}"))
+            rejects.append(Reject(exc.reason, f"event: {exc}", index))
             continue
         rows.append({_ROW_KEYS.get(k, k): v for k, v in row.items()})
     return rows, rejects

@@ -1,6 +1,14 @@
-"""HTTP ingest: `POST /api/v1/records` with a per-vehicle bearer token.
+"""HTTP ingest: `POST /api/v1/records`, `POST /api/v1/events` and `POST /api/v1/command-acks`,
+each with the vehicle's bearer token (the token, not the body, says who the vehicle is).
 
-The body is a wire batch (fleet.schema). Answers:
+Records: the body is a wire batch (fleet.schema). Events: a JSON array of driving-event
+messages, checked and stored by fleet/events.py exactly as those of the MQTT event topic, and
+answered like records (`accepted`, `inserted`, `duplicates`, `rejected` with each refused
+event's index; 422 when none was valid). A 2xx answer to records or events carries, when
+there are any, the commands waiting for the vehicle (`"commands": [...]`, each the JSON
+object of its MQTT command topic, fleet/commands.py `pending_commands`); the car answers each
+with the acknowledgement it would publish on MQTT, as the body of `POST /api/v1/command-acks`
+(200 `{"recorded": bool}`; 400 not an acknowledgement). Answers to records:
 - 200 once the valid records are committed (the gateway may then drop them from its outbox);
   the body says how many were new, how many were duplicates, and which were rejected and why.
 - 422 when the batch held records but none was valid (resending it cannot help).
@@ -25,9 +33,12 @@ from collections.abc import Callable
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
+from gyrogate.fleet.command_store import AckInvalid, pending_commands, record_ack
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.models import IngestResult
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject
@@ -125,6 +136,7 @@ def make_router(
     router = APIRouter()
     gate = TokenGate(db, settings)
     encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
+    event_store = EventStore(db.engine)  # the MQTT worker's table and insert (fleet.events)
 
     @router.post(
         "/api/v1/records",
@@ -153,42 +165,12 @@ def make_router(
         },
     )
     async def post_records(request: Request) -> JSONResponse:
-        auth = request.headers.get("authorization", "")
-        scheme, _, token = auth.partition(" ")
-        vehicle, status = None, 401
-        if scheme.lower() == "bearer" and token:
-            client = request.client.host if request.client else "?"
-            vehicle, status = await gate.check(token.strip(), client)
-        if status == 429:
-            return JSONResponse(
-                {"detail": "too many refused tokens or token checks; retry later"},
-                status_code=429,
-                headers={"Retry-After": "2"},
-            )
-        if vehicle is None:
-            return JSONResponse(
-                {"detail": "missing or invalid bearer token"},
-                status_code=401,
-                headers={"WWW-Authenticate": "Bearer"},
-            )
-        declared = request.headers.get("content-length", "")
-        if declared.isdigit() and int(declared) > limits.max_payload_bytes:
-            result_rejects = [Reject("oversize", f"{declared} bytes > {limits.max_payload_bytes}")]
-            counter.add(result_rejects, vehicle, "http")
-            return JSONResponse({"rejected": _rejects_json(result_rejects)}, status_code=413)
-        body = b""
-        try:
-            async with asyncio.timeout(settings.http_body_timeout_s):
-                async for chunk in request.stream():
-                    body += chunk
-                    if len(body) > limits.max_payload_bytes:
-                        break
-        except TimeoutError:
-            return JSONResponse(
-                {"detail": f"body not received within {settings.http_body_timeout_s:g} s"},
-                status_code=408,
-                headers={"Connection": "close"},
-            )
+        vehicle = await authenticate(request)
+        if isinstance(vehicle, JSONResponse):
+            return vehicle
+        body = await read_body(request, vehicle)
+        if isinstance(body, JSONResponse):
+            return body
         encoding, result = validate_payload(body, vehicle, limits)
         if result.rejects:
             counter.add(result.rejects, vehicle, "http")
@@ -221,6 +203,147 @@ def make_router(
             "rejected": _rejects_json(result.rejects),
         }
         status = 422 if result.rejects and not accepted else 200
+        return await answer(body_out, status, vehicle)
+
+    @router.post(
+        "/api/v1/events",
+        response_model=IngestResult,
+        summary="Ingest driving events of the token's vehicle (as on its MQTT event topic)",
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/json": {"schema": {"type": "array"}}},
+                "description": "a JSON array of version-1 event messages "
+                "(gyrogate.event_rules); every event's vehicle must be the token's",
+            },
+            "security": [{"bearer": []}],
+        },
+        responses={
+            400: {"description": "not a JSON array of events"},
+            401: {"description": "missing or invalid bearer token"},
+            413: {"description": "payload too large"},
+            422: {"description": "no event of the array was valid"},
+            503: {"description": "database unavailable; nothing stored"},
+        },
+    )
+    async def post_events(request: Request) -> JSONResponse:
+        vehicle = await authenticate(request)
+        if isinstance(vehicle, JSONResponse):
+            return vehicle
+        body = await read_body(request, vehicle)
+        if isinstance(body, JSONResponse):
+            return body
+        rows, rejects = parse_events(body, vehicle)  # the MQTT worker's checks (fleet.events)
+        if rejects:
+            counter.add(rejects, vehicle, "http")
+        whole = [r for r in rejects if r.index is None]
+        if whole:
+            return JSONResponse({"rejected": _rejects_json(whole)}, status_code=400)
+        try:
+            inserted = await run_in_threadpool(event_store.store, rows)
+        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
+            log.error("event write failed", error=repr(exc)[:300], vehicle=vehicle)
+            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        body_out = {
+            "accepted": len(rows),
+            "inserted": inserted,
+            "duplicates": len(rows) - inserted,
+            "rejected": _rejects_json(rejects),
+        }
+        return await answer(body_out, 422 if rejects and not rows else 200, vehicle)
+
+    @router.post(
+        "/api/v1/command-acks",
+        summary="A vehicle's acknowledgement of a command (as on its MQTT ack topic)",
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/json": {"schema": {"type": "object"}}},
+                "description": 'the acknowledgement uplink/commands.py makes: {"v": 1, "id", '
+                '"vehicle", "accepted", "reason", "t_unix_s"}',
+            },
+            "security": [{"bearer": []}],
+        },
+        responses={
+            400: {"description": "not an acknowledgement of this vehicle"},
+            401: {"description": "missing or invalid bearer token"},
+            503: {"description": "database unavailable; not recorded"},
+        },
+    )
+    async def post_command_ack(request: Request) -> JSONResponse:
+        vehicle = await authenticate(request)
+        if isinstance(vehicle, JSONResponse):
+            return vehicle
+        body = await read_body(request, vehicle)
+        if isinstance(body, JSONResponse):
+            return body
+        try:
+            acked = await run_in_threadpool(record_ack, db, vehicle, body, time.time())
+        except AckInvalid as exc:
+            bad = [Reject("bad_ack", f"command acknowledgement: {exc}")]
+            counter.add(bad, vehicle, "http")
+            return JSONResponse({"rejected": _rejects_json(bad)}, status_code=400)
+        except SQLAlchemyError as exc:
+            log.error("acknowledgement not recorded", error=repr(exc)[:300], vehicle=vehicle)
+            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        return JSONResponse({"recorded": acked is not None})
+
+    async def answer(body_out: dict, status: int, vehicle: str) -> JSONResponse:
+        """An ingest answer, with the commands waiting for the vehicle when there are any."""
+        if 200 <= status < 300:
+            try:
+                commands = await run_in_threadpool(pending_commands, db, vehicle, time.time())
+            except SQLAlchemyError as exc:
+                # the stored records stand; the command goes with a later answer
+                log.error("pending commands not read", error=repr(exc)[:300], vehicle=vehicle)
+                commands = []
+            if commands:
+                body_out["commands"] = commands
         return JSONResponse(body_out, status_code=status)
+
+    async def authenticate(request: Request) -> str | JSONResponse:
+        """The token's vehicle, or the 401/429 answer."""
+        auth = request.headers.get("authorization", "")
+        scheme, _, token = auth.partition(" ")
+        vehicle, status = None, 401
+        if scheme.lower() == "bearer" and token:
+            client = request.client.host if request.client else "?"
+            vehicle, status = await gate.check(token.strip(), client)
+        if status == 429:
+            return JSONResponse(
+                {"detail": "too many refused tokens or token checks; retry later"},
+                status_code=429,
+                headers={"Retry-After": "2"},
+            )
+        if vehicle is None:
+            return JSONResponse(
+                {"detail": "missing or invalid bearer token"},
+                status_code=401,
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+        return vehicle
+
+    async def read_body(request: Request, vehicle: str) -> bytes | JSONResponse:
+        """The body (at most max_payload_bytes, within http_body_timeout_s), or the 413/408
+        answer."""
+        declared = request.headers.get("content-length", "")
+        if declared.isdigit() and int(declared) > limits.max_payload_bytes:
+            result_rejects = [Reject("oversize", f"{declared} bytes > {limits.max_payload_bytes}")]
+            counter.add(result_rejects, vehicle, "http")
+            return JSONResponse({"rejected": _rejects_json(result_rejects)}, status_code=413)
+        body = b""
+        try:
+            async with asyncio.timeout(settings.http_body_timeout_s):
+                async for chunk in request.stream():
+                    body += chunk
+                    if len(body) > limits.max_payload_bytes:
+                        break
+        except TimeoutError:
+            return JSONResponse(
+                {"detail": f"body not received within {settings.http_body_timeout_s:g} s"},
+                status_code=408,
+                headers={"Connection": "close"},
+            )
+        return body
 
     return router

@@ -48,8 +48,23 @@ class RejectOut(BaseModel):
     detail: str
 
 
+class Command(BaseModel):
+    """A command to one vehicle, as on its MQTT command topic (uplink/commands.py)."""
+
+    v: int = Field(1, description="command version")
+    id: str = Field(description="the command's id, 1-64 characters")
+    vehicle: str
+    kind: str = Field(description="live_tracking")
+    until_unix_s: float = Field(description="end of live tracking, Unix s")
+
+
 class IngestResult(BaseModel):
     accepted: int = Field(description="valid records in the batch (stored or already stored)")
     inserted: int = Field(description="records stored for the first time")
     duplicates: int = Field(description="valid records already stored (resent)")
     rejected: list[RejectOut]
+    commands: list[Command] | None = Field(
+        None,
+        description="commands waiting for this vehicle (only when there are): the car "
+        "validates, applies and acknowledges each (POST /api/v1/command-acks)",
+    )

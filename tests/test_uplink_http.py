@@ -84,6 +84,7 @@ def test_json_batches_through_the_socks_bridge_retried_on_5xx(tmp_path, fleet):
         async def main() -> Pump:
             async with Socks5Server(DirectConnector()) as socks:
                 pub = HttpPublisher(
+                    "car-001",
                     HttpSettings(url=f"http://localhost:{fleet}/ingest", timeout_s=5),
                     socks_port=socks.port,
                 )
@@ -103,7 +104,9 @@ def test_4xx_is_parked_not_retried_forever(tmp_path, fleet):
     with BlockStore.open(tmp_path / "gw.db") as store:
         for i in range(3):
             store.add_heading_record(make_record(i))
-        pub = HttpPublisher(HttpSettings(url=f"http://127.0.0.1:{fleet}/ingest", timeout_s=5))
+        pub = HttpPublisher(
+            "car-001", HttpSettings(url=f"http://127.0.0.1:{fleet}/ingest", timeout_s=5)
+        )
         pump = asyncio.run(pump_until_empty(store, pub))
         assert pump.stats.records_parked == 3
         assert store.outbox_count(include_parked=True) == 3
@@ -114,14 +117,14 @@ def test_4xx_is_parked_not_retried_forever(tmp_path, fleet):
 
 
 def test_publisher_errors_are_typed(fleet):
-    pub = HttpPublisher(HttpSettings(url=f"http://127.0.0.1:{fleet}/x", timeout_s=5))
+    pub = HttpPublisher("car-001", HttpSettings(url=f"http://127.0.0.1:{fleet}/x", timeout_s=5))
     Fleet.statuses = [404]
     with pytest.raises(PublishRejected):
         asyncio.run(pub.send([], b"[]"))
     Fleet.statuses = [429]
     with pytest.raises(PublishError):
         asyncio.run(pub.send([], b"[]"))
-    dead = HttpPublisher(HttpSettings(url="http://127.0.0.1:9/x", timeout_s=1))
+    dead = HttpPublisher("car-001", HttpSettings(url="http://127.0.0.1:9/x", timeout_s=1))
     with pytest.raises(PublishError):
         asyncio.run(dead.send([], b"[]"))
 

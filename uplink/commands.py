@@ -13,6 +13,10 @@ kind, a time still ahead and at most MAX_LIVE_S ahead), applies an accepted one 
 tracking: the record policy saves every candidate until `until_unix_s`, then falls back by
 itself), and returns the acknowledgement to publish on `<prefix>/<vehicle>/ack`:
 `{"v": 1, "id": ..., "vehicle": ..., "accepted": bool, "reason": ..., "t_unix_s": ...}`.
+A car on HTTP gets the same object in the `commands` list of the fleet's ingest answer
+(uplink/http.py); `CommandDesk.handle_message(obj)` puts it through the same checks, as if it
+had come on its kind's topic, and the acknowledgement goes back as the body of
+`POST /api/v1/command-acks`.
 A refused command (unknown kind, malformed, expired, another vehicle's) is counted by reason,
 logged once per reason per minute, and shown in the publisher's status (`gyrogate status`).
 The same command id seen again (a retained copy after a reconnect) is applied again, which
@@ -126,6 +130,16 @@ class CommandDesk:
         self.live_until_unix_s = cmd["until_unix_s"]
         log.info("uplink.live_tracking", id=cid, until_unix_s=cmd["until_unix_s"])
         return self._ack(cid, True, "", now)
+
+    def handle_message(self, obj: object) -> dict[str, Any]:
+        """The acknowledgement of one command that came as a parsed JSON value (an item of an
+        HTTP answer's `commands`) rather than as an MQTT message: the same checks, as if it
+        had come on its own kind's topic."""
+        kind = obj.get("kind") if isinstance(obj, dict) else None
+        topic_kind = kind.replace("_", "-") if isinstance(kind, str) else ""
+        # Anything json.loads made, json.dumps writes back (NaN included: refused as such).
+        payload = json.dumps(obj, separators=(",", ":")).encode()
+        return self.handle(f"http/cmd/{topic_kind}", payload)
 
     def _ack(self, cid: str | None, accepted: bool, reason: str, now: float) -> dict[str, Any]:
         return {

@@ -10,6 +10,17 @@ it refused (`"rejected": [{"index", "reason", "detail"}]`, in a 200 when others 
 in a 422 when none was): those are parked with the fleet's reason, one by one, and only the
 others count as delivered.
 
+Beside the records' endpoint (`url`, e.g. .../api/v1/records) the fleet has two more, found
+by replacing its last path segment: `events` (the driving events, sent by the pump before the
+records: `send_events`) and `command-acks`. An event leaves the event outbox only after a 2xx
+whose answer counts it as stored (`accepted` + the refused ones = the events sent); a 2xx
+that does not say so (a proxy's page) is retried like a failure, and the fleet stores a
+resent event once. A 2xx answer to records or events may carry the commands waiting for this
+vehicle (`"commands": [...]`, each the object of the MQTT command topic): each goes through
+uplink.commands (`CommandDesk.handle_message`, the MQTT path's checks), is applied, and its
+acknowledgement is POSTed to `command-acks`; one that could not be delivered is sent again
+before the next request.
+
 Traccar (OsmAnd, port 5055): one request per record,
 `?id=<vehicle>&lat=&lon=&timestamp=<unix s>&speed=<knots>&bearing=<heading deg>` plus the
 attributes Traccar keeps as they are: pitch, roll, bias_x/y/z (deg/s), heading_sigma, cog,
@@ -32,13 +43,22 @@ import socks
 
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
+from gyrogate.uplink.commands import CommandDesk
 from gyrogate.uplink.settings import HttpSettings
-from gyrogate.uplink.wire import CONTENT_TYPES, PublishError, PublishRejected, encode_payload
+from gyrogate.uplink.wire import (
+    CONTENT_TYPES,
+    PublishError,
+    PublishRejected,
+    UplinkError,
+    encode_payload,
+)
 
 log = get_logger(__name__)
 
 KNOTS_PER_MPS = 3600.0 / 1852.0
 RETRYABLE_4XX = (408, 425, 429)
+MAX_COMMANDS_PER_ANSWER = 16  # the fleet sends at most 4; more is not taken from one answer
+ANSWERED_IDS_KEPT = 64  # ids of commands whose acknowledgement the fleet has
 
 
 class _Connection:
@@ -141,24 +161,69 @@ def _check_status(status: int, body: bytes, what: str) -> dict[int, str]:
     raise PublishError(f"{what}: HTTP {status} {text}")
 
 
+def sibling_path(path: str, name: str) -> str:
+    """`path` with its last segment replaced: /api/v1/records -> /api/v1/<name>."""
+    return path.rpartition("/")[0] + "/" + name
+
+
+def stored_count(body: bytes) -> int | None:
+    """How many items a fleet answer says it took (`accepted`); None: it does not say."""
+    try:
+        doc = json.loads(body)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return None
+    accepted = doc.get("accepted") if isinstance(doc, dict) else None
+    return accepted if isinstance(accepted, int) and not isinstance(accepted, bool) else None
+
+
+def answer_commands(body: bytes) -> list[object]:
+    """The `commands` of a fleet answer (each checked later by uplink.commands); a value
+    that is not a list comes back as one item, to be refused and counted there."""
+    try:
+        doc = json.loads(body)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return []
+    if not isinstance(doc, dict) or doc.get("commands") is None:
+        return []
+    commands = doc["commands"]
+    return commands[:MAX_COMMANDS_PER_ANSWER] if isinstance(commands, list) else [commands]
+
+
 class HttpPublisher:
     """POSTs each batch (CBOR or a JSON array: `encoding`, uplink.wire.encode_payload) to
-    settings.url, with its Content-Type; 2xx acknowledges it."""
+    settings.url, with its Content-Type; 2xx acknowledges it. Driving events go to the
+    `events` endpoint beside it (send_events); the commands in the answers go to `commands`
+    (uplink.commands.CommandDesk, as over MQTT), their acknowledgements to `command-acks`."""
 
     max_records = 1000
 
     def __init__(
-        self, settings: HttpSettings, *, socks_port: int | None = None, encoding: str = "json"
+        self,
+        vehicle: str,
+        settings: HttpSettings,
+        *,
+        socks_port: int | None = None,
+        encoding: str = "json",
     ) -> None:
         self.encoding = encoding
         self.batches_by_encoding: dict[str, int] = {}
         if not settings.url:
             raise ValueError("uplink.http.url is empty")
         self._conn = _Connection(settings.url, socks_port, settings.timeout_s, settings.ca_file)
+        query = f"?{self._conn.query}" if self._conn.query else ""
+        self._records_path = self._conn.path + query
+        self._events_path = sibling_path(self._conn.path, "events") + query
+        self._acks_path = sibling_path(self._conn.path, "command-acks") + query
         # settings.token is the token itself here (UplinkService resolves the spec).
         self._headers = {"Content-Type": "application/json"}
         if settings.token:
             self._headers["Authorization"] = f"Bearer {settings.token}"
+        self.commands = CommandDesk(vehicle)
+        self._acks: dict[str, bytes] = {}  # command id -> its acknowledgement, not yet taken
+        self._answered: dict[str, None] = {}  # ids the fleet has the acknowledgement of
+        self._acks_lock = asyncio.Lock()  # deliveries run side by side: each ack posted once
+        self.acks_sent = 0
+        self.acks_refused = 0  # the fleet refused the acknowledgement for good (4xx)
         self.requests = 0
         self.failures = 0
         self.last_status: int | None = None
@@ -173,24 +238,98 @@ class HttpPublisher:
             "last": self.last_status,
             "encoding": self.encoding,
             "batches_by_encoding": dict(self.batches_by_encoding),
+            "commands": self.commands.status(),
+            "acks_sent": self.acks_sent,
+            "acks_pending": len(self._acks),
+            "acks_refused": self.acks_refused,
         }
 
-    def _post(self, payload: bytes, encoding: str) -> dict[int, str]:
-        path = self._conn.path + (f"?{self._conn.query}" if self._conn.query else "")
-        headers = {**self._headers, "Content-Type": CONTENT_TYPES[encoding]}
+    def _request(self, path: str, payload: bytes, content_type: str) -> tuple[int, bytes]:
+        headers = {**self._headers, "Content-Type": content_type}
         status, body = self._conn.request("POST", path, payload, headers)
         self.last_status = status
-        return _check_status(status, body, "fleet endpoint")
+        return status, body
 
-    async def send(self, records: list[HeadingRecord], payload: bytes) -> dict[int, str]:
+    async def _exchange(self, path: str, payload: bytes, content_type: str) -> tuple[int, bytes]:
+        """One request (acknowledgements still owed go first); failures counted."""
+        await self._send_acks()
         self.requests += 1
-        payload, encoding = encode_payload(records, payload, self.encoding)
-        self.batches_by_encoding[encoding] = self.batches_by_encoding.get(encoding, 0) + 1
         try:
-            return await asyncio.to_thread(self._post, payload, encoding)
+            return await asyncio.to_thread(self._request, path, payload, content_type)
         except Exception:
             self.failures += 1
             raise
+
+    async def send(self, records: list[HeadingRecord], payload: bytes) -> dict[int, str]:
+        payload, encoding = encode_payload(records, payload, self.encoding)
+        self.batches_by_encoding[encoding] = self.batches_by_encoding.get(encoding, 0) + 1
+        status, body = await self._exchange(self._records_path, payload, CONTENT_TYPES[encoding])
+        try:
+            refused = _check_status(status, body, "fleet endpoint")
+        except UplinkError:
+            self.failures += 1
+            raise
+        await self._take_commands(body)
+        return refused
+
+    async def send_events(self, payload: bytes) -> dict[int, str]:
+        """A JSON array of event messages (storage.event_outbox) to the events endpoint;
+        returns the refused ones (index -> the fleet's reason) once a 2xx said it stored the
+        others."""
+        sent = len(json.loads(payload))
+        status, body = await self._exchange(self._events_path, payload, "application/json")
+        try:
+            refused = _check_status(status, body, "fleet events endpoint")
+            stored = stored_count(body)
+            if stored is None or stored + len(refused) != sent:
+                raise PublishError(
+                    f"fleet events endpoint: HTTP {status} without the count of {sent} "
+                    f"events stored: {body[:120].decode('utf-8', 'replace')}"
+                )
+        except UplinkError:
+            self.failures += 1
+            raise
+        await self._take_commands(body)
+        return refused
+
+    async def _take_commands(self, body: bytes) -> None:
+        """Validate and apply the commands of an accepted answer (on the event loop, where
+        live tracking switches the record policy), then acknowledge them."""
+        for item in answer_commands(body):
+            cid = item.get("id") if isinstance(item, dict) else None
+            if isinstance(cid, str) and (cid in self._acks or cid in self._answered):
+                continue  # given again before the fleet had our answer: answered once
+            ack = self.commands.handle_message(item)
+            if ack["id"] is not None:  # an answer with no id could name no command
+                self._acks[ack["id"]] = json.dumps(ack, separators=(",", ":")).encode()
+        await self._send_acks()
+
+    async def _send_acks(self) -> None:
+        """POST the acknowledgements owed; one that fails waits for the next request."""
+        async with self._acks_lock:
+            await self._post_acks()
+
+    async def _post_acks(self) -> None:
+        for cid, ack in list(self._acks.items()):
+            try:
+                status, _ = await asyncio.to_thread(
+                    self._request, self._acks_path, ack, "application/json"
+                )
+            except PublishError as exc:
+                log.warning("uplink.command_ack_failed", id=cid, error=str(exc)[:200])
+                return
+            if 400 <= status < 500 and status not in RETRYABLE_4XX:
+                self.acks_refused += 1
+                log.warning("uplink.command_ack_refused", id=cid, status=status)
+            elif not 200 <= status < 300:
+                log.warning("uplink.command_ack_failed", id=cid, status=status)
+                return
+            else:
+                self.acks_sent += 1
+            self._acks.pop(cid, None)
+            self._answered[cid] = None
+            while len(self._answered) > ANSWERED_IDS_KEPT:
+                del self._answered[next(iter(self._answered))]
 
 
 def _num(x: float, digits: int) -> str | None:

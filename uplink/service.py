@@ -107,7 +107,8 @@ class UplinkService:
     in_storage: where the pump's outbox calls run (`await in_storage(fn, *args)`): the
         daemon's storage thread; default a worker thread.
     events: the driving events' outbox (storage.event_outbox.EventOutbox), sent before the
-        heading records by a publisher that sends events (MQTT); None: none.
+        heading records by a publisher that sends events (MQTT, HTTP; not Traccar); None:
+        none.
     restart_backoff: makes the delays (an object with next_delay_s() and reset()) before a task
         that ended with an error is started again; default RESTART_DELAY_S each time.
 
@@ -225,7 +226,7 @@ class UplinkService:
 
         if s.protocol == "traccar":
             return TraccarPublisher(self.vehicle, s.http, socks_port=port)
-        return HttpPublisher(s.http, socks_port=port, encoding=s.encoding)
+        return HttpPublisher(self.vehicle, s.http, socks_port=port, encoding=s.encoding)
 
     def _spawn(self, run: Callable[[], Awaitable[None]], name: str) -> None:
         task = asyncio.get_running_loop().create_task(
