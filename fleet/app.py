@@ -145,7 +145,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         # + each vehicle's uplink encoding (fleet.wire_decode)
         return JSONResponse(await run_in_threadpool(lambda: with_encodings(db, visible)))
 
-    add_event_routes(app, EventStore(db.engine), reader, check_vehicle)  # fleet.events
+    add_event_routes(app, EventStore(db.engine), reader, check_visible)  # fleet.events
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from fastapi import Query
+from fastapi import Query, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy import (
     Boolean,
@@ -118,18 +118,21 @@ class EventStore:
             return [{k: v for k, v in r._mapping.items() if k != "id"} for r in conn.execute(q)]
 
 
-def add_event_routes(app: Any, store: EventStore, reader: list[Any], check_vehicle: Any) -> None:
+def add_event_routes(app: Any, store: EventStore, reader: list[Any], check_visible: Any) -> None:
     """`GET /api/v1/vehicles/{vehicle}/events`: the vehicle's newest events first, for the
-    operators who may read the API (the `reader` dependencies, as the other endpoints)."""
+    operators who may read the API (the `reader` dependencies, as the other endpoints) and
+    see the vehicle (`check_visible(request, vehicle)`: its groups, fleet/groups.py)."""
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/events",
         dependencies=reader,
         summary="A vehicle's driving events, newest first",
+        responses={404: {"description": "not a vehicle the operator sees"}},
     )
     async def get_events(
         vehicle: str,
+        request: Request,
         limit: int = Query(100, ge=1, le=10_000, description="most events returned"),
     ) -> JSONResponse:
-        check_vehicle(vehicle)
+        await check_visible(request, vehicle)
         return JSONResponse(await run_in_threadpool(store.events, vehicle, limit))

@@ -7,9 +7,12 @@ while it would overprint another one; the table beside the map shows heading, si
 GPS and magnetometer state, the gateway's link (its retained MQTT status: online, or offline
 by its last will) and how long ago the server received the vehicle's newest record (not its
 record time, which a gateway's clock sets). A vehicle's name (in the table, or a click on
-its arrow) opens its page (fleet/vehicle_page.py). Updates arrive as server-sent events from
-/api/v1/stream. The page carries a Content-Security-Policy: its one inline script runs by
-nonce, images come from the server and the tile server only, connections go to the server.
+its arrow) opens its page (fleet/vehicle_page.py). Each vehicle's newest driving events
+(`EVENTS_SHOWN`, from /api/v1/vehicles/<id>/events, fleet/events.py) are diamonds on the map
+where they happened, coloured by kind, with kind, peak g and time in their tooltip; they are
+fetched with the trail. Updates arrive as server-sent events from /api/v1/stream. The page
+carries a Content-Security-Policy: its one inline script runs by nonce, images come from the
+server and the tile server only, connections go to the server.
 """
 
 import html
@@ -77,6 +80,8 @@ LIVE_PAGE = """<!doctype html>
  .leaflet-tooltip.label{padding:1px 5px;font:12px system-ui,sans-serif;line-height:1.3}
  .leaflet-tooltip.label.hidden{visibility:hidden}
  .leaflet-container .leaflet-control-attribution{font-size:11px}
+ .event{width:16px;height:16px} .event svg{display:block}
+ .leaflet-tooltip.event-tip{padding:1px 5px;font:12px system-ui,sans-serif}
 </style></head>
 <body>
 <header><h1>gyrogate fleet</h1><span id="count">0 vehicles</span>
@@ -97,6 +102,10 @@ const STALE_S = 30;
 const states = new Map();
 const links = new Map();  // vehicle -> online (the gateway's retained status)
 const markers = new Map();  // vehicle -> {marker, heading, course, trail, points}
+const eventMarks = new Map();  // vehicle -> the Leaflet markers of its driving events
+const EVENTS_SHOWN = 20;  // newest events per vehicle on the map
+const EVENT_COLORS = {braking: "#ff6b6b", acceleration: "#5fd38d", cornering: "#f5c04a",
+  impact: "#ff3bd4"};
 let skew = 0;  // server clock - browser clock, s
 let fitted = false;
 const SVG = "http://www.w3.org/2000/svg";
@@ -189,13 +198,50 @@ async function fetchTrail(vehicle) {
     trimTrail(m);
   } catch (e) { /* the next round tries again */ }
 }
+function eventText(e) {
+  const peak = e.peak_g === null ? "-" : e.peak_g.toFixed(2) + " g";
+  return e.kind + ", peak " + peak + ", " + new Date(e.t_unix_s * 1000).toISOString();
+}
+// One diamond per event with a position, where it happened; the text is never HTML.
+function drawEvents(vehicle, events) {
+  for (const mk of eventMarks.get(vehicle) || []) mk.remove();
+  const placed = events.filter(e => e.lat_deg !== null && e.lon_deg !== null);
+  eventMarks.set(vehicle, placed.map(e => {
+    const text = vehicle + ": " + eventText(e);
+    const box = document.createElement("div");
+    box.className = "event"; box.title = text; box.setAttribute("aria-label", text);
+    Object.assign(box.dataset, {vehicle: vehicle, kind: e.kind, peakG: e.peak_g,
+      t: e.t_unix_s});
+    const svg = svgEl("svg", {width: 16, height: 16, viewBox: "-8 -8 16 16"}, box);
+    svgEl("path", {d: "M0,-7 L7,0 L0,7 L-7,0 Z", fill: EVENT_COLORS[e.kind] || "#dde3ea",
+      stroke: "#0b1016", "stroke-width": 1.5}, svg);
+    const icon = L.divIcon({html: box, className: "", iconSize: [16, 16], iconAnchor: [8, 8]});
+    const mk = L.marker([e.lat_deg, e.lon_deg], {icon: icon, keyboard: false,
+      zIndexOffset: -1000}).addTo(map);  // under the vehicles' arrows
+    const tip = document.createElement("span");
+    tip.textContent = text;
+    mk.bindTooltip(tip, {direction: "top", offset: [0, -8], className: "event-tip"});
+    return mk;
+  }));
+}
+async function fetchEvents(vehicle) {
+  const url = "/api/v1/vehicles/" + encodeURIComponent(vehicle) + "/events?limit=" +
+    EVENTS_SHOWN;
+  try {
+    const r = await fetch(url, {credentials: "same-origin"});
+    if (r.ok) drawEvents(vehicle, await r.json());
+  } catch (e) { /* the next round tries again */ }
+}
 // Each trail is fetched again once a minute, only while its vehicle is on or near the view
 // (live records extend it in between): a large fleet costs what the operator looks at.
 async function refreshTrails() {
   const near = map.getBounds().pad(0.5);
   for (const v of [...markers.keys()]) {
     const m = markers.get(v);
-    if (now() - m.fetched >= 60 && near.contains(m.marker.getLatLng())) await fetchTrail(v);
+    if (now() - m.fetched >= 60 && near.contains(m.marker.getLatLng())) {
+      await fetchTrail(v);
+      await fetchEvents(v);
+    }
   }
 }
 // Labels: a label that would overprint one already shown is hidden (the table lists all).
@@ -261,7 +307,7 @@ function put(s) {
       const known = markers.has(s.vehicle);
       updateMarker(s);
       addPoint(markers.get(s.vehicle), s);
-      if (!known) fetchTrail(s.vehicle);
+      if (!known) { fetchTrail(s.vehicle); fetchEvents(s.vehicle); }
     }
   }
 }

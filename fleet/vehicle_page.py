@@ -1,7 +1,9 @@
 """A vehicle's page (/vehicle/<id>): its heading and GPS course over the `fleet.trail_s` up to
 its newest record (by the records' own times), the heading's 1-sigma as a band around it, its
 speed and its GPS and magnetometer state, drawn as SVG by the page's own script from the query
-API (/api/v1/vehicles/<id>/track and /latest).
+API (/api/v1/vehicles/<id>/track and /latest). Its driving events (/events, fleet/events.py)
+are marks on the heading chart at their times (a dashed line labelled with kind and peak g,
+the time in its title) and a list below, newest first.
 
 Like the live page it is one document with one inline script (run by nonce under the same
 Content-Security-Policy) and needs an operator's session.
@@ -55,6 +57,8 @@ VEHICLE_PAGE = """<!doctype html>
  .cog{fill:#8cb4ff} .speed{fill:none;stroke:#f5c04a;stroke-width:2}
  .state-ok{fill:#2e8b57} .state-bad{fill:#c0392b}
  .legend span{margin-right:14px} #empty{padding:8px 14px;color:#9aa6b2}
+ .event line{stroke:#ff6b6b;stroke-width:1.5;stroke-dasharray:4 3}
+ .event text{fill:#ff6b6b;font-size:11px}
 </style></head>
 <body>
 <header><h1>{vehicle}</h1><a id="back" href="/live">live map</a>
@@ -121,9 +125,26 @@ function runs(rows, key) {
   if (run.length) out.push(run);
   return out;
 }
-function draw(rows, t0, t1) {
+function eventText(e) {
+  const num = (x, d, u) => x === null ? "-" : x.toFixed(d) + u;
+  return e.kind + " " + new Date(e.t_unix_s * 1000).toISOString() + ", peak " +
+    num(e.peak_g, 2, " g") + ", delta-v " + num(e.delta_v_mps, 1, " m/s") +
+    (e.edr_id === null ? "" : ", EDR window " + e.edr_id);
+}
+function draw(rows, t0, t1, events) {
   const a = frame(document.getElementById("angles"), 0, 360, [0, 90, 180, 270, 360],
     "heading and GPS course, deg (true north)", t0, t1);
+  // The driving events of the window, where they happened in time.
+  for (const e of events) {
+    if (e.t_unix_s < t0 || e.t_unix_s > t1) continue;
+    const x = a.X(e.t_unix_s);
+    const g = el("g", {class: "event", "data-kind": e.kind, "data-peak-g": e.peak_g,
+      "data-t": e.t_unix_s}, a.g);
+    el("line", {x1: x, x2: x, y1: a.Y(360), y2: a.Y(0)}, g);
+    const peak = e.peak_g === null ? "" : " " + e.peak_g.toFixed(2) + " g";
+    el("text", {x: x + 3, y: a.Y(360) + 11}, g).textContent = e.kind + peak;
+    el("title", {}, g).textContent = eventText(e);
+  }
   for (const run of runs(rows, "heading_deg")) {
     const s = r => r.heading_sigma_deg || 0;
     const upper = run.map(r => a.X(r.ts) + "," + a.Y(r.heading_deg + s(r)));
@@ -179,14 +200,10 @@ function showNow(s) {
 }
 const base = "/api/v1/vehicles/" + encodeURIComponent(CONFIG.vehicle);
 // The newest driving events (fleet/events.py), as text: kind, time, peak, delta-v, window.
-async function showEvents(r) {
-  const events = r.ok ? await r.json() : [];
+function showEvents(events) {
   document.getElementById("events").replaceChildren(...events.map(e => {
     const li = document.createElement("li");
-    const num = (x, d, u) => x === null ? "-" : x.toFixed(d) + u;
-    li.textContent = e.kind + " " + new Date(e.t_unix_s * 1000).toISOString() +
-      ", peak " + num(e.peak_g, 2, " g") + ", delta-v " + num(e.delta_v_mps, 1, " m/s") +
-      (e.edr_id === null ? "" : ", EDR window " + e.edr_id);
+    li.textContent = eventText(e);
     return li;
   }));
 }
@@ -205,9 +222,11 @@ async function refresh() {
     rows.forEach(row => { row.ts = Date.parse(row.t) / 1000; });
     document.getElementById("empty").textContent = rows.length ? "" :
       "no records in the " + (CONFIG.window_s / 60).toFixed(0) + " min before the newest";
-    draw(rows, t0, t1);
+    const er = await fetch(base + "/events?limit=20", {credentials: "same-origin"});
+    const events = er.ok ? await er.json() : [];
+    draw(rows, t0, t1, events);
+    showEvents(events);
     document.body.dataset.samples = rows.length;
-    showEvents(await fetch(base + "/events?limit=20", {credentials: "same-origin"}));
   } catch (e) { /* the next round tries again */ }
 }
 document.getElementById("live").addEventListener("click", async () => {

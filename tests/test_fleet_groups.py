@@ -80,7 +80,12 @@ def test_an_operator_sees_only_the_vehicles_of_his_groups(fleet):
         listed = http.get("/api/v1/vehicles", headers=ann).json()
         assert [v["vehicle"] for v in listed] == ["car-n"]
         assert http.get("/api/v1/vehicles/car-n/latest", headers=ann).status_code == 200
-        for path in ("/api/v1/vehicles/car-s/latest", "/api/v1/vehicles/car-s/track"):
+        assert http.get("/api/v1/vehicles/car-n/events", headers=ann).status_code == 200
+        for path in (
+            "/api/v1/vehicles/car-s/latest",
+            "/api/v1/vehicles/car-s/track",
+            "/api/v1/vehicles/car-s/events",
+        ):
             r = http.get(path, headers=ann)
             assert r.status_code == 404 and "car-s" in r.text, path
             # Answered as a vehicle that does not exist at all.

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import datetime
 import http.server
+import json
 import os
 import re
 import shutil
@@ -27,7 +29,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from gyrogate.event_rules import event_message
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.operators import add_operator
 from gyrogate.fleet.schema import validate_batch
 from gyrogate.fleet.settings import FleetSettings
@@ -213,6 +217,17 @@ SHOWN_LABELS = """return [...document.querySelectorAll('.leaflet-tooltip.label')
 CSP_LOG = """window.cspViolations = [];
 document.addEventListener('securitypolicyviolation',
   e => window.cspViolations.push(e.violatedDirective + ' ' + e.blockedURI));"""
+EVENT_MARKS = """const c = map.getContainer().getBoundingClientRect();
+return [...document.querySelectorAll('.leaflet-marker-pane .event[data-vehicle]')].map(m => {
+  const r = m.getBoundingClientRect();
+  const ll = map.containerPointToLatLng([r.left + r.width / 2 - c.left,
+    r.top + r.height / 2 - c.top]);
+  return [m.dataset.vehicle, m.dataset.kind, Number(m.dataset.peakG), Number(m.dataset.t),
+    m.title, ll.lat, ll.lng, r.width > 0 && r.height > 0];
+});"""
+CHART_EVENTS = """return [...document.querySelectorAll('#angles g.event')].map(g => [g.dataset.kind,
+  Number(g.dataset.peakG), g.querySelector('text').textContent,
+  g.querySelector('title').textContent, Number(g.querySelector('line').getAttribute('x1'))]);"""
 LABELS = (
     """return [...document.querySelectorAll('.leaflet-tooltip.label')].map(t => t.textContent);"""
 )
@@ -236,6 +251,15 @@ def sign_in(webdriver, base, name, password):
     http.post(f"{element(webdriver, '#signin')}/click", json={}).raise_for_status()
 
 
+def store_event(db, vid, seq, kind, peak_g, t_s, lat=None, lon=None):
+    """A driving event as the ingest stores it (fleet.events, from the car's message)."""
+    event = {"kind": kind, "start_s": t_s, "end_s": t_s + 0.5, "peak_g": peak_g}
+    event.update(lat_deg=lat, lon_deg=lon, saturated=False, gps_checked=True)
+    rows, rejects = parse_events(json.dumps([event_message(vid, seq, event)]).encode(), vid)
+    assert rejects == []
+    EventStore(db.engine).store(rows)
+
+
 def store(db, vid, seq, t_s=NOW - 3, **fields):
     result = validate_batch(batch([wire(vid, seq=seq, t_s=t_s, **fields)]), vid)
     assert result.rejects == []
@@ -254,6 +278,10 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     kw = dict(lat=48.1380, lon=11.5620, heading_deg=300.0, gps_ok=False)
     store(db, "car-003", 3, t_s=NOW - 7200, **kw)
     db.upsert_statuses([("car-001", True, NOW - 60), ("car-003", True, NOW - 60)])
+    # Driving events: two of car-002's on its track; car-001's has no position (not on the map).
+    store_event(db, "car-002", 1, "braking", 0.62, NOW - 255, lat=48.1358, lon=11.5750)
+    store_event(db, "car-002", 2, "cornering", 0.45, NOW - 120, lat=48.1350, lon=11.5780)
+    store_event(db, "car-001", 1, "impact", 4.2, NOW - 30)
     http, sess = webdriver
     add_operator(db, "alice", "correct horse battery staple")
     with (
@@ -296,6 +324,17 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         # car-002's trail: a polyline of its stored track in the overlay pane's SVG.
         assert max(wait_js(webdriver, TRAILS, lambda v: v and max(v) >= 5)) >= 5
         assert sorted(wait_js(webdriver, LABELS, lambda v: len(v) == 3))[0] == "car-001 50 km/h"
+        # The driving events with a position are marked where they happened, with kind,
+        # peak g and time; a page that drew no markers fails here.
+        marks = wait_js(webdriver, EVENT_MARKS, lambda v: len(v) == 2)
+        by_kind = {m[1]: m for m in marks}
+        braking = by_kind["braking"]
+        assert braking[:4] == ["car-002", "braking", 0.62, NOW - 255]
+        when = datetime.datetime.fromtimestamp(NOW - 255, datetime.UTC).isoformat()[:19]
+        assert braking[4] == f"car-002: braking, peak 0.62 g, {when}.000Z"
+        assert braking[5] == pytest.approx(48.1358, abs=2e-4) and braking[7]
+        assert braking[6] == pytest.approx(11.5750, abs=2e-4)
+        assert by_kind["cornering"][4].startswith("car-002: cornering, peak 0.45 g, ")
         credit = "return document.querySelector('.leaflet-control-attribution').textContent"
         assert "test tiles <b>&</b>" in run_js(webdriver, credit)
         # Zoomed out, the labels would overprint each other: one is left; fitted, all three.
@@ -335,6 +374,15 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert chart["heading"] == [7] and chart["band"] == 1 and chart["cog"] == 8
         assert chart["gps_bad"] == 0 and chart["mag_bad"] == 1
         assert chart["now"] == "270.0° ± 0.8"
+        # Its events are marked on the heading chart, in time order, and listed.
+        marks = sorted(wait_js(webdriver, CHART_EVENTS, lambda v: len(v) == 2), key=lambda m: m[4])
+        assert [m[:3] for m in marks] == [
+            ["braking", 0.62, "braking 0.62 g"],
+            ["cornering", 0.45, "cornering 0.45 g"],
+        ]
+        assert marks[0][3].startswith(f"braking {when}.000Z, peak 0.62 g")
+        assert marks[0][4] < marks[1][4] - 50  # placed by time: 135 s apart in a 10 min window
+        assert run_js(webdriver, "return document.querySelectorAll('#events li').length") == 2
         assert run_js(webdriver, "return window.cspViolations") == []
         vehicle_shot = http.get(f"{sess}/screenshot").json()["value"]
         http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
