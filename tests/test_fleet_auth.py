@@ -29,6 +29,7 @@ DATA_ENDPOINTS = [
     "/api/v1/vehicles",
     "/api/v1/vehicles/car-001/latest",
     "/api/v1/vehicles/car-001/track",
+    "/api/v1/vehicles/car-001/events",
     "/api/v1/rejects",
     "/api/v1/stream",
     "/api/v1/operators",

@@ -115,6 +115,8 @@ def test_openapi_describes_the_api(client):
     paths = spec["paths"]
     for p in (
         "/api/v1/records",
+        "/api/v1/events",
+        "/api/v1/command-acks",
         "/api/v1/vehicles",
         "/api/v1/vehicles/{vehicle}/latest",
         "/api/v1/vehicles/{vehicle}/track",

@@ -129,6 +129,73 @@ def test_publisher_errors_are_typed(fleet):
         asyncio.run(dead.send([], b"[]"))
 
 
+class CommandingFleet(http.server.BaseHTTPRequestHandler):
+    """Answers every records request with one command; refuses the first acknowledgement
+    (503), takes the next; counts what it got by path."""
+
+    protocol_version = "HTTP/1.1"
+    command: ClassVar[dict] = {}
+    acks: ClassVar[list[dict]] = []
+    paths: ClassVar[list[str]] = []
+    ack_statuses: ClassVar[list[int]] = []
+
+    def do_POST(self) -> None:
+        body = self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        CommandingFleet.paths.append(self.path)
+        if self.path.endswith("/command-acks"):
+            status = CommandingFleet.ack_statuses.pop(0) if CommandingFleet.ack_statuses else 200
+            if status == 200:
+                CommandingFleet.acks.append(json.loads(body))
+            answer = b'{"recorded": true}'
+        else:
+            status = 200
+            answer = json.dumps({"accepted": 1, "commands": [CommandingFleet.command]}).encode()
+        self.send_response(status)
+        self.send_header("Content-Length", str(len(answer)))
+        self.end_headers()
+        self.wfile.write(answer)
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+def test_an_acknowledgement_that_failed_goes_before_the_next_request(tmp_path):
+    import time
+
+    CommandingFleet.command = {"v": 1, "id": "c-7", "vehicle": "car-001"}
+    CommandingFleet.command.update(kind="live_tracking", until_unix_s=time.time() + 300)
+    CommandingFleet.acks, CommandingFleet.paths, CommandingFleet.ack_statuses = [], [], [503]
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), CommandingFleet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    port = server.server_address[1]
+    lives: list[float] = []
+    pub = HttpPublisher(
+        "car-001", HttpSettings(url=f"http://127.0.0.1:{port}/api/v1/records", timeout_s=5)
+    )
+    pub.commands.on_live_tracking = lives.append
+
+    async def main() -> None:
+        await pub.send([], b"[]")  # the command comes, its acknowledgement is refused
+        assert pub.status()["acks_pending"] == 1
+        await pub.send([], b"[]")  # the same command again: acknowledged, not applied twice
+
+    try:
+        asyncio.run(main())
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert len(lives) == 1 and pub.status()["commands"]["accepted"] == 1
+    assert [a["id"] for a in CommandingFleet.acks] == ["c-7"]
+    assert CommandingFleet.paths == [
+        "/api/v1/records",
+        "/api/v1/command-acks",  # 503: kept
+        "/api/v1/command-acks",  # before the next request
+        "/api/v1/records",
+    ]
+    st = pub.status()
+    assert (st["acks_sent"], st["acks_pending"]) == (1, 0)
+
+
 def test_traccar_osmand_carries_heading_and_attributes(tmp_path, fleet):
     with BlockStore.open(tmp_path / "gw.db") as store:
         stored = [store.add_heading_record(make_record(i)) for i in range(3)]
