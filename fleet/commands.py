@@ -2,8 +2,9 @@
 MQTT or in the HTTP ingest's answers.
 
 `record_command` (fleet/command_store.py) writes the command to the table
-`vehicle_commands`, the one store both deliveries read. `CommandSender.live_tracking(vehicle, minutes, operator)` records it and
-publishes it, retained, QoS 1, with an MQTT v5 message expiry of its own end, on
+`vehicle_commands`, the one store both deliveries read.
+`CommandSender.live_tracking(vehicle, minutes, operator)` records it and publishes it,
+retained, QoS 1, with an MQTT v5 message expiry of its own end, on
 `<prefix>/<vehicle>/cmd/live-tracking` (uplink/commands.py on the car documents the payload
 and validates it): a car offline now gets it when it reconnects, and a broker drops it once it
 has no use. A car on HTTP gets the same JSON object in the `commands` list of its next ingest

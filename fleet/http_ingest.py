@@ -65,6 +65,16 @@ BODY_SCHEMA = {
 }
 
 
+# What any request of a vehicle may get back (each endpoint adds its own).
+VEHICLE_RESPONSES: dict[int | str, dict] = {
+    401: {"description": "missing or invalid bearer token"},
+    408: {"description": "the body came too slowly"},
+    413: {"description": "payload too large"},
+    429: {"description": "too many refused tokens, or token checks busy: retry later"},
+    503: {"description": "database unavailable; nothing stored"},
+}
+
+
 def _rejects_json(rejects: list[Reject]) -> list[dict]:
     return [{"index": r.index, "reason": r.reason, "detail": r.detail} for r in rejects]
 
@@ -155,22 +165,16 @@ def make_router(
             "security": [{"bearer": []}],
         },
         responses={
+            **VEHICLE_RESPONSES,
             400: {"description": "not JSON, or not an array of records"},
-            401: {"description": "missing or invalid bearer token"},
-            408: {"description": "the body came too slowly"},
-            413: {"description": "payload too large"},
             422: {"description": "no record of the batch was valid"},
-            429: {"description": "too many refused tokens, or token checks busy: retry later"},
-            503: {"description": "database unavailable; nothing stored"},
         },
     )
     async def post_records(request: Request) -> JSONResponse:
-        vehicle = await authenticate(request)
-        if isinstance(vehicle, JSONResponse):
-            return vehicle
-        body = await read_body(request, vehicle)
-        if isinstance(body, JSONResponse):
-            return body
+        got = await vehicle_body(request)
+        if isinstance(got, JSONResponse):
+            return got
+        vehicle, body = got
         encoding, result = validate_payload(body, vehicle, limits)
         if result.rejects:
             counter.add(result.rejects, vehicle, "http")
@@ -219,20 +223,16 @@ def make_router(
             "security": [{"bearer": []}],
         },
         responses={
+            **VEHICLE_RESPONSES,
             400: {"description": "not a JSON array of events"},
-            401: {"description": "missing or invalid bearer token"},
-            413: {"description": "payload too large"},
             422: {"description": "no event of the array was valid"},
-            503: {"description": "database unavailable; nothing stored"},
         },
     )
     async def post_events(request: Request) -> JSONResponse:
-        vehicle = await authenticate(request)
-        if isinstance(vehicle, JSONResponse):
-            return vehicle
-        body = await read_body(request, vehicle)
-        if isinstance(body, JSONResponse):
-            return body
+        got = await vehicle_body(request)
+        if isinstance(got, JSONResponse):
+            return got
+        vehicle, body = got
         rows, rejects = parse_events(body, vehicle)  # the MQTT worker's checks (fleet.events)
         if rejects:
             counter.add(rejects, vehicle, "http")
@@ -265,18 +265,15 @@ def make_router(
             "security": [{"bearer": []}],
         },
         responses={
+            **VEHICLE_RESPONSES,
             400: {"description": "not an acknowledgement of this vehicle"},
-            401: {"description": "missing or invalid bearer token"},
-            503: {"description": "database unavailable; not recorded"},
         },
     )
     async def post_command_ack(request: Request) -> JSONResponse:
-        vehicle = await authenticate(request)
-        if isinstance(vehicle, JSONResponse):
-            return vehicle
-        body = await read_body(request, vehicle)
-        if isinstance(body, JSONResponse):
-            return body
+        got = await vehicle_body(request)
+        if isinstance(got, JSONResponse):
+            return got
+        vehicle, body = got
         try:
             acked = await run_in_threadpool(record_ack, db, vehicle, body, time.time())
         except AckInvalid as exc:
@@ -300,6 +297,16 @@ def make_router(
             if commands:
                 body_out["commands"] = commands
         return JSONResponse(body_out, status_code=status)
+
+    async def vehicle_body(request: Request) -> tuple[str, bytes] | JSONResponse:
+        """(the token's vehicle, the body), or the answer that refuses the request."""
+        vehicle = await authenticate(request)
+        if isinstance(vehicle, JSONResponse):
+            return vehicle
+        body = await read_body(request, vehicle)
+        if isinstance(body, JSONResponse):
+            return body
+        return vehicle, body
 
     async def authenticate(request: Request) -> str | JSONResponse:
         """The token's vehicle, or the 401/429 answer."""

@@ -35,6 +35,7 @@ from gyrogate.uplink.settings import HttpSettings, PumpSettings, UplinkSettings
 sys.path.insert(0, str(Path(__file__).parent))
 from _fleet_server import operator_headers, running_server
 from test_uplink_events import _event
+from test_uplink_mqtt import until
 
 TIMEOUT_S = 60.0  # generous: the machine is shared and its clock can stall
 
@@ -113,15 +114,6 @@ def car_settings(url: str, token: str) -> UplinkSettings:
     )
 
 
-async def until(pred, timeout_s: float = TIMEOUT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        await asyncio.sleep(0.05)
-    return pred()
-
-
 def api(url: str, headers: dict, body: object = None) -> tuple[int, object]:
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data, {**headers, "Content-Type": "application/json"})
@@ -148,7 +140,8 @@ def test_events_go_first_and_are_stored_once_when_the_answer_is_lost(tmp_path):
         async def main() -> dict:
             async with UplinkService(store, settings, "car-001", events=events) as up:
                 assert await until(
-                    lambda: store.outbox_count() == 0 and events.count(include_parked=False) == 0
+                    lambda: store.outbox_count() == 0 and events.count(include_parked=False) == 0,
+                    TIMEOUT_S,
                 )
                 return up.status()
 
@@ -197,13 +190,13 @@ def test_a_command_reaches_an_http_car_switches_it_to_live_tracking_and_is_acked
             async with UplinkService(store, car_settings(base, token), "car-001") as up:
                 up.live_tracking = selector.go_live  # what the daemon sets
                 up.offer(store.add_heading_record(make_record(0)))
-                assert await until(lambda: up.publisher.status()["acks_sent"] == 1)
+                assert await until(lambda: up.publisher.status()["acks_sent"] == 1, TIMEOUT_S)
                 assert up.pump is not None
                 unbatched = up.pump.unbatched_until_unix_s
                 # Acknowledged: the later answers no longer carry it.
                 for i in range(1, 4):
                     up.offer(store.add_heading_record(make_record(i)))
-                assert await until(lambda: store.outbox_count() == 0)
+                assert await until(lambda: store.outbox_count() == 0, TIMEOUT_S)
                 return up.publisher.status(), unbatched
 
         car, unbatched = asyncio.run(main())
@@ -243,7 +236,7 @@ def test_an_expired_and_an_unknown_command_are_refused_counted_and_acked(tmp_pat
                 # command is past for it when it arrives.
                 up.publisher.commands.clock = lambda: time.time() + 120.0
                 up.offer(store.add_heading_record(make_record(0)))
-                assert await until(lambda: up.publisher.status()["acks_sent"] == 2)
+                assert await until(lambda: up.publisher.status()["acks_sent"] == 2, TIMEOUT_S)
                 return up.publisher.status()
 
         car = asyncio.run(main())
