@@ -1,4 +1,4 @@
-"""The daemon's devices: what the service runs on, and the car's (from GatewaySettings).
+"""The daemon's devices: what the service runs on, and the car's (from its settings).
 
 The emulators' Devices come from the sim layer (app/sim_devices.py, `gyrogate run --sim`): the
 daemon never imports sim. Both give the service the same things: an Adis16405 driver, the
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from gyrogate.app.config import GatewaySettings
+from gyrogate.daemon.service_settings import ServiceSettings
 from gyrogate.drivers.adis16405 import Adis16405
 from gyrogate.estimator.api import EstimatorContext
 from gyrogate.log import get_logger
@@ -58,7 +58,7 @@ class Devices:
         self._closers.clear()
 
 
-def open_car_devices(settings: GatewaySettings) -> Devices:
+def open_car_devices(settings: ServiceSettings) -> Devices:
     """The ADIS16405 on /dev/spidev<bus>.<device> and the GPS on settings.gps.port."""
     imu_s = settings.imu
     imu = Adis16405.open(

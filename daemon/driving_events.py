@@ -20,11 +20,13 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar, TypeVarTuple
 
 from gyrogate.daemon.edr_component import EdrComponent
 from gyrogate.daemon.status import set_aside
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 from gyrogate.storage.edr import EdrStore, edr_path
@@ -34,8 +36,13 @@ from gyrogate.storage.recording import database_path
 if TYPE_CHECKING:
     from gyrogate.daemon.acquisition import RawBlock
     from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
+    from gyrogate.drivers.adis16405 import Adis16405
 
 log = get_logger("gyrogate.daemon")
+
+_T = TypeVar("_T")
+_Ts = TypeVarTuple("_Ts")
 
 EVENTS_STATE_NAME = "events-state.json"
 EVENTS_STATE_VERSION = 1
@@ -66,7 +73,7 @@ class DrivingEventsRunner:
         self.store = await h.in_storage(EdrStore.open, path, h.settings.edr, timeout_s=30.0)
         self.outbox = await h.in_storage(EventOutbox.open, path, timeout_s=30.0)
 
-    def build(self, imu: Any) -> None:
+    def build(self, imu: Adis16405) -> None:
         """The component for the configured sensor (after it is configured), with the saved
         detector state when the file holds a sound one."""
         h = self.host
@@ -86,7 +93,7 @@ class DrivingEventsRunner:
         h.writer.keep_room_for("events state", self._state_path())
 
     async def close(self) -> None:
-        """The recorder's file (after the storage backlog, so its last jobs ran)."""
+        """The recorder's file."""
         for name in ("outbox", "store"):
             item = getattr(self, name)
             if item is None:
@@ -102,10 +109,24 @@ class DrivingEventsRunner:
         while not await h.sleep(h.settings.daemon.state_save_interval_s):
             await self.save_state()
 
-    def finish(self) -> None:
-        """At the stop, before the storage backlog is waited for: the events still open."""
+    def stop_steps(self) -> list[StopStep]:
+        return [
+            # before the storage backlog is waited for: the events still open
+            StopStep("flush", self._flush, timeout_s=0.0),
+            StopStep("save", self._save_at_stop, timeout_s=5.0, keep_s=2.0, together=True),
+            # after the storage backlog, so its last jobs ran
+            StopStep("close", lambda _budget_s: self.close(), timeout_s=2.0, keep_s=0.3),
+        ]
+
+    async def _flush(self, _budget_s: float) -> None:
         if self.component is not None:
             self.component.flush()
+
+    async def _save_at_stop(self, budget_s: float) -> None:
+        try:
+            await asyncio.wait_for(self.save_state(), budget_s)
+        except TimeoutError:
+            log.warning("events.state_not_saved_at_stop", note="the stop deadline came first")
 
     # -- input ------------------------------------------------------------------------
 
@@ -131,12 +152,12 @@ class DrivingEventsRunner:
         pipe = self.host.estimation.pipeline
         return None if pipe is None else pipe.latest.heading_deg
 
-    def _in_storage(self, fn: Any, *args: Any) -> asyncio.Future[Any]:
+    def _in_storage(self, fn: Callable[[*_Ts], _T], *args: *_Ts) -> asyncio.Future[_T]:
         fut = self.host.storage.submit(fn, *args)
         fut.add_done_callback(self._job_done)
         return fut
 
-    def _job_done(self, fut: asyncio.Future[Any]) -> None:
+    def _job_done(self, fut: asyncio.Future[_T]) -> None:
         # The recorder handles the card's refusals itself (sqlite3.Error); anything else
         # raised in a job would otherwise sit in a future no one reads.
         if fut.cancelled() or fut.exception() is None:
@@ -206,6 +227,9 @@ class DrivingEventsRunner:
     # -- status -----------------------------------------------------------------------
 
     def status(self) -> dict[str, Any]:
+        return {"events": self.events_status()}
+
+    def events_status(self) -> dict[str, Any]:
         comp = self.component
         out: dict[str, Any] = {
             "enabled": comp is not None,
@@ -217,7 +241,7 @@ class DrivingEventsRunner:
             out.update(comp.status())
         return out
 
-    def apply(self, settings: Any) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         old = self.host.settings
         if self.component is not None:
             self.component.vehicle = settings.vehicle.id

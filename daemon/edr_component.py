@@ -30,7 +30,7 @@ from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.estimator.events import DrivingEvent, EventDetector, EventSettings, EventState
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
-from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
+from gyrogate.storage.edr import Capture, EdrRecorder, EdrSettings, EdrStore, RunInStorage
 from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import frames_to_imu
 
@@ -56,7 +56,7 @@ class EdrComponent:
         vehicle: str,
         gyro_range_dps: int,
         mounting: Mounting,
-        run_in_storage: Callable[..., Any],
+        run_in_storage: RunInStorage,
         edr_settings: EdrSettings | None = None,
         event_settings: EventSettings | None = None,
         store: EdrStore | None = None,
@@ -241,7 +241,7 @@ class EdrComponent:
             if self.on_event is not None:
                 self.on_event(ev)
 
-    def _queue(self, event: dict[str, Any], cap: Any) -> None:
+    def _queue(self, event: dict[str, Any], cap: Capture | None) -> None:
         """On the storage thread (the window's id is known here: its job ran before this
         one). An event the file refuses (a full card) waits in memory, oldest first, and
         goes in with the next one; beyond MAX_UNQUEUED the oldest is lost, counted."""

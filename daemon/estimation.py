@@ -13,6 +13,7 @@ the WMM's and the old one's state carried over.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import time
@@ -26,6 +27,7 @@ from gyrogate.daemon.declination import wmm_context
 from gyrogate.daemon.pipeline import Pipeline
 from gyrogate.daemon.record_policy import RecordSelector
 from gyrogate.daemon.status import set_aside, write_atomic
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.estimator.api import (
     EstimatorContext,
     HeadingEstimator,
@@ -36,7 +38,8 @@ from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
     from gyrogate.drivers.adis16405 import Adis16405
 
 log = get_logger("gyrogate.daemon")
@@ -63,9 +66,19 @@ class EstimatorRunner:
         self.declination: dict[str, Any] = {"declination_deg": None, "source": None}
         self.state_restore: dict[str, Any] = {"restored": False}
         self.errors = 0
+        self.mag_cal: tuple[list[float], list[list[float]]] | None = None
         self._context: EstimatorContext | None = None
         self._wmm_pending = False
         self._mounting_warned = False
+
+    def open(self) -> None:
+        """At the start: the magnetometer calibration file (a bad one ends the start)."""
+        path = self.host.settings.estimator.mag_cal_file
+        if path:
+            from gyrogate.magcal_file import load_mag_calibration
+
+            self.mag_cal = load_mag_calibration(path)
+            log.info("magcal.loaded", path=path, hard_iron_gauss=self.mag_cal[0])
 
     async def build(self, context: EstimatorContext, imu: Adis16405) -> None:
         """The estimator (its state restored when the file holds a sound one of the same
@@ -90,7 +103,7 @@ class EstimatorRunner:
             method=method,
             heading_interval_s=s.daemon.heading_interval_s,
             gps_hold_s=s.daemon.gps_hold_s,
-            mag_cal=self.host.mag_cal,
+            mag_cal=self.mag_cal,
             selector=RecordSelector(s.records),
         )
         self._context = context
@@ -124,6 +137,22 @@ class EstimatorRunner:
         h = self.host
         while not await h.sleep(h.settings.daemon.state_save_interval_s):
             await self.save_state()
+
+    def stop_steps(self) -> list[StopStep]:
+        return [
+            StopStep("flush", self._store_last_records, timeout_s=0.0),
+            StopStep("save", self._save_at_stop, timeout_s=5.0, keep_s=2.0, together=True),
+        ]
+
+    async def _store_last_records(self, _budget_s: float) -> None:
+        for rec in self.finish():
+            await self.host.writer.write_record(rec)
+
+    async def _save_at_stop(self, budget_s: float) -> None:
+        try:
+            await asyncio.wait_for(self.save_state(), budget_s)
+        except TimeoutError:
+            log.warning("state.not_saved_at_stop", note="the stop deadline came first")
 
     def _state_path(self) -> Path:
         return self.host.data_dir / STATE_NAME
@@ -329,6 +358,13 @@ class EstimatorRunner:
         return m
 
     def status(self) -> dict[str, Any]:
+        return {
+            "estimate": self.estimate_status(),
+            "estimator_state": self.state_restore,
+            "outbox": {"policy": self.policy_status()},
+        }
+
+    def estimate_status(self) -> dict[str, Any]:
         e: dict[str, Any] = {
             "method": self.host.settings.estimator.method,
             **self.declination,
@@ -353,7 +389,7 @@ class EstimatorRunner:
             )
         return e
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         if self.pipeline is not None:
             self.pipeline.vehicle = settings.vehicle.id
             self.pipeline.heading_interval_s = settings.daemon.heading_interval_s

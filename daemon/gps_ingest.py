@@ -14,13 +14,15 @@ from typing import TYPE_CHECKING, Any
 
 from gyrogate.backoff import Backoff
 from gyrogate.daemon.health import GpsHealth
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.drivers.gps import GpsReceiver
 from gyrogate.drivers.gps.receiver import GpsConfigError, GpsTimeoutError
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -136,7 +138,21 @@ class GpsIngest:
         return {k: v for k, v in counts.items() if isinstance(v, int)}
 
     def status(self) -> dict[str, Any]:
-        return {**self.health.as_dict(), "receiver": self._receiver_counts()}
+        return {"gps": {**self.health.as_dict(), "receiver": self._receiver_counts()}}
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def stop_steps(self) -> list[StopStep]:
+        # The port's read does not see the stop: the task is cancelled once the sensor halted.
+        return [
+            StopStep("halt", self._cancel, timeout_s=0.0),
+            StopStep("close", self._close_at_stop, timeout_s=0.0),
+        ]
+
+    async def _cancel(self, _budget_s: float) -> None:
+        if self.host.supervisor is not None:
+            await self.host.supervisor.cancel(self.name)
+
+    async def _close_at_stop(self, _budget_s: float) -> None:
+        self.close()
+
+    def apply(self, settings: ServiceSettings) -> bool:
         return settings.gps != self.host.settings.gps

@@ -12,12 +12,14 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.backoff import Backoff
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.drivers.leon_g100.engine import AtError
 from gyrogate.log import get_logger
 from gyrogate.uplink.wire import PublishError
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
     from gyrogate.gpsd.protocol import SkyView
     from gyrogate.gpsd.server import GpsdServer
     from gyrogate.records import GpsFix, HeadingRecord
@@ -42,6 +44,25 @@ class UplinkOutput:
         self.uplink = uplink
         self.running = False
         self.error: str | None = None
+
+    @classmethod
+    def on_store(cls, host: GatewayService) -> UplinkOutput:
+        """The UplinkService on the host's open store and event outbox. Its secret specs
+        are read here, once: a bad one ends the start (exit 2)."""
+        from gyrogate.uplink.service import UplinkService
+
+        s = host.settings
+        uplink = UplinkService(
+            host.opened_store,
+            s.uplink,
+            s.vehicle.id,
+            secret_specs=True,
+            in_storage=host.in_storage,
+            restart_backoff=lambda: Backoff(1.0, 30.0),
+            events=host.events.outbox,
+        )
+        uplink.live_tracking = host.estimation.live_tracking  # the fleet's downlink command
+        return cls(host, uplink)
 
     async def run(self) -> None:
         backoff = Backoff(1.0, 30.0)
@@ -106,10 +127,29 @@ class UplinkOutput:
         if self.error:
             out["error"] = self.error
         out.update(self.uplink.status())
-        return out
+        return {"uplink": out}
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         return settings.uplink != self.host.settings.uplink
+
+    def stop_steps(self) -> list[StopStep]:
+        # After the last record went to the outbox: what it has not sent stays there for
+        # the next start. The MQTT goodbye (offline status, its PUBACK) is part of the close.
+        close_s = max(UPLINK_CLOSE_TIMEOUT_S, getattr(self.uplink, "close_timeout_s", 0.0))
+        return [
+            StopStep("drain", self._drain_at_stop, timeout_s=0.0),
+            StopStep("disconnect", self._close_at_stop, timeout_s=close_s, keep_s=1.0),
+        ]
+
+    async def _drain_at_stop(self, _budget_s: float) -> None:
+        """After the duration, with drain_s: its own time, on top of the stop budget."""
+        h = self.host
+        if h.drain_s > 0 and h.duration_reached:
+            await h.stop_clock.drain(lambda abort: self.drain(h.drain_s, abort))
+
+    async def _close_at_stop(self, budget_s: float) -> None:
+        if self.running:
+            await self.close(budget_s)
 
 
 class GpsdOutput:
@@ -122,6 +162,15 @@ class GpsdOutput:
     def __init__(self, host: GatewayService, server: GpsdServer | None) -> None:
         self.host = host
         self.server = server
+
+    @classmethod
+    async def serving(cls, host: GatewayService) -> GpsdOutput:
+        """The server started on `gpsd.*`, for the host's open GPS port."""
+        from gyrogate.gpsd.server import GpsdServer
+
+        server = GpsdServer.from_settings(host.settings.gpsd, host.opened_devices.gps_port)
+        await server.start()
+        return cls(host, server)
 
     async def run(self) -> None:
         await self.host.wait_stopped()
@@ -147,12 +196,15 @@ class GpsdOutput:
     def status(self) -> dict[str, Any]:
         g = self.server
         if g is None:
-            return {"enabled": False}
+            return {"gpsd": {"enabled": False}}
         out: dict[str, Any] = {"enabled": True, "host": g.host, "port": g.port}
         stats = getattr(g, "stats", None)
         if stats is not None:
             out["stats"] = dict(vars(stats))
-        return out
+        return {"gpsd": out}
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         return settings.gpsd != self.host.settings.gpsd
+
+    def stop_steps(self) -> list[StopStep]:
+        return [StopStep("disconnect", self.close, timeout_s=1.0, keep_s=0.5)]

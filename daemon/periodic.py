@@ -2,18 +2,23 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.daemon.sdnotify import watchdog_interval_s
 from gyrogate.daemon.status import status_line, write_status
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.log import get_logger
 from gyrogate.secrets import redact_mapping
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
 
 log = get_logger("gyrogate.daemon")
+
+_STATUS_ERRORS = (OSError, TimeoutError, TypeError, ValueError)
 
 
 class StatusPublisher:
@@ -32,7 +37,7 @@ class StatusPublisher:
         while not await h.sleep(h.settings.daemon.status_interval_s):
             try:
                 await self.publish()
-            except (OSError, TimeoutError, TypeError, ValueError) as exc:
+            except _STATUS_ERRORS as exc:
                 # a full card, a run dir gone, a value JSON cannot hold: the next one may go
                 h.limiter.log("warning", "status.publish_failed", error=str(exc))
             else:
@@ -48,10 +53,21 @@ class StatusPublisher:
         self.published += 1
 
     def status(self) -> dict[str, Any]:
-        return {"published": self.published}
+        return {}  # what it publishes is the status
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         return False  # the interval is read at each wait
+
+    def stop_steps(self) -> list[StopStep]:
+        return [StopStep("publish", self._last, timeout_s=2.0, keep_s=1.5)]
+
+    async def _last(self, budget_s: float) -> None:
+        """The summaries of the conditions still repeating, then the last status.json."""
+        self.host.limiter.flush()
+        try:
+            await asyncio.wait_for(self.publish(), budget_s)
+        except _STATUS_ERRORS as exc:
+            log.warning("status.not_published_at_stop", error=repr(exc))
 
 
 class Watchdog:
@@ -83,10 +99,13 @@ class Watchdog:
                 self.pings += 1
 
     def status(self) -> dict[str, Any]:
-        return {"pings": self.pings}
+        return {}  # systemd's to judge
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         return False
+
+    def stop_steps(self) -> list[StopStep]:
+        return []
 
 
 class Deadline:
@@ -110,7 +129,10 @@ class Deadline:
                 return
 
     def status(self) -> dict[str, Any]:
-        return {"duration_s": self.duration_s, "reached": self.reached}
+        return {}  # the run's end is in the log (daemon.duration_reached)
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         return False
+
+    def stop_steps(self) -> list[StopStep]:
+        return []

@@ -22,12 +22,14 @@ from gyrogate.backoff import Backoff
 from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.health import SensorHealth, check_block
 from gyrogate.daemon.settings import needs_realtime_restart, restart_needed
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.daemon.supervisor import until_end
 from gyrogate.log import get_logger
 from gyrogate.storage import ImuConfig
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -152,6 +154,17 @@ class SensorSupervisor:
                 h.notifier.status(f"waiting for the IMU: {exc}")
             await h.sleep(backoff.next_delay_s())
 
+    def stop_steps(self) -> list[StopStep]:
+        # An absent sensor is still being probed: a probe call may take its full timeout.
+        return [
+            StopStep("halt", self._cancel_probe, timeout_s=6.0, keep_s=5.0),
+            StopStep("halt", self.stop, timeout_s=3.0, keep_s=4.0),
+        ]
+
+    async def _cancel_probe(self, budget_s: float) -> None:
+        if self.acq is None and self.host.supervisor is not None:
+            await self.host.supervisor.cancel(self.name, budget_s)
+
     async def stop(self, budget_s: float) -> None:
         """The acquisition stops (its partial block handed on), then the end of the blocks."""
         h = self.host
@@ -262,9 +275,14 @@ class SensorSupervisor:
         return a
 
     def status(self) -> dict[str, Any]:
-        return self.health.as_dict()
+        return {
+            "ready": self.ready,
+            "sensor_time_s": self.sensor_time_s(),
+            "acquisition": self.acquisition_status(),
+            "sensor": self.health.as_dict(),
+        }
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         changed = restart_needed(self.host.settings, settings)
         return any(p.startswith("imu.") for p in changed) or needs_realtime_restart(changed)
 

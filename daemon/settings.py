@@ -7,7 +7,7 @@ from typing import TypeVar
 
 from gyrogate.settings import apply_live, setting
 
-_S = TypeVar("_S")  # a settings dataclass (GatewaySettings)
+_S = TypeVar("_S")  # a settings dataclass (a ServiceSettings)
 
 REALTIME_KEYS = ("daemon.realtime_priority", "daemon.data_ready_chip", "daemon.data_ready_line")
 
@@ -68,7 +68,7 @@ class DaemonSettings:
 
 
 def restart_needed(old: _S, new: _S) -> list[str]:
-    """The key paths that changed between two GatewaySettings and are not declared live
+    """The key paths that changed between two settings of the service and are not declared live
     (`live=True` in their field's metadata): a restart applies them."""
     return apply_live(old, new)[1]
 

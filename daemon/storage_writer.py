@@ -16,14 +16,18 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
+from gyrogate.daemon.stopping import StopStep
 from gyrogate.daemon.supervisor import until_end
+from gyrogate.daemon.threads import GuardedStore
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, HeadingRecord
-from gyrogate.storage import StorageError
+from gyrogate.storage import BlockStore, StorageError
+from gyrogate.storage.recording import database_path
 
 if TYPE_CHECKING:
     from gyrogate.daemon.acquisition import RawBlock
-    from gyrogate.daemon.service import GatewayService, GatewaySettings
+    from gyrogate.daemon.service import GatewayService
+    from gyrogate.daemon.service_settings import ServiceSettings
 
 log = get_logger("gyrogate.daemon")
 
@@ -80,6 +84,29 @@ class StorageWriter:
         self.parked: tuple[int, list[tuple[str, int]]] = (0, [])
         self.size: dict[str, Any] = {}
         self._recoveries_seen = 0
+
+    async def open(self, options: dict[str, Any]) -> None:
+        """The host's BlockStore, opened on the storage thread (options: extra
+        BlockStore.open arguments). A corrupt card must not stop the recording (nor loop
+        under Restart=): the file is set aside and a new database started, at open and
+        while running."""
+        h = self.host
+        opts = {"max_bytes": h.settings.storage.max_bytes, "on_corrupt": "recover", **options}
+        path = database_path(h.data_dir)
+        store = await h.in_storage(lambda: BlockStore.open(path, **opts), timeout_s=30.0)
+        h.store_guard = GuardedStore(store)  # kept after the close: what the check counted
+        h.store = h.store_guard.as_store()
+        self.last_seq = h.store.next_block_seq - 1
+
+    async def _close_store(self, _budget_s: float) -> None:
+        h = self.host
+        if h.store is None:
+            return
+        store, h.store = h.store, None
+        try:
+            await h.in_storage(store.close, timeout_s=STOP_STEP_TIMEOUT_S, keep_s=0.3)
+        except (StorageError, OSError, TimeoutError) as exc:
+            log.warning("storage.close_failed", error=repr(exc))
 
     # -- blocks and fixes -----------------------------------------------------------
 
@@ -159,6 +186,13 @@ class StorageWriter:
                 h.gpsd.publish(heading=stored)
             if self.records_failed:
                 h.limiter.resolve("storage.record_failed")
+
+    def stop_steps(self) -> list[StopStep]:
+        # its waits are bounded by the stop deadline themselves (StorageExecutor.call)
+        return [
+            StopStep("commit", lambda _budget_s: self.finish(), timeout_s=0.0),
+            StopStep("release", self._close_store, timeout_s=STOP_STEP_TIMEOUT_S),
+        ]
 
     async def finish(self) -> None:
         """At the stop: the records still waiting, then everything queued committed."""
@@ -256,6 +290,9 @@ class StorageWriter:
         )
 
     def status(self) -> dict[str, Any]:
+        return {"storage": self.storage_status(), "outbox": self.outbox_status()}
+
+    def storage_status(self) -> dict[str, Any]:
         h = self.host
         storage = dict(self.size)
         storage.update(
@@ -278,7 +315,7 @@ class StorageWriter:
             "records_lost": self.records_lost,
         }
 
-    def apply(self, settings: GatewaySettings) -> bool:
+    def apply(self, settings: ServiceSettings) -> bool:
         if self.host.store is not None:
             self.host.store.max_bytes = settings.storage.max_bytes
         return settings.storage.data_dir != self.host.settings.storage.data_dir

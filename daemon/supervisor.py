@@ -4,8 +4,9 @@ A component is one part of the daemon with
 
     name: str; essential: bool
     async run() -> None          # runs until the stop; may raise
-    status() -> dict             # its part of status.json
+    status() -> dict             # its sections of status.json, by top-level key
     apply(settings) -> bool      # SIGHUP: take what is live; True when the rest needs a restart
+    stop_steps() -> [StopStep]   # its part of the stop, by phase (daemon/stopping.py)
 
 The restart rule (daemon/README.md, docs/design.md): a component whose run() raises (or
 returns before the stop) is logged (`component.failed`, with its error), counted in status
@@ -20,8 +21,9 @@ daemon runs. A component is never left dead.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
@@ -29,7 +31,8 @@ from gyrogate.backoff import Backoff
 from gyrogate.log import get_logger
 
 if TYPE_CHECKING:
-    from gyrogate.daemon.service import GatewaySettings
+    from gyrogate.daemon.service_settings import ServiceSettings
+    from gyrogate.daemon.stopping import StopStep
 
 log = get_logger("gyrogate.daemon.supervisor")
 
@@ -65,7 +68,22 @@ class Component(Protocol):
 
     async def run(self) -> None: ...
     def status(self) -> dict[str, Any]: ...
-    def apply(self, settings: GatewaySettings) -> bool: ...
+    def apply(self, settings: ServiceSettings) -> bool: ...
+    def stop_steps(self) -> list[StopStep]: ...
+
+
+def status_sections(components: Iterable[Component]) -> dict[str, Any]:
+    """The components' sections of status.json, in their order; two that give the same
+    key share one section (the storage writer's `outbox` and the estimator's policy in it)."""
+    out: dict[str, Any] = {}
+    for c in components:
+        for key, section in c.status().items():
+            was = out.get(key)
+            if isinstance(was, dict) and isinstance(section, dict):
+                out[key] = {**was, **section}
+            else:
+                out[key] = section
+    return out
 
 
 @dataclass
@@ -166,6 +184,17 @@ class Supervisor:
             for name, r in self._records.items()
         }
 
-    def apply(self, settings: GatewaySettings) -> list[str]:
+    async def cancel(self, name: str, wait_s: float = 0.0) -> None:
+        """At the stop: cancel a component's task (one that may be blocked where the stop
+        cannot reach it), waiting up to wait_s for it to end."""
+        task = self.tasks.get(name)
+        if task is None or task.done():
+            return
+        task.cancel()
+        if wait_s > 0:
+            with contextlib.suppress(asyncio.CancelledError, TimeoutError):
+                await asyncio.wait_for(asyncio.shield(task), wait_s)
+
+    def apply(self, settings: ServiceSettings) -> list[str]:
         """Each component takes the new settings; the names of those that need a restart."""
         return [name for name, c in self.components.items() if c.apply(settings)]

@@ -4,12 +4,15 @@ A vehicle id is one MQTT topic level and one URL path segment, so it may not hol
 separator or a wildcard (`/`, `+`, `#`), and it is bounded to fit the fleet database's
 `varchar(64)`. The gateway refuses a bad id at configuration time; the fleet rejects it on
 ingest with the reason `bad_vehicle`. Both sides call `vehicle_id_problem`, so the two can
-never disagree.
+never disagree. `VehicleSettings` is the `[vehicle]` section that holds the gateway's id.
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
+
+from gyrogate.settings import checked_by, setting
 
 VEHICLE_ID_MAX_LEN = 64
 VEHICLE_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -33,3 +36,16 @@ def vehicle_id_problem(value: object) -> str | None:
 
 def is_vehicle_id(value: object) -> bool:
     return vehicle_id_problem(value) is None
+
+
+@dataclass(frozen=True)
+class VehicleSettings:
+    """[vehicle] of the gateway's configuration."""
+
+    # The fleet applies the same rule (bad_vehicle): a bad id would lose every record.
+    id: str = setting(
+        "car-001",
+        doc="vehicle identifier used in records and MQTT topics",
+        check=checked_by(vehicle_id_problem),
+        live=True,
+    )

@@ -36,7 +36,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVarTuple
 
 import numpy as np
 
@@ -563,9 +563,20 @@ class EdrStore:
 
 # --- the recorder (event loop) ------------------------------------------------------------
 
+_Ts = TypeVarTuple("_Ts")
+
+
+class RunInStorage(Protocol):
+    """Runs fn(*args) on the storage thread, jobs in the order given (a test may call fn at
+    once); what it returns (a future, or fn's result) is not read."""
+
+    def __call__(self, fn: Callable[[*_Ts], object], /, *args: *_Ts) -> object: ...
+
 
 @dataclass
-class _Capture:
+class Capture:
+    """One window being recorded around a trigger."""
+
     trigger_t_s: float
     end_t_s: float
     edr_id: int | None = None  # set on the storage thread by begin_window (None: refused)
@@ -584,14 +595,14 @@ class EdrRecorder:
     settings: EdrSettings
     gyro_range_dps: int
     mounting: Sequence[str]
-    run_in_storage: Callable[..., Any]
+    run_in_storage: RunInStorage
     on_pre_committed: Callable[[int], None] | None = None
     request_rate: Callable[[float | None], None] | None = None
     _ring: deque[tuple[np.ndarray, np.ndarray]] = field(default_factory=deque)
     _ring_frames: int = 0
-    capture: _Capture | None = None
+    capture: Capture | None = None
     # the recent captures, for the driving events that come after them
-    captures: deque[_Capture] = field(default_factory=lambda: deque(maxlen=16))
+    captures: deque[Capture] = field(default_factory=lambda: deque(maxlen=16))
 
     @property
     def _max_ring_frames(self) -> int:
@@ -640,7 +651,7 @@ class EdrRecorder:
         blocks.append((words, t_s))
         self._ring.clear()
         self._ring_frames = 0
-        cap = _Capture(t_trig, t_trig + self.settings.post_s)
+        cap = Capture(t_trig, t_trig + self.settings.post_s)
         self.capture = cap
         self.captures.append(cap)
         log.warning("edr.triggered", trigger_t_unix_s=t_trig, peak_g=round(peak_g, 2))
@@ -652,13 +663,14 @@ class EdrRecorder:
 
     def _end_capture(self) -> None:
         cap, self.capture = self.capture, None
+        assert cap is not None, "ended a capture that was not running"
         self.run_in_storage(self._finish, cap)
         if self.request_rate is not None:
             self.request_rate(None)
 
     # -- on the storage thread --
 
-    def _failed(self, cap: _Capture, what: str, exc: sqlite3.Error) -> None:
+    def _failed(self, cap: Capture, what: str, exc: sqlite3.Error) -> None:
         """A write the card refused: counted, logged on the window's first failure. The job
         ends here: an exception left in the storage thread's future would be seen by no
         one. The blocks already committed stay readable."""
@@ -678,7 +690,7 @@ class EdrRecorder:
 
     def _freeze(
         self,
-        cap: _Capture,
+        cap: Capture,
         peak_g: float,
         blocks: list[tuple[np.ndarray, np.ndarray]],
         at_trigger: dict[str, Any],
@@ -698,21 +710,21 @@ class EdrRecorder:
         if cap.edr_id is not None and self.on_pre_committed is not None:
             self.on_pre_committed(cap.edr_id)
 
-    def _append(self, cap: _Capture, words: np.ndarray, t_s: np.ndarray) -> None:
+    def _append(self, cap: Capture, words: np.ndarray, t_s: np.ndarray) -> None:
         if cap.edr_id is not None:
             try:
                 self.store.append_post(cap.edr_id, words, t_s)
             except sqlite3.Error as exc:
                 self._failed(cap, "post-trigger block", exc)
 
-    def _finish(self, cap: _Capture) -> None:
+    def _finish(self, cap: Capture) -> None:
         if cap.edr_id is not None:
             try:
                 self.store.finish_window(cap.edr_id)
             except sqlite3.Error as exc:
                 self._failed(cap, "summary", exc)
 
-    def attach_event(self, event: dict[str, Any]) -> _Capture | None:
+    def attach_event(self, event: dict[str, Any]) -> Capture | None:
         """Give a crash's driving event (an impact) to the window it falls in (a storage
         job); that window's capture, or None."""
         for cap in reversed(self.captures):
@@ -721,7 +733,7 @@ class EdrRecorder:
                 return cap
         return None
 
-    def _set_event(self, cap: _Capture, event: dict[str, Any]) -> None:
+    def _set_event(self, cap: Capture, event: dict[str, Any]) -> None:
         if cap.edr_id is not None:
             try:
                 self.store.set_event(cap.edr_id, event)

@@ -2,9 +2,11 @@
 
 Each subsystem declares its own section beside its code (drivers/adis16405/settings.py,
 drivers/gps/settings.py, estimator/settings.py, storage/settings.py, gyrogate/log.py,
-daemon/settings.py, uplink/settings.py, fleet/settings.py, gpsd/settings.py); only the
-vehicle's identity is declared here. `gyrogate config check FILE` and the example
-configuration are derived from these classes (gyrogate.settings.describe).
+daemon/settings.py, uplink/settings.py, fleet/settings.py, gpsd/settings.py, the vehicle's
+identity in gyrogate/vehicle_id.py). GatewaySettings has every section the daemon reads
+(gyrogate.daemon.service_settings.ServiceSettings) and the fleet server's beside them.
+`gyrogate config check FILE` and the example configuration are derived from these classes
+(gyrogate.settings.describe).
 """
 
 from __future__ import annotations
@@ -20,22 +22,13 @@ from gyrogate.estimator.settings import EstimatorSettings
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.gpsd.settings import GpsdSettings
 from gyrogate.log import LogSettings
-from gyrogate.settings import checked_by, section, setting
+from gyrogate.settings import section
 from gyrogate.storage.edr import EdrSettings
 from gyrogate.storage.settings import StorageSettings
 from gyrogate.uplink.settings import UplinkSettings
-from gyrogate.vehicle_id import vehicle_id_problem
+from gyrogate.vehicle_id import VehicleSettings
 
-
-@dataclass(frozen=True)
-class VehicleSettings:
-    # The fleet applies the same rule (bad_vehicle): a bad id would lose every record.
-    id: str = setting(
-        "car-001",
-        doc="vehicle identifier used in records and MQTT topics",
-        check=checked_by(vehicle_id_problem),
-        live=True,
-    )
+__all__ = ["GatewaySettings", "VehicleSettings"]
 
 
 @dataclass(frozen=True)

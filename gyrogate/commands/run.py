@@ -186,6 +186,16 @@ def _settings(args: argparse.Namespace):
     return settings
 
 
+def _reloader(path: str | None):
+    """SIGHUP's settings: the file reread whole (the same checks as at the start)."""
+    if not path:
+        return None
+    from gyrogate.app.config import GatewaySettings
+    from gyrogate.settings import load_settings_file
+
+    return lambda: load_settings_file(GatewaySettings, path)
+
+
 def _has_table(path: str | None, name: str) -> bool:
     import tomllib
 
@@ -255,7 +265,7 @@ def _run(args: argparse.Namespace) -> int:
         open_devices,
         data_dir=data_dir,
         run_dir=run_dir,
-        config_path=args.config or args.sim_config,
+        reload_settings=_reloader(args.config or args.sim_config),
         duration_s=args.duration,
         store_options=store_options,
         mode=mode,
