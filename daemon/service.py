@@ -2,25 +2,12 @@
 
 `GatewayService` is an async context manager. Entering it opens the store and the devices
 and starts the components in one TaskGroup under the Supervisor's restart rule
-(daemon/supervisor.py):
-
-- sensor (SensorSupervisor, daemon/sensor.py): probe, configuration, acquisition thread,
-  each block's health check, re-probe;
-- storage (StorageWriter, daemon/storage_writer.py): blocks, fixes and heading records
-  through the one storage thread;
-- estimator (EstimatorRunner, daemon/estimation.py): pipeline, declination, learned-state
-  file;
-- gps (GpsIngest, daemon/gps_ingest.py): fixes from the receiver;
-- events (DrivingEventsRunner, daemon/driving_events.py): the driving events and the event
-  data recorder, fed every block and fix; its detector-state file;
-- uplink, gpsd (daemon/outputs.py), when configured;
-- status, watchdog, deadline (daemon/periodic.py).
-
-Each component gives its own sections of status.json (`status()`) and its own part of the
-stop (`stop_steps()`), which runs in the phase order of daemon/stopping.py within one
-deadline, STOP_BUDGET_S from the stop request (SIGTERM, SIGINT, the duration). Threads
-(daemon/threads.py): the acquisition thread, the storage thread (the only one that touches
-the BlockStore) and `gyrogate-io` workers; the rest runs on the event loop.
+(daemon/supervisor.py): sensor (daemon/sensor.py), storage (storage_writer.py), estimator
+(estimation.py), gps (gps_ingest.py), events (driving_events.py), uplink and gpsd when
+configured (outputs.py), status, watchdog and deadline (periodic.py). Each gives its own
+sections of status.json (`status()`) and its part of the stop (`stop_steps()`), run in the
+phase order of daemon/stopping.py within one deadline from the stop request (SIGTERM,
+SIGINT, the duration); SIGHUP is daemon/reload.py. Threads: daemon/threads.py.
 """
 
 from __future__ import annotations
@@ -41,21 +28,22 @@ from gyrogate.daemon.estimation import STATE_NAME, STATE_VERSION, EstimatorRunne
 from gyrogate.daemon.gps_ingest import GpsIngest
 from gyrogate.daemon.outputs import GpsdOutput, UplinkOutput
 from gyrogate.daemon.periodic import Deadline, StatusPublisher, Watchdog
+from gyrogate.daemon.reload import reload_settings
 from gyrogate.daemon.sdnotify import Notifier
 from gyrogate.daemon.sensor import SensorSupervisor
 from gyrogate.daemon.service_settings import ServiceSettings
 from gyrogate.daemon.stopping import (
     CLOSING_PHASES,
     STOP_BUDGET_S,
-    STOP_PHASES,
     StopClock,
     StopStep,
     run_phases,
+    run_stop,
 )
 from gyrogate.daemon.storage_writer import StorageWriter
 from gyrogate.daemon.supervisor import Component, Supervisor, status_sections
 from gyrogate.daemon.threads import GuardedStore, IoExecutor, StorageExecutor
-from gyrogate.log import RepeatLimiter, configure_logging, get_logger
+from gyrogate.log import RepeatLimiter, get_logger
 from gyrogate.storage import BlockStore
 
 if TYPE_CHECKING:
@@ -70,8 +58,6 @@ _T = TypeVar("_T")
 _Ts = TypeVarTuple("_Ts")
 
 __all__ = ["STATE_NAME", "STATE_VERSION", "STOP_BUDGET_S", "GatewayService", "ServiceSettings"]
-
-_STOPPING_PHASES = tuple(p for p in STOP_PHASES if p not in CLOSING_PHASES and p != "halt")
 
 
 class GatewayService:
@@ -232,20 +218,13 @@ class GatewayService:
 
     async def __aexit__(self, *exc: object) -> None:
         self.request_stop()
+        tg = self._tg
+        assert tg is not None
         steps = self._stop_steps()
-        try:
-            await run_phases(("halt",), steps, self.stop_clock)
-            assert self._tg is not None
-            await self._tg.__aexit__(None, None, None)
-        finally:
-            self.notifier.stopping()
-            try:
-                await run_phases(_STOPPING_PHASES, steps, self.stop_clock)
-            except Exception as exc:  # the closing below must still run: logged, exit code 1
-                log.exception("daemon.shutdown_error", error=str(exc))
-                self.exit_code = 1
-            finally:
-                await run_phases(CLOSING_PHASES, steps, self.stop_clock)
+        if not await run_stop(
+            steps, self.stop_clock, lambda: tg.__aexit__(None, None, None), self.notifier.stopping
+        ):
+            self.exit_code = 1
         log.info(
             "daemon.stopped",
             blocks=self.acq.stats.blocks if self.acq else 0,
@@ -355,29 +334,10 @@ class GatewayService:
     # -- SIGHUP -----------------------------------------------------------------------
 
     def reload(self) -> None:
-        """Reread the configuration. Live: log level, vehicle id, storage.max_bytes and the
-        [daemon] intervals (status, state, heading, GPS silence and hold, re-probe).
-        Everything about the devices (imu, gps), the estimator, the uplink, gpsd and the
-        data directory needs a restart: each component says so, and it is logged, not
-        applied."""
+        """Reread the configuration; what is live is applied (daemon/reload.py)."""
         if self._reload_settings is None:
             log.info("daemon.reload", note="no configuration file to reload")
             return
-        from gyrogate.settings import ConfigError, apply_live
-
-        self.notifier.notify("RELOADING=1", f"MONOTONIC_USEC={time.clock_gettime_ns(1) // 1000}")
-        try:
-            new = self._reload_settings()
-        except ConfigError as exc:
-            self.error(f"reload failed: {exc}")
-            log.error("daemon.reload_failed", error=str(exc), note="keeping the old settings")
-            self.notifier.ready()
-            return
-        configure_logging(new.log.level)
-        # One comparison: the live fields to run with and the key paths waiting for a restart;
-        # the components compare against the settings still in force before they change.
-        merged, restart = apply_live(self.settings, new)
-        components = self.supervisor.apply(new) if self.supervisor is not None else []
-        self.settings = merged
-        log.info("daemon.reloaded", needs_restart=restart or None, components=components or None)
-        self.notifier.ready()
+        self.settings = reload_settings(
+            self.settings, self._reload_settings, self.supervisor, self.notifier, self.error
+        )

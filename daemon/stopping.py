@@ -24,21 +24,23 @@ log = get_logger("gyrogate.daemon")
 # (systemd/gyrogate.service), with room for the interpreter's own exit.
 STOP_BUDGET_S = 6.5
 
-# The order of the stop. "halt" runs while the components' tasks still run (their input
-# ends, so they can); the others after the TaskGroup has ended.
-STOP_PHASES = (
-    "halt",  # the sensor's probe or acquisition thread (its partial block handed on), the GPS
+# The order of the stop, in three parts: while the components' tasks still run (their input
+# ends, so that they can), after their TaskGroup ended, and whatever happened before (a step
+# that raised, a start that failed half way).
+HALT_PHASES = ("halt",)  # the sensor's probe or acquisition (its partial block handed on), GPS
+FINISH_PHASES = (
     "flush",  # the last, partial interval's records and the driving events still open
     "commit",  # the records still waiting, then everything queued for the storage thread
     "save",  # the learned-state files, together
     "drain",  # after a --duration run with --drain-s: the outbox, until acknowledged
     "publish",  # the repeat summaries and the last status.json
+)
+CLOSING_PHASES = (
     "disconnect",  # the uplink (its MQTT goodbye) and the gpsd server
     "close",  # the GPS port and the recorder's file
     "release",  # what every component used: the store, then the devices and the threads
 )
-# Run whatever happened before (a step that raised, a start that failed half way).
-CLOSING_PHASES = ("disconnect", "close", "release")
+STOP_PHASES = HALT_PHASES + FINISH_PHASES + CLOSING_PHASES
 
 
 @dataclass(frozen=True)
@@ -113,3 +115,28 @@ async def run_phases(phases: Iterable[str], steps: Iterable[StopStep], clock: St
         for step in mine:
             if not step.together:
                 await step.run(clock.bounded_s(step.timeout_s, step.keep_s))
+
+
+async def run_stop(
+    steps: list[StopStep],
+    clock: StopClock,
+    join: Callable[[], Awaitable[object]],
+    on_joined: Callable[[], object],
+) -> bool:
+    """The whole stop: the halt, join() (the components' TaskGroup), on_joined() (systemd's
+    STOPPING=1), the finishing phases, then the closing ones whatever happened. False when a
+    finishing step raised (logged with its traceback; the daemon then exits with 1)."""
+    ok = True
+    try:
+        await run_phases(HALT_PHASES, steps, clock)
+        await join()
+    finally:
+        on_joined()
+        try:
+            await run_phases(FINISH_PHASES, steps, clock)
+        except Exception as exc:  # the closing below must still run: logged, exit code 1
+            log.exception("daemon.shutdown_error", error=str(exc))
+            ok = False
+        finally:
+            await run_phases(CLOSING_PHASES, steps, clock)
+    return ok
