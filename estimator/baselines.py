@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -40,6 +40,8 @@ from gyrogate.estimator.api import EstimatorContext
 from gyrogate.estimator.integrate import DEFAULT_MAX_DT_S
 from gyrogate.estimator.tilt import TiltEkf, TiltSettings
 from gyrogate.records import GpsSeries, HeadingSeries, ImuSeries
+
+_S = TypeVar("_S", bound="GyroHeadingSettings")
 
 _D2R = math.pi / 180.0
 _R2D = 180.0 / math.pi
@@ -65,7 +67,7 @@ class GyroHeadingSettings:
     tilt: TiltSettings = field(default_factory=TiltSettings)
 
 
-def build_settings(cls: type, params: Mapping[str, Any]) -> Any:
+def build_settings(cls: type[_S], params: Mapping[str, Any]) -> _S:
     """A settings dataclass from keyword parameters, `tilt` given as TiltSettings or a
     mapping; unknown names raise TypeError naming them."""
     known = {f.name for f in fields(cls)}
@@ -83,7 +85,10 @@ class GyroHeadingEstimator:
     """The shared pipeline; subclasses set `name` and override the bias hooks."""
 
     name: ClassVar[str] = "gyro"
-    settings_class: ClassVar[type] = GyroHeadingSettings
+    # A subclass sets its own (a subclass of GyroHeadingSettings) and declares `settings`
+    # as that type.
+    settings_class: ClassVar[type[GyroHeadingSettings]] = GyroHeadingSettings
+    settings: GyroHeadingSettings
 
     def __init__(self, context: EstimatorContext | None = None, **params: Any) -> None:
         self.context = context or EstimatorContext()
@@ -264,7 +269,8 @@ class StaticEstimator(GyroHeadingEstimator):
     """`static`: bias = mean of the first `static_samples` gyro samples, then frozen."""
 
     name: ClassVar[str] = "static"
-    settings_class: ClassVar[type] = StaticSettings
+    settings_class: ClassVar[type[GyroHeadingSettings]] = StaticSettings
+    settings: StaticSettings
 
     def __init__(self, context: EstimatorContext | None = None, **params: Any) -> None:
         super().__init__(context, **params)

@@ -35,7 +35,7 @@ from typing import Any, ClassVar
 
 from gyrogate.estimator.angles import wrap180_scalar
 from gyrogate.estimator.api import EstimatorContext
-from gyrogate.estimator.baselines import StaticEstimator, StaticSettings
+from gyrogate.estimator.baselines import GyroHeadingSettings, StaticEstimator, StaticSettings
 from gyrogate.estimator.median import RunningMedian
 
 
@@ -123,11 +123,12 @@ class PaperEstimator(StaticEstimator):
     """The seed paper's dynamic bias compensation (see the module docstring)."""
 
     name: ClassVar[str] = "paper"
-    settings_class: ClassVar[type] = PaperSettings
+    settings_class: ClassVar[type[GyroHeadingSettings]] = PaperSettings
+    settings: PaperSettings
 
     def __init__(self, context: EstimatorContext | None = None, **params: Any) -> None:
         super().__init__(context, **params)
-        s: PaperSettings = self.settings
+        s = self.settings
         self.loops = [NullLoop(s.median_order, s.diff_window_s) for _ in range(3)]
         # Gyro-only roll and pitch (degrees) that the X and Y loops compare with the EKF.
         self.gyro_roll_deg: float | None = None
@@ -147,7 +148,7 @@ class PaperEstimator(StaticEstimator):
     def _after_sample(
         self, t: float, dt: float, gap: bool, compass_deg: float, rates: tuple[float, float, float]
     ) -> None:
-        s: PaperSettings = self.settings
+        s = self.settings
         tilt = self.tilt
         phi, th = tilt.roll_rad, tilt.pitch_rad
         cx, cy, cz = rates
