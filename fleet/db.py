@@ -360,10 +360,13 @@ class FleetDB:
         if engine.dialect.name != "postgresql":
             metadata.create_all(engine, checkfirst=True)
             return cls(engine)
-        metadata.create_all(
-            engine, tables=[t for t in metadata.sorted_tables if t is not headings], checkfirst=True
-        )
         with engine.begin() as conn:
+            partitions.lock_ddl(conn)
+            metadata.create_all(
+                conn,
+                tables=[t for t in metadata.sorted_tables if t is not headings],
+                checkfirst=True,
+            )
             kind = partitions.relkind(conn, "headings")
             if kind is None:
                 partitions.create_tables(conn, _PG_HEADINGS_COLUMNS)

@@ -26,7 +26,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from datetime import UTC, datetime
 
-from sqlalchemy import Connection
+from sqlalchemy import Connection, Engine, MetaData, Table
 
 DAY_S = 86400
 # Any fixed number: the advisory lock that serialises partition DDL of this schema.
@@ -80,10 +80,24 @@ def relkind(conn: Connection, table: str) -> str | None:
 
 
 def lock_ddl(conn: Connection) -> None:
-    """Serialise partition DDL of this schema until the transaction ends."""
+    """Serialise the DDL of this schema (tables, partitions) until the transaction ends."""
     conn.exec_driver_sql(
         "SELECT pg_advisory_xact_lock(%(k)s, hashtext(current_schema()))", {"k": _DDL_LOCK}
     )
+
+
+def create_missing_tables(
+    engine: Engine, metadata: MetaData, tables: list[Table] | None = None
+) -> None:
+    """metadata.create_all, serialised between processes on PostgreSQL: workers started
+    together (systemd, the supervisor) would otherwise race on CREATE TABLE IF NOT EXISTS,
+    and the loser fails on pg_type's unique index."""
+    if engine.dialect.name != "postgresql":
+        metadata.create_all(engine, tables=tables, checkfirst=True)
+        return
+    with engine.begin() as conn:
+        lock_ddl(conn)
+        metadata.create_all(conn, tables=tables, checkfirst=True)
 
 
 def existing_days(conn: Connection) -> set[int]:

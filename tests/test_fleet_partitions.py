@@ -118,6 +118,36 @@ def test_concurrent_writers_create_a_new_day_once(db):
     assert db.count() == 20
 
 
+def test_workers_started_together_on_an_empty_schema_all_open_it(schema):
+    """systemd or the supervisor starts N workers at once: each creates the missing tables,
+    and none may fail on another's CREATE TABLE (a worker that did never subscribed)."""
+    from gyrogate.fleet.events import EventStore
+
+    n = 6
+    barrier = threading.Barrier(n)
+    errors: list[BaseException] = []
+    opened: list[FleetDB] = []
+
+    def start() -> None:
+        barrier.wait(30)
+        try:
+            fleet = FleetDB.open(PG_URL, pg_schema=schema)
+            opened.append(fleet)
+            EventStore(fleet.engine)
+        except Exception as exc:  # collected for the assertion below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=start) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    for fleet in opened:
+        fleet.close()
+    assert errors == []
+    assert len(opened) == n
+
+
 def _schema_of(db) -> str:
     return sql(db, "SELECT current_schema()")[0][0]
 
