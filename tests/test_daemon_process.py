@@ -226,7 +226,7 @@ def test_full_card_evicts_and_goes_on(tmp_path: Path) -> None:
     assert not math.isnan(s["estimate"]["heading_deg"])
 
 
-@pytest.mark.slow
+@pytest.mark.field
 def test_sigkill_at_30_random_moments(tmp_path: Path) -> None:
     import random
 

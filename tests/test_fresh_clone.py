@@ -9,7 +9,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
+@pytest.mark.field
 def test_make_demo_on_a_fresh_clone(tmp_path):
     if shutil.which("git") is None or shutil.which("make") is None:
         pytest.skip("git and make are needed for the fresh-clone test")

@@ -108,11 +108,11 @@ def test_sigkill_while_a_full_page_budget_forces_evictions(tmp_path):
     assert _kill_loop(tmp_path, kills=2, page_budget=60, seed=2) > 1
 
 
-@pytest.mark.slow
+@pytest.mark.field
 def test_sigkill_at_30_random_moments(tmp_path):
     assert _kill_loop(tmp_path, kills=30, seed=3) == 1
 
 
-@pytest.mark.slow
+@pytest.mark.field
 def test_sigkill_30_times_under_a_full_page_budget(tmp_path):
     assert _kill_loop(tmp_path, kills=30, page_budget=60, seed=4) > 1

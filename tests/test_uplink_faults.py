@@ -50,7 +50,7 @@ def _run(tmp_path, broker, fault: LeonFault, drive_s: float):
 
 @pytest.mark.parametrize(
     "name",
-    [pytest.param(n, marks=() if n in FAST else pytest.mark.slow) for n in FAULTS],
+    [pytest.param(n, marks=() if n in FAST else pytest.mark.field) for n in FAULTS],
 )
 def test_drive_through_fault_delivers_everything(tmp_path, mqtt_broker, name):  # noqa: F811
     # 5 simulated minutes for the slow set, 2 for the fast one
