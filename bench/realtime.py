@@ -19,6 +19,7 @@ tens to hundreds of ms, and such stalls land in both at once.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import math
 import os
@@ -81,6 +82,37 @@ class _TimedTransfers:
         self.cpu_s += time.thread_time() - t0
         self.calls += 1
         return rx
+
+
+class _GcPauses:
+    """The collector's pauses, from gc.callbacks: it holds the GIL, so every thread of the
+    daemon (acquisition too) waits them out."""
+
+    def __init__(self) -> None:
+        self._started: dict[int, float] = {}
+        self.ms_by_generation: dict[int, list[float]] = {0: [], 1: [], 2: []}
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        tid = threading.get_ident()
+        if phase == "start":
+            self._started[tid] = time.perf_counter()
+        elif (t0 := self._started.pop(tid, None)) is not None:
+            self.ms_by_generation[info["generation"]].append((time.perf_counter() - t0) * 1e3)
+
+    def reset(self) -> None:
+        for pauses in self.ms_by_generation.values():
+            pauses.clear()
+
+    def result(self) -> dict[str, Any]:
+        gc.callbacks.remove(self._callback)
+        every = [ms for pauses in self.ms_by_generation.values() for ms in pauses]
+        return {
+            "gc_collections": {str(g): len(p) for g, p in self.ms_by_generation.items()},
+            "gc_pause_max_ms": max(every, default=0.0),
+            "gc_pause_total_ms": sum(every),
+            "gc_pauses_over_10ms": sum(ms > 10.0 for ms in every),
+        }
 
 
 class _Window:
@@ -169,6 +201,7 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
     from gyrogate.log import configure_logging
 
     configure_logging("warning")
+    gc_pauses = _GcPauses()
     s = GatewaySettings()
     s = replace(s, imu=replace(s.imu, rate_hz=rate_hz))
     dev = open_sim_devices(s, scenario, speed=1.0, start_s=30.0)
@@ -202,6 +235,7 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
                 assert svc.acq is not None
                 print(json.dumps({"start_s": svc.acq.start_s}), flush=True)
                 window = _Window(svc.acq.stats)
+                gc_pauses.reset()
                 threads0, emu0, proc0 = _threads_cpu_s(), timed.cpu_s, _process_cpu_s()
                 calls0, t0 = timed.calls, time.monotonic()
                 await svc.sleep(seconds)
@@ -227,6 +261,7 @@ def daemon_run(rate_hz: float, seconds: float, scenario: str = "paper10") -> dic
             out["estimated_samples"] = svc.pipeline.samples if svc.pipeline else 0
             out["records"] = svc.records_written
             out["max_rss_kib"] = _max_rss_kib()
+            out.update(gc_pauses.result())
             return out
 
         return asyncio.run(main())
