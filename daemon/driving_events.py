@@ -2,6 +2,7 @@
 
 `DrivingEventsRunner` owns the recorder's file (`<db>.edr.sqlite` beside the main database:
 the `EdrStore` and the `EventOutbox`, both opened and used on the storage thread) and the
+`EdrUploadQueue`, the windows' upload progress the uplink reads, and the
 `EdrComponent` built once the sensor is configured, with the pipeline's gyro range and
 mounting. The sensor hands it every RawBlock and the GPS ingest every fix, on the event loop;
 the component's writes are jobs on the storage thread (`StorageExecutor.submit`, in order).
@@ -28,6 +29,7 @@ from gyrogate.daemon.status import set_aside
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix
 from gyrogate.storage.edr import EdrStore, edr_path
+from gyrogate.storage.edr_upload import EdrUploadQueue
 from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import database_path
 
@@ -49,6 +51,7 @@ class DrivingEventsRunner:
         self.host = host
         self.store: EdrStore | None = None
         self.outbox: EventOutbox | None = None
+        self.upload: EdrUploadQueue | None = None  # the windows' upload (uplink)
         self.component: EdrComponent | None = None
         self.state_restore: dict[str, Any] = {"restored": False}
         self.errors = 0
@@ -65,6 +68,7 @@ class DrivingEventsRunner:
         path = self.path()
         self.store = await h.in_storage(EdrStore.open, path, h.settings.edr, timeout_s=30.0)
         self.outbox = await h.in_storage(EventOutbox.open, path, timeout_s=30.0)
+        self.upload = await h.in_storage(EdrUploadQueue.open, self.store, timeout_s=30.0)
 
     def build(self, imu: Any) -> None:
         """The component for the configured sensor (after it is configured), with the saved
@@ -87,7 +91,7 @@ class DrivingEventsRunner:
 
     async def close(self) -> None:
         """The recorder's file (after the storage backlog, so its last jobs ran)."""
-        for name in ("outbox", "store"):
+        for name in ("upload", "outbox", "store"):
             item = getattr(self, name)
             if item is None:
                 continue

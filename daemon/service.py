@@ -326,6 +326,7 @@ class GatewayService:
                 in_storage=self.in_storage,
                 restart_backoff=lambda: Backoff(1.0, 30.0),
                 events=self.events.outbox,
+                edr=self.events.upload,
             )
             uplink.live_tracking = self.estimation.live_tracking  # the fleet's downlink command
             self.uplink_output = UplinkOutput(self, uplink)

@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from gyrogate import __version__
 from gyrogate.fleet.commands import add_command_routes
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.edr import EdrFleetStore, add_edr_routes
 from gyrogate.fleet.events import EventStore, add_event_routes
 from gyrogate.fleet.groups import visible_vehicles
 from gyrogate.fleet.http_ingest import make_router
@@ -146,6 +147,7 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
         return JSONResponse(await run_in_threadpool(lambda: with_encodings(db, visible)))
 
     add_event_routes(app, EventStore(db.engine), reader, check_vehicle)  # fleet.events
+    add_edr_routes(app, EdrFleetStore(db.engine), reader, check_vehicle)  # fleet.edr
 
     @app.get(
         "/api/v1/vehicles/{vehicle}/latest",

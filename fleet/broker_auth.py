@@ -4,10 +4,12 @@ The broker, not the topic name, decides who a vehicle is. Every vehicle has a br
 named by its id, whose password is its token (`gyrogate fleet add-vehicle`); the ACL lets it
 publish only under `<prefix>/<id>/` (records, its retained status and its last will) and read
 only its own command topics `<prefix>/<id>/cmd/#`. Ingest workers have accounts of their own
-(`gyrogate fleet add-worker`) that may read every vehicle's records and statuses, through
-the shared subscription; the fleet server's command client (fleet/commands.py) logs in with
+(`gyrogate fleet add-worker`) that may read every vehicle's records, statuses, driving events
+and event data recorder windows (`<prefix>/+/edr`), through the shared subscription; the fleet server's command client (fleet/commands.py) logs in with
 the same account, so a worker may also publish every vehicle's commands `<prefix>/+/cmd/#`
-and read every vehicle's acknowledgements `<prefix>/+/ack`, and publish nothing else.
+and read every vehicle's acknowledgements `<prefix>/+/ack` (the ingest workers send the
+`edr_ack` of a window they stored whole), and publish nothing else. A vehicle's own
+`<prefix>/<id>/edr` falls under its `<prefix>/<id>/#`: no car may publish another's window.
 Anonymous access is off.
 
 The database keeps only the hashes, in mosquitto's own `$7$` format (PBKDF2-SHA512, what
@@ -150,6 +152,9 @@ def acl_text(accts: list[Account], topic_prefix: str) -> str:
             # its topic filter without the $share/<group>/ part.
             lines.append(f"topic read {topic_prefix}/+/heading")
             lines.append(f"topic read {topic_prefix}/+/status")
+            # driving events and the event data recorder's windows (fleet/edr.py)
+            lines.append(f"topic read {topic_prefix}/+/event")
+            lines.append(f"topic read {topic_prefix}/+/edr")
             # fleet/commands.py: commands out (retained, cleared once answered), answers in
             lines.append(f"topic write {topic_prefix}/+/cmd/#")
             lines.append(f"topic read {topic_prefix}/+/ack")

@@ -16,12 +16,19 @@ appends a line per committed batch (its `ingested_at` stamp in microseconds and 
 commit returned): the ingest bench's latency is measured to that, since the stamp is taken
 before the transaction.
 
+The same group takes the event data recorder's windows (`+/edr`, fleet.edr): each message
+checked and stored once, and when a window's last chunk is stored the worker publishes its
+`edr_ack` command to the car (after the commit, before the message's PUBACK: a worker killed
+in between gets the message again and acknowledges again); the car's answers (`+/ack`) to
+those are recorded and the retained command cleared.
+
 Acks of messages received on an earlier connection are not sent: after a reconnect the broker
 resends them (same packet id, DUP set) and those copies are acked once stored again.
 """
 
 from __future__ import annotations
 
+import json
 import queue
 import socket
 import ssl
@@ -37,6 +44,7 @@ from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
 from gyrogate.fleet.db import PARTITION_DAYS_AHEAD, FleetDB, stamp_us
+from gyrogate.fleet.edr import EdrFleetStore, ack_command, ack_topic, edr_id_of_ack, parse_edr
 from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_status
@@ -49,6 +57,9 @@ RETRY_MIN_S = 0.2
 RETRY_MAX_S = 10.0
 # PostgreSQL: how often the writer makes sure the next days' partitions exist.
 PARTITIONS_CHECK_S = 3600.0
+# The broker drops a retained edr_ack nobody fetched after this long (a car off the road
+# for a month sends its window's chunks again on return, and gets the command anew).
+EDR_ACK_EXPIRY_S = 30 * 86400
 
 
 def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
@@ -146,6 +157,22 @@ def _ack_qos1(client: mqtt.Client, mids: list[int]) -> None:
 _PUBACK = struct.Struct("!BBH")
 
 
+_KINDS = ("heading", "status", "event", "edr", "ack")
+
+
+def _edr_ack_of(payload: bytes, vehicle: str) -> list[tuple[str, int]]:
+    """[(vehicle, edr_id)] when the car's answer accepts an edr_ack; [] for any other answer
+    (fleet/commands.py records those of live tracking)."""
+    try:
+        ack = json.loads(payload)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return []
+    if not isinstance(ack, dict) or ack.get("vehicle") != vehicle or ack.get("accepted") is not True:
+        return []
+    edr_id = edr_id_of_ack(ack.get("id"))
+    return [] if edr_id is None else [(vehicle, edr_id)]
+
+
 @dataclass
 class _Message:
     mid: int
@@ -156,6 +183,8 @@ class _Message:
     rejects: list[Reject]
     statuses: list = field(default_factory=list)  # (vehicle, online, t_unix_s)
     events: list = field(default_factory=list)  # driving events' rows (fleet.events)
+    edr: list = field(default_factory=list)  # checked recorder messages (fleet.edr)
+    edr_acks: list = field(default_factory=list)  # (vehicle, edr_id) the car acknowledged
 
 
 class VehicleRegistry:
@@ -247,6 +276,9 @@ class MqttIngestWorker:
         self.encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
         self.event_store = EventStore(db.engine)
         self.events_stored = 0
+        self.edr_store = EdrFleetStore(db.engine)
+        self.edr_acks_sent = 0
+        self.edr_acks_answered = 0
         # Drain mode: messages received and not yet acked, when the last one came, and
         # whether the session's subscriptions are gone (or there was no session at all).
         self._unacked = 0
@@ -264,6 +296,19 @@ class MqttIngestWorker:
     @property
     def event_filter(self) -> str:
         return f"$share/{self.settings.group}/{self._prefix}+/event"
+
+    @property
+    def edr_filter(self) -> str:
+        return f"$share/{self.settings.group}/{self._prefix}+/edr"
+
+    @property
+    def ack_filter(self) -> str:
+        # the cars' answers to commands: those to edr_ack are this worker's business
+        return f"$share/{self.settings.group}/{self._prefix}+/ack"
+
+    def _filters(self) -> list[str]:
+        return [self.topic_filter, self.status_filter, self.event_filter, self.edr_filter,
+                self.ack_filter]  # fmt: skip
 
     @property
     def status_filter(self) -> str:
@@ -308,13 +353,11 @@ class MqttIngestWorker:
             filter=self.topic_filter,
         )
         if not self.drain_only:
-            client.subscribe(
-                [(self.topic_filter, 1), (self.status_filter, 1), (self.event_filter, 1)]
-            )
+            client.subscribe([(f, 1) for f in self._filters()])
         elif flags.session_present:
             # Leave the group first so the broker queues nothing new here; what it queued
             # already stays in the session and keeps coming until it is all acked.
-            client.unsubscribe([self.topic_filter, self.status_filter, self.event_filter])
+            client.unsubscribe(self._filters())
         else:
             self._drain_unsubscribed.set()  # no session on the broker: nothing to drain
 
@@ -345,9 +388,15 @@ class MqttIngestWorker:
             topic = msg.topic
             vehicle = "?"
             kind = topic.rpartition("/")[2]
-            if topic.startswith(self._prefix) and kind in ("heading", "status", "event"):
+            if topic.startswith(self._prefix) and kind in _KINDS:
                 vehicle = topic[len(self._prefix) : -len(kind) - 1] or "?"
-            if kind == "event":
+            if kind == "edr":
+                item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
+                item.edr, item.rejects = parse_edr(msg.payload, vehicle)
+            elif kind == "ack":
+                item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
+                item.edr_acks = _edr_ack_of(msg.payload, vehicle)
+            elif kind == "event":
                 item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
                 item.events, item.rejects = parse_events(msg.payload, vehicle)
             elif kind == "status":
@@ -414,6 +463,10 @@ class MqttIngestWorker:
                 stamp_s = time.time()
                 result = self.db.store(rows, statuses, now_s=stamp_s)
                 self.events_stored += self.event_store.store([e for m in batch for e in m.events])
+                complete = self.edr_store.store([e for m in batch for e in m.edr])
+                answered = [a for m in batch for a in m.edr_acks]
+                for vehicle, edr_id in answered:
+                    self.edr_store.car_acked(vehicle, edr_id)
                 committed_s = time.time()
                 break
             except (SQLAlchemyError, OSError) as exc:  # store() raised what a retry may cure
@@ -428,6 +481,12 @@ class MqttIngestWorker:
                 if self._stop.wait(delay_s):
                     return  # stopping: unacknowledged, so the broker delivers them again
                 delay_s = min(delay_s * 2, RETRY_MAX_S)
+        for vehicle, edr_id in complete:
+            self._send_edr_ack(vehicle, edr_id)
+        for vehicle, edr_id in answered:
+            # answered: a reconnection of the car must not bring it again
+            self.client.publish(ack_topic(self._prefix, vehicle, edr_id), b"", qos=1, retain=True)
+            self.edr_acks_answered += 1
         if self._commit_log is not None and rows:
             self._commit_log.write(f"{stamp_us(stamp_s)} {committed_s:.6f}\n")
         self.stats.batches += 1
@@ -451,6 +510,24 @@ class MqttIngestWorker:
         with self._unacked_lock:
             self._unacked -= len(batch)
 
+    def _send_edr_ack(self, vehicle: str, edr_id: int) -> None:
+        """Every chunk of the window is stored: the car may free it (uplink/commands.py)."""
+        props = Properties(PacketTypes.PUBLISH)
+        props.MessageExpiryInterval = EDR_ACK_EXPIRY_S
+        cmd = json.dumps(ack_command(vehicle, edr_id), separators=(",", ":"))
+        info = self.client.publish(
+            ack_topic(self._prefix, vehicle, edr_id), cmd, qos=1, retain=True, properties=props
+        )
+        if info.rc != mqtt.MQTT_ERR_SUCCESS:
+            # the car's next message of the window (it resends what was not acknowledged
+            # after a reconnect) brings another try
+            log.warning("edr ack not published", vehicle=vehicle, edr_id=edr_id,
+                        error=mqtt.error_string(info.rc))  # fmt: skip
+            return
+        self.edr_acks_sent += 1
+        self.edr_store.ack_sent(vehicle, edr_id)
+        log.info("edr window complete; acknowledged to the car", vehicle=vehicle, edr_id=edr_id)
+
     def _send_pubacks(self, mids: list[int]) -> None:
         _ack_qos1(self.client, mids)
 
@@ -461,7 +538,7 @@ class MqttIngestWorker:
     def _screen_vehicles(self, batch: list[_Message]) -> None:
         """Turn the rows and statuses of unregistered vehicles into unknown_vehicle rejects
         (or register them, with auto_register). Raises on a database error (retried)."""
-        wanted = {m.vehicle for m in batch if m.rows or m.statuses or m.events}
+        wanted = {m.vehicle for m in batch if m.rows or m.statuses or m.events or m.edr}
         unknown = self._vehicles.unknown(wanted)
         if unknown and self.settings.auto_register:
             self.db.register_vehicles(unknown)
@@ -469,10 +546,13 @@ class MqttIngestWorker:
             self._vehicles.learn(unknown)
             unknown = set()
         for m in batch:
-            if m.vehicle in unknown and (m.rows or m.statuses or m.events):
-                what = f"{len(m.rows)} records" if m.rows else "events" if m.events else "a status"
+            if m.vehicle in unknown and (m.rows or m.statuses or m.events or m.edr):
+                what = (
+                    f"{len(m.rows)} records" if m.rows else "events" if m.events
+                    else "an edr message" if m.edr else "a status"
+                )  # fmt: skip
                 m.rejects.append(Reject("unknown_vehicle", f"{what} of unregistered {m.vehicle}"))
-                m.rows, m.statuses, m.events = [], [], []
+                m.rows, m.statuses, m.events, m.edr = [], [], [], []
 
     def _flush_rejects(self) -> None:
         self.rejects.flush_to(self.db)

@@ -105,6 +105,13 @@ class EdrSettings:
         min=0.05,
         max=30.0,
     )
+    upload_blocks_per_chunk: int = setting(
+        4,
+        doc="raw blocks per upload message (a 240 Hz block is 1.3 kB: 4 are about 1.6 s of "
+        "a 27 kbit/s GPRS uplink); a window keeps the chunking its upload began with",
+        min=1,
+        max=64,
+    )
 
 
 def edr_path(db_path: str | Path) -> Path:
@@ -515,6 +522,25 @@ class EdrStore:
                 raise ValueError(f"window {edr_id} block {r['n']}: {exc}") from None
             out.append((r["phase"], w, t))
         return out
+
+    def block_count(self, edr_id: int) -> int:
+        (n,) = self._conn.execute(
+            "SELECT COUNT(*) FROM edr_block WHERE window_id=?", (edr_id,)
+        ).fetchone()
+        return int(n)
+
+    def raw_blocks(
+        self, edr_id: int, first: int, count: int
+    ) -> list[tuple[int, str, int, int, bytes, bytes]]:
+        """(n, phase, n_frames, crc32, words, t_s) of `count` blocks from the `first`-th in
+        order, the bytes exactly as stored (not decoded, not checked): what the upload
+        sends."""
+        rows = self._conn.execute(
+            "SELECT n, phase, n_frames, crc32, words, t_s FROM edr_block WHERE window_id=? "
+            "ORDER BY n LIMIT ? OFFSET ?",
+            (edr_id, count, first),
+        ).fetchall()
+        return [(r[0], r[1], r[2], r[3], bytes(r[4]), bytes(r[5])) for r in rows]
 
     def imu(self, edr_id: int) -> ImuSeries:
         """A window's samples decoded to the vehicle frame, as the daemon saw them."""

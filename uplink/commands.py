@@ -13,6 +13,15 @@ kind, a time still ahead and at most MAX_LIVE_S ahead), applies an accepted one 
 tracking: the record policy saves every candidate until `until_unix_s`, then falls back by
 itself), and returns the acknowledgement to publish on `<prefix>/<vehicle>/ack`:
 `{"v": 1, "id": ..., "vehicle": ..., "accepted": bool, "reason": ..., "t_unix_s": ...}`.
+
+The fleet's acknowledgement of an event data recorder window, once it stored every chunk
+(fleet/edr.py), is the command `edr_ack` on `<prefix>/<vehicle>/cmd/edr-ack/<edr_id>` (a
+topic per window, so that the retained acknowledgements of several windows all wait for a
+car that is offline): `{"v": 1, "id": ..., "vehicle": ..., "kind": "edr_ack", "edr_id": N}`.
+`handle_async` applies it through `on_edr_ack(edr_id)` (the uplink: `EdrUploadQueue
+.acknowledge` on the storage thread), which frees the window for the recorder's retention;
+an id this car does not hold is refused as `unknown_edr`, counted; one acknowledged before
+(a retained copy after a reconnect) is accepted again and changes nothing.
 A refused command (unknown kind, malformed, expired, another vehicle's) is counted by reason,
 logged once per reason per minute, and shown in the publisher's status (`gyrogate status`).
 The same command id seen again (a retained copy after a reconnect) is applied again, which
@@ -23,9 +32,10 @@ from __future__ import annotations
 
 import json
 import math
+import sqlite3
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from gyrogate.log import get_logger
@@ -34,7 +44,8 @@ from gyrogate.vehicle_id import vehicle_id_problem
 log = get_logger(__name__)
 
 COMMAND_VERSION = 1
-KINDS = ("live_tracking",)
+KINDS = ("live_tracking", "edr_ack")
+EDR_ID_MAX = 2**63 - 1
 MAX_LIVE_S = 4 * 3600.0  # longest live tracking a command may ask for
 MAX_PAYLOAD_BYTES = 1024
 ID_MAX = 64
@@ -52,7 +63,8 @@ def parse_command(
     payload: bytes, topic_kind: str, vehicle: str, now_unix_s: float
 ) -> dict[str, Any]:
     """The command as a dict, or CommandRefused with one of: oversize, malformed,
-    bad_version, wrong_vehicle, unknown_kind, expired, too_long."""
+    bad_version, wrong_vehicle, unknown_kind, expired, too_long. topic_kind: the topic's
+    level after `cmd/` (`live-tracking`, `edr-ack`)."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise CommandRefused("oversize", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
@@ -71,6 +83,11 @@ def parse_command(
     kind = obj.get("kind")
     if kind not in KINDS or kind != topic_kind.replace("-", "_"):
         raise CommandRefused("unknown_kind", f"kind {kind!r} on topic .../cmd/{topic_kind}")
+    if kind == "edr_ack":
+        edr_id = obj.get("edr_id")
+        if isinstance(edr_id, bool) or not isinstance(edr_id, int) or not 1 <= edr_id <= EDR_ID_MAX:
+            raise CommandRefused("malformed", f"edr_id must be a positive integer, got {edr_id!r}")
+        return {"id": cid, "kind": kind, "edr_id": edr_id}
     until = obj.get("until_unix_s")
     if isinstance(until, bool) or not isinstance(until, int | float) or not math.isfinite(until):
         raise CommandRefused("malformed", f"until_unix_s must be a number, got {until!r}")
@@ -96,6 +113,9 @@ class CommandDesk:
         self.vehicle = vehicle
         self.clock = clock
         self.on_live_tracking: Callable[[float], None] | None = None
+        # edr_id -> "acknowledged", "already" or "unknown" (storage.edr_upload)
+        self.on_edr_ack: Callable[[int], Awaitable[str]] | None = None
+        self.edr_acks = 0
         self.accepted = 0
         self.refused: Counter[str] = Counter()
         self.last_refused: str | None = None
@@ -103,29 +123,66 @@ class CommandDesk:
         self._logged: dict[str, float] = {}
 
     def handle(self, topic: str, payload: bytes) -> dict[str, Any]:
-        """The acknowledgement (a dict to publish as JSON) of one command message."""
+        """The acknowledgement (a dict to publish as JSON) of one command message that
+        needs no waiting (live tracking; an edr_ack is refused here: handle_async)."""
         now = self.clock()
-        kind = topic.rpartition("/")[2]
         cid = None
         try:
-            cmd = parse_command(payload, kind, self.vehicle, now)
+            cmd = parse_command(payload, _topic_kind(topic), self.vehicle, now)
             cid = cmd["id"]
-            if self.on_live_tracking is None:
-                raise CommandRefused("unavailable", "the daemon takes no live tracking yet")
-            self.on_live_tracking(cmd["until_unix_s"])
+            if cmd["kind"] != "live_tracking":
+                raise CommandRefused("unavailable", f"{cmd['kind']} needs handle_async")
+            self._live_tracking(cmd)
         except CommandRefused as exc:
-            self.refused[exc.reason] += 1
-            self.last_refused = str(exc)[:200]
-            if now - self._logged.get(exc.reason, -math.inf) >= LOG_INTERVAL_S:
-                self._logged[exc.reason] = now
-                log.warning("uplink.command_refused", topic=topic, reason=str(exc)[:200])
-            if cid is None:
-                cid = _id_of(payload)
-            return self._ack(cid, False, exc.reason, now)
+            return self._refused(topic, payload, cid, exc, now)
         self.accepted += 1
-        self.live_until_unix_s = cmd["until_unix_s"]
-        log.info("uplink.live_tracking", id=cid, until_unix_s=cmd["until_unix_s"])
         return self._ack(cid, True, "", now)
+
+    async def handle_async(self, topic: str, payload: bytes) -> dict[str, Any]:
+        """As handle, for every kind: an edr_ack waits for the recorder's file."""
+        now = self.clock()
+        cid = None
+        try:
+            cmd = parse_command(payload, _topic_kind(topic), self.vehicle, now)
+            cid = cmd["id"]
+            if cmd["kind"] == "edr_ack":
+                await self._edr_ack(cmd)
+            else:
+                self._live_tracking(cmd)
+        except CommandRefused as exc:
+            return self._refused(topic, payload, cid, exc, now)
+        self.accepted += 1
+        return self._ack(cid, True, "", now)
+
+    def _live_tracking(self, cmd: dict[str, Any]) -> None:
+        if self.on_live_tracking is None:
+            raise CommandRefused("unavailable", "the daemon takes no live tracking yet")
+        self.on_live_tracking(cmd["until_unix_s"])
+        self.live_until_unix_s = cmd["until_unix_s"]
+        log.info("uplink.live_tracking", id=cmd["id"], until_unix_s=cmd["until_unix_s"])
+
+    async def _edr_ack(self, cmd: dict[str, Any]) -> None:
+        if self.on_edr_ack is None:
+            raise CommandRefused("unavailable", "no event data recorder here")
+        try:
+            outcome = await self.on_edr_ack(cmd["edr_id"])
+        except (sqlite3.Error, OSError, TimeoutError) as exc:
+            raise CommandRefused("unavailable", f"recorder's file: {exc}") from None
+        if outcome == "unknown":
+            raise CommandRefused("unknown_edr", f"no window {cmd['edr_id']} here")
+        self.edr_acks += 1
+
+    def _refused(
+        self, topic: str, payload: bytes, cid: str | None, exc: CommandRefused, now: float
+    ) -> dict[str, Any]:
+        self.refused[exc.reason] += 1
+        self.last_refused = str(exc)[:200]
+        if now - self._logged.get(exc.reason, -math.inf) >= LOG_INTERVAL_S:
+            self._logged[exc.reason] = now
+            log.warning("uplink.command_refused", topic=topic, reason=str(exc)[:200])
+        if cid is None:
+            cid = _id_of(payload)
+        return self._ack(cid, False, exc.reason, now)
 
     def _ack(self, cid: str | None, accepted: bool, reason: str, now: float) -> dict[str, Any]:
         return {
@@ -141,10 +198,17 @@ class CommandDesk:
         live = self.live_until_unix_s
         return {
             "accepted": self.accepted,
+            "edr_acks": self.edr_acks,
             "refused": dict(self.refused),
             "last_refused": self.last_refused,
             "live_until_unix_s": live if live is not None and live > self.clock() else None,
         }
+
+
+def _topic_kind(topic: str) -> str:
+    """The level after `cmd/`: `.../cmd/live-tracking`, `.../cmd/edr-ack/<edr_id>`."""
+    head, sep, tail = topic.partition("/cmd/")
+    return tail.split("/", 1)[0] if sep else topic.rpartition("/")[2]
 
 
 def _id_of(payload: bytes) -> str | None:

@@ -102,6 +102,8 @@ class MqttPublisher:
         self.command_topic = f"{prefix}/{vehicle}/cmd/#"  # the ACL's only readable topics
         self.ack_topic = f"{prefix}/{vehicle}/ack"
         self.event_topic = f"{prefix}/{vehicle}/event"  # driving events, QoS 1
+        self.edr_topic = f"{prefix}/{vehicle}/edr"  # the recorder's windows, QoS 1
+        self._command_tasks: set[asyncio.Task[None]] = set()
         self.commands = CommandDesk(vehicle)
         self._protocol = {"5": mqtt.MQTTv5, "3.1.1": mqtt.MQTTv311}.get(settings.protocol)
         self._protocol_found = self._protocol is not None
@@ -361,7 +363,13 @@ class MqttPublisher:
             self._post(self._command, client, msg.topic, bytes(msg.payload))
 
     def _command(self, client: mqtt.Client, topic: str, payload: bytes) -> None:
-        ack = self.commands.handle(topic, payload)
+        # a command may need the storage thread (edr_ack): answered once it is applied
+        task = asyncio.ensure_future(self._answer(client, topic, payload))
+        self._command_tasks.add(task)
+        task.add_done_callback(self._command_tasks.discard)
+
+    async def _answer(self, client: mqtt.Client, topic: str, payload: bytes) -> None:
+        ack = await self.commands.handle_async(topic, payload)
         if client is self._client:
             client.publish(self.ack_topic, json.dumps(ack, separators=(",", ":")), qos=1)
 
@@ -416,6 +424,18 @@ class MqttPublisher:
         if client is None or not self._connected.is_set():
             raise PublishError("not connected")
         info = client.publish(self.event_topic, payload, qos=1)
+        if info.rc != mqtt.MQTT_ERR_SUCCESS:
+            raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
+        self.payload_bytes += len(payload)
+        await self._wait_puback(info)
+
+    async def send_edr(self, payload: bytes) -> None:
+        """One message of the recorder's upload (gyrogate.edr_wire, CBOR) on the edr topic,
+        QoS 1; returns once the broker acknowledged it."""
+        client = self._client
+        if client is None or not self._connected.is_set():
+            raise PublishError("not connected")
+        info = client.publish(self.edr_topic, payload, qos=1)
         if info.rc != mqtt.MQTT_ERR_SUCCESS:
             raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
         self.payload_bytes += len(payload)

@@ -26,6 +26,15 @@ next event batch (`next_batch`, checked there with the fleet's event rules) when
 flight and the publisher sends events (`send_events`); the ids leave the event outbox only
 once it is acknowledged, a batch the server refuses is parked with its reason, a failure
 leaves them for the next round after the retry backoff.
+
+The event data recorder's windows (storage.edr_upload, `edr`) go through a publisher that
+sends them (`send_edr`), one message in flight at a time: a window's summary right after
+the events, before the heading records; its raw chunks only while their share of the payload
+bytes stays within `edr_share` of what the heading records took (a credit each record batch
+earns and each chunk spends), or when the heading records have nothing to send, so a crash's
+80 kB never holds live records back for more than about one chunk. A part leaves the
+queue (`accepted`, durable) once the broker acknowledged it; a failure sends it again after
+the retry backoff.
 """
 
 from __future__ import annotations
@@ -88,6 +97,14 @@ class EventQueue(Protocol):
     def park(self, event_id: int, reason: str) -> None: ...
 
 
+class EdrQueue(Protocol):
+    """What the pump needs of storage.edr_upload.EdrUploadQueue."""
+
+    def next_message(self, vehicle: str) -> tuple[int, int, bytes] | None: ...
+    def accepted(self, edr_id: int, part: int) -> None: ...
+    def progress(self) -> dict[str, int]: ...
+
+
 class Outbox(Protocol):
     """What the pump needs of storage.BlockStore."""
 
@@ -117,6 +134,10 @@ class PumpStats:
     events_acked: int = 0
     events_parked: int = 0  # refused by the server (the event outbox parks the invalid ones)
     event_batches_failed: int = 0
+    edr_summaries_acked: int = 0
+    edr_chunks_acked: int = 0
+    edr_bytes_sent: int = 0
+    edr_failed: int = 0
 
 
 class Pump:
@@ -137,8 +158,15 @@ class Pump:
         now_s: Callable[[], float] = time.monotonic,
         in_storage: InStorage = asyncio.to_thread,
         events: EventQueue | None = None,
+        edr: EdrQueue | None = None,
     ) -> None:
         self.now_s = now_s
+        self.edr = edr if hasattr(publisher, "send_edr") else None
+        self._edr_in_flight = False
+        self._edr_next: tuple[int, int, bytes] | None = None
+        self._edr_look_at = 0.0  # loop time of the next look for a window to send
+        self._edr_credit = 0.0  # payload bytes a raw chunk may take (edr_share)
+        self.edr_progress: dict[str, int] = {}
         self.outbox = outbox
         self.events = events if hasattr(publisher, "send_events") else None
         self._event_in_flight = False
@@ -216,6 +244,14 @@ class Pump:
             "events_acked": s.events_acked,
             "events_parked": s.events_parked,
             "event_batches_failed": s.event_batches_failed,
+            "edr": {
+                **self.edr_progress,
+                "summaries_acked": s.edr_summaries_acked,
+                "chunks_acked": s.edr_chunks_acked,
+                "bytes_sent": s.edr_bytes_sent,
+                "failed": s.edr_failed,
+                "in_flight": self._edr_in_flight,
+            },
             "last_error": self.last_error,
         }
 
@@ -278,6 +314,8 @@ class Pump:
                 self.stats.events_sent += len(ids)
                 self._spawn(self._deliver_events(ids, payload))
                 return True
+        if await self._edr_round(records_idle=False):
+            return True
         s = self.settings
         budget = s.batch_max_bytes
         now = self.now_s()
@@ -317,7 +355,8 @@ class Pump:
         if not batch:
             if self.backlog_empty_since is None:
                 self.backlog_empty_since = time.time()
-            return False
+            # nothing of the heading records waits: the recorder's chunks may use the link
+            return await self._edr_round(records_idle=not self._live)
         self.backlog_empty_since = None
         self._start(batch, live=False)
         return True
@@ -439,6 +478,11 @@ class Pump:
         self.stats.batches_sent += 1
         self.stats.records_sent += len(batch)
         self.stats.payload_bytes_sent += len(payload)
+        if self.edr is not None:
+            share = self.settings.edr_share
+            # at most a chunk's worth saved up: the share holds over any stretch of time
+            cap = float(max(self.settings.batch_max_bytes, 8192))
+            self._edr_credit = min(self._edr_credit + len(payload) * share / (1 - share), cap)
         if live:
             self.stats.live_sent += len(batch)
         else:
@@ -522,6 +566,63 @@ class Pump:
         accepted = [i for i in ids if i not in parked]
         await self._store(events.ack, accepted)
         self.stats.events_acked += len(accepted)
+
+    # --- the event data recorder's windows (storage.edr_upload) ------------------------
+
+    async def _edr_round(self, records_idle: bool) -> bool:
+        """Start the recorder's next message when its turn has come; True if one was."""
+        if self.edr is None or self._edr_in_flight:
+            return False
+        loop = asyncio.get_running_loop()
+        if self._edr_next is None:
+            if loop.time() < self._edr_look_at:
+                return False
+            try:
+                self._edr_next = await self._in_storage(
+                    self.edr.next_message, self.expected_vehicle or ""
+                )
+                self.edr_progress = await self._in_storage(self.edr.progress)
+            except (sqlite3.Error, TimeoutError, ValueError) as exc:
+                # a failing recorder's file must not hold up the heading records
+                if self.last_error != f"edr upload: {exc}":  # once per distinct error
+                    log.warning("uplink.edr_upload_failed", error=str(exc))
+                self.last_error = f"edr upload: {exc}"
+                self._edr_next = None
+            if self._edr_next is None:
+                self._edr_look_at = loop.time() + self.settings.edr_poll_s
+                return False
+        edr_id, part, payload = self._edr_next
+        if part >= 0 and not records_idle and self._edr_credit < 0:
+            return False  # a raw chunk waits for its share; the summary never does
+        self._edr_next = None
+        self._edr_in_flight = True
+        if part >= 0 and not records_idle:
+            self._edr_credit -= len(payload)
+        self.stats.edr_bytes_sent += len(payload)
+        self._spawn(self._deliver_edr(edr_id, part, payload))
+        return True
+
+    async def _deliver_edr(self, edr_id: int, part: int, payload: bytes) -> None:
+        assert self.edr is not None
+        try:
+            await self.publisher.send_edr(payload)  # type: ignore[attr-defined]
+        except (PublishError, PublishRejected, OSError, TimeoutError) as exc:
+            # sent again after the backoff: a part is not accepted until acknowledged (a
+            # broker that refuses it, not authorised, is a configuration to fix, counted)
+            self.stats.edr_failed += 1
+            self.last_error = f"edr {edr_id} part {part}: {exc}"
+            loop = asyncio.get_running_loop()
+            self._retry_at = loop.time() + self._retry_backoff.next_delay_s()
+        else:
+            await self._store(self.edr.accepted, edr_id, part)
+            if part < 0:
+                self.stats.edr_summaries_acked += 1
+            else:
+                self.stats.edr_chunks_acked += 1
+        finally:
+            self._edr_in_flight = False
+            self._edr_look_at = 0.0  # the next part now
+            self._wake.set()
 
     async def _store(self, fn: Callable[..., int | None], *args: object) -> None:
         try:

@@ -24,7 +24,7 @@ from gyrogate.drivers.leon_g100.sockets import ModemSockets
 from gyrogate.log import get_logger
 from gyrogate.records import HeadingRecord
 from gyrogate.settings import resolve_secrets as resolve_secrets_of
-from gyrogate.uplink.pump import EventQueue, InStorage, Outbox, Pump
+from gyrogate.uplink.pump import EdrQueue, EventQueue, InStorage, Outbox, Pump
 from gyrogate.uplink.settings import ModemSettings, UplinkSettings
 from gyrogate.uplink.socks5 import Connector, DirectConnector, ModemConnector, Socks5Server
 from gyrogate.uplink.wire import Publisher
@@ -38,6 +38,12 @@ RESTART_DELAY_S = 1.0  # before a task that ended with an error runs again (defa
 RESTART_RESET_S = 60.0  # a task that ran this long before failing starts its backoff over
 CLOSE_TIMEOUT_S = 2.0  # the pump, the bridge and the modem link
 GOODBYE_TIMEOUT_S = 2.0  # MQTT: the wait for the PUBACK of the offline status at a clean stop
+
+
+class EdrAckQueue(EdrQueue, Protocol):
+    """The recorder's upload as the uplink drives it (storage.edr_upload.EdrUploadQueue)."""
+
+    def acknowledge(self, edr_id: int) -> str: ...
 
 
 class RestartDelays(Protocol):
@@ -108,6 +114,9 @@ class UplinkService:
         daemon's storage thread; default a worker thread.
     events: the driving events' outbox (storage.event_outbox.EventOutbox), sent before the
         heading records by a publisher that sends events (MQTT); None: none.
+    edr: the event data recorder's upload (storage.edr_upload.EdrUploadQueue): its windows go
+        up through a publisher that sends them (MQTT), and the fleet's `edr_ack` command
+        (uplink.commands) acknowledges a window through it, on the storage thread.
     restart_backoff: makes the delays (an object with next_delay_s() and reset()) before a task
         that ended with an error is started again; default RESTART_DELAY_S each time.
 
@@ -128,9 +137,11 @@ class UplinkService:
         in_storage: InStorage = asyncio.to_thread,
         restart_backoff: Callable[[], RestartDelays] | None = None,
         events: EventQueue | None = None,
+        edr: EdrAckQueue | None = None,
     ) -> None:
         self.now_s = now_s
         self.events = events
+        self.edr = edr
         self._in_storage = in_storage
         self._restart_backoff = restart_backoff or _FixedDelay
         self.restarts: dict[str, int] = {}
@@ -181,6 +192,8 @@ class UplinkService:
         self.publisher = self._make_publisher()
         if hasattr(self.publisher, "commands"):
             self.publisher.commands.on_live_tracking = self._live_tracking
+            if self.edr is not None:
+                self.publisher.commands.on_edr_ack = self._edr_ack
         if hasattr(self.publisher, "run"):
             self._spawn(self.publisher.run, "publisher")
         if self.modem is not None and hasattr(self.publisher, "kick"):
@@ -192,6 +205,7 @@ class UplinkService:
             now_s=self.now_s,
             in_storage=self._in_storage,
             events=self.events,
+            edr=self.edr,
         )
         self._spawn(self.pump.run, "pump")
         log.info("uplink.started", transport=s.transport, protocol=s.protocol)
@@ -206,6 +220,11 @@ class UplinkService:
         self.live_tracking(until_unix_s)
         if self.pump is not None:
             self.pump.unbatched_until_unix_s = until_unix_s
+
+    async def _edr_ack(self, edr_id: int) -> str:
+        """The fleet has every chunk of the window: acknowledged in the recorder's file."""
+        assert self.edr is not None
+        return await self._in_storage(self.edr.acknowledge, edr_id)
 
     def _make_publisher(self) -> Publisher:
         s = self.settings

@@ -136,6 +136,18 @@ class PumpSettings:
     )
     retry_initial_s: float = setting(1.0, unit="s", doc="first retry delay", min=0.0)
     retry_max_s: float = setting(60.0, unit="s", doc="cap of the retry delay", min=0.0)
+    edr_share: float = setting(
+        0.5,
+        doc="fraction of the payload bytes the event data recorder's raw chunks may take "
+        "while heading records wait (an idle link they may fill; the summary goes first "
+        "regardless)",
+        min=0.05,
+        max=0.95,
+    )
+    edr_poll_s: float = setting(
+        5.0, unit="s", doc="how often the recorder's file is asked for a window to send "
+        "when it had none", min=0.01, max=600.0
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.max_batch_age_s > 0 and self.max_batch_age_s >= self.live_s:

@@ -65,17 +65,31 @@ def _edr(args: argparse.Namespace) -> int:
 def _list(store) -> int:
     from gyrogate.event_rules import utc_text
 
+    import sqlite3
+
+    from gyrogate.storage.edr_upload import window_progress
+
     windows = store.windows()
+    conn = sqlite3.connect(f"file:{store.path}?mode=ro", uri=True)
+    try:
+        upload = window_progress(conn)
+    finally:
+        conn.close()
     print(f"{len(windows)} windows in {store.path}")
     if windows:
         head = f"{'id':>4}  {'trigger (UTC)':<24} {'kind':<8} {'peak g':>7} {'max dv m/s':>10}"
-        print(f"{head}  {'state':<11} acknowledged")
+        print(f"{head}  {'state':<11} {'uploaded':<12} acknowledged")
     for w in windows:
         dv = ((w.summary or {}).get("max_delta_v") or {}).get("resultant_mps")
         peak = (w.event or {}).get("peak_g", w.trigger_g)
+        up = upload.get(w.id)
+        # summary sent, then raw chunks accepted by the broker out of the window's total
+        sent = "-" if up is None else (
+            f"{up['chunks_sent']}/{up['chunks']}" if up["summary_sent"] else "0/-"
+        )  # fmt: skip
         print(
             f"{w.id:>4}  {utc_text(w.trigger_t_unix_s):<24} {w.kind:<8} {peak:7.2f} "
-            f"{'-' if dv is None else f'{dv:.2f}':>10}  {w.state:<11} "
+            f"{'-' if dv is None else f'{dv:.2f}':>10}  {w.state:<11} {sent:<12} "
             f"{'yes' if w.acknowledged else 'no'}"
         )
     return 0

@@ -147,6 +147,14 @@ def format_status(
         cmds = (up.get("publisher") or {}).get("commands")
         if cmds:
             lines.append(_commands_text(cmds))
+        edr_up = (pump or {}).get("edr") or {}
+        if edr_up.get("windows_pending") or edr_up.get("summaries_acked"):
+            lines.append(
+                f"  edr upload {edr_up.get('windows_pending', 0)} windows pending"
+                f" ({edr_up.get('windows_awaiting_ack', 0)} awaiting the fleet's ack),"
+                f" chunks sent {edr_up.get('chunks_sent', 0)}/{edr_up.get('chunks_total', 0)}"
+                + (f", failed {edr_up['failed']}" if edr_up.get("failed") else "")
+            )
     policy = (s.get("outbox") or {}).get("policy")
     if policy:
         reasons = ", ".join(f"{k} {v}" for k, v in (policy.get("reasons") or {}).items())
@@ -203,6 +211,8 @@ def _commands_text(c: dict) -> str:
     """The fleet's commands to this car (uplink.commands): applied, refused by reason."""
     refused = c.get("refused") or {}
     text = f"  commands {c.get('accepted', 0)} accepted, {sum(refused.values())} refused"
+    if c.get("edr_acks"):
+        text += f", edr windows acknowledged {c['edr_acks']}"
     if refused:
         text += " (" + ", ".join(f"{k} {v}" for k, v in sorted(refused.items())) + ")"
     if c.get("last_refused"):
