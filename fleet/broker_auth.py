@@ -5,10 +5,11 @@ named by its id, whose password is its token (`gyrogate fleet add-vehicle`); the
 publish only under `<prefix>/<id>/` (records, its retained status and its last will) and read
 only its own command topics `<prefix>/<id>/cmd/#`. Ingest workers have accounts of their own
 (`gyrogate fleet add-worker`) that may read every vehicle's records, statuses, driving events
-and event data recorder windows (`<prefix>/+/edr`), through the shared subscription; the fleet server's command client (fleet/commands.py) logs in with
-the same account, so a worker may also publish every vehicle's commands `<prefix>/+/cmd/#`
-and read every vehicle's acknowledgements `<prefix>/+/ack` (the ingest workers send the
-`edr_ack` of a window they stored whole), and publish nothing else. A vehicle's own
+and event data recorder windows (`<prefix>/+/edr`), through the shared subscription; the
+fleet server's command client (fleet/commands.py) logs in with the same account, so a
+worker may also publish every vehicle's commands `<prefix>/+/cmd/#` and read every vehicle's
+acknowledgements `<prefix>/+/ack` (the ingest workers send the `edr_ack` of a window they
+stored whole), and publish nothing else. A vehicle's own
 `<prefix>/<id>/edr` falls under its `<prefix>/<id>/#`: no car may publish another's window.
 Anonymous access is off.
 

@@ -188,8 +188,17 @@ class EdrFleetStore:
                 }
             )
             for n, phase, n_frames, crc, words, t_s in m["blocks"]:
-                blocks.append({**key, "n": n, "phase": phase, "n_frames": n_frames,
-                               "crc32": crc, "words": words, "t_s": t_s})  # fmt: skip
+                blocks.append(
+                    {
+                        **key,
+                        "n": n,
+                        "phase": phase,
+                        "n_frames": n_frames,
+                        "crc32": crc,
+                        "words": words,
+                        "t_s": t_s,
+                    }
+                )
         touched = sorted({(m["vehicle"], m["edr_id"]) for m in messages})
         with self.engine.begin() as conn:
             self._insert_new(conn, fleet_edr_window, windows)

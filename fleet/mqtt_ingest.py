@@ -167,7 +167,11 @@ def _edr_ack_of(payload: bytes, vehicle: str) -> list[tuple[str, int]]:
         ack = json.loads(payload)
     except (ValueError, UnicodeDecodeError, RecursionError):
         return []
-    if not isinstance(ack, dict) or ack.get("vehicle") != vehicle or ack.get("accepted") is not True:
+    if (
+        not isinstance(ack, dict)
+        or ack.get("vehicle") != vehicle
+        or ack.get("accepted") is not True
+    ):
         return []
     edr_id = edr_id_of_ack(ack.get("id"))
     return [] if edr_id is None else [(vehicle, edr_id)]
@@ -307,8 +311,13 @@ class MqttIngestWorker:
         return f"$share/{self.settings.group}/{self._prefix}+/ack"
 
     def _filters(self) -> list[str]:
-        return [self.topic_filter, self.status_filter, self.event_filter, self.edr_filter,
-                self.ack_filter]  # fmt: skip
+        return [
+            self.topic_filter,
+            self.status_filter,
+            self.event_filter,
+            self.edr_filter,
+            self.ack_filter,
+        ]
 
     @property
     def status_filter(self) -> str:
@@ -521,8 +530,12 @@ class MqttIngestWorker:
         if info.rc != mqtt.MQTT_ERR_SUCCESS:
             # the car's next message of the window (it resends what was not acknowledged
             # after a reconnect) brings another try
-            log.warning("edr ack not published", vehicle=vehicle, edr_id=edr_id,
-                        error=mqtt.error_string(info.rc))  # fmt: skip
+            log.warning(
+                "edr ack not published",
+                vehicle=vehicle,
+                edr_id=edr_id,
+                error=mqtt.error_string(info.rc),
+            )
             return
         self.edr_acks_sent += 1
         self.edr_store.ack_sent(vehicle, edr_id)
@@ -547,10 +560,10 @@ class MqttIngestWorker:
             unknown = set()
         for m in batch:
             if m.vehicle in unknown and (m.rows or m.statuses or m.events or m.edr):
-                what = (
-                    f"{len(m.rows)} records" if m.rows else "events" if m.events
-                    else "an edr message" if m.edr else "a status"
-                )  # fmt: skip
+                kinds = ("events", m.events), ("an edr message", m.edr)
+                what = next((k for k, v in kinds if v), "a status")
+                if m.rows:
+                    what = f"{len(m.rows)} records"
                 m.rejects.append(Reject("unknown_vehicle", f"{what} of unregistered {m.vehicle}"))
                 m.rows, m.statuses, m.events, m.edr = [], [], [], []
 

@@ -127,8 +127,12 @@ def parse_message(payload: bytes, expected_vehicle: str) -> dict[str, Any]:
     kind = obj.get("type")
     edr_id = _int(obj, "edr_id", 1, ID_MAX)
     chunks = _int(obj, "chunks", 1, MAX_CHUNKS, "out_of_range")
-    out: dict[str, Any] = {"type": kind, "vehicle": expected_vehicle, "edr_id": edr_id,
-                           "chunks": chunks}  # fmt: skip
+    out: dict[str, Any] = {
+        "type": kind,
+        "vehicle": expected_vehicle,
+        "edr_id": edr_id,
+        "chunks": chunks,
+    }
     if kind == "edr_summary":
         summary = obj.get("summary")
         if not isinstance(summary, dict) or summary.get("format") != SUMMARY_FORMAT:
@@ -143,8 +147,11 @@ def parse_message(payload: bytes, expected_vehicle: str) -> dict[str, Any]:
     out["chunk"] = _int(obj, "chunk", 0, chunks - 1, "out_of_range")
     out["gyro_range_dps"] = _int(obj, "gyro_range_dps", 1, 10_000)
     mounting = obj.get("mounting")
-    if not (isinstance(mounting, list) and len(mounting) == 3
-            and all(isinstance(m, str) and 1 <= len(m) <= 8 for m in mounting)):  # fmt: skip
+    if not (
+        isinstance(mounting, list)
+        and len(mounting) == 3
+        and all(isinstance(m, str) and 1 <= len(m) <= 8 for m in mounting)
+    ):
         raise EdrWireError("bad_message", "mounting must be three axis names")
     out["mounting"] = mounting
     blocks = obj.get("blocks")

@@ -116,8 +116,10 @@ class EdrUploadQueue:
                 continue  # nothing was committed (a failed card): nothing to send
             if not summary_done:
                 summary = self.store.summary(edr_id)
-                return edr_id, SUMMARY_PART, summary_message(
-                    vehicle, edr_id, chunks, blocks, summary
+                return (
+                    edr_id,
+                    SUMMARY_PART,
+                    summary_message(vehicle, edr_id, chunks, blocks, summary),
                 )
             done = self._accepted_chunks(edr_id)
             todo = next((c for c in range(chunks) if c not in done), None)
@@ -197,6 +199,9 @@ def window_progress(conn: sqlite3.Connection) -> dict[int, dict[str, Any]]:
         "FROM edr_upload u"
     ).fetchall()
     for edr_id, chunks, summary_at, sent in rows:
-        out[edr_id] = {"summary_sent": summary_at is not None, "chunks_sent": sent,
-                       "chunks": chunks}  # fmt: skip
+        out[edr_id] = {
+            "summary_sent": summary_at is not None,
+            "chunks_sent": sent,
+            "chunks": chunks,
+        }
     return out

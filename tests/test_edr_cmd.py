@@ -11,6 +11,7 @@ from gyrogate.bench.edr import resting_blocks
 from gyrogate.cli import main
 from gyrogate.csvio import IMU_COLUMNS
 from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore, edr_path
+from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
 
 
 @pytest.fixture
@@ -24,6 +25,12 @@ def db(tmp_path):
         trigger = (float(b.t_unix_s[0]), 6.5) if n in (8, 18) else None
         rec.add_block(b.words, b.t_unix_s, trigger)
     store.acknowledge(1)
+    upload = EdrUploadQueue.open(store, blocks_per_chunk=4)
+    edr_id, part, _ = upload.next_message("car-001")  # window 2: its summary, one chunk
+    assert (edr_id, part) == (2, SUMMARY_PART)
+    upload.accepted(2, SUMMARY_PART)
+    upload.accepted(2, 0)
+    upload.close()
     store.close()
     return db
 
@@ -35,7 +42,9 @@ def test_list_shows_each_window(db, capsys):
     assert "acknowledged" in out[1]
     first, second = out[2].split(), out[3].split()
     assert first[0] == "1" and first[2] == "impact" and first[3] == "6.50" and first[-1] == "yes"
-    assert second[0] == "2" and second[-2] == "complete" and second[-1] == "no"
+    assert second[0] == "2" and second[-3] == "complete" and second[-1] == "no"
+    # the upload: summary and one of the window's chunks (11 blocks, 4 a chunk) accepted
+    assert first[-2] == "-" and second[-2] == "1/3"
 
 
 def test_export_writes_csv_summary_and_plot(db, tmp_path, capsys):

@@ -29,7 +29,7 @@ from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.storage import BlockStore
 from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
-from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
+from gyrogate.storage.edr_upload import EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
 from tests._fleet_server import operator_headers
@@ -45,8 +45,9 @@ def _window(tmp_path, *, post_s: float = 1.0) -> tuple[EdrStore, int]:
     settings = EdrSettings(pre_s=1.0, post_s=post_s, upload_blocks_per_chunk=BLOCKS_PER_CHUNK)
     store = EdrStore.open(tmp_path / "gyrogate.db.edr.sqlite", settings)
     made: list[int] = []
-    rec = EdrRecorder(store, settings, 300, AXES, lambda fn, *a: fn(*a),
-                      on_pre_committed=made.append)  # fmt: skip
+    rec = EdrRecorder(
+        store, settings, 300, AXES, lambda fn, *a: fn(*a), on_pre_committed=made.append
+    )
     for n, b in enumerate(resting_blocks(10 + int(post_s * 6) + 3)):
         rec.add_block(b.words, b.t_unix_s, (float(b.t_unix_s[5]), 6.0) if n == 10 else None)
     (edr_id,) = made
@@ -104,8 +105,9 @@ def test_messages_round_trip_and_bad_ones_are_refused_with_their_reason(tmp_path
         "bad_cbor": b"\xff\x00garbage",
         "wrong_vehicle": msg,
         "out_of_range": chunk_message("car-001", edr_id, 3, 3, 300, AXES, raw),
-        "bad_block": chunk_message("car-001", edr_id, 0, 3, 300, AXES,
-                                   [(n, phase, frames, crc, flipped, t_s)]),  # fmt: skip
+        "bad_block": chunk_message(
+            "car-001", edr_id, 0, 3, 300, AXES, [(n, phase, frames, crc, flipped, t_s)]
+        ),
         "bad_version": cbor2.dumps({**cbor2.loads(msg), "v": 2}),
         "bad_message": cbor2.dumps([1, 2, 3]),
     }
@@ -131,20 +133,24 @@ def test_a_window_travels_to_the_fleet_bit_exact_and_its_ack_frees_it(
     pool, in_storage = _single_thread()
 
     async def main():
-        async with UplinkService(outbox, _car_settings(mqtt_broker), vehicle, edr=upload,
-                                 in_storage=in_storage) as up:  # fmt: skip
+        async with UplinkService(
+            outbox, _car_settings(mqtt_broker), vehicle, edr=upload, in_storage=in_storage
+        ) as up:
             acked = await until(
                 lambda: up.publisher.commands.edr_acks == 1 and worker.edr_acks_answered == 1,
                 60.0,
             )
             assert acked, (up.pump.status(), worker.stats)
             # an acknowledgement for a window this car never had: refused, counted
-            _publish(mqtt_broker, f"gyrogate/v1/{vehicle}/cmd/edr-ack/999", json.dumps(
-                {"v": 1, "id": "edr-999", "vehicle": vehicle, "kind": "edr_ack", "edr_id": 999}
-            ).encode(), retain=True)  # fmt: skip
-            assert await until(
-                lambda: up.publisher.commands.refused.get("unknown_edr") == 1, 30.0
+            _publish(
+                mqtt_broker,
+                f"gyrogate/v1/{vehicle}/cmd/edr-ack/999",
+                json.dumps(
+                    {"v": 1, "id": "edr-999", "vehicle": vehicle, "kind": "edr_ack", "edr_id": 999}
+                ).encode(),
+                retain=True,
             )
+            assert await until(lambda: up.publisher.commands.refused.get("unknown_edr") == 1, 30.0)
             await asyncio.sleep(0.3)  # its answer is published
             return up.pump.status(), up.publisher.status()
 
@@ -221,8 +227,9 @@ def test_a_restart_mid_upload_resumes_and_bad_messages_do_not_block_the_window(
 
     async def first_run():
         upload = await in_storage(_IgnitionOff.open, store)
-        async with UplinkService(outbox, _car_settings(mqtt_broker), vehicle, edr=upload,
-                                 in_storage=in_storage) as up:  # fmt: skip
+        async with UplinkService(
+            outbox, _car_settings(mqtt_broker), vehicle, edr=upload, in_storage=in_storage
+        ) as up:
             assert await until(lambda: up.pump.stats.edr_chunks_acked >= 3, 60.0)
             await asyncio.sleep(0.3)  # nothing more comes
         progress = await in_storage(upload.window_progress)
@@ -231,8 +238,9 @@ def test_a_restart_mid_upload_resumes_and_bad_messages_do_not_block_the_window(
 
     async def second_run():
         upload = await in_storage(EdrUploadQueue.open, store)
-        async with UplinkService(outbox, _car_settings(mqtt_broker), vehicle, edr=upload,
-                                 in_storage=in_storage) as up:  # fmt: skip
+        async with UplinkService(
+            outbox, _car_settings(mqtt_broker), vehicle, edr=upload, in_storage=in_storage
+        ) as up:
             assert await until(lambda: up.publisher.commands.edr_acks == 1, 60.0)
             status = up.pump.status()
         await in_storage(upload.close)
@@ -312,8 +320,9 @@ def test_the_summary_goes_before_a_heading_backlog_and_chunks_keep_within_their_
     pool, in_storage = _single_thread()
 
     async def main():
-        async with UplinkService(outbox, _car_settings(mqtt_broker), vehicle, edr=upload,
-                                 in_storage=in_storage) as up:  # fmt: skip
+        async with UplinkService(
+            outbox, _car_settings(mqtt_broker), vehicle, edr=upload, in_storage=in_storage
+        ) as up:
             chunks = -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
             assert await until(
                 lambda: up.pump.stats.edr_chunks_acked == chunks and outbox.outbox_count() == 0,

@@ -207,7 +207,7 @@ class CommandDesk:
 
 def _topic_kind(topic: str) -> str:
     """The level after `cmd/`: `.../cmd/live-tracking`, `.../cmd/edr-ack/<edr_id>`."""
-    head, sep, tail = topic.partition("/cmd/")
+    _head, sep, tail = topic.partition("/cmd/")
     return tail.split("/", 1)[0] if sep else topic.rpartition("/")[2]
 
 

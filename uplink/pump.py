@@ -479,10 +479,11 @@ class Pump:
         self.stats.records_sent += len(batch)
         self.stats.payload_bytes_sent += len(payload)
         if self.edr is not None:
-            share = self.settings.edr_share
-            # at most a chunk's worth saved up: the share holds over any stretch of time
+            f = self.settings.edr_share
+            # Little saved up (8 kB, a few chunks): after a long run of records the chunks
+            # do not take the link for long in one go.
             cap = float(max(self.settings.batch_max_bytes, 8192))
-            self._edr_credit = min(self._edr_credit + len(payload) * share / (1 - share), cap)
+            self._edr_credit = min(self._edr_credit + len(payload) * f / (1 - f), cap)
         if live:
             self.stats.live_sent += len(batch)
         else:

@@ -63,10 +63,9 @@ def _edr(args: argparse.Namespace) -> int:
 
 
 def _list(store) -> int:
-    from gyrogate.event_rules import utc_text
-
     import sqlite3
 
+    from gyrogate.event_rules import utc_text
     from gyrogate.storage.edr_upload import window_progress
 
     windows = store.windows()
@@ -84,9 +83,11 @@ def _list(store) -> int:
         peak = (w.event or {}).get("peak_g", w.trigger_g)
         up = upload.get(w.id)
         # summary sent, then raw chunks accepted by the broker out of the window's total
-        sent = "-" if up is None else (
-            f"{up['chunks_sent']}/{up['chunks']}" if up["summary_sent"] else "0/-"
-        )  # fmt: skip
+        sent = (
+            "-"
+            if up is None
+            else (f"{up['chunks_sent']}/{up['chunks']}" if up["summary_sent"] else "0/-")
+        )
         print(
             f"{w.id:>4}  {utc_text(w.trigger_t_unix_s):<24} {w.kind:<8} {peak:7.2f} "
             f"{'-' if dv is None else f'{dv:.2f}':>10}  {w.state:<11} {sent:<12} "
