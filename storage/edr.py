@@ -112,6 +112,13 @@ class EdrSettings:
         min=1,
         max=64,
     )
+    upload_resend_after_s: float = setting(
+        6 * 3600.0,
+        unit="s",
+        doc="a window the broker has whole but the fleet has not acknowledged after this "
+        "long is sent again (the fleet keeps each part once)",
+        min=1.0,
+    )
 
 
 def edr_path(db_path: str | Path) -> Path:

@@ -15,7 +15,9 @@ command (uplink.commands): `acknowledge(edr_id)` then frees it for retention.
 
 `next_message(vehicle)` gives the next message to send, oldest window first, the summary of
 a window before its chunks: (edr_id, part, payload), part -1 for the summary and the chunk
-index otherwise; `accepted(edr_id, part)` records one the broker acknowledged. Like every
+index otherwise; `accepted(edr_id, part)` records one the broker acknowledged. A window whose every part the
+broker has, left unacknowledged by the fleet for `upload_resend_after_s`, is sent again
+from its summary (counted in `resends`, logged). Like every
 SQLite statement of the daemon, its methods run on the storage thread.
 """
 
@@ -40,7 +42,9 @@ CREATE TABLE IF NOT EXISTS edr_upload (
     blocks_per_chunk INTEGER NOT NULL,
     blocks INTEGER NOT NULL,
     chunks INTEGER NOT NULL,
-    summary_accepted_unix_s REAL
+    summary_accepted_unix_s REAL,
+    all_accepted_unix_s REAL,
+    resends INTEGER NOT NULL DEFAULT 0
 );
 CREATE TABLE IF NOT EXISTS edr_upload_chunk (
     window_id INTEGER NOT NULL REFERENCES edr_window(id) ON DELETE CASCADE,
@@ -124,6 +128,8 @@ class EdrUploadQueue:
             done = self._accepted_chunks(edr_id)
             todo = next((c for c in range(chunks) if c not in done), None)
             if todo is None:
+                if self._resend_due(edr_id):
+                    return self.next_message(vehicle)
                 continue
             win = self.store.window(edr_id)
             raw = self.store.raw_blocks(edr_id, todo * bpc, bpc)
@@ -132,6 +138,38 @@ class EdrUploadQueue:
             )
             return edr_id, todo, payload
         return None
+
+    def _resend_due(self, edr_id: int) -> bool:
+        """Every part is on the broker and the fleet's acknowledgement has not come for
+        `upload_resend_after_s` (a part the fleet refused, a command the broker dropped):
+        the window's progress starts over, so that it goes again (the fleet stores each
+        part once). True when it did."""
+        (since,) = self._conn.execute(
+            "SELECT all_accepted_unix_s FROM edr_upload WHERE window_id=?", (edr_id,)
+        ).fetchone()
+        now = time.time()
+        if since is None:
+            self._conn.execute(
+                "UPDATE edr_upload SET all_accepted_unix_s=? WHERE window_id=?", (now, edr_id)
+            )
+            return False
+        if now - since < self.store.settings.upload_resend_after_s:
+            return False
+        c = self._conn
+        c.execute("BEGIN IMMEDIATE")  # one transaction: never half reset
+        try:
+            c.execute("DELETE FROM edr_upload_chunk WHERE window_id=?", (edr_id,))
+            c.execute(
+                "UPDATE edr_upload SET summary_accepted_unix_s=NULL, all_accepted_unix_s=NULL, "
+                "resends=resends+1 WHERE window_id=?",
+                (edr_id,),
+            )
+            c.execute("COMMIT")
+        except BaseException:
+            c.execute("ROLLBACK")
+            raise
+        log.warning("edr.upload_again", edr_id=edr_id, unacknowledged_for_s=round(now - since))
+        return True
 
     def accepted(self, edr_id: int, part: int) -> None:
         """The broker acknowledged this part (part -1: the summary)."""

@@ -29,7 +29,7 @@ from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.storage import BlockStore
 from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
-from gyrogate.storage.edr_upload import EdrUploadQueue
+from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
 from tests._fleet_server import operator_headers
@@ -115,6 +115,44 @@ def test_messages_round_trip_and_bad_ones_are_refused_with_their_reason(tmp_path
         with pytest.raises(EdrWireError) as err:
             parse_message(payload, "car-002" if reason == "wrong_vehicle" else "car-001")
         assert err.value.reason == reason
+    store.close()
+
+
+def test_the_queue_resumes_keeps_its_chunking_and_sends_again_when_never_acknowledged(
+    tmp_path, monkeypatch
+):
+    from gyrogate.storage import edr_upload
+
+    store, edr_id = _window(tmp_path)
+    chunks = -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
+    upload = EdrUploadQueue.open(store)
+    assert upload.next_message("car-001")[:2] == (edr_id, SUMMARY_PART)
+    upload.accepted(edr_id, SUMMARY_PART)
+    for c in range(2):
+        assert upload.next_message("car-001")[:2] == (edr_id, c)
+        upload.accepted(edr_id, c)
+    upload.close()
+    # reopened with another chunking: the window keeps the one its upload began with
+    upload = EdrUploadQueue.open(store, blocks_per_chunk=7)
+    edr, part, payload = upload.next_message("car-001")
+    assert (edr, part) == (edr_id, 2)
+    assert len(parse_message(payload, "car-001")["blocks"]) == BLOCKS_PER_CHUNK
+    assert upload.progress() == {"windows_pending": 1, "windows_awaiting_ack": 0,
+                                 "chunks_sent": 2, "chunks_total": chunks}  # fmt: skip
+    for c in range(2, chunks):
+        upload.accepted(edr_id, c)
+    now = time.time()
+    monkeypatch.setattr(edr_upload.time, "time", lambda: now)
+    assert upload.next_message("car-001") is None  # all on the broker: the fleet's turn
+    assert upload.progress()["windows_awaiting_ack"] == 1
+    # no acknowledgement for longer than upload_resend_after_s: the window goes again
+    monkeypatch.setattr(edr_upload.time, "time", lambda: now + 6 * 3600.0 + 1)
+    assert upload.next_message("car-001")[:2] == (edr_id, SUMMARY_PART)
+    assert upload.acknowledge(12345) == "unknown"
+    assert upload.acknowledge(edr_id) == "acknowledged" and store.window(edr_id).acknowledged
+    assert upload.acknowledge(edr_id) == "already"
+    assert upload.next_message("car-001") is None and upload.progress()["windows_pending"] == 0
+    upload.close()
     store.close()
 
 
@@ -337,12 +375,12 @@ def test_the_summary_goes_before_a_heading_backlog_and_chunks_keep_within_their_
         pool.shutdown()
     topics = [(t.rpartition("/")[2], len(p)) for _, t, p in sub.messages if "/status" not in t]
     assert topics[0][0] == "edr"  # the summary, before any of the 300 records
-    # while records waited, the chunks' bytes stayed within their share (0.5: at most the
-    # records' bytes plus the credit's cap of one batch)
+    # while records waited, the chunks' bytes stayed within their share (edr_share 0.5: at
+    # most the records' own bytes, plus what the credit may save up and one chunk)
     last_heading = max(i for i, (kind, _) in enumerate(topics) if kind == "heading")
     edr_bytes = sum(n for kind, n in topics[1:last_heading] if kind == "edr")
     heading_bytes = sum(n for kind, n in topics[:last_heading] if kind == "heading")
-    assert edr_bytes <= heading_bytes * 1.5 + 8192 + 6000
+    assert edr_bytes <= heading_bytes + 8192 + 3000  # + the credit's cap and one chunk
     upload.close()
     store.close()
     outbox.close()
