@@ -32,6 +32,7 @@ from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
 from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
+from tests._fleet_records import PG_URL, pg_schema, pg_unavailable
 from tests._fleet_server import operator_headers
 from tests.test_uplink_mqtt import until
 
@@ -152,6 +153,49 @@ def test_the_queue_resumes_keeps_its_chunking_and_sends_again_when_never_acknowl
     assert upload.acknowledge(edr_id) == "acknowledged" and store.window(edr_id).acknowledged
     assert upload.acknowledge(edr_id) == "already"
     assert upload.next_message("car-001") is None and upload.progress()["windows_pending"] == 0
+    upload.close()
+    store.close()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def fleet_db(request, tmp_path):
+    if request.param == "sqlite":
+        fleet = FleetDB.open(str(tmp_path / "fleet.db"))
+        yield fleet
+        fleet.close()
+        return
+    why_not = pg_unavailable()
+    if why_not:
+        pytest.skip(why_not)
+    with pg_schema() as schema:
+        fleet = FleetDB.open(PG_URL, pg_schema=schema)
+        yield fleet
+        fleet.close()
+
+
+def test_the_fleet_stores_each_part_once_and_a_window_is_complete_with_its_last(tmp_path, fleet_db):
+    store, edr_id = _window(tmp_path)
+    upload = EdrUploadQueue.open(store)
+    messages = []
+    while (nxt := upload.next_message("car-001")) is not None:
+        messages.append(parse_message(nxt[2], "car-001"))
+        upload.accepted(edr_id, nxt[1])
+    summary, chunks = messages[0], messages[1:]
+    fleet = EdrFleetStore(fleet_db.engine)
+    # chunks before the summary (two workers share the topic): stored, not complete yet
+    assert fleet.store(chunks[:2] + chunks[:1]) == []
+    assert fleet.store([summary, summary]) == []
+    assert fleet.store(chunks[2:-1]) == []
+    assert fleet.store([chunks[-1]]) == [("car-001", edr_id)]
+    # a redelivered part of a complete window: stored once, acknowledged again
+    assert fleet.store([chunks[0]]) == [("car-001", edr_id)]
+    win = fleet.window("car-001", edr_id)
+    assert win["complete"] and win["chunks_stored"] == len(chunks) == win["chunks"]
+    assert fleet.blocks("car-001", edr_id) == store.raw_blocks(edr_id, 0, 10_000)
+    assert win["summary"] == json.loads(json.dumps(store.summary(edr_id)))
+    assert fleet.car_acked("car-001", edr_id) and not fleet.car_acked("car-001", 999)
+    assert fleet.windows("car-001")[0]["car_acked_unix_s"] is not None
+    assert fleet.windows("car-002") == [] and fleet.window("car-002", edr_id) is None
     upload.close()
     store.close()
 
