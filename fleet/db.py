@@ -337,6 +337,16 @@ def hash_token(secret: str, salt: str) -> str:
     return hashlib.scrypt(secret.encode(), salt=bytes.fromhex(salt), **SCRYPT).hex()
 
 
+def create_tables(meta: Any, engine: Engine) -> None:
+    """meta.create_all, for the tables a module keeps beside the fleet's (fleet.events,
+    fleet.edr): two workers starting together may both find a table missing, and on
+    PostgreSQL the second CREATE then fails; its second look finds the table there."""
+    try:
+        meta.create_all(engine, checkfirst=True)
+    except (sa_exc.IntegrityError, sa_exc.ProgrammingError):
+        meta.create_all(engine, checkfirst=True)
+
+
 class FleetDB:
     """The fleet database; thread-safe (an engine with a connection pool)."""
 

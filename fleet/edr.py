@@ -52,6 +52,7 @@ from sqlalchemy.engine import Connection, Engine
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate.edr_wire import EdrWireError, parse_message
+from gyrogate.fleet.db import create_tables
 from gyrogate.fleet.schema import Reject
 
 edr_metadata = MetaData()
@@ -139,7 +140,7 @@ class EdrFleetStore:
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
-        edr_metadata.create_all(engine, checkfirst=True)
+        create_tables(edr_metadata, engine)
         self._dialect = postgresql if engine.dialect.name == "postgresql" else sqlite
 
     def _insert_new(self, conn: Connection, table: Table, rows: list[dict[str, Any]]) -> int:

@@ -32,6 +32,7 @@ from sqlalchemy.engine import Engine
 from starlette.concurrency import run_in_threadpool
 
 from gyrogate.event_rules import check_event
+from gyrogate.fleet.db import create_tables
 from gyrogate.fleet.schema import Reject
 from gyrogate.record_rules import RecordInvalid
 
@@ -89,7 +90,7 @@ class EventStore:
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
-        events_metadata.create_all(engine, checkfirst=True)
+        create_tables(events_metadata, engine)
 
     def store(self, rows: list[dict[str, Any]]) -> int:
         """Insert the rows, a (vehicle, seq) already stored left as it is; how many were new."""
