@@ -15,10 +15,10 @@ command (uplink.commands): `acknowledge(edr_id)` then frees it for retention.
 
 `next_message(vehicle)` gives the next message to send, oldest window first, the summary of
 a window before its chunks: (edr_id, part, payload), part -1 for the summary and the chunk
-index otherwise; `accepted(edr_id, part)` records one the broker acknowledged. A window whose every part the
-broker has, left unacknowledged by the fleet for `upload_resend_after_s`, is sent again
-from its summary (counted in `resends`, logged). Like every
-SQLite statement of the daemon, its methods run on the storage thread.
+index otherwise; `accepted(edr_id, part)` records one the broker acknowledged. A window
+whose every part the broker has, left unacknowledged by the fleet for
+`upload_resend_after_s`, is sent again from its summary (counted in `resends`, logged).
+Like every SQLite statement of the daemon, its methods run on the storage thread.
 """
 
 from __future__ import annotations
