@@ -184,3 +184,47 @@ def test_live_tracking_sends_each_record_at_once_even_with_a_batch_age(tmp_path)
     assert len(lives) == 1
     sizes = [len(decode_batch(p)) for _, _, p in sub.messages]
     assert sizes == [1, 1, 1, 1]  # one a message: nothing waited for the batch age
+
+
+def _edr_ack(**kw) -> bytes:
+    obj = {"v": 1, "id": "edr-7", "vehicle": "car-001", "kind": "edr_ack", "edr_id": 7}
+    obj.update(kw)
+    return json.dumps(obj).encode()
+
+
+@pytest.mark.parametrize("edr_id", [0, -1, "7", 7.0, True, None, 2**63])
+def test_an_edr_ack_without_a_sound_window_id_is_malformed(edr_id):
+    with pytest.raises(CommandRefused) as err:
+        parse_command(_edr_ack(edr_id=edr_id), "edr-ack", "car-001", NOW)
+    assert err.value.reason == "malformed"
+
+
+def test_an_edr_ack_is_applied_through_the_recorder_and_an_unknown_window_refused():
+    held = {7: "acknowledged", 8: "already"}
+    desk = CommandDesk("car-001", clock=lambda: NOW)
+    topic = "gyrogate/v1/car-001/cmd/edr-ack/{}"
+
+    async def acknowledge(edr_id: int) -> str:
+        return held.get(edr_id, "unknown")
+
+    async def main():
+        refused = await desk.handle_async(topic.format(7), _edr_ack())
+        assert (refused["accepted"], refused["reason"]) == (False, "unavailable")
+        desk.on_edr_ack = acknowledge
+        acks = [await desk.handle_async(topic.format(n), _edr_ack(id=f"edr-{n}", edr_id=n))
+                for n in (7, 8, 9)]  # fmt: skip
+        return acks
+
+    acks = asyncio.run(main())
+    assert [(a["id"], a["accepted"], a["reason"]) for a in acks] == [
+        ("edr-7", True, None),
+        ("edr-8", True, None),  # acknowledged before (a retained copy): accepted again
+        ("edr-9", False, "unknown_edr"),
+    ]
+    assert desk.edr_acks == 2 and desk.refused == {"unavailable": 1, "unknown_edr": 1}
+    # the synchronous path takes only what needs no waiting
+    assert desk.handle(topic.format(7), _edr_ack())["reason"] == "unavailable"
+    # another kind's topic: refused
+    assert desk.handle("gyrogate/v1/car-001/cmd/live-tracking", _edr_ack())["reason"] == (
+        "unknown_kind"
+    )

@@ -211,10 +211,10 @@ def _commands_text(c: dict) -> str:
     """The fleet's commands to this car (uplink.commands): applied, refused by reason."""
     refused = c.get("refused") or {}
     text = f"  commands {c.get('accepted', 0)} accepted, {sum(refused.values())} refused"
-    if c.get("edr_acks"):
-        text += f", edr windows acknowledged {c['edr_acks']}"
     if refused:
         text += " (" + ", ".join(f"{k} {v}" for k, v in sorted(refused.items())) + ")"
+    if c.get("edr_acks"):
+        text += f", edr windows acknowledged {c['edr_acks']}"
     if c.get("last_refused"):
         text += f", last refused: {c['last_refused']}"
     if c.get("live_until_unix_s"):
