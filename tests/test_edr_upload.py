@@ -32,8 +32,8 @@ from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
 from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
-from tests._fleet_records import PG_URL, pg_schema, pg_unavailable
 from tests._fleet_server import operator_headers
+from tests.test_fleet_db import db  # noqa: F401
 from tests.test_uplink_mqtt import until
 
 AXES = ["+x", "+y", "+z"]
@@ -76,6 +76,18 @@ def _fleet(tmp_path, broker, vehicle: str, group: str):
     worker.start()
     assert worker.subscribed.wait(10)
     return fleet, settings, worker
+
+
+def _stop(sub, worker, pool) -> None:
+    sub.client.loop_stop()
+    sub.client.disconnect()
+    if worker is not None:
+        worker.stop()
+    pool.shutdown()
+
+
+def _chunks(store, edr_id) -> int:
+    return -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
 
 
 def _car_settings(broker):
@@ -125,7 +137,7 @@ def test_the_queue_resumes_keeps_its_chunking_and_sends_again_when_never_acknowl
     from gyrogate.storage import edr_upload
 
     store, edr_id = _window(tmp_path)
-    chunks = -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
+    chunks = _chunks(store, edr_id)
     upload = EdrUploadQueue.open(store)
     assert upload.next_message("car-001")[:2] == (edr_id, SUMMARY_PART)
     upload.accepted(edr_id, SUMMARY_PART)
@@ -157,23 +169,11 @@ def test_the_queue_resumes_keeps_its_chunking_and_sends_again_when_never_acknowl
     store.close()
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
-def fleet_db(request, tmp_path):
-    if request.param == "sqlite":
-        fleet = FleetDB.open(str(tmp_path / "fleet.db"))
-        yield fleet
-        fleet.close()
-        return
-    why_not = pg_unavailable()
-    if why_not:
-        pytest.skip(why_not)
-    with pg_schema() as schema:
-        fleet = FleetDB.open(PG_URL, pg_schema=schema)
-        yield fleet
-        fleet.close()
-
-
-def test_the_fleet_stores_each_part_once_and_a_window_is_complete_with_its_last(tmp_path, fleet_db):
+def test_the_fleet_keeps_each_part_once_and_a_window_is_complete_with_its_last(
+    tmp_path,
+    db,  # noqa: F811
+):
+    """On SQLite and the real PostgreSQL (tests/test_fleet_db.py's fixture)."""
     store, edr_id = _window(tmp_path)
     upload = EdrUploadQueue.open(store)
     messages = []
@@ -181,7 +181,7 @@ def test_the_fleet_stores_each_part_once_and_a_window_is_complete_with_its_last(
         messages.append(parse_message(nxt[2], "car-001"))
         upload.accepted(edr_id, nxt[1])
     summary, chunks = messages[0], messages[1:]
-    fleet = EdrFleetStore(fleet_db.engine)
+    fleet = EdrFleetStore(db.engine)
     # chunks before the summary (two workers share the topic): stored, not complete yet
     assert fleet.store(chunks[:2] + chunks[:1]) == []
     assert fleet.store([summary, summary]) == []
@@ -239,14 +239,11 @@ def test_a_window_travels_to_the_fleet_bit_exact_and_its_ack_frees_it(
     try:
         pump, publisher = asyncio.run(main())
     finally:
-        sub.client.loop_stop()
-        sub.client.disconnect()
-        worker.stop()
-        pool.shutdown()
+        _stop(sub, worker, pool)
     # the car: the window is acknowledged, free for the recorder's retention
     assert store.window(edr_id).acknowledged
     assert pump["edr"]["summaries_acked"] == 1
-    chunks = -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
+    chunks = _chunks(store, edr_id)
     assert pump["edr"]["chunks_acked"] == chunks
     assert publisher["commands"]["refused"] == {"unknown_edr": 1}
     # the summary was the first of the window's messages on the broker
@@ -304,7 +301,7 @@ def test_a_restart_mid_upload_resumes_and_bad_messages_do_not_block_the_window(
     fleet, _, worker = _fleet(tmp_path, mqtt_broker, vehicle, "edr2")
     sub = Subscriber(mqtt_broker.host, mqtt_broker.port, topic=f"gyrogate/v1/{vehicle}/edr")
     pool, in_storage = _single_thread()
-    chunks = -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
+    chunks = _chunks(store, edr_id)
     assert chunks >= 6
 
     async def first_run():
@@ -344,10 +341,7 @@ def test_a_restart_mid_upload_resumes_and_bad_messages_do_not_block_the_window(
             _publish(mqtt_broker, f"gyrogate/v1/{vehicle}/edr", payload)
         status = asyncio.run(second_run())
     finally:
-        sub.client.loop_stop()
-        sub.client.disconnect()
-        worker.stop()
-        pool.shutdown()
+        _stop(sub, worker, pool)
     assert store.window(edr_id).acknowledged
     # after the restart only the parts not accepted went: the summary and the first three
     # chunks once each, every other chunk once, and the fleet stored each once
@@ -405,7 +399,7 @@ def test_the_summary_goes_before_a_heading_backlog_and_chunks_keep_within_their_
         async with UplinkService(
             outbox, _car_settings(mqtt_broker), vehicle, edr=upload, in_storage=in_storage
         ) as up:
-            chunks = -(-store.block_count(edr_id) // BLOCKS_PER_CHUNK)
+            chunks = _chunks(store, edr_id)
             assert await until(
                 lambda: up.pump.stats.edr_chunks_acked == chunks and outbox.outbox_count() == 0,
                 60.0,
@@ -414,9 +408,7 @@ def test_the_summary_goes_before_a_heading_backlog_and_chunks_keep_within_their_
     try:
         asyncio.run(main())
     finally:
-        sub.client.loop_stop()
-        sub.client.disconnect()
-        pool.shutdown()
+        _stop(sub, None, pool)
     topics = [(t.rpartition("/")[2], len(p)) for _, t, p in sub.messages if "/status" not in t]
     assert topics[0][0] == "edr"  # the summary, before any of the 300 records
     # while records waited, the chunks' bytes stayed within their share (edr_share 0.5: at

@@ -420,22 +420,18 @@ class MqttPublisher:
     async def send_events(self, payload: bytes) -> None:
         """A JSON array of event messages (storage.event_outbox) on the event topic, QoS 1;
         returns once the broker acknowledged it."""
-        client = self._client
-        if client is None or not self._connected.is_set():
-            raise PublishError("not connected")
-        info = client.publish(self.event_topic, payload, qos=1)
-        if info.rc != mqtt.MQTT_ERR_SUCCESS:
-            raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
-        self.payload_bytes += len(payload)
-        await self._wait_puback(info)
+        await self._send_on(self.event_topic, payload)
 
     async def send_edr(self, payload: bytes) -> None:
         """One message of the recorder's upload (gyrogate.edr_wire, CBOR) on the edr topic,
         QoS 1; returns once the broker acknowledged it."""
+        await self._send_on(self.edr_topic, payload)
+
+    async def _send_on(self, topic: str, payload: bytes) -> None:
         client = self._client
         if client is None or not self._connected.is_set():
             raise PublishError("not connected")
-        info = client.publish(self.edr_topic, payload, qos=1)
+        info = client.publish(topic, payload, qos=1)
         if info.rc != mqtt.MQTT_ERR_SUCCESS:
             raise PublishError(f"publish failed: {mqtt.error_string(info.rc)}")
         self.payload_bytes += len(payload)
