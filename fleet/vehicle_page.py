@@ -55,6 +55,8 @@ VEHICLE_PAGE = """<!doctype html>
  .cog{fill:#8cb4ff} .speed{fill:none;stroke:#f5c04a;stroke-width:2}
  .state-ok{fill:#2e8b57} .state-bad{fill:#c0392b}
  .legend span{margin-right:14px} #empty{padding:8px 14px;color:#9aa6b2}
+ .dv-lon{fill:none;stroke:#ff6b6b;stroke-width:2} .dv-lat{fill:none;stroke:#8cb4ff;stroke-width:2}
+ .dv-res{fill:none;stroke:#dde3ea;stroke-width:1.5;stroke-dasharray:4 3} #edr-text{padding:0 14px}
 </style></head>
 <body>
 <header><h1>{vehicle}</h1><a id="back" href="/live">live map</a>
@@ -70,6 +72,9 @@ live tracking 15 min</button><span id="live-state"></span>
 <svg id="speed" height="120" role="img" aria-label="speed"></svg>
 <svg id="states" height="60" role="img" aria-label="GPS fix and magnetometer state"></svg>
 <ol id="events" aria-label="driving events, newest first"></ol>
+<p id="edr-text"></p>
+<svg id="edr" height="180" role="img"
+ aria-label="delta-v of the newest crash window against the time from its trigger"></svg>
 <script type="application/json" id="config">{config}</script>
 <script nonce="{nonce}">
 "use strict";
@@ -190,6 +195,59 @@ async function showEvents(r) {
     return li;
   }));
 }
+// The newest event data recorder window the fleet has whole (fleet/edr.py): its summary's
+// figures, and its longitudinal (red), lateral (blue) and resultant (dashed) delta-v against
+// the time from the trigger.
+async function showEdr() {
+  const svg = document.getElementById("edr"), text = document.getElementById("edr-text");
+  const r = await fetch(base + "/edr?limit=20", {credentials: "same-origin"});
+  const wins = r.ok ? await r.json() : [];
+  const win = wins.find(w => w.complete);
+  if (!win) {
+    text.textContent = wins.length ? "EDR window " + wins[0].edr_id + " arriving: " +
+      wins[0].chunks_stored + " of " + wins[0].chunks + " chunks" : "";
+    svg.replaceChildren(); delete svg.dataset.edr;
+    return;
+  }
+  if (svg.dataset.edr === String(win.edr_id)) return;  // drawn already
+  const one = await fetch(base + "/edr/" + win.edr_id, {credentials: "same-origin"});
+  if (!one.ok) return;
+  const s = (await one.json()).summary, dv = s.delta_v;
+  const m = s.max_delta_v || {}, trig = s.trigger || {};
+  const num = (x, d, u) => x === null || x === undefined ? "-" : x.toFixed(d) + u;
+  text.textContent = "EDR window " + win.edr_id + " at " +
+    new Date(trig.t_unix_s * 1000).toISOString() + ": max delta-v " +
+    num(m.resultant_mps, 2, " m/s") + " at " + num(m.resultant_t_s, 2, " s") + ", peak " +
+    num(s.peak_g, 1, " g") + ", speed " + num(trig.speed_mps, 1, " m/s") + ", heading " +
+    num(trig.heading_deg, 1, "\u00b0");
+  svg.replaceChildren();
+  if (!dv || dv.t_s.length < 2) return;
+  const t = dv.t_s, lon = dv.longitudinal_mps, lat = dv.lateral_mps;
+  const res = lon.map((v, i) => Math.hypot(v, lat[i]));
+  const top = Math.max(0.5, ...res) * 1.1;
+  const w = svg.clientWidth || 900, h = Number(svg.getAttribute("height"));
+  svg.setAttribute("viewBox", "0 0 " + w + " " + h);
+  const t0 = t[0], t1 = t[t.length - 1];
+  const X = v => PAD.l + (v - t0) / (t1 - t0) * (w - PAD.l - PAD.r);
+  const Y = v => h - PAD.b - (v + top) / (2 * top) * (h - PAD.t - PAD.b);
+  const axis = el("g", {class: "axis"}, svg);
+  for (const v of [-top, 0, top]) {
+    el("line", {x1: PAD.l, x2: w - PAD.r, y1: Y(v), y2: Y(v)}, axis);
+    el("text", {x: PAD.l - 6, y: Y(v) + 4, "text-anchor": "end"}, axis).textContent =
+      v.toFixed(1);
+  }
+  for (let v = Math.ceil(t0); v <= t1; v += 1) {
+    el("line", {x1: X(v), x2: X(v), y1: PAD.t, y2: h - PAD.b}, axis);
+    el("text", {x: X(v), y: h - 6, "text-anchor": "middle"}, axis).textContent = v + " s";
+  }
+  el("text", {x: PAD.l, y: 11, class: "title"}, svg).textContent =
+    "delta-v, m/s: longitudinal (red), lateral (blue), resultant (dashed); time from trigger";
+  for (const [cls, ys] of [["dv-lon", lon], ["dv-lat", lat], ["dv-res", res]]) {
+    el("path", {class: cls, d: ys.map((y, i) => (i ? "L" : "M") + X(t[i]).toFixed(1) + " " +
+      Y(y).toFixed(1)).join(" ")}, svg);
+  }
+  svg.dataset.edr = String(win.edr_id);
+}
 async function refresh() {
   try {
     const latest = await fetch(base + "/latest", {credentials: "same-origin"});
@@ -208,6 +266,7 @@ async function refresh() {
     draw(rows, t0, t1);
     document.body.dataset.samples = rows.length;
     showEvents(await fetch(base + "/events?limit=20", {credentials: "same-origin"}));
+    await showEdr();
   } catch (e) { /* the next round tries again */ }
 }
 document.getElementById("live").addEventListener("click", async () => {

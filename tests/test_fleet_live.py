@@ -208,6 +208,10 @@ return {heading: [...q('#angles path.heading')].map(p => p.getAttribute('d').spl
   band: q('#angles polygon.band').length, cog: q('#angles circle.cog').length,
   gps_bad: q('#states rect.gps.state-bad').length, mag_bad: q('#states rect.mag.state-bad').length,
   now: document.querySelector('#now [data-item=heading] b').textContent};"""
+EDR_CHART = """const q = s => [...document.querySelectorAll(s)];
+return {paths: Object.fromEntries(q('#edr path').map(p => [p.getAttribute('class'),
+  p.getAttribute('d').split('L').length])),
+  text: document.getElementById('edr-text').textContent};"""
 SHOWN_LABELS = """return [...document.querySelectorAll('.leaflet-tooltip.label')]
   .filter(t => getComputedStyle(t).visibility === 'visible').length;"""
 CSP_LOG = """window.cspViolations = [];
@@ -243,6 +247,27 @@ def store(db, vid, seq, t_s=NOW - 3, **fields):
 
 
 @pytest.mark.slow
+def _edr_window(db, tmp_path, vehicle: str) -> int:
+    """A crash window of `vehicle` made by the car's recorder, stored whole on the fleet as
+    its worker stores it (tests/test_edr_upload.py); the steps of its delta-v series."""
+    from gyrogate.edr_wire import parse_message
+    from gyrogate.fleet.edr import EdrFleetStore
+    from gyrogate.storage.edr_upload import EdrUploadQueue
+    from tests.test_edr_upload import _window
+
+    store, edr_id = _window(tmp_path)
+    upload = EdrUploadQueue.open(store)
+    messages = []
+    while (nxt := upload.next_message(vehicle)) is not None:
+        messages.append(parse_message(nxt[2], vehicle))
+        upload.accepted(edr_id, nxt[1])
+    assert EdrFleetStore(db.engine).store(messages) == [(vehicle, edr_id)]
+    steps = len(messages[0]["summary"]["delta_v"]["t_s"])
+    upload.close()
+    store.close()
+    return steps
+
+
 def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     db = FleetDB.open(str(tmp_path / "fleet.db"))
     store(db, "car-001", 1, lat=48.1400, lon=11.5700, heading_deg=45.0, speed_mps=13.9)
@@ -254,6 +279,7 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
     kw = dict(lat=48.1380, lon=11.5620, heading_deg=300.0, gps_ok=False)
     store(db, "car-003", 3, t_s=NOW - 7200, **kw)
     db.upsert_statuses([("car-001", True, NOW - 60), ("car-003", True, NOW - 60)])
+    edr_steps = _edr_window(db, tmp_path, "car-002")
     http, sess = webdriver
     add_operator(db, "alice", "correct horse battery staple")
     with (
@@ -335,6 +361,11 @@ def test_live_page_shows_vehicles_and_updates(webdriver, tmp_path):
         assert chart["heading"] == [7] and chart["band"] == 1 and chart["cog"] == 8
         assert chart["gps_bad"] == 0 and chart["mag_bad"] == 1
         assert chart["now"] == "270.0° ± 0.8"
+        # its event data recorder window, whole on the fleet: the summary and the delta-v
+        wait_js(webdriver, "return document.getElementById('edr').dataset.edr", lambda v: v == "1")
+        edr = run_js(webdriver, EDR_CHART)
+        assert edr["paths"] == {"dv-lon": edr_steps, "dv-lat": edr_steps, "dv-res": edr_steps}
+        assert edr["text"].startswith("EDR window 1 at ") and "max delta-v 0.0" in edr["text"]
         assert run_js(webdriver, "return window.cspViolations") == []
         vehicle_shot = http.get(f"{sess}/screenshot").json()["value"]
         http.post(f"{sess}/url", json={"url": f"{base}/live"}).raise_for_status()
