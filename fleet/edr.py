@@ -31,6 +31,7 @@ import time
 from typing import Any
 
 from fastapi import HTTPException, Query
+from fastapi import Path as FastPath
 from fastapi.responses import JSONResponse
 from sqlalchemy import (
     BigInteger,
@@ -51,7 +52,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection, Engine
 from starlette.concurrency import run_in_threadpool
 
-from gyrogate.edr_wire import EdrWireError, parse_message
+from gyrogate.edr_wire import ID_MAX, EdrWireError, parse_message
 from gyrogate.fleet.db import create_tables
 from gyrogate.fleet.schema import Reject
 
@@ -355,7 +356,9 @@ def add_edr_routes(app: Any, store: EdrFleetStore, reader: list[Any], check_vehi
         dependencies=reader,
         summary="One event data recorder window: summary, delta-v series, complete",
     )
-    async def get_edr_window(vehicle: str, edr_id: int) -> JSONResponse:
+    async def get_edr_window(
+        vehicle: str, edr_id: int = FastPath(ge=1, le=ID_MAX, description="the window's id")
+    ) -> JSONResponse:
         check_vehicle(vehicle)
         found = await run_in_threadpool(store.window, vehicle, edr_id)
         if found is None:

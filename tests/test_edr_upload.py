@@ -268,6 +268,7 @@ def test_a_window_travels_to_the_fleet_bit_exact_and_its_ack_frees_it(
         (listed,) = client.get(f"/api/v1/vehicles/{vehicle}/edr").json()
         one = client.get(f"/api/v1/vehicles/{vehicle}/edr/{edr_id}").json()
         assert client.get(f"/api/v1/vehicles/{vehicle}/edr/77").status_code == 404
+        assert client.get(f"/api/v1/vehicles/{vehicle}/edr/{2**64}").status_code == 422
     summary = store.summary(edr_id)
     assert listed["edr_id"] == edr_id and listed["complete"] and "delta_v" not in listed["summary"]
     assert listed["max_delta_v_mps"] == summary["max_delta_v"]["resultant_mps"]
