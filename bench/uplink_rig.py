@@ -197,6 +197,7 @@ async def drive(
     drain_timeout_s: float = 60.0,
     during=None,
     schedule: list[tuple[float, HeadingRecord]] | None = None,
+    edr=None,
 ) -> DriveResult:
     """A drive of `drive_s` clock seconds: records at rate_hz into `store` (and offered live)
     while the uplink runs over a LeonEmulator; then waits (real s) for the outbox to empty.
@@ -204,6 +205,7 @@ async def drive(
     during: optional coroutine function(emulator, service, t_s) called after each record.
     schedule: instead of records at rate_hz, these records (as they are), each stored and
         offered at its offset (clock s from the start), in order.
+    edr: the event data recorder's upload queue (storage.edr_upload), sent beside the records.
     """
     import asyncio
 
@@ -223,7 +225,7 @@ async def drive(
             port = serial.Serial(emu.port, 115200, timeout=0)
             try:
                 async with UplinkService(
-                    store, settings, vehicle, serial_port=port, now_s=clock.now_s
+                    store, settings, vehicle, serial_port=port, now_s=clock.now_s, edr=edr
                 ) as up:
                     t0 = clock.now_s()
                     i = 0

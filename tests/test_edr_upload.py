@@ -19,7 +19,7 @@ import pytest
 from fastapi.testclient import TestClient
 from paho.mqtt.enums import CallbackAPIVersion
 
-from gyrogate.bench.edr import resting_blocks
+from gyrogate.bench.edr_uplink import frozen_window
 from gyrogate.bench.uplink_rig import Subscriber, rig_settings
 from gyrogate.edr_wire import EdrWireError, chunk_message, parse_message, summary_message
 from gyrogate.fleet.app import create_app
@@ -28,7 +28,7 @@ from gyrogate.fleet.edr import EdrFleetStore
 from gyrogate.fleet.mqtt_ingest import MqttIngestWorker
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.storage import BlockStore
-from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
+from gyrogate.storage.edr import EdrSettings, EdrStore
 from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
@@ -42,16 +42,9 @@ BLOCKS_PER_CHUNK = 2
 
 def _window(tmp_path, *, post_s: float = 1.0) -> tuple[EdrStore, int]:
     """A window made by the real recorder over the emulator's blocks, its jobs run at once:
-    1 s before a trigger in block 10, `post_s` after it."""
+    1 s before a forced trigger, `post_s` after it."""
     settings = EdrSettings(pre_s=1.0, post_s=post_s, upload_blocks_per_chunk=BLOCKS_PER_CHUNK)
-    store = EdrStore.open(tmp_path / "gyrogate.db.edr.sqlite", settings)
-    made: list[int] = []
-    rec = EdrRecorder(
-        store, settings, 300, AXES, lambda fn, *a: fn(*a), on_pre_committed=made.append
-    )
-    for n, b in enumerate(resting_blocks(10 + int(post_s * 6) + 3)):
-        rec.add_block(b.words, b.t_unix_s, (float(b.t_unix_s[5]), 6.0) if n == 10 else None)
-    (edr_id,) = made
+    store, edr_id = frozen_window(tmp_path / "gyrogate.db.edr.sqlite", settings)
     assert store.window(edr_id).state == "complete"
     return store, edr_id
 

@@ -18,6 +18,13 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--dir", default=None, help="where the recorder file goes (default: tmp)")
     p.add_argument("--blocks", type=int, default=600, help="blocks through the component")
     p.add_argument("--windows", type=int, default=5, help="windows frozen")
+    p.add_argument(
+        "--uplink",
+        action="store_true",
+        help="instead: a window's upload beside 1 Hz live records over the emulated GPRS "
+        "link, against the records alone (bench/edr_uplink.py; about 5 minutes)",
+    )
+    p.add_argument("--seconds", type=float, default=120.0, help="--uplink: each drive's length")
     p.set_defaults(func=_run)
 
 
@@ -31,8 +38,15 @@ def _run(args: argparse.Namespace) -> int:
     if args.blocks < 50 or args.windows < 1:
         raise UsageError("--blocks needs >= 50 (a pre-trigger window), --windows >= 1")
     configure_logging("error")
-    report = run_edr_bench(args.dir, args.blocks, args.windows)
-    print(format_report(report), flush=True)
+    if args.uplink:
+        from gyrogate.bench.edr_uplink import format_report as uplink_report
+        from gyrogate.bench.edr_uplink import run_edr_uplink_bench
+
+        report = run_edr_uplink_bench(drive_s=args.seconds)
+        print(uplink_report(report), flush=True)
+    else:
+        report = run_edr_bench(args.dir, args.blocks, args.windows)
+        print(format_report(report), flush=True)
     if args.json:
         print(json.dumps(report, separators=(",", ":")))
     return 0
