@@ -31,8 +31,8 @@ The event data recorder's windows (storage.edr_upload, `edr`) go through a publi
 sends them (`send_edr`), one message in flight at a time: a window's summary right after
 the events, before the heading records; its raw chunks only while their share of the payload
 bytes stays within `edr_share` of what the heading records took (a credit each record batch
-earns and each chunk spends), or when the heading records have nothing to send, so a crash's
-80 kB never holds live records back for more than about one chunk. A part leaves the
+earns and each chunk spends), or when the heading records have nothing to send, so after
+the summary a crash's 80 kB holds a live record back by about one chunk at most. A part leaves the
 queue (`accepted`, durable) once the broker acknowledged it; a failure sends it again after
 the retry backoff.
 """
