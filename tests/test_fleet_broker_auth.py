@@ -258,3 +258,28 @@ def test_add_worker_writes_its_password_to_a_private_file(tmp_path, capsys):
         assert broker_auth.mosquitto_verify(password, account.password_hash)
     finally:
         db.close()
+
+
+def test_a_car_sends_only_its_own_edr_windows_and_the_worker_stores_them(fleet, tmp_path):
+    from gyrogate.bench.edr_uplink import frozen_window
+    from gyrogate.edr_wire import summary_message
+    from gyrogate.fleet.edr import EdrFleetStore
+    from gyrogate.storage.edr import EdrSettings
+
+    db, tokens, _broker, _dir, port = fleet
+    store, edr_id = frozen_window(tmp_path / "x.edr.sqlite", EdrSettings(pre_s=1.0, post_s=1.0))
+    summary = store.summary(edr_id)
+    store.close()
+    car_a = Car(port, "car-a", tokens["car-a"])
+    assert car_a.accepted()
+    try:
+        forged = summary_message("car-b", edr_id, 4, 14, summary)
+        assert car_a.publish("gyrogate/v1/car-b/edr", forged).is_failure
+        own = summary_message("car-a", edr_id, 4, 14, summary)
+        assert not car_a.publish("gyrogate/v1/car-a/edr", own).is_failure
+        fleet_edr = EdrFleetStore(db.engine)
+        wait_for(lambda: fleet_edr.windows("car-a"), 20)
+        assert fleet_edr.windows("car-b") == []
+        assert not fleet_edr.window("car-a", edr_id)["complete"]  # its chunks are to come
+    finally:
+        car_a.close()
