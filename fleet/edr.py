@@ -144,15 +144,13 @@ class EdrFleetStore:
         create_tables(edr_metadata, engine)
         self._dialect = postgresql if engine.dialect.name == "postgresql" else sqlite
 
-    def _insert_new(self, conn: Connection, table: Table, rows: list[dict[str, Any]]) -> int:
-        if not rows:
-            return 0
-        keys = [c.name for c in table.primary_key.columns if c.name != "id"] or [
-            "vehicle",
-            "edr_id",
-        ]
-        stmt = self._dialect.insert(table).on_conflict_do_nothing(index_elements=keys)
-        return max(0, int(conn.execute(stmt, rows).rowcount or 0))
+    def _insert_new(
+        self, conn: Connection, table: Table, keys: list[str], rows: list[dict[str, Any]]
+    ) -> None:
+        """Insert the rows, one whose `keys` are there already left as it is."""
+        if rows:
+            stmt = self._dialect.insert(table).on_conflict_do_nothing(index_elements=keys)
+            conn.execute(stmt, rows)
 
     def store(self, messages: list[dict[str, Any]]) -> list[tuple[str, int]]:
         """Store checked messages (parse_message's) in one transaction; the windows they
@@ -203,9 +201,9 @@ class EdrFleetStore:
                 )
         touched = sorted({(m["vehicle"], m["edr_id"]) for m in messages})
         with self.engine.begin() as conn:
-            self._insert_new(conn, fleet_edr_window, windows)
-            self._insert_new(conn, fleet_edr_chunk, chunks)
-            self._insert_new(conn, fleet_edr_block, blocks)
+            self._insert_new(conn, fleet_edr_window, ["vehicle", "edr_id"], windows)
+            self._insert_new(conn, fleet_edr_chunk, ["vehicle", "edr_id", "chunk"], chunks)
+            self._insert_new(conn, fleet_edr_block, ["vehicle", "edr_id", "n"], blocks)
             complete = [k for k in touched if self._complete(conn, *k, now)]
         return complete
 
