@@ -60,6 +60,7 @@ class UplinkOutput:
             in_storage=host.in_storage,
             restart_backoff=lambda: Backoff(1.0, 30.0),
             events=host.events.outbox,
+            edr=host.events.upload,
         )
         uplink.live_tracking = host.estimation.live_tracking  # the fleet's downlink command
         return cls(host, uplink)
