@@ -318,6 +318,7 @@ class FusedEstimator:
         s.t_fix = -math.inf
         s.t_cog = -math.inf
         s.still_s = 0.0
+        s.zupt_held = []
         s.magcal.t_last = -math.inf
         s.gap = True
         s.counts["clock_resets"] += 1
@@ -479,7 +480,12 @@ class FusedEstimator:
             assert red.gm is not None and red.gvar is not None
             s.counts["zupt"] += 1
             self.tilt.zupt(red.gm, red.gvar, red.n)
-            self.heading.zupt(red.gm[2], red.gvar[2], red.n)
+            self._hold_zero_rate(float(red.gm[2]), float(red.gvar[2]), red.n)
+        elif s.zupt_held:
+            # The standstill ended within the hold: the held updates may have seen the car
+            # pulling away (see zero_rate_hold_s).
+            s.counts["zupt_dropped"] += len(s.zupt_held)
+            s.zupt_held = []
 
         if red.am is not None and red.gm is not None:
             self._tilt_update(red.am, red.gm, still, gps_recent)
@@ -498,6 +504,17 @@ class FusedEstimator:
         keep = int(np.searchsorted(s.hist[:, 0], s.t_prev - prm.history_s, side="left"))
         if keep > 0:
             s.hist = s.hist[keep:]
+
+    def _hold_zero_rate(self, gz_mean_dps: float, gz_var_dps2: float, n: int) -> None:
+        """Queue this filter update's heading zero-rate update and apply those held for
+        zero_rate_hold_s: a standstill that lasted that long after them was one."""
+        s = self.state
+        s.zupt_held.append([s.t_prev, gz_mean_dps, gz_var_dps2, float(n)])
+        # The slack keeps a schedule's rounding from holding an update one period longer.
+        ripe = s.t_prev - self.params.zero_rate_hold_s + 1e-6
+        while s.zupt_held and s.zupt_held[0][0] <= ripe:
+            _, gm, gv, k = s.zupt_held.pop(0)
+            self.heading.zupt(gm, gv, k)
 
     def _predict(self, dt: float, turned: float) -> None:
         prm = self.params

@@ -233,6 +233,17 @@ class FusedParams:
         unit="deg/s",
         doc="Floor of the zero-rate measurement noise (vibration, residual motion), deg/s.",
     )
+    zero_rate_hold_s: float = setting(
+        1.0,
+        unit="s",
+        doc=(
+            "The heading filter's zero-rate updates (the z bias) are applied this long after "
+            "their samples, and dropped if the standstill ends within that time, s. A car "
+            "pulling away is still taken for standing for a moment (the GPS speed is a fix "
+            "behind, the gyro still quiet), and those updates, taken while it starts to turn, "
+            "pulled the z bias by up to 0.02 deg/s just before GPS-dark minutes. 0: at once."
+        ),
+    )
 
     # --- GPS course over ground ---------------------------------------------------------------
     cog_min_speed_mps: float = setting(
@@ -287,9 +298,13 @@ class FusedParams:
         doc="Largest magnitude of the slip lever allowed.",
     )
     cog_gate_sigma: float = setting(
-        5.0,
+        3.5,
         unit="sigma",
-        doc="Course innovations beyond this many sigma are rejected.",
+        doc=(
+            "Course innovations beyond this many sigma are rejected. The flanks of a multipath "
+            "burst (the course a few degrees off as the reflection comes and goes) lie at 3-6 "
+            "sigma; at 5 they were taken and moved the z bias."
+        ),
     )
     cog_reverse_deg: float = setting(
         150.0,

@@ -81,6 +81,7 @@ COUNT_NAMES = (
     "gps_stale",
     "gps_repeated",
     "zupt",
+    "zupt_dropped",
     "no_fix",
     "gaps",
     "cog_reverse",
@@ -125,6 +126,9 @@ def check_state(state: Any) -> None:
     r.number("a_long", -1e4, 1e4)
     r.count("cog_rejects")
     r.number("still_s", 0.0, _BIG)
+    if "zupt_held" in r.state:  # absent from states saved before the updates were held
+        # A held zero-rate update: t, mean z gyro, its variance, samples.
+        r.array("zupt_held", (-1, 4), np.array([_T_ABS_S, _RATE_ABS_DPS, _BIG, _BIG]))
     r.flag("gap")
     r.flag("mag_ok")
     mag = r.sub("mag")
@@ -203,6 +207,9 @@ class FusedState:
     t_cog: float = -math.inf  # time of the last course taken, s
     cog_rejects: int = 0  # courses rejected in a row
     still_s: float = 0.0  # how long the car has stood still, s
+    # Heading zero-rate updates waiting out zero_rate_hold_s: t s, mean z gyro deg/s, its
+    # variance (deg/s)^2, samples. At most zero_rate_hold_s / update_period_s + 1 of them.
+    zupt_held: list[list[float]] = field(default_factory=list)
     gap: bool = False  # a gap in the samples since the last filter update
     mag_ok: bool = False  # the compass was used at the last filter update
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNT_NAMES, 0))
@@ -245,6 +252,7 @@ class FusedState:
             "t_cog": finite_or_none(self.t_cog),
             "cog_rejects": self.cog_rejects,
             "still_s": self.still_s,
+            "zupt_held": [list(z) for z in self.zupt_held],
             "gap": self.gap,
             "mag_ok": self.mag_ok,
             "mag": self.mag.get_state(),
@@ -287,6 +295,7 @@ class FusedState:
         s.t_cog = _none_to(d["t_cog"], -math.inf)
         s.cog_rejects = int(d["cog_rejects"])
         s.still_s = float(d["still_s"])
+        s.zupt_held = [[float(v) for v in z] for z in d.get("zupt_held", [])]
         s.gap = bool(d["gap"])
         s.mag_ok = bool(d["mag_ok"])
         s.mag.set_state(d["mag"])

@@ -147,6 +147,41 @@ def test_zero_rate_updates_learn_bias_at_rest() -> None:
     np.testing.assert_allclose(out.bias_dps[at(drive, 9.0)], (0.3, -0.2, 0.5), atol=0.01)
 
 
+def test_zero_rate_updates_held_and_dropped_when_the_car_pulls_away() -> None:
+    # At rest until 10 s: the heading filter's zero-rate updates wait zero_rate_hold_s, so
+    # those of the last second before the car is seen moving are dropped, not applied.
+    drive = make_drive(duration_s=20.0, bias_dps=(0.3, -0.2, 0.5))
+    held, out = run(drive)
+    at_once, out0 = run(drive, zero_rate_hold_s=0.0)
+    counts, counts0 = held.state.counts, at_once.state.counts
+    assert counts["zupt"] == counts0["zupt"] > 0
+    hold_steps = held.params.zero_rate_hold_s / held.params.update_period_s
+    assert hold_steps - 1 <= counts["zupt_dropped"] <= hold_steps + 1
+    assert counts0["zupt_dropped"] == 0
+    assert not held.state.zupt_held
+    # What was applied still learns the bias at rest, 1 s later.
+    np.testing.assert_allclose(out.bias_dps[at(drive, 9.0), 2], 0.5, atol=0.01)
+    np.testing.assert_allclose(out0.bias_dps[at(drive, 9.0), 2], 0.5, atol=0.01)
+
+
+def test_state_saved_while_zero_rate_updates_are_held_continues_the_same() -> None:
+    drive = make_drive(duration_s=40.0)
+    _, ref = run(drive)
+    split = 713  # 7.13 s: standing, updates held
+    imu, gps = drive.imu, drive.gps
+    first = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    run_method(first, imu.slice(0, split), gps.between(-np.inf, imu.t_s[split]))
+    saved = json.loads(json.dumps(first.get_state(), allow_nan=False))
+    # Bounded: the updates of one hold, no more.
+    prm = first.params
+    assert 1 <= len(saved["zupt_held"]) <= prm.zero_rate_hold_s / prm.update_period_s + 1
+    second = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    second.set_state(saved)
+    rest = run_method(second, imu.slice(split, len(imu)), gps.between(imu.t_s[split], np.inf))
+    np.testing.assert_allclose(err_deg(rest.heading_deg, ref.heading_deg[split:]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(rest.bias_dps, ref.bias_dps[split:], atol=1e-9)
+
+
 def test_heading_wraps_across_north() -> None:
     drive = make_drive(duration_s=200.0, heading0_deg=350.0)
     _, out = run(drive)
@@ -282,6 +317,8 @@ def _set(state: dict, path: str, value) -> None:
         ("hist", [[1.0, 2.0, 3.0]]),
         ("buf.0.0", None),
         ("pending", [[1.0, 2.0]]),
+        ("zupt_held", [[1.0, 2.0, 3.0]]),
+        ("zupt_held", [[1.0, math.nan, 0.0, 10.0]]),
         ("counts.zupt", -1),
         ("started", "yes"),
     ],

@@ -1,9 +1,13 @@
 """The fused estimator's outputs on a short seeded town drive, pinned to recorded values.
 
-The values in tests/data/fused_pinned.json were recorded by `python
-tests/test_estimator_fused_pinned.py` from the estimator as it was before its filters were
-split into modules; any restructuring must reproduce them (to 1e-9 deg), and a state saved
-in the format of that time (no mounting fields) must still load and go on to the same values.
+The values in tests/data/fused_pinned.json are recorded by `python
+tests/test_estimator_fused_pinned.py`; any restructuring must reproduce them (to 1e-9 deg),
+and a state saved in the format of the time before the filters were split into modules (no
+mounting fields, no held zero-rate updates) must still load and go on to the same values.
+They were first recorded from the estimator before that split, and recorded again only when
+a change of the filter meant to move them (the commit says which and why): the last, the
+heading filter's zero-rate updates held for `zero_rate_hold_s` and the course gate at 3.5
+sigma.
 """
 
 from __future__ import annotations
@@ -26,6 +30,9 @@ DATA = Path(__file__).parent / "data" / "fused_pinned.json"
 EVERY = 50  # pinned samples: one in 50 (0.5 s at 100 Hz)
 SPLIT = 7513  # where the saved state is taken: mid-block, between two filter updates
 FIELDS = ("heading_deg", "heading_sigma_deg", "pitch_deg", "roll_deg")
+# Fields of the saved state added after the split: left out of the recorded state, which
+# stays in the format of that time.
+NEWER_FIELDS = ("mount_r", "mounting", "zupt_held")
 
 
 def _drive() -> tuple[ImuSeries, GpsSeries, dict[str, EstimatorContext]]:
@@ -53,11 +60,15 @@ def _pins(out: Any) -> dict[str, list[float]]:
 def _record() -> dict[str, Any]:
     imu, gps, contexts = _drive()
     doc: dict[str, Any] = {"every": EVERY, "split": SPLIT, "runs": {}}
-    for name, ctx in contexts.items():
+    for name, plain in contexts.items():
+        ctx = _given_mounting(plain)
         out = run_method(FusedEstimator(ctx), imu, gps, ctx)
         first = FusedEstimator(ctx)
         run_method(first, imu.slice(0, SPLIT), gps.between(-np.inf, imu.t_s[SPLIT]), ctx)
-        doc["runs"][name] = {"pins": _pins(out), "state": first.get_state()}
+        state = first.get_state()
+        for key in NEWER_FIELDS:
+            del state[key]
+        doc["runs"][name] = {"pins": _pins(out), "state": state}
     return doc
 
 
