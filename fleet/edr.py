@@ -11,7 +11,10 @@ tables of their own MetaData created by `EdrFleetStore` beside the fleet's:
   answered it;
 - `fleet_edr_chunk`: one row per (vehicle, edr_id, chunk) stored;
 - `fleet_edr_block`: the raw blocks, bytes as the car stored them, one row per (vehicle,
-  edr_id, n).
+  edr_id, n);
+- `fleet_edr_gap`: the blocks the car found corrupt in its file and sent as gaps (index and
+  reason, no words), one row per (vehicle, edr_id, n): a window with gaps completes like any
+  other (its chunks are all there) and lists them as `blocks_missing`.
 
 Every insert ignores a row already there, so a redelivered message is stored once. A window
 is complete when its summary and every chunk below its count are stored; the worker then
@@ -21,7 +24,9 @@ again for any later message of a complete window (the car missed the first, or r
 The car's answer on `<prefix>/<vehicle>/ack` is recorded (`car_acked_unix_s`) and the
 retained command cleared. `GET /api/v1/vehicles/{id}/edr` lists a vehicle's windows with
 their summaries' figures, `GET /api/v1/vehicles/{id}/edr/{edr_id}` gives one with its
-delta-v series and whether it is complete.
+delta-v series and whether it is complete. `retention` deletes the windows triggered
+before a cutoff (`[fleet] edr_retention_days`) with their chunks, blocks and gaps, and the
+parts of windows whose summary never came that were received before it.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from sqlalchemy import (
     Table,
     Text,
     UniqueConstraint,
+    delete,
     func,
     select,
     update,
@@ -100,6 +106,18 @@ fleet_edr_block = Table(
     Column("words", LargeBinary, nullable=False),
     Column("t_s", LargeBinary, nullable=False),
 )
+
+fleet_edr_gap = Table(
+    "fleet_edr_gap",
+    edr_metadata,
+    Column("vehicle", String(64), primary_key=True),
+    Column("edr_id", BigInteger, primary_key=True),
+    Column("n", Integer, primary_key=True),
+    Column("reason", String(16), nullable=False),
+)
+
+# child tables of a window, deleted with it (no foreign keys: chunks may come before it)
+_PARTS = (("chunks", fleet_edr_chunk), ("blocks", fleet_edr_block), ("gaps", fleet_edr_gap))
 
 ACK_TOPIC_KIND = "edr-ack"
 ACK_ID_PREFIX = "edr-"  # the command id: edr-<edr_id>, so that the car's answer names it
@@ -158,7 +176,7 @@ class EdrFleetStore:
         if not messages:
             return []
         now = time.time()
-        windows, chunks, blocks = [], [], []
+        windows, chunks, blocks, gaps = [], [], [], []
         for m in messages:
             key = {"vehicle": m["vehicle"], "edr_id": m["edr_id"]}
             if m["type"] == "edr_summary":
@@ -199,11 +217,13 @@ class EdrFleetStore:
                         "t_s": t_s,
                     }
                 )
+            gaps.extend({**key, "n": n, "reason": reason} for n, reason in m["gaps"])
         touched = sorted({(m["vehicle"], m["edr_id"]) for m in messages})
         with self.engine.begin() as conn:
             self._insert_new(conn, fleet_edr_window, ["vehicle", "edr_id"], windows)
             self._insert_new(conn, fleet_edr_chunk, ["vehicle", "edr_id", "chunk"], chunks)
             self._insert_new(conn, fleet_edr_block, ["vehicle", "edr_id", "n"], blocks)
+            self._insert_new(conn, fleet_edr_gap, ["vehicle", "edr_id", "n"], gaps)
             complete = [k for k in touched if self._complete(conn, *k, now)]
         return complete
 
@@ -251,6 +271,39 @@ class EdrFleetStore:
             ).rowcount
         return bool(done)
 
+    def retention(self, max_age_s: float, *, now_s: float | None = None) -> dict[str, int]:
+        """Delete the windows triggered more than max_age_s ago (complete or not; one whose
+        summary gave no trigger time by when it was received) with their chunks, blocks and
+        gaps, and the parts of a window whose summary never came received before then.
+        Returns the rows deleted per table: windows, chunks, blocks, gaps."""
+        cutoff = (time.time() if now_s is None else now_s) - max_age_s
+        w, c = fleet_edr_window.c, fleet_edr_chunk.c
+        counts = {"windows": 0, **{name: 0 for name, _ in _PARTS}}
+        with self.engine.begin() as conn:
+            old = conn.execute(
+                select(w.vehicle, w.edr_id).where(
+                    func.coalesce(w.trigger_t_unix_s, w.received_unix_s) < cutoff
+                )
+            ).all()
+            has_window = (
+                select(w.id).where(w.vehicle == c.vehicle, w.edr_id == c.edr_id).exists()
+            )
+            orphans = conn.execute(
+                select(c.vehicle, c.edr_id)
+                .where(c.received_unix_s < cutoff, ~has_window)
+                .distinct()
+            ).all()
+            for vehicle, edr_id in {(r[0], r[1]) for r in [*old, *orphans]}:
+                for name, table in _PARTS:
+                    t = table.c
+                    counts[name] += conn.execute(
+                        delete(table).where(t.vehicle == vehicle, t.edr_id == edr_id)
+                    ).rowcount
+                counts["windows"] += conn.execute(
+                    delete(fleet_edr_window).where(w.vehicle == vehicle, w.edr_id == edr_id)
+                ).rowcount
+        return counts
+
     # -- reading -------------------------------------------------------------------------
 
     def windows(self, vehicle: str, limit: int = 100) -> list[dict[str, Any]]:
@@ -270,8 +323,18 @@ class EdrFleetStore:
         )
         with self.engine.connect() as conn:
             rows = [dict(r._mapping) for r in conn.execute(q)]
+            g = fleet_edr_gap.c
+            missing: dict[int, list[int]] = {}
+            gap_rows = conn.execute(
+                select(g.edr_id, g.n)
+                .where(g.vehicle == vehicle, g.edr_id.in_([r["edr_id"] for r in rows]))
+                .order_by(g.edr_id, g.n)
+            )
+            for edr_id, n in gap_rows:
+                missing.setdefault(edr_id, []).append(n)
         out = []
         for r in rows:
+            r["blocks_missing"] = missing.get(r["edr_id"], [])
             item = _window_row(r)
             summary = item.pop("summary")
             summary.pop("delta_v", None)
@@ -294,11 +357,17 @@ class EdrFleetStore:
                     c.vehicle == vehicle, c.edr_id == edr_id, c.chunk < r["chunks"]
                 )
             ).one()
+            g = fleet_edr_gap.c
+            r["blocks_missing"] = list(
+                conn.execute(
+                    select(g.n).where(g.vehicle == vehicle, g.edr_id == edr_id).order_by(g.n)
+                ).scalars()
+            )
         return _window_row(r)
 
     def blocks(self, vehicle: str, edr_id: int) -> list[tuple[int, str, int, int, bytes, bytes]]:
         """The raw blocks stored of a window in order, (n, phase, n_frames, crc32, words,
-        t_s): the bytes as the car stored them."""
+        t_s): the bytes as the car stored them (a gap's index is in `blocks_missing`)."""
         b = fleet_edr_block.c
         q = (
             select(b.n, b.phase, b.n_frames, b.crc32, b.words, b.t_s)
@@ -324,6 +393,7 @@ def _window_row(r: dict[str, Any]) -> dict[str, Any]:
         "chunks": r["chunks"],
         "chunks_stored": r["chunks_stored"],
         "blocks": r["blocks"],
+        "blocks_missing": r["blocks_missing"],
         "complete": r["complete_unix_s"] is not None,
         "complete_unix_s": r["complete_unix_s"],
         "ack_sent_unix_s": r["ack_sent_unix_s"],

@@ -21,6 +21,7 @@ from sqlalchemy.engine import make_url
 
 from gyrogate.errors import UsageError
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.edr import EdrFleetStore
 from gyrogate.fleet.mqtt_ingest import MqttIngestWorker, default_client_id, parse_hostport
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.log import configure_logging, get_logger
@@ -240,12 +241,27 @@ def drain_session(
     return True
 
 
+def retention_pass(
+    db: FleetDB, records_days: float, edr_days: float, *, now_s: float | None = None
+) -> dict[str, int]:
+    """One pass: the records older than records_days, the EDR windows older than edr_days
+    (fleet.edr; 0 keeps either). The rows deleted: records, edr_windows, edr_chunks, ..."""
+    out = {"records": 0}
+    if records_days > 0:
+        out["records"] = db.retention(records_days * 86400.0, now_s=now_s)
+    edr = {"windows": 0, "chunks": 0, "blocks": 0, "gaps": 0}
+    if edr_days > 0:
+        edr = EdrFleetStore(db.engine).retention(edr_days * 86400.0, now_s=now_s)
+    out.update({f"edr_{k}": v for k, v in edr.items()})
+    return out
+
+
 def _retention_loop(settings: FleetSettings, db: FleetDB, stop: threading.Event) -> None:
     while not stop.wait(settings.retention_interval_s):
         try:
-            deleted = db.retention(settings.retention_days * 86400.0)
-            if deleted:
-                log.info("retention deleted old records", records=deleted)
+            deleted = retention_pass(db, settings.retention_days, settings.edr_retention_days)
+            if any(deleted.values()):
+                log.info("retention deleted old rows", **deleted)
         except Exception as exc:
             log.error("retention pass failed", error=repr(exc))
 
@@ -275,7 +291,7 @@ def serve(settings: FleetSettings, log_level: str = "info") -> int:
     if settings.mqtt and settings.workers > 0:
         supervisor = Supervisor(settings, log_level, db)
         supervisor.start()
-    if settings.retention_days > 0:
+    if settings.retention_days > 0 or settings.edr_retention_days > 0:
         threading.Thread(
             target=_retention_loop, args=(settings, db, stop), daemon=True, name="retention"
         ).start()

@@ -146,6 +146,13 @@ class FleetSettings:
     retention_days: float = setting(
         90.0, unit="days", doc="records older than this are deleted (0: kept)", min=0.0
     )
+    edr_retention_days: float = setting(
+        365.0,
+        unit="days",
+        doc="EDR windows triggered longer ago than this are deleted, complete or not, "
+        "with their chunks and blocks (0: kept)",
+        min=0.0,
+    )
     retention_interval_s: float = setting(
         3600.0, unit="s", doc="time between retention passes", min=1.0
     )

@@ -236,7 +236,8 @@ async function showEdr() {
     new Date(trig.t_unix_s * 1000).toISOString() + ": max delta-v " +
     num(m.resultant_mps, 2, " m/s") + " at " + num(m.resultant_t_s, 2, " s") + ", peak " +
     num(s.peak_g, 1, " g") + ", speed " + num(trig.speed_mps, 1, " m/s") + ", heading " +
-    num(trig.heading_deg, 1, "\u00b0");
+    num(trig.heading_deg, 1, "\u00b0") + (win.blocks_missing.length ?
+      ", blocks missing (corrupt on the car) " + win.blocks_missing.join(" ") : "");
   svg.replaceChildren();
   if (!dv || dv.t_s.length < 2) return;
   const t = dv.t_s, lon = dv.longitudinal_mps, lat = dv.lateral_mps;

@@ -8,11 +8,16 @@ blocks each (docs/wire.md "EDR upload"):
      "blocks": int, "summary": {the gyrogate-edr-summary v1 object}}
     {"v": 1, "type": "edr_chunk", "vehicle": str, "edr_id": int, "chunk": int,
      "chunks": int, "gyro_range_dps": int, "mounting": [str, str, str],
-     "blocks": [[n, phase, n_frames, crc32, words, t_s], ...]}
+     "blocks": [[n, phase, n_frames, crc32, words, t_s] or [n, reason], ...]}
 
 `words` and `t_s` are the block's bytes exactly as the car stored them (storage.blockcodec:
 N x 12 little-endian uint16, N little-endian float64), `crc32` the stored CRC-32 over both,
-so the fleet reassembles the window bit for bit and checks every block. `parse_message` is
+so the fleet reassembles the window bit for bit and checks every block. A block the car
+found corrupt in its file (a bad card sector: storage.edr_upload checks each before it
+builds a chunk) goes as a gap, `[n, reason]` with one of GAP_REASONS and no words, so the
+chunk stays valid and the window can complete; a chunk holding a gap is version 2
+(GAP_VERSION), one without stays version 1, so a fleet that predates gaps still takes every
+clean window. `parse_message` is
 the one place a message is validated (the fleet's ingest): it returns the message or raises
 EdrWireError with one of EDR_REASONS, never anything else.
 
@@ -29,6 +34,11 @@ import cbor2
 from gyrogate.errors import GyrogateError
 
 EDR_WIRE_VERSION = 1
+GAP_VERSION = 2  # a chunk with a gap in it; summaries and clean chunks stay version 1
+ACCEPTED_VERSIONS = (EDR_WIRE_VERSION, GAP_VERSION)
+# bad_crc: the bytes do not match their stored CRC-32; bad_size: words or times are not
+# n_frames frames long (the CRC may still match a truncated row)
+GAP_REASONS = ("bad_crc", "bad_size")
 MAX_MESSAGE_BYTES = 262_144
 MAX_CHUNKS = 4096
 MAX_BLOCKS_PER_CHUNK = 64
@@ -46,6 +56,10 @@ EDR_REASONS = (
     "out_of_range",
     "bad_block",
 )
+
+
+RawBlock = tuple[int, str, int, int, bytes, bytes]  # (n, phase, n_frames, crc32, words, t_s)
+Gap = tuple[int, str]  # (n, reason): a block the car could not send, one of GAP_REASONS
 
 
 class EdrWireError(GyrogateError, ValueError):
@@ -80,12 +94,13 @@ def chunk_message(
     chunks: int,
     gyro_range_dps: int,
     mounting: list[str],
-    blocks: list[tuple[int, str, int, int, bytes, bytes]],
+    blocks: list[RawBlock | Gap],
 ) -> bytes:
-    """blocks: (n, phase, n_frames, crc32, words, t_s) as stored."""
+    """blocks: (n, phase, n_frames, crc32, words, t_s) as stored, or (n, reason) for a gap."""
+    has_gap = any(len(b) == 2 for b in blocks)
     return cbor2.dumps(
         {
-            "v": EDR_WIRE_VERSION,
+            "v": GAP_VERSION if has_gap else EDR_WIRE_VERSION,
             "type": "edr_chunk",
             "vehicle": vehicle,
             "edr_id": edr_id,
@@ -109,7 +124,7 @@ def _int(obj: dict[str, Any], key: str, lo: int, hi: int, reason: str = "bad_mes
 
 def parse_message(payload: bytes, expected_vehicle: str) -> dict[str, Any]:
     """One message published under `expected_vehicle`'s topic, checked: the decoded map
-    (blocks as tuples), or EdrWireError."""
+    (blocks as tuples; a chunk's gaps apart in `gaps`, (n, reason)), or EdrWireError."""
     if len(payload) > MAX_MESSAGE_BYTES:
         raise EdrWireError("oversize", f"{len(payload)} bytes > {MAX_MESSAGE_BYTES}")
     try:
@@ -118,8 +133,9 @@ def parse_message(payload: bytes, expected_vehicle: str) -> dict[str, Any]:
         raise EdrWireError("bad_cbor", f"not one CBOR item: {exc}"[:200]) from None
     if not isinstance(obj, dict):
         raise EdrWireError("bad_message", "not a CBOR map")
-    if obj.get("v") != EDR_WIRE_VERSION:
-        raise EdrWireError("bad_version", f"v={obj.get('v')!r}, expected {EDR_WIRE_VERSION}")
+    version = obj.get("v")
+    if isinstance(version, bool) or version not in ACCEPTED_VERSIONS:
+        raise EdrWireError("bad_version", f"v={version!r}, expected one of {ACCEPTED_VERSIONS}")
     if obj.get("vehicle") != expected_vehicle:
         raise EdrWireError(
             "wrong_vehicle", f"for {obj.get('vehicle')!r} under {expected_vehicle!r}'s topic"[:200]
@@ -134,6 +150,8 @@ def parse_message(payload: bytes, expected_vehicle: str) -> dict[str, Any]:
         "chunks": chunks,
     }
     if kind == "edr_summary":
+        if version != EDR_WIRE_VERSION:
+            raise EdrWireError("bad_version", f"summary v={version!r}, expected 1")
         summary = obj.get("summary")
         if not isinstance(summary, dict) or summary.get("format") != SUMMARY_FORMAT:
             raise EdrWireError("bad_message", f"summary must be a {SUMMARY_FORMAT} object")
@@ -157,11 +175,33 @@ def parse_message(payload: bytes, expected_vehicle: str) -> dict[str, Any]:
     blocks = obj.get("blocks")
     if not isinstance(blocks, list) or not 1 <= len(blocks) <= MAX_BLOCKS_PER_CHUNK:
         raise EdrWireError("bad_message", f"blocks must be an array of 1..{MAX_BLOCKS_PER_CHUNK}")
-    out["blocks"] = [_block(b, i) for i, b in enumerate(blocks)]
+    good: list[RawBlock] = []
+    gaps: list[Gap] = []
+    for i, b in enumerate(blocks):
+        if isinstance(b, list) and len(b) == 2:
+            if version != GAP_VERSION:
+                raise EdrWireError("bad_block", f"block {i}: a gap in a version {version} chunk")
+            gaps.append(_gap(b, i))
+        else:
+            good.append(_block(b, i))
+    ns = [g[0] for g in good] + [g[0] for g in gaps]
+    if len(set(ns)) != len(ns):
+        raise EdrWireError("bad_block", "a block index appears twice in the chunk")
+    out["blocks"] = good
+    out["gaps"] = gaps
     return out
 
 
-def _block(b: Any, i: int) -> tuple[int, str, int, int, bytes, bytes]:
+def _gap(b: list[Any], i: int) -> Gap:
+    n, reason = b
+    if isinstance(n, bool) or not isinstance(n, int):
+        raise EdrWireError("bad_block", f"gap {i}: n must be an integer")
+    if not 0 <= n <= MAX_CHUNKS * MAX_BLOCKS_PER_CHUNK or reason not in GAP_REASONS:
+        raise EdrWireError("bad_block", f"gap {i}: n={n} or reason={reason!r}"[:200])
+    return (n, reason)
+
+
+def _block(b: Any, i: int) -> RawBlock:
     if not isinstance(b, list) or len(b) != 6:
         raise EdrWireError("bad_block", f"block {i}: not an array of 6")
     n, phase, n_frames, crc, words, t_s = b

@@ -540,8 +540,8 @@ class EdrStore:
         self, edr_id: int, first: int, count: int
     ) -> list[tuple[int, str, int, int, bytes, bytes]]:
         """(n, phase, n_frames, crc32, words, t_s) of `count` blocks from the `first`-th in
-        order, the bytes exactly as stored (not decoded, not checked): what the upload
-        sends."""
+        order, the bytes exactly as stored (not decoded, not checked: the upload checks
+        each before it sends it, storage.edr_upload)."""
         rows = self._conn.execute(
             "SELECT n, phase, n_frames, crc32, words, t_s FROM edr_block WHERE window_id=? "
             "ORDER BY n LIMIT ? OFFSET ?",

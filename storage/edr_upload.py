@@ -6,7 +6,13 @@ Progress is durable, in two tables of the recorder's file (`<db>.edr.sqlite`):
 
 - `edr_upload`: one row per window whose upload began, with the chunking fixed then (a
   changed setting never renumbers a window half sent) and when the summary was accepted;
-- `edr_upload_chunk`: one row per chunk the broker acknowledged (PUBACK).
+- `edr_upload_chunk`: one row per chunk the broker acknowledged (PUBACK);
+- `edr_upload_gap`: one row per block found corrupt when its chunk was built (`_checked`,
+  the one place the car checks a block before sending it: its CRC-32 and its size). A
+  corrupt block (a bad card sector) goes as a gap, `[n, reason]` without its words, so the
+  chunk stays valid and the fleet can complete and acknowledge the window; it is counted
+  (`blocks_corrupt` in `progress()`, per window in `window_progress`) and logged once, as
+  `edr.block_corrupt`, the first time it is found (a chunk built again finds the row).
 
 So a restart resumes at the first chunk not acknowledged, never sends an accepted one again.
 Both go with their window (ON DELETE CASCADE) when retention deletes an acknowledged one.
@@ -28,8 +34,9 @@ import sqlite3
 import time
 from typing import Any
 
-from gyrogate.edr_wire import chunk_message, summary_message
+from gyrogate.edr_wire import Gap, RawBlock, chunk_message, summary_message
 from gyrogate.log import get_logger
+from gyrogate.storage.blockcodec import block_crc32
 from gyrogate.storage.edr import EdrStore
 
 log = get_logger("gyrogate.edr")
@@ -52,7 +59,17 @@ CREATE TABLE IF NOT EXISTS edr_upload_chunk (
     accepted_unix_s REAL NOT NULL,
     PRIMARY KEY (window_id, chunk)
 );
+CREATE TABLE IF NOT EXISTS edr_upload_gap (
+    window_id INTEGER NOT NULL REFERENCES edr_window(id) ON DELETE CASCADE,
+    n INTEGER NOT NULL,
+    reason TEXT NOT NULL,
+    found_unix_s REAL NOT NULL,
+    PRIMARY KEY (window_id, n)
+);
 """
+# bytes per frame of a stored block (storage.blockcodec): 12 uint16 words, one float64 time
+_WORD_BYTES = 24
+_TIME_BYTES = 8
 
 
 class EdrUploadQueue:
@@ -132,12 +149,44 @@ class EdrUploadQueue:
                     return self.next_message(vehicle)
                 continue
             win = self.store.window(edr_id)
-            raw = self.store.raw_blocks(edr_id, todo * bpc, bpc)
+            raw = self._checked(edr_id, todo, self.store.raw_blocks(edr_id, todo * bpc, bpc))
             payload = chunk_message(
                 vehicle, edr_id, todo, chunks, win.gyro_range_dps, win.mounting, raw
             )
             return edr_id, todo, payload
         return None
+
+    def _checked(self, edr_id: int, chunk: int, raw: list[RawBlock]) -> list[RawBlock | Gap]:
+        """The chunk's blocks, a corrupt one replaced by its gap (n, reason): recorded,
+        counted and logged the first time it is found."""
+        out: list[RawBlock | Gap] = []
+        for block in raw:
+            n, phase, n_frames, crc, words, t_s = block
+            if len(words) != n_frames * _WORD_BYTES or len(t_s) != n_frames * _TIME_BYTES:
+                reason = "bad_size"
+            elif block_crc32(words, t_s) != crc & 0xFFFFFFFF:
+                reason = "bad_crc"
+            else:
+                out.append(block)
+                continue
+            out.append((n, reason))
+            new = self._conn.execute(
+                "INSERT OR IGNORE INTO edr_upload_gap VALUES (?, ?, ?, ?)",
+                (edr_id, n, reason, time.time()),
+            ).rowcount
+            if new:
+                log.warning(
+                    "edr.block_corrupt",
+                    edr_id=edr_id,
+                    block=n,
+                    phase=phase,
+                    chunk=chunk,
+                    reason=reason,
+                    n_frames=n_frames,
+                    stored_crc32=f"{crc & 0xFFFFFFFF:08x}",
+                    actual_crc32=f"{block_crc32(words, t_s):08x}",
+                )
+        return out
 
     def _resend_due(self, edr_id: int) -> bool:
         """Every part is on the broker and the fleet's acknowledgement has not come for
@@ -214,22 +263,33 @@ class EdrUploadQueue:
             total += p["chunks"]
             if p["summary_sent"] and p["chunks_sent"] >= p["chunks"]:
                 awaiting += 1
+        (corrupt,) = self._conn.execute("SELECT COUNT(*) FROM edr_upload_gap").fetchone()
         return {
             "windows_pending": len(waiting),
             "windows_awaiting_ack": awaiting,
             "chunks_sent": sent,
             "chunks_total": total,
+            "blocks_corrupt": corrupt,
         }
 
 
 def window_progress(conn: sqlite3.Connection) -> dict[int, dict[str, Any]]:
-    """Per window whose upload began: summary sent, chunks accepted and in all. Empty for a
-    file no upload ever touched (read-only readers: `gyrogate edr list`)."""
-    (tables,) = conn.execute(
-        "SELECT COUNT(*) FROM sqlite_master WHERE type='table' AND name='edr_upload'"
-    ).fetchone()
-    if not tables:
+    """Per window whose upload began: summary sent, chunks accepted and in all, blocks found
+    corrupt (sent as gaps). Empty for a file no upload ever touched (read-only readers:
+    `gyrogate edr list`)."""
+    tables = {
+        r[0]
+        for r in conn.execute(
+            "SELECT name FROM sqlite_master WHERE type='table' AND name LIKE 'edr_upload%'"
+        )
+    }
+    if "edr_upload" not in tables:
         return {}
+    corrupt: dict[int, int] = {}
+    if "edr_upload_gap" in tables:  # a file of an upload that predates gaps has none
+        corrupt = dict(
+            conn.execute("SELECT window_id, COUNT(*) FROM edr_upload_gap GROUP BY window_id")
+        )
     out: dict[int, dict[str, Any]] = {}
     rows = conn.execute(
         "SELECT u.window_id, u.chunks, u.summary_accepted_unix_s, "
@@ -241,5 +301,6 @@ def window_progress(conn: sqlite3.Connection) -> dict[int, dict[str, Any]]:
             "summary_sent": summary_at is not None,
             "chunks_sent": sent,
             "chunks": chunks,
+            "blocks_corrupt": corrupt.get(edr_id, 0),
         }
     return out

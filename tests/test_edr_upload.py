@@ -114,7 +114,7 @@ def test_messages_round_trip_and_bad_ones_are_refused_with_their_reason(tmp_path
         "bad_block": chunk_message(
             "car-001", edr_id, 0, 3, 300, AXES, [(n, phase, frames, crc, flipped, t_s)]
         ),
-        "bad_version": cbor2.dumps({**cbor2.loads(msg), "v": 2}),
+        "bad_version": cbor2.dumps({**cbor2.loads(msg), "v": 3}),
         "bad_message": cbor2.dumps([1, 2, 3]),
     }
     for reason, payload in bad.items():
@@ -144,7 +144,8 @@ def test_the_queue_resumes_keeps_its_chunking_and_sends_again_when_never_acknowl
     assert (edr, part) == (edr_id, 2)
     assert len(parse_message(payload, "car-001")["blocks"]) == BLOCKS_PER_CHUNK
     assert upload.progress() == {"windows_pending": 1, "windows_awaiting_ack": 0,
-                                 "chunks_sent": 2, "chunks_total": chunks}  # fmt: skip
+                                 "chunks_sent": 2, "chunks_total": chunks,
+                                 "blocks_corrupt": 0}  # fmt: skip
     for c in range(2, chunks):
         upload.accepted(edr_id, c)
     now = time.time()
@@ -321,7 +322,9 @@ def test_a_restart_mid_upload_resumes_and_bad_messages_do_not_block_the_window(
 
     try:
         before = asyncio.run(first_run())
-        assert before == {"summary_sent": True, "chunks_sent": 3, "chunks": chunks}
+        assert before == {
+            "summary_sent": True, "chunks_sent": 3, "chunks": chunks, "blocks_corrupt": 0
+        }  # fmt: skip
         # the fleet has the summary and three chunks: not complete, nothing acknowledged
         assert asyncio.run(asyncio.wait_for(_wait_chunks(fleet, vehicle, edr_id, 3), 30))
         assert not store.window(edr_id).acknowledged

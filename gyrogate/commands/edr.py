@@ -29,7 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     what = parser.add_subparsers(dest="edr_command", metavar="list|export", required=True)
     what.add_parser(
-        "list", parents=[where], help="id, trigger time, kind, peak g, max delta-v, state, ack"
+        "list",
+        parents=[where],
+        help="id, trigger time, kind, peak g, max delta-v, state, upload progress, blocks "
+        "found corrupt (sent as gaps), ack",
     )
     export = what.add_parser(
         "export",
@@ -77,7 +80,7 @@ def _list(store) -> int:
     print(f"{len(windows)} windows in {store.path}")
     if windows:
         head = f"{'id':>4}  {'trigger (UTC)':<24} {'kind':<8} {'peak g':>7} {'max dv m/s':>10}"
-        print(f"{head}  {'state':<11} {'uploaded':<12} acknowledged")
+        print(f"{head}  {'state':<11} {'uploaded':<12} {'corrupt':>7}  acknowledged")
     for w in windows:
         dv = ((w.summary or {}).get("max_delta_v") or {}).get("resultant_mps")
         peak = (w.event or {}).get("peak_g", w.trigger_g)
@@ -91,6 +94,7 @@ def _list(store) -> int:
         print(
             f"{w.id:>4}  {utc_text(w.trigger_t_unix_s):<24} {w.kind:<8} {peak:7.2f} "
             f"{'-' if dv is None else f'{dv:.2f}':>10}  {w.state:<11} {sent:<12} "
+            f"{'-' if up is None else up['blocks_corrupt']:>7}  "
             f"{'yes' if w.acknowledged else 'no'}"
         )
     return 0

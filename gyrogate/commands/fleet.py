@@ -160,9 +160,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     bconf.add_argument("--tls-key", default="", help="private key file of the broker")
     bconf.set_defaults(func=_broker_config)
 
-    ret = cmds.add_parser("retention", help="delete records older than --days now")
+    ret = cmds.add_parser(
+        "retention",
+        help="delete records older than --days and EDR windows older than --edr-days now",
+    )
     _common(ret)
-    ret.add_argument("--days", type=float, default=None, help="age limit (default: settings)")
+    ret.add_argument(
+        "--days", type=float, default=None, help="records' age limit (default: settings)"
+    )
+    ret.add_argument(
+        "--edr-days",
+        type=float,
+        default=None,
+        help="EDR windows' age limit, by trigger time (default: [fleet] edr_retention_days)",
+    )
     ret.set_defaults(func=_retention)
 
 
@@ -445,13 +456,15 @@ def _broker_config(args: argparse.Namespace) -> int:
 
 
 def _retention(args: argparse.Namespace) -> int:
-    from gyrogate.fleet.service import open_db
+    from gyrogate.fleet.service import open_db, retention_pass
 
     settings = _settings(args)
     days = settings.retention_days if args.days is None else args.days
+    edr_days = settings.edr_retention_days if args.edr_days is None else args.edr_days
     db = open_db(settings)
     try:
-        print(db.retention(days * 86400.0))
+        deleted = retention_pass(db, days, edr_days)
+        print(" ".join(f"{k}={v}" for k, v in deleted.items()))
     finally:
         db.close()
     return 0

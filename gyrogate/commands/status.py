@@ -154,6 +154,11 @@ def format_status(
                 f" ({edr_up.get('windows_awaiting_ack', 0)} awaiting the fleet's ack),"
                 f" chunks sent {edr_up.get('chunks_sent', 0)}/{edr_up.get('chunks_total', 0)}"
                 + (f", failed {edr_up['failed']}" if edr_up.get("failed") else "")
+                + (
+                    f", corrupt blocks {edr_up['blocks_corrupt']} (sent as gaps)"
+                    if edr_up.get("blocks_corrupt")
+                    else ""
+                )
             )
     policy = (s.get("outbox") or {}).get("policy")
     if policy:
