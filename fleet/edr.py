@@ -285,9 +285,7 @@ class EdrFleetStore:
                     func.coalesce(w.trigger_t_unix_s, w.received_unix_s) < cutoff
                 )
             ).all()
-            has_window = (
-                select(w.id).where(w.vehicle == c.vehicle, w.edr_id == c.edr_id).exists()
-            )
+            has_window = select(w.id).where(w.vehicle == c.vehicle, w.edr_id == c.edr_id).exists()
             orphans = conn.execute(
                 select(c.vehicle, c.edr_id)
                 .where(c.received_unix_s < cutoff, ~has_window)

@@ -46,9 +46,7 @@ def _corrupt(store, edr_id: int, n: int) -> None:
         "SELECT words FROM edr_block WHERE window_id=? AND n=?", (edr_id, n)
     ).fetchone()
     flipped = bytes([words[0] ^ 0xFF, words[1] ^ 0x55]) + bytes(words[2:])
-    conn.execute(
-        "UPDATE edr_block SET words=? WHERE window_id=? AND n=?", (flipped, edr_id, n)
-    )
+    conn.execute("UPDATE edr_block SET words=? WHERE window_id=? AND n=?", (flipped, edr_id, n))
     conn.commit()
     conn.close()
 
