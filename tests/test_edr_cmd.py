@@ -42,9 +42,11 @@ def test_list_shows_each_window(db, capsys):
     assert "acknowledged" in out[1]
     first, second = out[2].split(), out[3].split()
     assert first[0] == "1" and first[2] == "impact" and first[3] == "6.50" and first[-1] == "yes"
-    assert second[0] == "2" and second[-3] == "complete" and second[-1] == "no"
-    # the upload: summary and one of the window's chunks (11 blocks, 4 a chunk) accepted
-    assert first[-2] == "-" and second[-2] == "1/3"
+    assert second[0] == "2" and second[-4] == "complete" and second[-1] == "no"
+    # the upload: summary and one of the window's chunks (11 blocks, 4 a chunk) accepted,
+    # no block found corrupt; none for a window whose upload never began
+    assert first[-3] == "-" and second[-3] == "1/3"
+    assert first[-2] == "-" and second[-2] == "0"
 
 
 def test_export_writes_csv_summary_and_plot(db, tmp_path, capsys):

@@ -200,7 +200,8 @@ def test_gps_input_the_driver_dropped_is_counted_in_status(tmp_path: Path) -> No
 def test_the_edr_upload_and_its_acknowledgements_are_in_the_text() -> None:
     s = _minimal()
     edr = {"windows_pending": 2, "windows_awaiting_ack": 1, "chunks_sent": 20,
-           "chunks_total": 32, "summaries_acked": 2, "failed": 1}  # fmt: skip
+           "chunks_total": 32, "summaries_acked": 2, "failed": 1,
+           "blocks_corrupt": 1}  # fmt: skip
     commands = {"accepted": 3, "edr_acks": 3, "refused": {"unknown_edr": 1}}
     s["uplink"] = {
         "enabled": True,
@@ -212,4 +213,5 @@ def test_the_edr_upload_and_its_acknowledgements_are_in_the_text() -> None:
     text = format_status(s, now_unix_s=0.0)
     assert "edr upload 2 windows pending (1 awaiting the fleet's ack), chunks sent 20/32" in text
     assert "failed 1" in text
+    assert "corrupt blocks 1 (sent as gaps)" in text
     assert "commands 3 accepted, 1 refused (unknown_edr 1), edr windows acknowledged 3" in text
