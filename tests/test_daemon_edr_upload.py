@@ -89,5 +89,6 @@ def test_the_daemon_uploads_its_window_and_the_fleet_acknowledges_it(
     assert EdrFleetStore(fleet.engine).blocks(VEHICLE, win.id) == raw
     assert main(["edr", "list", "--db", str(database_path(data))]) == 0
     row = capsys.readouterr().out.splitlines()[2].split()
-    assert row[-1] == "yes" and row[-2] == f"{edr['chunks_acked']}/{edr['chunks_acked']}"
+    assert row[-1] == "yes" and row[-3] == f"{edr['chunks_acked']}/{edr['chunks_acked']}"
+    assert row[-2] == "0"  # no block found corrupt
     fleet.close()
