@@ -55,7 +55,7 @@ def test_minor_collision_gives_an_event_and_a_window_in_status_and_edr_list(
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("1 windows in")
     first = out[2].split()
-    assert first[0] == "1" and first[2] == "impact" and first[-3] == "complete"
+    assert first[0] == "1" and first[2] == "impact" and first[-4] == "complete"
 
     state = json.loads((tmp_path / EVENTS_STATE_NAME).read_text())
     assert state["version"] == 1 and "events" in state["state"]

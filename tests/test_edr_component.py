@@ -180,7 +180,7 @@ def test_window_survives_sigkill_right_after_the_trigger(tmp_path, capsys):
     # read-only, as the command opens it (the daemon could still be running): as it was left
     assert main(["edr", "list", "--db", str(path)]) == 0
     listed = capsys.readouterr().out.splitlines()[2].split()
-    assert listed[0] == str(edr_id) and listed[-3:] == ["capturing", "-", "no"]
+    assert listed[0] == str(edr_id) and listed[-4:] == ["capturing", "-", "-", "no"]
     store = EdrStore.open(path)
     win = store.window(edr_id)
     assert win.state == "interrupted"  # reopened by its writer: the capture did not end
