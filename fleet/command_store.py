@@ -1,7 +1,10 @@
 """The commands to vehicles, one store for both deliveries (MQTT and the HTTP answers).
 
-The table `vehicle_commands`: one row per command an operator gave, with its car's
-acknowledgement once it came. `record_command` writes a live-tracking command,
+The table `vehicle_commands`: one row per command an operator gave (or the fleet made: the
+`edr_ack` of a window stored whole over HTTP), with its car's acknowledgement once it came.
+`record_command` writes a live-tracking command, `record_edr_ack` the acknowledgement of an
+event data recorder window (fleet/edr.py; its id `edr-<edr_id>` is the MQTT path's, so the
+row's key is (vehicle, id)),
 `pending_commands` lists those of a vehicle neither acknowledged nor expired (what an HTTP
 ingest answer carries), `record_ack` writes an acknowledgement however it arrived, checked
 against the vehicle that sent it (the broker's topic, or the HTTP token). `command_message`
@@ -18,6 +21,7 @@ from typing import Any
 from sqlalchemy import Boolean, Column, Double, String, Table, select, update
 
 from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
+from gyrogate.fleet.edr import EDR_ACK_EXPIRY_S, ACK_ID_PREFIX, ack_command, edr_id_of_ack
 from gyrogate.fleet.wire_decode import ensure_table
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -27,7 +31,8 @@ vehicle_commands = Table(
     "vehicle_commands",
     metadata,
     Column("id", String(64), primary_key=True),
-    Column("vehicle", String(64), nullable=False, index=True),
+    # in the key: every car's first window is edr-1
+    Column("vehicle", String(64), primary_key=True, index=True),
     Column("kind", String(32), nullable=False),
     Column("until_unix_s", Double, nullable=False),
     Column("issued_at", TS, nullable=False),
@@ -52,6 +57,9 @@ class AckInvalid(ValueError):
 
 def command_message(row: Any) -> dict[str, Any]:
     """The command as the car receives it (the MQTT payload, the HTTP answer's item)."""
+    edr_id = edr_id_of_ack(row["id"]) if row["kind"] == "edr_ack" else None
+    if edr_id is not None:
+        return ack_command(row["vehicle"], edr_id)
     return {
         "v": 1,
         "id": row["id"],
@@ -80,6 +88,33 @@ def record_command(
             vehicle_commands.insert().values(**row, issued_at=_utc(now_s), operator=operator)
         )
     return command_message(row)
+
+
+def record_edr_ack(db: FleetDB, vehicle: str, edr_id: int, now_s: float) -> dict[str, Any]:
+    """Write the edr_ack of a window stored whole (pending for EDR_ACK_EXPIRY_S); its
+    message. A window completed again (the car sent it again: it never had the command)
+    makes the command pending anew, whatever answer the car gave before."""
+    ensure_table(db, vehicle_commands)
+    c = vehicle_commands.c
+    cid = f"{ACK_ID_PREFIX}{edr_id}"
+    values = {
+        "kind": "edr_ack",
+        "until_unix_s": round(now_s + EDR_ACK_EXPIRY_S, 3),
+        "issued_at": _utc(now_s),
+        "operator": "fleet",
+        "acked_at": None,
+        "accepted": None,
+        "reason": None,
+    }
+    with db.engine.begin() as conn:
+        again = conn.execute(
+            update(vehicle_commands)
+            .where(c.id == cid, c.vehicle == vehicle)
+            .values(**values)
+        ).rowcount
+        if not again:
+            conn.execute(vehicle_commands.insert().values(id=cid, vehicle=vehicle, **values))
+    return ack_command(vehicle, edr_id)
 
 
 def pending_commands(db: FleetDB, vehicle: str, now_s: float, limit: int = 4) -> list[dict]:

@@ -23,6 +23,7 @@ import math
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 import paho.mqtt.client as mqtt
@@ -42,7 +43,7 @@ from gyrogate.fleet.command_store import (
     vehicle_commands,
 )
 from gyrogate.fleet.db import FleetDB
-from gyrogate.fleet.mqtt_ingest import parse_hostport
+from gyrogate.fleet.mqtt_ingest import parse_hostport, publish_edr_ack
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.web_auth import same_origin
 from gyrogate.fleet.wire_decode import ensure_table
@@ -117,6 +118,13 @@ class CommandSender:
         log.info("command sent", vehicle=vehicle, id=cmd["id"], operator=operator, minutes=minutes)
         return cmd
 
+    def edr_ack(self, vehicle: str, edr_id: int) -> None:
+        """Publish the edr_ack of a window stored whole over HTTP, as the MQTT worker does
+        for one stored from the broker (a car that is on MQTT again gets it there). Not
+        connected yet: the HTTP answers carry it all the same (the command store)."""
+        if self.connected.is_set():
+            publish_edr_ack(self.client, self.prefix, vehicle, edr_id)
+
     def _topic(self, vehicle: str) -> str:
         return f"{self.prefix}/{vehicle}/cmd/{COMMAND_TOPIC_KIND}"
 
@@ -167,10 +175,14 @@ def commands_of(db: FleetDB, vehicle: str, limit: int = 20) -> list[dict[str, An
     ]
 
 
-def add_command_routes(app, db: FleetDB, settings: FleetSettings, admin_operator) -> None:
+def add_command_routes(
+    app, db: FleetDB, settings: FleetSettings, admin_operator
+) -> Callable[[str, int], None] | None:
     """POST /api/v1/vehicles/{vehicle}/live-tracking {"minutes": N} (admin operators; a
     browser session also needs same-origin and its CSRF token in X-CSRF-Token, like every
-    state-changing request of this server) and GET .../commands (the acknowledgements)."""
+    state-changing request of this server) and GET .../commands (the acknowledgements).
+    Returns, with a broker configured, what publishes the edr_ack of a window stored over
+    HTTP (CommandSender.edr_ack; fleet.http_ingest's on_edr_complete), else None."""
     state: dict[str, CommandSender] = {}
     admin = Depends(admin_operator)
 
@@ -221,3 +233,7 @@ def add_command_routes(app, db: FleetDB, settings: FleetSettings, admin_operator
         if vehicle_id_problem(vehicle):
             raise HTTPException(422, "not a vehicle id")
         return JSONResponse(await run_in_threadpool(commands_of, db, vehicle))
+
+    if not settings.mqtt:
+        return None
+    return lambda vehicle, edr_id: sender().edr_ack(vehicle, edr_id)

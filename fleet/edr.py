@@ -103,6 +103,10 @@ fleet_edr_block = Table(
 
 ACK_TOPIC_KIND = "edr-ack"
 ACK_ID_PREFIX = "edr-"  # the command id: edr-<edr_id>, so that the car's answer names it
+# The broker drops a retained edr_ack nobody fetched after this long, and the HTTP answers
+# stop carrying it (a car off the road for a month sends its window's chunks again on
+# return, and gets the command anew).
+EDR_ACK_EXPIRY_S = 30 * 86400
 
 
 def parse_edr(payload: bytes, vehicle: str) -> tuple[list[dict[str, Any]], list[Reject]]:
@@ -111,6 +115,24 @@ def parse_edr(payload: bytes, vehicle: str) -> tuple[list[dict[str, Any]], list[
         return [parse_message(payload, vehicle)], []
     except EdrWireError as exc:
         return [], [Reject(f"edr_{exc.reason}", f"edr: {exc}"[:300])]
+
+
+def edr_ack_answered(payload: bytes, vehicle: str) -> list[tuple[str, int]]:
+    """[(vehicle, edr_id)] when the car's answer (its MQTT ack topic or `POST
+    /api/v1/command-acks`) accepts an edr_ack; [] for any other answer (fleet/commands.py
+    records those of live tracking)."""
+    try:
+        ack = json.loads(payload)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return []
+    if (
+        not isinstance(ack, dict)
+        or ack.get("vehicle") != vehicle
+        or ack.get("accepted") is not True
+    ):
+        return []
+    edr_id = edr_id_of_ack(ack.get("id"))
+    return [] if edr_id is None else [(vehicle, edr_id)]
 
 
 def ack_topic(prefix: str, vehicle: str, edr_id: int) -> str:

@@ -1,5 +1,6 @@
-"""HTTP ingest: `POST /api/v1/records`, `POST /api/v1/events` and `POST /api/v1/command-acks`,
-each with the vehicle's bearer token (the token, not the body, says who the vehicle is).
+"""HTTP ingest: `POST /api/v1/records`, `POST /api/v1/events`, `POST /api/v1/edr` and
+`POST /api/v1/command-acks`, each with the vehicle's bearer token (the token, not the body,
+says who the vehicle is).
 
 Records: the body is a wire batch (fleet.schema). Events: a JSON array of driving-event
 messages, checked and stored by fleet/events.py exactly as those of the MQTT event topic, and
@@ -8,7 +9,20 @@ event's index; 422 when none was valid). A 2xx answer to records or events carri
 there are any, the commands waiting for the vehicle (`"commands": [...]`, each the JSON
 object of its MQTT command topic, fleet/commands.py `pending_commands`); the car answers each
 with the acknowledgement it would publish on MQTT, as the body of `POST /api/v1/command-acks`
-(200 `{"recorded": bool}`; 400 not an acknowledgement). Answers to records:
+(200 `{"recorded": bool}`; 400 not an acknowledgement).
+
+EDR: the body is one message of the event data recorder's upload (CBOR, gyrogate.edr_wire),
+the very bytes of the car's MQTT edr topic: checked with `parse_edr` against the token's
+vehicle and stored by `EdrFleetStore` as the MQTT worker does (fleet/edr.py); 200
+`{"stored": true, "complete": bool}` (+ `commands`) once committed, a part already there
+included; a refused message is counted with its `edr_<reason>` and answered 413 (oversize),
+400 (not CBOR) or 422 (any other reason). When the message makes its window whole, the
+`edr_ack` command is written to the command store (`record_edr_ack`) in the same request,
+so the answer already carries it, and, with a broker configured, published as the MQTT
+worker does (`on_edr_complete`). The car's accepting answer to it, on `command-acks`, is
+recorded on the window too (`car_acked`).
+
+Answers to records:
 - 200 once the valid records are committed (the gateway may then drop them from its outbox);
   the body says how many were new, how many were duplicates, and which were rejected and why.
 - 422 when the batch held records but none was valid (resending it cannot help).
@@ -36,8 +50,14 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
-from gyrogate.fleet.command_store import AckInvalid, pending_commands, record_ack
+from gyrogate.fleet.command_store import (
+    AckInvalid,
+    pending_commands,
+    record_ack,
+    record_edr_ack,
+)
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.edr import EdrFleetStore, edr_ack_answered, parse_edr
 from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.models import IngestResult
 from gyrogate.fleet.rejects import RejectCounter
@@ -48,6 +68,7 @@ from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.http")
 WHOLE_PAYLOAD_STATUS = {"oversize": 413, "bad_json": 400, "bad_envelope": 400}
+EDR_REJECT_STATUS = {"edr_oversize": 413, "edr_bad_cbor": 400}  # any other: 422
 
 # Heading is in the components through the track endpoint's response model.
 BODY_SCHEMA = {
@@ -141,12 +162,31 @@ class TokenGate:
 
 
 def make_router(
-    db: FleetDB, settings: FleetSettings, limits: Limits, counter: RejectCounter
+    db: FleetDB,
+    settings: FleetSettings,
+    limits: Limits,
+    counter: RejectCounter,
+    on_edr_complete: Callable[[str, int], None] | None = None,
 ) -> APIRouter:
+    """on_edr_complete(vehicle, edr_id): what else a window made whole over HTTP needs (with
+    a broker: the MQTT worker's publication of its edr_ack), called from a worker thread
+    after the command is stored."""
     router = APIRouter()
     gate = TokenGate(db, settings)
     encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
     event_store = EventStore(db.engine)  # the MQTT worker's table and insert (fleet.events)
+    edr_store = EdrFleetStore(db.engine)  # the MQTT worker's tables and inserts (fleet.edr)
+
+    def store_edr(messages: list[dict]) -> bool:
+        """Store checked EDR messages; the windows made whole get their edr_ack. True when
+        the message's window is whole."""
+        complete = edr_store.store(messages)
+        for vehicle, edr_id in complete:
+            record_edr_ack(db, vehicle, edr_id, time.time())
+            edr_store.ack_sent(vehicle, edr_id)
+            if on_edr_complete is not None:
+                on_edr_complete(vehicle, edr_id)
+        return bool(complete)
 
     @router.post(
         "/api/v1/records",
@@ -253,6 +293,43 @@ def make_router(
         return await answer(body_out, 422 if rejects and not rows else 200, vehicle)
 
     @router.post(
+        "/api/v1/edr",
+        summary="Ingest one event data recorder message of the token's vehicle (as on its "
+        "MQTT edr topic)",
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/cbor": {"description": "an edr_summary or edr_chunk "
+                "message (docs/wire.md, EDR upload)"}},
+                "description": "one CBOR message of gyrogate.edr_wire; its vehicle must be "
+                "the token's",
+            },
+            "security": [{"bearer": []}],
+        },
+        responses={
+            **VEHICLE_RESPONSES,
+            400: {"description": "not one CBOR item"},
+            422: {"description": "not a valid message of the token's vehicle"},
+        },
+    )
+    async def post_edr(request: Request) -> JSONResponse:
+        got = await vehicle_body(request)
+        if isinstance(got, JSONResponse):
+            return got
+        vehicle, body = got
+        messages, rejects = parse_edr(body, vehicle)  # the MQTT worker's check (fleet.edr)
+        if rejects:
+            counter.add(rejects, vehicle, "http")
+            status = EDR_REJECT_STATUS.get(rejects[0].reason, 422)
+            return JSONResponse({"rejected": _rejects_json(rejects)}, status_code=status)
+        try:
+            complete = await run_in_threadpool(store_edr, messages)
+        except Exception as exc:  # any failure to commit: the gateway resends (stored once)
+            log.error("edr write failed", error=repr(exc)[:300], vehicle=vehicle)
+            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        return await answer({"stored": True, "complete": complete}, 200, vehicle)
+
+    @router.post(
         "/api/v1/command-acks",
         summary="A vehicle's acknowledgement of a command (as on its MQTT ack topic)",
         openapi_extra={
@@ -276,6 +353,8 @@ def make_router(
         vehicle, body = got
         try:
             acked = await run_in_threadpool(record_ack, db, vehicle, body, time.time())
+            for _, edr_id in edr_ack_answered(body, vehicle) if acked else []:
+                await run_in_threadpool(edr_store.car_acked, vehicle, edr_id)
         except AckInvalid as exc:
             bad = [Reject("bad_ack", f"command acknowledgement: {exc}")]
             counter.add(bad, vehicle, "http")

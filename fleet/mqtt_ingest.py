@@ -44,7 +44,14 @@ from paho.mqtt.properties import Properties
 from sqlalchemy.exc import SQLAlchemyError
 
 from gyrogate.fleet.db import PARTITION_DAYS_AHEAD, FleetDB, stamp_us
-from gyrogate.fleet.edr import EdrFleetStore, ack_command, ack_topic, edr_id_of_ack, parse_edr
+from gyrogate.fleet.edr import (
+    EDR_ACK_EXPIRY_S,
+    EdrFleetStore,
+    ack_command,
+    ack_topic,
+    edr_ack_answered,
+    parse_edr,
+)
 from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.rejects import RejectCounter
 from gyrogate.fleet.schema import Limits, Reject, validate_status
@@ -57,9 +64,6 @@ RETRY_MIN_S = 0.2
 RETRY_MAX_S = 10.0
 # PostgreSQL: how often the writer makes sure the next days' partitions exist.
 PARTITIONS_CHECK_S = 3600.0
-# The broker drops a retained edr_ack nobody fetched after this long (a car off the road
-# for a month sends its window's chunks again on return, and gets the command anew).
-EDR_ACK_EXPIRY_S = 30 * 86400
 
 
 def parse_hostport(text: str, default_port: int) -> tuple[str, int]:
@@ -160,21 +164,27 @@ _PUBACK = struct.Struct("!BBH")
 _KINDS = ("heading", "status", "event", "edr", "ack")
 
 
-def _edr_ack_of(payload: bytes, vehicle: str) -> list[tuple[str, int]]:
-    """[(vehicle, edr_id)] when the car's answer accepts an edr_ack; [] for any other answer
-    (fleet/commands.py records those of live tracking)."""
-    try:
-        ack = json.loads(payload)
-    except (ValueError, UnicodeDecodeError, RecursionError):
-        return []
-    if (
-        not isinstance(ack, dict)
-        or ack.get("vehicle") != vehicle
-        or ack.get("accepted") is not True
-    ):
-        return []
-    edr_id = edr_id_of_ack(ack.get("id"))
-    return [] if edr_id is None else [(vehicle, edr_id)]
+def publish_edr_ack(client: mqtt.Client, prefix: str, vehicle: str, edr_id: int) -> bool:
+    """Publish the edr_ack command of a window whose every chunk is stored (retained, QoS 1,
+    expiring after EDR_ACK_EXPIRY_S); False when paho could not take it."""
+    props = Properties(PacketTypes.PUBLISH)
+    props.MessageExpiryInterval = EDR_ACK_EXPIRY_S
+    cmd = json.dumps(ack_command(vehicle, edr_id), separators=(",", ":"))
+    info = client.publish(
+        ack_topic(prefix, vehicle, edr_id), cmd, qos=1, retain=True, properties=props
+    )
+    if info.rc != mqtt.MQTT_ERR_SUCCESS:
+        # the car's next message of the window (it resends what was not acknowledged
+        # after a reconnect) brings another try
+        log.warning(
+            "edr ack not published",
+            vehicle=vehicle,
+            edr_id=edr_id,
+            error=mqtt.error_string(info.rc),
+        )
+        return False
+    log.info("edr window complete; acknowledged to the car", vehicle=vehicle, edr_id=edr_id)
+    return True
 
 
 @dataclass
@@ -404,7 +414,7 @@ class MqttIngestWorker:
                 item.edr, item.rejects = parse_edr(msg.payload, vehicle)
             elif kind == "ack":
                 item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
-                item.edr_acks = _edr_ack_of(msg.payload, vehicle)
+                item.edr_acks = edr_ack_answered(msg.payload, vehicle)
             elif kind == "event":
                 item = _Message(msg.mid, msg.qos, self._generation, vehicle, [], [])
                 item.events, item.rejects = parse_events(msg.payload, vehicle)
@@ -521,25 +531,9 @@ class MqttIngestWorker:
 
     def _send_edr_ack(self, vehicle: str, edr_id: int) -> None:
         """Every chunk of the window is stored: the car may free it (uplink/commands.py)."""
-        props = Properties(PacketTypes.PUBLISH)
-        props.MessageExpiryInterval = EDR_ACK_EXPIRY_S
-        cmd = json.dumps(ack_command(vehicle, edr_id), separators=(",", ":"))
-        info = self.client.publish(
-            ack_topic(self._prefix, vehicle, edr_id), cmd, qos=1, retain=True, properties=props
-        )
-        if info.rc != mqtt.MQTT_ERR_SUCCESS:
-            # the car's next message of the window (it resends what was not acknowledged
-            # after a reconnect) brings another try
-            log.warning(
-                "edr ack not published",
-                vehicle=vehicle,
-                edr_id=edr_id,
-                error=mqtt.error_string(info.rc),
-            )
-            return
-        self.edr_acks_sent += 1
-        self.edr_store.ack_sent(vehicle, edr_id)
-        log.info("edr window complete; acknowledged to the car", vehicle=vehicle, edr_id=edr_id)
+        if publish_edr_ack(self.client, self._prefix, vehicle, edr_id):
+            self.edr_acks_sent += 1
+            self.edr_store.ack_sent(vehicle, edr_id)
 
     def _send_pubacks(self, mids: list[int]) -> None:
         _ack_qos1(self.client, mids)

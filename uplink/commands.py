@@ -14,9 +14,10 @@ tracking: the record policy saves every candidate until `until_unix_s`, then fal
 itself), and returns the acknowledgement to publish on `<prefix>/<vehicle>/ack`:
 `{"v": 1, "id": ..., "vehicle": ..., "accepted": bool, "reason": ..., "t_unix_s": ...}`.
 A car on HTTP gets the same object in the `commands` list of the fleet's ingest answer
-(uplink/http.py); `CommandDesk.handle_message(obj)` puts it through the same checks, as if it
-had come on its kind's topic, and the acknowledgement goes back as the body of
-`POST /api/v1/command-acks`.
+(uplink/http.py); `CommandDesk.handle_message(obj)` puts it through the same checks and
+`handle_async`, as if it had come on its kind's topic, and the acknowledgement goes back as
+the body of `POST /api/v1/command-acks`. The `edr_ack` of a window sent over HTTP comes that
+way too, in the answer to its last part or to any later request.
 
 The fleet's acknowledgement of an event data recorder window, once it stored every chunk
 (fleet/edr.py), is the command `edr_ack` on `<prefix>/<vehicle>/cmd/edr-ack/<edr_id>` (a
@@ -142,15 +143,16 @@ class CommandDesk:
         self.accepted += 1
         return self._ack(cid, True, "", now)
 
-    def handle_message(self, obj: object) -> dict[str, Any]:
+    async def handle_message(self, obj: object) -> dict[str, Any]:
         """The acknowledgement of one command that came as a parsed JSON value (an item of an
-        HTTP answer's `commands`) rather than as an MQTT message: the same checks, as if it
+        HTTP answer's `commands`) rather than as an MQTT message: the same checks and the
+        same application (handle_async: an edr_ack waits for the recorder's file), as if it
         had come on its own kind's topic."""
         kind = obj.get("kind") if isinstance(obj, dict) else None
         topic_kind = kind.replace("_", "-") if isinstance(kind, str) else ""
         # Anything json.loads made, json.dumps writes back (NaN included: refused as such).
         payload = json.dumps(obj, separators=(",", ":")).encode()
-        return self.handle(f"http/cmd/{topic_kind}", payload)
+        return await self.handle_async(f"http/cmd/{topic_kind}", payload)
 
     async def handle_async(self, topic: str, payload: bytes) -> dict[str, Any]:
         """As handle, for every kind: an edr_ack waits for the recorder's file."""

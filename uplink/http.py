@@ -10,9 +10,12 @@ it refused (`"rejected": [{"index", "reason", "detail"}]`, in a 200 when others 
 in a 422 when none was): those are parked with the fleet's reason, one by one, and only the
 others count as delivered.
 
-Beside the records' endpoint (`url`, e.g. .../api/v1/records) the fleet has two more, found
-by replacing its last path segment: `events` (the driving events, sent by the pump before the
-records: `send_events`) and `command-acks`. An event leaves the event outbox only after a 2xx
+Beside the records' endpoint (`url`, e.g. .../api/v1/records) the fleet has three more,
+found by replacing its last path segment: `events` (the driving events, sent by the pump
+before the records: `send_events`), `edr` (the event data recorder's windows, one CBOR
+message a request, exactly the MQTT edr topic's: `send_edr`; a part counts as accepted only
+on a 2xx whose answer says `"stored": true`, a 4xx is a refusal, anything else is retried)
+and `command-acks`. An event leaves the event outbox only after a 2xx
 whose answer counts it as stored (`accepted` + the refused ones = the events sent); a 2xx
 that does not say so (a proxy's page) is retried like a failure, and the fleet stores a
 resent event once. A 2xx answer to records or events may carry the commands waiting for this
@@ -176,6 +179,15 @@ def stored_count(body: bytes) -> int | None:
     return accepted if isinstance(accepted, int) and not isinstance(accepted, bool) else None
 
 
+def edr_stored(body: bytes) -> bool:
+    """The fleet's answer to an EDR part says it has it (`"stored": true`)."""
+    try:
+        doc = json.loads(body)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return False
+    return isinstance(doc, dict) and doc.get("stored") is True
+
+
 def answer_commands(body: bytes) -> list[object]:
     """The `commands` of a fleet answer (each checked later by uplink.commands); a value
     that is not a list comes back as one item, to be refused and counted there."""
@@ -192,7 +204,8 @@ def answer_commands(body: bytes) -> list[object]:
 class HttpPublisher:
     """POSTs each batch (CBOR or a JSON array: `encoding`, uplink.wire.encode_payload) to
     settings.url, with its Content-Type; 2xx acknowledges it. Driving events go to the
-    `events` endpoint beside it (send_events); the commands in the answers go to `commands`
+    `events` endpoint beside it (send_events), the recorder's windows to `edr` (send_edr);
+    the commands in the answers go to `commands`
     (uplink.commands.CommandDesk, as over MQTT), their acknowledgements to `command-acks`."""
 
     max_records = 1000
@@ -205,6 +218,7 @@ class HttpPublisher:
         socks_port: int | None = None,
         encoding: str = "json",
     ) -> None:
+        self.vehicle = vehicle  # the pump checks what it sends against it, as over MQTT
         self.encoding = encoding
         self.batches_by_encoding: dict[str, int] = {}
         if not settings.url:
@@ -214,6 +228,7 @@ class HttpPublisher:
         self._records_path = self._conn.path + query
         self._events_path = sibling_path(self._conn.path, "events") + query
         self._acks_path = sibling_path(self._conn.path, "command-acks") + query
+        self._edr_path = sibling_path(self._conn.path, "edr") + query
         # settings.token is the token itself here (UplinkService resolves the spec).
         self._headers = {"Content-Type": "application/json"}
         if settings.token:
@@ -292,6 +307,23 @@ class HttpPublisher:
         await self._take_commands(body)
         return refused
 
+    async def send_edr(self, payload: bytes) -> None:
+        """One message of the recorder's upload (gyrogate.edr_wire, CBOR: the MQTT edr
+        topic's bytes) to the edr endpoint; returns once a 2xx answer said it is stored
+        (or was already). A 4xx refusal is PublishRejected; anything else PublishError."""
+        status, body = await self._exchange(self._edr_path, payload, "application/cbor")
+        try:
+            _check_status(status, body, "fleet edr endpoint")
+            if not edr_stored(body):
+                raise PublishError(
+                    f"fleet edr endpoint: HTTP {status} without saying the part is stored: "
+                    f"{body[:120].decode('utf-8', 'replace')}"
+                )
+        except UplinkError:
+            self.failures += 1
+            raise
+        await self._take_commands(body)
+
     async def _take_commands(self, body: bytes) -> None:
         """Validate and apply the commands of an accepted answer (on the event loop, where
         live tracking switches the record policy), then acknowledge them."""
@@ -299,7 +331,7 @@ class HttpPublisher:
             cid = item.get("id") if isinstance(item, dict) else None
             if isinstance(cid, str) and (cid in self._acks or cid in self._answered):
                 continue  # given again before the fleet had our answer: answered once
-            ack = self.commands.handle_message(item)
+            ack = await self.commands.handle_message(item)
             if ack["id"] is not None:  # an answer with no id could name no command
                 self._acks[ack["id"]] = json.dumps(ack, separators=(",", ":")).encode()
         await self._send_acks()

@@ -1,0 +1,165 @@
+"""The event data recorder's upload over HTTP, car and fleet both real: a window frozen by the
+real EdrRecorder goes from an HTTP-only car (UplinkService: HTTP publisher, pump) to the
+fleet app served by uvicorn (SQLite) as `POST /api/v1/edr`, one CBOR message a request; the
+fleet stores it bit for bit, the `edr_ack` comes back in an ingest answer, the car frees the
+window and its acknowledgement is recorded. An answer lost on the way back makes the car
+send the part again, stored once. Bad messages are refused with the MQTT path's reasons."""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import cbor2
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from gyrogate.bench.edr_uplink import frozen_window
+from gyrogate.edr_wire import SUMMARY_FORMAT, summary_message
+from gyrogate.fleet.app import create_app
+from gyrogate.fleet.command_store import pending_commands, record_edr_ack, vehicle_commands
+from gyrogate.fleet.edr import EdrFleetStore, fleet_edr_block, fleet_edr_chunk
+from gyrogate.fleet.db import FleetDB
+from gyrogate.storage import BlockStore
+from gyrogate.storage.edr import EdrSettings
+from gyrogate.storage.edr_upload import EdrUploadQueue
+from gyrogate.uplink.service import UplinkService
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_uplink_http_fleet import LossyProxy, car_settings, fleet_server
+from test_uplink_mqtt import until
+
+TIMEOUT_S = 90.0  # generous: the machine is shared and its clock can stall
+BLOCKS_PER_CHUNK = 2
+
+
+def _single_thread():
+    """The daemon's rule: every statement on the recorder's file runs on one thread."""
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="storage")
+
+    def in_storage(fn, *args):
+        return asyncio.get_running_loop().run_in_executor(pool, fn, *args)
+
+    return pool, in_storage
+
+
+def _count(fleet: FleetDB, table, vehicle: str, edr_id: int) -> int:
+    c = table.c
+    with fleet.engine.connect() as conn:
+        q = select(func.count()).where(c.vehicle == vehicle, c.edr_id == edr_id)
+        return int(conn.execute(q).scalar_one())
+
+
+def test_an_http_car_uploads_a_window_bit_exact_gets_its_ack_and_frees_it(tmp_path):
+    settings = EdrSettings(pre_s=1.0, post_s=1.0, upload_blocks_per_chunk=BLOCKS_PER_CHUNK)
+    edr, edr_id = frozen_window(tmp_path / "gw.db.edr.sqlite", settings)
+    upload = EdrUploadQueue.open(edr)
+    outbox = BlockStore.open(tmp_path / "gw.db")
+    chunks = -(-edr.block_count(edr_id) // BLOCKS_PER_CHUNK)
+    pool, in_storage = _single_thread()
+    with fleet_server(tmp_path) as (fleet, base, token):
+        host, port = base.rpartition("//")[2].split(":")
+        # the answer to the first chunk is lost: the fleet has it, the car never heard
+        proxy = LossyProxy((host, int(port)), drop=b"edr_chunk")
+        car = car_settings(f"http://127.0.0.1:{proxy.port}", token)
+        car = dataclasses.replace(car, pump=dataclasses.replace(car.pump, edr_poll_s=0.05))
+        fleet_store = EdrFleetStore(fleet.engine)
+
+        def car_acked() -> bool:
+            win = fleet_store.window("car-001", edr_id)
+            return win is not None and win["car_acked_unix_s"] is not None
+
+        async def main() -> tuple[dict, dict]:
+            async with UplinkService(
+                outbox, car, "car-001", edr=upload, in_storage=in_storage
+            ) as up:
+                done = await until(
+                    lambda: up.publisher.commands.edr_acks == 1 and car_acked(), TIMEOUT_S
+                )
+                assert done, (up.pump.status() if up.pump else None, up.publisher.status())
+                assert await until(lambda: up.publisher.status()["acks_pending"] == 0, TIMEOUT_S)
+                assert up.pump is not None
+                return up.pump.status(), up.publisher.status()
+
+        try:
+            pump, publisher = asyncio.run(main())
+        finally:
+            proxy.close()
+            pool.shutdown()
+        win = fleet_store.window("car-001", edr_id)
+        blocks = fleet_store.blocks("car-001", edr_id)
+        stored_chunks = _count(fleet, fleet_edr_chunk, "car-001", edr_id)
+        stored_blocks = _count(fleet, fleet_edr_block, "car-001", edr_id)
+        with fleet.engine.connect() as conn:
+            (cmd,) = conn.execute(select(vehicle_commands)).mappings().all()
+        still_pending = pending_commands(fleet, "car-001", time.time())
+    # the car: every part accepted once, the window acknowledged and free
+    assert edr.window(edr_id).acknowledged
+    assert pump["edr"]["summaries_acked"] == 1 and pump["edr"]["chunks_acked"] == chunks
+    assert publisher["commands"]["edr_acks"] == 1 and publisher["commands"]["refused"] == {}
+    assert publisher["acks_sent"] == 1
+    # the relay: the summary first, the lost answer's chunk sent twice, nothing else twice
+    assert proxy.dropped == 1
+    edr_requests = [r for r in proxy.requests if r == b"/api/v1/edr"]
+    assert len(edr_requests) == chunks + 2
+    # the fleet: bit for bit, each part once, complete, acknowledged both ways
+    assert blocks == edr.raw_blocks(edr_id, 0, 10_000)
+    assert stored_chunks == chunks and stored_blocks == edr.block_count(edr_id)
+    assert win is not None and win["complete"] and win["chunks_stored"] == chunks
+    assert win["ack_sent_unix_s"] is not None and win["car_acked_unix_s"] is not None
+    assert (cmd["id"], cmd["kind"], cmd["accepted"]) == (f"edr-{edr_id}", "edr_ack", True)
+    assert still_pending == []
+    upload.close()
+    edr.close()
+    outbox.close()
+
+
+def test_the_edr_endpoint_refuses_bad_messages_with_the_mqtt_reasons(tmp_path):
+    fleet = FleetDB.open(str(tmp_path / "fleet.db"))
+    token = fleet.add_vehicle("car-001")
+    other = fleet.add_vehicle("car-002")
+    summary = summary_message(
+        "car-001", 1, chunks=1, blocks=1, summary={"format": SUMMARY_FORMAT, "v": 1}
+    )
+    with TestClient(create_app(fleet)) as client:
+
+        def post(body: bytes, tok: str | None = token):
+            headers = {"Content-Type": "application/cbor"}
+            if tok:
+                headers["Authorization"] = f"Bearer {tok}"
+            return client.post("/api/v1/edr", content=body, headers=headers)
+
+        assert post(summary, None).status_code == 401
+        assert post(b"\xff\x00not cbor").status_code == 400
+        wrong = post(summary, other)  # car-002's token, car-001's message
+        assert wrong.status_code == 422
+        assert wrong.json()["rejected"][0]["reason"] == "edr_wrong_vehicle"
+        assert post(cbor2.dumps({"v": 2})).status_code == 422
+        ok = post(summary)
+        assert ok.status_code == 200 and ok.json() == {"stored": True, "complete": False}
+        again = post(summary)  # already there: stored once, still "stored"
+        assert again.status_code == 200 and again.json()["stored"] is True
+        assert client.app.state.rejects.totals == {
+            "edr_bad_cbor": 1,
+            "edr_wrong_vehicle": 1,
+            "edr_bad_version": 1,
+        }
+    win = EdrFleetStore(fleet.engine).window("car-001", 1)
+    assert win is not None and win["chunks_stored"] == 0 and not win["complete"]
+    fleet.close()
+
+
+def test_two_vehicles_each_have_their_own_edr_ack_of_window_1(tmp_path):
+    fleet = FleetDB.open(str(tmp_path / "fleet.db"))
+    now = time.time()
+    a = record_edr_ack(fleet, "car-001", 1, now)
+    b = record_edr_ack(fleet, "car-002", 1, now)
+    record_edr_ack(fleet, "car-001", 1, now + 1)  # the window completed again: once
+    assert pending_commands(fleet, "car-001", now) == [a]
+    assert pending_commands(fleet, "car-002", now) == [b]
+    assert a == {"v": 1, "id": "edr-1", "vehicle": "car-001", "kind": "edr_ack", "edr_id": 1}
+    fleet.close()
