@@ -21,7 +21,7 @@ from typing import Any
 from sqlalchemy import Boolean, Column, Double, String, Table, select, update
 
 from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
-from gyrogate.fleet.edr import EDR_ACK_EXPIRY_S, ACK_ID_PREFIX, ack_command, edr_id_of_ack
+from gyrogate.fleet.edr import ACK_ID_PREFIX, EDR_ACK_EXPIRY_S, ack_command, edr_id_of_ack
 from gyrogate.fleet.wire_decode import ensure_table
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -108,9 +108,7 @@ def record_edr_ack(db: FleetDB, vehicle: str, edr_id: int, now_s: float) -> dict
     }
     with db.engine.begin() as conn:
         again = conn.execute(
-            update(vehicle_commands)
-            .where(c.id == cid, c.vehicle == vehicle)
-            .values(**values)
+            update(vehicle_commands).where(c.id == cid, c.vehicle == vehicle).values(**values)
         ).rowcount
         if not again:
             conn.execute(vehicle_commands.insert().values(id=cid, vehicle=vehicle, **values))

@@ -299,8 +299,12 @@ def make_router(
         openapi_extra={
             "requestBody": {
                 "required": True,
-                "content": {"application/cbor": {"description": "an edr_summary or edr_chunk "
-                "message (docs/wire.md, EDR upload)"}},
+                "content": {
+                    "application/cbor": {
+                        "description": "an edr_summary or edr_chunk "
+                        "message (docs/wire.md, EDR upload)"
+                    }
+                },
                 "description": "one CBOR message of gyrogate.edr_wire; its vehicle must be "
                 "the token's",
             },

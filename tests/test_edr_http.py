@@ -22,8 +22,8 @@ from gyrogate.bench.edr_uplink import frozen_window
 from gyrogate.edr_wire import SUMMARY_FORMAT, summary_message
 from gyrogate.fleet.app import create_app
 from gyrogate.fleet.command_store import pending_commands, record_edr_ack, vehicle_commands
-from gyrogate.fleet.edr import EdrFleetStore, fleet_edr_block, fleet_edr_chunk
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.edr import EdrFleetStore, fleet_edr_block, fleet_edr_chunk
 from gyrogate.storage import BlockStore
 from gyrogate.storage.edr import EdrSettings
 from gyrogate.storage.edr_upload import EdrUploadQueue
