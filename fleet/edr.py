@@ -19,7 +19,11 @@ publishes the `edr_ack` command on `<prefix>/<vehicle>/cmd/edr-ack/<edr_id>` (re
 1, with a message expiry: uplink/commands.py on the car validates it and frees the window),
 again for any later message of a complete window (the car missed the first, or restarted).
 The car's answer on `<prefix>/<vehicle>/ack` is recorded (`car_acked_unix_s`) and the
-retained command cleared. `GET /api/v1/vehicles/{id}/edr` lists a vehicle's windows with
+retained command cleared. A car on HTTP POSTs the same messages to `/api/v1/edr`
+(fleet/http_ingest.py: the same `parse_edr` against the token's vehicle and the same
+`store`); there the edr_ack goes into the command store (`command_store.record_edr_ack`)
+for the answers' `commands`, and its answer on `/api/v1/command-acks` is recorded here too
+(`edr_ack_answered`, `car_acked`). `GET /api/v1/vehicles/{id}/edr` lists a vehicle's windows with
 their summaries' figures, `GET /api/v1/vehicles/{id}/edr/{edr_id}` gives one with its
 delta-v series and whether it is complete.
 """

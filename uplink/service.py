@@ -116,7 +116,7 @@ class UplinkService:
         heading records by a publisher that sends events (MQTT, HTTP; not Traccar); None:
         none.
     edr: the event data recorder's upload (storage.edr_upload.EdrUploadQueue): its windows go
-        up through a publisher that sends them (MQTT), and the fleet's `edr_ack` command
+        up through a publisher that sends them (MQTT, HTTP), and the fleet's `edr_ack` command
         (uplink.commands) acknowledges a window through it, on the storage thread.
     restart_backoff: makes the delays (an object with next_delay_s() and reset()) before a task
         that ended with an error is started again; default RESTART_DELAY_S each time.
