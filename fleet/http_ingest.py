@@ -44,6 +44,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
+from typing import Any, TypeVar
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
@@ -67,6 +68,7 @@ from gyrogate.fleet.wire_decode import EncodingLog, validate_payload
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.http")
+T = TypeVar("T")
 WHOLE_PAYLOAD_STATUS = {"oversize": 413, "bad_json": 400, "bad_envelope": 400}
 EDR_REJECT_STATUS = {"edr_oversize": 413, "edr_bad_cbor": 400}  # any other: 422
 
@@ -94,6 +96,15 @@ VEHICLE_RESPONSES: dict[int | str, dict] = {
     429: {"description": "too many refused tokens, or token checks busy: retry later"},
     503: {"description": "database unavailable; nothing stored"},
 }
+
+
+def vehicle_request(content: dict, description: str) -> dict:
+    """The OpenAPI of a vehicle's request: its body (`content` by media type) and the
+    bearer token."""
+    return {
+        "requestBody": {"required": True, "content": content, "description": description},
+        "security": [{"bearer": []}],
+    }
 
 
 def _rejects_json(rejects: list[Reject]) -> list[dict]:
@@ -192,18 +203,14 @@ def make_router(
         "/api/v1/records",
         response_model=IngestResult,
         summary="Ingest a batch of heading records of the token's vehicle",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {"schema": BODY_SCHEMA},
-                    "application/cbor": {"description": "a CBOR record batch (docs/wire.md)"},
-                },
-                "description": "a JSON array of heading records (also {'records': [...]} or "
-                "one record); every record's vehicle must be the token's",
+        openapi_extra=vehicle_request(
+            {
+                "application/json": {"schema": BODY_SCHEMA},
+                "application/cbor": {"description": "a CBOR record batch (docs/wire.md)"},
             },
-            "security": [{"bearer": []}],
-        },
+            "a JSON array of heading records (also {'records': [...]} or "
+            "one record); every record's vehicle must be the token's",
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not JSON, or not an array of records"},
@@ -222,11 +229,9 @@ def make_router(
         if whole:
             status = WHOLE_PAYLOAD_STATUS.get(whole[0].reason, 400)
             return JSONResponse({"rejected": _rejects_json(whole)}, status_code=status)
-        try:
-            stored = await run_in_threadpool(db.store, result.rows)
-        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
-            log.error("database write failed", error=repr(exc)[:300], vehicle=vehicle)
-            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        stored = await committed(db.store, result.rows, "database write failed", vehicle)
+        if isinstance(stored, JSONResponse):
+            return stored
         if stored.unstorable_rows:
             # Refused by the database for good: answered like invalid records, so the
             # gateway drops them instead of resending them forever.
@@ -253,15 +258,11 @@ def make_router(
         "/api/v1/events",
         response_model=IngestResult,
         summary="Ingest driving events of the token's vehicle (as on its MQTT event topic)",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": {"type": "array"}}},
-                "description": "a JSON array of version-1 event messages "
-                "(gyrogate.event_rules); every event's vehicle must be the token's",
-            },
-            "security": [{"bearer": []}],
-        },
+        openapi_extra=vehicle_request(
+            {"application/json": {"schema": {"type": "array"}}},
+            "a JSON array of version-1 event messages "
+            "(gyrogate.event_rules); every event's vehicle must be the token's",
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not a JSON array of events"},
@@ -279,11 +280,9 @@ def make_router(
         whole = [r for r in rejects if r.index is None]
         if whole:
             return JSONResponse({"rejected": _rejects_json(whole)}, status_code=400)
-        try:
-            inserted = await run_in_threadpool(event_store.store, rows)
-        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
-            log.error("event write failed", error=repr(exc)[:300], vehicle=vehicle)
-            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        inserted = await committed(event_store.store, rows, "event write failed", vehicle)
+        if isinstance(inserted, JSONResponse):
+            return inserted
         body_out = {
             "accepted": len(rows),
             "inserted": inserted,
@@ -296,20 +295,14 @@ def make_router(
         "/api/v1/edr",
         summary="Ingest one event data recorder message of the token's vehicle (as on its "
         "MQTT edr topic)",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/cbor": {
-                        "description": "an edr_summary or edr_chunk "
-                        "message (docs/wire.md, EDR upload)"
-                    }
-                },
-                "description": "one CBOR message of gyrogate.edr_wire; its vehicle must be "
-                "the token's",
+        openapi_extra=vehicle_request(
+            {
+                "application/cbor": {
+                    "description": "an edr_summary or edr_chunk message (docs/wire.md, EDR upload)"
+                }
             },
-            "security": [{"bearer": []}],
-        },
+            "one CBOR message of gyrogate.edr_wire; its vehicle must be the token's",
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not one CBOR item"},
@@ -326,25 +319,19 @@ def make_router(
             counter.add(rejects, vehicle, "http")
             status = EDR_REJECT_STATUS.get(rejects[0].reason, 422)
             return JSONResponse({"rejected": _rejects_json(rejects)}, status_code=status)
-        try:
-            complete = await run_in_threadpool(store_edr, messages)
-        except Exception as exc:  # any failure to commit: the gateway resends (stored once)
-            log.error("edr write failed", error=repr(exc)[:300], vehicle=vehicle)
-            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        complete = await committed(store_edr, messages, "edr write failed", vehicle)
+        if isinstance(complete, JSONResponse):
+            return complete
         return await answer({"stored": True, "complete": complete}, 200, vehicle)
 
     @router.post(
         "/api/v1/command-acks",
         summary="A vehicle's acknowledgement of a command (as on its MQTT ack topic)",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": {"type": "object"}}},
-                "description": 'the acknowledgement uplink/commands.py makes: {"v": 1, "id", '
-                '"vehicle", "accepted", "reason", "t_unix_s"}',
-            },
-            "security": [{"bearer": []}],
-        },
+        openapi_extra=vehicle_request(
+            {"application/json": {"schema": {"type": "object"}}},
+            'the acknowledgement uplink/commands.py makes: {"v": 1, "id", '
+            '"vehicle", "accepted", "reason", "t_unix_s"}',
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not an acknowledgement of this vehicle"},
@@ -367,6 +354,16 @@ def make_router(
             log.error("acknowledgement not recorded", error=repr(exc)[:300], vehicle=vehicle)
             return JSONResponse({"detail": "database unavailable"}, status_code=503)
         return JSONResponse({"recorded": acked is not None})
+
+    async def committed(
+        store: Callable[[list[Any]], T], items: list[Any], what: str, vehicle: str
+    ) -> T | JSONResponse:
+        """store(items) on a worker thread, or the 503 answer when it failed."""
+        try:
+            return await run_in_threadpool(store, items)
+        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
+            log.error(what, error=repr(exc)[:300], vehicle=vehicle)
+            return JSONResponse({"detail": "database unavailable"}, status_code=503)
 
     async def answer(body_out: dict, status: int, vehicle: str) -> JSONResponse:
         """An ingest answer, with the commands waiting for the vehicle when there are any."""
