@@ -16,15 +16,19 @@ from __future__ import annotations
 import json
 import math
 import uuid
+import weakref
 from typing import Any
 
-from sqlalchemy import Boolean, Column, Double, String, Table, select, update
+from sqlalchemy import Boolean, Column, Double, String, Table, inspect, select, update
+from sqlalchemy.engine import Engine
 
 from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
 from gyrogate.fleet.edr import ACK_ID_PREFIX, EDR_ACK_EXPIRY_S, ack_command, edr_id_of_ack
 from gyrogate.fleet.wire_decode import ensure_table
+from gyrogate.log import get_logger
 from gyrogate.vehicle_id import vehicle_id_problem
 
+log = get_logger("gyrogate.fleet.commands")
 MAX_MINUTES = 240  # the car refuses more than 4 h (uplink.commands.MAX_LIVE_S)
 
 vehicle_commands = Table(
@@ -41,6 +45,39 @@ vehicle_commands = Table(
     Column("accepted", Boolean, nullable=True),
     Column("reason", String(200), nullable=True),
 )
+
+
+# engines whose table has the (vehicle, id) key, in this process (weak: an id may be reused)
+_keyed: weakref.WeakSet[Engine] = weakref.WeakSet()
+
+
+def ensure_commands_table(db: FleetDB) -> None:
+    """`vehicle_commands`, created when missing; one an earlier version made, keyed by id
+    alone, is rebuilt with the (id, vehicle) key, its rows kept (else the second vehicle's
+    edr-1 could not be written)."""
+    ensure_table(db, vehicle_commands)
+    if db.engine in _keyed:
+        return
+    pk = inspect(db.engine).get_pk_constraint(vehicle_commands.name)
+    if sorted(pk["constrained_columns"]) != ["id", "vehicle"]:
+        names = ", ".join(c.name for c in vehicle_commands.columns)
+        with db.engine.begin() as conn:
+            for index in vehicle_commands.indexes:
+                conn.exec_driver_sql(f"DROP INDEX IF EXISTS {index.name}")
+            conn.exec_driver_sql("ALTER TABLE vehicle_commands RENAME TO vehicle_commands_old")
+            if db.engine.dialect.name == "postgresql" and pk.get("name"):
+                # PostgreSQL's constraint names are the schema's: the new key wants it
+                conn.exec_driver_sql(
+                    f"ALTER TABLE vehicle_commands_old RENAME CONSTRAINT {pk['name']} "
+                    "TO vehicle_commands_old_pkey"
+                )
+            vehicle_commands.create(conn)
+            conn.exec_driver_sql(
+                f"INSERT INTO vehicle_commands ({names}) SELECT {names} FROM vehicle_commands_old"
+            )
+            conn.exec_driver_sql("DROP TABLE vehicle_commands_old")
+        log.info("vehicle_commands rebuilt with the (id, vehicle) key")
+    _keyed.add(db.engine)
 
 
 def minutes_problem(minutes: Any) -> str | None:
@@ -76,7 +113,7 @@ def record_command(
     problem = vehicle_id_problem(vehicle) or minutes_problem(minutes)
     if problem:
         raise ValueError(problem)
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     row = {
         "id": uuid.uuid4().hex,
         "vehicle": vehicle,
@@ -94,7 +131,7 @@ def record_edr_ack(db: FleetDB, vehicle: str, edr_id: int, now_s: float) -> dict
     """Write the edr_ack of a window stored whole (pending for EDR_ACK_EXPIRY_S); its
     message. A window completed again (the car sent it again: it never had the command)
     makes the command pending anew, whatever answer the car gave before."""
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     c = vehicle_commands.c
     cid = f"{ACK_ID_PREFIX}{edr_id}"
     values = {
@@ -117,7 +154,7 @@ def record_edr_ack(db: FleetDB, vehicle: str, edr_id: int, now_s: float) -> dict
 
 def pending_commands(db: FleetDB, vehicle: str, now_s: float, limit: int = 4) -> list[dict]:
     """The vehicle's commands not yet acknowledged and not expired, newest first."""
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     c = vehicle_commands.c
     q = (
         select(vehicle_commands)
@@ -146,7 +183,7 @@ def record_ack(db: FleetDB, vehicle: str, payload: bytes, now_s: float) -> str |
     ):
         raise AckInvalid("needs vehicle (the sender's), id and accepted")
     reason = ack.get("reason")
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     with db.engine.begin() as conn:
         done = conn.execute(
             update(vehicle_commands)

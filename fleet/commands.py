@@ -37,6 +37,7 @@ from starlette.concurrency import run_in_threadpool
 
 from gyrogate.fleet.command_store import (
     AckInvalid,
+    ensure_commands_table,
     minutes_problem,
     record_ack,
     record_command,
@@ -46,7 +47,6 @@ from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.mqtt_ingest import parse_hostport, publish_edr_ack
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.web_auth import same_origin
-from gyrogate.fleet.wire_decode import ensure_table
 from gyrogate.log import get_logger
 from gyrogate.vehicle_id import vehicle_id_problem
 
@@ -63,7 +63,7 @@ class CommandSender:
         self.settings = settings
         self.clock = clock
         self.prefix = settings.topic_prefix.rstrip("/")
-        ensure_table(db, vehicle_commands)
+        ensure_commands_table(db)
         self.connected = threading.Event()
         self._latest: dict[str, str] = {}  # vehicle -> id of the command it has retained
         self.acks = 0
@@ -152,7 +152,7 @@ class CommandSender:
 
 def commands_of(db: FleetDB, vehicle: str, limit: int = 20) -> list[dict[str, Any]]:
     """The vehicle's latest commands, newest first, with their acknowledgements."""
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     q = (
         select(vehicle_commands)
         .where(vehicle_commands.c.vehicle == vehicle)

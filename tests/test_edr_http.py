@@ -21,7 +21,12 @@ from sqlalchemy import func, select
 from gyrogate.bench.edr_uplink import frozen_window
 from gyrogate.edr_wire import SUMMARY_FORMAT, summary_message
 from gyrogate.fleet.app import create_app
-from gyrogate.fleet.command_store import pending_commands, record_edr_ack, vehicle_commands
+from gyrogate.fleet.command_store import (
+    pending_commands,
+    record_command,
+    record_edr_ack,
+    vehicle_commands,
+)
 from gyrogate.fleet.db import FleetDB
 from gyrogate.fleet.edr import EdrFleetStore, fleet_edr_block, fleet_edr_chunk
 from gyrogate.storage import BlockStore
@@ -30,6 +35,7 @@ from gyrogate.storage.edr_upload import EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 
 sys.path.insert(0, str(Path(__file__).parent))
+from test_fleet_db import db  # noqa: F401
 from test_uplink_http_fleet import LossyProxy, car_settings, fleet_server
 from test_uplink_mqtt import until
 
@@ -163,3 +169,30 @@ def test_two_vehicles_each_have_their_own_edr_ack_of_window_1(tmp_path):
     assert pending_commands(fleet, "car-002", now) == [b]
     assert a == {"v": 1, "id": "edr-1", "vehicle": "car-001", "kind": "edr_ack", "edr_id": 1}
     fleet.close()
+
+
+def test_a_commands_table_keyed_by_id_alone_is_rebuilt_with_its_rows(db):  # noqa: F811
+    # what earlier versions created: the key is the id alone
+    with db.engine.begin() as conn:
+        conn.exec_driver_sql("DROP TABLE vehicle_commands")  # FleetDB.open made today's
+        conn.exec_driver_sql(
+            "CREATE TABLE vehicle_commands (id VARCHAR(64) PRIMARY KEY, vehicle VARCHAR(64) "
+            "NOT NULL, kind VARCHAR(32) NOT NULL, until_unix_s DOUBLE PRECISION NOT NULL, "
+            "issued_at TIMESTAMP NOT NULL, operator VARCHAR(64) NOT NULL, acked_at TIMESTAMP, "
+            "accepted BOOLEAN, reason VARCHAR(200))"
+        )
+        conn.exec_driver_sql(
+            "CREATE INDEX ix_vehicle_commands_vehicle ON vehicle_commands (vehicle)"
+        )
+    now = time.time()
+    with db.engine.begin() as conn:
+        conn.exec_driver_sql(
+            "INSERT INTO vehicle_commands (id, vehicle, kind, until_unix_s, issued_at, operator)"
+            f" VALUES ('old-1', 'car-001', 'live_tracking', {now + 600}, "
+            "'2026-01-01 00:00:00', 'boss')"
+        )
+    record_edr_ack(db, "car-001", 1, now)
+    record_edr_ack(db, "car-002", 1, now)
+    live = record_command(db, "car-002", 5, "boss", now)
+    assert [c["id"] for c in pending_commands(db, "car-001", now)] == ["edr-1", "old-1"]
+    assert {c["id"] for c in pending_commands(db, "car-002", now)} == {live["id"], "edr-1"}
