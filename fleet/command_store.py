@@ -1,7 +1,10 @@
 """The commands to vehicles, one store for both deliveries (MQTT and the HTTP answers).
 
-The table `vehicle_commands`: one row per command an operator gave, with its car's
-acknowledgement once it came. `record_command` writes a live-tracking command,
+The table `vehicle_commands`: one row per command an operator gave (or the fleet made: the
+`edr_ack` of a window stored whole over HTTP), with its car's acknowledgement once it came.
+`record_command` writes a live-tracking command, `record_edr_ack` the acknowledgement of an
+event data recorder window (fleet/edr.py; its id `edr-<edr_id>` is the MQTT path's, so the
+row's key is (vehicle, id)),
 `pending_commands` lists those of a vehicle neither acknowledged nor expired (what an HTTP
 ingest answer carries), `record_ack` writes an acknowledgement however it arrived, checked
 against the vehicle that sent it (the broker's topic, or the HTTP token). `command_message`
@@ -13,21 +16,27 @@ from __future__ import annotations
 import json
 import math
 import uuid
+import weakref
 from typing import Any
 
-from sqlalchemy import Boolean, Column, Double, String, Table, select, update
+from sqlalchemy import Boolean, Column, Double, String, Table, inspect, select, update
+from sqlalchemy.engine import Engine
 
 from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
+from gyrogate.fleet.edr import ACK_ID_PREFIX, EDR_ACK_EXPIRY_S, ack_command, edr_id_of_ack
 from gyrogate.fleet.wire_decode import ensure_table
+from gyrogate.log import get_logger
 from gyrogate.vehicle_id import vehicle_id_problem
 
+log = get_logger("gyrogate.fleet.commands")
 MAX_MINUTES = 240  # the car refuses more than 4 h (uplink.commands.MAX_LIVE_S)
 
 vehicle_commands = Table(
     "vehicle_commands",
     metadata,
     Column("id", String(64), primary_key=True),
-    Column("vehicle", String(64), nullable=False, index=True),
+    # in the key: every car's first window is edr-1
+    Column("vehicle", String(64), primary_key=True, index=True),
     Column("kind", String(32), nullable=False),
     Column("until_unix_s", Double, nullable=False),
     Column("issued_at", TS, nullable=False),
@@ -36,6 +45,39 @@ vehicle_commands = Table(
     Column("accepted", Boolean, nullable=True),
     Column("reason", String(200), nullable=True),
 )
+
+
+# engines whose table has the (vehicle, id) key, in this process (weak: an id may be reused)
+_keyed: weakref.WeakSet[Engine] = weakref.WeakSet()
+
+
+def ensure_commands_table(db: FleetDB) -> None:
+    """`vehicle_commands`, created when missing; one an earlier version made, keyed by id
+    alone, is rebuilt with the (id, vehicle) key, its rows kept (else the second vehicle's
+    edr-1 could not be written)."""
+    ensure_table(db, vehicle_commands)
+    if db.engine in _keyed:
+        return
+    pk = inspect(db.engine).get_pk_constraint(vehicle_commands.name)
+    if sorted(pk["constrained_columns"]) != ["id", "vehicle"]:
+        names = ", ".join(c.name for c in vehicle_commands.columns)
+        with db.engine.begin() as conn:
+            for index in vehicle_commands.indexes:
+                conn.exec_driver_sql(f"DROP INDEX IF EXISTS {index.name}")
+            conn.exec_driver_sql("ALTER TABLE vehicle_commands RENAME TO vehicle_commands_old")
+            if db.engine.dialect.name == "postgresql" and pk.get("name"):
+                # PostgreSQL's constraint names are the schema's: the new key wants it
+                conn.exec_driver_sql(
+                    f"ALTER TABLE vehicle_commands_old RENAME CONSTRAINT {pk['name']} "
+                    "TO vehicle_commands_old_pkey"
+                )
+            vehicle_commands.create(conn)
+            conn.exec_driver_sql(
+                f"INSERT INTO vehicle_commands ({names}) SELECT {names} FROM vehicle_commands_old"
+            )
+            conn.exec_driver_sql("DROP TABLE vehicle_commands_old")
+        log.info("vehicle_commands rebuilt with the (id, vehicle) key")
+    _keyed.add(db.engine)
 
 
 def minutes_problem(minutes: Any) -> str | None:
@@ -52,6 +94,9 @@ class AckInvalid(ValueError):
 
 def command_message(row: Any) -> dict[str, Any]:
     """The command as the car receives it (the MQTT payload, the HTTP answer's item)."""
+    edr_id = edr_id_of_ack(row["id"]) if row["kind"] == "edr_ack" else None
+    if edr_id is not None:
+        return ack_command(row["vehicle"], edr_id)
     return {
         "v": 1,
         "id": row["id"],
@@ -68,7 +113,7 @@ def record_command(
     problem = vehicle_id_problem(vehicle) or minutes_problem(minutes)
     if problem:
         raise ValueError(problem)
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     row = {
         "id": uuid.uuid4().hex,
         "vehicle": vehicle,
@@ -82,9 +127,34 @@ def record_command(
     return command_message(row)
 
 
+def record_edr_ack(db: FleetDB, vehicle: str, edr_id: int, now_s: float) -> dict[str, Any]:
+    """Write the edr_ack of a window stored whole (pending for EDR_ACK_EXPIRY_S); its
+    message. A window completed again (the car sent it again: it never had the command)
+    makes the command pending anew, whatever answer the car gave before."""
+    ensure_commands_table(db)
+    c = vehicle_commands.c
+    cid = f"{ACK_ID_PREFIX}{edr_id}"
+    values = {
+        "kind": "edr_ack",
+        "until_unix_s": round(now_s + EDR_ACK_EXPIRY_S, 3),
+        "issued_at": _utc(now_s),
+        "operator": "fleet",
+        "acked_at": None,
+        "accepted": None,
+        "reason": None,
+    }
+    with db.engine.begin() as conn:
+        again = conn.execute(
+            update(vehicle_commands).where(c.id == cid, c.vehicle == vehicle).values(**values)
+        ).rowcount
+        if not again:
+            conn.execute(vehicle_commands.insert().values(id=cid, vehicle=vehicle, **values))
+    return ack_command(vehicle, edr_id)
+
+
 def pending_commands(db: FleetDB, vehicle: str, now_s: float, limit: int = 4) -> list[dict]:
     """The vehicle's commands not yet acknowledged and not expired, newest first."""
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     c = vehicle_commands.c
     q = (
         select(vehicle_commands)
@@ -113,7 +183,7 @@ def record_ack(db: FleetDB, vehicle: str, payload: bytes, now_s: float) -> str |
     ):
         raise AckInvalid("needs vehicle (the sender's), id and accepted")
     reason = ack.get("reason")
-    ensure_table(db, vehicle_commands)
+    ensure_commands_table(db)
     with db.engine.begin() as conn:
         done = conn.execute(
             update(vehicle_commands)

@@ -22,7 +22,11 @@ publishes the `edr_ack` command on `<prefix>/<vehicle>/cmd/edr-ack/<edr_id>` (re
 1, with a message expiry: uplink/commands.py on the car validates it and frees the window),
 again for any later message of a complete window (the car missed the first, or restarted).
 The car's answer on `<prefix>/<vehicle>/ack` is recorded (`car_acked_unix_s`) and the
-retained command cleared. `GET /api/v1/vehicles/{id}/edr` lists a vehicle's windows with
+retained command cleared. A car on HTTP POSTs the same messages to `/api/v1/edr`
+(fleet/http_ingest.py: the same `parse_edr` against the token's vehicle and the same
+`store`); there the edr_ack goes into the command store (`command_store.record_edr_ack`)
+for the answers' `commands`, and its answer on `/api/v1/command-acks` is recorded here too
+(`edr_ack_answered`, `car_acked`). `GET /api/v1/vehicles/{id}/edr` lists a vehicle's windows with
 their summaries' figures, `GET /api/v1/vehicles/{id}/edr/{edr_id}` gives one with its
 delta-v series and whether it is complete. `retention` deletes the windows triggered
 before a cutoff (`[fleet] edr_retention_days`) with their chunks, blocks and gaps, and the
@@ -121,6 +125,10 @@ _PARTS = (("chunks", fleet_edr_chunk), ("blocks", fleet_edr_block), ("gaps", fle
 
 ACK_TOPIC_KIND = "edr-ack"
 ACK_ID_PREFIX = "edr-"  # the command id: edr-<edr_id>, so that the car's answer names it
+# The broker drops a retained edr_ack nobody fetched after this long, and the HTTP answers
+# stop carrying it (a car off the road for a month sends its window's chunks again on
+# return, and gets the command anew).
+EDR_ACK_EXPIRY_S = 30 * 86400
 
 
 def parse_edr(payload: bytes, vehicle: str) -> tuple[list[dict[str, Any]], list[Reject]]:
@@ -129,6 +137,24 @@ def parse_edr(payload: bytes, vehicle: str) -> tuple[list[dict[str, Any]], list[
         return [parse_message(payload, vehicle)], []
     except EdrWireError as exc:
         return [], [Reject(f"edr_{exc.reason}", f"edr: {exc}"[:300])]
+
+
+def edr_ack_answered(payload: bytes, vehicle: str) -> list[tuple[str, int]]:
+    """[(vehicle, edr_id)] when the car's answer (its MQTT ack topic or `POST
+    /api/v1/command-acks`) accepts an edr_ack; [] for any other answer (fleet/commands.py
+    records those of live tracking)."""
+    try:
+        ack = json.loads(payload)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return []
+    if (
+        not isinstance(ack, dict)
+        or ack.get("vehicle") != vehicle
+        or ack.get("accepted") is not True
+    ):
+        return []
+    edr_id = edr_id_of_ack(ack.get("id"))
+    return [] if edr_id is None else [(vehicle, edr_id)]
 
 
 def ack_topic(prefix: str, vehicle: str, edr_id: int) -> str:

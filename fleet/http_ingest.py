@@ -1,5 +1,6 @@
-"""HTTP ingest: `POST /api/v1/records`, `POST /api/v1/events` and `POST /api/v1/command-acks`,
-each with the vehicle's bearer token (the token, not the body, says who the vehicle is).
+"""HTTP ingest: `POST /api/v1/records`, `POST /api/v1/events`, `POST /api/v1/edr` and
+`POST /api/v1/command-acks`, each with the vehicle's bearer token (the token, not the body,
+says who the vehicle is).
 
 Records: the body is a wire batch (fleet.schema). Events: a JSON array of driving-event
 messages, checked and stored by fleet/events.py exactly as those of the MQTT event topic, and
@@ -8,7 +9,20 @@ event's index; 422 when none was valid). A 2xx answer to records or events carri
 there are any, the commands waiting for the vehicle (`"commands": [...]`, each the JSON
 object of its MQTT command topic, fleet/commands.py `pending_commands`); the car answers each
 with the acknowledgement it would publish on MQTT, as the body of `POST /api/v1/command-acks`
-(200 `{"recorded": bool}`; 400 not an acknowledgement). Answers to records:
+(200 `{"recorded": bool}`; 400 not an acknowledgement).
+
+EDR: the body is one message of the event data recorder's upload (CBOR, gyrogate.edr_wire),
+the very bytes of the car's MQTT edr topic: checked with `parse_edr` against the token's
+vehicle and stored by `EdrFleetStore` as the MQTT worker does (fleet/edr.py); 200
+`{"stored": true, "complete": bool}` (+ `commands`) once committed, a part already there
+included; a refused message is counted with its `edr_<reason>` and answered 413 (oversize),
+400 (not CBOR) or 422 (any other reason). When the message makes its window whole, the
+`edr_ack` command is written to the command store (`record_edr_ack`) in the same request,
+so the answer already carries it, and, with a broker configured, published as the MQTT
+worker does (`on_edr_complete`). The car's accepting answer to it, on `command-acks`, is
+recorded on the window too (`car_acked`).
+
+Answers to records:
 - 200 once the valid records are committed (the gateway may then drop them from its outbox);
   the body says how many were new, how many were duplicates, and which were rejected and why.
 - 422 when the batch held records but none was valid (resending it cannot help).
@@ -30,14 +44,21 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
+from typing import Any, TypeVar
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
-from gyrogate.fleet.command_store import AckInvalid, pending_commands, record_ack
+from gyrogate.fleet.command_store import (
+    AckInvalid,
+    pending_commands,
+    record_ack,
+    record_edr_ack,
+)
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.edr import EdrFleetStore, edr_ack_answered, parse_edr
 from gyrogate.fleet.events import EventStore, parse_events
 from gyrogate.fleet.models import IngestResult
 from gyrogate.fleet.rejects import RejectCounter
@@ -47,7 +68,9 @@ from gyrogate.fleet.wire_decode import EncodingLog, validate_payload
 from gyrogate.log import get_logger
 
 log = get_logger("gyrogate.fleet.http")
+T = TypeVar("T")
 WHOLE_PAYLOAD_STATUS = {"oversize": 413, "bad_json": 400, "bad_envelope": 400}
+EDR_REJECT_STATUS = {"edr_oversize": 413, "edr_bad_cbor": 400}  # any other: 422
 
 # Heading is in the components through the track endpoint's response model.
 BODY_SCHEMA = {
@@ -73,6 +96,15 @@ VEHICLE_RESPONSES: dict[int | str, dict] = {
     429: {"description": "too many refused tokens, or token checks busy: retry later"},
     503: {"description": "database unavailable; nothing stored"},
 }
+
+
+def vehicle_request(content: dict, description: str) -> dict:
+    """The OpenAPI of a vehicle's request: its body (`content` by media type) and the
+    bearer token."""
+    return {
+        "requestBody": {"required": True, "content": content, "description": description},
+        "security": [{"bearer": []}],
+    }
 
 
 def _rejects_json(rejects: list[Reject]) -> list[dict]:
@@ -141,29 +173,44 @@ class TokenGate:
 
 
 def make_router(
-    db: FleetDB, settings: FleetSettings, limits: Limits, counter: RejectCounter
+    db: FleetDB,
+    settings: FleetSettings,
+    limits: Limits,
+    counter: RejectCounter,
+    on_edr_complete: Callable[[str, int], None] | None = None,
 ) -> APIRouter:
+    """on_edr_complete(vehicle, edr_id): what else a window made whole over HTTP needs (with
+    a broker: the MQTT worker's publication of its edr_ack), called from a worker thread
+    after the command is stored."""
     router = APIRouter()
     gate = TokenGate(db, settings)
     encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
     event_store = EventStore(db.engine)  # the MQTT worker's table and insert (fleet.events)
+    edr_store = EdrFleetStore(db.engine)  # the MQTT worker's tables and inserts (fleet.edr)
+
+    def store_edr(messages: list[dict]) -> bool:
+        """Store checked EDR messages; the windows made whole get their edr_ack. True when
+        the message's window is whole."""
+        complete = edr_store.store(messages)
+        for vehicle, edr_id in complete:
+            record_edr_ack(db, vehicle, edr_id, time.time())
+            edr_store.ack_sent(vehicle, edr_id)
+            if on_edr_complete is not None:
+                on_edr_complete(vehicle, edr_id)
+        return bool(complete)
 
     @router.post(
         "/api/v1/records",
         response_model=IngestResult,
         summary="Ingest a batch of heading records of the token's vehicle",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {"schema": BODY_SCHEMA},
-                    "application/cbor": {"description": "a CBOR record batch (docs/wire.md)"},
-                },
-                "description": "a JSON array of heading records (also {'records': [...]} or "
-                "one record); every record's vehicle must be the token's",
+        openapi_extra=vehicle_request(
+            {
+                "application/json": {"schema": BODY_SCHEMA},
+                "application/cbor": {"description": "a CBOR record batch (docs/wire.md)"},
             },
-            "security": [{"bearer": []}],
-        },
+            "a JSON array of heading records (also {'records': [...]} or "
+            "one record); every record's vehicle must be the token's",
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not JSON, or not an array of records"},
@@ -182,11 +229,9 @@ def make_router(
         if whole:
             status = WHOLE_PAYLOAD_STATUS.get(whole[0].reason, 400)
             return JSONResponse({"rejected": _rejects_json(whole)}, status_code=status)
-        try:
-            stored = await run_in_threadpool(db.store, result.rows)
-        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
-            log.error("database write failed", error=repr(exc)[:300], vehicle=vehicle)
-            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        stored = await committed(db.store, result.rows, "database write failed", vehicle)
+        if isinstance(stored, JSONResponse):
+            return stored
         if stored.unstorable_rows:
             # Refused by the database for good: answered like invalid records, so the
             # gateway drops them instead of resending them forever.
@@ -213,15 +258,11 @@ def make_router(
         "/api/v1/events",
         response_model=IngestResult,
         summary="Ingest driving events of the token's vehicle (as on its MQTT event topic)",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": {"type": "array"}}},
-                "description": "a JSON array of version-1 event messages "
-                "(gyrogate.event_rules); every event's vehicle must be the token's",
-            },
-            "security": [{"bearer": []}],
-        },
+        openapi_extra=vehicle_request(
+            {"application/json": {"schema": {"type": "array"}}},
+            "a JSON array of version-1 event messages "
+            "(gyrogate.event_rules); every event's vehicle must be the token's",
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not a JSON array of events"},
@@ -239,11 +280,9 @@ def make_router(
         whole = [r for r in rejects if r.index is None]
         if whole:
             return JSONResponse({"rejected": _rejects_json(whole)}, status_code=400)
-        try:
-            inserted = await run_in_threadpool(event_store.store, rows)
-        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
-            log.error("event write failed", error=repr(exc)[:300], vehicle=vehicle)
-            return JSONResponse({"detail": "database unavailable"}, status_code=503)
+        inserted = await committed(event_store.store, rows, "event write failed", vehicle)
+        if isinstance(inserted, JSONResponse):
+            return inserted
         body_out = {
             "accepted": len(rows),
             "inserted": inserted,
@@ -253,17 +292,46 @@ def make_router(
         return await answer(body_out, 422 if rejects and not rows else 200, vehicle)
 
     @router.post(
+        "/api/v1/edr",
+        summary="Ingest one event data recorder message of the token's vehicle (as on its "
+        "MQTT edr topic)",
+        openapi_extra=vehicle_request(
+            {
+                "application/cbor": {
+                    "description": "an edr_summary or edr_chunk message (docs/wire.md, EDR upload)"
+                }
+            },
+            "one CBOR message of gyrogate.edr_wire; its vehicle must be the token's",
+        ),
+        responses={
+            **VEHICLE_RESPONSES,
+            400: {"description": "not one CBOR item"},
+            422: {"description": "not a valid message of the token's vehicle"},
+        },
+    )
+    async def post_edr(request: Request) -> JSONResponse:
+        got = await vehicle_body(request)
+        if isinstance(got, JSONResponse):
+            return got
+        vehicle, body = got
+        messages, rejects = parse_edr(body, vehicle)  # the MQTT worker's check (fleet.edr)
+        if rejects:
+            counter.add(rejects, vehicle, "http")
+            status = EDR_REJECT_STATUS.get(rejects[0].reason, 422)
+            return JSONResponse({"rejected": _rejects_json(rejects)}, status_code=status)
+        complete = await committed(store_edr, messages, "edr write failed", vehicle)
+        if isinstance(complete, JSONResponse):
+            return complete
+        return await answer({"stored": True, "complete": complete}, 200, vehicle)
+
+    @router.post(
         "/api/v1/command-acks",
         summary="A vehicle's acknowledgement of a command (as on its MQTT ack topic)",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": {"type": "object"}}},
-                "description": 'the acknowledgement uplink/commands.py makes: {"v": 1, "id", '
-                '"vehicle", "accepted", "reason", "t_unix_s"}',
-            },
-            "security": [{"bearer": []}],
-        },
+        openapi_extra=vehicle_request(
+            {"application/json": {"schema": {"type": "object"}}},
+            'the acknowledgement uplink/commands.py makes: {"v": 1, "id", '
+            '"vehicle", "accepted", "reason", "t_unix_s"}',
+        ),
         responses={
             **VEHICLE_RESPONSES,
             400: {"description": "not an acknowledgement of this vehicle"},
@@ -276,6 +344,8 @@ def make_router(
         vehicle, body = got
         try:
             acked = await run_in_threadpool(record_ack, db, vehicle, body, time.time())
+            for _, edr_id in edr_ack_answered(body, vehicle) if acked else []:
+                await run_in_threadpool(edr_store.car_acked, vehicle, edr_id)
         except AckInvalid as exc:
             bad = [Reject("bad_ack", f"command acknowledgement: {exc}")]
             counter.add(bad, vehicle, "http")
@@ -284,6 +354,16 @@ def make_router(
             log.error("acknowledgement not recorded", error=repr(exc)[:300], vehicle=vehicle)
             return JSONResponse({"detail": "database unavailable"}, status_code=503)
         return JSONResponse({"recorded": acked is not None})
+
+    async def committed(
+        store: Callable[[list[Any]], T], items: list[Any], what: str, vehicle: str
+    ) -> T | JSONResponse:
+        """store(items) on a worker thread, or the 503 answer when it failed."""
+        try:
+            return await run_in_threadpool(store, items)
+        except Exception as exc:  # any failure to commit: nothing stored, the gateway resends
+            log.error(what, error=repr(exc)[:300], vehicle=vehicle)
+            return JSONResponse({"detail": "database unavailable"}, status_code=503)
 
     async def answer(body_out: dict, status: int, vehicle: str) -> JSONResponse:
         """An ingest answer, with the commands waiting for the vehicle when there are any."""
