@@ -144,7 +144,7 @@ def test_the_edr_endpoint_refuses_bad_messages_with_the_mqtt_reasons(tmp_path):
         wrong = post(summary, other)  # car-002's token, car-001's message
         assert wrong.status_code == 422
         assert wrong.json()["rejected"][0]["reason"] == "edr_wrong_vehicle"
-        assert post(cbor2.dumps({"v": 2})).status_code == 422
+        assert post(cbor2.dumps({"v": 3})).status_code == 422
         ok = post(summary)
         assert ok.status_code == 200 and ok.json() == {"stored": True, "complete": False}
         again = post(summary)  # already there: stored once, still "stored"
