@@ -521,14 +521,26 @@ class EdrStore:
             "ORDER BY n",
             (edr_id,),
         ).fetchall()
-        out = []
+        out, missing = self._decoded(edr_id, rows)
+        if missing:
+            n, reason = missing[0]
+            raise ValueError(f"window {edr_id} block {n}: {reason}")
+        return out
+
+    @staticmethod
+    def _decoded(
+        edr_id: int, rows: list[sqlite3.Row]
+    ) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], list[tuple[int, str]]]:
+        """The blocks that pass their checksum, and (n, reason) of those that do not."""
+        out, missing = [], []
         for r in rows:
             try:
                 w, t = decode_block(r["words"], r["t_s"], r["n_frames"], r["crc32"])
             except ValueError as exc:
-                raise ValueError(f"window {edr_id} block {r['n']}: {exc}") from None
+                missing.append((int(r["n"]), str(exc)))
+                continue
             out.append((r["phase"], w, t))
-        return out
+        return out, missing
 
     def block_count(self, edr_id: int) -> int:
         (n,) = self._conn.execute(
@@ -549,33 +561,53 @@ class EdrStore:
         ).fetchall()
         return [(r[0], r[1], r[2], r[3], bytes(r[4]), bytes(r[5])) for r in rows]
 
-    def imu(self, edr_id: int) -> ImuSeries:
-        """A window's samples decoded to the vehicle frame, as the daemon saw them."""
+    def imu(self, edr_id: int, *, skip_corrupt: bool = False) -> ImuSeries:
+        """A window's samples decoded to the vehicle frame, as the daemon saw them; a block
+        failing its checksum raises ValueError, or with skip_corrupt is left out (a gap in
+        the times)."""
+        return self._imu(edr_id, skip_corrupt)[0]
+
+    def _imu(self, edr_id: int, skip_corrupt: bool) -> tuple[ImuSeries, list[int]]:
         win = self.window(edr_id)
         mounting = Mounting.parse(win.mounting)
-        parts = [
-            frames_to_imu(w, t, win.gyro_range_dps, mounting)[0] for _, w, t in self.blocks(edr_id)
-        ]
+        if skip_corrupt:
+            rows = self._conn.execute(
+                "SELECT n, phase, words, t_s, n_frames, crc32 FROM edr_block "
+                "WHERE window_id=? ORDER BY n",
+                (edr_id,),
+            ).fetchall()
+            blocks, bad = self._decoded(edr_id, rows)
+            missing = [n for n, _ in bad]
+        else:
+            blocks, missing = self.blocks(edr_id), []
+        parts = [frames_to_imu(w, t, win.gyro_range_dps, mounting)[0] for _, w, t in blocks]
         if not parts:
             z3 = np.zeros((0, 3))
-            return ImuSeries(np.zeros(0), z3, z3.copy(), z3.copy())
-        return ImuSeries(
+            return ImuSeries(np.zeros(0), z3, z3.copy(), z3.copy()), missing
+        series = ImuSeries(
             np.concatenate([p.t_s for p in parts]),
             np.concatenate([p.gyro_dps for p in parts]),
             np.concatenate([p.accel_g for p in parts]),
             np.concatenate([p.mag_gauss for p in parts]),
         )
+        return series, missing
 
     def compute_summary(self, edr_id: int) -> dict[str, Any]:
+        """The summary from the window's blocks. A block failing its checksum (a bad card
+        sector) is left out and named in `blocks_missing`: one bad block must not leave the
+        window, and the windows queued behind it, without a summary to send."""
         win = self.window(edr_id)
+        series, missing = self._imu(edr_id, skip_corrupt=True)
         out = summarize_window(
-            self.imu(edr_id),
+            series,
             win.trigger_t_unix_s,
             step_s=self.settings.step_s,
             max_delta_v_s=self.settings.max_delta_v_s,
             at_trigger={"trigger_g": win.trigger_g, **win.at_trigger},
         )
         out["edr_id"] = win.id
+        if missing:
+            out["blocks_missing"] = missing
         return out
 
     def summary(self, edr_id: int) -> dict[str, Any]:

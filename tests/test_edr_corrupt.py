@@ -20,7 +20,8 @@ from gyrogate.fleet.app import create_app
 from gyrogate.fleet.edr import EdrFleetStore
 from gyrogate.fleet.service import retention_pass
 from gyrogate.storage import BlockStore
-from gyrogate.storage.edr_upload import EdrUploadQueue
+from gyrogate.storage.edr import EdrStore
+from gyrogate.storage.edr_upload import SUMMARY_PART, EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 from tests._broker import mqtt_broker  # noqa: F401
 from tests._fleet_server import operator_headers
@@ -203,3 +204,34 @@ def test_fleet_retention_deletes_old_edr_windows_with_their_parts(
         "records": 0, "edr_windows": 0, "edr_chunks": 0, "edr_blocks": 0, "edr_gaps": 0
     }  # fmt: skip
     assert retention_pass(db, 0.0, 0.5, now_s=now)["edr_windows"] == 1
+
+
+def test_an_interrupted_window_with_a_corrupt_block_still_has_a_summary_to_send(tmp_path):
+    """A power loss cut the capture off (no summary kept) and a block then went bad: the
+    summary is computed from the good blocks, names the bad one, and the upload goes on, so
+    neither this window nor those behind it wait for ever."""
+    store, edr_id = _window(tmp_path)
+    frames = store.summary(edr_id)["window"]["frames"]
+    n_frames = sqlite3.connect(store.path).execute(
+        "SELECT n_frames FROM edr_block WHERE window_id=? AND n=?", (edr_id, CORRUPT_N)
+    ).fetchone()[0]
+    path = store.path
+    store.close()
+    conn = sqlite3.connect(path)
+    conn.execute("UPDATE edr_window SET state='capturing', summary=NULL WHERE id=?", (edr_id,))
+    conn.commit()
+    conn.close()
+    store = EdrStore.open(path)
+    assert store.window(edr_id).state == "interrupted"
+    _corrupt(store, edr_id, CORRUPT_N)
+    with pytest.raises(ValueError, match=f"block {CORRUPT_N}"):
+        store.blocks(edr_id)  # the strict read (export) still says which block is bad
+    summary = store.summary(edr_id)
+    assert summary["blocks_missing"] == [CORRUPT_N]
+    assert summary["window"]["frames"] == frames - n_frames
+    upload = EdrUploadQueue.open(store)
+    _, part, payload = upload.next_message("car-001")
+    assert part == SUMMARY_PART
+    assert parse_message(payload, "car-001")["summary"]["blocks_missing"] == [CORRUPT_N]
+    upload.close()
+    store.close()
