@@ -212,9 +212,11 @@ def test_an_interrupted_window_with_a_corrupt_block_still_has_a_summary_to_send(
     neither this window nor those behind it wait for ever."""
     store, edr_id = _window(tmp_path)
     frames = store.summary(edr_id)["window"]["frames"]
-    n_frames = sqlite3.connect(store.path).execute(
-        "SELECT n_frames FROM edr_block WHERE window_id=? AND n=?", (edr_id, CORRUPT_N)
-    ).fetchone()[0]
+    n_frames = (
+        sqlite3.connect(store.path)
+        .execute("SELECT n_frames FROM edr_block WHERE window_id=? AND n=?", (edr_id, CORRUPT_N))
+        .fetchone()[0]
+    )
     path = store.path
     store.close()
     conn = sqlite3.connect(path)
