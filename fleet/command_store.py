@@ -22,6 +22,7 @@ from typing import Any
 from sqlalchemy import Boolean, Column, Double, String, Table, inspect, select, update
 from sqlalchemy.engine import Engine
 
+from gyrogate.fleet import partitions
 from gyrogate.fleet.db import TS, FleetDB, _utc, metadata
 from gyrogate.fleet.edr import ACK_ID_PREFIX, EDR_ACK_EXPIRY_S, ack_command, edr_id_of_ack
 from gyrogate.fleet.wire_decode import ensure_table
@@ -62,6 +63,14 @@ def ensure_commands_table(db: FleetDB) -> None:
     if sorted(pk["constrained_columns"]) != ["id", "vehicle"]:
         names = ", ".join(c.name for c in vehicle_commands.columns)
         with db.engine.begin() as conn:
+            if conn.dialect.name == "postgresql":
+                # Two processes starting on the old table: the second waits here, then finds
+                # the table rebuilt.
+                partitions.lock_ddl(conn)
+                pk = inspect(conn).get_pk_constraint(vehicle_commands.name)
+                if sorted(pk["constrained_columns"]) == ["id", "vehicle"]:
+                    _keyed.add(db.engine)
+                    return
             for index in vehicle_commands.indexes:
                 conn.exec_driver_sql(f"DROP INDEX IF EXISTS {index.name}")
             conn.exec_driver_sql("ALTER TABLE vehicle_commands RENAME TO vehicle_commands_old")

@@ -27,6 +27,7 @@ from sqlalchemy import Column, String, Table, select
 from sqlalchemy.exc import SQLAlchemyError
 
 from gyrogate.fleet.db import TS, _utc, metadata
+from gyrogate.fleet.partitions import create_missing_tables
 from gyrogate.fleet.schema import BatchResult, Limits, Reject, json_dumps, validate_batch
 from gyrogate.log import get_logger
 from gyrogate.wire_cbor import WireError, decode_batch
@@ -53,7 +54,7 @@ def ensure_table(db, table: Table) -> None:
     """Create a table of these modules once per database and process (checkfirst)."""
     key = (id(db.engine), table.name)
     if key not in _created:
-        table.create(db.engine, checkfirst=True)
+        create_missing_tables(db.engine, table.metadata, [table])
         _created.add(key)
 
 

@@ -189,3 +189,48 @@ def test_an_unpartitioned_table_is_migrated_with_its_records(schema):
         db.close()
     # Opening again does nothing more.
     FleetDB.open(PG_URL, pg_schema=schema).close()
+
+
+def test_fleet_processes_started_together_on_an_old_commands_table_rebuild_it_once(schema):
+    """The (id, vehicle) key's rebuild of an earlier version's vehicle_commands, by several
+    processes starting at once: one rebuilds, the others wait and find it done."""
+    from gyrogate.fleet.command_store import ensure_commands_table, pending_commands
+
+    first = FleetDB.open(PG_URL, pg_schema=schema)
+    with first.engine.begin() as conn:
+        conn.exec_driver_sql("DROP TABLE IF EXISTS vehicle_commands")
+        conn.exec_driver_sql(
+            "CREATE TABLE vehicle_commands (id VARCHAR(64) PRIMARY KEY, vehicle VARCHAR(64) "
+            "NOT NULL, kind VARCHAR(32) NOT NULL, until_unix_s DOUBLE PRECISION NOT NULL, "
+            "issued_at TIMESTAMP NOT NULL, operator VARCHAR(64) NOT NULL, acked_at TIMESTAMP, "
+            "accepted BOOLEAN, reason VARCHAR(200))"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO vehicle_commands (id, vehicle, kind, until_unix_s, issued_at, operator)"
+            f" VALUES ('old-1', 'car-001', 'live_tracking', {NOW + 600}, "
+            "'2026-01-01 00:00:00', 'boss')"
+        )
+    first.close()
+    n = 4
+    fleets = [FleetDB.open(PG_URL, pg_schema=schema) for _ in range(n)]
+    barrier = threading.Barrier(n)
+    errors: list[BaseException] = []
+
+    def start(fleet: FleetDB) -> None:
+        barrier.wait(30)
+        try:
+            ensure_commands_table(fleet)
+        except Exception as exc:  # collected for the assertion below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=start, args=(f,)) for f in fleets]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    try:
+        assert errors == []
+        assert [c["id"] for c in pending_commands(fleets[0], "car-001", NOW)] == ["old-1"]
+    finally:
+        for fleet in fleets:
+            fleet.close()
