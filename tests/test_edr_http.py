@@ -89,7 +89,13 @@ def test_an_http_car_uploads_a_window_bit_exact_gets_its_ack_and_frees_it(tmp_pa
                 assert done, (up.pump.status() if up.pump else None, up.publisher.status())
                 assert await until(lambda: up.publisher.status()["acks_pending"] == 0, TIMEOUT_S)
                 assert up.pump is not None
-                return up.pump.status(), up.publisher.status()
+                pump = up.pump
+                # The edr_ack comes in the last chunk's answer: the car may act on it before
+                # the pump has counted that answer's chunk.
+                assert await until(
+                    lambda: pump.status()["edr"]["chunks_acked"] == chunks, TIMEOUT_S
+                ), pump.status()
+                return pump.status(), up.publisher.status()
 
         try:
             pump, publisher = asyncio.run(main())
