@@ -516,22 +516,22 @@ class EdrStore:
     def blocks(self, edr_id: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(phase, words, t_s) of a window's blocks in order; a block failing its checksum
         raises ValueError with the reason."""
-        rows = self._conn.execute(
-            "SELECT n, phase, words, t_s, n_frames, crc32 FROM edr_block WHERE window_id=? "
-            "ORDER BY n",
-            (edr_id,),
-        ).fetchall()
-        out, missing = self._decoded(edr_id, rows)
+        out, missing = self._decoded(edr_id)
         if missing:
             n, reason = missing[0]
             raise ValueError(f"window {edr_id} block {n}: {reason}")
         return out
 
-    @staticmethod
     def _decoded(
-        edr_id: int, rows: list[sqlite3.Row]
+        self, edr_id: int
     ) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], list[tuple[int, str]]]:
-        """The blocks that pass their checksum, and (n, reason) of those that do not."""
+        """(phase, words, t_s) of the window's blocks that pass their checksum, in order,
+        and (n, reason) of those that do not."""
+        rows = self._conn.execute(
+            "SELECT n, phase, words, t_s, n_frames, crc32 FROM edr_block WHERE window_id=? "
+            "ORDER BY n",
+            (edr_id,),
+        ).fetchall()
         out, missing = [], []
         for r in rows:
             try:
@@ -571,12 +571,7 @@ class EdrStore:
         win = self.window(edr_id)
         mounting = Mounting.parse(win.mounting)
         if skip_corrupt:
-            rows = self._conn.execute(
-                "SELECT n, phase, words, t_s, n_frames, crc32 FROM edr_block "
-                "WHERE window_id=? ORDER BY n",
-                (edr_id,),
-            ).fetchall()
-            blocks, bad = self._decoded(edr_id, rows)
+            blocks, bad = self._decoded(edr_id)
             missing = [n for n, _ in bad]
         else:
             blocks, missing = self.blocks(edr_id), []
