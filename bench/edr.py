@@ -39,19 +39,26 @@ class _Block:
 def resting_blocks(n: int, rate_hz: float = RATE_HZ) -> list[_Block]:
     """n 40-frame blocks (words, t_unix_s) of the ADIS16405 emulator level and at rest,
     read through the driver at rate_hz on a hand-stepped clock."""
+    return resting_stretches([(n, rate_hz)])
+
+
+def resting_stretches(stretches: list[tuple[int, float]]) -> list[_Block]:
+    """resting_blocks for consecutive stretches of (blocks, poll rate Hz) on one clock: a
+    rate switch as the daemon makes it for a window's post-trigger part."""
     clock = ManualClock(0.0)
     spi = FakeSpiDev(0, 0, clock=clock)
     spi.mode, spi.max_speed_hz = 3, 1_000_000
     imu = Adis16405(spi)
     out = []
-    for _ in range(n):
-        words = np.zeros((FRAMES, 12), dtype=np.uint16)
-        t = np.zeros(FRAMES)
-        for row in range(FRAMES):
-            clock.advance(1.0 / rate_hz)
-            imu.read_burst_into(words, row)
-            t[row] = 1_700_000_000.0 + clock.now_s()
-        out.append(_Block(words, t))
+    for n, rate_hz in stretches:
+        for _ in range(n):
+            words = np.zeros((FRAMES, 12), dtype=np.uint16)
+            t = np.zeros(FRAMES)
+            for row in range(FRAMES):
+                clock.advance(1.0 / rate_hz)
+                imu.read_burst_into(words, row)
+                t[row] = 1_700_000_000.0 + clock.now_s()
+            out.append(_Block(words, t))
     return out
 
 

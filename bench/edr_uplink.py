@@ -2,8 +2,9 @@
 
 Two drives of `drive_s` over the LEON-G100 emulator's shaped link (27 kbit/s up, 0.5-1 s
 round trip; bench/uplink_rig.py), records at 1 Hz offered live, a real broker: the first
-with the records only, the second with a default window (5 s + 5 s at 240 Hz, frozen by the
-real EdrRecorder over the ADIS16405 emulator's blocks) waiting to go at the start. For each:
+with the records only, the second with a default window (5 s at 240 Hz before the trigger,
+5 s at the sensor's 819.2 Hz after it, as the daemon records it; frozen by the real
+EdrRecorder over the ADIS16405 emulator's blocks) waiting to go at the start. For each:
 the live records' latency (p50, p95, max: stored to arrival at a subscriber), lost and
 duplicated records; for the second, when the summary and the last chunk were acknowledged
 (s from the start), the window's bytes and the link's share they took.
@@ -16,19 +17,20 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from gyrogate.bench.edr import resting_blocks
+from gyrogate.bench.edr import RATE_HZ, resting_stretches
 from gyrogate.bench.mqtt_broker import run_broker
 from gyrogate.bench.uplink import UP_BPS, PhasedClock
 from gyrogate.bench.uplink_rig import drive, latency_percentiles
 from gyrogate.storage import BlockStore
-from gyrogate.storage.edr import EdrRecorder, EdrSettings, EdrStore
+from gyrogate.storage.edr import FULL_RATE_HZ, EdrRecorder, EdrSettings, EdrStore
 from gyrogate.storage.edr_upload import EdrUploadQueue
 from gyrogate.uplink.settings import MqttSettings, UplinkSettings
 
 
 def frozen_window(path: Path, settings: EdrSettings | None = None) -> tuple[EdrStore, int]:
     """A recorder file at `path` with one complete window made by the real EdrRecorder over
-    the emulator's blocks at rest (a trigger forced in the block after the ring is full)."""
+    the emulator's blocks at rest (a trigger forced in the block after the ring is full),
+    polled at 240 Hz up to the trigger's block and at FULL_RATE_HZ after it."""
     settings = settings or EdrSettings()
     store = EdrStore.open(path, settings)
     made: list[int] = []
@@ -40,9 +42,9 @@ def frozen_window(path: Path, settings: EdrSettings | None = None) -> tuple[EdrS
         lambda fn, *a: fn(*a),
         on_pre_committed=made.append,
     )
-    per_s = 240.0 / 40
-    pre_blocks = int(settings.pre_s * per_s) + 2
-    blocks = resting_blocks(pre_blocks + int(settings.post_s * per_s) + 3)
+    pre_blocks = int(settings.pre_s * RATE_HZ / 40) + 2
+    post_blocks = int(settings.post_s * FULL_RATE_HZ / 40) + 3
+    blocks = resting_stretches([(pre_blocks + 1, RATE_HZ), (post_blocks, FULL_RATE_HZ)])
     for n, b in enumerate(blocks):
         trigger = (float(b.t_unix_s[5]), 6.0) if n == pre_blocks else None
         rec.add_block(b.words, b.t_unix_s, trigger)

@@ -45,6 +45,7 @@ class RawBlock:
     t_mono_s: np.ndarray
     t_unix_s: np.ndarray
     missed: int  # deadlines skipped inside this block (host stalls)
+    rate_hz: float  # the poll rate the block was read at
 
 
 @dataclass(slots=True)
@@ -57,6 +58,7 @@ class AcquisitionStats:
     lateness: LatenessStats = field(default_factory=LatenessStats)
     realtime: bool = False
     ready_timeouts: int = 0  # data-ready mode: no DIO1 edge within two periods
+    rate_switches: int = 0  # poll-rate changes made (request_rate)
     # Time between two successive reads: what a host stall costs, in one number and as counts
     # over thresholds (computed per block from the read times, not per sample).
     longest_gap_s: float = 0.0
@@ -94,6 +96,11 @@ class AcquisitionThread:
     a preallocated buffer, and the words are cut out of it per block. `on_block(RawBlock)` is
     called from the acquisition thread for every full block (and the partial one at stop); it
     must only hand the block on (e.g. loop.call_soon_threadsafe).
+
+    `request_rate(rate_hz)` changes the poll rate from any thread (None: back to the rate it
+    was made with). The block being read ends at the next poll, partial, so every block is
+    read at one rate (`RawBlock.rate_hz`); the new deadlines start one new period after that
+    poll. The check costs the loop nothing: the request sets the same event a stop does.
     """
 
     def __init__(
@@ -111,7 +118,9 @@ class AcquisitionThread:
         lateness_window: int = 4096,
         start_s: float | None = None,
     ) -> None:
-        self.rate_hz = rate_hz
+        self.rate_hz = rate_hz  # the poll rate now
+        self.base_rate_hz = rate_hz
+        self._wanted_rate_hz = rate_hz
         # Deadlines are start_s + k / rate_hz on `monotonic` (default: when the thread starts);
         # two loops given the same start_s and rate sleep to the same instants (the benchmark's
         # bare loop beside the daemon's).
@@ -129,6 +138,8 @@ class AcquisitionThread:
         self._monotonic = monotonic
         self._sleep = sleep
         self._stop = threading.Event()
+        # set by a stop or by a rate request: the one flag the poll loop reads
+        self._interrupt = threading.Event()
         self._thread: threading.Thread | None = None
         # (t on the read's clock, UTC Unix s) of one instant: the timestamps' mapping to UTC.
         # By default the pacing clock now and the wall clock now; a simulated device whose
@@ -145,6 +156,11 @@ class AcquisitionThread:
         """The thread's kernel id (for per-thread CPU in /proc), once started."""
         return self._thread.native_id if self._thread is not None else None
 
+    @property
+    def data_ready(self) -> bool:
+        """Paced by the sensor's data-ready line rather than by deadlines."""
+        return self._wait_for_sample is not None
+
     def start(self) -> None:
         # A thread waking at its deadline waits for the GIL up to the switch interval
         # (5 ms by default: more than a period at 240 Hz). 0.25 ms keeps that wait a fraction
@@ -158,8 +174,17 @@ class AcquisitionThread:
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop after the current poll; the partial block is handed on before this returns."""
         self._stop.set()
+        self._interrupt.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
+
+    def request_rate(self, rate_hz: float | None) -> None:
+        """Poll at rate_hz from the next poll on (None: the rate the thread was made with)."""
+        wanted = self.base_rate_hz if rate_hz is None else float(rate_hz)
+        if not wanted > 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        self._wanted_rate_hz = wanted
+        self._interrupt.set()
 
     def __enter__(self) -> AcquisitionThread:
         self.start()
@@ -188,18 +213,18 @@ class AcquisitionThread:
             self.rate_hz, clock=self._monotonic, sleep=self._sleep, start_s=self.start_s
         )
         self.start_s = ticker.start_s
-        sleep_to_next = ticker.sleep_to_next
         raw = self._raw_read is not None
         # bytes into a bytearray (raw) or words into an array: one call either way
         read: Callable[[Any, int], float] = (
             self._raw_read if self._raw_read is not None else self._read
         )
-        stopped = self._stop.is_set
+        interrupted = self._interrupt.is_set
         ready = self._wait_for_sample
-        ready_timeout_s = 2.0 / self.rate_hz
         st = self.stats
         index = 0
         while True:
+            sleep_to_next = ticker.sleep_to_next
+            ready_timeout_s = 2.0 / self.rate_hz
             buf: Any = (
                 bytearray(n * codec.BURST_BYTES) if raw else np.zeros((n, r.BURST_WORDS), np.uint16)
             )
@@ -207,7 +232,7 @@ class AcquisitionThread:
             lateness = np.zeros(n)
             missed_before = ticker.missed_total
             row = 0
-            while row < n and not stopped():
+            while row < n and not interrupted():
                 if ready is None:
                     lateness[row] = sleep_to_next()
                 elif not ready(ready_timeout_s):
@@ -223,7 +248,24 @@ class AcquisitionThread:
                 self._hand_on(index, words[:row], t_mono[:row], lateness[:row], missed)
                 index += 1
             if row < n:
-                return
+                self._interrupt.clear()
+                # stop() sets _stop before _interrupt: a stop is never lost to the clear
+                if self._stop.is_set():
+                    return
+                ticker = self._switch_rate(ticker)
+
+    def _switch_rate(self, ticker: DeadlineTicker) -> DeadlineTicker:
+        """The rate asked by request_rate (one log line a switch)."""
+        wanted = self._wanted_rate_hz
+        if wanted == self.rate_hz:
+            return ticker
+        _log.info("acquisition.rate", rate_hz=wanted, was_hz=self.rate_hz)
+        self.rate_hz = wanted
+        self.stats.rate_switches += 1
+        # the first deadline one new period after the poll just made, not at once: a read
+        # straight after it would find the same sensor sample
+        start_s = self._monotonic() + 1.0 / wanted
+        return DeadlineTicker(wanted, clock=self._monotonic, sleep=self._sleep, start_s=start_s)
 
     def _hand_on(
         self,
@@ -242,4 +284,4 @@ class AcquisitionThread:
             st.late += int(np.count_nonzero(lateness_s > 0.5 / self.rate_hz))
         st.add_read_times(t_mono)
         t_unix = self._unix0 + (t_mono - self._mono0)
-        self._on_block(RawBlock(index, words, t_mono, t_unix, missed))
+        self._on_block(RawBlock(index, words, t_mono, t_unix, missed, self.rate_hz))

@@ -12,8 +12,8 @@ estimator's, written atomically every `state_save_interval_s` and at the stop, a
 on load as the estimator's is: a file that is not a sound state is set aside, once, and the
 detector starts fresh.
 
-`request_rate` is not supplied: the acquisition thread keeps the period it was started with,
-so the post-trigger part of a window is recorded at the configured `imu.rate_hz`.
+A window's post-trigger part is recorded at the sensor's own sample rate: the recorder's
+`request_rate` is the sensor supervisor's, which switches the acquisition's poll rate.
 """
 
 from __future__ import annotations
@@ -92,6 +92,7 @@ class DrivingEventsRunner:
             store=self.store,
             outbox=self.outbox,
             heading_deg=self._heading_deg,
+            request_rate=h.sensor_supervisor.request_rate,
         )
         self._restore_state()
         h.writer.keep_room_for("events state", self._state_path())

@@ -5,6 +5,11 @@ delays READY=1, it never ends the daemon), builds the estimator, starts the acqu
 thread and then takes each 40-frame block: health check, storage, estimator. A block with
 no readable frame marks the sensor lost and starts the re-probe (capped exponential
 backoff); an EA flag triggers a DIAG_STAT read, at most once a second.
+
+While the event data recorder captures the part of a window after a crash, it asks for the
+sensor's own sample rate (`request_rate`): the acquisition polls at it, the driving events
+and the recorder take those blocks, and everything else (health, database, estimator) the
+configured-rate blocks `NominalRate` keeps of them.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 from gyrogate.backoff import Backoff
 from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
 from gyrogate.daemon.health import SensorHealth, check_block
+from gyrogate.daemon.nominal_rate import NominalRate
 from gyrogate.daemon.settings import needs_realtime_restart, restart_needed
 from gyrogate.daemon.stopping import StopStep
 from gyrogate.daemon.supervisor import until_end
@@ -52,6 +58,8 @@ class SensorSupervisor:
         self.sensor_t0 = math.nan
         self.last_block_mono = time.monotonic()
         self.blocks_seen = 0
+        self.nominal: NominalRate | None = None
+        self.sample_rate_hz = math.nan  # the sensor's, as configured
         self._lateness_window = lateness_window
         self._last_diag_mono = -math.inf
         self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
@@ -83,6 +91,8 @@ class SensorSupervisor:
             _three(imu.mounting.axes()),
         )
         await h.in_storage(h.opened_store.set_config, cfg)
+        self.sample_rate_hz = imu.config.sample_rate_hz
+        self.nominal = NominalRate(s.imu.rate_hz)
         await h.estimation.build(dev.context, imu)
         h.events.build(imu)
         loop = asyncio.get_running_loop()
@@ -188,13 +198,23 @@ class SensorSupervisor:
             except Exception as exc:  # one bad block must not end the recording
                 h.error(f"block {block.index}: {exc}")
                 log.exception("daemon.block_failed", block=block.index)
+        if self.nominal is not None:
+            for nominal in self.nominal.flush():
+                self._on_nominal_block(nominal)
         # behind the last block's records: the storage writer's end
         h.writer.records.put_nowait(None)
 
     def _on_block(self, block: RawBlock) -> None:
-        h = self.host
         self.last_block_mono = time.monotonic()
         self.blocks_seen += 1
+        # the recorder and the detector take every poll, at whatever rate it was read
+        self.host.events.on_block(block)
+        assert self.nominal is not None, "blocks come only once the sensor is configured"
+        for nominal in self.nominal.blocks(block):
+            self._on_nominal_block(nominal)
+
+    def _on_nominal_block(self, block: RawBlock) -> None:
+        h = self.host
         check = check_block(block.words)
         if self.health.observe(check, block.index) == "lost":
             h.error(self.health.last_error or "sensor lost")
@@ -207,7 +227,20 @@ class SensorSupervisor:
             h.writer.store_block(block)
         for rec in h.estimation.on_block(block.words, block.t_unix_s):
             h.writer.records.put_nowait(rec)
-        h.events.on_block(block)
+
+    def request_rate(self, rate_hz: float | None) -> None:
+        """Poll at rate_hz, at most the sensor's sample rate (None: back to imu.rate_hz).
+        Nothing to do when the sensor's DIO1 paces the polls (they already come at its
+        rate) or when it samples no faster than the configured poll rate."""
+        acq = self.acq
+        if acq is None or acq.data_ready:
+            return
+        if rate_hz is None:
+            acq.request_rate(None)
+            return
+        target = min(rate_hz, self.sample_rate_hz)
+        if target > acq.base_rate_hz:
+            acq.request_rate(target)
 
     def _child(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
         task = asyncio.get_running_loop().create_task(coro, name=name)
@@ -259,6 +292,8 @@ class SensorSupervisor:
         p50, p99 = st.lateness.percentiles_ms(50, 99)
         a.update(
             rate_hz=rate,
+            poll_rate_hz=acq.rate_hz,
+            rate_switches=st.rate_switches,
             polls=st.polls,
             missed=st.missed,
             missed_fraction=st.missed / max(1, st.polls + st.missed),
@@ -268,7 +303,7 @@ class SensorSupervisor:
             jitter_p50_ms=p50,
             jitter_p99_ms=p99,
             realtime=st.realtime,
-            data_ready=acq._wait_for_sample is not None,
+            data_ready=acq.data_ready,
             ready_timeouts=st.ready_timeouts,
             queue=self.blocks.qsize(),
         )

@@ -22,7 +22,9 @@ a window of raw 40-frame blocks, from `pre_s` before the trigger to `post_s` aft
 
 The recorder may ask for the sensor's full rate during the post-trigger part: `request_rate`
 (a callable the daemon supplies) is called with 819.2 at the trigger and with None when the
-capture ends (back to the configured rate). The service does not supply it yet.
+capture ends (back to the configured rate). The daemon's switches the acquisition's poll rate
+(daemon/sensor.py), so a window holds its pre-trigger part at the configured rate and its
+post-trigger part at the sensor's sample rate, every block with its own times.
 """
 
 from __future__ import annotations

@@ -12,6 +12,12 @@ from gyrogate.sim.adis16405 import FakeSpiDev
 from gyrogate.sim.clock import ManualClock
 
 
+def halt_from_inside(acq: AcquisitionThread) -> None:
+    """What stop() does, without its join: called on the acquisition thread itself."""
+    acq._stop.set()
+    acq._interrupt.set()
+
+
 def run_polls(sample_rate_hz: float, polls: int, rate_hz: float = 240.0):
     clock = ManualClock(1.0)
     spi = FakeSpiDev(0, 0, clock=clock)
@@ -24,7 +30,7 @@ def run_polls(sample_rate_hz: float, polls: int, rate_hz: float = 240.0):
     def sleep(dt):
         clock.advance(dt)
         if acq.stats.polls >= polls:
-            acq._stop.set()
+            halt_from_inside(acq)
             done.set()
 
     acq = AcquisitionThread(
@@ -119,7 +125,7 @@ def test_block_path_equals_the_per_sample_decode(seed, mounting):
     def sleep(dt):
         clock.advance(dt)
         if acq.stats.polls == n - 1:
-            acq._stop.set()
+            halt_from_inside(acq)
 
     acq = AcquisitionThread(
         imu.read_burst_into,
@@ -166,3 +172,76 @@ def test_block_path_equals_the_per_sample_decode(seed, mounting):
             f.alarm,
             f.valid,
         )
+
+
+def test_a_rate_request_ends_the_block_and_polls_at_the_new_rate_until_released():
+    """request_rate(819.2) at poll 50: the block ends there, partial; the polls after it are
+    1/819.2 s apart and every new one a new sensor sample; request_rate(None) at poll 200
+    brings back 240 Hz. Each block says the rate it was read at."""
+    clock = ManualClock(1.0)
+    spi = FakeSpiDev(0, 0, clock=clock)
+    imu = Adis16405(spi, bus_name="fake", monotonic=clock.now_s, sleep=clock.advance)
+    imu.probe()
+    imu.configure(sample_rate_hz=819.2, filter_taps=1, gyro_range_dps=300)
+    blocks = []
+
+    def sleep(dt):
+        clock.advance(dt)
+        polls = acq.stats.polls
+        if polls == 50:
+            acq.request_rate(819.2)
+        elif polls == 200:
+            acq.request_rate(None)
+        elif polls >= 300:
+            halt_from_inside(acq)
+
+    acq = AcquisitionThread(
+        imu.read_burst_into,
+        blocks.append,
+        rate_hz=240.0,
+        realtime_priority=None,
+        monotonic=clock.now_s,
+        sleep=sleep,
+    )
+    acq.start()
+    acq._thread.join(30)
+    assert not acq._thread.is_alive()
+    # the request ends the block after the poll it came in (the 51st)
+    assert [len(b.words) for b in blocks][:2] == [40, 11]
+    rates = [b.rate_hz for b in blocks]
+    assert rates[:2] == [240.0, 240.0] and 819.2 in rates and rates[-1] == 240.0
+    fast = [b for b in blocks if b.rate_hz == 819.2]
+    assert sum(len(b.words) for b in fast) == 150
+    for b in fast:
+        assert np.diff(b.t_mono_s) == pytest.approx(1 / 819.2, abs=1e-9)
+    words = np.concatenate([b.words for b in fast])
+    assert imu.decode_block(words).new_data.all()  # no repeated sample at the sensor's rate
+    slow_after = [b for b in blocks[blocks.index(fast[-1]) + 1 :]]
+    for b in slow_after:
+        assert np.diff(b.t_mono_s) == pytest.approx(1 / 240.0, abs=1e-9)
+    assert acq.stats.rate_switches == 2 and acq.rate_hz == 240.0
+    assert acq.stats.missed == 0
+
+
+def test_a_rate_request_never_hides_a_stop():
+    """A stop right after a rate request still ends the thread, its partial block handed on."""
+    clock = ManualClock(1.0)
+    blocks = []
+
+    def read(block, row):
+        clock.advance(1e-4)
+        return clock.now_s()
+
+    def sleep(dt):
+        clock.advance(dt)
+        if acq.stats.polls == 7:
+            acq.request_rate(819.2)
+            halt_from_inside(acq)
+
+    acq = AcquisitionThread(
+        read, blocks.append, realtime_priority=None, monotonic=clock.now_s, sleep=sleep
+    )
+    acq.start()
+    acq._thread.join(30)
+    assert not acq._thread.is_alive()
+    assert sum(len(b.words) for b in blocks) == 8  # the poll in progress, then the end

@@ -1,7 +1,8 @@
 """The daemon runs the driving events and the event data recorder: GatewayService in-process on
 the emulators of events5 (the ADIS16405 emulator with the scenario's pulses), real storage
 thread and SQLite files; the minor collision gives an impact event and one frozen window,
-in status, in the event outbox and in `gyrogate edr list`, and the detector's state file."""
+in status, in the event outbox and in `gyrogate edr list`, and the detector's state file. The
+window's post-trigger part is polled at the sensor's 819.2 Hz; the database keeps 240 Hz."""
 
 from __future__ import annotations
 
@@ -9,12 +10,16 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from gyrogate.app.config import GatewaySettings
 from gyrogate.cli import main
 from gyrogate.daemon.driving_events import EVENTS_STATE_NAME
 from gyrogate.daemon.service import GatewayService
 from gyrogate.daemon.status import read_status
-from gyrogate.storage.edr import EdrSettings, edr_path
+from gyrogate.storage.blockstore import BlockStore
+from gyrogate.storage.edr import EdrSettings, EdrStore, edr_path
 from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import database_path
 
@@ -56,6 +61,31 @@ def test_minor_collision_gives_an_event_and_a_window_in_status_and_edr_list(
     assert out[0].startswith("1 windows in")
     first = out[2].split()
     assert first[0] == "1" and first[2] == "impact" and first[-4] == "complete"
+
+    # the post-trigger part at the sensor's 819.2 Hz, the rest (and the database) at 240 Hz
+    acq = read_status(tmp_path)["acquisition"]
+    assert acq["rate_switches"] == 2 and acq["poll_rate_hz"] == 240.0
+    edr = EdrStore.open(edr_path(database_path(tmp_path)), EdrSettings())
+    try:
+        parts = edr.blocks(1)
+    finally:
+        edr.close()
+    spacing = {
+        phase: np.median(np.diff(np.concatenate([t for p, _, t in parts if p == phase])))
+        for phase in ("pre", "post")
+    }
+    assert spacing["pre"] == pytest.approx(1 / 240, rel=0.05)
+    assert spacing["post"] == pytest.approx(1 / 819.2, rel=0.05)
+    store = BlockStore.open(database_path(tmp_path))
+    try:
+        t_db = np.concatenate([b.t_s for b in store.iter_blocks()])
+    finally:
+        store.close()
+    t_post = np.concatenate([t for p, _, t in parts if p == "post"])
+    span = (t_post[0] + 0.2, t_post[-1] - 0.2)
+    during = t_db[(t_db > span[0]) & (t_db < span[1])]
+    # at most one poll per 240 Hz period, and (host stalls aside) one in nearly every period
+    assert 0.9 * 240 * (span[1] - span[0]) < len(during) <= 240 * (span[1] - span[0]) + 2
 
     state = json.loads((tmp_path / EVENTS_STATE_NAME).read_text())
     assert state["version"] == 1 and "events" in state["state"]
