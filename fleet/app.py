@@ -113,8 +113,8 @@ def create_app(db: FleetDB, settings: FleetSettings | None = None) -> FastAPI:
     api_operator, page_operator, admin_operator = auth.dependencies()
     reader = [Depends(api_operator)]
     # the downlink (fleet.commands)
-    publish_edr_ack = add_command_routes(app, db, settings, admin_operator)
-    app.include_router(make_router(db, settings, limits, counter, publish_edr_ack))
+    edr_acks = add_command_routes(app, db, settings, admin_operator)
+    app.include_router(make_router(db, settings, limits, counter, edr_acks))
     app.include_router(auth.router())
 
     def check_vehicle(vehicle: str) -> None:

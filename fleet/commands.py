@@ -23,7 +23,6 @@ import math
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from typing import Any
 
 import paho.mqtt.client as mqtt
@@ -44,6 +43,7 @@ from gyrogate.fleet.command_store import (
     vehicle_commands,
 )
 from gyrogate.fleet.db import FleetDB
+from gyrogate.fleet.edr import ack_topic
 from gyrogate.fleet.mqtt_ingest import parse_hostport, publish_edr_ack
 from gyrogate.fleet.settings import FleetSettings
 from gyrogate.fleet.web_auth import same_origin
@@ -125,6 +125,14 @@ class CommandSender:
         if self.connected.is_set():
             publish_edr_ack(self.client, self.prefix, vehicle, edr_id)
 
+    def clear_edr_ack(self, vehicle: str, edr_id: int) -> None:
+        """The car answered the window's edr_ack over HTTP: the retained one published for
+        it goes, as the MQTT worker's goes when the answer comes from the broker (a car back
+        on MQTT would otherwise get it again until it expires). Not connected: it stays
+        until it expires, and a car that gets it answers again, which changes nothing."""
+        if self.connected.is_set():
+            self.client.publish(ack_topic(self.prefix, vehicle, edr_id), b"", qos=1, retain=True)
+
     def _topic(self, vehicle: str) -> str:
         return f"{self.prefix}/{vehicle}/cmd/{COMMAND_TOPIC_KIND}"
 
@@ -175,22 +183,48 @@ def commands_of(db: FleetDB, vehicle: str, limit: int = 20) -> list[dict[str, An
     ]
 
 
+CONNECT_WAIT_S = 5.0  # the broker's first connection, at most, before a publication
+
+
+class LazySender:
+    """The CommandSender, started on first use (an app without live tracking or EDR over
+    HTTP never connects to the broker for it); the retained edr_ack of a window handled
+    over HTTP (fleet.http_ingest's EdrAckTopic)."""
+
+    def __init__(self, db: FleetDB, settings: FleetSettings) -> None:
+        self._db, self._settings = db, settings
+        self._sender: CommandSender | None = None
+
+    def get(self) -> CommandSender:
+        if self._sender is None:
+            self._sender = CommandSender(self._db, self._settings)
+            self._sender.start()
+        return self._sender
+
+    # Called on a request's worker thread: the first use waits for the connection it
+    # starts, or the first window's edr_ack would never reach the broker.
+    def edr_ack(self, vehicle: str, edr_id: int) -> None:
+        sender = self.get()
+        sender.connected.wait(CONNECT_WAIT_S)
+        sender.edr_ack(vehicle, edr_id)
+
+    def clear_edr_ack(self, vehicle: str, edr_id: int) -> None:
+        sender = self.get()
+        sender.connected.wait(CONNECT_WAIT_S)
+        sender.clear_edr_ack(vehicle, edr_id)
+
+
 def add_command_routes(
     app, db: FleetDB, settings: FleetSettings, admin_operator
-) -> Callable[[str, int], None] | None:
+) -> LazySender | None:
     """POST /api/v1/vehicles/{vehicle}/live-tracking {"minutes": N} (admin operators; a
     browser session also needs same-origin and its CSRF token in X-CSRF-Token, like every
     state-changing request of this server) and GET .../commands (the acknowledgements).
     Returns, with a broker configured, what publishes the edr_ack of a window stored over
-    HTTP (CommandSender.edr_ack; fleet.http_ingest's on_edr_complete), else None."""
-    state: dict[str, CommandSender] = {}
+    HTTP and clears it once answered over HTTP (fleet.http_ingest's edr_acks), else None."""
+    lazy = LazySender(db, settings)
+    sender = lazy.get
     admin = Depends(admin_operator)
-
-    def sender() -> CommandSender:
-        if "sender" not in state:
-            state["sender"] = CommandSender(db, settings)
-            state["sender"].start()
-        return state["sender"]
 
     @app.post(
         "/api/v1/vehicles/{vehicle}/live-tracking",
@@ -217,7 +251,7 @@ def add_command_routes(
             log.info("command recorded", vehicle=vehicle, id=cmd["id"], operator=operator.name)
             return JSONResponse(cmd, status_code=202)
         s = sender()
-        if not await run_in_threadpool(s.connected.wait, 5.0):
+        if not await run_in_threadpool(s.connected.wait, CONNECT_WAIT_S):
             raise HTTPException(503, "broker not reachable")
         try:
             cmd = await run_in_threadpool(s.live_tracking, vehicle, minutes, operator.name)
@@ -234,6 +268,4 @@ def add_command_routes(
             raise HTTPException(422, "not a vehicle id")
         return JSONResponse(await run_in_threadpool(commands_of, db, vehicle))
 
-    if not settings.mqtt:
-        return None
-    return lambda vehicle, edr_id: sender().edr_ack(vehicle, edr_id)
+    return lazy if settings.mqtt else None

@@ -19,8 +19,8 @@ included; a refused message is counted with its `edr_<reason>` and answered 413 
 400 (not CBOR) or 422 (any other reason). When the message makes its window whole, the
 `edr_ack` command is written to the command store (`record_edr_ack`) in the same request,
 so the answer already carries it, and, with a broker configured, published as the MQTT
-worker does (`on_edr_complete`). The car's accepting answer to it, on `command-acks`, is
-recorded on the window too (`car_acked`).
+worker does (`edr_acks`). The car's accepting answer to it, on `command-acks`, is
+recorded on the window too (`car_acked`), and the retained edr_ack on the broker cleared.
 
 Answers to records:
 - 200 once the valid records are committed (the gateway may then drop them from its outbox);
@@ -44,7 +44,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
@@ -172,16 +172,24 @@ class TokenGate:
         return known, 200
 
 
+class EdrAckTopic(Protocol):
+    """The retained edr_ack on the broker (fleet.commands.LazySender)."""
+
+    def edr_ack(self, vehicle: str, edr_id: int) -> None: ...
+
+    def clear_edr_ack(self, vehicle: str, edr_id: int) -> None: ...
+
+
 def make_router(
     db: FleetDB,
     settings: FleetSettings,
     limits: Limits,
     counter: RejectCounter,
-    on_edr_complete: Callable[[str, int], None] | None = None,
+    edr_acks: EdrAckTopic | None = None,
 ) -> APIRouter:
-    """on_edr_complete(vehicle, edr_id): what else a window made whole over HTTP needs (with
-    a broker: the MQTT worker's publication of its edr_ack), called from a worker thread
-    after the command is stored."""
+    """edr_acks: with a broker, the retained edr_ack of a window made whole over HTTP, as
+    the MQTT worker publishes it, and its clearing once the car answered it over HTTP;
+    called from worker threads after the database has the command or the answer."""
     router = APIRouter()
     gate = TokenGate(db, settings)
     encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
@@ -195,8 +203,8 @@ def make_router(
         for vehicle, edr_id in complete:
             record_edr_ack(db, vehicle, edr_id, time.time())
             edr_store.ack_sent(vehicle, edr_id)
-            if on_edr_complete is not None:
-                on_edr_complete(vehicle, edr_id)
+            if edr_acks is not None:
+                edr_acks.edr_ack(vehicle, edr_id)
         return bool(complete)
 
     @router.post(
@@ -346,6 +354,8 @@ def make_router(
             acked = await run_in_threadpool(record_ack, db, vehicle, body, time.time())
             for _, edr_id in edr_ack_answered(body, vehicle) if acked else []:
                 await run_in_threadpool(edr_store.car_acked, vehicle, edr_id)
+                if edr_acks is not None:
+                    await run_in_threadpool(edr_acks.clear_edr_ack, vehicle, edr_id)
         except AckInvalid as exc:
             bad = [Reject("bad_ack", f"command acknowledgement: {exc}")]
             counter.add(bad, vehicle, "http")

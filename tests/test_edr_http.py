@@ -11,6 +11,7 @@ import asyncio
 import concurrent.futures
 import dataclasses
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -202,3 +203,105 @@ def test_a_commands_table_keyed_by_id_alone_is_rebuilt_with_its_rows(db):  # noq
     live = record_command(db, "car-002", 5, "boss", now)
     assert [c["id"] for c in pending_commands(db, "car-001", now)] == ["edr-1", "old-1"]
     assert {c["id"] for c in pending_commands(db, "car-002", now)} == {live["id"], "edr-1"}
+
+
+def _retained(broker, topic_filter: str) -> list[tuple[str, bytes]]:
+    """The retained messages on topic_filter now: a fresh subscriber's, up to a marker it
+    publishes after its subscription (the broker sends the retained ones before it)."""
+    import paho.mqtt.client as mqtt
+
+    got: list[tuple[str, bytes]] = []
+    marker = f"gyrogate-test/marker/{time.monotonic_ns()}"
+    done = threading.Event()
+    subscribed = threading.Event()
+
+    def on_message(_c, _u, msg):
+        if msg.topic == marker:
+            done.set()
+        elif msg.retain:
+            got.append((msg.topic, msg.payload))
+
+    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
+    client.on_message = on_message
+    client.on_subscribe = lambda *a: subscribed.set()
+    client.connect(broker.host, broker.port)
+    client.loop_start()
+    try:
+        client.subscribe([(topic_filter, 1), (marker, 1)])
+        assert subscribed.wait(TIMEOUT_S)
+        client.publish(marker, b"x", qos=1)
+        assert done.wait(TIMEOUT_S)
+    finally:
+        client.loop_stop()
+        client.disconnect()
+    return got
+
+
+def test_a_window_answered_over_http_leaves_no_retained_edr_ack_on_the_broker(tmp_path):
+    """With a broker configured, the fleet publishes the edr_ack of a window made whole over
+    HTTP retained (for a car back on MQTT); the car's answer over HTTP clears it."""
+    from _fleet_broker import running_broker
+    from _fleet_server import running_server
+
+    from gyrogate.fleet.settings import FleetSettings
+
+    settings = EdrSettings(pre_s=1.0, post_s=1.0, upload_blocks_per_chunk=BLOCKS_PER_CHUNK)
+    edr, edr_id = frozen_window(tmp_path / "gw.db.edr.sqlite", settings)
+    upload = EdrUploadQueue.open(edr)
+    outbox = BlockStore.open(tmp_path / "gw.db")
+    pool, in_storage = _single_thread()
+    fleet = FleetDB.open(str(tmp_path / "fleet.db"))
+    token = fleet.add_vehicle("car-001")
+    topic = f"gyrogate/v1/car-001/cmd/edr-ack/{edr_id}"
+    with running_broker() as broker:
+        fleet_settings = dataclasses.replace(FleetSettings(), mqtt=broker.address)
+        seen: list[bytes] = []
+        watcher = _watch(broker, topic, seen)
+        try:
+            with running_server(fleet, fleet_settings) as base:
+                car = car_settings(base, token)
+                car = dataclasses.replace(car, pump=dataclasses.replace(car.pump, edr_poll_s=0.05))
+                fleet_store = EdrFleetStore(fleet.engine)
+
+                def car_acked() -> bool:
+                    win = fleet_store.window("car-001", edr_id)
+                    return win is not None and win["car_acked_unix_s"] is not None
+
+                async def main() -> None:
+                    async with UplinkService(
+                        outbox, car, "car-001", edr=upload, in_storage=in_storage
+                    ) as up:
+                        assert await until(
+                            lambda: up.publisher.commands.edr_acks == 1 and car_acked(), TIMEOUT_S
+                        ), up.publisher.status()
+                        # the clearing follows the answer's record in the same request
+                        assert await until(lambda: b"" in seen, TIMEOUT_S), seen
+
+                asyncio.run(main())
+                retained = _retained(broker, "gyrogate/v1/car-001/cmd/#")
+        finally:
+            watcher.loop_stop()
+            watcher.disconnect()
+            pool.shutdown()
+    # published for the window, then cleared: nothing retained is left for the car
+    assert any(p and b'"edr_ack"' in p for p in seen), seen
+    assert retained == []
+    assert edr.window(edr_id).acknowledged
+    upload.close()
+    edr.close()
+    outbox.close()
+
+
+def _watch(broker, topic: str, seen: list[bytes]):
+    """A subscriber that keeps every payload on topic (retained or live) in `seen`."""
+    import paho.mqtt.client as mqtt
+
+    subscribed = threading.Event()
+    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
+    client.on_message = lambda _c, _u, msg: seen.append(bytes(msg.payload))
+    client.on_subscribe = lambda *a: subscribed.set()
+    client.connect(broker.host, broker.port)
+    client.loop_start()
+    client.subscribe(topic, 1)
+    assert subscribed.wait(TIMEOUT_S)
+    return client
