@@ -51,7 +51,7 @@ def frozen_window(path: Path, settings: EdrSettings | None = None) -> tuple[EdrS
     return store, made[0]
 
 
-def run_edr_uplink_bench(*, drive_s: float = 120.0, seed: int = 1, progress=None) -> dict:
+def run_edr_uplink_bench(*, drive_s: float = 240.0, seed: int = 1, progress=None) -> dict:
     out: dict[str, Any] = {"bench": "edr_uplink", "drive_s": drive_s, "up_bps": UP_BPS}
     with run_broker() as broker, tempfile.TemporaryDirectory(prefix="gyrogate-bench-") as tmp:
         out["broker"] = broker.kind

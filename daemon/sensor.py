@@ -7,9 +7,10 @@ no readable frame marks the sensor lost and starts the re-probe (capped exponent
 backoff); an EA flag triggers a DIAG_STAT read, at most once a second.
 
 While the event data recorder captures the part of a window after a crash, it asks for the
-sensor's own sample rate (`request_rate`): the acquisition polls at it, the driving events
-and the recorder take those blocks, and everything else (health, database, estimator) the
-configured-rate blocks `NominalRate` keeps of them.
+sensor's full 819.2 Hz (`request_rate`): the sensor is set to sample at it if configured
+slower, the acquisition polls at it, the driving events and the recorder take those blocks,
+and everything else (health, database, estimator) the configured-rate blocks `NominalRate`
+keeps of them.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from gyrogate.daemon.nominal_rate import NominalRate
 from gyrogate.daemon.settings import needs_realtime_restart, restart_needed
 from gyrogate.daemon.stopping import StopStep
 from gyrogate.daemon.supervisor import until_end
+from gyrogate.drivers.adis16405 import registers as r
 from gyrogate.log import get_logger
 from gyrogate.storage import ImuConfig
 
@@ -65,6 +67,9 @@ class SensorSupervisor:
         self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
         self._children: set[asyncio.Task[None]] = set()
         self._reprobe: asyncio.Task[None] | None = None
+        self._rate_change: asyncio.Task[None] | None = None
+        self._sensor_raised = False  # SMPL_PRD set faster than configured, for a capture
+        self.rate_change_failures = 0
 
     # -- start ----------------------------------------------------------------------
 
@@ -229,18 +234,60 @@ class SensorSupervisor:
             h.writer.records.put_nowait(rec)
 
     def request_rate(self, rate_hz: float | None) -> None:
-        """Poll at rate_hz, at most the sensor's sample rate (None: back to imu.rate_hz).
-        Nothing to do when the sensor's DIO1 paces the polls (they already come at its
-        rate) or when it samples no faster than the configured poll rate."""
+        """Poll at rate_hz, at most the sensor's 819.2 Hz (None: back to imu.rate_hz). A
+        sensor configured to sample slower is set to sample at that rate first, and back
+        after. Nothing to do when the sensor's DIO1 paces the polls (data-ready mode keeps
+        its configured rate) or when rate_hz is no faster than imu.rate_hz. The changes run
+        in order, one task after the other (a release never overtakes its request)."""
         acq = self.acq
         if acq is None or acq.data_ready:
             return
+        if rate_hz is not None:
+            rate_hz = min(rate_hz, r.MAX_SAMPLE_RATE_HZ)
+            if rate_hz <= acq.base_rate_hz:
+                return
+        before = self._rate_change
+        self._rate_change = self._child(self._change_rate(acq, rate_hz, before), "rate")
+
+    async def _change_rate(
+        self, acq: AcquisitionThread, rate_hz: float | None, before: asyncio.Task[None] | None
+    ) -> None:
+        if before is not None:
+            await asyncio.wait([before])
         if rate_hz is None:
             acq.request_rate(None)
+            if self._sensor_raised:
+                self._sensor_raised = False
+                await self._set_sample_rate(self.sample_rate_hz)
             return
-        target = min(rate_hz, self.sample_rate_hz)
-        if target > acq.base_rate_hz:
-            acq.request_rate(target)
+        poll_hz = rate_hz
+        if self.sample_rate_hz < rate_hz:
+            got = await self._set_sample_rate(rate_hz)
+            self._sensor_raised = True
+            poll_hz = min(rate_hz, got if got is not None else self.sample_rate_hz)
+        if poll_hz > acq.base_rate_hz:
+            acq.request_rate(poll_hz)
+
+    async def _set_sample_rate(self, rate_hz: float) -> float | None:
+        """The sensor's sample rate (SMPL_PRD), the rest of its configuration kept; what it
+        now samples at, or None when the change failed (counted, logged)."""
+        h = self.host
+        imu_s = h.settings.imu
+        imu = h.opened_devices.imu
+        try:
+            cfg = await h.io.run(
+                imu.configure,
+                rate_hz,
+                imu_s.filter_taps,
+                imu_s.gyro_range_dps,
+                timeout_s=PROBE_TIMEOUT_S,
+            )
+        except (OSError, RuntimeError, TimeoutError) as exc:
+            self.rate_change_failures += 1
+            log.warning("sensor.sample_rate_not_set", rate_hz=rate_hz, error=str(exc))
+            return None
+        log.info("sensor.sample_rate", sample_rate_hz=round(cfg.sample_rate_hz, 2))
+        return cfg.sample_rate_hz
 
     def _child(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
         task = asyncio.get_running_loop().create_task(coro, name=name)
@@ -294,6 +341,8 @@ class SensorSupervisor:
             rate_hz=rate,
             poll_rate_hz=acq.rate_hz,
             rate_switches=st.rate_switches,
+            rate_change_failures=self.rate_change_failures,
+            sensor_sample_rate_hz=self._sensor_sample_rate_hz(),
             polls=st.polls,
             missed=st.missed,
             missed_fraction=st.missed / max(1, st.polls + st.missed),
@@ -308,6 +357,10 @@ class SensorSupervisor:
             queue=self.blocks.qsize(),
         )
         return a
+
+    def _sensor_sample_rate_hz(self) -> float | None:
+        dev = self.host.devices
+        return None if dev is None else round(dev.imu.config.sample_rate_hz, 3)
 
     def status(self) -> dict[str, Any]:
         return {

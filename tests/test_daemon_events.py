@@ -18,6 +18,8 @@ from gyrogate.cli import main
 from gyrogate.daemon.driving_events import EVENTS_STATE_NAME
 from gyrogate.daemon.service import GatewayService
 from gyrogate.daemon.status import read_status
+from gyrogate.drivers.adis16405 import registers as r
+from gyrogate.drivers.adis16405.settings import ImuSettings
 from gyrogate.storage.blockstore import BlockStore
 from gyrogate.storage.edr import EdrSettings, EdrStore, edr_path
 from gyrogate.storage.event_outbox import EventOutbox
@@ -91,6 +93,33 @@ def test_minor_collision_gives_an_event_and_a_window_in_status_and_edr_list(
     assert state["version"] == 1 and "events" in state["state"]
     assert main(["status", "--run-dir", str(tmp_path)]) in (0, 1)
     assert "events impact 1" in capsys.readouterr().out
+
+
+def test_a_sensor_configured_to_sample_slower_samples_at_819_2_hz_for_the_capture(
+    tmp_path: Path,
+) -> None:
+    """imu.sample_rate_hz 102.4 polled at 100 Hz: for the post-trigger part the sensor is set
+    to 819.2 Hz and polled at it (every poll a new sample), and set back after."""
+    s = GatewaySettings(
+        edr=EdrSettings(pre_s=2.0, post_s=2.0),
+        imu=ImuSettings(rate_hz=100.0, sample_rate_hz=102.4),
+    )
+    svc = run_sim_service(tmp_path, s, "events5", start_s=COLLISION_T_S - 4.0, duration_s=8.0)
+    assert svc.exit_code == 0
+    acq = read_status(tmp_path)["acquisition"]
+    assert acq["rate_switches"] == 2 and acq["rate_change_failures"] == 0
+    edr = EdrStore.open(edr_path(database_path(tmp_path)), EdrSettings())
+    try:
+        parts = edr.blocks(1)
+    finally:
+        edr.close()
+    post = np.concatenate([w for p, w, _ in parts if p == "post"])
+    t_post = np.concatenate([t for p, _, t in parts if p == "post"])
+    assert np.median(np.diff(t_post)) == pytest.approx(1 / 819.2, rel=0.05)
+    # a poll without a new sample is one the loop made before the sensor's rate changed
+    new_data = (post[:, 1] & r.FLAG_ND) != 0  # XGYRO_OUT's ND flag: a new sample
+    assert new_data.mean() > 0.9
+    assert acq["sensor_sample_rate_hz"] == pytest.approx(102.4, rel=0.01)  # set back
 
 
 def test_a_bad_events_state_is_set_aside_and_the_detector_starts_fresh(tmp_path: Path) -> None:

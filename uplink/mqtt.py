@@ -448,3 +448,8 @@ class MqttPublisher:
             self.last_error = f"no PUBACK within {self.ack_timeout_s:g} s"
             self._dead.set()  # the connection is not trustworthy any more
             raise PublishError(self.last_error) from None
+        except asyncio.CancelledError:
+            # the waiter is gone: a PUBACK or a lost connection after this has no one to tell
+            # (an exception set on the future then would be reported as never retrieved)
+            self._pending.pop(info.mid, None)
+            raise

@@ -22,9 +22,9 @@ def register(benches: argparse._SubParsersAction) -> None:
         "--uplink",
         action="store_true",
         help="instead: a window's upload beside 1 Hz live records over the emulated GPRS "
-        "link, against the records alone (bench/edr_uplink.py; about 5 minutes)",
+        "link, against the records alone (bench/edr_uplink.py; about 9 minutes)",
     )
-    p.add_argument("--seconds", type=float, default=120.0, help="--uplink: each drive's length")
+    p.add_argument("--seconds", type=float, default=240.0, help="--uplink: each drive's length (s)")
     p.set_defaults(func=_run)
 
 
