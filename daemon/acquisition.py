@@ -45,7 +45,7 @@ class RawBlock:
     t_mono_s: np.ndarray
     t_unix_s: np.ndarray
     missed: int  # deadlines skipped inside this block (host stalls)
-    rate_hz: float  # the poll rate the block was read at
+    rate_hz: float  # the poll rate asked for the block (data-ready mode: the configured one)
 
 
 @dataclass(slots=True)

@@ -1,14 +1,16 @@
 """The configured-rate stream while the acquisition polls faster.
 
-During the post-trigger part of a crash window the sensor is polled at its own sample rate
-(819.2 Hz by default) so the event data recorder gets every sample. The recorder takes those
-blocks as they are; the database, the estimator and the health check keep the configured
-rate, so the recording, its size and the estimator's cost do not change with a crash:
-`NominalRate` keeps, of the fast polls, the first one in each period of the configured rate,
-on the grid of the last poll read at that rate, and hands them on in blocks of
-`block_frames`. A kept poll is a real burst, bit for bit, with its own time: what a poll at
-the configured rate would have read, up to the phase within one sensor sample (1.22 ms at
-819.2 Hz).
+During the post-trigger part of a crash window the sensor is polled at its full 819.2 Hz
+for the event data recorder (the host's clock paces the polls and the part has its own
+oscillator, so now and then a sample is read twice, ND clear, or passes unread). The
+recorder takes those blocks as they are; the database, the estimator and the health check
+keep the configured rate, so the recording, its size and the estimator's cost do not change
+with a crash: `NominalRate` keeps, of the fast polls, the first one in each period of the
+configured rate, on the grid of the last poll read at that rate, and hands them on in blocks
+of `block_frames`; the block a switch cut short and the rest kept at the switch back go with
+their neighbours (a block is then up to twice `block_frames`, never a few frames). A kept
+poll is a real burst, bit for bit, with its own time: what a poll at the configured rate
+would have read, up to the phase within one sensor sample (1.22 ms at 819.2 Hz).
 """
 
 from __future__ import annotations
@@ -36,12 +38,20 @@ class NominalRate:
     def blocks(self, block: RawBlock) -> list[RawBlock]:
         """The configured-rate blocks to hand on now, in order."""
         if block.rate_hz == self.rate_hz:
-            out = self.flush()
             if len(block.t_mono_s):
                 self._anchor_s = float(block.t_mono_s[-1])
                 self._last_bin = 0
-            out.append(block)
-            return out
+            if not self._pending_frames and len(block.t_mono_s) >= self.block_frames:
+                return [block]
+            # The block a switch cut short waits for what follows it, and what is kept of
+            # the fast polls goes with the first block after them: a block of a few frames
+            # would weigh as much as a whole one in the health check (one unreadable frame
+            # in a block of one is a lost sensor).
+            self._pending.append(block)
+            self._pending_frames += len(block.t_mono_s)
+            if len(block.t_mono_s) < self.block_frames:
+                return []
+            return [self._take(self._pending_frames)]
         self.fast_blocks += 1
         t = block.t_mono_s
         if not len(t):
@@ -74,8 +84,7 @@ class NominalRate:
         return whole
 
     def flush(self) -> list[RawBlock]:
-        """What is kept but not yet handed on, as one partial block (at the switch back and
-        at the stop)."""
+        """What is kept but not yet handed on, as one block (at the stop)."""
         return [self._take(self._pending_frames)] if self._pending_frames else []
 
     def _take(self, frames: int) -> RawBlock:

@@ -26,12 +26,12 @@ from typing import TYPE_CHECKING, Any
 
 from gyrogate.backoff import Backoff
 from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
+from gyrogate.daemon.capture_rate import CaptureRate
 from gyrogate.daemon.health import SensorHealth, check_block
 from gyrogate.daemon.nominal_rate import NominalRate
 from gyrogate.daemon.settings import needs_realtime_restart, restart_needed
 from gyrogate.daemon.stopping import StopStep
 from gyrogate.daemon.supervisor import until_end
-from gyrogate.drivers.adis16405 import registers as r
 from gyrogate.log import get_logger
 from gyrogate.storage import ImuConfig
 
@@ -61,15 +61,14 @@ class SensorSupervisor:
         self.last_block_mono = time.monotonic()
         self.blocks_seen = 0
         self.nominal: NominalRate | None = None
-        self.sample_rate_hz = math.nan  # the sensor's, as configured
         self._lateness_window = lateness_window
         self._last_diag_mono = -math.inf
         self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
         self._children: set[asyncio.Task[None]] = set()
         self._reprobe: asyncio.Task[None] | None = None
-        self._rate_change: asyncio.Task[None] | None = None
-        self._sensor_raised = False  # SMPL_PRD set faster than configured, for a capture
-        self.rate_change_failures = 0
+        # held by every configuration of the sensor (probe, re-probe, capture rate)
+        self._config_lock = asyncio.Lock()
+        self.capture_rate: CaptureRate | None = None
 
     # -- start ----------------------------------------------------------------------
 
@@ -96,7 +95,6 @@ class SensorSupervisor:
             _three(imu.mounting.axes()),
         )
         await h.in_storage(h.opened_store.set_config, cfg)
-        self.sample_rate_hz = imu.config.sample_rate_hz
         self.nominal = NominalRate(s.imu.rate_hz)
         await h.estimation.build(dev.context, imu)
         h.events.build(imu)
@@ -125,6 +123,7 @@ class SensorSupervisor:
         self.sensor_t0 = dev.now_s()
         acq.start()
         self.acq = acq
+        self.capture_rate = CaptureRate(h, acq, self._config_lock, imu.config.sample_rate_hz)
         self.ready = True
         h.notifier.ready(f"recording at {s.imu.rate_hz:g} Hz")
         log.info(
@@ -145,18 +144,19 @@ class SensorSupervisor:
         t_first = time.monotonic()
         while not h.stopping:
             try:
-                await h.io.run(imu.probe, 1.0, timeout_s=PROBE_TIMEOUT_S)
-                test = await h.io.run(imu.self_test, timeout_s=PROBE_TIMEOUT_S)
-                if not test.passed:
-                    h.error(f"sensor self-test failed: {test.diag}")
-                    log.warning("sensor.self_test_failed", diag=str(test.diag))
-                await h.io.run(
-                    imu.configure,
-                    imu_s.sample_rate_hz,
-                    imu_s.filter_taps,
-                    imu_s.gyro_range_dps,
-                    timeout_s=PROBE_TIMEOUT_S,
-                )
+                async with self._config_lock:
+                    await h.io.run(imu.probe, 1.0, timeout_s=PROBE_TIMEOUT_S)
+                    test = await h.io.run(imu.self_test, timeout_s=PROBE_TIMEOUT_S)
+                    if not test.passed:
+                        h.error(f"sensor self-test failed: {test.diag}")
+                        log.warning("sensor.self_test_failed", diag=str(test.diag))
+                    await h.io.run(
+                        imu.configure,
+                        imu_s.sample_rate_hz,
+                        imu_s.filter_taps,
+                        imu_s.gyro_range_dps,
+                        timeout_s=PROBE_TIMEOUT_S,
+                    )
                 if self.health.state == "lost":
                     self.health.recovered(True, time.monotonic() - t_first)
                 return
@@ -181,8 +181,10 @@ class SensorSupervisor:
             await self.host.supervisor.cancel(self.name, budget_s)
 
     async def stop(self, budget_s: float) -> None:
-        """The acquisition stops (its partial block handed on), then the end of the blocks."""
+        """The acquisition stops (its partial block handed on), then the end of the blocks;
+        a sensor set faster for a capture is set back in what is left of budget_s."""
         h = self.host
+        t_end = time.monotonic() + budget_s
         if self.acq is not None:
             try:
                 await h.io.run(self.acq.stop, 2.0, timeout_s=budget_s)
@@ -192,6 +194,8 @@ class SensorSupervisor:
         asyncio.get_running_loop().call_soon(self.blocks.put_nowait, None)
         for task in list(self._children):
             task.cancel()
+        if self.capture_rate is not None:
+            await self.capture_rate.restore(max(0.0, t_end - time.monotonic() - 0.05))
 
     # -- blocks ---------------------------------------------------------------------
 
@@ -212,11 +216,11 @@ class SensorSupervisor:
     def _on_block(self, block: RawBlock) -> None:
         self.last_block_mono = time.monotonic()
         self.blocks_seen += 1
-        # the recorder and the detector take every poll, at whatever rate it was read
-        self.host.events.on_block(block)
         assert self.nominal is not None, "blocks come only once the sensor is configured"
         for nominal in self.nominal.blocks(block):
             self._on_nominal_block(nominal)
+        # the recorder and the detector take every poll, at whatever rate it was read
+        self.host.events.on_block(block)
 
     def _on_nominal_block(self, block: RawBlock) -> None:
         h = self.host
@@ -234,60 +238,10 @@ class SensorSupervisor:
             h.writer.records.put_nowait(rec)
 
     def request_rate(self, rate_hz: float | None) -> None:
-        """Poll at rate_hz, at most the sensor's 819.2 Hz (None: back to imu.rate_hz). A
-        sensor configured to sample slower is set to sample at that rate first, and back
-        after. Nothing to do when the sensor's DIO1 paces the polls (data-ready mode keeps
-        its configured rate) or when rate_hz is no faster than imu.rate_hz. The changes run
-        in order, one task after the other (a release never overtakes its request)."""
-        acq = self.acq
-        if acq is None or acq.data_ready:
-            return
-        if rate_hz is not None:
-            rate_hz = min(rate_hz, r.MAX_SAMPLE_RATE_HZ)
-            if rate_hz <= acq.base_rate_hz:
-                return
-        before = self._rate_change
-        self._rate_change = self._child(self._change_rate(acq, rate_hz, before), "rate")
-
-    async def _change_rate(
-        self, acq: AcquisitionThread, rate_hz: float | None, before: asyncio.Task[None] | None
-    ) -> None:
-        if before is not None:
-            await asyncio.wait([before])
-        if rate_hz is None:
-            acq.request_rate(None)
-            if self._sensor_raised:
-                self._sensor_raised = False
-                await self._set_sample_rate(self.sample_rate_hz)
-            return
-        poll_hz = rate_hz
-        if self.sample_rate_hz < rate_hz:
-            got = await self._set_sample_rate(rate_hz)
-            self._sensor_raised = True
-            poll_hz = min(rate_hz, got if got is not None else self.sample_rate_hz)
-        if poll_hz > acq.base_rate_hz:
-            acq.request_rate(poll_hz)
-
-    async def _set_sample_rate(self, rate_hz: float) -> float | None:
-        """The sensor's sample rate (SMPL_PRD), the rest of its configuration kept; what it
-        now samples at, or None when the change failed (counted, logged)."""
-        h = self.host
-        imu_s = h.settings.imu
-        imu = h.opened_devices.imu
-        try:
-            cfg = await h.io.run(
-                imu.configure,
-                rate_hz,
-                imu_s.filter_taps,
-                imu_s.gyro_range_dps,
-                timeout_s=PROBE_TIMEOUT_S,
-            )
-        except (OSError, RuntimeError, TimeoutError) as exc:
-            self.rate_change_failures += 1
-            log.warning("sensor.sample_rate_not_set", rate_hz=rate_hz, error=str(exc))
-            return None
-        log.info("sensor.sample_rate", sample_rate_hz=round(cfg.sample_rate_hz, 2))
-        return cfg.sample_rate_hz
+        """The recorder's request_rate (daemon/capture_rate.py); none taken once stopping
+        (the stop sets a raised sensor back itself)."""
+        if self.capture_rate is not None and not self.host.stopping:
+            self.capture_rate.request(rate_hz)
 
     def _child(self, coro: Coroutine[Any, Any, None], name: str) -> asyncio.Task[None]:
         task = asyncio.get_running_loop().create_task(coro, name=name)
@@ -313,7 +267,8 @@ class SensorSupervisor:
         while not await h.sleep(backoff.next_delay_s()):
             self.health.reprobes += 1
             try:
-                changed = await h.io.run(imu.ensure_configured, timeout_s=REPROBE_TIMEOUT_S)
+                async with self._config_lock:
+                    changed = await h.io.run(imu.ensure_configured, timeout_s=REPROBE_TIMEOUT_S)
             except (OSError, RuntimeError, TimeoutError) as exc:
                 self.health.detail = f"re-probe {self.health.reprobes}: {exc}"
                 continue
@@ -341,7 +296,7 @@ class SensorSupervisor:
             rate_hz=rate,
             poll_rate_hz=acq.rate_hz,
             rate_switches=st.rate_switches,
-            rate_change_failures=self.rate_change_failures,
+            rate_change_failures=self.capture_rate.failures if self.capture_rate else 0,
             sensor_sample_rate_hz=self._sensor_sample_rate_hz(),
             polls=st.polls,
             missed=st.missed,

@@ -189,29 +189,41 @@ CONNECT_WAIT_S = 5.0  # the broker's first connection, at most, before a publica
 class LazySender:
     """The CommandSender, started on first use (an app without live tracking or EDR over
     HTTP never connects to the broker for it); the retained edr_ack of a window handled
-    over HTTP (fleet.http_ingest's EdrAckTopic)."""
+    over HTTP (fleet.http_ingest's EdrAckTopic). Used from the event loop and from request
+    worker threads."""
 
     def __init__(self, db: FleetDB, settings: FleetSettings) -> None:
         self._db, self._settings = db, settings
         self._sender: CommandSender | None = None
+        self._lock = threading.Lock()
 
     def get(self) -> CommandSender:
-        if self._sender is None:
+        return self._started()[0]
+
+    def _started(self) -> tuple[CommandSender, bool]:
+        """The sender, and whether this call started it."""
+        with self._lock:
+            if self._sender is not None:
+                return self._sender, False
             self._sender = CommandSender(self._db, self._settings)
             self._sender.start()
-        return self._sender
+            return self._sender, True
 
-    # Called on a request's worker thread: the first use waits for the connection it
-    # starts, or the first window's edr_ack would never reach the broker.
+    def _connected(self) -> CommandSender:
+        # The call that starts the sender waits for its first connection (a worker thread,
+        # at most CONNECT_WAIT_S), or the first window's edr_ack would never reach the
+        # broker; later calls do not wait: while the broker is down they would hold a
+        # request's thread each (the HTTP answers carry the command all the same).
+        sender, started = self._started()
+        if started:
+            sender.connected.wait(CONNECT_WAIT_S)
+        return sender
+
     def edr_ack(self, vehicle: str, edr_id: int) -> None:
-        sender = self.get()
-        sender.connected.wait(CONNECT_WAIT_S)
-        sender.edr_ack(vehicle, edr_id)
+        self._connected().edr_ack(vehicle, edr_id)
 
     def clear_edr_ack(self, vehicle: str, edr_id: int) -> None:
-        sender = self.get()
-        sender.connected.wait(CONNECT_WAIT_S)
-        sender.clear_edr_ack(vehicle, edr_id)
+        self._connected().clear_edr_ack(vehicle, edr_id)
 
 
 def add_command_routes(

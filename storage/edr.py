@@ -132,6 +132,11 @@ def edr_path(db_path: str | Path) -> Path:
 # --- the summary (pure) -------------------------------------------------------------------
 
 
+def _median_rate_hz(t_s: np.ndarray) -> float | None:
+    gaps = np.diff(t_s)
+    return float(1.0 / np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else None
+
+
 def summarize_window(
     imu: ImuSeries,
     trigger_t_s: float,
@@ -189,7 +194,11 @@ def summarize_window(
         "pre_s": float(trigger_t_s - t[0]),
         "post_s": float(t[-1] - trigger_t_s),
         "frames": len(t),
+        # the mean over the window; the two parts' own rates differ when the post-trigger
+        # part was polled at the sensor's full rate
         "rate_hz": float((len(t) - 1) / (t[-1] - t[0])) if t[-1] > t[0] else None,
+        "pre_rate_hz": _median_rate_hz(t[t < trigger_t_s]),
+        "post_rate_hz": _median_rate_hz(t[t >= trigger_t_s]),
     }
     out["gravity_g"] = [float(x) for x in gravity]
     out["saturated"] = bool((np.abs(a) >= saturation_g).any())

@@ -6,6 +6,7 @@ window's post-trigger part is polled at the sensor's 819.2 Hz; the database keep
 
 from __future__ import annotations
 
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -80,14 +81,26 @@ def test_minor_collision_gives_an_event_and_a_window_in_status_and_edr_list(
     assert spacing["post"] == pytest.approx(1 / 819.2, rel=0.05)
     store = BlockStore.open(database_path(tmp_path))
     try:
-        t_db = np.concatenate([b.t_s for b in store.iter_blocks()])
+        db_blocks = list(store.iter_blocks())
     finally:
         store.close()
+    t_db = np.concatenate([b.t_s for b in db_blocks])
+    w_db = np.concatenate([b.words for b in db_blocks])
     t_post = np.concatenate([t for p, _, t in parts if p == "post"])
-    span = (t_post[0] + 0.2, t_post[-1] - 0.2)
-    during = t_db[(t_db > span[0]) & (t_db < span[1])]
-    # at most one poll per 240 Hz period, and (host stalls aside) one in nearly every period
-    assert 0.9 * 240 * (span[1] - span[0]) < len(during) <= 240 * (span[1] - span[0]) + 2
+    w_post = np.concatenate([w for p, w, _ in parts if p == "post"])
+    fast = t_post[t_post > t_post[0] + 0.5]  # mostly past the blocks queued before the switch
+    during = (t_db >= fast[0]) & (t_db <= fast[-1])
+    assert during.sum() > 10
+    # every database frame then is one of the recorder's polls, bit for bit ...
+    idx = np.searchsorted(t_post, t_db[during])
+    assert np.array_equal(t_post[idx], t_db[during])
+    assert np.array_equal(w_post[idx], w_db[during])
+    # ... at most one per 240 Hz period, and none skipped: between two database frames no
+    # poll came two periods or more after the first (it would have been kept)
+    kept = t_db[during]
+    assert len(kept) <= (kept[-1] - kept[0]) * 240 + 2
+    for a, b in itertools.pairwise(kept):
+        assert not ((fast >= a + 2 / 240) & (fast < b)).any(), (a, b)
 
     state = json.loads((tmp_path / EVENTS_STATE_NAME).read_text())
     assert state["version"] == 1 and "events" in state["state"]
@@ -116,10 +129,26 @@ def test_a_sensor_configured_to_sample_slower_samples_at_819_2_hz_for_the_captur
     post = np.concatenate([w for p, w, _ in parts if p == "post"])
     t_post = np.concatenate([t for p, _, t in parts if p == "post"])
     assert np.median(np.diff(t_post)) == pytest.approx(1 / 819.2, rel=0.05)
-    # a poll without a new sample is one the loop made before the sensor's rate changed
     new_data = (post[:, 1] & r.FLAG_ND) != 0  # XGYRO_OUT's ND flag: a new sample
-    assert new_data.mean() > 0.9
+    # sampling at 102.4 Hz, at most 1 poll in 8 would find a new sample
+    assert new_data.mean() > 0.5
     assert acq["sensor_sample_rate_hz"] == pytest.approx(102.4, rel=0.01)  # set back
+
+
+def test_a_stop_in_the_middle_of_a_capture_sets_the_sensor_back(tmp_path: Path) -> None:
+    """The run ends 1 s into a 2 s post-trigger part: the sensor, set to 819.2 Hz for it, is
+    set back to its configured 102.4 Hz by the stop."""
+    s = GatewaySettings(
+        edr=EdrSettings(pre_s=2.0, post_s=2.0),
+        imu=ImuSettings(rate_hz=100.0, sample_rate_hz=102.4),
+    )
+    svc = run_sim_service(tmp_path, s, "events5", start_s=COLLISION_T_S - 3.0, duration_s=4.0)
+    assert svc.exit_code == 0
+    status = read_status(tmp_path)
+    assert status["events"]["edr"]["windows_made"] == 1
+    acq = status["acquisition"]
+    assert acq["rate_switches"] >= 1 and acq["rate_change_failures"] == 0
+    assert acq["sensor_sample_rate_hz"] == pytest.approx(102.4, rel=0.01)
 
 
 def test_a_bad_events_state_is_set_aside_and_the_detector_starts_fresh(tmp_path: Path) -> None:

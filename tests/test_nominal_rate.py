@@ -27,36 +27,44 @@ def test_blocks_at_the_configured_rate_pass_through_unchanged():
 
 
 def test_fast_polls_become_configured_rate_blocks_on_the_old_grid():
+    """40 polls at 240 Hz, 11 more cut short by the switch, 5 s at 819.2 Hz, 40 at 240 Hz
+    again: one poll per 1/240 s period, the first in each, every kept poll bit for bit;
+    whole blocks throughout, the short ones merged with their neighbours."""
     nr = NominalRate(240.0)
-    slow = _polls(10.0, 240.0, 40)
-    out = nr.blocks(_block(0, slow, 240.0))
-    # 5 s at 819.2 Hz from one 819.2 Hz period after the last slow poll
+    slow = _polls(10.0, 240.0, 51)
+    first = _block(0, slow[:40], 240.0)
+    out = nr.blocks(first)
+    assert out == [first]
+    assert nr.blocks(_block(1, slow[40:], 240.0)) == []  # the block the switch cut short
     fast_t = _polls(float(slow[-1]) + 1 / 819.2, 819.2, 4096)
-    fast = [_block(1 + i, fast_t[i * 40 : (i + 1) * 40], 819.2) for i in range(0, 4096 // 40 + 1)]
+    fast = [_block(2 + i, fast_t[i * 40 : (i + 1) * 40], 819.2) for i in range(4096 // 40 + 1)]
     fast = [b for b in fast if len(b.t_mono_s)]
     for b in fast:
         out += nr.blocks(b)
     back = _block(999, _polls(float(fast_t[-1]) + 1 / 240.0, 240.0, 40), 240.0)
     out += nr.blocks(back)
-    assert out[-1] is back
-    kept = out[1:-1]
-    assert all(b.rate_hz == 240.0 for b in kept)
-    assert [len(b.words) for b in kept[:-1]] == [40] * (len(kept) - 1)  # whole, then the rest
-    t = np.concatenate([b.t_mono_s for b in kept])
+    assert nr.flush() == []
+    assert all(b.rate_hz == 240.0 for b in out)
+    sizes = [len(b.words) for b in out]
+    assert sizes[:-1] == [40] * (len(out) - 1) and 40 <= sizes[-1] < 80
+    assert out[-1].t_mono_s[-40:].tolist() == back.t_mono_s.tolist()
+    t = np.concatenate([b.t_mono_s for b in out])
+    assert np.array_equal(t[:51], slow)
+    kept = t[51:-40]
     # one poll per 1/240 s period after the last slow poll, the first in each period
-    periods = np.floor((t - slow[-1]) * 240.0)
-    assert np.array_equal(periods, np.arange(1, len(t) + 1))
-    assert len(t) == int((fast_t[-1] - slow[-1]) * 240.0)
-    gaps = np.diff(t)
+    periods = np.floor((kept - slow[-1]) * 240.0 + 1e-6)
+    assert np.array_equal(periods, np.arange(1, len(kept) + 1))
+    assert len(kept) == int((fast_t[-1] - slow[-1]) * 240.0)
+    gaps = np.diff(kept)
     assert gaps.mean() == pytest.approx(1 / 240.0, rel=0.01)
     assert gaps.max() < 1 / 240.0 + 1 / 819.2 + 1e-9
     # bit for bit: each kept poll's words are the fast poll's at that time
-    all_fast_t = np.concatenate([b.t_mono_s for b in fast])
     all_fast_w = np.concatenate([b.words for b in fast])
-    idx = np.searchsorted(all_fast_t, t)
-    assert np.array_equal(np.concatenate([b.words for b in kept]), all_fast_w[idx])
-    assert np.array_equal(np.concatenate([b.t_unix_s for b in kept]), t + 1.7e9)
-    assert nr.fast_blocks == len(fast) and nr.fast_polls_left_out == 4096 - len(t)
+    idx = np.searchsorted(fast_t, kept)
+    words = np.concatenate([b.words for b in out])
+    assert np.array_equal(words[51:-40], all_fast_w[idx])
+    assert np.array_equal(np.concatenate([b.t_unix_s for b in out]), t + 1.7e9)
+    assert nr.fast_blocks == len(fast) and nr.fast_polls_left_out == 4096 - len(kept)
 
 
 def test_the_stop_flushes_what_is_kept():
