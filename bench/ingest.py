@@ -43,9 +43,11 @@ import pickle
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -162,6 +164,118 @@ _TEMPLATE = (
 )
 
 
+def _varint(n: int) -> bytes:
+    """MQTT's variable byte integer."""
+    out = bytearray()
+    while True:
+        n, digit = divmod(n, 128)
+        out.append(digit | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _mqtt_string(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("!H", len(raw)) + raw
+
+
+class RawMqttPublisher:
+    """The load generator's MQTT v5 client: a plain socket, CONNECT, QoS 1 PUBLISH packets
+    built before the run, a thread that reads the PUBACKs. The publishers stand for cars on
+    other machines, yet share the 2 cores with what is measured: paho spent ~35 ms of CPU per
+    1,000 records on them (a third of the machine at 20,000 records/s), this a few. Only what
+    the bench needs: no retries, no keep-alive (the runs are shorter than any timeout)."""
+
+    def __init__(self, host: str, port: int, client_id: str, rows: int) -> None:
+        self.sock = socket.create_connection((host, port), timeout=10)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # protocol name, level 5, clean start, keep-alive 0 (none), no properties
+        body = _mqtt_string("MQTT") + b"\x05\x02\x00\x00\x00" + _mqtt_string(client_id)
+        self.sock.sendall(b"\x10" + _varint(len(body)) + body)
+        kind, connack = self._read_packet()
+        if kind != 0x20 or len(connack) < 2 or connack[1] != 0:
+            raise ConnectionError(f"CONNACK refused: {kind:#x} {connack[:2].hex()}")
+        self.sock.settimeout(None)
+        self.acked = np.zeros(rows, dtype=bool)
+        self._reader = threading.Thread(target=self._read_acks, daemon=True)
+        self._reader.start()
+
+    @staticmethod
+    def packet(topic: str, payload: bytes, row: int) -> bytes:
+        """The QoS 1 PUBLISH of `row` (its packet id: row mod 65535, plus 1)."""
+        body = _mqtt_string(topic) + struct.pack("!H", row % 65535 + 1) + b"\x00" + payload
+        return b"\x32" + _varint(len(body)) + body
+
+    def send(self, row: int, packet: bytes) -> None:
+        # a packet id is used again only once its last use is acknowledged
+        if row >= 65535:
+            while not self.acked[row - 65535] and self._reader.is_alive():
+                time.sleep(0.001)
+        self.sock.sendall(packet)
+
+    def wait_acked(self, rows: int, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.acked[:rows].all() and time.monotonic() < deadline:
+            if not self._reader.is_alive():
+                return
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.sendall(b"\xe0\x00")  # DISCONNECT
+            self.sock.shutdown(socket.SHUT_RDWR)
+        self.sock.close()
+        self._reader.join(5)
+
+    def _recv_exact(self, n: int) -> bytes:
+        buf = bytearray()
+        while len(buf) < n:
+            chunk = self.sock.recv(n - len(buf))
+            if not chunk:
+                raise ConnectionError("broker closed the connection")
+            buf += chunk
+        return bytes(buf)
+
+    def _read_packet(self) -> tuple[int, bytes]:
+        kind = self._recv_exact(1)[0] & 0xF0
+        length, shift = 0, 0
+        while True:
+            digit = self._recv_exact(1)[0]
+            length |= (digit & 0x7F) << shift
+            shift += 7
+            if not digit & 0x80:
+                break
+        return kind, self._recv_exact(length)
+
+    def _read_acks(self) -> None:
+        # the PUBACKs come in order, often many to a segment: parse a buffer, not a packet
+        # a read, and map each packet id back to its row (the ids wrap at 65535)
+        buf = b""
+        next_row = 0
+        while True:
+            try:
+                chunk = self.sock.recv(65536)
+            except OSError:
+                return
+            if not chunk:
+                return
+            buf += chunk
+            pos = 0
+            while len(buf) - pos >= 4:
+                kind = buf[pos] & 0xF0
+                length = buf[pos + 1]
+                if length & 0x80 or len(buf) - pos < 2 + length:
+                    break  # PUBACKs are short; anything else is read whole next time
+                if kind == 0x40:
+                    (pid,) = struct.unpack_from("!H", buf, pos + 2)
+                    row = next_row + (pid - 1 - next_row) % 65535
+                    if row < len(self.acked):
+                        self.acked[row] = True
+                        next_row = row + 1
+                pos += 2 + length
+            buf = buf[pos:]
+
+
 def _publisher(
     address: str,
     prefix: str,
@@ -171,19 +285,7 @@ def _publisher(
     start_at: float,
     out: str,
 ) -> None:
-    import paho.mqtt.client as mqtt
-
-    from gyrogate.fleet.mqtt_ingest import _fast_inbound_properties
-
-    _fast_inbound_properties()  # the publishers decode a PUBACK per publish: less of the CPU
     host, port = address.rsplit(":", 1)
-    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
-    # paho walks its whole outgoing queue on every PUBACK while below the in-flight limit:
-    # a limit of a few hundred keeps that short (65535 made a publisher quadratic).
-    client.max_inflight_messages_set(256)
-    client.max_queued_messages_set(0)
-    client.connect(host, int(port))
-    client.loop_start()
     n = len(names)
     schedule = []
     for i in range(n):
@@ -196,11 +298,10 @@ def _publisher(
     sent = np.zeros((len(schedule), 4))  # vehicle index, k, publish time, lateness
     iso = _IsoClock()
     templates = [_TEMPLATE.format(v=name, lat=48.1 + i * 1e-4) for i, name in enumerate(names)]
-    # Every payload before the start (about 1.7 KB a publish), stamped with the time it is
-    # due: the publishers share the machine with what is measured, and formatting was most
-    # of their CPU.
-    payloads = []
-    for offset, i, k in schedule:
+    # Every PUBLISH packet before the start (about 1.7 KB each), its records stamped with
+    # the time it is due: the publishers share the machine with what is measured.
+    packets = []
+    for row, (offset, i, k) in enumerate(schedule):
         due = start_at + offset
         first = k * batch
         record = templates[i]
@@ -208,8 +309,9 @@ def _publisher(
         for j in range(batch):
             h = (i * 7.0 + first + j) % 360.0
             parts.append(record % (first + j, iso(due - (batch - 1 - j)), 11.5 + j * 1e-5, h, h))
-        payloads.append((f"{prefix}/{names[i]}/heading", ("[" + ",".join(parts) + "]").encode()))
-    infos = []
+        payload = ("[" + ",".join(parts) + "]").encode()
+        packets.append(RawMqttPublisher.packet(f"{prefix}/{names[i]}/heading", payload, row))
+    client = RawMqttPublisher(host, int(port), f"bench-pub-{os.getpid()}", len(schedule))
     while time.time() < start_at:
         time.sleep(0.001)
     cpu_start_s = time.process_time()
@@ -218,18 +320,13 @@ def _publisher(
         delay = due - time.time()
         if delay > 0:
             time.sleep(delay)
-        topic, payload = payloads[row]
         t_pub = time.time()
-        infos.append(client.publish(topic, payload, qos=1))
+        client.send(row, packets[row])
         sent[row] = (i, k, t_pub, t_pub - due)
-    deadline = time.monotonic() + 120
-    for info in infos:
-        with contextlib.suppress(RuntimeError, ValueError):  # not sent: counted below
-            info.wait_for_publish(max(0.0, deadline - time.monotonic()))
     # A publish the broker never acknowledged is not the ingest's to lose.
-    acked = np.array([info.is_published() for info in infos], dtype=bool)
-    client.disconnect()
-    client.loop_stop()
+    client.wait_acked(len(schedule), 120.0)
+    acked = client.acked.copy()
+    client.close()
     cpu_s = time.process_time() - cpu_start_s
     with open(out, "wb") as f:
         pickle.dump({"names": names, "sent": sent, "acked": acked, "cpu_s": cpu_s}, f)
