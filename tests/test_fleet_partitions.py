@@ -48,9 +48,18 @@ def sql(db, text: str):
         return conn.exec_driver_sql(text).all()
 
 
-def test_headings_is_partitioned_and_the_next_days_exist_ahead(db):
-    assert sql(db, "SELECT relkind FROM pg_class WHERE oid = to_regclass('headings')") == [("p",)]
-    assert {TODAY, TODAY + 1, TODAY + 2} <= days(db)
+def test_headings_is_partitioned_and_the_next_days_exist_ahead(schema):
+    # the days ahead of the open's own clock (a run may cross midnight after the import)
+    before = partitions.day_of(time.time())
+    db = FleetDB.open(PG_URL, pg_schema=schema)
+    after = partitions.day_of(time.time())
+    try:
+        assert sql(db, "SELECT relkind FROM pg_class WHERE oid = to_regclass('headings')") == [
+            ("p",)
+        ]
+        assert any({d, d + 1, d + 2} <= days(db) for d in {before, after})
+    finally:
+        db.close()
 
 
 def test_a_record_of_a_day_without_partition_creates_it(db):
