@@ -29,7 +29,7 @@ from gyrogate.daemon.edr_component import EdrComponent
 from gyrogate.daemon.status import set_aside
 from gyrogate.daemon.stopping import StopStep
 from gyrogate.log import get_logger
-from gyrogate.records import GpsFix
+from gyrogate.records import GpsFix, ImuSeries
 from gyrogate.storage.edr import EdrStore, edr_path
 from gyrogate.storage.edr_upload import EdrUploadQueue
 from gyrogate.storage.event_outbox import EventOutbox
@@ -135,12 +135,13 @@ class DrivingEventsRunner:
 
     # -- input ------------------------------------------------------------------------
 
-    def on_block(self, block: RawBlock) -> None:
+    def on_block(self, block: RawBlock, decoded: tuple[ImuSeries, int] | None = None) -> None:
+        """decoded: the block's samples (frames_to_imu), as EdrComponent.add_block takes."""
         comp = self.component
         if comp is None:
             return
         try:
-            comp.add_block(block)
+            comp.add_block(block, decoded)
         except (ValueError, TypeError, IndexError, FloatingPointError) as exc:
             # a block the detector cannot take must not end the recording: counted, once logged
             self.errors += 1

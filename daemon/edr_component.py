@@ -29,7 +29,7 @@ import numpy as np
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.estimator.events import DrivingEvent, EventDetector, EventSettings, EventState
 from gyrogate.log import get_logger
-from gyrogate.records import GpsFix
+from gyrogate.records import GpsFix, ImuSeries
 from gyrogate.storage.edr import Capture, EdrRecorder, EdrSettings, EdrStore, RunInStorage
 from gyrogate.storage.event_outbox import EventOutbox
 from gyrogate.storage.recording import frames_to_imu
@@ -104,11 +104,16 @@ class EdrComponent:
         if fix.valid and math.isfinite(fix.speed_mps):
             self._fixes.append(fix)
 
-    def add_block(self, block: RawBlock) -> list[DrivingEvent]:
-        """One RawBlock (words, t_unix_s); the driving events it completed."""
-        imu, dropped = frames_to_imu(
-            block.words, block.t_unix_s, self.gyro_range_dps, self.mounting
-        )
+    def add_block(
+        self, block: RawBlock, decoded: tuple[ImuSeries, int] | None = None
+    ) -> list[DrivingEvent]:
+        """One RawBlock (words, t_unix_s); the driving events it completed. decoded:
+        frames_to_imu's result for this block with the component's gyro range and mounting,
+        when the caller has it already (the daemon decodes each block once); None: decoded
+        here."""
+        if decoded is None:
+            decoded = frames_to_imu(block.words, block.t_unix_s, self.gyro_range_dps, self.mounting)
+        imu, dropped = decoded
         self.dropped_frames += dropped
         if self.recorder is not None:
             trigger = self._trigger(imu.t_s, imu.accel_g) if len(imu) else None

@@ -35,7 +35,7 @@ from gyrogate.estimator.api import (
     make_estimator,
 )
 from gyrogate.log import get_logger
-from gyrogate.records import GpsFix, HeadingRecord
+from gyrogate.records import GpsFix, HeadingRecord, ImuSeries
 
 if TYPE_CHECKING:
     from gyrogate.daemon.service import GatewayService
@@ -123,9 +123,15 @@ class EstimatorRunner:
             return None
         return self.pipeline.selector.status()
 
-    def on_block(self, words: np.ndarray, t_unix_s: np.ndarray) -> list[HeadingRecord]:
+    def on_block(
+        self,
+        words: np.ndarray,
+        t_unix_s: np.ndarray,
+        decoded: tuple[ImuSeries, int] | None = None,
+    ) -> list[HeadingRecord]:
+        """decoded: the block's samples (frames_to_imu), as Pipeline.add_block takes."""
         assert self.pipeline is not None
-        return self.pipeline.add_block(words, t_unix_s)
+        return self.pipeline.add_block(words, t_unix_s, decoded)
 
     def finish(self) -> list[HeadingRecord]:
         """The records of the last, partial interval (at the stop)."""

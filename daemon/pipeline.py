@@ -102,17 +102,33 @@ class Pipeline:
         self._fixes.append(fix)
         self._newest_fix_t = max(self._newest_fix_t, fix.t_unix_s)
 
-    def add_block(self, words: np.ndarray, t_unix_s: np.ndarray) -> list[HeadingRecord]:
+    def add_block(
+        self,
+        words: np.ndarray,
+        t_unix_s: np.ndarray,
+        decoded: tuple[ImuSeries, int] | None = None,
+    ) -> list[HeadingRecord]:
         """Decode one raw block; returns the heading records that became due and that the
-        record policy keeps."""
-        imu, dropped = frames_to_imu(words, t_unix_s, self.gyro_range_dps, self.mounting)
+        record policy keeps. decoded: frames_to_imu's result for this block with the
+        pipeline's gyro range and mounting, when the caller has it already (the daemon
+        decodes each block once for the pipeline and the driving events); None: decoded
+        here."""
+        if decoded is None:
+            decoded = frames_to_imu(words, t_unix_s, self.gyro_range_dps, self.mounting)
+        imu, dropped = decoded
         self.dropped_frames += dropped
         return self.add_imu(imu)
 
     def add_imu(self, imu: ImuSeries) -> list[HeadingRecord]:
-        """One decoded block (car frame, as measured): what add_block does after decoding."""
+        """One decoded block (car frame, as measured): what add_block does after decoding.
+        `imu` itself is left as it is (the driving events may hold the same samples)."""
         if self.mag_cal is not None:
-            imu.mag_gauss = apply_mag_calibration(imu.mag_gauss, *self.mag_cal)
+            imu = ImuSeries(
+                imu.t_s,
+                imu.gyro_dps,
+                imu.accel_g,
+                apply_mag_calibration(imu.mag_gauss, *self.mag_cal),
+            )
         if len(imu):
             self._blocks.append(imu)
         return self.advance()

@@ -33,11 +33,14 @@ from gyrogate.daemon.settings import needs_realtime_restart, restart_needed
 from gyrogate.daemon.stopping import StopStep
 from gyrogate.daemon.supervisor import until_end
 from gyrogate.log import get_logger
+from gyrogate.records import ImuSeries
 from gyrogate.storage import ImuConfig
+from gyrogate.storage.recording import frames_to_imu
 
 if TYPE_CHECKING:
     from gyrogate.daemon.service import GatewayService
     from gyrogate.daemon.service_settings import ServiceSettings
+    from gyrogate.drivers.adis16405.mounting import Mounting
 
 log = get_logger("gyrogate.daemon")
 
@@ -61,6 +64,8 @@ class SensorSupervisor:
         self.last_block_mono = time.monotonic()
         self.blocks_seen = 0
         self.nominal: NominalRate | None = None
+        # the gyro range and mounting the estimator and the driving events decode with
+        self._decode_as: tuple[int, Mounting] | None = None
         self._lateness_window = lateness_window
         self._last_diag_mono = -math.inf
         self._rate_window: deque[tuple[float, int]] = deque(maxlen=16)
@@ -98,6 +103,7 @@ class SensorSupervisor:
         self.nominal = NominalRate(s.imu.rate_hz)
         await h.estimation.build(dev.context, imu)
         h.events.build(imu)
+        self._decode_as = (imu.config.gyro_range_dps, imu.mounting)  # as both were built
         loop = asyncio.get_running_loop()
         blocks = self.blocks
 
@@ -216,13 +222,29 @@ class SensorSupervisor:
     def _on_block(self, block: RawBlock) -> None:
         self.last_block_mono = time.monotonic()
         self.blocks_seen += 1
+        decoded = self._decode(block)
         assert self.nominal is not None, "blocks come only once the sensor is configured"
         for nominal in self.nominal.blocks(block):
-            self._on_nominal_block(nominal)
+            # a block read at the configured rate passes NominalRate as the same object
+            self._on_nominal_block(nominal, decoded if nominal is block else None)
         # the recorder and the detector take every poll, at whatever rate it was read
-        self.host.events.on_block(block)
+        self.host.events.on_block(block, decoded)
 
-    def _on_nominal_block(self, block: RawBlock) -> None:
+    def _decode(self, block: RawBlock) -> tuple[ImuSeries, int] | None:
+        """The block's samples, decoded once for the driving events and the estimator (the
+        decode is a fair share of the work of a block); None when it does not decode, and
+        each then meets the block's fault itself, as it would alone."""
+        if self._decode_as is None:
+            return None
+        gyro_range_dps, mounting = self._decode_as
+        try:
+            return frames_to_imu(block.words, block.t_unix_s, gyro_range_dps, mounting)
+        except (ValueError, TypeError, IndexError):
+            return None
+
+    def _on_nominal_block(
+        self, block: RawBlock, decoded: tuple[ImuSeries, int] | None = None
+    ) -> None:
         h = self.host
         check = check_block(block.words)
         if self.health.observe(check, block.index) == "lost":
@@ -234,7 +256,7 @@ class SensorSupervisor:
             self._child(self._read_diag(), "diag")
         if check.unreadable < check.frames:
             h.writer.store_block(block)
-        for rec in h.estimation.on_block(block.words, block.t_unix_s):
+        for rec in h.estimation.on_block(block.words, block.t_unix_s, decoded):
             h.writer.records.put_nowait(rec)
 
     def request_rate(self, rate_hz: float | None) -> None:

@@ -74,6 +74,14 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return np.asarray(v / np.linalg.norm(v))
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors: np.cross's formula to the bit, without its ~50 us of argument
+    handling (called several times per filter update)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def frame_from(down: np.ndarray, forward: np.ndarray) -> np.ndarray:
     """R whose z row is `down` and whose x row is `forward` made perpendicular to it."""
     z = _unit(down)
@@ -83,7 +91,7 @@ def frame_from(down: np.ndarray, forward: np.ndarray) -> np.ndarray:
         x = np.eye(3)[int(np.argmin(np.abs(z)))]
         x = x - float(x @ z) * z
     x = _unit(x)
-    return np.vstack([x, np.cross(z, x), z])
+    return np.vstack([x, _cross3(z, x), z])
 
 
 def coarse_rotation(f_g: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
@@ -194,7 +202,7 @@ class MountingLearner:
     def _basis(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Two horizontal axes e1, e2 = down x e1 (a right-handed level pair)."""
         e1 = frame_from(down, np.eye(3)[int(np.argmin(np.abs(down)))])[0]
-        return e1, np.cross(down, e1)
+        return e1, _cross3(down, e1)
 
     def _fit(self) -> tuple[float, float, float] | None:
         """(yaw of forward in the level basis, rad; gain k; sigma of the yaw, rad)."""
