@@ -190,6 +190,18 @@ class EventState:
         return cls(**d)
 
 
+def median_of(x: np.ndarray) -> float:
+    """np.median of a 1-D float array, to the bit (the middle value, or the mean of the two
+    middle ones; NaN if any is NaN), without np.median's general machinery, which costs
+    tens of microseconds on a block's 40 values."""
+    n = len(x)
+    if n == 0 or np.isnan(x).any():
+        return float(np.median(x))  # NaN, with np.median's warning for an empty array
+    k = n // 2
+    part = np.partition(x, (k - 1, k) if n % 2 == 0 else k)
+    return float(part[k]) if n % 2 else (float(part[k - 1]) + float(part[k])) / 2.0
+
+
 def _ema(x: np.ndarray, y0: np.ndarray, alpha: float) -> np.ndarray:
     """First-order low-pass y[n] = alpha y[n-1] + (1 - alpha) x[n], vectorized in chunks short
     enough that alpha**-n stays well inside float64."""
@@ -234,7 +246,7 @@ class EventDetector:
         if len(t) == 0:
             return self._release(fixes, st.t_last_s)
         if len(t) > 1:
-            dt = max(1e-4, float(np.median(np.diff(t))))
+            dt = max(1e-4, median_of(np.diff(t)))
         elif st.t_last_s is not None:
             dt = min(0.1, max(1e-4, float(t[0]) - st.t_last_s))
         else:
@@ -336,7 +348,7 @@ class EventDetector:
         edge = cfg.impact_edge_g if kind == "impact" else threshold
         above = (value > min(edge, threshold)) & ok
         out: list[dict[str, Any]] = []
-        edges = np.flatnonzero(np.diff(above.astype(np.int8))) + 1
+        edges = np.nonzero(above[1:] != above[:-1])[0] + 1  # where `above` changes
         bounds = np.concatenate([[0], edges, [len(t)]])
         for lo, hi in itertools.pairwise(bounds):
             if lo == hi:

@@ -8,6 +8,7 @@ above their data bits.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -316,6 +317,31 @@ class BurstBlock:
         return len(self.supply_v)
 
 
+@functools.lru_cache(maxsize=16)
+def _vector_columns(
+    gyro_range_dps: int,
+    permutation: tuple[int, ...] | None,
+    signs: tuple[float, ...] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """For the nine vector words (gyro, accelerometer, magnetometer; sensor axes): which one
+    each output column takes, and its scale (units per LSB, times the mounting's sign).
+    Made once per configuration: a block is decoded with one gather and one multiply, which
+    gives the same bits as scaling first and mapping the axes after (a sign of +-1 is exact).
+    """
+    scale = np.repeat(
+        np.array([gyro_scale_dps(gyro_range_dps), r.ACCEL_G_PER_LSB, r.MAG_GAUSS_PER_LSB]), 3
+    )
+    idx = np.arange(9, dtype=np.intp)
+    if permutation is not None:
+        perm = np.asarray(permutation, dtype=np.intp)
+        sg = np.asarray(signs if signs is not None else (1.0, 1.0, 1.0), dtype=np.float64)
+        idx = np.concatenate([perm, perm + 3, perm + 6])
+        scale = scale[idx] * np.tile(sg, 3)
+    idx.setflags(write=False)  # shared by every call with this configuration
+    scale.setflags(write=False)
+    return idx, scale
+
+
 def decode_burst_block(
     words: np.ndarray,
     gyro_range_dps: int = 300,
@@ -333,17 +359,15 @@ def decode_burst_block(
         raise ValueError(f"burst words must have shape (N, {r.BURST_WORDS}), got {w.shape}")
     w = w.astype(np.int32, copy=False) & 0xFFFF
     s = ((w[:, 1:10] & MASK14) ^ 0x2000) - 0x2000
-    vec = s.astype(np.float64)
-    vec[:, 0:3] *= gyro_scale_dps(gyro_range_dps)
-    vec[:, 3:6] *= r.ACCEL_G_PER_LSB
-    vec[:, 6:9] *= r.MAG_GAUSS_PER_LSB
+    idx, scale = _vector_columns(
+        gyro_range_dps,
+        None if permutation is None else tuple(permutation),
+        None if signs is None else tuple(signs),
+    )
+    vec = s[:, idx] * scale
+    # A lost magnetometer reads zero on all three axes, whichever way the axes are mapped.
     mag_lost = ~s[:, 6:9].any(axis=1)
     vec[mag_lost, 6:9] = np.nan
-    if permutation is not None:
-        perm = np.asarray(permutation, dtype=np.intp)
-        sg = np.asarray(signs if signs is not None else (1.0, 1.0, 1.0), dtype=np.float64)
-        idx = np.concatenate([perm, perm + 3, perm + 6])
-        vec = vec[:, idx] * np.tile(sg, 3)
     first = w[:, :1]
     uniform = (w == first).all(axis=1)
     valid = ~(uniform & ((first[:, 0] == ALL_ONES) | (first[:, 0] == 0)))
