@@ -258,7 +258,8 @@ class EventDetector:
         dyn, raw_dyn = self._dynamic(a, dt)
         ok = np.isfinite(a).all(axis=1)
         heading = None if heading_deg is None else np.asarray(heading_deg, dtype=float)
-        sat = (np.abs(np.nan_to_num(a)) >= cfg.saturation_g).any(axis=1)
+        # NaN compares false and inf true, as nan_to_num's 0 and largest float would
+        sat = (np.abs(a) >= cfg.saturation_g).any(axis=1)
 
         horiz = np.hypot(raw_dyn[:, 0], raw_dyn[:, 1])
         signals = {
@@ -301,10 +302,12 @@ class EventDetector:
     def _dynamic(self, a: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The car's own acceleration (g): smoothed x, y for the harsh events, raw x, y, z."""
         st, cfg = self.state, self.settings
-        a = np.where(np.isfinite(a), a, np.nan)
-        filled = np.where(np.isfinite(a), a, 0.0)
+        fin = np.isfinite(a)  # one mask for the block (inf made NaN stays not finite)
+        rows_ok = fin.all(axis=1)
+        a = np.where(fin, a, np.nan)
+        filled = np.where(fin, a, 0.0)
         if st.gravity_g is None:
-            first = a[np.isfinite(a).all(axis=1)]
+            first = a[rows_ok]
             st.gravity_g = list(map(float, first[0])) if len(first) else [0.0, 0.0, -1.0]
         alpha_g = math.exp(-dt / cfg.gravity_tau_s)
         # learn gravity one second at a time, from the quiet samples only
@@ -314,11 +317,11 @@ class EventDetector:
             g0 = np.array(st.gravity_g)
             seg = filled[lo : lo + step]
             h = np.hypot(seg[:, 0] - g0[0], seg[:, 1] - g0[1])
-            quiet = (h < cfg.quiet_g) & np.isfinite(a[lo : lo + step]).all(axis=1)
+            quiet = (h < cfg.quiet_g) & rows_ok[lo : lo + step]
             x = np.where(quiet[:, None], seg, g0)
             grav[lo : lo + step] = _ema(x, g0, alpha_g)
             st.gravity_g = list(map(float, grav[lo + len(seg) - 1]))
-        raw = np.where(np.isfinite(a), a - grav, 0.0)
+        raw = np.where(fin, a - grav, 0.0)
         clipped = np.clip(raw[:, :2], -cfg.grip_g, cfg.grip_g)
         alpha_s = math.exp(-dt / cfg.smooth_tau_s) if cfg.smooth_tau_s > 0 else 0.0
         smooth = _ema(clipped, np.array(st.smooth_g), alpha_s)
