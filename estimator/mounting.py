@@ -60,18 +60,25 @@ def rotation_error_deg(r_est: np.ndarray, r_true: np.ndarray) -> np.ndarray:
     e = r_est @ r_true.T
     angle = math.acos(max(-1.0, min(1.0, (float(np.trace(e)) - 1.0) / 2.0)))
     axis = np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
-    s = float(np.linalg.norm(axis))
+    s = _norm(axis)
     if s < 1e-12:
         return np.zeros(3)
     return np.asarray(np.degrees(angle) * axis / s)
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
-    return float(np.linalg.norm(rotation_error_deg(r_a, r_b)))
+    return _norm(rotation_error_deg(r_a, r_b))
+
+
+def _norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a vector, computed as it does (the square root of v.dot(v)), to the
+    bit, without its argument handling (several calls per filter update)."""
+    x = np.asarray(v, dtype=float)
+    return math.sqrt(float(x.dot(x)))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return np.asarray(v / np.linalg.norm(v))
+    return np.asarray(v / _norm(v))
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -86,7 +93,7 @@ def frame_from(down: np.ndarray, forward: np.ndarray) -> np.ndarray:
     """R whose z row is `down` and whose x row is `forward` made perpendicular to it."""
     z = _unit(down)
     x = forward - float(forward @ z) * z
-    if float(np.linalg.norm(x)) < 1e-6:
+    if _norm(x) < 1e-6:
         # Forward along down: any horizontal axis (the sensor axis most across down).
         x = np.eye(3)[int(np.argmin(np.abs(z)))]
         x = x - float(x @ z) * z
@@ -264,7 +271,7 @@ class MountingLearner:
             mean = self.sum_f / self.quiet_s
             scatter = max(self.sum_ff / self.quiet_s - float(mean @ mean), 0.0)
             n_eff = max(self.quiet_s / s.down_corr_s, 1.0)
-            tilt = math.degrees(math.sqrt(scatter / n_eff) / max(float(np.linalg.norm(mean)), 0.1))
+            tilt = math.degrees(math.sqrt(scatter / n_eff) / max(_norm(mean), 0.1))
             tilt = math.hypot(tilt, s.down_floor_deg)
         else:
             tilt = UNKNOWN_SIGMA_DEG if self.seed_down is None else 5.0
@@ -298,7 +305,7 @@ class MountingLearner:
         s = self.settings
         f = np.asarray(f_g, dtype=float)
         w = np.asarray(rate_dps, dtype=float)
-        rate = float(np.linalg.norm(w))
+        rate = _norm(w)
         alpha = min(1.0, dt_s / s.recent_tau_s)
         recent = self.recent_f
         self.recent_f = f.copy() if recent is None else recent + alpha * (f - recent)
@@ -314,7 +321,7 @@ class MountingLearner:
             if rate > s.change_turn_rate_dps:
                 evidence = _angle_deg(abs(float(w @ down)), rate) > s.change_angle_deg
             elif still:
-                f_norm = float(np.linalg.norm(f))
+                f_norm = _norm(f)
                 evidence = _angle_deg(float(-f @ down), f_norm) > s.change_angle_deg
             if evidence is not None:
                 step = dt_s if evidence else -dt_s
@@ -344,7 +351,7 @@ class MountingLearner:
         rows = [(dt, f, w) for (t, dt, f, w) in self._steps if lo < t <= hi]
         # Straight stretches only: in a turn the acceleration is across the path, which the
         # car's side slip turns away from the car's y axis by degrees.
-        if len(rows) < 2 or max(float(np.linalg.norm(w)) for _, _, w in rows) >= s.quiet_rate_dps:
+        if len(rows) < 2 or max(_norm(w) for _, _, w in rows) >= s.quiet_rate_dps:
             return False
         span = sum(dt for dt, _, _ in rows)
         f_mean = sum((f * dt for dt, f, _ in rows), np.zeros(3)) / span
