@@ -252,7 +252,8 @@ def make_router(
             result.rejects = sorted([*result.rejects, *refused], key=lambda r: r.index or 0)
         accepted = len(result.rows) - len(stored.unstorable_rows)
         if accepted:
-            await run_in_threadpool(encodings.seen, vehicle, encoding)
+            encodings.seen(vehicle, encoding)
+            await run_in_threadpool(encodings.flush)
         body_out = {
             "accepted": accepted,
             "inserted": stored.inserted,

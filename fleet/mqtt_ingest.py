@@ -528,6 +528,9 @@ class MqttIngestWorker:
         self._send_pubacks(pubacks)
         with self._unacked_lock:
             self._unacked -= len(batch)
+        # after the acks: informational, and one statement for the vehicles first heard (or
+        # heard in another encoding) in this batch
+        self.encodings.flush()
 
     def _send_edr_ack(self, vehicle: str, edr_id: int) -> None:
         """Every chunk of the window is stored: the car may free it (uplink/commands.py)."""

@@ -97,11 +97,15 @@ def validate_payload(
 
 class EncodingLog:
     """The encoding each vehicle was last heard with, written through to the database only
-    when it changes (thread-safe: the MQTT ingest's writer thread, the HTTP handlers)."""
+    when it changes. `seen` only notes a change (no I/O: the MQTT worker calls it on paho's
+    thread for every message, and a worker's first minute hears every vehicle for the first
+    time); `flush` writes the changes noted since the last one in one statement (the
+    worker's writer thread once per batch, the HTTP handler after `seen`). Thread-safe."""
 
     def __init__(self, db) -> None:
         self.db = db
         self._known: dict[str, str] = {}
+        self._pending: dict[str, dict[str, Any]] = {}
         self._lock = threading.Lock()
         self.failures = 0
 
@@ -109,24 +113,36 @@ class EncodingLog:
         with self._lock:
             if self._known.get(vehicle) == encoding:
                 return
-            row = {"vehicle": vehicle, "encoding": encoding, "since": _utc(now_s or time.time())}
-            try:
-                ensure_table(self.db, vehicle_encodings)
-                stmt = self.db._insert(vehicle_encodings).values(**row)
-                stmt = stmt.on_conflict_do_update(
-                    index_elements=["vehicle"],
-                    set_={"encoding": stmt.excluded.encoding, "since": stmt.excluded.since},
-                )
-                with self.db.engine.begin() as conn:
-                    conn.execute(stmt)
-            except SQLAlchemyError as exc:
-                # Informational only: the batch it came with is stored all the same, and the
-                # next batch of this vehicle tries the write again.
-                if self.failures == 0:
-                    log.warning("encoding.not_recorded", vehicle=vehicle, error=str(exc)[:200])
-                self.failures += 1
-                return
             self._known[vehicle] = encoding
+            self._pending[vehicle] = {
+                "vehicle": vehicle,
+                "encoding": encoding,
+                "since": _utc(now_s or time.time()),
+            }
+
+    def flush(self) -> None:
+        """Write what `seen` noted; on a database error it stays noted for the next flush
+        (informational only: the batches it came with are stored all the same)."""
+        with self._lock:
+            rows, self._pending = list(self._pending.values()), {}
+        if not rows:
+            return
+        try:
+            ensure_table(self.db, vehicle_encodings)
+            stmt = self.db._insert(vehicle_encodings)
+            stmt = stmt.on_conflict_do_update(
+                index_elements=["vehicle"],
+                set_={"encoding": stmt.excluded.encoding, "since": stmt.excluded.since},
+            )
+            with self.db.engine.begin() as conn:
+                conn.execute(stmt, rows)
+        except SQLAlchemyError as exc:
+            with self._lock:
+                for row in rows:  # a newer change noted meanwhile wins
+                    self._pending.setdefault(row["vehicle"], row)
+            if self.failures == 0:
+                log.warning("encoding.not_recorded", vehicles=len(rows), error=str(exc)[:200])
+            self.failures += 1
 
 
 def with_encodings(db, vehicles: list[dict[str, Any]]) -> list[dict[str, Any]]:
