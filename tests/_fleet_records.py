@@ -91,3 +91,13 @@ def valid_rows(records: list[dict], vehicle: str = "car-001") -> list[dict]:
     result = validate_batch(batch(records), vehicle, Limits(10**8, 10**6))
     assert result.rejects == []
     return result.rows
+
+
+# vehicle_commands as earlier versions created it (the key is the id alone), for the tests of
+# its rebuild
+OLD_COMMANDS_TABLE_DDL = (
+    "CREATE TABLE vehicle_commands (id VARCHAR(64) PRIMARY KEY, vehicle VARCHAR(64) "
+    "NOT NULL, kind VARCHAR(32) NOT NULL, until_unix_s DOUBLE PRECISION NOT NULL, "
+    "issued_at TIMESTAMP NOT NULL, operator VARCHAR(64) NOT NULL, acked_at TIMESTAMP, "
+    "accepted BOOLEAN, reason VARCHAR(200))"
+)

@@ -8,7 +8,6 @@ send the part again, stored once. Bad messages are refused with the MQTT path's 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import dataclasses
 import sys
 import threading
@@ -20,6 +19,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from gyrogate.bench.edr_uplink import frozen_window
+from gyrogate.bench.uplink_rig import Subscriber
 from gyrogate.edr_wire import SUMMARY_FORMAT, summary_message
 from gyrogate.fleet.app import create_app
 from gyrogate.fleet.command_store import (
@@ -36,22 +36,14 @@ from gyrogate.storage.edr_upload import EdrUploadQueue
 from gyrogate.uplink.service import UplinkService
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _fleet_records import OLD_COMMANDS_TABLE_DDL
+from test_edr_upload import _single_thread
 from test_fleet_db import db  # noqa: F401
 from test_uplink_http_fleet import LossyProxy, car_settings, fleet_server
 from test_uplink_mqtt import until
 
 TIMEOUT_S = 90.0  # generous: the machine is shared and its clock can stall
 BLOCKS_PER_CHUNK = 2
-
-
-def _single_thread():
-    """The daemon's rule: every statement on the recorder's file runs on one thread."""
-    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="storage")
-
-    def in_storage(fn, *args):
-        return asyncio.get_running_loop().run_in_executor(pool, fn, *args)
-
-    return pool, in_storage
 
 
 def _count(fleet: FleetDB, table, vehicle: str, edr_id: int) -> int:
@@ -182,12 +174,7 @@ def test_a_commands_table_keyed_by_id_alone_is_rebuilt_with_its_rows(db):  # noq
     # what earlier versions created: the key is the id alone
     with db.engine.begin() as conn:
         conn.exec_driver_sql("DROP TABLE vehicle_commands")  # FleetDB.open made today's
-        conn.exec_driver_sql(
-            "CREATE TABLE vehicle_commands (id VARCHAR(64) PRIMARY KEY, vehicle VARCHAR(64) "
-            "NOT NULL, kind VARCHAR(32) NOT NULL, until_unix_s DOUBLE PRECISION NOT NULL, "
-            "issued_at TIMESTAMP NOT NULL, operator VARCHAR(64) NOT NULL, acked_at TIMESTAMP, "
-            "accepted BOOLEAN, reason VARCHAR(200))"
-        )
+        conn.exec_driver_sql(OLD_COMMANDS_TABLE_DDL)
         conn.exec_driver_sql(
             "CREATE INDEX ix_vehicle_commands_vehicle ON vehicle_commands (vehicle)"
         )
@@ -255,8 +242,11 @@ def test_a_window_answered_over_http_leaves_no_retained_edr_ack_on_the_broker(tm
     topic = f"gyrogate/v1/car-001/cmd/edr-ack/{edr_id}"
     with running_broker() as broker:
         fleet_settings = dataclasses.replace(FleetSettings(), mqtt=broker.address)
-        seen: list[bytes] = []
-        watcher = _watch(broker, topic, seen)
+        watcher = Subscriber(broker.host, broker.port, topic=topic)
+
+        def seen() -> list[bytes]:
+            return [payload for _, _, payload in watcher.messages]
+
         try:
             with running_server(fleet, fleet_settings) as base:
                 car = car_settings(base, token)
@@ -275,33 +265,17 @@ def test_a_window_answered_over_http_leaves_no_retained_edr_ack_on_the_broker(tm
                             lambda: up.publisher.commands.edr_acks == 1 and car_acked(), TIMEOUT_S
                         ), up.publisher.status()
                         # the clearing follows the answer's record in the same request
-                        assert await until(lambda: b"" in seen, TIMEOUT_S), seen
+                        assert await until(lambda: b"" in seen(), TIMEOUT_S), seen()
 
                 asyncio.run(main())
                 retained = _retained(broker, "gyrogate/v1/car-001/cmd/#")
         finally:
-            watcher.loop_stop()
-            watcher.disconnect()
+            watcher.close()
             pool.shutdown()
     # published for the window, then cleared: nothing retained is left for the car
-    assert any(p and b'"edr_ack"' in p for p in seen), seen
+    assert any(p and b'"edr_ack"' in p for p in seen()), seen()
     assert retained == []
     assert edr.window(edr_id).acknowledged
     upload.close()
     edr.close()
     outbox.close()
-
-
-def _watch(broker, topic: str, seen: list[bytes]):
-    """A subscriber that keeps every payload on topic (retained or live) in `seen`."""
-    import paho.mqtt.client as mqtt
-
-    subscribed = threading.Event()
-    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv5)
-    client.on_message = lambda _c, _u, msg: seen.append(bytes(msg.payload))
-    client.on_subscribe = lambda *a: subscribed.set()
-    client.connect(broker.host, broker.port)
-    client.loop_start()
-    client.subscribe(topic, 1)
-    assert subscribed.wait(TIMEOUT_S)
-    return client

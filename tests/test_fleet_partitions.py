@@ -15,7 +15,7 @@ from gyrogate.fleet import partitions
 from gyrogate.fleet.db import FleetDB, headings
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _fleet_records import PG_URL, pg_schema, pg_unavailable, wire
+from _fleet_records import OLD_COMMANDS_TABLE_DDL, PG_URL, pg_schema, pg_unavailable, wire
 from _fleet_records import valid_rows as rows
 
 PG_WHY_NOT = pg_unavailable()
@@ -208,12 +208,7 @@ def test_fleet_processes_started_together_on_an_old_commands_table_rebuild_it_on
     first = FleetDB.open(PG_URL, pg_schema=schema)
     with first.engine.begin() as conn:
         conn.exec_driver_sql("DROP TABLE IF EXISTS vehicle_commands")
-        conn.exec_driver_sql(
-            "CREATE TABLE vehicle_commands (id VARCHAR(64) PRIMARY KEY, vehicle VARCHAR(64) "
-            "NOT NULL, kind VARCHAR(32) NOT NULL, until_unix_s DOUBLE PRECISION NOT NULL, "
-            "issued_at TIMESTAMP NOT NULL, operator VARCHAR(64) NOT NULL, acked_at TIMESTAMP, "
-            "accepted BOOLEAN, reason VARCHAR(200))"
-        )
+        conn.exec_driver_sql(OLD_COMMANDS_TABLE_DDL)
         conn.exec_driver_sql(
             "INSERT INTO vehicle_commands (id, vehicle, kind, until_unix_s, issued_at, operator)"
             f" VALUES ('old-1', 'car-001', 'live_tracking', {NOW + 600}, "
