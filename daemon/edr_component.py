@@ -27,7 +27,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gyrogate.drivers.adis16405.mounting import Mounting
-from gyrogate.estimator.events import DrivingEvent, EventDetector, EventSettings, EventState
+from gyrogate.estimator.events import (
+    DrivingEvent,
+    EventDetector,
+    EventSettings,
+    EventState,
+    median_of,
+)
 from gyrogate.log import get_logger
 from gyrogate.records import GpsFix, ImuSeries
 from gyrogate.storage.edr import Capture, EdrRecorder, EdrSettings, EdrStore, RunInStorage
@@ -195,7 +201,7 @@ class EdrComponent:
         if not edge.any():
             self._run = None
             return None
-        dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / 240.0
+        dt = median_of(np.diff(t)) if len(t) > 1 else 1.0 / 240.0
         fired = None
         for i in range(len(t)):
             if not edge[i]:

@@ -133,8 +133,11 @@ def edr_path(db_path: str | Path) -> Path:
 
 
 def _median_rate_hz(t_s: np.ndarray) -> float | None:
-    gaps = np.diff(t_s)
-    return float(1.0 / np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else None
+    """1 / the median spacing of t_s; None for fewer than two distinct times."""
+    if len(t_s) < 2:
+        return None
+    median_s = float(np.median(np.diff(t_s)))
+    return 1.0 / median_s if median_s > 0 else None
 
 
 def summarize_window(

@@ -54,6 +54,22 @@ def test_summary_delta_v_of_a_half_sine_pulse():
     assert s["format"] == "gyrogate-edr-summary" and s["v"] == 1
 
 
+def test_summary_gives_each_parts_own_rate(tmp_path):
+    """A window as the daemon records it, 240 Hz up to the trigger's block and 819.2 Hz after:
+    the summary's mean rate lies between, each part's rate is its own."""
+    from gyrogate.bench.edr_uplink import frozen_window
+
+    store, edr_id = frozen_window(tmp_path / "x.edr.sqlite", EdrSettings(pre_s=1.0, post_s=1.0))
+    try:
+        window = store.summary(edr_id)["window"]
+    finally:
+        store.close()
+    # times near 1.7e9 s keep about 0.2 us: a spacing to a few parts in 1e5
+    assert window["pre_rate_hz"] == pytest.approx(240.0, rel=1e-4)
+    assert window["post_rate_hz"] == pytest.approx(819.2, rel=1e-4)
+    assert 240.0 < window["rate_hz"] < 819.2
+
+
 def test_summary_of_a_saturated_pulse_says_so():
     imu, t_trig = _series(peak_g=25.0)
     imu.accel_g[:] = np.clip(imu.accel_g, -18.0, 18.0)
