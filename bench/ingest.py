@@ -67,7 +67,8 @@ class IngestBenchConfig:
     workers: worker counts to run, one run each. batch_records: records per publish.
     publishers: publisher processes. db_url: PostgreSQL URL (a fresh schema per run) or a
     SQLite path. mqtt: HOST:PORT of a broker, None: a private mosquitto.
-    drain_timeout_s: how long to wait after publishing for the last rows."""
+    drain_timeout_s: how long to wait after publishing for the last rows.
+    worker_settings: (name, TOML value) pairs added to each worker's configuration."""
 
     vehicles: int = 5000
     seconds: float = 20.0
@@ -77,6 +78,8 @@ class IngestBenchConfig:
     db_url: str = DEFAULT_PG
     mqtt: str | None = None
     drain_timeout_s: float = 60.0
+    # extra `fleet worker` settings (fleet.settings.FleetSettings), e.g. batch_max_records
+    worker_settings: tuple[tuple[str, str], ...] = ()
 
 
 def _free_port() -> int:
@@ -344,7 +347,13 @@ def _pg_schema(db_url: str, action: str, name: str) -> None:
 
 
 def _start_workers(
-    n: int, address: str, db_url: str, schema: str | None, tmp: Path, run_id: str
+    n: int,
+    address: str,
+    db_url: str,
+    schema: str | None,
+    tmp: Path,
+    run_id: str,
+    settings: tuple[tuple[str, str], ...] = (),
 ) -> list[tuple[subprocess.Popen, Path]]:
     procs = []
     for i in range(n):
@@ -356,7 +365,7 @@ def _start_workers(
             f'mqtt = "{address}"\n'
             f'group = "bench-{run_id}"\n'
             f'topic_prefix = "bench-{run_id}/v1"\n'
-            "session_expiry_s = 60\n"
+            "session_expiry_s = 60\n" + "".join(f"{k} = {v}\n" for k, v in settings)
         )
         cmd = [sys.executable, "-m", "gyrogate", "fleet", "worker", "--config", str(conf),
                "--client-id", f"bench-{run_id}-{i}",
@@ -393,7 +402,9 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
             db = FleetDB.open(db_url, pg_schema=schema)
             # The workers take records of registered vehicles only.
             db.register_vehicles(_vehicle_names(config, run_id))
-            procs = _start_workers(workers, address, db_url, schema, tmp, run_id)
+            procs = _start_workers(
+                workers, address, db_url, schema, tmp, run_id, config.worker_settings
+            )
             try:
                 result = _publish_and_measure(
                     config, workers, address, db, tmp, run_id, [p.pid for p, _ in procs]
@@ -408,6 +419,7 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
                         p.kill()
                 db.close()
             result.update(_tally_workers(procs, tmp, result.pop("_tally")))
+            result["worker_settings"] = dict(config.worker_settings)
             if result["lost"] or result["rows_stored_twice"] or result["latency_unmatched"]:
                 # Keep the workers' logs of a bad run for a look.
                 keep = Path(tempfile.mkdtemp(prefix="gg_bench_ingest_logs_"))
@@ -548,14 +560,18 @@ def measure(
 
     keys = {(v, s) for v, s, _ in stored}
     latencies, commit_times, unmatched = [], [], 0
+    waits, transactions = [], []  # publish -> stamp, stamp -> commit returned
     for v, s, ingested_at in stored:
-        committed_s = commits.get(stamp_us(ingested_at))
+        stamp = stamp_us(ingested_at)
+        committed_s = commits.get(stamp)
         if committed_s is None:
             unmatched += 1
             continue
         commit_times.append(committed_s)
         if (v, s) in published_at:
             latencies.append(committed_s - published_at[(v, s)])
+            waits.append(stamp / 1e6 - published_at[(v, s)])
+            transactions.append(committed_s - stamp / 1e6)
     first_pub = min(published_at.values()) if published_at else 0.0
     last_commit = max(commit_times) if commit_times else first_pub
     inserted_reported = sum(int(w.get("records", 0)) for w in worker_stats)
@@ -573,6 +589,12 @@ def measure(
         "latency_p50_ms": _pct(lat, 50),
         "latency_p99_ms": _pct(lat, 99),
         "latency_max_ms": _pct(lat, 100),
+        # where the latency goes: before the batch's transaction (broker, the worker's
+        # network thread, its queue, the batch's wait) and in it (stamp to commit returned)
+        "before_transaction_p50_ms": _pct(np.array(waits), 50),
+        "before_transaction_p99_ms": _pct(np.array(waits), 99),
+        "transaction_p50_ms": _pct(np.array(transactions), 50),
+        "transaction_p99_ms": _pct(np.array(transactions), 99),
     }
 
 

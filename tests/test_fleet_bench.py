@@ -35,6 +35,9 @@ def test_latency_is_measured_to_the_logged_commit_not_the_stamp():
     out = measure(published, stored, commits, [{"records": 2, "duplicates": 0}])
     assert out["latency_p99_ms"] == pytest.approx(250.0)
     assert out["latency_unmatched"] == 0 and out["rows_stored_twice"] == 0
+    # the split: 10 ms before the transaction (broker, queue, batch), 240 ms in it
+    assert out["before_transaction_p99_ms"] == pytest.approx(10.0)
+    assert out["transaction_p99_ms"] == pytest.approx(240.0)
 
 
 def test_rows_without_a_logged_commit_are_counted_not_guessed():
@@ -60,13 +63,15 @@ def test_rows_stored_twice_fails_when_inserts_store_a_key_twice():
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/usr/sbin/mosquitto").exists(), reason="no /usr/sbin/mosquitto")
 def test_bench_ingest_small_run_on_sqlite(capsys):
-    args = ["--vehicles", "40", "--seconds", "3", "--workers", "1", "--batch", "2"]
+    args = ["--vehicles", "40", "--seconds", "3", "--workers", "1", "--batch", "2",
+            "--worker-setting", "batch_max_records=7"]  # fmt: skip
     code = main(["bench", "ingest", "--json", *args, "--publishers", "1", "--db", "sqlite"])
     assert code == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in REQUIRED:
         assert key in report
     assert report["vehicles"] == 40 and report["workers"] == 1
+    assert report["worker_settings"] == {"batch_max_records": "7"}
     # Vehicle i publishes 2 records at 2*i/40 s and every 2 s after, while before 3 s.
     expected = sum(4 if 2 * i / 40 + 2 < 3 else 2 for i in range(40))
     assert report["records"] == expected

@@ -22,6 +22,14 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--publishers", type=int, default=2, help="publisher processes (2)")
     p.add_argument("--db", default=None, help="PostgreSQL URL (a fresh schema per run) or 'sqlite'")
     p.add_argument("--mqtt", default=None, help="broker HOST:PORT (default: private mosquitto)")
+    p.add_argument(
+        "--worker-setting",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a `fleet worker` setting for every worker, as in its TOML file (repeatable), "
+        "e.g. batch_max_records=500",
+    )
     p.set_defaults(func=_run)
 
 
@@ -38,6 +46,12 @@ def _run(args: argparse.Namespace) -> int:
     if not workers or min(workers) < 1 or args.vehicles < 1 or args.batch < 1:
         raise UsageError("--workers, --vehicles and --batch must be >= 1")
     db = args.db or DEFAULT_PG
+    worker_settings = []
+    for item in args.worker_setting:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            raise UsageError(f"--worker-setting {item!r}: NAME=VALUE")
+        worker_settings.append((name.strip(), value.strip()))
     config = IngestBenchConfig(
         vehicles=args.vehicles,
         seconds=args.seconds,
@@ -46,6 +60,7 @@ def _run(args: argparse.Namespace) -> int:
         publishers=max(1, args.publishers),
         db_url=db if db != "sqlite" else "sqlite",
         mqtt=args.mqtt,
+        worker_settings=tuple(worker_settings),
     )
     report = run(config)
     print(format_table(report))
