@@ -14,7 +14,12 @@ Measured:
   (`fleet worker --commit-log`), one line per committed batch with the batch's `ingested_at`
   stamp (microseconds, the join key) and the time its commit returned. A stamp logged by two workers
   at once (the same microsecond) takes the later commit, so a collision can only overstate.
-  Rows with no logged commit are counted (`latency_unmatched`), never guessed.
+  Rows with no logged commit are counted (`latency_unmatched`), never guessed. Split at
+  the stamp: `before_transaction_*` (broker, the worker's network thread and queue, the
+  batch's wait) and `transaction_*` (the stamp to the commit returned).
+- host lateness: how late a thread of the bench that only sleeps (5 ms) woke during the
+  run (`host_lateness_p99_ms`, `host_stalls_over_{10,50,100}ms`): the machine's own stalls
+  and run-queue waits, which every process of the run sees too.
 - records/s: distinct records stored over the time from the first publish to the last commit.
 - lost: published, acknowledged by the broker, never stored. Publishes the broker had not
   acknowledged 120 s after the last (an overloaded broker or publisher) are counted apart, as
@@ -54,6 +59,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -335,6 +341,43 @@ def _publisher(
         pickle.dump({"names": names, "sent": sent, "acked": acked, "cpu_s": cpu_s}, f)
 
 
+class StallProbe:
+    """How late a thread that only sleeps wakes on this machine while the run goes on: the
+    same host stalls and run-queue waits hold up the broker, the workers and PostgreSQL, so
+    a latency tail is read beside this one (tens to hundreds of ms on a stalled VM)."""
+
+    def __init__(self, period_s: float = 0.005) -> None:
+        self.period_s = period_s
+        self.lateness_s: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stall-probe", daemon=True)
+
+    def __enter__(self) -> StallProbe:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _run(self) -> None:
+        deadline = time.monotonic() + self.period_s
+        while not self._stop.is_set():
+            time.sleep(max(0.0, deadline - time.monotonic()))
+            now = time.monotonic()
+            self.lateness_s.append(max(0.0, now - deadline))
+            # the next deadline after a stall: one stall is one late wake-up, not many
+            deadline = max(deadline + self.period_s, now)
+
+    def result(self) -> dict[str, Any]:
+        late = np.array(self.lateness_s)
+        return {
+            "host_lateness_p99_ms": _pct(late, 99),
+            "host_lateness_max_ms": _pct(late, 100),
+            **{f"host_stalls_over_{ms}ms": int(np.sum(late > ms / 1000)) for ms in (10, 50, 100)},
+        }
+
+
 def _pg_schema(db_url: str, action: str, name: str) -> None:
     import psycopg
 
@@ -479,8 +522,9 @@ def _publish_and_measure(
     while time.time() < start_at:
         time.sleep(0.005)
     cpu_before = servers_cpu_s()
-    for proc in procs:
-        proc.join(config.seconds + 120)
+    with StallProbe() as probe:
+        for proc in procs:
+            proc.join(config.seconds + 120)
     published_at: dict[tuple[str, int], float] = {}
     lateness = []
     broker_unacked = 0
@@ -524,6 +568,7 @@ def _publish_and_measure(
         "publisher_lateness_p99_ms": _pct(np.array(lateness), 99),
         "broker_unacked": broker_unacked,
         "cpu_ms_per_1k_records": cpu_ms_per_1k,
+        **probe.result(),
         "_tally": {"published_at": published_at, "stored": db.stored_keys()},
     }
 

@@ -79,3 +79,5 @@ def test_bench_ingest_small_run_on_sqlite(capsys):
     assert report["rows_stored_twice"] == 0 and report["workers_reported"] == 1
     assert report["inserted_reported"] == report["stored"] == report["records"]
     assert report["latency_unmatched"] == 0 and report["latency_p99_ms"] > 0
+    # the machine's own lateness in the same window, to read the latency tail beside
+    assert report["host_lateness_p99_ms"] >= 0 and report["host_stalls_over_10ms"] >= 0
