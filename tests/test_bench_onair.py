@@ -125,3 +125,15 @@ def test_the_command_refuses_a_bad_setting_before_running_anything(capsys):
     assert "min_angle_deg" in capsys.readouterr().err
     assert main(["bench", "onair", "--set", "no_such_key=1"]) == 2
     assert "unknown key" in capsys.readouterr().err
+
+
+def test_the_opening_window_keeps_a_steady_corner_with_fewer_records():
+    t, heading, lat, lon = square_drive()
+    p = prepared(t, heading, lat, lon)
+    window = RecordPolicySettings(max_deviation_deg=4.0, max_offset_m=4.0, max_period_s=60.0)
+    angle = score_policy(p, RecordPolicySettings(max_period_s=60.0))
+    scores = score_policy(p, window)
+    assert scores["records"] < angle["records"]
+    assert scores["heading_rebuilt_within_5deg"] >= 0.98
+    assert scores["heading_rebuilt_within_10deg"] >= 0.99
+    assert scores["track_sampling_max_m"] < 5.0
