@@ -726,7 +726,7 @@ class FusedEstimator:
         h = self.heading.compass_row(lag, d)
         hph = self.heading.predicted_var(h)
         tilt_term = math.tan(math.radians(min(abs(dip), 80.0))) * self.tilt.sigma_deg
-        var1 = s.mag.err_var_deg2 + tilt_term * tilt_term
+        var1 = s.mag.err_var_deg2 + tilt_term * tilt_term + s.mag.norm_var_deg2(norm)
         if course_recent and hph < prm.mag_judge_heading_sigma_deg**2:
             s.mag.judge(innov, hph, dt)
         if innov * innov > prm.mag_gate_sigma**2 * (hph + var1):

@@ -3,7 +3,8 @@
 Two questions per averaged field sample: is it disturbed (field norm and dip angle against the
 expected field, or a running reference learned from the drive when none is given), and how far
 can the compass be trusted (its error, learned online from innovation statistics while GPS holds
-the heading). The second matters because a car's compass may be 1-2 deg off on one road and
+the heading, plus what a norm off the expected one says of a disturbance still under the
+tolerance). The second matters because a car's compass may be 1-2 deg off on one road and
 10 deg in town; no fixed noise setting serves both.
 """
 
@@ -82,6 +83,18 @@ class MagMonitor:
         if not ok:
             self.disturbed += 1
         return bool(ok)
+
+    def norm_var_deg2(self, norm: float) -> float:
+        """The compass error a field off the expected norm may carry (deg^2): a disturbance in
+        any direction that changes the norm by a fraction f turns the heading by about
+        f / cos(dip) rad, times mag_norm_err_weight."""
+        p = self.p
+        if p.mag_norm_err_weight <= 0.0:
+            return 0.0
+        f = abs(norm / self.ref_norm - 1.0)
+        dip = min(abs(self.ref_dip), 80.0)
+        e = p.mag_norm_err_weight * math.degrees(f / math.cos(math.radians(dip)))
+        return e * e
 
     def judge(self, innov_deg: float, heading_var_deg2: float, dt_s: float) -> None:
         """Learn the compass error from an innovation taken while the heading is well known."""

@@ -384,6 +384,17 @@ class FusedParams:
         unit="deg",
         doc="Dip-angle tolerance against the expected (or learned) dip, deg.",
     )
+    mag_norm_err_weight: float = setting(
+        1.0,
+        unit="fraction",
+        doc=(
+            "A field off the expected norm by a fraction f, though within mag_norm_tol, adds "
+            "(this x f / cos(dip)) rad to the compass error in quadrature: what a disturbance "
+            "in any direction that changes the norm by f turns the heading by, about. The onset "
+            "of a disturbance is seen in the norm before it passes the tolerance. 0: none, "
+            "fraction."
+        ),
+    )
     mag_ref_time_s: float = setting(
         120.0,
         unit="s",

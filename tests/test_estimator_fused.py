@@ -16,7 +16,8 @@ import pytest
 
 from gyrogate.estimator.api import EstimatorContext, InvalidStateError, run_method
 from gyrogate.estimator.fused import FusedEstimator
-from gyrogate.estimator.fused_magcheck import tilt_compensate
+from gyrogate.estimator.fused_magcheck import MagMonitor, tilt_compensate
+from gyrogate.estimator.fused_params import FusedParams
 from gyrogate.records import GpsSeries, ImuSeries
 
 FIELD_H_G = 0.22  # horizontal field, gauss
@@ -246,6 +247,47 @@ def test_magnetic_disturbance_rejected() -> None:
     sl = slice(at(drive, 150.0), at(drive, 240.0))
     assert np.abs(err_deg(out.heading_deg[sl], drive.heading_deg[sl])).max() < 1.5
     assert est.get_state()["mag"]["disturbed"] > 100
+
+
+def test_field_off_its_norm_weighs_the_compass_less() -> None:
+    prm = FusedParams()
+    norm0 = math.hypot(FIELD_H_G, FIELD_V_G)
+    mon = MagMonitor(prm, norm0, DIP_DEG)
+    assert mon.norm_var_deg2(norm0) == 0.0
+    # 2 % off at a 62 deg dip: about 0.02 / cos(dip) rad.
+    want = math.degrees(0.02 / math.cos(math.radians(DIP_DEG)))
+    assert math.sqrt(mon.norm_var_deg2(norm0 * 1.02)) == pytest.approx(want, rel=1e-9)
+    off = MagMonitor(FusedParams(mag_norm_err_weight=0.0), norm0, DIP_DEG)
+    assert off.norm_var_deg2(norm0 * 1.02) == 0.0
+
+
+def test_fading_disturbance_in_the_dark_weighs_the_compass_less() -> None:
+    # A disturbance fixed in the world (a tunnel's reinforcement) rising and fading as a sin^2
+    # bump over 120 s while GPS is out: its flanks stay under the tolerances for many seconds,
+    # and the norm they are off by says how little the compass is then worth.
+    drive = make_drive(duration_s=360.0, gps_loss=(150.0, 330.0))
+    rel = drive.imu.t_s - drive.imu.t_s[0]
+    u = (rel - 170.0) / 120.0
+    bump = np.where((u > 0.0) & (u < 1.0), np.sin(np.pi * np.clip(u, 0.0, 1.0)) ** 2, 0.0)
+    d_ned = 0.08 * np.array([0.2, 0.9, -0.4])
+    psi = np.radians(drive.heading_deg)
+    drive.imu.mag_gauss[:, 0] += bump * (d_ned[0] * np.cos(psi) + d_ned[1] * np.sin(psi))
+    drive.imu.mag_gauss[:, 1] += bump * (-d_ned[0] * np.sin(psi) + d_ned[1] * np.cos(psi))
+    drive.imu.mag_gauss[:, 2] += bump * d_ned[2]
+    context = EstimatorContext(
+        declination_deg=0.0, mag_field_gauss=math.hypot(FIELD_H_G, FIELD_V_G), mag_dip_deg=DIP_DEG
+    )
+    sl = slice(at(drive, 150.0), at(drive, 330.0))
+    worst = {}
+    for name, params in (
+        ("now", {}),
+        ("before", {"mag_norm_err_weight": 0.0}),
+    ):
+        _, out = run(drive, context, **params)
+        worst[name] = float(np.abs(err_deg(out.heading_deg[sl], drive.heading_deg[sl])).max())
+    # Measured: 0.96 deg, and 1.23 deg with the compass weighed as before.
+    assert worst["now"] < 1.1, worst
+    assert worst["now"] < 0.85 * worst["before"], worst
 
 
 @pytest.mark.parametrize("block", [1, 7, 40, 333])

@@ -6,8 +6,8 @@ and a state saved in the format of the time before the filters were split into m
 mounting fields, no held zero-rate updates) must still load and go on to the same values.
 They were first recorded from the estimator before that split, and recorded again only when
 a change of the filter meant to move them (the commit says which and why): the last, the
-heading filter's zero-rate updates held for `zero_rate_hold_s` and the course gate at 3.5
-sigma.
+compass weighed less by how far the field's norm is off the expected one
+(`mag_norm_err_weight`).
 """
 
 from __future__ import annotations
