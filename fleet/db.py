@@ -433,12 +433,31 @@ class FleetDB:
         conn = getattr(self._local, "conn", None)
         if conn is None:
             conn = self._local.conn = self._autocommit.connect()
+            # The pinned statement goes to psycopg's own cursor, kept with the connection:
+            # SQLAlchemy's execution context and result set-up cost a batch ~0.1 ms of the
+            # writer's CPU whatever its size, the bill of small batches at low latency.
+            self._local.cursor = conn.connection.driver_connection.cursor()  # type: ignore[union-attr]
         try:
-            return int(conn.exec_driver_sql(_PG_INGEST, params).scalar_one())
-        except BaseException:
+            cursor = self._local.cursor
+            cursor.execute(_PG_INGEST, params, prepare=True)
+            row = cursor.fetchone()
+            return int(row[0])
+        except BaseException as exc:
             # Whatever failed, the next statement starts from a checked-out (pinged) one.
-            self._local.conn = None
+            self._local.conn = self._local.cursor = None
             conn.close()
+            dbapi_error = self.engine.dialect.loaded_dbapi.Error  # psycopg's
+            if isinstance(exc, dbapi_error):
+                # as SQLAlchemy raises it (IntegrityError, OperationalError, ...): the callers
+                # classify SQLAlchemy's errors; the batch's literals stay out of the message
+                raise sa_exc.DBAPIError.instance(
+                    _PG_INGEST,
+                    params,
+                    exc,
+                    dbapi_error,
+                    hide_parameters=True,
+                    dialect=self.engine.dialect,
+                ) from exc
             raise
 
     @contextlib.contextmanager
@@ -454,6 +473,7 @@ class FleetDB:
         finally:
             self._local.pinned = False
             conn, self._local.conn = getattr(self._local, "conn", None), None
+            self._local.cursor = None
             if conn is not None:
                 conn.close()
 

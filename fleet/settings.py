@@ -90,7 +90,12 @@ class FleetSettings:
         2000, doc="records written in one transaction at most", min=1, max=100_000
     )
     batch_max_wait_s: float = setting(
-        0.01, unit="s", doc="longest a received record waits for its batch to fill", min=0.0
+        0.01,
+        unit="s",
+        doc="longest a received record waits for its batch to fill; also the least time "
+        "between the starts of two batches (a batch goes at once when the last began that "
+        "long ago)",
+        min=0.0,
     )
     auto_register: bool = setting(
         False,

@@ -353,6 +353,42 @@ def test_a_record_the_database_refuses_is_counted_acked_and_the_rest_stored(brok
     db.close()
 
 
+def test_postgresql_refusals_and_a_lost_connection_through_the_pinned_cursor(broker):
+    """The worker's statement goes to psycopg's own cursor: what PostgreSQL refuses for good
+    (a check constraint) is still isolated to its record, and a connection killed under the
+    worker is still a transient error: retried, nothing lost, nothing acked before."""
+    with pg_db_or_skip() as schema:
+        app = f"gg-pinned-{schema}"  # to find this test's backends, and only them
+        db = FleetDB.open(f"{PG_URL}?application_name={app}", pg_schema=schema)
+        db.register_vehicles(["car-q"])
+        with db.engine.begin() as conn:
+            conn.exec_driver_sql("ALTER TABLE heading_keys ADD CONSTRAINT no_7 CHECK (seq <> 7)")
+        worker = MqttIngestWorker(db, settings_for(broker, "pgrefuse"), "pgrefuse-worker")
+        worker.start()
+        pub = publisher(broker)
+        try:
+            assert worker.subscribed.wait(10)
+            publish_all(pub, good_messages("car-q", 50))
+            wait_for(lambda: db.count() == 49, what="every record but seq 7")
+            with db.engine.begin() as conn:  # the writer's backend, killed between batches
+                killed = conn.exec_driver_sql(
+                    "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                    "WHERE pid <> pg_backend_pid() AND application_name = %(app)s "
+                    "AND query LIKE 'WITH r AS MATERIALIZED%%'",
+                    {"app": app},
+                ).scalar_one()
+            assert killed == 1
+            publish_all(pub, good_messages("car-q", 50, first_seq=50))
+            wait_for(lambda: db.count() == 99, what="the next 50 after the reconnection")
+        finally:
+            pub.disconnect()
+            worker.stop()
+        assert sorted(s for _, s, _ in db.stored_keys()) == [s for s in range(100) if s != 7]
+        assert worker.rejects.totals == {"unstorable": 1}
+        assert worker.stats.db_errors == 1
+        db.close()
+
+
 def test_unregistered_vehicles_are_rejected_and_counted(broker, tmp_path):
     db = FleetDB.open(str(tmp_path / "f.db"))
     db.register_vehicles(["car-ok"])
@@ -394,4 +430,40 @@ def test_auto_register_takes_new_vehicles_when_turned_on(broker, tmp_path):
         worker.stop()
     assert db.registered(["car-new"]) == {"car-new"}
     assert db.vehicles()[0]["registered"] is True
+    db.close()
+
+
+def _queued(worker: MqttIngestWorker, n_rows: int = 1) -> None:
+    from gyrogate.fleet.mqtt_ingest import _Message
+
+    worker._queue.put(_Message(1, 1, 0, "car-b", [{}] * n_rows, []))
+
+
+def test_a_message_on_an_idle_worker_does_not_wait_for_its_batch(tmp_path):
+    """No transaction began within batch_max_wait_s: what is queued goes at once (a wait of
+    60 s would hold this test for a minute)."""
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    settings = replace(FleetSettings(), batch_max_wait_s=60.0)
+    worker = MqttIngestWorker(db, settings, "idle-worker")
+    _queued(worker)
+    start = time.monotonic()
+    assert len(worker._take_batch()) == 1
+    assert time.monotonic() - start < 30.0
+    db.close()
+
+
+def test_a_batch_waits_while_the_last_transaction_began_within_the_wait(tmp_path):
+    """A transaction began just now: the next batch waits for more (here until it is full:
+    two rows), so one transaction per batch_max_wait_s at most."""
+    db = FleetDB.open(str(tmp_path / "f.db"))
+    settings = replace(FleetSettings(), batch_max_wait_s=60.0, batch_max_records=2)
+    worker = MqttIngestWorker(db, settings, "busy-worker")
+    worker._last_batch_start = time.monotonic()
+    _queued(worker)
+    taken: list = []
+    thread = threading.Thread(target=lambda: taken.append(worker._take_batch()))
+    thread.start()
+    _queued(worker)  # whenever it comes within the minute, it joins the first
+    thread.join(120)
+    assert [len(b) for b in taken] == [2]
     db.close()
