@@ -434,6 +434,7 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
     from gyrogate.fleet.db import FleetDB
 
     run_id = uuid.uuid4().hex[:8]
+    load_before = [round(x, 2) for x in os.getloadavg()]
     is_pg = config.db_url.startswith("postgresql")
     schema = f"gg_bench_{run_id}" if is_pg else None
     with tempfile.TemporaryDirectory(prefix="gg_bench_ingest_") as tmp_name:
@@ -463,6 +464,9 @@ def run_once(config: IngestBenchConfig, workers: int, address: str) -> dict:
                 db.close()
             result.update(_tally_workers(procs, tmp, result.pop("_tally")))
             result["worker_settings"] = dict(config.worker_settings)
+            # other work on the machine (1, 5, 15 min): the latency tail is read against it
+            result["load_average_before"] = load_before
+            result["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
             if result["lost"] or result["rows_stored_twice"] or result["latency_unmatched"]:
                 # Keep the workers' logs of a bad run for a look.
                 keep = Path(tempfile.mkdtemp(prefix="gg_bench_ingest_logs_"))
