@@ -177,6 +177,11 @@ class MountingLearner:
 
     def reset(self, down: np.ndarray | None) -> None:
         """Forget what was learned; `down` (sensor axes) from recent gravity if known."""
+        # What the estimate's read-outs worked out from the sums (down, the fit, the
+        # rotation, the sigmas): asked for several times per filter update and unchanged
+        # while the sums are (a drive's stretches that are neither quiet nor a fix), so kept
+        # until the next change of the sums.
+        self._memo: dict[str, Any] = {}
         self.sum_f = np.zeros(3)  # quiet specific force, g s
         self.quiet_s = 0.0
         self.sum_ff = 0.0  # sum of |f|^2 dt, g^2 s (the scatter of the quiet force)
@@ -202,9 +207,19 @@ class MountingLearner:
     # ------------------------------------------------------------------ estimate
 
     def down(self) -> np.ndarray | None:
-        if self.quiet_s > 0.0:
-            return _unit(-self.sum_f)
-        return self.seed_down
+        memo = self._memo
+        if "down" not in memo:
+            memo["down"] = _unit(-self.sum_f) if self.quiet_s > 0.0 else self.seed_down
+        down: np.ndarray | None = memo["down"]
+        return down
+
+    def _level(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """_basis of the current down (`down`, what down() gives)."""
+        memo = self._memo
+        if "level" not in memo:
+            memo["level"] = self._basis(down)
+        level: tuple[np.ndarray, np.ndarray] = memo["level"]
+        return level
 
     def _basis(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Two horizontal axes e1, e2 = down x e1 (a right-handed level pair)."""
@@ -213,10 +228,17 @@ class MountingLearner:
 
     def _fit(self) -> tuple[float, float, float] | None:
         """(yaw of forward in the level basis, rad; gain k; sigma of the yaw, rad)."""
+        memo = self._memo
+        if "fit" not in memo:
+            memo["fit"] = self._fit_sums()
+        fit: tuple[float, float, float] | None = memo["fit"]
+        return fit
+
+    def _fit_sums(self) -> tuple[float, float, float] | None:
         down = self.down()
         if down is None or self.s_cc <= 0.0 or not self.fits:
             return None
-        e1, e2 = self._basis(down)
+        e1, e2 = self._level(down)
         n = max(self.pairs, 1)
         s_dc = self.s_dc - np.outer(self.s_d, self.s_c) / n
         s_cc = self.s_cc - float(self.s_c @ self.s_c) / n
@@ -239,7 +261,7 @@ class MountingLearner:
         down = self.down()
         if fit is None or down is None:
             return None
-        e1, e2 = self._basis(down)
+        e1, e2 = self._level(down)
         return np.asarray(math.cos(fit[0]) * e1 + math.sin(fit[0]) * e2)
 
     def rotation(
@@ -252,10 +274,19 @@ class MountingLearner:
         if down is None:
             return None
         fwd = self.forward() if use_forward else None
-        if fwd is None:
-            fwd = self.forward_hint if previous is None else previous[0]
+        if fwd is not None:
+            # Then it is the sums' alone.
+            memo = self._memo
+            if "rotation" not in memo:
+                memo["rotation"] = self._rotation(down, fwd)
+            r: np.ndarray = memo["rotation"]
+            return r.copy()
+        fwd = self.forward_hint if previous is None else previous[0]
         if fwd is None:
             fwd = np.array([1.0, 0.0, 0.0])
+        return self._rotation(down, fwd)
+
+    def _rotation(self, down: np.ndarray, fwd: np.ndarray) -> np.ndarray:
         r = frame_from(down, fwd)
         if self.quiet_s > 0.0 and self.settings.road_camber_deg:
             # Gravity averaged over the roads comes out rolled right by the camber.
@@ -266,6 +297,13 @@ class MountingLearner:
 
     def sigmas_deg(self) -> tuple[float, float, float]:
         """1-sigma of roll, pitch, yaw (deg)."""
+        memo = self._memo
+        if "sigmas" not in memo:
+            memo["sigmas"] = self._sigmas_deg()
+        sigmas: tuple[float, float, float] = memo["sigmas"]
+        return sigmas
+
+    def _sigmas_deg(self) -> tuple[float, float, float]:
         s = self.settings
         if self.quiet_s > 0.0:
             mean = self.sum_f / self.quiet_s
@@ -312,6 +350,7 @@ class MountingLearner:
         self._steps.append((t_s, dt_s, f.copy(), w.copy()))
         if self.seed_down is None and self.quiet_s == 0.0:
             self.seed_down = _unit(-f)
+            self._memo = {}
         quiet = rate < s.quiet_rate_dps and (
             still or (a_long_mps2 is not None and abs(a_long_mps2) < s.quiet_accel_mps2)
         )
@@ -333,6 +372,7 @@ class MountingLearner:
             self.sum_f += f * dt_s
             self.sum_ff += float(f @ f) * dt_s
             self.quiet_s += dt_s
+            self._memo = {}
         return False
 
     def fix(self, t_s: float, speed_mps: float, latency_s: float) -> bool:
@@ -365,7 +405,7 @@ class MountingLearner:
         strong = c2 >= (s.accel_min_mps2 / G_MPS2) ** 2
         fit = self._fit()
         if strong and fit is not None and self.fits >= s.min_accel_fits:
-            e1, e2 = self._basis(down)
+            e1, e2 = self._level(down)
             # The acceleration's direction against the fit's: d c* should point along yaw.
             re = float(d @ e1) * along + float(d @ e2) * across
             im = float(d @ e2) * along - float(d @ e1) * across
@@ -376,6 +416,7 @@ class MountingLearner:
                     self._changed()
                     return True
                 return False
+        self._memo = {}
         if strong:
             self.fits += 1
         self.s_dc += np.outer(d, c)
@@ -470,6 +511,7 @@ class MountingLearner:
             self._steps.append((v[0], v[1], np.array(v[2:5]), np.array(v[5:8])))
         fix = d["fix"]
         self._fix = None if fix is None else (float(fix[0]), float(fix[1]))
+        self._memo = {}
 
 
 def wrap_pi(a: float) -> float:
