@@ -255,8 +255,7 @@ class EventDetector:
             # nothing is known of the gap: a spell does not run across it
             for run in st.runs.values():
                 run["open"] = False
-        dyn, raw_dyn = self._dynamic(a, dt)
-        ok = np.isfinite(a).all(axis=1)
+        dyn, raw_dyn, ok = self._dynamic(a, dt)
         heading = None if heading_deg is None else np.asarray(heading_deg, dtype=float)
         # NaN compares false and inf true, as nan_to_num's 0 and largest float would
         sat = (np.abs(a) >= cfg.saturation_g).any(axis=1)
@@ -299,13 +298,17 @@ class EventDetector:
         rows = zip(t[keep], v[keep], lat[keep], lon[keep], strict=True)
         return [list(map(float, r)) for r in rows]
 
-    def _dynamic(self, a: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The car's own acceleration (g): smoothed x, y for the harsh events, raw x, y, z."""
+    def _dynamic(self, a: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The car's own acceleration (g): smoothed x, y for the harsh events, raw x, y, z;
+        and which samples are finite."""
         st, cfg = self.state, self.settings
         fin = np.isfinite(a)  # one mask for the block (inf made NaN stays not finite)
         rows_ok = fin.all(axis=1)
-        a = np.where(fin, a, np.nan)
-        filled = np.where(fin, a, 0.0)
+        # A block with every sample finite (nearly all of them) needs no filling in.
+        all_ok = bool(rows_ok.all())
+        if not all_ok:
+            a = np.where(fin, a, np.nan)
+        filled = a if all_ok else np.where(fin, a, 0.0)
         if st.gravity_g is None:
             first = a[rows_ok]
             st.gravity_g = list(map(float, first[0])) if len(first) else [0.0, 0.0, -1.0]
@@ -321,12 +324,12 @@ class EventDetector:
             x = np.where(quiet[:, None], seg, g0)
             grav[lo : lo + step] = _ema(x, g0, alpha_g)
             st.gravity_g = list(map(float, grav[lo + len(seg) - 1]))
-        raw = np.where(fin, a - grav, 0.0)
+        raw = a - grav if all_ok else np.where(fin, a - grav, 0.0)
         clipped = np.clip(raw[:, :2], -cfg.grip_g, cfg.grip_g)
         alpha_s = math.exp(-dt / cfg.smooth_tau_s) if cfg.smooth_tau_s > 0 else 0.0
         smooth = _ema(clipped, np.array(st.smooth_g), alpha_s)
         st.smooth_g = list(map(float, smooth[-1]))
-        return smooth, raw
+        return smooth, raw, rows_ok
 
     def _track(
         self,
@@ -351,6 +354,12 @@ class EventDetector:
         edge = cfg.impact_edge_g if kind == "impact" else threshold
         above = (value > min(edge, threshold)) & ok
         out: list[dict[str, Any]] = []
+        if not above.any():
+            # Nearly every block of every kind: no spell, only the end of one to see to.
+            run["open"] = False
+            if run["start_s"] is not None and float(t[-1]) - run["end_s"] > gap:
+                out += self._close(kind, run, min_s)
+            return out
         edges = np.nonzero(above[1:] != above[:-1])[0] + 1  # where `above` changes
         bounds = np.concatenate([[0], edges, [len(t)]])
         for lo, hi in itertools.pairwise(bounds):
