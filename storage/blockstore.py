@@ -66,6 +66,10 @@ log = get_logger("gyrogate.storage")
 
 _MAX_RECOVERIES = 5  # corrupt files set aside by one store
 _RECOVERY_INTERVAL_S = 60.0
+# One statement for every block: built once, so a block's write does not build it anew and
+# SQLAlchemy finds its compiled form by the same object (one block's write is about a third
+# of the storage thread's work outside the fsync).
+_INSERT_BLOCK = insert(blocks)
 
 
 def wal_pages_for(max_bytes: int | None) -> int:
@@ -312,7 +316,7 @@ class BlockStore(SpaceManager, Outbox):
             }
             # The config id is read inside: after a recovery it is the new database's.
             self._write(
-                lambda conn: conn.execute(insert(blocks), {**row, "config_id": self._config_id}),
+                lambda conn: conn.execute(_INSERT_BLOCK, {**row, "config_id": self._config_id}),
                 "block",
             )
             self._next_seq = seq + 1
