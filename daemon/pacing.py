@@ -109,8 +109,20 @@ class LatenessStats:
     def count(self) -> int:
         return self._n
 
-    def percentiles_ms(self, *q: float) -> list[float]:
-        n = min(self._n, len(self._ring))
+    def percentiles_ms(self, *q: float, last: int | None = None) -> list[float]:
+        """Percentiles (ms) of the lateness kept, or of the `last` ticks' only: a window kept
+        longer (a benchmark's whole run) would otherwise cost each status a sort of it all."""
+        size = len(self._ring)
+        n = min(self._n, size)
         if n == 0:
             return [float("nan")] * len(q)
-        return [float(v) * 1e3 for v in np.percentile(self._ring[:n], q)]
+        if last is None or last >= n:
+            values = self._ring[:n]
+        else:
+            end = self._n % size  # one past the newest
+            values = (
+                self._ring[end - last : end]
+                if end >= last
+                else np.concatenate((self._ring[end - last :], self._ring[:end]))
+            )
+        return [float(v) * 1e3 for v in np.percentile(values, q)]

@@ -48,6 +48,8 @@ PROBE_TIMEOUT_S = 5.0
 REPROBE_TIMEOUT_S = 3.0
 DIAG_TIMEOUT_S = 2.0
 DIAG_INTERVAL_S = 1.0
+# The polls status.json's jitter percentiles cover (the acquisition's default window).
+STATUS_LATENESS_POLLS = 4096
 
 
 class SensorSupervisor:
@@ -313,7 +315,7 @@ class SensorSupervisor:
         self._rate_window.append((now, st.polls))
         t_old, n_old = self._rate_window[0]
         rate = (st.polls - n_old) / (now - t_old) if now > t_old else math.nan
-        p50, p99 = st.lateness.percentiles_ms(50, 99)
+        p50, p99 = st.lateness.percentiles_ms(50, 99, last=STATUS_LATENESS_POLLS)
         a.update(
             rate_hz=rate,
             poll_rate_hz=acq.rate_hz,

@@ -54,6 +54,21 @@ def test_lateness_percentiles():
     assert LatenessStats().percentiles_ms(50)[0] != LatenessStats().percentiles_ms(50)[0]
 
 
+def test_lateness_percentiles_of_the_last_ticks():
+    import numpy as np
+
+    # Before and after the ring wraps, the newest ticks across its end, and `last` beyond
+    # what is kept (the whole window, as without it).
+    for total, last in ((50, 30), (230, 40), (250, 30), (199, 99), (250, 100), (250, 500)):
+        stats = LatenessStats(window=100)
+        values = np.arange(total) * 1e-3
+        for lo in range(0, total, 7):
+            stats.add_many(values[lo : lo + 7])
+        want = np.percentile(values[-min(last, 100) :], (50, 99)) * 1e3
+        assert stats.percentiles_ms(50, 99, last=last) == want.tolist(), (total, last)
+    assert stats.percentiles_ms(50, 99, last=100) == stats.percentiles_ms(50, 99)
+
+
 def test_read_gaps_are_counted_across_blocks():
     import numpy as np
 
