@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gyrogate.drivers.adis16405.codec import decode_burst_block
+from gyrogate.drivers.adis16405.codec import decode_burst_vectors
 from gyrogate.drivers.adis16405.mounting import Mounting
 from gyrogate.records import GpsFix, GpsSeries, ImuSeries
 from gyrogate.storage.blockstore import BlockStore
@@ -37,14 +37,13 @@ def frames_to_imu(
 ) -> tuple[ImuSeries, int]:
     """Decode raw burst words (N, 12) at times t_s (N,) to car-frame samples; returns the
     readable samples and how many frames were dropped as unreadable."""
-    b = decode_burst_block(words, gyro_range_dps, mounting.permutation, mounting.signs)
-    keep = b.valid
+    gyro, accel, mag, keep = decode_burst_vectors(
+        words, gyro_range_dps, mounting.permutation, mounting.signs
+    )
     dropped = int(len(keep) - np.count_nonzero(keep))
     if dropped == 0:
-        return ImuSeries(np.asarray(t_s, float), b.gyro_dps, b.accel_g, b.mag_gauss), 0
-    return ImuSeries(
-        np.asarray(t_s, float)[keep], b.gyro_dps[keep], b.accel_g[keep], b.mag_gauss[keep]
-    ), dropped
+        return ImuSeries(np.asarray(t_s, float), gyro, accel, mag), 0
+    return ImuSeries(np.asarray(t_s, float)[keep], gyro[keep], accel[keep], mag[keep]), dropped
 
 
 def gps_series(items: Sequence[GpsFix]) -> GpsSeries:

@@ -342,6 +342,51 @@ def _vector_columns(
     return idx, scale
 
 
+def _burst_words(words: np.ndarray) -> np.ndarray:
+    w = np.asarray(words)
+    if w.ndim != 2 or w.shape[1] != r.BURST_WORDS:
+        raise ValueError(f"burst words must have shape (N, {r.BURST_WORDS}), got {w.shape}")
+    out: np.ndarray = w.astype(np.int32, copy=False) & 0xFFFF
+    return out
+
+
+def _vectors(
+    w: np.ndarray,
+    gyro_range_dps: int,
+    permutation: Sequence[int] | None,
+    signs: Sequence[float] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 9) gyro, accelerometer and magnetometer columns in the mapped axes, and which
+    frames are readable, of the int32 words `w`."""
+    s = ((w[:, 1:10] & MASK14) ^ 0x2000) - 0x2000
+    idx, scale = _vector_columns(
+        gyro_range_dps,
+        None if permutation is None else tuple(permutation),
+        None if signs is None else tuple(signs),
+    )
+    vec: np.ndarray = s[:, idx] * scale
+    # A lost magnetometer reads zero on all three axes, whichever way the axes are mapped.
+    mag_lost = ~s[:, 6:9].any(axis=1)
+    vec[mag_lost, 6:9] = np.nan
+    first = w[:, :1]
+    uniform = (w == first).all(axis=1)
+    valid: np.ndarray = ~(uniform & ((first[:, 0] == ALL_ONES) | (first[:, 0] == 0)))
+    return vec, valid
+
+
+def decode_burst_vectors(
+    words: np.ndarray,
+    gyro_range_dps: int = 300,
+    permutation: Sequence[int] | None = None,
+    signs: Sequence[float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What the estimators and the driving events take of `decode_burst_block` (gyro_dps,
+    accel_g, mag_gauss, valid), the same bits, without the supply, temperature, aux and
+    flag columns nobody reads per block."""
+    vec, valid = _vectors(_burst_words(words), gyro_range_dps, permutation, signs)
+    return vec[:, 0:3], vec[:, 3:6], vec[:, 6:9], valid
+
+
 def decode_burst_block(
     words: np.ndarray,
     gyro_range_dps: int = 300,
@@ -354,23 +399,8 @@ def decode_burst_block(
     sensor[:, permutation[i]]` for gyro, accelerometer and magnetometer alike (see
     `mounting.Mounting`); None keeps the sensor's axes.
     """
-    w = np.asarray(words)
-    if w.ndim != 2 or w.shape[1] != r.BURST_WORDS:
-        raise ValueError(f"burst words must have shape (N, {r.BURST_WORDS}), got {w.shape}")
-    w = w.astype(np.int32, copy=False) & 0xFFFF
-    s = ((w[:, 1:10] & MASK14) ^ 0x2000) - 0x2000
-    idx, scale = _vector_columns(
-        gyro_range_dps,
-        None if permutation is None else tuple(permutation),
-        None if signs is None else tuple(signs),
-    )
-    vec = s[:, idx] * scale
-    # A lost magnetometer reads zero on all three axes, whichever way the axes are mapped.
-    mag_lost = ~s[:, 6:9].any(axis=1)
-    vec[mag_lost, 6:9] = np.nan
-    first = w[:, :1]
-    uniform = (w == first).all(axis=1)
-    valid = ~(uniform & ((first[:, 0] == ALL_ONES) | (first[:, 0] == 0)))
+    w = _burst_words(words)
+    vec, valid = _vectors(w, gyro_range_dps, permutation, signs)
     temp = ((w[:, COL_TEMP] & MASK12) ^ 0x0800) - 0x0800
     return BurstBlock(
         supply_v=(w[:, COL_SUPPLY] & MASK14) * r.SUPPLY_V_PER_LSB,
