@@ -69,6 +69,12 @@ _IDENTITY = np.eye(3)
 _RELEARN_SIGMA_MAX_DEG = 10.0
 
 
+def _is_identity(r: np.ndarray) -> bool:
+    """np.array_equal(r, _IDENTITY) for a 3 x 3 rotation, without its argument handling
+    (asked at every piece of every block)."""
+    return bool((r == _IDENTITY).all())
+
+
 def _yaw_frame(yaw_deg: float) -> np.ndarray:
     """v_b = _yaw_frame(a) @ v_a for a frame b turned by yaw_deg (clockwise from above) from a."""
     y = math.radians(yaw_deg)
@@ -269,7 +275,7 @@ class FusedEstimator:
         """Samples in the car's axes, as the filters take them (v_car = mount_r @ v); a gyro
         sample that is not finite is taken as the bias alone."""
         r = self.state.mount_r
-        identity = np.array_equal(r, _IDENTITY)
+        identity = _is_identity(r)
         if not np.isfinite(g).all():
             b = self._bias() if identity else r.T @ self._bias()
             g = np.where(np.isfinite(g), g, b)
@@ -390,7 +396,7 @@ class FusedEstimator:
         pitch[i0:i1] = cum[1:, 1]
         heading[i0:i1] = (cum[1:, 2] + xh[H.MOUNT]) % 360.0
         b = (xt[T.BIAS_X], xt[T.BIAS_Y], xh[H.BIAS_Z])
-        if not np.array_equal(s.mount_r, _IDENTITY):
+        if not _is_identity(s.mount_r):
             b = tuple(s.mount_r.T @ np.array(b))  # a property of the sensor: in its axes
         bias[i0:i1] = b
         sigma[i0:i1] = s.sigma_out

@@ -25,7 +25,7 @@ def scalar_update(
         return False, s
     k = ph / s
     x += k * innov
-    p -= np.outer(k, ph)
+    p -= k[:, None] * ph[None, :]  # np.outer's own product, without its argument handling
     # Keep P symmetric against rounding over hours of updates.
     p += p.T
     p *= 0.5
