@@ -126,8 +126,11 @@ class EdrComponent:
             at = self._at_trigger(trigger[0]) if trigger else None
             self.recorder.add_block(block.words, block.t_unix_s, trigger, at)
         fixes, self._fixes = self._fixes, []
+        # Most blocks come without a fix: none given is what empty columns give.
         gps_t, gps_speed, gps_lat, gps_lon = (
-            np.array([getattr(f, k) for f in fixes], dtype=float) for k in _FIX_FIELDS
+            (np.array([getattr(f, k) for f in fixes], dtype=float) for k in _FIX_FIELDS)
+            if fixes
+            else (None, None, None, None)
         )
         heading = self._heading()
         events = self.detector.feed(
