@@ -325,7 +325,9 @@ class EventDetector:
             grav[lo : lo + step] = _ema(x, g0, alpha_g)
             st.gravity_g = list(map(float, grav[lo + len(seg) - 1]))
         raw = a - grav if all_ok else np.where(fin, a - grav, 0.0)
-        clipped = np.clip(raw[:, :2], -cfg.grip_g, cfg.grip_g)
+        # np.clip's own arithmetic (the larger, then the smaller; NaN kept) without its
+        # argument handling, a fair share of a block's cost
+        clipped = np.minimum(np.maximum(raw[:, :2], -cfg.grip_g), cfg.grip_g)
         alpha_s = math.exp(-dt / cfg.smooth_tau_s) if cfg.smooth_tau_s > 0 else 0.0
         smooth = _ema(clipped, np.array(st.smooth_g), alpha_s)
         st.smooth_g = list(map(float, smooth[-1]))
