@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 DEFAULT_DRIVES = "clean,exact,paper10,city30,long60,town"
-OTHER_BENCHES = ["realtime", "uplink", "ingest", "storage", "onair", "mounting", "edr"]
+OTHER_BENCHES = ["realtime", "blocks", "uplink", "ingest", "storage", "onair", "mounting", "edr"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
