@@ -142,6 +142,7 @@ class FusedEstimator:
         given = self.context.mounting_rpy_deg
         self._given = None if given is None else rotation_from_rpy(*given)
         self._fixes_for_learner: list[tuple[float, float]] = []
+        self._angle_kept: tuple[np.ndarray, bytes, float] | None = None
         self._bind(FusedState.initial(self.params, self.context))
         if self._given is not None:
             self.state.mount_r = self._given.copy()
@@ -604,8 +605,21 @@ class FusedEstimator:
         r_new = learner.rotation(previous=s.mount_r, use_forward=fwd_ok)
         if r_new is None:
             return
-        if changed or rotation_angle_deg(r_new, s.mount_r) > self.params.mount_reframe_deg:
+        if changed or self._angle_to_mount_deg(r_new) > self.params.mount_reframe_deg:
             self._reframe(r_new, changed)
+
+    def _angle_to_mount_deg(self, r: np.ndarray) -> float:
+        """rotation_angle_deg(r, mount_r), kept for the same r and the same mount_r (which is
+        replaced, never changed in place): while neither the learner's sums nor the samples'
+        rotation change, each filter update asks for the same angle."""
+        mount_r = self.state.mount_r
+        key = r.tobytes()
+        kept = self._angle_kept
+        if kept is not None and kept[0] is mount_r and kept[1] == key:
+            return kept[2]
+        angle = rotation_angle_deg(r, mount_r)
+        self._angle_kept = (mount_r, key, angle)
+        return angle
 
     def _reframe(self, r_new: np.ndarray, changed: bool) -> None:
         """Rotate the samples by r_new from now on, and carry the filters into the new axes:

@@ -39,6 +39,8 @@ from gyrogate.settings import setting
 
 G_MPS2 = 9.80665
 UNKNOWN_SIGMA_DEG = 180.0
+_AXES = np.eye(3)  # the sensor's axes, rows (read only)
+_AXES.setflags(write=False)
 
 
 def rotation_from_rpy(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
@@ -92,13 +94,18 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def frame_from(down: np.ndarray, forward: np.ndarray) -> np.ndarray:
     """R whose z row is `down` and whose x row is `forward` made perpendicular to it."""
     z = _unit(down)
+    x = _across(z, forward)
+    return np.vstack([x, _cross3(z, x), z])
+
+
+def _across(z: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """frame_from's x row: `forward` made perpendicular to the unit vector z, unit length."""
     x = forward - float(forward @ z) * z
     if _norm(x) < 1e-6:
         # Forward along down: any horizontal axis (the sensor axis most across down).
-        x = np.eye(3)[int(np.argmin(np.abs(z)))]
+        x = _AXES[int(np.argmin(np.abs(z)))]
         x = x - float(x @ z) * z
-    x = _unit(x)
-    return np.vstack([x, _cross3(z, x), z])
+    return _unit(x)
 
 
 def coarse_rotation(f_g: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
@@ -223,7 +230,8 @@ class MountingLearner:
 
     def _basis(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Two horizontal axes e1, e2 = down x e1 (a right-handed level pair)."""
-        e1 = frame_from(down, np.eye(3)[int(np.argmin(np.abs(down)))])[0]
+        # frame_from(...)[0] without the two rows it would make and drop
+        e1 = _across(_unit(down), _AXES[int(np.argmin(np.abs(down)))])
         return e1, _cross3(down, e1)
 
     def _fit(self) -> tuple[float, float, float] | None:
@@ -240,9 +248,11 @@ class MountingLearner:
             return None
         e1, e2 = self._level(down)
         n = max(self.pairs, 1)
-        s_dc = self.s_dc - np.outer(self.s_d, self.s_c) / n
+        # np.outer's own product (one broadcast multiply) without its argument handling
+        s_d = self.s_d[:, None]
+        s_dc = self.s_dc - s_d * self.s_c[None, :] / n
         s_cc = self.s_cc - float(self.s_c @ self.s_c) / n
-        s_dd = self.s_dd - np.outer(self.s_d, self.s_d) / n
+        s_dd = self.s_dd - s_d * self.s_d[None, :] / n
         if s_cc <= 0.0:
             return None
         sa, sb = s_dc[:, 0], s_dc[:, 1]
@@ -419,9 +429,9 @@ class MountingLearner:
         self._memo = {}
         if strong:
             self.fits += 1
-        self.s_dc += np.outer(d, c)
+        self.s_dc += d[:, None] * c[None, :]
         self.s_cc += c2
-        self.s_dd += np.outer(d, d)
+        self.s_dd += d[:, None] * d[None, :]
         self.s_d += d
         self.s_c += c
         self.pairs += 1
