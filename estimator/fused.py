@@ -143,6 +143,7 @@ class FusedEstimator:
         self._given = None if given is None else rotation_from_rpy(*given)
         self._fixes_for_learner: list[tuple[float, float]] = []
         self._angle_kept: tuple[np.ndarray, bytes, float] | None = None
+        self._identity_kept: tuple[np.ndarray, bool] | None = None
         self._bind(FusedState.initial(self.params, self.context))
         if self._given is not None:
             self.state.mount_r = self._given.copy()
@@ -276,13 +277,22 @@ class FusedEstimator:
         """Samples in the car's axes, as the filters take them (v_car = mount_r @ v); a gyro
         sample that is not finite is taken as the bias alone."""
         r = self.state.mount_r
-        identity = _is_identity(r)
+        identity = self._mount_is_identity()
         if not np.isfinite(g).all():
             b = self._bias() if identity else r.T @ self._bias()
             g = np.where(np.isfinite(g), g, b)
         if identity:
             return g, a, m
         return g @ r.T, a @ r.T, m @ r.T
+
+    def _mount_is_identity(self) -> bool:
+        """_is_identity(mount_r), kept for the same mount_r (replaced, never changed in
+        place): asked twice at every piece of every block."""
+        mount_r = self.state.mount_r
+        kept = self._identity_kept
+        if kept is None or kept[0] is not mount_r:
+            kept = self._identity_kept = (mount_r, _is_identity(mount_r))
+        return kept[1]
 
     def _bias(self) -> np.ndarray:
         xt, xh = self.state.tilt.x, self.state.heading.x
@@ -390,14 +400,14 @@ class FusedEstimator:
         cum[0] = (xt[T.ROLL], xt[T.PITCH], xh[H.PSI], s.yaw_int)
         cum[1:, :3] = (rates[:-1] + rates[1:]) * half_dt[:, None]
         cum[1:, 3] = cum[1:, 2]
-        np.cumsum(cum, axis=0, out=cum)
+        cum.cumsum(axis=0, out=cum)  # np.cumsum's own call, without its dispatch
 
         i1 = i0 + n
         roll[i0:i1] = cum[1:, 0]
         pitch[i0:i1] = cum[1:, 1]
         heading[i0:i1] = (cum[1:, 2] + xh[H.MOUNT]) % 360.0
         b = (xt[T.BIAS_X], xt[T.BIAS_Y], xh[H.BIAS_Z])
-        if not _is_identity(s.mount_r):
+        if not self._mount_is_identity():
             b = tuple(s.mount_r.T @ np.array(b))  # a property of the sensor: in its axes
         bias[i0:i1] = b
         sigma[i0:i1] = s.sigma_out

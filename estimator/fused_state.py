@@ -214,6 +214,8 @@ class FusedState:
     mag_ok: bool = False  # the compass was used at the last filter update
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNT_NAMES, 0))
     # The rotation applied to the samples (v_car = mount_r @ v_sensor) and its learning.
+    # Replaced, never changed in place: the estimator keeps what it worked out of it (is it
+    # the identity, its angle to the learned one) for as long as it is the same object.
     mount_r: np.ndarray = field(default_factory=lambda: np.eye(3))
     learner: MountingLearner = field(default_factory=MountingLearner)
 
