@@ -57,6 +57,7 @@ clean:
 SHELL := /bin/bash
 bench: $(STAMP)
 	set -o pipefail; $(BIN)/gyrogate bench realtime --json | tail -n 1 > docs/bench/realtime.json
+	set -o pipefail; $(BIN)/gyrogate bench blocks --json | tail -n 1 > docs/bench/blocks.json
 	set -o pipefail; $(BIN)/gyrogate bench uplink --json | tail -n 1 > docs/bench/uplink.json
 	set -o pipefail; $(BIN)/gyrogate bench ingest --json | tail -n 1 > docs/bench/ingest.json
 	$(BIN)/gyrogate bench onair --out docs/bench/onair.json

@@ -13,7 +13,8 @@ process's work on the machine counts less than in a wall-clock figure):
 - `events`: the fixes and the block through `EdrComponent` (crash check, the recorder's
   ring, the driving-event detector);
 - `storage`: `BlockStore.append_block`, one transaction with its fsync (the storage thread's
-  work per block; the fixes' writes are left out), on `--dir`'s filesystem.
+  work per block; the fixes' writes are left out), on `--dir`'s filesystem, in a pass over
+  the blocks of its own after the others'.
 
 Each figure is the total over the drive divided by its blocks, the least of `reps` runs
 after one not counted (every run starts from fresh objects; the first also imports and
@@ -25,6 +26,7 @@ What it leaves out is the asyncio hand-over and the thread switches around each 
 from __future__ import annotations
 
 import dataclasses
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -158,13 +160,16 @@ def _one_run(drive: Drive, directory: Path) -> dict[str, float]:
             c5 = clock()
             events.add_block(block, decoded)
             c6 = clock()
-            store.append_block(block.words, block.t_unix_s)
-            c7 = clock()
             cpu["decode"] += c3 - c2
             cpu["health"] += c4 - c3
             cpu["estimator"] += (c1 - c0) + (c5 - c4)
             cpu["events"] += (c2 - c1) + (c6 - c5)
-            cpu["storage"] += c7 - c6
+        # A pass of its own, as the storage thread is a thread of its own: between the event
+        # loop's parts its fsyncs would leave them cold caches the daemon's loop does not see.
+        c0 = clock()
+        for block in drive.blocks:
+            store.append_block(block.words, block.t_unix_s)
+        cpu["storage"] = clock() - c0
     finally:
         store.close()
         edr_store.close()
@@ -182,6 +187,7 @@ def run_blocks_bench(
     what the event loop's parts add up to (`event_loop`: all but storage)."""
     out: dict[str, Any] = {"bench": "blocks", "scenario": scenario, "seconds": seconds}
     out["reps"] = reps
+    load0 = [round(x, 2) for x in os.getloadavg()]
     for rate_hz in rates_hz:
         drive = drive_blocks(scenario, seconds, rate_hz)
         best = dict.fromkeys(PARTS, float("inf"))
@@ -196,6 +202,8 @@ def run_blocks_bench(
         us = {part: round(1e6 * s / n, 1) for part, s in best.items()}
         us["event_loop"] = round(sum(v for k, v in us.items() if k != "storage"), 1)
         out[f"{rate_hz:g}"] = {"blocks": n, "us_per_block": us}
+    # Other work on the machine slows even CPU time (caches, the other core's hyperthread).
+    out["loadavg_before_after"] = [load0, [round(x, 2) for x in os.getloadavg()]]
     return out
 
 
