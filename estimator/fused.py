@@ -69,6 +69,12 @@ _IDENTITY = np.eye(3)
 _RELEARN_SIGMA_MAX_DEG = 10.0
 
 
+def _is_identity(r: np.ndarray) -> bool:
+    """np.array_equal(r, _IDENTITY) for a 3 x 3 rotation, without its argument handling
+    (asked at every piece of every block)."""
+    return bool((r == _IDENTITY).all())
+
+
 def _yaw_frame(yaw_deg: float) -> np.ndarray:
     """v_b = _yaw_frame(a) @ v_a for a frame b turned by yaw_deg (clockwise from above) from a."""
     y = math.radians(yaw_deg)
@@ -136,6 +142,8 @@ class FusedEstimator:
         given = self.context.mounting_rpy_deg
         self._given = None if given is None else rotation_from_rpy(*given)
         self._fixes_for_learner: list[tuple[float, float]] = []
+        self._angle_kept: tuple[np.ndarray, bytes, float] | None = None
+        self._identity_kept: tuple[np.ndarray, bool] | None = None
         self._bind(FusedState.initial(self.params, self.context))
         if self._given is not None:
             self.state.mount_r = self._given.copy()
@@ -269,13 +277,22 @@ class FusedEstimator:
         """Samples in the car's axes, as the filters take them (v_car = mount_r @ v); a gyro
         sample that is not finite is taken as the bias alone."""
         r = self.state.mount_r
-        identity = np.array_equal(r, _IDENTITY)
+        identity = self._mount_is_identity()
         if not np.isfinite(g).all():
             b = self._bias() if identity else r.T @ self._bias()
             g = np.where(np.isfinite(g), g, b)
         if identity:
             return g, a, m
         return g @ r.T, a @ r.T, m @ r.T
+
+    def _mount_is_identity(self) -> bool:
+        """_is_identity(mount_r), kept for the same mount_r (replaced, never changed in
+        place): asked twice at every piece of every block."""
+        mount_r = self.state.mount_r
+        kept = self._identity_kept
+        if kept is None or kept[0] is not mount_r:
+            kept = self._identity_kept = (mount_r, _is_identity(mount_r))
+        return kept[1]
 
     def _bias(self) -> np.ndarray:
         xt, xh = self.state.tilt.x, self.state.heading.x
@@ -383,14 +400,14 @@ class FusedEstimator:
         cum[0] = (xt[T.ROLL], xt[T.PITCH], xh[H.PSI], s.yaw_int)
         cum[1:, :3] = (rates[:-1] + rates[1:]) * half_dt[:, None]
         cum[1:, 3] = cum[1:, 2]
-        np.cumsum(cum, axis=0, out=cum)
+        cum.cumsum(axis=0, out=cum)  # np.cumsum's own call, without its dispatch
 
         i1 = i0 + n
         roll[i0:i1] = cum[1:, 0]
         pitch[i0:i1] = cum[1:, 1]
         heading[i0:i1] = (cum[1:, 2] + xh[H.MOUNT]) % 360.0
         b = (xt[T.BIAS_X], xt[T.BIAS_Y], xh[H.BIAS_Z])
-        if not np.array_equal(s.mount_r, _IDENTITY):
+        if not self._mount_is_identity():
             b = tuple(s.mount_r.T @ np.array(b))  # a property of the sensor: in its axes
         bias[i0:i1] = b
         sigma[i0:i1] = s.sigma_out
@@ -598,8 +615,21 @@ class FusedEstimator:
         r_new = learner.rotation(previous=s.mount_r, use_forward=fwd_ok)
         if r_new is None:
             return
-        if changed or rotation_angle_deg(r_new, s.mount_r) > self.params.mount_reframe_deg:
+        if changed or self._angle_to_mount_deg(r_new) > self.params.mount_reframe_deg:
             self._reframe(r_new, changed)
+
+    def _angle_to_mount_deg(self, r: np.ndarray) -> float:
+        """rotation_angle_deg(r, mount_r), kept for the same r and the same mount_r (which is
+        replaced, never changed in place): while neither the learner's sums nor the samples'
+        rotation change, each filter update asks for the same angle."""
+        mount_r = self.state.mount_r
+        key = r.tobytes()
+        kept = self._angle_kept
+        if kept is not None and kept[0] is mount_r and kept[1] == key:
+            return kept[2]
+        angle = rotation_angle_deg(r, mount_r)
+        self._angle_kept = (mount_r, key, angle)
+        return angle
 
     def _reframe(self, r_new: np.ndarray, changed: bool) -> None:
         """Rotate the samples by r_new from now on, and carry the filters into the new axes:

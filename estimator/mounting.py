@@ -39,6 +39,8 @@ from gyrogate.settings import setting
 
 G_MPS2 = 9.80665
 UNKNOWN_SIGMA_DEG = 180.0
+_AXES = np.eye(3)  # the sensor's axes, rows (read only)
+_AXES.setflags(write=False)
 
 
 def rotation_from_rpy(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
@@ -92,13 +94,18 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def frame_from(down: np.ndarray, forward: np.ndarray) -> np.ndarray:
     """R whose z row is `down` and whose x row is `forward` made perpendicular to it."""
     z = _unit(down)
+    x = _across(z, forward)
+    return np.vstack([x, _cross3(z, x), z])
+
+
+def _across(z: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """frame_from's x row: `forward` made perpendicular to the unit vector z, unit length."""
     x = forward - float(forward @ z) * z
     if _norm(x) < 1e-6:
         # Forward along down: any horizontal axis (the sensor axis most across down).
-        x = np.eye(3)[int(np.argmin(np.abs(z)))]
+        x = _AXES[int(np.argmin(np.abs(z)))]
         x = x - float(x @ z) * z
-    x = _unit(x)
-    return np.vstack([x, _cross3(z, x), z])
+    return _unit(x)
 
 
 def coarse_rotation(f_g: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
@@ -177,6 +184,11 @@ class MountingLearner:
 
     def reset(self, down: np.ndarray | None) -> None:
         """Forget what was learned; `down` (sensor axes) from recent gravity if known."""
+        # What the estimate's read-outs worked out from the sums (down, the fit, the
+        # rotation, the sigmas): asked for several times per filter update and unchanged
+        # while the sums are (a drive's stretches that are neither quiet nor a fix), so kept
+        # until the next change of the sums.
+        self._memo: dict[str, Any] = {}
         self.sum_f = np.zeros(3)  # quiet specific force, g s
         self.quiet_s = 0.0
         self.sum_ff = 0.0  # sum of |f|^2 dt, g^2 s (the scatter of the quiet force)
@@ -202,25 +214,45 @@ class MountingLearner:
     # ------------------------------------------------------------------ estimate
 
     def down(self) -> np.ndarray | None:
-        if self.quiet_s > 0.0:
-            return _unit(-self.sum_f)
-        return self.seed_down
+        memo = self._memo
+        if "down" not in memo:
+            memo["down"] = _unit(-self.sum_f) if self.quiet_s > 0.0 else self.seed_down
+        down: np.ndarray | None = memo["down"]
+        return down
+
+    def _level(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """_basis of the current down (`down`, what down() gives)."""
+        memo = self._memo
+        if "level" not in memo:
+            memo["level"] = self._basis(down)
+        level: tuple[np.ndarray, np.ndarray] = memo["level"]
+        return level
 
     def _basis(self, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Two horizontal axes e1, e2 = down x e1 (a right-handed level pair)."""
-        e1 = frame_from(down, np.eye(3)[int(np.argmin(np.abs(down)))])[0]
+        # frame_from(...)[0] without the two rows it would make and drop
+        e1 = _across(_unit(down), _AXES[int(np.argmin(np.abs(down)))])
         return e1, _cross3(down, e1)
 
     def _fit(self) -> tuple[float, float, float] | None:
         """(yaw of forward in the level basis, rad; gain k; sigma of the yaw, rad)."""
+        memo = self._memo
+        if "fit" not in memo:
+            memo["fit"] = self._fit_sums()
+        fit: tuple[float, float, float] | None = memo["fit"]
+        return fit
+
+    def _fit_sums(self) -> tuple[float, float, float] | None:
         down = self.down()
         if down is None or self.s_cc <= 0.0 or not self.fits:
             return None
-        e1, e2 = self._basis(down)
+        e1, e2 = self._level(down)
         n = max(self.pairs, 1)
-        s_dc = self.s_dc - np.outer(self.s_d, self.s_c) / n
+        # np.outer's own product (one broadcast multiply) without its argument handling
+        s_d = self.s_d[:, None]
+        s_dc = self.s_dc - s_d * self.s_c[None, :] / n
         s_cc = self.s_cc - float(self.s_c @ self.s_c) / n
-        s_dd = self.s_dd - np.outer(self.s_d, self.s_d) / n
+        s_dd = self.s_dd - s_d * self.s_d[None, :] / n
         if s_cc <= 0.0:
             return None
         sa, sb = s_dc[:, 0], s_dc[:, 1]
@@ -239,7 +271,7 @@ class MountingLearner:
         down = self.down()
         if fit is None or down is None:
             return None
-        e1, e2 = self._basis(down)
+        e1, e2 = self._level(down)
         return np.asarray(math.cos(fit[0]) * e1 + math.sin(fit[0]) * e2)
 
     def rotation(
@@ -252,10 +284,19 @@ class MountingLearner:
         if down is None:
             return None
         fwd = self.forward() if use_forward else None
-        if fwd is None:
-            fwd = self.forward_hint if previous is None else previous[0]
+        if fwd is not None:
+            # Then it is the sums' alone.
+            memo = self._memo
+            if "rotation" not in memo:
+                memo["rotation"] = self._rotation(down, fwd)
+            r: np.ndarray = memo["rotation"]
+            return r.copy()
+        fwd = self.forward_hint if previous is None else previous[0]
         if fwd is None:
             fwd = np.array([1.0, 0.0, 0.0])
+        return self._rotation(down, fwd)
+
+    def _rotation(self, down: np.ndarray, fwd: np.ndarray) -> np.ndarray:
         r = frame_from(down, fwd)
         if self.quiet_s > 0.0 and self.settings.road_camber_deg:
             # Gravity averaged over the roads comes out rolled right by the camber.
@@ -266,6 +307,13 @@ class MountingLearner:
 
     def sigmas_deg(self) -> tuple[float, float, float]:
         """1-sigma of roll, pitch, yaw (deg)."""
+        memo = self._memo
+        if "sigmas" not in memo:
+            memo["sigmas"] = self._sigmas_deg()
+        sigmas: tuple[float, float, float] = memo["sigmas"]
+        return sigmas
+
+    def _sigmas_deg(self) -> tuple[float, float, float]:
         s = self.settings
         if self.quiet_s > 0.0:
             mean = self.sum_f / self.quiet_s
@@ -312,6 +360,7 @@ class MountingLearner:
         self._steps.append((t_s, dt_s, f.copy(), w.copy()))
         if self.seed_down is None and self.quiet_s == 0.0:
             self.seed_down = _unit(-f)
+            self._memo = {}
         quiet = rate < s.quiet_rate_dps and (
             still or (a_long_mps2 is not None and abs(a_long_mps2) < s.quiet_accel_mps2)
         )
@@ -333,6 +382,7 @@ class MountingLearner:
             self.sum_f += f * dt_s
             self.sum_ff += float(f @ f) * dt_s
             self.quiet_s += dt_s
+            self._memo = {}
         return False
 
     def fix(self, t_s: float, speed_mps: float, latency_s: float) -> bool:
@@ -365,7 +415,7 @@ class MountingLearner:
         strong = c2 >= (s.accel_min_mps2 / G_MPS2) ** 2
         fit = self._fit()
         if strong and fit is not None and self.fits >= s.min_accel_fits:
-            e1, e2 = self._basis(down)
+            e1, e2 = self._level(down)
             # The acceleration's direction against the fit's: d c* should point along yaw.
             re = float(d @ e1) * along + float(d @ e2) * across
             im = float(d @ e2) * along - float(d @ e1) * across
@@ -376,11 +426,12 @@ class MountingLearner:
                     self._changed()
                     return True
                 return False
+        self._memo = {}
         if strong:
             self.fits += 1
-        self.s_dc += np.outer(d, c)
+        self.s_dc += d[:, None] * c[None, :]
         self.s_cc += c2
-        self.s_dd += np.outer(d, d)
+        self.s_dd += d[:, None] * d[None, :]
         self.s_d += d
         self.s_c += c
         self.pairs += 1
@@ -470,6 +521,7 @@ class MountingLearner:
             self._steps.append((v[0], v[1], np.array(v[2:5]), np.array(v[5:8])))
         fix = d["fix"]
         self._fix = None if fix is None else (float(fix[0]), float(fix[1]))
+        self._memo = {}
 
 
 def wrap_pi(a: float) -> float:
