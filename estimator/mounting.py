@@ -7,7 +7,8 @@ car's FRD axes (x forward, y right, z down), with no configuration.
   stop on a slope does not decide the mounting.
 - Forward (the yaw): while the car speeds up or brakes the specific force moves along the
   car's x axis by the acceleration the GPS speed shows, and in a turn along its y axis by
-  speed x yaw rate. Between consecutive fixes, the horizontal part of the mean specific force
+  speed x yaw rate. Between fixes (consecutive ones, or with a receiver faster than
+  `fit_span_min_s` the first and last of a run), the horizontal part of the mean specific force
   minus gravity is fitted against that acceleration (along, across) as one rotation about
   down (a least-squares angle in the level plane), which is the yaw. Body pitch and roll and
   grade changes move the force along the same axes, so they scale the fit but do not turn it.
@@ -124,6 +125,13 @@ class MountingSettings:
     fix_gap_max_s: float = setting(
         1.5, unit="s", doc="longest time between two fixes whose speeds give an acceleration"
     )
+    fit_span_min_s: float = setting(
+        0.8,
+        unit="s",
+        doc="shortest stretch between the two GPS speeds that give an acceleration: a faster "
+        "receiver's fixes are taken several to a stretch (a 5 Hz receiver's speed change over "
+        "one 0.2 s interval is mostly its noise, and one filter update long)",
+    )
     road_camber_deg: float = setting(
         1.0,
         unit="deg",
@@ -159,7 +167,10 @@ class MountingSettings:
         25.0, unit="deg", doc="an acceleration this far from forward is evidence of a change"
     )
     change_evidence_s: float = setting(
-        2.0, unit="s", doc="evidence that lasts this long means the mounting changed"
+        2.0,
+        unit="s",
+        doc="evidence that lasts this long means the mounting changed (turns, standstills and "
+        "accelerations that agree with the learned axes take it back)",
     )
     recent_tau_s: float = setting(
         3.0, unit="s", doc="time constant of the recent gravity a relearning starts from"
@@ -198,6 +209,8 @@ class MountingLearner:
         self.forward_hint: np.ndarray | None = None
         self._steps: deque[tuple[float, float, np.ndarray, np.ndarray]] = deque(maxlen=40)
         self._fix: tuple[float, float] | None = None
+        # The first GPS speed of the stretch being gathered (the last one fitted or broken).
+        self._anchor: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ estimate
 
@@ -337,13 +350,20 @@ class MountingLearner:
 
     def fix(self, t_s: float, speed_mps: float, latency_s: float) -> bool:
         """One GPS speed (t_s: the fix's time, latency_s: how much older its solution is).
-        With the previous one it makes the car's acceleration (along: the speed's change;
-        across: mean speed x the yaw rate about down), fitted against the IMU's mean specific
-        force minus gravity over the same time. Returns True on a change."""
+        With the one that started the stretch (the previous one, or with fixes faster than
+        fit_span_min_s the first of a run of them) it makes the car's acceleration (along:
+        the speed's change; across: mean speed x the yaw rate about down), fitted against the
+        IMU's mean specific force minus gravity over the same time. Returns True on a
+        change."""
         s = self.settings
-        prev, self._fix = self._fix, (t_s, speed_mps)
-        if prev is None or not 0.0 < t_s - prev[0] <= s.fix_gap_max_s:
+        last, self._fix = self._fix, (t_s, speed_mps)
+        if last is None or not 0.0 < t_s - last[0] <= s.fix_gap_max_s or self._anchor is None:
+            self._anchor = (t_s, speed_mps)  # the stretch is broken: a new one starts here
             return False
+        prev = self._anchor
+        if t_s - prev[0] < s.fit_span_min_s:
+            return False  # a faster receiver: the stretch goes on to the next fix
+        self._anchor = (t_s, speed_mps)
         down = self.down()
         if down is None or self.quiet_s <= 0.0:
             return False
@@ -370,12 +390,21 @@ class MountingLearner:
             re = float(d @ e1) * along + float(d @ e2) * across
             im = float(d @ e2) * along - float(d @ e1) * across
             off = math.degrees(wrap_pi(math.atan2(im, re) - fit[0]))
+            # Evidence only when the IMU sees an acceleration as strong as the GPS does and the
+            # fit knows forward: the GPS speed's noise alone makes a "strong" acceleration now
+            # and then, against which the force of the road's changing grade points anywhere.
+            felt = math.hypot(float(d @ e1), float(d @ e2)) * G_MPS2
+            seen = felt >= s.accel_min_mps2 and math.degrees(fit[2]) < s.change_yaw_deg
+            span = t_s - prev[0]
             if abs(off) > s.change_yaw_deg:
-                self.evidence_s += t_s - prev[0]
-                if self.evidence_s >= s.change_evidence_s:
-                    self._changed()
-                    return True
+                if seen:
+                    self.evidence_s += span
+                    if self.evidence_s >= s.change_evidence_s:
+                        self._changed()
+                        return True
                 return False
+            if seen:
+                self.evidence_s = max(0.0, self.evidence_s - span)
         if strong:
             self.fits += 1
         self.s_dc += np.outer(d, c)
@@ -421,6 +450,7 @@ class MountingLearner:
             # The last filter updates' means (t, dt, f x3, rate x3) and the last GPS speed.
             "steps": [[t, dt, *f.tolist(), *w.tolist()] for t, dt, f, w in self._steps],
             "fix": None if self._fix is None else list(self._fix),
+            "anchor": None if self._anchor is None else list(self._anchor),
         }
 
     @staticmethod
@@ -442,8 +472,9 @@ class MountingLearner:
             if r.state.get(name) is not None:
                 r.array(name, (3,), 1e3)
         r.array("steps", (-1, 8), np.array([1e11, 1e6] + [1e3] * 3 + [1e4] * 3))
-        if r.state.get("fix") is not None:
-            r.array("fix", (2,), np.array([1e11, 1e4]))
+        for name in ("fix", "anchor"):
+            if r.state.get(name) is not None:
+                r.array(name, (2,), np.array([1e11, 1e4]))
 
     def set_state(self, d: Mapping[str, Any]) -> None:
         def vec(v: Any) -> np.ndarray | None:
@@ -470,6 +501,9 @@ class MountingLearner:
             self._steps.append((v[0], v[1], np.array(v[2:5]), np.array(v[5:8])))
         fix = d["fix"]
         self._fix = None if fix is None else (float(fix[0]), float(fix[1]))
+        # A state saved before stretches spanned several fixes: its last fix starts the next.
+        anchor = d.get("anchor", fix)
+        self._anchor = None if anchor is None else (float(anchor[0]), float(anchor[1]))
 
 
 def wrap_pi(a: float) -> float:
