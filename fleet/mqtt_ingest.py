@@ -29,7 +29,6 @@ resends them (same packet id, DUP set) and those copies are acked once stored ag
 from __future__ import annotations
 
 import json
-import math
 import queue
 import socket
 import ssl
@@ -286,7 +285,6 @@ class MqttIngestWorker:
         self._queue: queue.Queue[_Message] = queue.Queue()
         self._stop = threading.Event()
         self._generation = 0
-        self._last_batch_start = -math.inf  # time.monotonic() when the last batch began
         self._prefix = settings.topic_prefix.rstrip("/") + "/"
         self._vehicles = VehicleRegistry(db)
         self.encodings = EncodingLog(db)  # JSON or CBOR, per vehicle (fleet.wire_decode)
@@ -455,12 +453,10 @@ class MqttIngestWorker:
             return []
         batch = [first]
         rows = len(first.rows)
-        # One transaction per batch_max_wait_s at most, counted from the start of the last
-        # one: what queued while it ran goes at once when it ran that long (under load the
-        # transaction itself is the wait, and the batch grows with it), and a message on
-        # an idle worker waits for nothing.
-        wait_s = self.settings.batch_max_wait_s
-        deadline = min(time.monotonic() + wait_s, self._last_batch_start + wait_s)
+        # The wait after the first item is what keeps the batches large at full load (a
+        # rule that skipped it when the last transaction had run that long cut the median
+        # at 10,000 records/s from 30 to 17 ms but raised the p99 at 20,000: fleet/README.md).
+        deadline = time.monotonic() + self.settings.batch_max_wait_s
         while rows < self.settings.batch_max_records:
             timeout = deadline - time.monotonic()
             try:
@@ -595,7 +591,6 @@ class MqttIngestWorker:
             stopping = self._stop.is_set()
             batch = self._take_batch()
             if batch:
-                self._last_batch_start = time.monotonic()
                 self._commit(batch)
             # One last pass after stop() so what was received is committed and acked; what
             # arrives later stays unacknowledged and comes back to the session.

@@ -92,9 +92,7 @@ class FleetSettings:
     batch_max_wait_s: float = setting(
         0.01,
         unit="s",
-        doc="longest a received record waits for its batch to fill; also the least time "
-        "between the starts of two batches (a batch goes at once when the last began that "
-        "long ago)",
+        doc="longest a received record waits for its batch to fill",
         min=0.0,
     )
     auto_register: bool = setting(

@@ -431,39 +431,3 @@ def test_auto_register_takes_new_vehicles_when_turned_on(broker, tmp_path):
     assert db.registered(["car-new"]) == {"car-new"}
     assert db.vehicles()[0]["registered"] is True
     db.close()
-
-
-def _queued(worker: MqttIngestWorker, n_rows: int = 1) -> None:
-    from gyrogate.fleet.mqtt_ingest import _Message
-
-    worker._queue.put(_Message(1, 1, 0, "car-b", [{}] * n_rows, []))
-
-
-def test_a_message_on_an_idle_worker_does_not_wait_for_its_batch(tmp_path):
-    """No transaction began within batch_max_wait_s: what is queued goes at once (a wait of
-    60 s would hold this test for a minute)."""
-    db = FleetDB.open(str(tmp_path / "f.db"))
-    settings = replace(FleetSettings(), batch_max_wait_s=60.0)
-    worker = MqttIngestWorker(db, settings, "idle-worker")
-    _queued(worker)
-    start = time.monotonic()
-    assert len(worker._take_batch()) == 1
-    assert time.monotonic() - start < 30.0
-    db.close()
-
-
-def test_a_batch_waits_while_the_last_transaction_began_within_the_wait(tmp_path):
-    """A transaction began just now: the next batch waits for more (here until it is full:
-    two rows), so one transaction per batch_max_wait_s at most."""
-    db = FleetDB.open(str(tmp_path / "f.db"))
-    settings = replace(FleetSettings(), batch_max_wait_s=60.0, batch_max_records=2)
-    worker = MqttIngestWorker(db, settings, "busy-worker")
-    worker._last_batch_start = time.monotonic()
-    _queued(worker)
-    taken: list = []
-    thread = threading.Thread(target=lambda: taken.append(worker._take_batch()))
-    thread.start()
-    _queued(worker)  # whenever it comes within the minute, it joins the first
-    thread.join(120)
-    assert [len(b) for b in taken] == [2]
-    db.close()
