@@ -55,7 +55,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -346,8 +346,14 @@ class StallProbe:
     same host stalls and run-queue waits hold up the broker, the workers and PostgreSQL, so
     a latency tail is read beside this one (tens to hundreds of ms on a stalled VM)."""
 
-    def __init__(self, period_s: float = 0.005) -> None:
+    def __init__(
+        self,
+        period_s: float = 0.005,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         self.period_s = period_s
+        self._clock, self._sleep = clock, sleep
         self.lateness_s: list[float] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="stall-probe", daemon=True)
@@ -361,10 +367,10 @@ class StallProbe:
         self._thread.join(5)
 
     def _run(self) -> None:
-        deadline = time.monotonic() + self.period_s
+        deadline = self._clock() + self.period_s
         while not self._stop.is_set():
-            time.sleep(max(0.0, deadline - time.monotonic()))
-            now = time.monotonic()
+            self._sleep(max(0.0, deadline - self._clock()))
+            now = self._clock()
             self.lateness_s.append(max(0.0, now - deadline))
             # the next deadline after a stall: one stall is one late wake-up, not many
             deadline = max(deadline + self.period_s, now)

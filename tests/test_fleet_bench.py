@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gyrogate.bench.ingest import measure
+from gyrogate.bench.ingest import StallProbe, measure
 from gyrogate.cli import main
 from gyrogate.fleet.db import stamp_us
 
@@ -58,6 +58,26 @@ def test_rows_stored_twice_fails_when_inserts_store_a_key_twice():
     # Two copies received, one stored: at-least-once, absorbed.
     ok = measure(published, once, commits, [{"records": 1, "duplicates": 1}])
     assert ok["rows_stored_twice"] == 0 and ok["duplicates_received"] == 1
+
+
+def test_the_stall_probe_counts_one_stall_once_from_the_next_deadline():
+    """On a clock of its own: the 5 ms sleeps are on time but one, which overruns by
+    120 ms; that is one late wake-up of 120 ms, and the next deadline follows it."""
+    now = [0.0]
+    wakeups = []
+
+    def sleep(s: float) -> None:
+        now[0] += s + (0.120 if len(wakeups) == 3 else 0.0)
+        wakeups.append(now[0])
+        if len(wakeups) == 10:
+            probe._stop.set()
+
+    probe = StallProbe(period_s=0.005, clock=lambda: now[0], sleep=sleep)
+    probe._run()
+    out = probe.result()
+    assert out["host_stalls_over_100ms"] == 1 and out["host_stalls_over_10ms"] == 1
+    assert out["host_lateness_max_ms"] == pytest.approx(120.0)
+    assert sorted(probe.lateness_s)[:-1] == pytest.approx([0.0] * 9)
 
 
 @pytest.mark.slow
