@@ -31,8 +31,9 @@ from .heading import mask_windows, masked_gps
 from .peer_ins import VN100_SPEC, InsSensorSpec
 
 # Seeds the estimator and the bench were tuned and tested on: each scenario's own seed (paper10
-# and clean10 2011, city30 30, long60 60) and 7. Never scored.
-TUNING_SEEDS = (2011, 30, 60, 7)
+# and clean10 2011, city30 30, long60 60), 7, and 1-6 and 8-13 (long60's tunnel and dark
+# windows looked at on more drives than four). Never scored.
+TUNING_SEEDS = (2011, 30, 60, 7, *range(1, 7), *range(8, 14))
 # The scored seeds: never used for tuning.
 SCORED_SEEDS = (101, 102, 103, 104, 105)
 PROTOCOLS = ("fed", "masked")

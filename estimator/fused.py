@@ -334,6 +334,8 @@ class FusedEstimator:
         s.pending = []
         s.t_fix = -math.inf
         s.t_cog = -math.inf
+        s.t_cog_seen = -math.inf
+        s.t_reject0 = -math.inf
         s.still_s = 0.0
         s.zupt_held = []
         s.magcal.t_last = -math.inf
@@ -577,14 +579,22 @@ class FusedEstimator:
             # Course opposite a well-known heading: the car is reversing, not turned round.
             s.counts["cog_reverse"] += 1
             return
+        # A streak of rejections is one only while courses keep coming: a stop (or a dark
+        # window) between two rejections starts a new one, so rejections before a stop and
+        # the first biased courses of pulling away do not add up to a contradiction.
+        unbroken = t_f - s.t_cog_seen <= prm.cog_reject_gap_s
+        s.t_cog_seen = t_f
         if self.heading.course_update(innov, lag, d, rate, v, r):
             s.counts["cog_used"] += 1
             s.cog_rejects = 0
             s.t_cog = t_f
         else:
             s.counts["cog_rejected"] += 1
+            if s.cog_rejects == 0 or not unbroken:
+                s.cog_rejects = 0
+                s.t_reject0 = t_f
             s.cog_rejects += 1
-            lasting = t_f - s.t_cog >= prm.cog_reject_reset_s
+            lasting = t_f - s.t_reject0 >= prm.cog_reject_reset_s
             if s.cog_rejects >= prm.cog_reject_reset and lasting:
                 # Persistently contradicted by GPS: reopen the heading rather than stay stuck.
                 self.heading.open(innov * innov)

@@ -333,6 +333,17 @@ class FusedParams:
             "contradiction that lasts longer than such a burst does, s."
         ),
     )
+    cog_reject_gap_s: float = setting(
+        3.0,
+        unit="s",
+        doc=(
+            "Rejected courses count as one streak (cog_reject_reset, cog_reject_reset_s) only "
+            "while no more than this passes between two courses weighed: a stop or a GPS gap "
+            "starts a new streak, s. Counted from the last course taken instead, rejections "
+            "before a stop and the biased course of pulling away reopened the heading onto "
+            "a course 30 deg off."
+        ),
+    )
     gps_timeout_s: float = setting(
         2.5,
         unit="s",

@@ -125,6 +125,9 @@ def check_state(state: Any) -> None:
         r.number("cog_fix", -1e4, 1e4, optional=True)
     r.number("a_long", -1e4, 1e4)
     r.count("cog_rejects")
+    for name in ("t_reject0", "t_cog_seen"):  # absent from states saved before the streak rule
+        if name in r.state:
+            r.number(name, -_T_ABS_S, _T_ABS_S, optional=True)
     r.number("still_s", 0.0, _BIG)
     if "zupt_held" in r.state:  # absent from states saved before the updates were held
         # A held zero-rate update: t, mean z gyro, its variance, samples.
@@ -206,6 +209,8 @@ class FusedState:
     a_long: float = 0.0  # longitudinal acceleration from the GPS speed, m/s^2
     t_cog: float = -math.inf  # time of the last course taken, s
     cog_rejects: int = 0  # courses rejected in a row
+    t_reject0: float = -math.inf  # time of the first of them, s
+    t_cog_seen: float = -math.inf  # time of the last course weighed (taken or not), s
     still_s: float = 0.0  # how long the car has stood still, s
     # Heading zero-rate updates waiting out zero_rate_hold_s: t s, mean z gyro deg/s, its
     # variance (deg/s)^2, samples. At most zero_rate_hold_s / update_period_s + 1 of them.
@@ -253,6 +258,8 @@ class FusedState:
             "a_long": self.a_long,
             "t_cog": finite_or_none(self.t_cog),
             "cog_rejects": self.cog_rejects,
+            "t_reject0": finite_or_none(self.t_reject0),
+            "t_cog_seen": finite_or_none(self.t_cog_seen),
             "still_s": self.still_s,
             "zupt_held": [list(z) for z in self.zupt_held],
             "gap": self.gap,
@@ -296,6 +303,8 @@ class FusedState:
         s.a_long = float(d["a_long"])
         s.t_cog = _none_to(d["t_cog"], -math.inf)
         s.cog_rejects = int(d["cog_rejects"])
+        s.t_reject0 = _none_to(d.get("t_reject0"), -math.inf)
+        s.t_cog_seen = _none_to(d.get("t_cog_seen"), -math.inf)
         s.still_s = float(d["still_s"])
         s.zupt_held = [[float(v) for v in z] for z in d.get("zupt_held", [])]
         s.gap = bool(d["gap"])

@@ -560,6 +560,28 @@ def test_multipath_burst_does_not_pull_the_heading_onto_the_reflected_course() -
     assert est.counts["cog_rejected"] >= 4
 
 
+def test_rejections_either_side_of_a_stop_do_not_reopen_the_heading() -> None:
+    # Four courses 20 deg off just before a stop (rejected), 25 s stopped (no course), then
+    # the low-speed course of pulling away 30 deg off twice. Counted from the last course
+    # taken, the fifth rejection "lasted" 30 s and reopened the heading, the next biased
+    # course was taken in full, and the good ones after it were rejected as contradicting
+    # it: 30 deg off for 15 s (long60 tuning seed 9 did this just before a dark window).
+    drive = make_drive(duration_s=220.0, mag_loss=(0.0, 220.0))
+    rel = drive.gps.t_s - drive.imu.t_s[0]
+    before = (rel >= 150.0) & (rel < 154.0)
+    stopped = (rel >= 154.0) & (rel < 179.0)
+    pulling_away = (rel >= 179.0) & (rel < 181.0)
+    drive.gps.cog_deg[before] += 20.0
+    drive.gps.speed_mps[stopped] = 0.5
+    drive.gps.cog_deg[pulling_away] += 30.0
+    drive.gps.cog_deg[:] %= 360.0
+    est, out = run(drive)
+    assert est.counts["cog_rejected"] >= 6
+    after = (drive.imu.t_s - drive.imu.t_s[0]) >= 140.0
+    err = err_deg(out.heading_deg, drive.heading_deg)[after]
+    assert np.abs(err).max() < 2.0
+
+
 def test_a_stalled_fix_repeated_after_a_turn_is_not_taken_as_the_course() -> None:
     # The receiver's solution stalls for 8 s from the start of a turn: every fix repeats the
     # last one (speed and course to the bit), stamped anew, while the car turns 90 deg.
