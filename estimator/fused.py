@@ -336,6 +336,8 @@ class FusedEstimator:
         s.t_cog = -math.inf
         s.t_cog_seen = -math.inf
         s.t_reject0 = -math.inf
+        s.t_cog_rejected = -math.inf
+        s.cog_held = []
         s.still_s = 0.0
         s.zupt_held = []
         s.magcal.t_last = -math.inf
@@ -480,6 +482,7 @@ class FusedEstimator:
         for fix in s.pending:
             self._gps_fix(*fix)
         s.pending = []
+        self._release_courses()
 
         gps_recent = s.t_prev - s.t_fix <= prm.gps_timeout_s
         still = False
@@ -562,6 +565,27 @@ class FusedEstimator:
         s.cog_fix = cog
         if v < prm.cog_min_speed_mps or not math.isfinite(cog):
             return
+        # A heading already open (a cold start, a gap, a reopening) takes its course at once:
+        # what a burst's flank could pull it by is small beside what it does not know.
+        held = (
+            prm.cog_burst_margin_s > 0.0
+            and self.heading.output_var() < prm.cog_hold_max_sigma_deg**2
+        )
+        self._course(t_f, v, cog, held=held)
+
+    def _release_courses(self) -> None:
+        """The held courses that no rejected course followed within cog_burst_margin_s."""
+        s = self.state
+        ripe = s.t_prev - self.params.cog_burst_margin_s
+        while s.cog_held and s.cog_held[0][0] <= ripe:
+            t_f, v, cog = s.cog_held.pop(0)
+            self._course(t_f, v, cog, held=False)
+
+    def _course(self, t_f: float, v: float, cog: float, held: bool) -> None:
+        """One GPS course against the heading at its time of validity. held: a course inside
+        the gate is queued (_release_courses), not taken yet."""
+        prm = self.params
+        s = self.state
         xh = s.heading.x
         tv = t_f - xh[H.LATENCY]
         # Older than the history (or than a gap in it), or a fix timed inside a gap the IMU has
@@ -579,12 +603,26 @@ class FusedEstimator:
             # Course opposite a well-known heading: the car is reversing, not turned round.
             s.counts["cog_reverse"] += 1
             return
+        if held:
+            if self.heading.course_fits(innov, lag, d, rate, v, r):
+                if t_f - s.t_cog_rejected <= prm.cog_burst_margin_s:
+                    # Just after a rejected course: the falling flank of a burst.
+                    s.counts["cog_near_rejected"] += 1
+                else:
+                    s.cog_held.append([t_f, v, cog])
+                return
+            # The peak of a burst: its rising flank, held, goes with it.
+            near = [c for c in s.cog_held if c[0] >= t_f - prm.cog_burst_margin_s]
+            if near:
+                s.counts["cog_near_rejected"] += len(near)
+                s.cog_held = [c for c in s.cog_held if c[0] < t_f - prm.cog_burst_margin_s]
+            s.t_cog_rejected = t_f
         # A streak of rejections is one only while courses keep coming: a stop (or a dark
         # window) between two rejections starts a new one, so rejections before a stop and
         # the first biased courses of pulling away do not add up to a contradiction.
         unbroken = t_f - s.t_cog_seen <= prm.cog_reject_gap_s
         s.t_cog_seen = t_f
-        if self.heading.course_update(innov, lag, d, rate, v, r):
+        if not held and self.heading.course_update(innov, lag, d, rate, v, r):
             s.counts["cog_used"] += 1
             s.cog_rejects = 0
             s.t_cog = t_f
@@ -592,7 +630,9 @@ class FusedEstimator:
             s.counts["cog_rejected"] += 1
             if s.cog_rejects == 0 or not unbroken:
                 s.cog_rejects = 0
-                s.t_reject0 = t_f
+                # No course taken since the start (or a clock reset): nothing confirms the
+                # heading, and cog_reject_reset rejections in a row reopen it at once.
+                s.t_reject0 = t_f if math.isfinite(s.t_cog) else -math.inf
             s.cog_rejects += 1
             lasting = t_f - s.t_reject0 >= prm.cog_reject_reset_s
             if s.cog_rejects >= prm.cog_reject_reset and lasting:

@@ -95,11 +95,33 @@ class HeadingFilter:
         which was lag_s ago, the gyro having turned turned_deg since, at rate_dps then)."""
         prm = self.params
         x = self.ks.x
-        h = np.array([1.0, lag_s, -turned_deg, 0.0, 1.0, -rate_dps, rate_dps / speed_mps])
+        h = self._course_row(lag_s, turned_deg, rate_dps, speed_mps)
         ok: bool = scalar_update(x, self.ks.p, h, innov_deg, var_deg2, prm.cog_gate_sigma)[0]
         x[H.LATENCY] = min(max(x[H.LATENCY], 0.0), prm.gps_latency_max_s)
         x[H.LEVER] = min(max(x[H.LEVER], -prm.slip_lever_max_m), prm.slip_lever_max_m)
         return ok
+
+    def course_fits(
+        self,
+        innov_deg: float,
+        lag_s: float,
+        turned_deg: float,
+        rate_dps: float,
+        speed_mps: float,
+        var_deg2: float,
+    ) -> bool:
+        """Whether course_update would take this course now (inside the gate), changing
+        nothing."""
+        h = self._course_row(lag_s, turned_deg, rate_dps, speed_mps)
+        s = float(h @ self.ks.p @ h) + var_deg2
+        gate = self.params.cog_gate_sigma
+        return innov_deg * innov_deg <= gate * gate * s
+
+    @staticmethod
+    def _course_row(
+        lag_s: float, turned_deg: float, rate_dps: float, speed_mps: float
+    ) -> np.ndarray:
+        return np.array([1.0, lag_s, -turned_deg, 0.0, 1.0, -rate_dps, rate_dps / speed_mps])
 
     def compass_row(self, lag_s: float, turned_deg: float) -> np.ndarray:
         """Measurement row of a compass heading of lag_s ago (turned_deg since)."""

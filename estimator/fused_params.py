@@ -333,6 +333,26 @@ class FusedParams:
             "contradiction that lasts longer than such a burst does, s."
         ),
     )
+    cog_burst_margin_s: float = setting(
+        1.0,
+        unit="s",
+        doc=(
+            "A course inside the gate is held this long and dropped if a rejected course "
+            "comes within it, and a course this soon after a rejected one is dropped: the "
+            "rising and falling flanks of a multipath burst (a few degrees off, inside the "
+            "gate) go with its rejected peak instead of pulling the z bias, s. 0: every "
+            "course inside the gate is taken at once."
+        ),
+    )
+    cog_hold_max_sigma_deg: float = setting(
+        5.0,
+        unit="deg",
+        doc=(
+            "Courses are held (cog_burst_margin_s) only while the heading's sigma is below "
+            "this; a heading more open than that (a cold start, a gap in the samples) takes "
+            "the next course at once, deg."
+        ),
+    )
     cog_reject_gap_s: float = setting(
         3.0,
         unit="s",

@@ -78,6 +78,7 @@ _BUF_BOUND = np.array([_T_ABS_S] + [_RATE_ABS_DPS] * 3 + [_BIG] * 6 + [_ANGLE_AB
 COUNT_NAMES = (
     "cog_used",
     "cog_rejected",
+    "cog_near_rejected",
     "gps_stale",
     "gps_repeated",
     "zupt",
@@ -125,9 +126,13 @@ def check_state(state: Any) -> None:
         r.number("cog_fix", -1e4, 1e4, optional=True)
     r.number("a_long", -1e4, 1e4)
     r.count("cog_rejects")
-    for name in ("t_reject0", "t_cog_seen"):  # absent from states saved before the streak rule
+    # absent from states saved before the streak rule and the held courses
+    for name in ("t_reject0", "t_cog_seen", "t_cog_rejected"):
         if name in r.state:
             r.number(name, -_T_ABS_S, _T_ABS_S, optional=True)
+    if "cog_held" in r.state:
+        # A held course: t, speed, course.
+        r.array("cog_held", (-1, 3), np.array([_T_ABS_S, 1e4, 1e4]))
     r.number("still_s", 0.0, _BIG)
     if "zupt_held" in r.state:  # absent from states saved before the updates were held
         # A held zero-rate update: t, mean z gyro, its variance, samples.
@@ -211,6 +216,9 @@ class FusedState:
     cog_rejects: int = 0  # courses rejected in a row
     t_reject0: float = -math.inf  # time of the first of them, s
     t_cog_seen: float = -math.inf  # time of the last course weighed (taken or not), s
+    t_cog_rejected: float = -math.inf  # time of the last course rejected, s
+    # Courses inside the gate waiting out cog_burst_margin_s: t s, speed m/s, course deg.
+    cog_held: list[list[float]] = field(default_factory=list)
     still_s: float = 0.0  # how long the car has stood still, s
     # Heading zero-rate updates waiting out zero_rate_hold_s: t s, mean z gyro deg/s, its
     # variance (deg/s)^2, samples. At most zero_rate_hold_s / update_period_s + 1 of them.
@@ -260,6 +268,8 @@ class FusedState:
             "cog_rejects": self.cog_rejects,
             "t_reject0": finite_or_none(self.t_reject0),
             "t_cog_seen": finite_or_none(self.t_cog_seen),
+            "t_cog_rejected": finite_or_none(self.t_cog_rejected),
+            "cog_held": [list(c) for c in self.cog_held],
             "still_s": self.still_s,
             "zupt_held": [list(z) for z in self.zupt_held],
             "gap": self.gap,
@@ -305,6 +315,8 @@ class FusedState:
         s.cog_rejects = int(d["cog_rejects"])
         s.t_reject0 = _none_to(d.get("t_reject0"), -math.inf)
         s.t_cog_seen = _none_to(d.get("t_cog_seen"), -math.inf)
+        s.t_cog_rejected = _none_to(d.get("t_cog_rejected"), -math.inf)
+        s.cog_held = [[float(v) for v in c] for c in d.get("cog_held", [])]
         s.still_s = float(d["still_s"])
         s.zupt_held = [[float(v) for v in z] for z in d.get("zupt_held", [])]
         s.gap = bool(d["gap"])
