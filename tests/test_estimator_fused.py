@@ -560,6 +560,29 @@ def test_multipath_burst_does_not_pull_the_heading_onto_the_reflected_course() -
     assert est.counts["cog_rejected"] >= 4
 
 
+def test_a_burst_just_before_a_dark_minute_leaves_the_bias_alone() -> None:
+    # A 6 s multipath burst peaking 8 deg off, then 60 s without GPS or compass: the peak is
+    # rejected, and its flanks (a few degrees, inside the gate) go with it, so the dark minute
+    # is dead-reckoned on the bias learned before the burst.
+    def dark_max_deg(margin_s: float) -> float:
+        drive = make_drive(
+            duration_s=240.0, mag_loss=(0.0, 240.0), gps_loss=(156.0, 216.0), gyro_noise_dps=0.02
+        )
+        rel = drive.gps.t_s - drive.imu.t_s[0]
+        burst = (rel >= 150.0) & (rel < 156.0)
+        drive.gps.cog_deg[burst] += 8.0 * np.sin(np.pi * (rel[burst] - 150.0) / 6.0) ** 2
+        drive.gps.cog_deg[:] %= 360.0
+        est, out = run(drive, cog_burst_margin_s=margin_s)
+        assert est.counts["cog_rejected"] >= 1
+        r = drive.imu.t_s - drive.imu.t_s[0]
+        dark = (r >= 156.0) & (r < 216.0)
+        return float(np.abs(err_deg(out.heading_deg, drive.heading_deg)[dark]).max())
+
+    held = dark_max_deg(1.0)  # the default
+    assert held < 0.3  # 0.18: as without the burst
+    assert dark_max_deg(0.0) > held + 0.2  # 0.55: the flanks taken pulled the z bias
+
+
 def test_rejections_either_side_of_a_stop_do_not_reopen_the_heading() -> None:
     # Four courses 20 deg off just before a stop (rejected), 25 s stopped (no course), then
     # the low-speed course of pulling away 30 deg off twice. Counted from the last course
