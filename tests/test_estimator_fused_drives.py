@@ -1,10 +1,11 @@
 """The fused estimator on the simulated scenarios and on the real VN-100 town drive.
 
 These pin the accuracy the estimator has, on the scenario's own seed and a fresh one: simulated
-drives against truth, with limits close to the measured figures (0.14 / 0.17 deg RMS and 0.77 /
-0.78 deg max on paper10 with its own seed and seed 7) so that a regression fails instead of
-hiding under the product's looser promise (RMS 0.7, max 2.5 deg); the town drive under the
-masked-GPS protocol against the VN-100's own AHRS.
+drives against truth, with limits close to the measured figures (from 15 s: 0.12 / 0.14 deg RMS
+and 0.43 / 0.48 deg max on paper10 with its own seed and seed 7; within 1 deg from 10.2 s on)
+so that a regression fails instead of hiding under the product's looser promise (RMS 0.7, max
+2.5 deg, 1 deg within 20 s); the town drive under the masked-GPS protocol against the VN-100's
+own AHRS.
 """
 
 from __future__ import annotations
@@ -37,9 +38,12 @@ def test_simulated_drive_within_targets(scenario: str, seed: int | None) -> None
         t_truth - t_truth[0],
         np.unwrap(drive.truth["heading_deg"], period=360.0),
     )
-    err = _angle_err(out.heading_deg, truth)[out.t_s - out.t_s[0] > 10.0]
-    assert np.sqrt(np.mean(err * err)) < 0.25
-    assert np.abs(err).max() < 1.2
+    rel = out.t_s - out.t_s[0]
+    err = _angle_err(out.heading_deg, truth)
+    assert np.abs(err[rel > 12.0]).max() < 1.0  # the start-up is over
+    settled = err[rel > 15.0]
+    assert np.sqrt(np.mean(settled * settled)) < 0.2
+    assert np.abs(settled).max() < 0.7
     # The learned biases follow the truth's (which drifts with temperature).
     true_bias = np.column_stack([drive.truth[f"bias_{a}_dps"] for a in "xyz"])[-1]
     np.testing.assert_allclose(out.bias_dps[-1, 2], true_bias[2], atol=0.02)

@@ -5,9 +5,9 @@ tests/test_estimator_fused_pinned.py`; any restructuring must reproduce them (to
 and a state saved in the format of the time before the filters were split into modules (no
 mounting fields, no held zero-rate updates) must still load and go on to the same values.
 They were first recorded from the estimator before that split, and recorded again only when
-a change of the filter meant to move them (the commit says which and why): the last, the
-compass weighed less by how far the field's norm is off the expected one
-(`mag_norm_err_weight`).
+a change of the filter meant to move them (the commit says which and why): the last, a
+course held `cog_burst_margin_s` and dropped with a rejected course near it, and a rejection
+streak broken by a stop or a GPS gap (`cog_reject_gap_s`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ SPLIT = 7513  # where the saved state is taken: mid-block, between two filter up
 FIELDS = ("heading_deg", "heading_sigma_deg", "pitch_deg", "roll_deg")
 # Fields of the saved state added after the split: left out of the recorded state, which
 # stays in the format of that time.
-NEWER_FIELDS = ("mount_r", "mounting", "zupt_held")
+# cog_held stays: a state of the old format holds no courses, and those held at the split
+# belong to the run it continues.
+NEWER_FIELDS = ("mount_r", "mounting", "zupt_held", "t_reject0", "t_cog_seen", "t_cog_rejected")
 
 
 def _drive() -> tuple[ImuSeries, GpsSeries, dict[str, EstimatorContext]]:
