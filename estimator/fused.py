@@ -261,8 +261,11 @@ class FusedEstimator:
 
     @property
     def gps_ok(self) -> bool:
-        """A GPS course was used within the GPS timeout."""
-        return bool(self.state.t_prev - self.state.t_cog <= self.params.gps_timeout_s)
+        """A GPS course was used within the GPS timeout (plus the time a course is held:
+        cog_burst_margin_s), so that one course dropped at 1 Hz is not "GPS lost"."""
+        prm = self.params
+        age_s = self.state.t_prev - self.state.t_cog
+        return bool(age_s <= prm.gps_timeout_s + prm.cog_burst_margin_s)
 
     @property
     def mag_sigma_deg(self) -> float:
@@ -480,9 +483,11 @@ class FusedEstimator:
         red = _reduce(buf)
 
         for fix in s.pending:
+            # The held courses older than the fix by the margin first: courses in time order.
+            self._release_courses(fix[0], strictly=True)
             self._gps_fix(*fix)
         s.pending = []
-        self._release_courses()
+        self._release_courses(s.t_prev)
 
         gps_recent = s.t_prev - s.t_fix <= prm.gps_timeout_s
         still = False
@@ -565,19 +570,22 @@ class FusedEstimator:
         s.cog_fix = cog
         if v < prm.cog_min_speed_mps or not math.isfinite(cog):
             return
-        # A heading already open (a cold start, a gap, a reopening) takes its course at once:
-        # what a burst's flank could pull it by is small beside what it does not know.
+        # A heading already open wider than cog_hold_max_sigma_deg (a cold start, a gap in
+        # the samples) takes its course at once: what a burst's flank could pull it by is
+        # small beside what it does not know.
         held = (
             prm.cog_burst_margin_s > 0.0
             and self.heading.output_var() < prm.cog_hold_max_sigma_deg**2
         )
         self._course(t_f, v, cog, held=held)
 
-    def _release_courses(self) -> None:
-        """The held courses that no rejected course followed within cog_burst_margin_s."""
+    def _release_courses(self, now_s: float, strictly: bool = False) -> None:
+        """The held courses that no rejected course followed within cog_burst_margin_s of
+        them, by now_s. strictly: only those older than that, before a fix is weighed (a
+        rejection exactly the margin after a course still drops it)."""
         s = self.state
-        ripe = s.t_prev - self.params.cog_burst_margin_s
-        while s.cog_held and s.cog_held[0][0] <= ripe:
+        ripe = now_s - self.params.cog_burst_margin_s
+        while s.cog_held and (s.cog_held[0][0] < ripe if strictly else s.cog_held[0][0] <= ripe):
             t_f, v, cog = s.cog_held.pop(0)
             self._course(t_f, v, cog, held=False)
 
@@ -603,31 +611,29 @@ class FusedEstimator:
             # Course opposite a well-known heading: the car is reversing, not turned round.
             s.counts["cog_reverse"] += 1
             return
-        if held:
-            if self.heading.course_fits(innov, lag, d, rate, v, r):
-                if t_f - s.t_cog_rejected <= prm.cog_burst_margin_s:
-                    # Just after a rejected course: the falling flank of a burst.
-                    s.counts["cog_near_rejected"] += 1
-                else:
-                    s.cog_held.append([t_f, v, cog])
-                return
-            # The peak of a burst: its rising flank, held, goes with it.
-            near = [c for c in s.cog_held if c[0] >= t_f - prm.cog_burst_margin_s]
-            if near:
-                s.counts["cog_near_rejected"] += len(near)
-                s.cog_held = [c for c in s.cog_held if c[0] < t_f - prm.cog_burst_margin_s]
-            s.t_cog_rejected = t_f
+        if held and self.heading.course_fits(innov, lag, d, rate, v, r):
+            if t_f - s.t_cog_rejected <= prm.cog_burst_margin_s:
+                # Just after a rejected course: the falling flank of a burst.
+                s.counts["cog_near_rejected"] += 1
+            else:
+                s.cog_held.append([t_f, v, cog])
+            return
         # A streak of rejections is one only while courses keep coming: a stop (or a dark
         # window) between two rejections starts a new one, so rejections before a stop and
         # the first biased courses of pulling away do not add up to a contradiction.
         unbroken = t_f - s.t_cog_seen <= prm.cog_reject_gap_s
-        s.t_cog_seen = t_f
+        s.t_cog_seen = max(s.t_cog_seen, t_f)
         if not held and self.heading.course_update(innov, lag, d, rate, v, r):
             s.counts["cog_used"] += 1
-            s.cog_rejects = 0
-            s.t_cog = t_f
+            if t_f >= s.t_reject0:  # a course older than the streak does not end it
+                s.cog_rejects = 0
+            s.t_cog = max(s.t_cog, t_f)
         else:
             s.counts["cog_rejected"] += 1
+            if prm.cog_burst_margin_s > 0.0:
+                # The peak of a burst: its rising flank, held, goes with it.
+                self._drop_held_after(t_f - prm.cog_burst_margin_s)
+                s.t_cog_rejected = max(s.t_cog_rejected, t_f)
             if s.cog_rejects == 0 or not unbroken:
                 s.cog_rejects = 0
                 # No course taken since the start (or a clock reset): nothing confirms the
@@ -637,8 +643,17 @@ class FusedEstimator:
             lasting = t_f - s.t_reject0 >= prm.cog_reject_reset_s
             if s.cog_rejects >= prm.cog_reject_reset and lasting:
                 # Persistently contradicted by GPS: reopen the heading rather than stay stuck.
+                # The courses held agreed with the heading GPS contradicts: they go.
                 self.heading.open(innov * innov)
                 s.cog_rejects = 0
+                self._drop_held_after(-math.inf)
+
+    def _drop_held_after(self, t_s: float) -> None:
+        """Drop the held courses of t_s and later (counted as cog_near_rejected)."""
+        s = self.state
+        kept = [c for c in s.cog_held if c[0] < t_s]
+        s.counts["cog_near_rejected"] += len(s.cog_held) - len(kept)
+        s.cog_held = kept
 
     # ------------------------------------------------------------------ mounting
 

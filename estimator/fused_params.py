@@ -316,7 +316,8 @@ class FusedParams:
         unit="count",
         doc=(
             "After this many rejected courses in a row, spanning at least cog_reject_reset_s "
-            "since the last course taken, the heading uncertainty is reopened. The time keeps a "
+            "from the first of them (an unbroken streak: cog_reject_gap_s), the heading "
+            "uncertainty is reopened. The time keeps a "
             "multipath burst in town (the course off by tens of degrees for a few seconds, then "
             "back) from reopening the heading and pulling it onto the reflected course: only a "
             "contradiction that lasts longer than such a burst does, s."
@@ -327,7 +328,8 @@ class FusedParams:
         unit="s",
         doc=(
             "After this many rejected courses in a row, spanning at least cog_reject_reset_s "
-            "since the last course taken, the heading uncertainty is reopened. The time keeps a "
+            "from the first of them (an unbroken streak: cog_reject_gap_s), the heading "
+            "uncertainty is reopened. The time keeps a "
             "multipath burst in town (the course off by tens of degrees for a few seconds, then "
             "back) from reopening the heading and pulling it onto the reflected course: only a "
             "contradiction that lasts longer than such a burst does, s."
@@ -336,6 +338,10 @@ class FusedParams:
     cog_burst_margin_s: float = setting(
         1.0,
         unit="s",
+        min=0.0,
+        # held this long, plus the course's latency (gps_latency_max_s) and a filter update,
+        # its time of validity must still be inside the heading history (history_s)
+        max=1.5,
         doc=(
             "A course inside the gate is held this long and dropped if a rejected course "
             "comes within it, and a course this soon after a rejected one is dropped: the "

@@ -361,6 +361,10 @@ def _set(state: dict, path: str, value) -> None:
         ("pending", [[1.0, 2.0]]),
         ("zupt_held", [[1.0, 2.0, 3.0]]),
         ("zupt_held", [[1.0, math.nan, 0.0, 10.0]]),
+        ("cog_held", [[1.0, 2.0]]),
+        ("cog_held", [[1.0, math.nan, 90.0]]),
+        ("t_reject0", 1e308),
+        ("t_cog_seen", "soon"),
         ("counts.zupt", -1),
         ("started", "yes"),
     ],
@@ -574,6 +578,7 @@ def test_a_burst_just_before_a_dark_minute_leaves_the_bias_alone() -> None:
         drive.gps.cog_deg[:] %= 360.0
         est, out = run(drive, cog_burst_margin_s=margin_s)
         assert est.counts["cog_rejected"] >= 1
+        assert (est.counts["cog_near_rejected"] > 0) == (margin_s > 0.0)
         r = drive.imu.t_s - drive.imu.t_s[0]
         dark = (r >= 156.0) & (r < 216.0)
         return float(np.abs(err_deg(out.heading_deg, drive.heading_deg)[dark]).max())
