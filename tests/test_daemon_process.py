@@ -207,9 +207,17 @@ def test_gps_silent_for_a_minute(tmp_path: Path) -> None:
 
 
 def test_full_card_evicts_and_goes_on(tmp_path: Path) -> None:
+    # Until the 256 KiB card has been full and a few blocks more went in: a fixed duration
+    # made whether it filled depend on how many polls a loaded machine missed.
     data = tmp_path / "data"
-    proc = start_daemon(data, "--rate-hz", "819.2", "--duration", "9", "--max-page-count", "64")
-    assert proc.wait(30) == 0, log_text(data)
+    proc = start_daemon(data, "--rate-hz", "819.2", "--duration", "300", "--max-page-count", "64")
+    try:
+        full = wait_status(proc, data, lambda s: s["storage"]["blocks_evicted"] > 0, 120.0)
+        after = full["storage"]["blocks_written"] + 10
+        wait_status(proc, data, lambda s: s["storage"]["blocks_written"] >= after, 60.0)
+    finally:
+        code = stop(proc)
+    assert code == 0, log_text(data)
     s = read_status(data)
     st = s["storage"]
     assert st["full_events"] > 0 and st["blocks_evicted"] > 0, st
