@@ -23,6 +23,7 @@ import numpy as np
 from gyrogate.daemon.pacing import DeadlineTicker, LatenessStats
 from gyrogate.drivers.adis16405 import codec
 from gyrogate.drivers.adis16405 import registers as r
+from gyrogate.errors import GyrogateError
 from gyrogate.log import get_logger
 
 _log = get_logger(__name__)
@@ -48,6 +49,10 @@ class RawBlock:
     rate_hz: float  # the poll rate asked for the block (data-ready mode: the configured one)
 
 
+class AcquisitionFailed(GyrogateError):
+    """The acquisition thread ended on an error other than a refused transfer."""
+
+
 @dataclass(slots=True)
 class AcquisitionStats:
     polls: int = 0
@@ -59,6 +64,13 @@ class AcquisitionStats:
     realtime: bool = False
     ready_timeouts: int = 0  # data-ready mode: no DIO1 edge within two periods
     rate_switches: int = 0  # poll-rate changes made (request_rate)
+    # Transfers the bus refused (OSError: EIO on a sensor unplugged, a driver reset): each
+    # read as an unreadable frame, so the health check sees the sensor lost.
+    read_errors: int = 0
+    last_read_error: str | None = None
+    # What ended the thread when something other than the bus failed (a defect): the loop is
+    # told through on_failure and the sensor supervisor's restart rule takes it from there.
+    failure: str | None = None
     # Time between two successive reads: what a host stall costs, in one number and as counts
     # over thresholds (computed per block from the read times, not per sample).
     longest_gap_s: float = 0.0
@@ -117,6 +129,7 @@ class AcquisitionThread:
         wait_for_sample: Callable[[float], bool] | None = None,
         lateness_window: int = 4096,
         start_s: float | None = None,
+        on_failure: Callable[[BaseException], None] | None = None,
     ) -> None:
         self.rate_hz = rate_hz  # the poll rate now
         self.base_rate_hz = rate_hz
@@ -135,6 +148,7 @@ class AcquisitionThread:
             make_raw() if make_raw is not None else None
         )
         self._on_block = on_block
+        self._on_failure = on_failure
         self._monotonic = monotonic
         self._sleep = sleep
         self._stop = threading.Event()
@@ -205,6 +219,31 @@ class AcquisitionThread:
         _log.info("realtime_scheduling", policy="SCHED_FIFO", priority=self.realtime_priority)
 
     def _run(self) -> None:
+        try:
+            self._poll()
+        except Exception as exc:  # a defect here must not leave the daemon without samples
+            self.stats.failure = f"{type(exc).__name__}: {exc}"
+            _log.exception("acquisition.failed", error=self.stats.failure)
+            if self._on_failure is not None:
+                self._on_failure(exc)
+
+    def _unreadable(self, buf: Any, row: int, raw: bool, exc: OSError) -> float:
+        """A transfer the bus refused: the frame reads as all zeros (unreadable), counted;
+        logged on the first of a run of them. Returns the poll's time."""
+        st = self.stats
+        if raw:
+            size = codec.BURST_BYTES
+            buf[row * size : (row + 1) * size] = bytes(size)
+        else:
+            buf[row] = 0
+        st.read_errors += 1
+        error = f"{type(exc).__name__}: {exc}"
+        if st.last_read_error is None:
+            _log.warning("acquisition.read_failed", error=error, read_errors=st.read_errors)
+        st.last_read_error = error
+        return self._monotonic()
+
+    def _poll(self) -> None:
         """Per poll: sleep to the deadline, one transfer, two stores and a count. Everything
         else (words, ND, lateness, gaps, UTC times) is done per block in `_hand_on`."""
         self._enter_realtime()
@@ -239,7 +278,14 @@ class AcquisitionThread:
                     # The sensor paces the loop (DIO1 at its sample rate); a missing edge is
                     # counted and the read goes ahead, so a dead line degrades to polling.
                     st.ready_timeouts += 1
-                t_mono[row] = read(buf, row)
+                try:
+                    t_mono[row] = read(buf, row)
+                except OSError as exc:
+                    t_mono[row] = self._unreadable(buf, row, raw, exc)
+                else:
+                    if st.last_read_error is not None:
+                        _log.info("acquisition.read_recovered", read_errors=st.read_errors)
+                        st.last_read_error = None
                 st.polls += 1
                 row += 1
             if row:

@@ -21,11 +21,11 @@ import gc
 import math
 import time
 from collections import deque
-from collections.abc import Coroutine
+from collections.abc import AsyncIterator, Coroutine
 from typing import TYPE_CHECKING, Any
 
 from gyrogate.backoff import Backoff
-from gyrogate.daemon.acquisition import AcquisitionThread, RawBlock
+from gyrogate.daemon.acquisition import AcquisitionFailed, AcquisitionThread, RawBlock
 from gyrogate.daemon.capture_rate import CaptureRate
 from gyrogate.daemon.health import SensorHealth, check_block
 from gyrogate.daemon.nominal_rate import NominalRate
@@ -60,7 +60,7 @@ class SensorSupervisor:
         self.host = host
         self.health = SensorHealth()
         self.acq: AcquisitionThread | None = None
-        self.blocks: asyncio.Queue[RawBlock | None] = asyncio.Queue()
+        self.blocks: asyncio.Queue[RawBlock | AcquisitionFailed | None] = asyncio.Queue()
         self.ready = False
         self.sensor_t0 = math.nan
         self.last_block_mono = time.monotonic()
@@ -114,6 +114,12 @@ class SensorSupervisor:
             with contextlib.suppress(RuntimeError):  # the loop is already closed
                 loop.call_soon_threadsafe(blocks.put_nowait, block)
 
+        def failed(exc: BaseException) -> None:
+            # Called in the acquisition thread as it ends on a defect: behind its last block.
+            end = AcquisitionFailed(f"acquisition thread ended: {type(exc).__name__}: {exc}")
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(blocks.put_nowait, end)
+
         acq = AcquisitionThread(
             imu.read_burst_into,
             hand_on,
@@ -122,6 +128,7 @@ class SensorSupervisor:
             time_origin=dev.time_origin,
             wait_for_sample=dev.wait_for_sample,
             lateness_window=self._lateness_window,
+            on_failure=failed,
         )
         # Everything built so far (modules, SQLAlchemy, the estimator) lives as long as the
         # process: moved out of the collector's reach, a full collection no longer walks it
@@ -209,7 +216,15 @@ class SensorSupervisor:
 
     async def _take_blocks(self) -> None:
         h = self.host
-        async for block in until_end(self.blocks, lambda: h.stopping and self.acq is None, 1.0):
+        taken: AsyncIterator[RawBlock | AcquisitionFailed] = until_end(
+            self.blocks, lambda: h.stopping and self.acq is None, 1.0
+        )
+        async for block in taken:
+            if isinstance(block, AcquisitionFailed):
+                # No more samples will come: the component fails, and the supervisor's rule
+                # starts it again (probe, a new thread) after its backoff.
+                self.acq = None
+                raise block
             try:
                 self._on_block(block)
             except Exception as exc:  # one bad block must not end the recording
@@ -333,6 +348,8 @@ class SensorSupervisor:
             realtime=st.realtime,
             data_ready=acq.data_ready,
             ready_timeouts=st.ready_timeouts,
+            read_errors=st.read_errors,
+            last_read_error=st.last_read_error,
             queue=self.blocks.qsize(),
         )
         return a

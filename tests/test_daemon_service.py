@@ -204,3 +204,68 @@ def test_an_estimator_error_on_a_fix_is_the_estimators_and_the_gps_goes_on(
     errors = [e["error"] for e in svc.errors]
     assert any(e.startswith("estimator: ") for e in errors), errors
     assert not any("gps" in e.lower() for e in errors), errors
+
+
+def test_a_refused_transfer_is_an_unreadable_poll_and_a_defect_restarts_the_sensor(
+    tmp_path: Path,
+) -> None:
+    # The bus refuses 20 transfers (EIO, as spidev does on a sensor unplugged): 20 polls read
+    # as unreadable frames and the loop goes on. Then the read path raises something else
+    # (a defect): the acquisition thread ends, the sensor component fails, and the restart
+    # rule probes again and starts a new thread; samples flow on. Before, either left the
+    # daemon running without samples until systemd's watchdog killed it.
+    s = GatewaySettings(records=RecordPolicySettings(policy="every_second"))
+    faults = {"refused": 0, "defect": False}
+
+    def devices():
+        dev = open_sim_devices(s, "paper10", speed=5.0, start_s=30.0)
+        spi = dev.extra["spi"]
+        xfer2 = spi.xfer2
+
+        def flaky(*args):
+            if faults["refused"] > 0:
+                faults["refused"] -= 1
+                raise OSError(5, "Input/output error")
+            if faults["defect"]:
+                faults["defect"] = False
+                raise RuntimeError("a defect in the read path")
+            return xfer2(*args)
+
+        spi.xfer2 = flaky  # the driver's reader takes the bus's xfer2 when it is made
+        return dev
+
+    svc = GatewayService(
+        s, devices, data_dir=tmp_path, run_dir=tmp_path, notifier=Notifier(""), mode="sim"
+    )
+
+    async def until(cond, timeout_s: float = 60.0) -> None:
+        for _ in range(int(timeout_s / 0.05)):
+            if cond():
+                return
+            await asyncio.sleep(0.05)
+        raise AssertionError("not reached")
+
+    async def main() -> tuple[dict, object, object]:
+        async with svc:
+            await until(lambda: svc.acq is not None and svc.acq.stats.polls > 100)
+            first = svc.acq
+            faults["refused"] = 20
+            await until(lambda: faults["refused"] == 0)
+            polls = first.stats.polls
+            await until(lambda: first.stats.polls > polls + 50)
+            assert first.stats.read_errors == 20
+            assert first.stats.last_read_error is None  # reads came back
+            assert first.stats.failure is None
+            faults["defect"] = True
+            await until(lambda: svc.acq is not None and svc.acq is not first)
+            second = svc.acq
+            await until(lambda: second.stats.polls > 100)
+            return svc.status(), first, second
+
+    status, first, second = asyncio.run(main())
+    assert first.stats.failure == "RuntimeError: a defect in the read path"
+    assert status["components"]["sensor"]["restarts"] == 1
+    assert "a defect in the read path" in status["components"]["sensor"]["last_error"]
+    assert status["acquisition"]["read_errors"] == 0  # the new thread's
+    assert second.stats.read_errors == 0
+    assert _ours() == []
