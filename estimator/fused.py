@@ -611,7 +611,7 @@ class FusedEstimator:
             # Course opposite a well-known heading: the car is reversing, not turned round.
             s.counts["cog_reverse"] += 1
             return
-        if held and self.heading.course_fits(innov, lag, d, rate, v, r):
+        if held and self.heading.course_update(innov, lag, d, rate, v, r, dry_run=True):
             if t_f - s.t_cog_rejected <= prm.cog_burst_margin_s:
                 # Just after a rejected course: the falling flank of a burst.
                 s.counts["cog_near_rejected"] += 1
@@ -625,28 +625,27 @@ class FusedEstimator:
         s.t_cog_seen = max(s.t_cog_seen, t_f)
         if not held and self.heading.course_update(innov, lag, d, rate, v, r):
             s.counts["cog_used"] += 1
-            if t_f >= s.t_reject0:  # a course older than the streak does not end it
-                s.cog_rejects = 0
+            s.cog_rejects = 0
             s.t_cog = max(s.t_cog, t_f)
         else:
             s.counts["cog_rejected"] += 1
             if prm.cog_burst_margin_s > 0.0:
-                # The peak of a burst: its rising flank, held, goes with it.
+                # The peak of a burst: its rising flank, held, goes with it. (What was held
+                # before that was released ahead of this fix: a course held is always newer
+                # than the rejections before it, and none is left for a reopening below.)
                 self._drop_held_after(t_f - prm.cog_burst_margin_s)
                 s.t_cog_rejected = max(s.t_cog_rejected, t_f)
             if s.cog_rejects == 0 or not unbroken:
-                s.cog_rejects = 0
                 # No course taken since the start (or a clock reset): nothing confirms the
                 # heading, and cog_reject_reset rejections in a row reopen it at once.
                 s.t_reject0 = t_f if math.isfinite(s.t_cog) else -math.inf
+                s.cog_rejects = 0
             s.cog_rejects += 1
             lasting = t_f - s.t_reject0 >= prm.cog_reject_reset_s
             if s.cog_rejects >= prm.cog_reject_reset and lasting:
                 # Persistently contradicted by GPS: reopen the heading rather than stay stuck.
-                # The courses held agreed with the heading GPS contradicts: they go.
                 self.heading.open(innov * innov)
                 s.cog_rejects = 0
-                self._drop_held_after(-math.inf)
 
     def _drop_held_after(self, t_s: float) -> None:
         """Drop the held courses of t_s and later (counted as cog_near_rejected)."""

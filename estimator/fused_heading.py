@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from gyrogate.estimator.angles import wrap180_scalar as wrap180
-from gyrogate.estimator.fused_kalman import predict, scalar_update
+from gyrogate.estimator.fused_kalman import predict, scalar_update, within_gate
 from gyrogate.estimator.fused_params import FusedParams
 from gyrogate.estimator.fused_state import H, KalmanState
 from gyrogate.estimator.fused_tilt import ZUPT_GATE_SIGMA
@@ -90,38 +90,21 @@ class HeadingFilter:
         rate_dps: float,
         speed_mps: float,
         var_deg2: float,
+        dry_run: bool = False,
     ) -> bool:
         """One GPS course (innov_deg against psi + mount + slip at its time of validity,
-        which was lag_s ago, the gyro having turned turned_deg since, at rate_dps then)."""
+        which was lag_s ago, the gyro having turned turned_deg since, at rate_dps then):
+        whether it is inside the gate, and taken if so. dry_run: only whether it would be,
+        changing nothing."""
         prm = self.params
         x = self.ks.x
-        h = self._course_row(lag_s, turned_deg, rate_dps, speed_mps)
+        h = np.array([1.0, lag_s, -turned_deg, 0.0, 1.0, -rate_dps, rate_dps / speed_mps])
+        if dry_run:
+            return within_gate(innov_deg, self.predicted_var(h) + var_deg2, prm.cog_gate_sigma)
         ok: bool = scalar_update(x, self.ks.p, h, innov_deg, var_deg2, prm.cog_gate_sigma)[0]
         x[H.LATENCY] = min(max(x[H.LATENCY], 0.0), prm.gps_latency_max_s)
         x[H.LEVER] = min(max(x[H.LEVER], -prm.slip_lever_max_m), prm.slip_lever_max_m)
         return ok
-
-    def course_fits(
-        self,
-        innov_deg: float,
-        lag_s: float,
-        turned_deg: float,
-        rate_dps: float,
-        speed_mps: float,
-        var_deg2: float,
-    ) -> bool:
-        """Whether course_update would take this course now (inside the gate), changing
-        nothing."""
-        h = self._course_row(lag_s, turned_deg, rate_dps, speed_mps)
-        s = float(h @ self.ks.p @ h) + var_deg2
-        gate = self.params.cog_gate_sigma
-        return innov_deg * innov_deg <= gate * gate * s
-
-    @staticmethod
-    def _course_row(
-        lag_s: float, turned_deg: float, rate_dps: float, speed_mps: float
-    ) -> np.ndarray:
-        return np.array([1.0, lag_s, -turned_deg, 0.0, 1.0, -rate_dps, rate_dps / speed_mps])
 
     def compass_row(self, lag_s: float, turned_deg: float) -> np.ndarray:
         """Measurement row of a compass heading of lag_s ago (turned_deg since)."""

@@ -21,7 +21,7 @@ def scalar_update(
     """
     ph = p @ h
     s = float(h @ ph) + r
-    if innov * innov > gate_sigma * gate_sigma * s:
+    if not within_gate(innov, s, gate_sigma):
         return False, s
     k = ph / s
     x += k * innov
@@ -30,3 +30,8 @@ def scalar_update(
     p += p.T
     p *= 0.5
     return True, s
+
+
+def within_gate(innov: float, innov_var: float, gate_sigma: float) -> bool:
+    """An innovation within `gate_sigma` standard deviations (innov_var: its variance)."""
+    return innov * innov <= gate_sigma * gate_sigma * innov_var
