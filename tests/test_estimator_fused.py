@@ -588,6 +588,28 @@ def test_a_burst_just_before_a_dark_minute_leaves_the_bias_alone() -> None:
     assert dark_max_deg(0.0) > held + 0.2  # 0.55: the flanks taken pulled the z bias
 
 
+def test_one_fix_missing_at_1_hz_is_not_gps_lost() -> None:
+    # The record policy saves a record on "GPS lost" and "regained". With courses held
+    # cog_burst_margin_s, one fix missing at 1 Hz leaves the last course taken ~3 s old,
+    # past gps_timeout_s (2.5 s): gps_ok allows for the hold.
+    drive = make_drive(duration_s=200.0)
+    rel = drive.gps.t_s - drive.imu.t_s[0]
+    drive.gps.valid[np.flatnonzero(rel >= 120.0)[0]] = False
+    est = FusedEstimator(EstimatorContext(declination_deg=0.0))
+    imu, gps = drive.imu, drive.gps
+    ok, oldest_s = [], 0.0
+    for start in range(0, len(imu), 40):
+        block = imu.slice(start, start + 40)
+        t_stop = imu.t_s[start + 40] if start + 40 < len(imu) else math.inf
+        est.update(block, gps.between(block.t_s[0] if start else -math.inf, t_stop))
+        if 60.0 <= block.t_s[-1] - imu.t_s[0] <= 190.0:
+            ok.append(est.gps_ok)
+            oldest_s = max(oldest_s, est.state.t_prev - est.state.t_cog)
+    assert est.counts["no_fix"] == 1
+    assert oldest_s > est.params.gps_timeout_s  # what the timeout alone would call lost
+    assert all(ok)
+
+
 def test_rejections_either_side_of_a_stop_do_not_reopen_the_heading() -> None:
     # Four courses 20 deg off just before a stop (rejected), 25 s stopped (no course), then
     # the low-speed course of pulling away 30 deg off twice. Counted from the last course
