@@ -223,6 +223,10 @@ def test_a_refused_transfer_is_an_unreadable_poll_and_a_defect_restarts_the_sens
         xfer2 = spi.xfer2
 
         def flaky(*args):
+            # Only the polls fail: a DIAG_STAT or configuration read on another thread must
+            # not take a fault meant for them.
+            if threading.current_thread().name != "gyrogate-acq":
+                return xfer2(*args)
             if faults["refused"] > 0:
                 faults["refused"] -= 1
                 raise OSError(5, "Input/output error")
